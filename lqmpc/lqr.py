@@ -26,6 +26,7 @@ Conventions used throughout
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -287,21 +288,28 @@ class DissipativityResult(NamedTuple):
 # --------------------------------------------------------------------------- helpers
 
 
+def _as_rows(x: ArrayLike, width: int, name: str, what: str) -> Array:
+    arr = np.asarray(x, dtype=float)
+    if arr.ndim < 2:
+        if arr.size != width:
+            raise DimensionError(
+                f"{name} must have {width} entries per {what}; got shape {arr.shape}"
+            )
+        arr = arr.reshape(1, width)
+    if arr.ndim != 2 or arr.shape[1] != width:
+        raise DimensionError(f"{name} must have {width} entries per {what}; got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ParameterError(f"{name} must be finite; it contains NaN or inf")
+    return arr
+
+
 def _quad_form(W: Array, s: ArrayLike, a: ArrayLike, n: int) -> float | Array:
     m = W.shape[0] - n
-    s_arr = np.asarray(s, dtype=float)
-    a_arr = np.asarray(a, dtype=float)
-    batched = s_arr.ndim == 2 or a_arr.ndim == 2
-    s2 = np.atleast_2d(s_arr.reshape(-1, n) if s_arr.ndim < 2 else s_arr)
-    a2 = np.atleast_2d(a_arr.reshape(-1, m) if a_arr.ndim < 2 else a_arr)
-    if s2.shape[1] != n:
-        raise DimensionError(f"s must have {n} entries per state; got shape {s_arr.shape}")
-    if a2.shape[1] != m:
-        raise DimensionError(f"a must have {m} entries per input; got shape {a_arr.shape}")
+    batched = np.ndim(s) == 2 or np.ndim(a) == 2
+    s2 = _as_rows(s, n, "s", "state")
+    a2 = _as_rows(a, m, "a", "input")
     if s2.shape[0] != a2.shape[0]:
         raise DimensionError(f"s and a must hold as many rows; got {s2.shape} and {a2.shape}")
-    if not (np.all(np.isfinite(s2)) and np.all(np.isfinite(a2))):
-        raise ParameterError("s and a must be finite")
     z = np.hstack([s2, a2])
     vals = np.einsum("ki,ij,kj->k", z, W, z)
     return vals if batched else float(vals[0])
@@ -705,7 +713,7 @@ def dare_solutions(
     if n > _MAX_ENUM_STATES:
         raise ParameterError(
             f"A must have at most {_MAX_ENUM_STATES} states to enumerate DARE solutions; "
-            f"got n = {n} (C(2n, n) = {int(sla.comb(2 * n, n, exact=True))} subspaces)"
+            f"got n = {n} (C(2n, n) = {math.comb(2 * n, n)} subspaces)"
         )
     rg = np.sqrt(g)
     M, L = _reduced_pencil(rg * A, rg * B, Q, R, N)
@@ -987,9 +995,12 @@ def modified_stage_cost(
 
 
 def _model(A_hat: ArrayLike, B_hat: ArrayLike, n: int | None, m: int | None) -> tuple[Array, Array]:
-    Ah, Bh = _system(A_hat, B_hat, a_name="A_hat", b_name="B_hat")
-    if n is not None and Ah.shape != (n, n):
-        raise DimensionError(f"A_hat must have shape ({n}, {n}) to match A; got {Ah.shape}")
+    """Validate a model pair, optionally against the true dimensions ``(n, m)``."""
+    if n is not None:
+        Ah = as_matrix(A_hat, "A_hat", (n, n), square=True, context=f"to match A ({n}, {n})")
+    else:
+        Ah = as_matrix(A_hat, "A_hat", square=True)
+    Ah, Bh = _system(Ah, B_hat, a_name="A_hat", b_name="B_hat")
     if m is not None and Bh.shape[1] != m:
         raise DimensionError(f"B_hat must have shape ({n}, {m}) to match B; got {Bh.shape}")
     return Ah, Bh
