@@ -1,0 +1,92 @@
+"""Ready-made schemes: the paper's linear example (``eq:MPC:Example1``).
+
+The real process of the example is :class:`lqmpc.envs.PaperLinearSystem`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg as sla
+
+from ._validation import check_choice
+from .mpc import LinearMPC
+from .theta import Theta
+
+__all__ = ["paper_linear_mpc", "PAPER_A0", "PAPER_B0", "PAPER_LEARNABLE"]
+
+#: Initial (wrong) model of the paper's linear example.
+PAPER_A0 = np.array([[1.0, 0.25], [0.0, 1.0]])
+PAPER_B0 = np.array([[0.0312], [0.25]])
+#: θ = (V0, x̲, x̄, b, f, A, B) of the paper.
+PAPER_LEARNABLE = ("V0", "x_lb", "x_ub", "b", "f", "A", "B")
+
+
+def _discounted_riccati(A, B, Q, R, gamma):
+    """Stabilizing solution of the discounted DARE (scipy on the √γ-scaled pair)."""
+    g = np.sqrt(gamma)
+    return sla.solve_discrete_are(g * A, g * B, Q, R)
+
+
+def paper_linear_mpc(
+    *,
+    horizon: int = 10,
+    gamma: float = 0.9,
+    variant: str = "paper",
+    learnable: tuple[str, ...] = PAPER_LEARNABLE,
+    **mpc_options,
+) -> tuple[LinearMPC, Theta]:
+    """Build the MPC scheme of the paper's linear example (``eq:MPC:Example1``) and its θ.
+
+    As written in the paper::
+
+        min  V0 + γ^N/2 x_Nᵀ S_N x_N + Σ_k fᵀ[x_k; u_k]
+             + Σ_k ½ γ^k (‖x_k‖² + ½‖u_k‖² + wᵀ s_k)
+        s.t. x_{k+1} = A x_k + B u_k + b,
+             [0; −1] + x̲ − s_k ≤ x_k ≤ [1; 1] + x̄ + s_k,   −1 ≤ u_k ≤ 1,   x_0 = s
+
+    with ``w = [100, 100]``, ``γ = 0.9``, ``N = 10`` and ``S_N`` the Riccati matrix of the
+    LQR locally equivalent to the MPC (discounted DARE of the initial model with weights
+    ``I`` and ``½ I``). Choices where the paper is ambiguous, per ``variant``:
+
+    ``"paper"`` (default)
+        Literal reading: the ½ multiplies the slack term as well (ℓ1 weight ``½w = 50``
+        in the MPC), ``f`` is not discounted, the bounds apply to ``x_0..x_{N-1}`` (the
+        sum's range; no terminal constraint).
+    ``"mpcrl"``
+        The formulation of mpcrl's example of the same problem: see
+        :func:`lqmpc.examples.mpcrl_linear_mpc` once available; here the ℓ1 weight is the
+        full ``w`` and the terminal state is constrained too.
+
+    Parameters
+    ----------
+    horizon, gamma : int, float
+        Horizon and discount (paper: 10 and 0.9).
+    variant : {"paper", "mpcrl"}
+        See above.
+    learnable : tuple of str
+        Learnable θ fields (paper: V0, x̲, x̄, b, f, A, B).
+    **mpc_options
+        Passed to :class:`LinearMPC` (e.g. ``form``, ``solver``).
+
+    Returns
+    -------
+    mpc : LinearMPC
+    theta : Theta
+        Initial parameters: the model of the paper, ``H_l = diag(1, 1, ½)``,
+        ``H_Vf = S_N``, everything else zero.
+    """
+    check_choice(variant, "variant", ("paper", "mpcrl"))
+    w = np.array([1e2, 1e2])
+    Hl = np.diag([1.0, 1.0, 0.5])
+    S = _discounted_riccati(PAPER_A0, PAPER_B0, Hl[:2, :2], Hl[2:, 2:], gamma)
+    if variant == "paper":
+        opts = dict(w=0.5 * w, constrain_terminal=False)
+    else:
+        opts = dict(w=w, constrain_terminal=True)
+    opts.update(mpc_options)
+    mpc = LinearMPC(
+        2, 1, horizon, gamma=gamma, u_lb=[-1.0], u_ub=[1.0], x_lb=[0.0, -1.0],
+        x_ub=[1.0, 1.0], **opts,
+    )
+    theta = Theta.create(2, 1, A=PAPER_A0, B=PAPER_B0, H_l=Hl, H_Vf=S, learnable=learnable)
+    return mpc, theta

@@ -1,0 +1,782 @@
+r"""The parametric linear MPC scheme Vθ, Qθ, πθ and its exact sensitivities.
+
+:class:`LinearMPC` is the scheme of ``eq:param_nmpc:valuefunction`` (Vθ) and
+``eq:param_nmpc`` (Qθ, with ``u0 = a``, ``eq:Input:Embedding``) for a linear model
+
+.. math::
+
+    V_θ(s) = \min_{x,u,σ}\; V_0 + λ_θ(x_0)
+        + \sum_{k=0}^{N-1} \big[γ^k (l_θ(x_k,u_k) + w^\top σ_k) + d_k f^\top [x_k; u_k]\big]
+        + γ^N (V^f_θ(x_N) + w_f^\top σ_N)
+
+subject to ``x_{k+1} = A x_k + B u_k + b``, ``x_0 = s``, ``u_lb ≤ u_k ≤ u_ub`` and the
+relaxed state bounds ``x̲ + θ.x_lb − σ_k ≤ x_k ≤ x̄ + θ.x_ub + σ_k``, ``σ_k ≥ 0``
+(``eq:Const:Relaxation``), where ``l_θ(x,u) = ½zᵀH_l z + h_lᵀz + c_l`` (``z = [x; u]``),
+``λ_θ`` and ``V^f_θ`` are quadratics of the same form and ``d_k = 1`` (``discount_f=False``,
+as written in ``eq:MPC:Example1``) or ``γ^k``. Optionally a quadratic slack weight
+``½ w2 σ²`` is added (same discounting as ``w``).
+
+Gradients (``eq:NMPCQgradient``, ``eq:NMPCVgradient``) are ``∇θ ℒ`` at the primal-dual
+solution; the policy sensitivity (``eq:dpolicy_dtheta``) comes from the KKT system on the
+strongly active set. Multiplier sign conventions are those of :class:`lqmpc.qp.Structured`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from numpy.typing import ArrayLike, NDArray
+
+from ._validation import as_scalar, as_vector, check_choice, check_gamma
+from .exceptions import (
+    DifferentiationError,
+    DimensionError,
+    InfeasibleError,
+    OptionError,
+    ParameterError,
+)
+from .qp import CondensedBuilder, SparseBuilder, Structured
+from .solvers import make_backend
+from .theta import THETA_FIELDS, Theta, theta_shapes
+
+__all__ = ["LinearMPC", "MPCSolution"]
+
+Array = NDArray[np.float64]
+
+_FORMS = ("auto", "condensed", "sparse")
+_SOLVERS_HINT = ("auto", "daqp", "osqp", "qpsolvers", "qpsolvers:<name>")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class MPCSolution:
+    """The solution of Vθ(s) or Qθ(s, a).
+
+    Attributes
+    ----------
+    kind : {"V", "Q"}
+        Which problem was solved.
+    s, a : ndarray
+        State (and, for Qθ, the imposed first input).
+    value : float
+        Optimal value (NaN unless ``success``).
+    u0 : ndarray
+        First input of the optimal sequence, πθ(s) for ``kind="V"``.
+    primal_dual : Structured
+        States, inputs, slacks and every multiplier (see :class:`lqmpc.qp.Structured`
+        for the sign conventions).
+    status : str
+        ``"optimal"``, ``"infeasible"``, ``"inaccurate"``, ``"max_iter"``, ``"failed"``.
+    success : bool
+        True only for a verified optimal solution (KKT residuals below tolerance).
+    iterations : int
+        Iterations of the backend.
+    solve_time : float
+        Seconds spent in the backend.
+    kkt_residual : float
+        Max of primal infeasibility, stationarity and dual-sign violation.
+    n_weakly_active : int
+        Constraints at their bound with a (numerically) zero multiplier; the gradient is
+        then only a subgradient.
+    licq : bool
+        Whether the constraints at their bounds are linearly independent.
+    backend, form : str
+        Solver and QP form used.
+    """
+
+    kind: str
+    s: Array
+    a: Array | None
+    theta: Theta
+    value: float
+    u0: Array
+    primal_dual: Structured
+    status: str
+    success: bool
+    iterations: int
+    solve_time: float
+    kkt_residual: float
+    n_weakly_active: int
+    licq: bool
+    backend: str
+    form: str
+    message: str = ""
+    _z: Array | None = dataclasses.field(default=None, repr=False)
+    _y: Array | None = dataclasses.field(default=None, repr=False)
+
+    @property
+    def x(self) -> Array:
+        """Predicted states, shape (N+1, nx)."""
+        return self.primal_dual.x
+
+    @property
+    def u(self) -> Array:
+        """Predicted inputs, shape (N, nu)."""
+        return self.primal_dual.u
+
+    @property
+    def sigma(self) -> Array:
+        """Slacks, shape (N+1, nx)."""
+        return self.primal_dual.sigma
+
+    def is_optimal(self) -> bool:
+        """Whether the solve succeeded and was verified."""
+        return self.success
+
+
+@dataclasses.dataclass
+class _Cache:
+    theta: Theta | None = None
+    data: Any = None
+
+
+class LinearMPC:
+    """Parametric linear MPC scheme, solved as a QP built once and updated in place.
+
+    Parameters
+    ----------
+    nx, nu : int
+        State and input dimensions.
+    horizon : int
+        Prediction horizon ``N ≥ 1``.
+    gamma : float
+        Discount factor in (0, 1].
+    u_lb, u_ub : array_like
+        Fixed (hard) input bounds; ``±inf`` allowed.
+    x_lb, x_ub : array_like
+        Nominal state bounds, relaxed with slacks; θ's ``x_lb``/``x_ub`` are offsets added
+        to them. ``±inf`` entries are unconstrained.
+    w : array_like
+        ℓ1 slack weight of the stage constraints (``eq:param_nmpc:cost``).
+    w_f : array_like, optional
+        ℓ1 slack weight of the terminal constraint (default ``w``).
+    w2, w2_f : array_like, optional
+        Quadratic slack weights (default 0).
+    constrain_x0 : bool
+        Include the bound on ``x0 = s`` (its slack is a constant of the solve; it matters for
+        the value and the gradient w.r.t. the bound offsets). Default True.
+    constrain_stages : bool
+        Bounds on ``x_1..x_{N-1}``. Default True.
+    constrain_terminal : bool
+        Bounds on ``x_N`` (the terminal set ``h^f``). Default True.
+    discount_f : bool
+        Discount the linear stage term ``f`` by ``γ^k``. Default False (as written in
+        ``eq:MPC:Example1``, where ``f`` stands outside the discounted sum).
+    discount_slack : bool
+        Discount slack penalties by ``γ^k`` (as in ``eq:param_nmpc:cost``). Default True.
+    form : {"auto", "condensed", "sparse"}
+        QP form. ``"auto"`` picks condensed when ``N·nu ≤ 60`` and ``nx·N ≤ 200`` (small
+        dense problems, fastest with an active-set solver) and sparse otherwise.
+    solver : str
+        ``"auto"`` (DAQP for condensed, OSQP for sparse), ``"daqp"``, ``"osqp"``,
+        ``"qpsolvers"`` (Clarabel) or ``"qpsolvers:<name>"``.
+    solver_options : dict, optional
+        Passed to the backend.
+    tol : float
+        Tolerance of the KKT verification (scaled by the data magnitude).
+    refine : bool
+        Re-solve the KKT system on the active set identified by the backend (always done
+        for first-order/interior-point backends; DAQP's solutions are already exact).
+
+    Notes
+    -----
+    The sparse form needs ``H_l ⪰ 0`` and ``H_Vf ⪰ 0``; the condensed form accepts
+    indefinite stage costs as long as the reduced Hessian is positive definite (the L̂ of
+    Theorem 1 is indefinite).
+    """
+
+    def __init__(
+        self,
+        nx: int,
+        nu: int,
+        horizon: int,
+        *,
+        gamma: float = 1.0,
+        u_lb: ArrayLike | None = None,
+        u_ub: ArrayLike | None = None,
+        x_lb: ArrayLike | None = None,
+        x_ub: ArrayLike | None = None,
+        w: ArrayLike | float = 1e2,
+        w_f: ArrayLike | float | None = None,
+        w2: ArrayLike | float = 0.0,
+        w2_f: ArrayLike | float | None = None,
+        constrain_x0: bool = True,
+        constrain_stages: bool = True,
+        constrain_terminal: bool = True,
+        discount_f: bool = False,
+        discount_slack: bool = True,
+        form: str = "auto",
+        solver: str = "auto",
+        solver_options: dict | None = None,
+        tol: float = 1e-8,
+        refine: bool = True,
+    ) -> None:
+        for name, val in (("nx", nx), ("nu", nu), ("horizon", horizon)):
+            if int(val) != val or val < 1:
+                raise ParameterError(f"{name} must be a positive integer; got {val!r}")
+        self.nx, self.nu, self.horizon = int(nx), int(nu), int(horizon)
+        self.gamma = check_gamma(gamma)
+
+        def vec(v, name, n, default):
+            if v is None:
+                return np.full(n, default)
+            arr = np.asarray(v, dtype=float)
+            if arr.ndim == 0:
+                arr = np.full(n, float(arr))
+            arr = as_vector(arr, name, n, finite=False, context=f"(nx={nx}, nu={nu})")
+            if np.any(np.isnan(arr)):
+                raise ParameterError(f"{name} must not contain NaN")
+            return arr
+
+        self.u_lb = vec(u_lb, "u_lb", nu, -np.inf)
+        self.u_ub = vec(u_ub, "u_ub", nu, np.inf)
+        self.x_lb = vec(x_lb, "x_lb", nx, -np.inf)
+        self.x_ub = vec(x_ub, "x_ub", nx, np.inf)
+        if np.any(self.u_lb > self.u_ub):
+            raise ParameterError("u_lb must be ≤ u_ub elementwise")
+        if np.any(self.x_lb > self.x_ub):
+            raise ParameterError("x_lb must be ≤ x_ub elementwise")
+        self.w = vec(w, "w", nx, 0.0)
+        self.w_f = self.w.copy() if w_f is None else vec(w_f, "w_f", nx, 0.0)
+        self.w2 = vec(w2, "w2", nx, 0.0)
+        self.w2_f = self.w2.copy() if w2_f is None else vec(w2_f, "w2_f", nx, 0.0)
+        for name in ("w", "w_f", "w2", "w2_f"):
+            arr = getattr(self, name)
+            if np.any(~np.isfinite(arr)) or np.any(arr < 0):
+                raise ParameterError(f"{name} must be finite and ≥ 0")
+        self.constrain_x0 = bool(constrain_x0)
+        self.constrain_stages = bool(constrain_stages)
+        self.constrain_terminal = bool(constrain_terminal)
+        self.discount_f = bool(discount_f)
+        self.discount_slack = bool(discount_slack)
+        self.tol = as_scalar(tol, "tol")
+        self.refine = bool(refine)
+        check_choice(form, "form", _FORMS)
+        if form == "auto":
+            small = self.horizon * self.nu <= 60 and self.horizon * self.nx <= 200
+            form = "condensed" if small else "sparse"
+        self.form = form
+        if solver == "auto":
+            solver = "daqp" if form == "condensed" else "osqp"
+        if not (solver in ("daqp", "osqp", "qpsolvers") or solver.startswith("qpsolvers:")):
+            raise OptionError(
+                f"unknown solver {solver!r}; choose one of {', '.join(_SOLVERS_HINT)}"
+            )
+        if solver == "daqp" and form != "condensed":
+            raise OptionError("solver 'daqp' needs form='condensed' (it solves dense QPs)")
+        self.solver = solver
+        self.solver_options = dict(solver_options or {})
+        self.builder = CondensedBuilder(self) if form == "condensed" else SparseBuilder(self)
+        self._sparse_ref: SparseBuilder | None = None
+        self._backends: dict[str, Any] = {}
+        self._cache = _Cache()
+        self._sens_map: dict | None = None
+
+    # ------------------------------------------------------------------ θ helpers
+    def default_theta(self, *, learnable: tuple[str, ...] = (), **fields: ArrayLike) -> Theta:
+        """Return a θ for this scheme (zeros except the given fields)."""
+        return Theta.create(self.nx, self.nu, learnable=learnable, **fields)
+
+    def _check_theta(self, theta: Theta) -> Theta:
+        if not isinstance(theta, Theta):
+            raise ParameterError(f"theta must be a lqmpc.Theta; got {type(theta).__name__}")
+        if theta.nx != self.nx or theta.nu != self.nu:
+            raise DimensionError(
+                f"theta has nx={theta.nx}, nu={theta.nu}; this scheme has nx={self.nx}, "
+                f"nu={self.nu}"
+            )
+        return theta
+
+    def _data(self, theta: Theta):
+        c = self._cache
+        if c.theta is theta:
+            return c.data
+        if c.theta is not None and all(
+            np.array_equal(c.theta.values[k], theta.values[k]) for k in THETA_FIELDS
+        ):
+            c.theta = theta
+            return c.data
+        if self.form == "sparse":
+            for name in ("H_l", "H_Vf"):
+                lam = float(np.linalg.eigvalsh(theta.values[name]).min())
+                scale = max(1.0, float(np.abs(theta.values[name]).max()))
+                if lam < -1e-10 * scale:
+                    raise ParameterError(
+                        f"θ field {name} is indefinite (smallest eigenvalue {lam:.3g}); the "
+                        "sparse form needs convex stage and terminal costs — use "
+                        "form='condensed', which only needs the reduced Hessian ≻ 0"
+                    )
+        data = self.builder.assemble(theta)
+        if self.form == "condensed":
+            Puu = data.extra["Puu"]
+            try:
+                np.linalg.cholesky(Puu)
+            except np.linalg.LinAlgError:
+                lam = float(np.linalg.eigvalsh(Puu).min())
+                raise ParameterError(
+                    "the reduced (condensed) Hessian is not positive definite "
+                    f"(smallest eigenvalue {lam:.3g}); the MPC problem is not convex for this θ"
+                ) from None
+        c.theta, c.data = theta, data
+        return data
+
+    def _backend(self, kind: str):
+        b = self._backends.get(kind)
+        if b is None:
+            b = make_backend(self.solver, self.builder, self.solver_options, kind == "Q")
+            self._backends[kind] = b
+        return b
+
+    # ------------------------------------------------------------------ public API
+    def value(self, s: ArrayLike, theta: Theta, *, warm: bool = True) -> MPCSolution:
+        """Solve Vθ(s) (``eq:param_nmpc:valuefunction``)."""
+        return self._solve("V", s, None, theta, warm)
+
+    def action_value(
+        self, s: ArrayLike, a: ArrayLike, theta: Theta, *, warm: bool = True
+    ) -> MPCSolution:
+        """Solve Qθ(s, a) (``eq:param_nmpc`` with ``u0 = a``, ``eq:Input:Embedding``).
+
+        An ``a`` outside the hard input bounds makes the problem infeasible: the solution
+        then has ``status="infeasible"`` and ``success=False``.
+        """
+        a_arr = as_vector(a, "a", self.nu, context=f"(nu={self.nu})")
+        return self._solve("Q", s, a_arr, theta, warm)
+
+    def policy(self, s: ArrayLike, theta: Theta) -> Array:
+        """πθ(s) = u0⋆ (``eq:ENMPC:Policy``); raises :class:`SolverError` on a failed solve."""
+        sol = self.value(s, theta)
+        if not sol.success:
+            from .exceptions import SolverError
+
+            raise SolverError(f"Vθ(s) solve failed with status {sol.status!r}: {sol.message}")
+        return sol.u0.copy()
+
+    def _solve(self, kind: str, s: ArrayLike, a: Array | None, theta: Theta, warm: bool):
+        sol = self._solve_once(kind, s, a, theta, warm)
+        if warm and not sol.success and sol.status not in ("infeasible",):
+            # a warm start can mislead a solver; retry once from scratch before failing
+            retry = self._solve_once(kind, s, a, theta, False)
+            if retry.success or retry.status == "infeasible":
+                return retry
+        return sol
+
+    def _solve_once(self, kind: str, s: ArrayLike, a: Array | None, theta: Theta, warm: bool):
+        s_arr = as_vector(s, "s", self.nx, context=f"(nx={self.nx})")
+        theta = self._check_theta(theta)
+        data = self._data(theta)
+        builder = self.builder
+        nan_u = np.full(self.nu, np.nan)
+        if a is not None and (np.any(a < self.u_lb) or np.any(a > self.u_ub)):
+            return self._failed(kind, s_arr, a, theta, "infeasible",
+                                "a lies outside the hard input bounds [u_lb, u_ub]")
+        vec = builder.vectors(data, s_arr, a)
+        raw = self._backend(kind).solve(data, vec, warm)
+        if raw.status not in ("optimal", "inaccurate") or not np.all(np.isfinite(raw.z)):
+            return self._failed(kind, s_arr, a, theta, raw.status, raw.message, raw)
+        z, y = raw.z, raw.y
+        needs_refine = self.refine
+        if needs_refine:
+            refined = _refine(data, vec, builder, z, y, self.tol)
+            if refined is not None:
+                z, y = refined
+        res, weak, licq = _verify(data, vec, builder, z, y, self.tol, needs_licq=True)
+        sigma0, mu_lb0, mu_ub0, cost0, weak0 = builder.stage0(theta, s_arr)
+        success = res <= self.tol * 100
+        status = "optimal" if success else "inaccurate"
+        pd = builder.recover(data, theta, s_arr, z, y, kind == "Q")
+        pd.sigma[0] = sigma0
+        pd.mu_lb[0] = mu_lb0
+        pd.mu_ub[0] = mu_ub0
+        P = data.P
+        Pz = P @ z if not sp.issparse(P) else _sym_matvec(P, z)
+        value = float(0.5 * z @ Pz + vec.q @ z + vec.const + cost0)
+        n_weak = int(weak + int(np.count_nonzero(weak0)))
+        return MPCSolution(
+            kind, s_arr, a, theta, value if success else float("nan"),
+            pd.u[0].copy() if success else nan_u, pd, status, bool(success),
+            raw.iterations, raw.solve_time, float(res), n_weak, bool(licq),
+            self.solver if self.solver != "qpsolvers" else "qpsolvers:clarabel",
+            self.form, raw.message, z, y,
+        )
+
+    def _failed(self, kind, s, a, theta, status, message, raw=None):
+        N, nx, nu = self.horizon, self.nx, self.nu
+        nan = np.full
+        pd = Structured(
+            nan((N + 1, nx), np.nan), nan((N, nu), np.nan), nan((N + 1, nx), np.nan),
+            nan((N, nx), np.nan), nan((N + 1, nx), np.nan), nan((N + 1, nx), np.nan),
+            nan((N, nu), np.nan), nan((N, nu), np.nan), nan(nu, np.nan),
+            nan((N + 1, nx), np.nan),
+        )
+        return MPCSolution(
+            kind, s, a, theta, float("nan"), np.full(nu, np.nan), pd, status, False,
+            raw.iterations if raw else 0, raw.solve_time if raw else 0.0, float("inf"), 0,
+            False, self.solver, self.form, message,
+        )
+
+    # ------------------------------------------------------------------ gradients
+    def grad_theta(self, solution: MPCSolution, *, allow_subgradient: bool = False) -> Theta:
+        """∇θ Vθ(s) or ∇θ Qθ(s, a) as the solution says (``eq:NMPCVgradient``/``eq:NMPCQgradient``).
+
+        The gradient is ``∇θ ℒθ(s, y⋆)`` at the primal-dual solution: for every θ field the
+        partial derivative of the Lagrangian, e.g. ``∇_A = Σ_k χ_{k+1} x_kᵀ``,
+        ``∇_{x_lb} = Σ_k μ_lb,k``, ``∇_{H_l} = ½ Σ_k γ^k z_k z_kᵀ``.
+
+        Returns
+        -------
+        Theta
+            Same ``learnable`` as the solution's θ; ``.flatten()`` gives the learning vector.
+
+        Raises
+        ------
+        DifferentiationError
+            The solve failed or was not verified, or (unless ``allow_subgradient``) a
+            constraint is weakly active or LICQ fails, so that Vθ/Qθ is not differentiable.
+        """
+        _check_differentiable(solution, allow_subgradient)
+        th = solution.theta
+        pd = solution.primal_dual
+        N, nx = self.horizon, self.nx
+        g = self.builder.gpow
+        x, u, chi = pd.x, pd.u, pd.chi
+        z = np.hstack([x[:N], u])  # stages 0..N-1
+        gz = g[:N, None] * z
+        df = self.builder.disc_f
+        s = solution.s
+        grads = {
+            "V0": np.ones(()),
+            "H_lam": 0.5 * np.outer(s, s),
+            "h_lam": s.copy(),
+            "c_lam": np.ones(()),
+            "H_l": 0.5 * (gz.T @ z),
+            "h_l": gz.sum(axis=0),
+            "c_l": np.asarray(g[:N].sum()),
+            "f": df @ z,
+            "H_Vf": 0.5 * g[N] * np.outer(x[N], x[N]),
+            "h_Vf": g[N] * x[N],
+            "c_Vf": np.asarray(g[N]),
+            "A": chi.T @ x[:N],
+            "B": chi.T @ u,
+            "b": chi.sum(axis=0),
+            "x_lb": pd.mu_lb.sum(axis=0),
+            "x_ub": -pd.mu_ub.sum(axis=0),
+        }
+        del nx
+        return Theta(th.nx, th.nu, grads, th.learnable)
+
+    def policy_sensitivity(
+        self, s: ArrayLike, theta: Theta, *, solution: MPCSolution | None = None,
+        allow_subgradient: bool = False,
+    ) -> Array:
+        """∇θ πθ(s), shape ``(theta.n_learnable, nu)`` (``eq:dpolicy_dtheta``).
+
+        Solves the KKT system of Vθ(s) on the strongly active set (in the sparse form, whose
+        data are affine in θ) for the derivative of the primal-dual solution, and returns the
+        rows of ``∂u0/∂θ`` for the learnable entries of θ.
+
+        Parameters
+        ----------
+        s : array_like
+            State.
+        theta : Theta
+            Parameters.
+        solution : MPCSolution, optional
+            A Vθ(s) solution to reuse (must be for the same ``s`` and ``theta``).
+        allow_subgradient : bool
+            Accept weakly active constraints (the result is then one-sided).
+        """
+        if solution is None:
+            solution = self.value(s, theta)
+        if solution.kind != "V":
+            raise DifferentiationError("policy_sensitivity needs a Vθ(s) solution (kind 'V')")
+        _check_differentiable(solution, allow_subgradient)
+        return self._sensitivity(solution)[:, : self.nu]
+
+    def _sparse_reference(self) -> SparseBuilder:
+        if self.form == "sparse":
+            return self.builder  # type: ignore[return-value]
+        if self._sparse_ref is None:
+            self._sparse_ref = SparseBuilder(self)
+        return self._sparse_ref
+
+    def _sensitivity_map(self) -> dict:
+        """Linear map from θ (all fields) to the sparse QP's data (it is affine in θ)."""
+        if self._sens_map is not None:
+            return self._sens_map
+        sb = self._sparse_reference()
+        shapes = theta_shapes(self.nx, self.nu)
+        zero = Theta.create(self.nx, self.nu)
+
+        def flat(th):
+            d = sb.assemble(th)
+            parts = [d.P.data, d.C.data, d.q0, d.Qs.ravel(),
+                     np.where(np.isfinite(d.l0), d.l0, 0.0),
+                     np.where(np.isfinite(d.u0), d.u0, 0.0), d.Ls.ravel()]
+            return np.concatenate(parts), d
+
+        base, d0 = flat(zero)
+        cols = []
+        for name, shape in shapes.items():
+            n = int(np.prod(shape)) if shape else 1
+            for i in range(n):
+                e = np.zeros(n)
+                e[i] = 1.0
+                arr = e.reshape(shape) if shape else e.reshape(())
+                if name in ("H_lam", "H_l", "H_Vf"):
+                    arr = 0.5 * (arr + arr.T)  # symmetric direction, counted per entry
+                    th = _theta_raw(zero, name, arr)
+                else:
+                    th = _theta_raw(zero, name, arr)
+                cols.append(flat(th)[0] - base)
+        D = np.column_stack(cols)
+        sizes = [d0.P.data.size, d0.C.data.size, d0.q0.size, d0.Qs.size, d0.l0.size,
+                 d0.u0.size, d0.Ls.size]
+        offs = np.cumsum([0, *sizes])
+        Pc = d0.P.tocoo()
+        Cc = d0.C.tocoo()
+        # entries of P.data/C.data in CSC order -> (row, col) via the pattern
+        P_rows, P_cols = _csc_rowcol(d0.P)
+        C_rows, C_cols = _csc_rowcol(d0.C)
+        del Pc, Cc
+        self._sens_map = {
+            "D": D, "offs": offs, "P_rc": (P_rows, P_cols), "C_rc": (C_rows, C_cols),
+            "shapes": shapes,
+        }
+        return self._sens_map
+
+    def _sensitivity(self, sol: MPCSolution) -> Array:
+        """d(z_sparse)/dθ_learnable for the solution, shape (n_learnable, n_sparse)."""
+        sb = self._sparse_reference()
+        th = sol.theta
+        data = sb.assemble(th) if self.form != "sparse" else self._data(th)
+        vec = sb.vectors(data, sol.s, sol.a)
+        z, y = _to_sparse_pd(sb, sol.primal_dual, sol.kind == "Q")
+        mp = self._sensitivity_map()
+        D, offs = mp["D"], mp["offs"]
+        # learnable columns
+        col_idx = []
+        start = 0
+        for name, shape in mp["shapes"].items():
+            n = int(np.prod(shape)) if shape else 1
+            if name in th.learnable:
+                col_idx.extend(range(start, start + n))
+            start += n
+        Dl = D[:, col_idx]
+        dP, dC = Dl[offs[0]:offs[1]], Dl[offs[1]:offs[2]]
+        dq0, dQs = Dl[offs[2]:offs[3]], Dl[offs[3]:offs[4]]
+        dl0, du0, dLs = Dl[offs[4]:offs[5]], Dl[offs[5]:offs[6]], Dl[offs[6]:offs[7]]
+        n, nb, m = sb.n, sb.n_bounded, sb.m
+        nth = Dl.shape[1]
+        nx = self.nx
+        Pr, Pc = mp["P_rc"]
+        Cr, Cc = mp["C_rc"]
+        yg = y[nb:]
+        # d(stationarity)/dθ = d(P) z (symmetric, stored upper) + dq + dCᵀ y_g
+        J = np.zeros((n, nth))
+        np.add.at(J, Pr, z[Pc, None] * dP)
+        off = Pr != Pc
+        np.add.at(J, Pc[off], z[Pr[off], None] * dP[off])
+        J += dq0 + np.einsum("inj,n->ij", dQs.reshape(n, nx, nth), sol.s)
+        np.add.at(J, Cc, yg[Cr, None] * dC)
+        # active set
+        act_b, act_g, _ = _active_sets(vec, data, sb, z, y, self.tol)
+        # d(primal residual)/dθ for active general rows: dC z − d(bound)
+        Jg = np.zeros((m, nth))
+        np.add.at(Jg, Cr, z[Cc, None] * dC)
+        dbound_lo = dl0 + np.einsum("inj,n->ij", dLs.reshape(m, nx, nth), sol.s)
+        dbound_hi = du0 + np.einsum("inj,n->ij", dLs.reshape(m, nx, nth), sol.s)
+        lower = yg < 0
+        eqrow = vec.l == vec.u
+        dbound = np.where((lower & ~eqrow)[:, None], dbound_lo, dbound_hi)
+        Jg -= dbound
+        # KKT on the active set
+        Pfull = data.P + sp.triu(data.P, 1).T
+        Ib = sp.eye(nb, n, format="csr")
+        rows_b = np.flatnonzero(act_b)
+        rows_g = np.flatnonzero(act_g)
+        Ca = sp.vstack([Ib[rows_b], sp.csr_matrix(data.C)[rows_g]], format="csc")
+        na = Ca.shape[0]
+        K = sp.bmat([[Pfull, Ca.T], [Ca, None]], format="csc")
+        rhs = np.vstack([J, np.zeros((rows_b.size, nth)), Jg[rows_g]])
+        try:
+            lu = spla.splu(K)
+            sol_kkt = lu.solve(-rhs)
+        except RuntimeError as exc:
+            raise DifferentiationError(
+                "the KKT matrix on the active set is singular (LICQ or second-order "
+                "sufficient conditions fail); ∇θπθ is not defined here"
+            ) from exc
+        del na
+        return sol_kkt[:n].T  # (nth, n): u0 occupies the first nu columns
+
+
+def _theta_raw(base: Theta, name: str, arr: Array) -> Theta:
+    vals = dict(base.values)
+    vals[name] = np.asarray(arr, dtype=float)
+    return Theta(base.nx, base.nu, vals, ())
+
+
+def _csc_rowcol(M: sp.csc_matrix) -> tuple[Array, Array]:
+    cols = np.repeat(np.arange(M.shape[1]), np.diff(M.indptr))
+    return M.indices.copy(), cols
+
+
+def _sym_matvec(P: sp.csc_matrix, z: Array) -> Array:
+    """``P_full @ z`` for ``P`` storing the upper triangle."""
+    return P @ z + sp.triu(P, 1).T @ z
+
+
+def _check_differentiable(solution: MPCSolution, allow_subgradient: bool) -> None:
+    if not isinstance(solution, MPCSolution):
+        raise DifferentiationError("expected an MPCSolution")
+    if not solution.success:
+        raise DifferentiationError(
+            f"cannot differentiate a failed solve (status {solution.status!r}); "
+            "its numbers are not an optimum"
+        )
+    if not allow_subgradient and (solution.n_weakly_active or not solution.licq):
+        raise DifferentiationError(
+            f"{solution.n_weakly_active} weakly active constraint(s) / LICQ "
+            f"{'holds' if solution.licq else 'fails'}: the value function is not "
+            "differentiable here; pass allow_subgradient=True to accept a subgradient"
+        )
+
+
+def _to_sparse_pd(sb: SparseBuilder, pd: Structured, is_q: bool) -> tuple[Array, Array]:
+    """Primal-dual vectors of the sparse form from a structured solution."""
+    N, nx = sb.N, sb.nx
+    z = np.concatenate([pd.u.ravel(), pd.sigma[sb.cstages].ravel(), pd.x[1:].ravel()])
+    yu = pd.nu_ub - pd.nu_lb
+    if is_q:
+        yu = yu.copy()
+        yu[0] = pd.zeta
+    yb = np.concatenate([yu.ravel(), -pd.mu_sigma[sb.cstages].ravel()])
+    yg = np.concatenate([-pd.chi.ravel(), -pd.mu_lb[sb.cstages].ravel(),
+                         pd.mu_ub[sb.cstages].ravel()])
+    del N, nx
+    return z, np.concatenate([yb, yg])
+
+
+def _active_sets(vec, data, builder, z, y, tol):
+    """Strongly active simple bounds / general rows and the number of weakly active ones."""
+    nb = builder.n_bounded
+    yb, yg = y[:nb], y[nb:]
+    Cz = data.C @ z
+    zb = z[:nb]
+    scale_b = 1.0 + np.abs(zb)
+    scale_g = 1.0 + np.abs(Cz)
+    ytol = 1e3 * tol * (1.0 + np.max(np.abs(y), initial=0.0))
+    ptol_b = 1e3 * tol * scale_b
+    ptol_g = 1e3 * tol * scale_g
+    eq_b = vec.lb == vec.ub
+    eq_g = vec.l == vec.u
+    at_b = eq_b | (np.abs(zb - vec.lb) <= ptol_b) | (np.abs(zb - vec.ub) <= ptol_b)
+    at_g = eq_g | (np.abs(Cz - vec.l) <= ptol_g) | (np.abs(Cz - vec.u) <= ptol_g)
+    act_b = eq_b | (at_b & (np.abs(yb) > ytol))
+    act_g = eq_g | (at_g & (np.abs(yg) > ytol))
+    n_weak = int(np.count_nonzero(at_b & ~act_b) + np.count_nonzero(at_g & ~act_g))
+    return act_b, act_g, n_weak
+
+
+def _refine(data, vec, builder, z, y, tol):
+    """Solve the KKT system on the active set identified from ``(z, y)``; None on failure.
+
+    The active set is read from the duals' signs (and from the primal at its bound); the
+    equality-constrained QP on it gives exact primal and dual values, accepted only if
+    they are primal and dual feasible.
+    """
+    nb, n = builder.n_bounded, builder.n
+    yb, yg = y[:nb], y[nb:]
+    Cz = data.C @ z
+    zb = z[:nb]
+    ytol = 1e-7 * (1.0 + np.max(np.abs(y), initial=0.0))
+    ptol = 1e-6
+    lo_b = (vec.lb == vec.ub) | (yb < -ytol) | ((np.abs(zb - vec.lb) < ptol) & (yb < 0))
+    up_b = (vec.lb != vec.ub) & ((yb > ytol) | ((np.abs(zb - vec.ub) < ptol) & (yb > 0)))
+    lo_g = (vec.l == vec.u) | (yg < -ytol) | ((np.abs(Cz - vec.l) < ptol) & (yg < 0))
+    up_g = (vec.l != vec.u) & ((yg > ytol) | ((np.abs(Cz - vec.u) < ptol) & (yg > 0)))
+    rb = np.flatnonzero(lo_b | up_b)
+    rg = np.flatnonzero(lo_g | up_g)
+    bb = np.where(lo_b, vec.lb, vec.ub)[rb]
+    bg = np.where(lo_g, vec.l, vec.u)[rg]
+    if not (np.all(np.isfinite(bb)) and np.all(np.isfinite(bg))):
+        return None
+    sparse = sp.issparse(data.P)
+    try:
+        if sparse:
+            Pf = data.P + sp.triu(data.P, 1).T
+            Ib = sp.eye(nb, n, format="csr")
+            Ca = sp.vstack([Ib[rb], sp.csr_matrix(data.C)[rg]], format="csc")
+            K = sp.bmat([[Pf, Ca.T], [Ca, None]], format="csc")
+            rhs = np.concatenate([-vec.q, bb, bg])
+            sol = spla.splu(K).solve(rhs)
+        else:
+            Ca = np.vstack([np.eye(nb, n)[rb], data.C[rg]])
+            na = Ca.shape[0]
+            K = np.block([[data.P, Ca.T], [Ca, np.zeros((na, na))]])
+            rhs = np.concatenate([-vec.q, bb, bg])
+            sol = sla.solve(K, rhs, check_finite=False)
+    except (RuntimeError, np.linalg.LinAlgError, sla.LinAlgError):
+        return None
+    if not np.all(np.isfinite(sol)):
+        return None
+    z_new = sol[:n]
+    lam = sol[n:]
+    y_new = np.zeros_like(y)
+    y_new[rb] = lam[: rb.size]
+    y_new[nb + rg] = lam[rb.size :]
+    return z_new, y_new
+
+
+def _verify(data, vec, builder, z, y, tol, needs_licq=True):
+    """KKT residual (scaled max of infeasibility, stationarity, dual sign, complementarity)."""
+    nb = builder.n_bounded
+    P = data.P
+    Pz = _sym_matvec(P, z) if sp.issparse(P) else P @ z
+    Cz = data.C @ z
+    yb, yg = y[:nb], y[nb:]
+    stat = Pz + vec.q + data.C.T @ yg
+    stat[:nb] += yb
+    scale = 1.0 + max(np.max(np.abs(vec.q), initial=0.0), np.max(np.abs(y), initial=0.0))
+    r_stat = np.max(np.abs(stat), initial=0.0) / scale
+    zb = z[:nb]
+    r_prim = max(
+        np.max(vec.lb - zb, initial=0.0), np.max(zb - vec.ub, initial=0.0),
+        np.max(vec.l - Cz, initial=0.0), np.max(Cz - vec.u, initial=0.0),
+    ) / (1.0 + np.max(np.abs(z), initial=0.0))
+    # dual sign + complementarity: y<0 only at lower, y>0 only at upper
+    with np.errstate(invalid="ignore"):
+        gap_lo_b = np.where(yb < 0, -yb * np.minimum(np.abs(zb - vec.lb), 1e6), 0.0)
+        gap_up_b = np.where(yb > 0, yb * np.minimum(np.abs(vec.ub - zb), 1e6), 0.0)
+        gap_lo_g = np.where(yg < 0, -yg * np.minimum(np.abs(Cz - vec.l), 1e6), 0.0)
+        gap_up_g = np.where(yg > 0, yg * np.minimum(np.abs(vec.u - Cz), 1e6), 0.0)
+    r_comp = max(
+        np.max(gap_lo_b, initial=0.0), np.max(gap_up_b, initial=0.0),
+        np.max(gap_lo_g, initial=0.0), np.max(gap_up_g, initial=0.0),
+    ) / scale
+    act_b, act_g, n_weak = _active_sets(vec, data, builder, z, y, tol)
+    licq = True
+    if needs_licq and n_weak:
+        # rank test of every constraint at its bound (only needed in degenerate cases)
+        n = builder.n
+        at_b = act_b.copy()
+        Cd = data.C.toarray() if sp.issparse(data.C) else data.C
+        zb = z[:nb]
+        ptol = 1e3 * tol
+        at_b |= (np.abs(zb - vec.lb) <= ptol * (1 + np.abs(zb))) | (
+            np.abs(zb - vec.ub) <= ptol * (1 + np.abs(zb)))
+        at_g = act_g | (np.abs(Cz - vec.l) <= ptol * (1 + np.abs(Cz))) | (
+            np.abs(Cz - vec.u) <= ptol * (1 + np.abs(Cz)))
+        J = np.vstack([np.eye(nb, n)[at_b], Cd[at_g]])
+        if J.shape[0]:
+            licq = bool(np.linalg.matrix_rank(J) == J.shape[0])
+    return max(r_stat, r_prim, r_comp), n_weak, licq
+
+
+def _raise_infeasible(sol: MPCSolution) -> None:  # pragma: no cover - helper for users
+    raise InfeasibleError(sol.message or "infeasible")

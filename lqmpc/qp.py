@@ -1,0 +1,565 @@
+r"""QP builders for the linear MPC scheme: condensed (states eliminated) and sparse (banded).
+
+Both builders turn the scheme of ``eq:param_nmpc:valuefunction`` (and, with ``u0 = a``
+imposed, ``eq:param_nmpc``) for a linear model into the canonical QP
+
+.. math::
+
+    \min_z \tfrac12 z^\top P z + q^\top z
+    \quad\text{s.t.}\quad lb \le z_{[:n_b]} \le ub,\quad l \le C z \le u,
+
+whose *structure* (dimensions, sparsity pattern) depends only on the scheme and whose
+*numbers* are filled from θ (:meth:`assemble`, once per θ) and from the state ``s``
+(:meth:`vectors`, once per solve). Simple bounds act on the first ``n_bounded``
+variables (inputs and slacks), the general rows hold the state-bound rows (and, in the
+sparse form, the dynamics as equalities).
+
+Dual convention (shared by every backend, the one of OSQP and DAQP): the multipliers
+``y = (y_b, y_g)`` satisfy ``P z + q + [I 0]ᵀ y_b + Cᵀ y_g = 0`` with ``y_i < 0`` when the
+lower bound of row ``i`` is active and ``y_i > 0`` when the upper bound is. :meth:`recover`
+maps them to the paper's multipliers (section "Sensitivities of the ENMPC scheme"):
+``χ_{k+1}`` for the dynamics (Lagrangian term ``χᵀ(f(x,u) − x₊)``), ``μ ≥ 0`` for the state
+bounds ``h ≤ 0``, ``ν ≥ 0`` for the input bounds and ``ζ`` for ``u0 = a``.
+
+Stage-0 state bounds involve no decision variable (``x0 = s``): their slack
+``σ0 = max(0, x̲0 − s, s − x̄0)`` and multipliers are computed in closed form.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import TYPE_CHECKING
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .mpc import LinearMPC
+    from .theta import Theta
+
+__all__ = ["QPData", "QPVectors", "Structured", "CondensedBuilder", "SparseBuilder"]
+
+Array = NDArray[np.float64]
+
+
+@dataclasses.dataclass
+class QPData:
+    """Per-θ numbers of the QP (matrices and the affine maps of the vectors in ``s``).
+
+    ``q = q0 + Qs @ s``; ``l = l0 + Ls @ s``; ``u = u0 + Ls @ s`` (general rows);
+    the value constant is ``c0 + cs @ s + ½ sᵀ Css s``.
+    """
+
+    P: Array | sp.csc_matrix
+    C: Array | sp.csc_matrix
+    q0: Array
+    Qs: Array
+    l0: Array
+    u0: Array
+    Ls: Array
+    lb: Array
+    ub: Array
+    c0: float
+    cs: Array
+    Css: Array
+    extra: dict
+
+
+@dataclasses.dataclass
+class QPVectors:
+    """Per-solve vectors of the QP."""
+
+    q: Array
+    l: Array  # noqa: E741
+    u: Array
+    lb: Array
+    ub: Array
+    const: float
+
+
+@dataclasses.dataclass
+class Structured:
+    """Primal-dual solution in the paper's structure.
+
+    Attributes
+    ----------
+    x : ndarray, shape (N+1, nx)
+        Predicted states, ``x[0] = s``.
+    u : ndarray, shape (N, nu)
+        Predicted inputs.
+    sigma : ndarray, shape (N+1, nx)
+        Slacks (zero rows for unconstrained stages).
+    chi : ndarray, shape (N, nx)
+        ``chi[k]`` multiplies ``A x_k + B u_k + b − x_{k+1}`` (the paper's χ_{k+1}).
+    mu_lb, mu_ub : ndarray, shape (N+1, nx)
+        ``≥ 0``; multiply ``x̲ + x_lb − σ − x ≤ 0`` and ``x − σ − x̄ − x_ub ≤ 0``.
+    nu_lb, nu_ub : ndarray, shape (N, nu)
+        ``≥ 0``; multiply ``u_lb − u ≤ 0`` and ``u − u_ub ≤ 0``.
+    zeta : ndarray, shape (nu,)
+        Multiplier of ``u0 − a = 0`` (zero for Vθ).
+    mu_sigma : ndarray, shape (N+1, nx)
+        ``≥ 0``; multiplies ``−σ ≤ 0``.
+    """
+
+    x: Array
+    u: Array
+    sigma: Array
+    chi: Array
+    mu_lb: Array
+    mu_ub: Array
+    nu_lb: Array
+    nu_ub: Array
+    zeta: Array
+    mu_sigma: Array
+
+
+class _Common:
+    """Shared index bookkeeping of both builders."""
+
+    def __init__(self, mpc: LinearMPC) -> None:
+        self.mpc = mpc
+        nx, nu, N = mpc.nx, mpc.nu, mpc.horizon
+        self.nx, self.nu, self.N = nx, nu, N
+        # stages whose state bounds become QP rows (stage 0 is closed form)
+        stages = list(range(1, N)) if mpc.constrain_stages else []
+        if mpc.constrain_terminal:
+            stages.append(N)
+        self.cstages = np.array(stages, dtype=int)
+        self.ncs = len(stages)
+        self.n_u = N * nu
+        self.n_sigma = self.ncs * nx
+        g = mpc.gamma
+        self.gpow = g ** np.arange(N + 1)
+        self.disc_f = self.gpow[:N] if mpc.discount_f else np.ones(N)
+        # slack weights per constrained stage (linear and quadratic)
+        wl = []
+        wq = []
+        for k in stages:
+            w = mpc.w_f if k == N else mpc.w
+            w2 = mpc.w2_f if k == N else mpc.w2
+            d = self.gpow[k] if mpc.discount_slack else 1.0
+            wl.append(d * w)
+            wq.append(d * w2)
+        self.w_lin = np.concatenate(wl) if wl else np.zeros(0)
+        self.w_quad = np.concatenate(wq) if wq else np.zeros(0)
+
+    # --------------------------------------------------------------- helpers
+    def bounds_offsets(self, theta: Theta) -> tuple[Array, Array]:
+        """Effective state bounds ``x̲ + x_lb`` and ``x̄ + x_ub``."""
+        return self.mpc.x_lb + theta.values["x_lb"], self.mpc.x_ub + theta.values["x_ub"]
+
+    def powers(self, A: Array) -> tuple[Array, Array]:
+        """Return ``Apow[k] = A^k`` (k = 0..N) and the block matrix ``M[k, j] = A^(k-j)``."""
+        N, nx = self.N, self.nx
+        Apow = np.empty((N + 1, nx, nx))
+        Apow[0] = np.eye(nx)
+        for k in range(1, N + 1):
+            Apow[k] = A @ Apow[k - 1]
+        # M: x_{k+1} = sum_{j<=k} A^{k-j} (B u_j + b) + A^{k+1} s ; block (k, j), k,j = 0..N-1
+        idx = np.arange(N)
+        diff = idx[:, None] - idx[None, :]
+        blocks = np.where(
+            (diff >= 0)[:, :, None, None], Apow[np.clip(diff, 0, N)], 0.0
+        )  # (N, N, nx, nx)
+        M = blocks.transpose(0, 2, 1, 3).reshape(N * nx, N * nx)
+        return Apow, M
+
+    def stage0(self, theta: Theta, s: Array) -> tuple[Array, Array, Array, float, Array]:
+        """Closed-form stage-0 slack and multipliers; returns (σ0, μlb0, μub0, cost, weak)."""
+        nx = self.nx
+        if not self.mpc.constrain_x0:
+            z = np.zeros(nx)
+            return z, z, z, 0.0, np.zeros(nx, dtype=bool)
+        lo, hi = self.bounds_offsets(theta)
+        w0 = self.mpc.w
+        viol_lo = lo - s
+        viol_hi = s - hi
+        sigma0 = np.maximum(0.0, np.maximum(viol_lo, viol_hi))
+        mu_lb0 = np.where(viol_lo > 0, w0, 0.0)
+        mu_ub0 = np.where(viol_hi > 0, w0, 0.0)
+        cost = float(w0 @ sigma0 + 0.5 * (self.mpc.w2 @ sigma0**2))
+        if np.any(self.mpc.w2 > 0):
+            mu_lb0 = np.where(viol_lo > 0, w0 + self.mpc.w2 * sigma0, 0.0)
+            mu_ub0 = np.where(viol_hi > 0, w0 + self.mpc.w2 * sigma0, 0.0)
+        tol = 1e-12 * (1.0 + np.abs(s))
+        weak = (np.abs(viol_lo) <= tol) | (np.abs(viol_hi) <= tol)
+        return sigma0, mu_lb0, mu_ub0, cost, weak
+
+    def value_constant(self, theta: Theta) -> tuple[float, Array, Array]:
+        """Terms of the cost that depend on ``s`` only: ``c0 + csᵀs + ½sᵀCss s``."""
+        v = theta.values
+        nx, N = self.nx, self.N
+        H_l, h_l, f = v["H_l"], v["h_l"], v["f"]
+        c0 = float(
+            v["V0"]
+            + v["c_lam"]
+            + v["c_l"] * self.gpow[:N].sum()
+            + self.gpow[N] * v["c_Vf"]
+        )
+        cs = v["h_lam"] + h_l[:nx] + self.disc_f[0] * f[:nx]
+        Css = v["H_lam"] + H_l[:nx, :nx]
+        return c0, cs, Css
+
+    def input_bounds(self) -> tuple[Array, Array]:
+        """Return the simple bounds of the inputs, stacked over the horizon."""
+        return np.tile(self.mpc.u_lb, self.N), np.tile(self.mpc.u_ub, self.N)
+
+    def split_state_rows(
+        self, yg: Array, offset: int
+    ) -> tuple[Array, Array]:
+        """Map the duals of the state-bound rows to ``μ_lb, μ_ub`` of shape (N+1, nx)."""
+        nx, ncs = self.nx, self.ncs
+        n = ncs * nx
+        mu_lb = np.zeros((self.N + 1, nx))
+        mu_ub = np.zeros((self.N + 1, nx))
+        if n:
+            mu_lb[self.cstages] = (-yg[offset : offset + n]).reshape(ncs, nx)
+            mu_ub[self.cstages] = yg[offset + n : offset + 2 * n].reshape(ncs, nx)
+        return mu_lb, mu_ub
+
+    def split_bounds(self, yb: Array, sigma_flat: Array, is_q: bool) -> tuple:
+        """Map duals of the simple bounds to ``ν_lb, ν_ub, ζ, μ_σ``."""
+        nu, N, nx = self.nu, self.N, self.nx
+        yu = yb[: self.n_u].reshape(N, nu)
+        nu_lb = np.maximum(-yu, 0.0)
+        nu_ub = np.maximum(yu, 0.0)
+        zeta = np.zeros(nu)
+        if is_q:
+            zeta = yu[0].copy()
+            nu_lb[0] = 0.0
+            nu_ub[0] = 0.0
+        mu_sigma = np.zeros((N + 1, nx))
+        if self.ncs:
+            mu_sigma[self.cstages] = (-yb[self.n_u : self.n_u + self.n_sigma]).reshape(
+                self.ncs, nx
+            )
+        sigma = np.zeros((N + 1, nx))
+        if self.ncs:
+            sigma[self.cstages] = sigma_flat.reshape(self.ncs, nx)
+        return nu_lb, nu_ub, zeta, mu_sigma, sigma
+
+    def adjoint(self, theta: Theta, x: Array, u: Array, mu_lb: Array, mu_ub: Array, M: Array):
+        """Dynamics multipliers from stationarity w.r.t. the states (backward recursion).
+
+        ``χ_{k} = g_k + Aᵀ χ_{k+1}`` with ``g_k = ∂cost/∂x_k + μ_ub,k − μ_lb,k``, solved in one
+        product with the block-Toeplitz matrix ``M`` of powers of A.
+        """
+        v = theta.values
+        nx, N = self.nx, self.N
+        H_l, h_l, f = v["H_l"], v["h_l"], v["f"]
+        z = np.hstack([x[1:N], u[1:N]])  # stages 1..N-1
+        g = np.empty((N, nx))
+        g[: N - 1] = self.gpow[1:N, None] * (z @ H_l[:nx].T + h_l[:nx]) + self.disc_f[
+            1:N, None
+        ] * f[:nx]
+        g[N - 1] = self.gpow[N] * (v["H_Vf"] @ x[N] + v["h_Vf"])
+        g += mu_ub[1:] - mu_lb[1:]
+        chi = (M.T @ g.ravel()).reshape(N, nx)
+        return chi
+
+
+class CondensedBuilder(_Common):
+    """Condensed QP: inputs and slacks are the variables, states are eliminated.
+
+    Variables ``z = [u_0..u_{N-1}, σ_c]`` (all simply bounded); general rows
+    ``x_k + σ_k ≥ x̲_k`` then ``x_k − σ_k ≤ x̄_k`` for the constrained stages, with
+    ``x = Φ s + Γ u + c``. The stage cost may be indefinite as long as the reduced
+    Hessian ``P_uu`` is positive definite (checked in :meth:`assemble`).
+    """
+
+    form = "condensed"
+
+    def __init__(self, mpc: LinearMPC) -> None:
+        super().__init__(mpc)
+        self.n = self.n_u + self.n_sigma
+        self.n_bounded = self.n
+        self.m = 2 * self.n_sigma
+
+    def assemble(self, theta: Theta) -> QPData:
+        """Build the per-θ matrices (and the affine maps in ``s``)."""
+        v = theta.values
+        nx, nu, N = self.nx, self.nu, self.N
+        A, B, b = v["A"], v["B"], v["b"]
+        H_l, h_l, f = v["H_l"], v["h_l"], v["f"]
+        Apow, M = self.powers(A)
+        Bd = np.kron(np.eye(N), B)
+        Gam = M @ Bd  # (N nx, N nu): x_{1..N} = Phi s + Gam U + cvec
+        Phi = Apow[1:].reshape(N * nx, nx)
+        cvec = M @ np.tile(b, N)
+        g = self.gpow
+        Hxx, Hxu, Huu = H_l[:nx, :nx], H_l[:nx, nx:], H_l[nx:, nx:]
+        # block-diagonal weights over x_1..x_N and u_0..u_{N-1}
+        Qx = np.zeros((N * nx, N * nx))
+        for k in range(1, N):
+            Qx[(k - 1) * nx : k * nx, (k - 1) * nx : k * nx] = g[k] * Hxx
+        Qx[(N - 1) * nx :, (N - 1) * nx :] = g[N] * v["H_Vf"]
+        Ru = np.kron(np.diag(g[:N]), Huu)
+        Sxu = np.zeros((N * nx, N * nu))  # x_k u_k cross terms, k = 1..N-1
+        for k in range(1, N):
+            Sxu[(k - 1) * nx : k * nx, k * nu : (k + 1) * nu] = g[k] * Hxu
+        qx = np.empty(N * nx)
+        qx[: (N - 1) * nx] = (g[1:N, None] * h_l[:nx] + self.disc_f[1:N, None] * f[:nx]).ravel()
+        qx[(N - 1) * nx :] = g[N] * v["h_Vf"]
+        qu = (g[:N, None] * h_l[nx:] + self.disc_f[:, None] * f[nx:]).ravel()
+        QG = Qx @ Gam
+        Puu = Gam.T @ QG + Gam.T @ Sxu + Sxu.T @ Gam + Ru
+        Puu = 0.5 * (Puu + Puu.T)
+        n = self.n
+        P = np.zeros((n, n))
+        P[: self.n_u, : self.n_u] = Puu
+        if self.n_sigma:
+            P[self.n_u :, self.n_u :] = np.diag(self.w_quad)
+        # q(s) = q0 + Qs s
+        E0 = np.zeros((N * nu, nx))
+        E0[:nu] = Hxu.T  # stage-0 cross term x0ᵀ Hxu u0
+        q_u0 = Gam.T @ (Qx @ cvec + qx) + Sxu.T @ cvec + qu
+        Qs_u = (QG + Sxu).T @ Phi + E0
+        q0 = np.concatenate([q_u0, self.w_lin])
+        Qs = np.vstack([Qs_u, np.zeros((self.n_sigma, nx))])
+        # general rows
+        lo, hi = self.bounds_offsets(theta)
+        rows_x = (self.cstages[:, None] - 1) * nx + np.arange(nx)[None, :]
+        rows_x = rows_x.ravel()
+        Gc = Gam[rows_x]
+        Isig = np.eye(self.n_sigma)
+        C = np.vstack([np.hstack([Gc, Isig]), np.hstack([Gc, -Isig])])
+        Ls_half = -Phi[rows_x]
+        c_half = cvec[rows_x]
+        lo_t = np.tile(lo, self.ncs)
+        hi_t = np.tile(hi, self.ncs)
+        inf = np.full(self.n_sigma, np.inf)
+        l0 = np.concatenate([lo_t - c_half, -inf])
+        u0 = np.concatenate([inf, hi_t - c_half])
+        Ls = np.vstack([Ls_half, Ls_half])
+        lbu, ubu = self.input_bounds()
+        lb = np.concatenate([lbu, np.zeros(self.n_sigma)])
+        ub = np.concatenate([ubu, np.full(self.n_sigma, np.inf)])
+        c0, cs, Css = self.value_constant(theta)
+        # constant from the eliminated states: ½ X0ᵀQx X0 + qxᵀX0, X0 = Phi s + cvec
+        c0 += float(0.5 * cvec @ Qx @ cvec + qx @ cvec)
+        cs = cs + Phi.T @ (Qx @ cvec + qx)
+        Css = Css + Phi.T @ Qx @ Phi
+        return QPData(
+            P, C, q0, Qs, l0, u0, Ls, lb, ub, c0, cs, Css,
+            {"M": M, "Gam": Gam, "Phi": Phi, "cvec": cvec, "Puu": Puu},
+        )
+
+    def vectors(self, data: QPData, s: Array, a: Array | None) -> QPVectors:
+        """Per-solve vectors for state ``s`` (and ``u0 = a`` for Qθ)."""
+        q = data.q0 + data.Qs @ s
+        shift = data.Ls @ s
+        lb, ub = data.lb, data.ub
+        if a is not None:
+            lb = lb.copy()
+            ub = ub.copy()
+            lb[: self.nu] = a
+            ub[: self.nu] = a
+        const = data.c0 + data.cs @ s + 0.5 * s @ data.Css @ s
+        return QPVectors(q, data.l0 + shift, data.u0 + shift, lb, ub, const)
+
+    def recover(self, data: QPData, theta: Theta, s: Array, z: Array, y: Array, is_q: bool):
+        """Structured primal-dual solution from the QP's ``z`` and ``y``."""
+        nx, nu, N = self.nx, self.nu, self.N
+        U = z[: self.n_u]
+        X = data.extra["Phi"] @ s + data.extra["Gam"] @ U + data.extra["cvec"]
+        x = np.vstack([s, X.reshape(N, nx)])
+        u = U.reshape(N, nu)
+        yb, yg = y[: self.n_bounded], y[self.n_bounded :]
+        nu_lb, nu_ub, zeta, mu_sigma, sigma = self.split_bounds(yb, z[self.n_u :], is_q)
+        mu_lb, mu_ub = self.split_state_rows(yg, 0)
+        chi = self.adjoint(theta, x, u, mu_lb, mu_ub, data.extra["M"])
+        return Structured(x, u, sigma, chi, mu_lb, mu_ub, nu_lb, nu_ub, zeta, mu_sigma)
+
+
+class SparseBuilder(_Common):
+    """Sparse QP: states kept as variables, banded structure, size linear in ``N``.
+
+    Variables ``z = [u_0..u_{N-1}, σ_c, x_1..x_N]``; general rows: the dynamics
+    ``x_{k+1} − A x_k − B u_k = b`` (``x_1 − B u_0 = A s + b``) as equalities, then the
+    state-bound rows. The sparsity pattern of ``P`` and ``C`` is fixed at construction
+    (every entry of A, B and of the Hessians is structural), so θ changes are in-place
+    value updates (OSQP's ``Px``/``Ax``). Requires ``H_l ⪰ 0`` and ``H_Vf ⪰ 0``.
+    """
+
+    form = "sparse"
+
+    def __init__(self, mpc: LinearMPC) -> None:
+        super().__init__(mpc)
+        nx, N = self.nx, self.N
+        self.n_bounded = self.n_u + self.n_sigma
+        self.ix0 = self.n_bounded  # first state variable
+        self.n = self.n_bounded + N * nx
+        self.m = N * nx + 2 * self.n_sigma
+        self._build_patterns()
+
+    # ------------------------------------------------------------ structure
+    def _xi(self, k: int) -> int:
+        """Index of x_k (k >= 1) in z."""
+        return self.ix0 + (k - 1) * self.nx
+
+    def _build_patterns(self) -> None:
+        nx, nu, N = self.nx, self.nu, self.N
+        # P (upper triangle); entries tagged by (kind, k, i, j)
+        pr, pc, tag = [], [], []
+
+        def add_block(r0, c0, nr, nc, kind, k, upper_only):
+            for i in range(nr):
+                for j in range(nc):
+                    r, c = r0 + i, c0 + j
+                    if upper_only and r > c:
+                        continue
+                    pr.append(r)
+                    pc.append(c)
+                    tag.append((kind, k, i, j))
+
+        for k in range(N):
+            add_block(k * nu, k * nu, nu, nu, "uu", k, True)
+        for k in range(1, N):
+            add_block(k * nu, self._xi(k), nu, nx, "ux", k, False)
+            add_block(self._xi(k), self._xi(k), nx, nx, "xx", k, True)
+        add_block(self._xi(N), self._xi(N), nx, nx, "vf", N, True)
+        for i in range(self.n_sigma):
+            pr.append(self.n_u + i)
+            pc.append(self.n_u + i)
+            tag.append(("ss", 0, i, i))
+        order = np.arange(len(pr), dtype=float) + 1.0
+        Pm = sp.coo_matrix((order, (pr, pc)), shape=(self.n, self.n)).tocsc()
+        perm = Pm.data.astype(int) - 1
+        self._P_pattern = Pm
+        self._P_tags = [tag[i] for i in perm]
+        # C: dynamics then state rows
+        cr, cc, ctag = [], [], []
+        for k in range(N):
+            r0 = k * nx
+            for i in range(nx):
+                cr.append(r0 + i)
+                cc.append(self._xi(k + 1) + i)
+                ctag.append(("I", 0, 0, 0))
+                for j in range(nu):
+                    cr.append(r0 + i)
+                    cc.append(k * nu + j)
+                    ctag.append(("B", k, i, j))
+                if k >= 1:
+                    for j in range(nx):
+                        cr.append(r0 + i)
+                        cc.append(self._xi(k) + j)
+                        ctag.append(("A", k, i, j))
+        base = N * nx
+        for side, sgn in ((0, 1.0), (1, -1.0)):
+            for c, k in enumerate(self.cstages):
+                for i in range(nx):
+                    r = base + side * self.n_sigma + c * nx + i
+                    cr.append(r)
+                    cc.append(self._xi(k) + i)
+                    ctag.append(("I", 0, 0, 0))
+                    cr.append(r)
+                    cc.append(self.n_u + c * nx + i)
+                    ctag.append(("S", 0, 0, int(sgn)))
+        order = np.arange(len(cr), dtype=float) + 1.0
+        Cm = sp.coo_matrix((order, (cr, cc)), shape=(self.m, self.n)).tocsc()
+        perm = Cm.data.astype(int) - 1
+        self._C_pattern = Cm
+        self._C_tags = [ctag[i] for i in perm]
+        # vectorised value maps: for each nnz, where its value comes from
+        self._P_src = self._tag_index(self._P_tags, "P")
+        self._C_src = self._tag_index(self._C_tags, "C")
+
+    def _tag_index(self, tags, which):
+        """Turn tags into (source-array id, flat index, scale-id) arrays for fast filling."""
+        nx = self.nx
+        src = np.empty(len(tags), dtype=int)
+        idx = np.empty(len(tags), dtype=int)
+        k_of = np.empty(len(tags), dtype=int)
+        sign = np.ones(len(tags))
+        nz = self.nx + self.nu
+        for t, (kind, k, i, j) in enumerate(tags):
+            k_of[t] = k
+            if which == "P":
+                if kind == "uu":
+                    src[t], idx[t] = 0, (nx + i) * nz + (nx + j)
+                elif kind == "ux":
+                    src[t], idx[t] = 0, (nx + i) * nz + j
+                elif kind == "xx":
+                    src[t], idx[t] = 0, i * nz + j
+                elif kind == "vf":
+                    src[t], idx[t] = 1, i * nx + j
+                else:  # slack quadratic
+                    src[t], idx[t] = 2, i
+            else:
+                if kind == "I":
+                    src[t], idx[t] = 3, 0
+                elif kind == "B":
+                    src[t], idx[t], sign[t] = 1, i * self.nu + j, -1.0
+                elif kind == "A":
+                    src[t], idx[t], sign[t] = 0, i * nx + j, -1.0
+                else:  # slack in a state row
+                    src[t], idx[t], sign[t] = 3, 0, float(j)
+        return src, idx, k_of, sign
+
+    # ------------------------------------------------------------ numbers
+    def assemble(self, theta: Theta) -> QPData:
+        """Build the per-θ values of the fixed sparsity pattern."""
+        v = theta.values
+        nx, nu, N = self.nx, self.nu, self.N
+        H_l, h_l, f = v["H_l"], v["h_l"], v["f"]
+        A, B, b = v["A"], v["B"], v["b"]
+        src, idx, k_of, _ = self._P_src
+        g = self.gpow
+        vals = np.where(
+            src == 0,
+            H_l.ravel()[np.where(src == 0, idx, 0)] * g[k_of],
+            np.where(
+                src == 1,
+                v["H_Vf"].ravel()[np.where(src == 1, idx, 0)] * g[N],
+                self.w_quad[np.where(src == 2, idx, 0)] if self.n_sigma else 0.0,
+            ),
+        )
+        P = self._P_pattern.copy()
+        P.data = vals.astype(float)
+        src, idx, _, sign = self._C_src
+        cvals = np.where(
+            src == 0,
+            A.ravel()[np.where(src == 0, idx, 0)],
+            np.where(src == 1, B.ravel()[np.where(src == 1, idx, 0)], 1.0),
+        ) * sign
+        C = self._C_pattern.copy()
+        C.data = cvals.astype(float)
+        # linear cost
+        q0 = np.zeros(self.n)
+        q0[: self.n_u] = (g[:N, None] * h_l[nx:] + self.disc_f[:, None] * f[nx:]).ravel()
+        q0[self.n_u : self.n_bounded] = self.w_lin
+        qx = np.empty((N, nx))
+        qx[: N - 1] = g[1:N, None] * h_l[:nx] + self.disc_f[1:N, None] * f[:nx]
+        qx[N - 1] = g[N] * v["h_Vf"]
+        q0[self.ix0 :] = qx.ravel()
+        Qs = np.zeros((self.n, nx))
+        Qs[:nu] = H_l[nx:, :nx]  # stage-0 cross term
+        # rows
+        lo, hi = self.bounds_offsets(theta)
+        dyn = np.tile(b, N)
+        Ls = np.zeros((self.m, nx))
+        Ls[:nx] = A
+        inf = np.full(self.n_sigma, np.inf)
+        l0 = np.concatenate([dyn, np.tile(lo, self.ncs), -inf])
+        u0 = np.concatenate([dyn, inf, np.tile(hi, self.ncs)])
+        lbu, ubu = self.input_bounds()
+        lb = np.concatenate([lbu, np.zeros(self.n_sigma)])
+        ub = np.concatenate([ubu, inf])
+        c0, cs, Css = self.value_constant(theta)
+        return QPData(P, C, q0, Qs, l0, u0, Ls, lb, ub, c0, cs, Css, {})
+
+    vectors = CondensedBuilder.vectors
+
+    def recover(self, data: QPData, theta: Theta, s: Array, z: Array, y: Array, is_q: bool):
+        """Structured primal-dual solution; χ comes straight from the dynamics duals."""
+        nx, nu, N = self.nx, self.nu, self.N
+        x = np.vstack([s, z[self.ix0 :].reshape(N, nx)])
+        u = z[: self.n_u].reshape(N, nu)
+        yb, yg = y[: self.n_bounded], y[self.n_bounded :]
+        nu_lb, nu_ub, zeta, mu_sigma, sigma = self.split_bounds(
+            yb, z[self.n_u : self.n_bounded], is_q
+        )
+        chi = -yg[: N * nx].reshape(N, nx)
+        mu_lb, mu_ub = self.split_state_rows(yg, N * nx)
+        return Structured(x, u, sigma, chi, mu_lb, mu_ub, nu_lb, nu_ub, zeta, mu_sigma)
