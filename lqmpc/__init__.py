@@ -19,10 +19,17 @@ from .exceptions import (
     SolverError,
 )
 
+from .mpc import LinearMPC, MPCSolution
+from .theta import THETA_FIELDS, Theta
+
 __version__ = "0.1.0"
 
 __all__ = [
     "__version__",
+    "LinearMPC",
+    "MPCSolution",
+    "THETA_FIELDS",
+    "Theta",
     "DifferentiationError",
     "DimensionError",
     "DivergenceError",
