@@ -614,3 +614,13 @@ def test_bad_inputs_rotation_lmi_gain_and_solver():
         rotation_lmi(W3, np.zeros((2, 1)), A2, B2)
     with pytest.raises(OptionError, match="unknown solver"):
         rotation_lmi(W3, K2, A2, B2, solver="NOPE")
+
+
+def test_docstring_examples():
+    import doctest
+
+    import lqmpc.lqr
+
+    result = doctest.testmod(lqmpc.lqr, optionflags=doctest.NORMALIZE_WHITESPACE)
+    assert result.attempted >= 10
+    assert result.failed == 0

@@ -55,3 +55,13 @@ def test_default_out_dir(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert main(["lqr-report"]) == 0
     assert (tmp_path / "results" / "lqr" / "lqr_report.json").is_file()
+
+
+def test_docstring_examples():
+    import doctest
+
+    import lqmpc.lqr_report
+
+    result = doctest.testmod(lqmpc.lqr_report)
+    assert result.attempted >= 3
+    assert result.failed == 0
