@@ -18,7 +18,6 @@ from .exceptions import (
     RiccatiError,
     SolverError,
 )
-
 from .mpc import LinearMPC, MPCSolution
 from .theta import THETA_FIELDS, Theta
 

@@ -179,8 +179,13 @@ class LinearMPC:
     tol : float
         Tolerance of the KKT verification (scaled by the data magnitude).
     refine : bool
-        Re-solve the KKT system on the active set identified by the backend (always done
-        for first-order/interior-point backends; DAQP's solutions are already exact).
+        Re-solve the KKT system on the active set identified by the backend, repairing it
+        if needed, so that primal and dual values are exact (default True).
+    prestabilize : bool or array_like
+        Condensed form only: condense in ``v = u + K x`` with a stabilising ``K`` (the
+        given ``(nu, nx)`` gain, or with ``True`` the LQR gain of θ's model), which keeps
+        the condensed Hessian well conditioned for unstable models and long horizons.
+        The optimum is unchanged.
 
     Notes
     -----
@@ -214,6 +219,7 @@ class LinearMPC:
         solver_options: dict | None = None,
         tol: float = 1e-8,
         refine: bool = True,
+        prestabilize: bool | ArrayLike = False,
     ) -> None:
         for name, val in (("nx", nx), ("nu", nu), ("horizon", horizon)):
             if int(val) != val or val < 1:
@@ -248,6 +254,15 @@ class LinearMPC:
             arr = getattr(self, name)
             if np.any(~np.isfinite(arr)) or np.any(arr < 0):
                 raise ParameterError(f"{name} must be finite and ≥ 0")
+        #: states with a finite bound: only these get slacks and bound rows
+        self.bounded_states = np.flatnonzero(np.isfinite(self.x_lb) | np.isfinite(self.x_ub))
+        for name in ("w", "w_f"):
+            if np.any(getattr(self, name)[self.bounded_states] + getattr(
+                    self, name.replace("w", "w2"))[self.bounded_states] <= 0):
+                raise ParameterError(
+                    f"{name} must be > 0 for every state with a finite bound (a slack "
+                    "without cost leaves the bound meaningless); make the bound infinite instead"
+                )
         self.constrain_x0 = bool(constrain_x0)
         self.constrain_stages = bool(constrain_stages)
         self.constrain_terminal = bool(constrain_terminal)
@@ -260,6 +275,18 @@ class LinearMPC:
             small = self.horizon * self.nu <= 60 and self.horizon * self.nx <= 200
             form = "condensed" if small else "sparse"
         self.form = form
+        if prestabilize is False or prestabilize is None:
+            self.prestabilize = None
+        elif prestabilize is True:
+            if form != "condensed":
+                raise OptionError("prestabilize needs form='condensed'")
+            self.prestabilize = "lqr"
+        else:
+            if form != "condensed":
+                raise OptionError("prestabilize needs form='condensed'")
+            from ._validation import as_matrix
+
+            self.prestabilize = as_matrix(prestabilize, "prestabilize", (self.nu, self.nx))
         if solver == "auto":
             solver = "daqp" if form == "condensed" else "osqp"
         if not (solver in ("daqp", "osqp", "qpsolvers") or solver.startswith("qpsolvers:")):
@@ -268,6 +295,15 @@ class LinearMPC:
             )
         if solver == "daqp" and form != "condensed":
             raise OptionError("solver 'daqp' needs form='condensed' (it solves dense QPs)")
+        if solver.startswith("qpsolvers:"):
+            import qpsolvers
+
+            name = solver.split(":", 1)[1]
+            if name not in qpsolvers.available_solvers:
+                raise OptionError(
+                    f"unknown solver {solver!r}; installed qpsolvers solvers: "
+                    f"{', '.join(qpsolvers.available_solvers)}"
+                )
         self.solver = solver
         self.solver_options = dict(solver_options or {})
         self.builder = CondensedBuilder(self) if form == "condensed" else SparseBuilder(self)
@@ -275,6 +311,7 @@ class LinearMPC:
         self._backends: dict[str, Any] = {}
         self._cache = _Cache()
         self._sens_map: dict | None = None
+        self._warned_cond = False
 
     # ------------------------------------------------------------------ θ helpers
     def default_theta(self, *, learnable: tuple[str, ...] = (), **fields: ArrayLike) -> Theta:
@@ -314,7 +351,20 @@ class LinearMPC:
         if self.form == "condensed":
             Puu = data.extra["Puu"]
             try:
-                np.linalg.cholesky(Puu)
+                Lc = np.linalg.cholesky(Puu)
+                d = np.abs(np.diag(Lc))
+                cond = float((d.max() / d.min()) ** 2)
+                if cond > 1e12 and not self._warned_cond:
+                    import warnings
+
+                    warnings.warn(
+                        f"the condensed Hessian is ill-conditioned (≈{cond:.1e}), typically an "
+                        "unstable model over a long horizon; use prestabilize=True or "
+                        "form='sparse'",
+                        RuntimeWarning,
+                        stacklevel=4,
+                    )
+                    self._warned_cond = True
             except np.linalg.LinAlgError:
                 lam = float(np.linalg.eigvalsh(Puu).min())
                 raise ParameterError(
@@ -376,7 +426,9 @@ class LinearMPC:
                                 "a lies outside the hard input bounds [u_lb, u_ub]")
         vec = builder.vectors(data, s_arr, a)
         raw = self._backend(kind).solve(data, vec, warm)
-        if raw.status not in ("optimal", "inaccurate") or not np.all(np.isfinite(raw.z)):
+        if raw.status not in ("optimal", "inaccurate", "max_iter") or not np.all(
+            np.isfinite(raw.z)
+        ):
             return self._failed(kind, s_arr, a, theta, raw.status, raw.message, raw)
         z, y = raw.z, raw.y
         needs_refine = self.refine
@@ -650,14 +702,14 @@ def _check_differentiable(solution: MPCSolution, allow_subgradient: bool) -> Non
 def _to_sparse_pd(sb: SparseBuilder, pd: Structured, is_q: bool) -> tuple[Array, Array]:
     """Primal-dual vectors of the sparse form from a structured solution."""
     N, nx = sb.N, sb.nx
-    z = np.concatenate([pd.u.ravel(), pd.sigma[sb.cstages].ravel(), pd.x[1:].ravel()])
+    ix = sb._ix_c
+    z = np.concatenate([pd.u.ravel(), pd.sigma[ix].ravel(), pd.x[1:].ravel()])
     yu = pd.nu_ub - pd.nu_lb
     if is_q:
         yu = yu.copy()
         yu[0] = pd.zeta
-    yb = np.concatenate([yu.ravel(), -pd.mu_sigma[sb.cstages].ravel()])
-    yg = np.concatenate([-pd.chi.ravel(), -pd.mu_lb[sb.cstages].ravel(),
-                         pd.mu_ub[sb.cstages].ravel()])
+    yb = np.concatenate([yu.ravel(), -pd.mu_sigma[ix].ravel()])
+    yg = np.concatenate([-pd.chi.ravel(), -pd.mu_lb[ix].ravel(), pd.mu_ub[ix].ravel()])
     del N, nx
     return z, np.concatenate([yb, yg])
 
@@ -683,12 +735,14 @@ def _active_sets(vec, data, builder, z, y, tol):
     return act_b, act_g, n_weak
 
 
-def _refine(data, vec, builder, z, y, tol):
-    """Solve the KKT system on the active set identified from ``(z, y)``; None on failure.
+def _refine(data, vec, builder, z, y, tol, max_repairs: int = 40):
+    """Exact primal-dual solution on an active set identified from ``(z, y)``; None on failure.
 
-    The active set is read from the duals' signs (and from the primal at its bound); the
-    equality-constrained QP on it gives exact primal and dual values, accepted only if
-    they are primal and dual feasible.
+    The starting working set is read from the duals' signs (and the primal at its bound).
+    The equality-constrained QP on it is solved exactly (KKT system); if the result is
+    primal infeasible the most violated constraint joins the working set, if a multiplier
+    has the wrong sign the worst one leaves it (a primal-dual active-set repair), until the
+    point is primal and dual feasible or ``max_repairs`` is reached.
     """
     nb, n = builder.n_bounded, builder.n
     yb, yg = y[:nb], y[nb:]
@@ -696,41 +750,82 @@ def _refine(data, vec, builder, z, y, tol):
     zb = z[:nb]
     ytol = 1e-7 * (1.0 + np.max(np.abs(y), initial=0.0))
     ptol = 1e-6
-    lo_b = (vec.lb == vec.ub) | (yb < -ytol) | ((np.abs(zb - vec.lb) < ptol) & (yb < 0))
-    up_b = (vec.lb != vec.ub) & ((yb > ytol) | ((np.abs(zb - vec.ub) < ptol) & (yb > 0)))
-    lo_g = (vec.l == vec.u) | (yg < -ytol) | ((np.abs(Cz - vec.l) < ptol) & (yg < 0))
-    up_g = (vec.l != vec.u) & ((yg > ytol) | ((np.abs(Cz - vec.u) < ptol) & (yg > 0)))
-    rb = np.flatnonzero(lo_b | up_b)
-    rg = np.flatnonzero(lo_g | up_g)
-    bb = np.where(lo_b, vec.lb, vec.ub)[rb]
-    bg = np.where(lo_g, vec.l, vec.u)[rg]
-    if not (np.all(np.isfinite(bb)) and np.all(np.isfinite(bg))):
-        return None
+    eq_b = vec.lb == vec.ub
+    eq_g = vec.l == vec.u
+    # working set: +1 upper, -1 lower, 0 inactive (equalities are -1 with l = u)
+    wb = np.zeros(nb, dtype=int)
+    wg = np.zeros(yg.size, dtype=int)
+    wb[(yb < -ytol) | ((np.abs(zb - vec.lb) < ptol) & (yb < 0))] = -1
+    wb[(yb > ytol) | ((np.abs(zb - vec.ub) < ptol) & (yb > 0))] = 1
+    wg[(yg < -ytol) | ((np.abs(Cz - vec.l) < ptol) & (yg < 0))] = -1
+    wg[(yg > ytol) | ((np.abs(Cz - vec.u) < ptol) & (yg > 0))] = 1
+    wb[eq_b] = -1
+    wg[eq_g] = -1
     sparse = sp.issparse(data.P)
-    try:
-        if sparse:
-            Pf = data.P + sp.triu(data.P, 1).T
-            Ib = sp.eye(nb, n, format="csr")
-            Ca = sp.vstack([Ib[rb], sp.csr_matrix(data.C)[rg]], format="csc")
-            K = sp.bmat([[Pf, Ca.T], [Ca, None]], format="csc")
-            rhs = np.concatenate([-vec.q, bb, bg])
-            sol = spla.splu(K).solve(rhs)
-        else:
-            Ca = np.vstack([np.eye(nb, n)[rb], data.C[rg]])
-            na = Ca.shape[0]
-            K = np.block([[data.P, Ca.T], [Ca, np.zeros((na, na))]])
-            rhs = np.concatenate([-vec.q, bb, bg])
-            sol = sla.solve(K, rhs, check_finite=False)
-    except (RuntimeError, np.linalg.LinAlgError, sla.LinAlgError):
-        return None
-    if not np.all(np.isfinite(sol)):
-        return None
-    z_new = sol[:n]
-    lam = sol[n:]
-    y_new = np.zeros_like(y)
-    y_new[rb] = lam[: rb.size]
-    y_new[nb + rg] = lam[rb.size :]
-    return z_new, y_new
+    if sparse:
+        Pf = data.P + sp.triu(data.P, 1).T
+        Ib = sp.eye(nb, n, format="csr")
+        Cr = sp.csr_matrix(data.C)
+    else:
+        Ib = np.eye(nb, n)
+    scale = 1.0 + np.max(np.abs(y), initial=0.0)
+    for _ in range(max_repairs):
+        rb = np.flatnonzero(wb)
+        rg = np.flatnonzero(wg)
+        bb = np.where(wb[rb] < 0, vec.lb[rb], vec.ub[rb])
+        bg = np.where(wg[rg] < 0, vec.l[rg], vec.u[rg])
+        if not (np.all(np.isfinite(bb)) and np.all(np.isfinite(bg))):
+            return None
+        rhs = np.concatenate([-vec.q, bb, bg])
+        try:
+            if sparse:
+                Ca = sp.vstack([Ib[rb], Cr[rg]], format="csc")
+                K = sp.bmat([[Pf, Ca.T], [Ca, None]], format="csc")
+                sol = spla.splu(K).solve(rhs)
+            else:
+                Ca = np.vstack([Ib[rb], data.C[rg]])
+                na = Ca.shape[0]
+                K = np.block([[data.P, Ca.T], [Ca, np.zeros((na, na))]])
+                sol = sla.solve(K, rhs, check_finite=False)
+        except (RuntimeError, np.linalg.LinAlgError, sla.LinAlgError, ValueError):
+            return None
+        if not np.all(np.isfinite(sol)):
+            return None
+        z_new = sol[:n]
+        lam = sol[n:]
+        y_new = np.zeros_like(y)
+        y_new[rb] = lam[: rb.size]
+        y_new[nb + rg] = lam[rb.size :]
+        # primal violations of rows outside the working set
+        zbn = z_new[:nb]
+        Czn = data.C @ z_new
+        pscale = 1e-9 * (1.0 + np.max(np.abs(z_new), initial=0.0))
+        viol = np.concatenate([
+            np.where(wb == 0, np.maximum(vec.lb - zbn, zbn - vec.ub), 0.0),
+            np.where(wg == 0, np.maximum(vec.l - Czn, Czn - vec.u), 0.0),
+        ])
+        # wrong-signed multipliers in the working set (equalities are free)
+        sgn = np.concatenate([np.where(eq_b, 0, wb), np.where(eq_g, 0, wg)])
+        wrong = np.where(sgn != 0, -sgn * y_new, 0.0)
+        worst_v = int(np.argmax(viol)) if viol.size else 0
+        worst_d = int(np.argmax(wrong)) if wrong.size else 0
+        if viol.size and viol[worst_v] > pscale:
+            zz = np.concatenate([zbn, Czn])
+            lo = np.concatenate([vec.lb, vec.l])
+            side = -1 if zz[worst_v] < lo[worst_v] else 1
+            if worst_v < nb:
+                wb[worst_v] = side
+            else:
+                wg[worst_v - nb] = side
+            continue
+        if wrong.size and wrong[worst_d] > 1e-9 * scale:
+            if worst_d < nb:
+                wb[worst_d] = 0
+            else:
+                wg[worst_d - nb] = 0
+            continue
+        return z_new, y_new
+    return None
 
 
 def _verify(data, vec, builder, z, y, tol, needs_licq=True):

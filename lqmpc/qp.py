@@ -128,7 +128,11 @@ class _Common:
         self.cstages = np.array(stages, dtype=int)
         self.ncs = len(stages)
         self.n_u = N * nu
-        self.n_sigma = self.ncs * nx
+        #: states with a finite bound (only they get slacks and bound rows)
+        self.bi = np.asarray(mpc.bounded_states, dtype=int)
+        self.nbs = self.bi.size
+        self.n_sigma = self.ncs * self.nbs
+        self._ix_c = np.ix_(self.cstages, self.bi)
         g = mpc.gamma
         self.gpow = g ** np.arange(N + 1)
         self.disc_f = self.gpow[:N] if mpc.discount_f else np.ones(N)
@@ -139,8 +143,8 @@ class _Common:
             w = mpc.w_f if k == N else mpc.w
             w2 = mpc.w2_f if k == N else mpc.w2
             d = self.gpow[k] if mpc.discount_slack else 1.0
-            wl.append(d * w)
-            wq.append(d * w2)
+            wl.append(d * w[self.bi])
+            wq.append(d * w2[self.bi])
         self.w_lin = np.concatenate(wl) if wl else np.zeros(0)
         self.w_quad = np.concatenate(wq) if wq else np.zeros(0)
 
@@ -186,11 +190,20 @@ class _Common:
         weak = (np.abs(viol_lo) <= tol) | (np.abs(viol_hi) <= tol)
         return sigma0, mu_lb0, mu_ub0, cost, weak
 
-    def value_constant(self, theta: Theta) -> tuple[float, Array, Array]:
-        """Terms of the cost that depend on ``s`` only: ``c0 + csᵀs + ½sᵀCss s``."""
+    def value_constant(
+        self, theta: Theta, H_l: Array | None = None, h_l: Array | None = None,
+        f: Array | None = None,
+    ) -> tuple[float, Array, Array]:
+        """Terms of the cost that depend on ``s`` only: ``c0 + csᵀs + ½sᵀCss s``.
+
+        ``H_l, h_l, f`` override θ's (the prestabilised condensed form passes its
+        transformed stage cost).
+        """
         v = theta.values
         nx, N = self.nx, self.N
-        H_l, h_l, f = v["H_l"], v["h_l"], v["f"]
+        H_l = v["H_l"] if H_l is None else H_l
+        h_l = v["h_l"] if h_l is None else h_l
+        f = v["f"] if f is None else f
         c0 = float(
             v["V0"]
             + v["c_lam"]
@@ -210,12 +223,12 @@ class _Common:
     ) -> tuple[Array, Array]:
         """Map the duals of the state-bound rows to ``μ_lb, μ_ub`` of shape (N+1, nx)."""
         nx, ncs = self.nx, self.ncs
-        n = ncs * nx
+        n = self.n_sigma
         mu_lb = np.zeros((self.N + 1, nx))
         mu_ub = np.zeros((self.N + 1, nx))
         if n:
-            mu_lb[self.cstages] = (-yg[offset : offset + n]).reshape(ncs, nx)
-            mu_ub[self.cstages] = yg[offset + n : offset + 2 * n].reshape(ncs, nx)
+            mu_lb[self._ix_c] = (-yg[offset : offset + n]).reshape(ncs, self.nbs)
+            mu_ub[self._ix_c] = yg[offset + n : offset + 2 * n].reshape(ncs, self.nbs)
         return mu_lb, mu_ub
 
     def split_bounds(self, yb: Array, sigma_flat: Array, is_q: bool) -> tuple:
@@ -231,12 +244,12 @@ class _Common:
             nu_ub[0] = 0.0
         mu_sigma = np.zeros((N + 1, nx))
         if self.ncs:
-            mu_sigma[self.cstages] = (-yb[self.n_u : self.n_u + self.n_sigma]).reshape(
-                self.ncs, nx
+            mu_sigma[self._ix_c] = (-yb[self.n_u : self.n_u + self.n_sigma]).reshape(
+                self.ncs, self.nbs
             )
         sigma = np.zeros((N + 1, nx))
         if self.ncs:
-            sigma[self.cstages] = sigma_flat.reshape(self.ncs, nx)
+            sigma[self._ix_c] = sigma_flat.reshape(self.ncs, self.nbs)
         return nu_lb, nu_ub, zeta, mu_sigma, sigma
 
     def adjoint(self, theta: Theta, x: Array, u: Array, mu_lb: Array, mu_ub: Array, M: Array):
@@ -274,14 +287,50 @@ class CondensedBuilder(_Common):
         super().__init__(mpc)
         self.n = self.n_u + self.n_sigma
         self.n_bounded = self.n
-        self.m = 2 * self.n_sigma
+        self.prestab = mpc.prestabilize
+        self.n_in = (self.N - 1) * self.nu if self.prestab is not None else 0
+        self.m = 2 * self.n_sigma + self.n_in
+
+    def gain(self, A: Array, B: Array) -> Array:
+        """Prestabilising gain ``K`` (``u = −K x + v``): the user's, or the LQR gain of (A, B).
+
+        The LQR gain uses unit weights (undiscounted); it only conditions the condensed
+        Hessian and does not change the optimum.
+        """
+        if isinstance(self.prestab, np.ndarray):
+            return self.prestab
+        import scipy.linalg as sla
+
+        from .exceptions import ParameterError
+
+        try:
+            X = sla.solve_discrete_are(A, B, np.eye(self.nx), np.eye(self.nu))
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            raise ParameterError(
+                "prestabilize=True needs a stabilizable model (A, B); pass a gain instead"
+            ) from exc
+        return np.linalg.solve(np.eye(self.nu) + B.T @ X @ B, B.T @ X @ A)
 
     def assemble(self, theta: Theta) -> QPData:
-        """Build the per-θ matrices (and the affine maps in ``s``)."""
+        """Build the per-θ matrices (and the affine maps in ``s``).
+
+        With prestabilisation the variables are ``v_k = u_k + K x_k``: the model becomes
+        ``(A − BK, B)``, the stage cost is transformed by ``[x; u] = [[I, 0], [−K, I]][x; v]``,
+        the bounds of ``u_0`` become ``s``-dependent simple bounds of ``v_0`` and those of
+        ``u_1..u_{N−1}`` general rows.
+        """
         v = theta.values
         nx, nu, N = self.nx, self.nu, self.N
         A, B, b = v["A"], v["B"], v["b"]
         H_l, h_l, f = v["H_l"], v["h_l"], v["f"]
+        K = None
+        M_orig = None
+        if self.prestab is not None:
+            K = self.gain(A, B)
+            T = np.block([[np.eye(nx), np.zeros((nx, nu))], [-K, np.eye(nu)]])
+            H_l, h_l, f = T.T @ H_l @ T, T.T @ h_l, T.T @ f
+            M_orig = self.powers(A)[1]
+            A = A - B @ K
         Apow, M = self.powers(A)
         Bd = np.kron(np.eye(N), B)
         Gam = M @ Bd  # (N nx, N nu): x_{1..N} = Phi s + Gam U + cvec
@@ -319,15 +368,15 @@ class CondensedBuilder(_Common):
         Qs = np.vstack([Qs_u, np.zeros((self.n_sigma, nx))])
         # general rows
         lo, hi = self.bounds_offsets(theta)
-        rows_x = (self.cstages[:, None] - 1) * nx + np.arange(nx)[None, :]
+        rows_x = (self.cstages[:, None] - 1) * nx + self.bi[None, :]
         rows_x = rows_x.ravel()
         Gc = Gam[rows_x]
         Isig = np.eye(self.n_sigma)
         C = np.vstack([np.hstack([Gc, Isig]), np.hstack([Gc, -Isig])])
         Ls_half = -Phi[rows_x]
         c_half = cvec[rows_x]
-        lo_t = np.tile(lo, self.ncs)
-        hi_t = np.tile(hi, self.ncs)
+        lo_t = np.tile(lo[self.bi], self.ncs)
+        hi_t = np.tile(hi[self.bi], self.ncs)
         inf = np.full(self.n_sigma, np.inf)
         l0 = np.concatenate([lo_t - c_half, -inf])
         u0 = np.concatenate([inf, hi_t - c_half])
@@ -335,14 +384,36 @@ class CondensedBuilder(_Common):
         lbu, ubu = self.input_bounds()
         lb = np.concatenate([lbu, np.zeros(self.n_sigma)])
         ub = np.concatenate([ubu, np.full(self.n_sigma, np.inf)])
-        c0, cs, Css = self.value_constant(theta)
+        LBs = None
+        if K is not None:
+            # u_k = −K x_k + v_k, k = 1..N−1, as rows; v_0 ∈ [u_lb + K s, u_ub + K s]
+            rows_u = ((np.arange(1, N)[:, None] - 1) * nx + np.arange(nx)[None, :])
+            Ck = np.zeros((self.n_in, n))
+            Lk = np.zeros((self.n_in, nx))
+            ck = np.zeros(self.n_in)
+            for j, k in enumerate(range(1, N)):
+                r = slice(j * nu, (j + 1) * nu)
+                Ck[r, : self.n_u] = -K @ Gam[rows_u[j]]
+                Ck[r, k * nu : (k + 1) * nu] += np.eye(nu)
+                Lk[r] = K @ Phi[rows_u[j]]
+                ck[r] = K @ cvec[rows_u[j]]
+            C = np.vstack([C, Ck])
+            l0 = np.concatenate([l0, np.tile(self.mpc.u_lb, N - 1) + ck])
+            u0 = np.concatenate([u0, np.tile(self.mpc.u_ub, N - 1) + ck])
+            Ls = np.vstack([Ls, Lk])
+            lb[nu : self.n_u] = -np.inf
+            ub[nu : self.n_u] = np.inf
+            LBs = np.zeros((self.n_bounded, nx))
+            LBs[:nu] = K
+        c0, cs, Css = self.value_constant(theta, H_l, h_l, f)
         # constant from the eliminated states: ½ X0ᵀQx X0 + qxᵀX0, X0 = Phi s + cvec
         c0 += float(0.5 * cvec @ Qx @ cvec + qx @ cvec)
         cs = cs + Phi.T @ (Qx @ cvec + qx)
         Css = Css + Phi.T @ Qx @ Phi
         return QPData(
             P, C, q0, Qs, l0, u0, Ls, lb, ub, c0, cs, Css,
-            {"M": M, "Gam": Gam, "Phi": Phi, "cvec": cvec, "Puu": Puu},
+            {"M": M if M_orig is None else M_orig, "Gam": Gam, "Phi": Phi, "cvec": cvec,
+             "Puu": Puu, "K": K, "LBs": LBs},
         )
 
     def vectors(self, data: QPData, s: Array, a: Array | None) -> QPVectors:
@@ -350,11 +421,17 @@ class CondensedBuilder(_Common):
         q = data.q0 + data.Qs @ s
         shift = data.Ls @ s
         lb, ub = data.lb, data.ub
+        LBs = data.extra.get("LBs")
+        if LBs is not None:
+            sh = LBs @ s
+            lb = lb + sh
+            ub = ub + sh
         if a is not None:
             lb = lb.copy()
             ub = ub.copy()
-            lb[: self.nu] = a
-            ub[: self.nu] = a
+            a0 = a if LBs is None else a + LBs[: self.nu] @ s
+            lb[: self.nu] = a0
+            ub[: self.nu] = a0
         const = data.c0 + data.cs @ s + 0.5 * s @ data.Css @ s
         return QPVectors(q, data.l0 + shift, data.u0 + shift, lb, ub, const)
 
@@ -365,8 +442,15 @@ class CondensedBuilder(_Common):
         X = data.extra["Phi"] @ s + data.extra["Gam"] @ U + data.extra["cvec"]
         x = np.vstack([s, X.reshape(N, nx)])
         u = U.reshape(N, nu)
+        K = data.extra.get("K")
+        if K is not None:
+            u = u - x[:N] @ K.T
         yb, yg = y[: self.n_bounded], y[self.n_bounded :]
         nu_lb, nu_ub, zeta, mu_sigma, sigma = self.split_bounds(yb, z[self.n_u :], is_q)
+        if K is not None and N > 1:
+            yin = yg[2 * self.n_sigma :].reshape(N - 1, nu)
+            nu_lb[1:] = np.maximum(-yin, 0.0)
+            nu_ub[1:] = np.maximum(yin, 0.0)
         mu_lb, mu_ub = self.split_state_rows(yg, 0)
         chi = self.adjoint(theta, x, u, mu_lb, mu_ub, data.extra["M"])
         return Structured(x, u, sigma, chi, mu_lb, mu_ub, nu_lb, nu_ub, zeta, mu_sigma)
@@ -448,13 +532,13 @@ class SparseBuilder(_Common):
         base = N * nx
         for side, sgn in ((0, 1.0), (1, -1.0)):
             for c, k in enumerate(self.cstages):
-                for i in range(nx):
-                    r = base + side * self.n_sigma + c * nx + i
+                for ii, i in enumerate(self.bi):
+                    r = base + side * self.n_sigma + c * self.nbs + ii
                     cr.append(r)
                     cc.append(self._xi(k) + i)
                     ctag.append(("I", 0, 0, 0))
                     cr.append(r)
-                    cc.append(self.n_u + c * nx + i)
+                    cc.append(self.n_u + c * self.nbs + ii)
                     ctag.append(("S", 0, 0, int(sgn)))
         order = np.arange(len(cr), dtype=float) + 1.0
         Cm = sp.coo_matrix((order, (cr, cc)), shape=(self.m, self.n)).tocsc()
@@ -541,8 +625,8 @@ class SparseBuilder(_Common):
         Ls = np.zeros((self.m, nx))
         Ls[:nx] = A
         inf = np.full(self.n_sigma, np.inf)
-        l0 = np.concatenate([dyn, np.tile(lo, self.ncs), -inf])
-        u0 = np.concatenate([dyn, inf, np.tile(hi, self.ncs)])
+        l0 = np.concatenate([dyn, np.tile(lo[self.bi], self.ncs), -inf])
+        u0 = np.concatenate([dyn, inf, np.tile(hi[self.bi], self.ncs)])
         lbu, ubu = self.input_bounds()
         lb = np.concatenate([lbu, np.zeros(self.n_sigma)])
         ub = np.concatenate([ubu, inf])

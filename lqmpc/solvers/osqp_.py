@@ -18,11 +18,11 @@ from ..exceptions import MissingDependencyError
 from . import RawResult
 
 DEFAULTS = {
-    "eps_abs": 1e-9,
-    "eps_rel": 1e-9,
+    "eps_abs": 1e-7,
+    "eps_rel": 1e-7,
     "polishing": True,
     "polish_refine_iter": 5,
-    "max_iter": 20000,
+    "max_iter": 4000,
     "verbose": False,
     "warm_starting": True,
     "check_termination": 5,
@@ -106,7 +106,7 @@ class OsqpBackend:
                 self.solver.update(q=vec.q, l=lo, u=hi)
             if not warm:
                 self.solver.warm_start(x=np.zeros(self.builder.n), y=np.zeros(lo.size))
-        res = self.solver.solve()
+        res = self.solver.solve(raise_error=False)
         elapsed = time.perf_counter() - t0
         st = str(res.info.status).lower()
         if st == "solved":
