@@ -12,13 +12,25 @@ from ._validation import check_choice
 from .mpc import LinearMPC
 from .theta import Theta
 
-__all__ = ["paper_linear_mpc", "PAPER_A0", "PAPER_B0", "PAPER_LEARNABLE"]
+__all__ = [
+    "paper_linear_mpc",
+    "mpcrl_linear_mpc",
+    "PAPER_A0",
+    "PAPER_B0",
+    "PAPER_LEARNABLE",
+    "PAPER_W",
+    "MPCRL_X_UB0",
+]
 
 #: Initial (wrong) model of the paper's linear example.
 PAPER_A0 = np.array([[1.0, 0.25], [0.0, 1.0]])
 PAPER_B0 = np.array([[0.0312], [0.25]])
 #: θ = (V0, x̲, x̄, b, f, A, B) of the paper.
 PAPER_LEARNABLE = ("V0", "x_lb", "x_ub", "b", "f", "A", "B")
+#: ℓ1 weight w of the state-bound slacks.
+PAPER_W = np.array([1e2, 1e2])
+#: Initial upper-bound offset x̄ of mpcrl's example (the paper starts from zero).
+MPCRL_X_UB0 = np.array([1.0, 0.0])
 
 
 def _discounted_riccati(A, B, Q, R, gamma):
@@ -53,9 +65,8 @@ def paper_linear_mpc(
         in the MPC), ``f`` is not discounted, the bounds apply to ``x_0..x_{N-1}`` (the
         sum's range; no terminal constraint).
     ``"mpcrl"``
-        The formulation of mpcrl's example of the same problem: see
-        :func:`lqmpc.examples.mpcrl_linear_mpc` once available; here the ℓ1 weight is the
-        full ``w`` and the terminal state is constrained too.
+        The formulation of mpcrl's example of the same problem, exactly: see
+        :func:`mpcrl_linear_mpc` (this call returns its result).
 
     Parameters
     ----------
@@ -76,17 +87,85 @@ def paper_linear_mpc(
         ``H_Vf = S_N``, everything else zero.
     """
     check_choice(variant, "variant", ("paper", "mpcrl"))
-    w = np.array([1e2, 1e2])
+    if variant == "mpcrl":
+        return mpcrl_linear_mpc(
+            horizon=horizon, gamma=gamma, learnable=learnable, **mpc_options
+        )
+    w = PAPER_W
     Hl = np.diag([1.0, 1.0, 0.5])
     S = _discounted_riccati(PAPER_A0, PAPER_B0, Hl[:2, :2], Hl[2:, 2:], gamma)
-    if variant == "paper":
-        opts = dict(w=0.5 * w, constrain_terminal=False)
-    else:
-        opts = dict(w=w, constrain_terminal=True)
+    opts = dict(w=0.5 * w, constrain_terminal=False)
     opts.update(mpc_options)
     mpc = LinearMPC(
         2, 1, horizon, gamma=gamma, u_lb=[-1.0], u_ub=[1.0], x_lb=[0.0, -1.0],
         x_ub=[1.0, 1.0], **opts,
     )
     theta = Theta.create(2, 1, A=PAPER_A0, B=PAPER_B0, H_l=Hl, H_Vf=S, learnable=learnable)
+    return mpc, theta
+
+
+def mpcrl_linear_mpc(
+    *,
+    horizon: int = 10,
+    gamma: float = 0.9,
+    learnable: tuple[str, ...] = PAPER_LEARNABLE,
+    **mpc_options,
+) -> tuple[LinearMPC, Theta]:
+    """Build the formulation of mpcrl's example of the same problem (its Q-learning example).
+
+    mpcrl (``examples/gradient-based-onpolicy/q_learning.py``) solves::
+
+        min  V0 + x_Nᵀ S x_N + Σ_{k=0}^{N-1} fᵀ[x_k; u_k]
+             + ½ Σ_{k=0}^{N-1} γ^k (‖x_k‖² + ½‖u_k‖² + wᵀ σ_{k+1})
+        s.t. x_{k+1} = A x_k + B u_k + b,   x_0 = s,   −1 ≤ u_k ≤ 1,
+             [0; −1] + x̲ − σ_k ≤ x_k ≤ [1; 1] + x̄ + σ_k,  σ_k ≥ 0,   k = 1..N
+
+    which differs from ``eq:MPC:Example1`` in that the terminal cost has no ``γ^N``, the
+    slack of stage ``k`` is weighted ``½γ^(k−1)w`` (shifted discount), the bounds apply to
+    ``x_1..x_N`` (not to ``x_0``, but to the terminal state), ``S`` is the *undiscounted* DARE
+    solution of the initial model with weights ``½I`` and ``¼I`` (fixed), and ``x̄`` starts
+    at ``[1, 0]``. In :class:`LinearMPC` terms (stage slack weight ``γ^k w``, terminal
+    ``γ^N (Vf + w_fᵀσ_N)``): ``constrain_x0=False``, ``constrain_terminal=True``,
+    ``w = w_f = ½w/γ`` and ``H_Vf = 2S/γ^N``. ``Q`` keeps the bounds on ``u0`` (mpcrl removes
+    them), which changes nothing: ``u0 = a`` is imposed as an equality.
+
+    Parameters
+    ----------
+    horizon, gamma : int, float
+        Horizon and discount (mpcrl: 10 and 0.9).
+    learnable : tuple of str
+        Learnable θ fields (mpcrl: V0, x̲, x̄, b, f, A, B).
+    **mpc_options
+        Passed to :class:`LinearMPC`.
+
+    Returns
+    -------
+    mpc : LinearMPC
+    theta : Theta
+        mpcrl's initial parameters.
+
+    Examples
+    --------
+    >>> from lqmpc.examples import mpcrl_linear_mpc
+    >>> mpc, theta = mpcrl_linear_mpc()
+    >>> theta.x_ub
+    array([1., 0.])
+    """
+    S = sla.solve_discrete_are(PAPER_A0, PAPER_B0, 0.5 * np.eye(2), 0.25 * np.eye(1))
+    w_shift = 0.5 * PAPER_W / gamma
+    opts = dict(
+        w=w_shift, w_f=w_shift, discount_slack=True, constrain_x0=False,
+        constrain_stages=True, constrain_terminal=True, discount_f=False,
+    )
+    opts.update(mpc_options)
+    mpc = LinearMPC(
+        2, 1, horizon, gamma=gamma, u_lb=[-1.0], u_ub=[1.0], x_lb=[0.0, -1.0],
+        x_ub=[1.0, 1.0], **opts,
+    )
+    Hl = np.diag([1.0, 1.0, 0.5])
+    H_Vf = 2.0 * S / gamma**horizon
+    theta = Theta.create(
+        2, 1, A=PAPER_A0, B=PAPER_B0, H_l=Hl, H_Vf=0.5 * (H_Vf + H_Vf.T), x_ub=MPCRL_X_UB0,
+        learnable=learnable,
+    )
     return mpc, theta

@@ -1,0 +1,463 @@
+r"""Small composable learning rules on the flat θ vector (optax-style ``init``/``update`` pairs).
+
+A rule is a :class:`GradientTransformation`: ``init(params) -> state`` and
+``update(updates, state, params, hessian=None) -> (updates, state)``. The first rule of a
+:func:`chain` receives the *gradient of a loss to minimise* and every rule hands its output
+(a step, in the end) to the next; :func:`apply_updates` adds the final step to θ. States are
+immutable NamedTuples, so a rule's state can be checkpointed and restored exactly.
+
+For the TD rules of ``eq:Qlearning:OnPolicy`` the loss of one sample is ``½ τ²`` with the target
+``L + γ V(s₊)`` held fixed (a semi-gradient), so
+
+.. math::
+
+    g = -τ\, ∇_θ Q_θ(s, a), \qquad
+    H = ∇_θ Q_θ ∇_θ Q_θ^\top - τ\, ∇^2_θ Q_θ,
+
+and ``sgd(α)`` turns ``g`` into the paper's ``θ ← θ + α τ ∇θQθ``
+(``eq:Qlearning:OnPolicy:Update``), while :func:`newton` takes the regularised second-order
+(LSTD-type, the remedy suggested in the paper's conclusions) step ``-α H⁻¹ g``.
+:func:`td_gradient` and :func:`td_hessian` build ``g`` and ``H``.
+
+Examples
+--------
+>>> import numpy as np
+>>> from lqmpc.learning import rules
+>>> rule = rules.chain(rules.sgd(0.1), rules.clip_by_norm(0.05))
+>>> params = np.zeros(2)
+>>> state = rule.init(params)
+>>> step, state = rule.update(np.array([-1.0, 0.0]), state, params)
+>>> rules.apply_updates(params, step)
+array([0.05, 0.  ])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..exceptions import DimensionError, ParameterError
+from ..theta import Theta
+
+__all__ = [
+    "GradientTransformation",
+    "Schedule",
+    "ScaleState",
+    "NewtonState",
+    "SkipState",
+    "EmptyState",
+    "chain",
+    "apply_updates",
+    "td_gradient",
+    "td_hessian",
+    "sgd",
+    "newton",
+    "clip",
+    "clip_by_norm",
+    "project_box",
+    "project_spd",
+    "skip_nonfinite",
+    "regularised_cholesky",
+]
+
+Array = NDArray[np.float64]
+#: A learning-rate schedule: step count -> learning rate.
+Schedule = Callable[[int], float]
+
+
+class GradientTransformation(NamedTuple):
+    """A learning rule: a pure ``init``/``update`` pair.
+
+    Attributes
+    ----------
+    init : callable
+        ``init(params) -> state``.
+    update : callable
+        ``update(updates, state, params=None, hessian=None) -> (updates, state)``. ``hessian``
+        is the Hessian (or an approximation) of the loss whose gradient the chain received;
+        rules that do not need it ignore it.
+    """
+
+    init: Callable[[Array], Any]
+    update: Callable[..., tuple[Array, Any]]
+
+
+class EmptyState(NamedTuple):
+    """State of a stateless rule."""
+
+
+class ScaleState(NamedTuple):
+    """Number of updates taken (drives schedules)."""
+
+    count: int
+
+
+class NewtonState(NamedTuple):
+    """State of :func:`newton`.
+
+    Attributes
+    ----------
+    count : int
+        Updates taken.
+    hessian : ndarray or None
+        Running (exponentially averaged) Hessian, None before the first update.
+    shift : float
+        Multiple of the identity added by the last regularised factorisation.
+    """
+
+    count: int
+    hessian: Array | None
+    shift: float
+
+
+class SkipState(NamedTuple):
+    """Number of updates :func:`skip_nonfinite` discarded."""
+
+    skipped: int
+
+
+def _lr(learning_rate: float | Schedule, count: int) -> float:
+    return float(learning_rate(count) if callable(learning_rate) else learning_rate)
+
+
+def _check_lr(learning_rate: float | Schedule, name: str = "learning_rate") -> None:
+    if callable(learning_rate):
+        return
+    lr = float(learning_rate)
+    if not np.isfinite(lr) or lr <= 0:
+        raise ParameterError(f"{name} must be a positive finite number; got {learning_rate!r}")
+
+
+# ---------------------------------------------------------------------- composition
+
+
+def chain(*transforms: GradientTransformation) -> GradientTransformation:
+    """Compose rules left to right; the state is the tuple of their states.
+
+    Parameters
+    ----------
+    *transforms : GradientTransformation
+        Rules applied in order; each receives the previous one's output.
+    """
+
+    def init(params: Array) -> tuple:
+        return tuple(t.init(params) for t in transforms)
+
+    def update(updates, state, params=None, hessian=None):
+        new_states = []
+        for t, s in zip(transforms, state, strict=True):
+            updates, s = t.update(updates, s, params, hessian)
+            new_states.append(s)
+        return updates, tuple(new_states)
+
+    return GradientTransformation(init, update)
+
+
+def apply_updates(params: Array, updates: Array) -> Array:
+    """Return ``params + updates`` (a new array)."""
+    return np.asarray(params, dtype=float) + updates
+
+
+# ---------------------------------------------------------------------- TD losses
+
+
+def td_gradient(td_error: float, grad_q: Array) -> Array:
+    """Semi-gradient ``−τ ∇θQθ`` of the TD loss ``½τ²`` (``eq:TDError:OnPolicy``)."""
+    return -float(td_error) * grad_q
+
+
+def td_hessian(td_error: float, grad_q: Array, hess_q: Array | None = None) -> Array:
+    """Hessian ``∇Q∇Qᵀ − τ∇²Q`` of the TD loss ``½τ²`` with the target held fixed.
+
+    Parameters
+    ----------
+    td_error : float
+        ``τ = L + γV(s₊) − Q(s, a)``.
+    grad_q : ndarray, shape (n,)
+        ``∇θQθ(s, a)``.
+    hess_q : ndarray, shape (n, n), optional
+        ``∇²θQθ(s, a)``; omitted means zero, which is exact for ``∂²ℒ/∂θ²`` of the linear MPC
+        (its Lagrangian is affine in θ at fixed primal-dual variables) and is the
+        Gauss–Newton approximation of the full Hessian (mpcrl's ``hessian_type="approx"``).
+    """
+    H = np.outer(grad_q, grad_q)
+    if hess_q is not None:
+        H -= float(td_error) * np.asarray(hess_q, dtype=float)
+    return H
+
+
+# ---------------------------------------------------------------------- first-order
+
+
+def sgd(learning_rate: float | Schedule) -> GradientTransformation:
+    """Gradient descent: ``updates ← −α · updates``.
+
+    With ``updates = td_gradient(τ, ∇Q)`` this is ``eq:Qlearning:OnPolicy:Update``.
+
+    Parameters
+    ----------
+    learning_rate : float or callable
+        ``α > 0`` or a schedule ``count -> α``.
+    """
+    _check_lr(learning_rate)
+
+    def init(params):
+        del params
+        return ScaleState(0)
+
+    def update(updates, state, params=None, hessian=None):
+        del params, hessian
+        return -_lr(learning_rate, state.count) * updates, ScaleState(state.count + 1)
+
+    return GradientTransformation(init, update)
+
+
+# ---------------------------------------------------------------------- second-order
+
+
+def regularised_cholesky(
+    H: Array, *, beta: float = 1e-3, growth: float = 1.05, max_tries: int = 1000
+) -> tuple[Array, float]:
+    """Cholesky factor of ``H + τI`` with the smallest ``τ`` found by Nocedal & Wright Alg. 3.3.
+
+    ``τ = 0`` is tried first when ``min(diag H) > 0``, otherwise ``τ = −min(diag H) + β``; on
+    failure ``τ ← max(growth·τ, β)``.
+
+    Returns
+    -------
+    L : ndarray
+        Lower-triangular factor, ``L Lᵀ = H + τ I``.
+    tau : float
+        The shift used.
+
+    Raises
+    ------
+    ParameterError
+        ``H`` is not finite or no shift worked within ``max_tries``.
+    """
+    if not np.all(np.isfinite(H)):
+        raise ParameterError("the Hessian contains NaN or inf")
+    dmin = float(np.min(np.diag(H))) if H.size else 1.0
+    tau = 0.0 if dmin > 0 else -dmin + beta
+    eye = np.eye(H.shape[0])
+    for _ in range(max_tries):
+        try:
+            return np.linalg.cholesky(H + tau * eye), tau
+        except np.linalg.LinAlgError:
+            tau = max(growth * tau, beta)
+    raise ParameterError(f"could not make the Hessian positive definite in {max_tries} shifts")
+
+
+def newton(
+    learning_rate: float | Schedule,
+    *,
+    beta: float = 1e-3,
+    averaging: float = 0.0,
+    growth: float = 1.05,
+) -> GradientTransformation:
+    """Regularised Newton step ``−α (H + τI)⁻¹ g`` (second-order / LSTD-type Q-learning).
+
+    ``H`` comes from ``update(..., hessian=H)`` (see :func:`td_hessian`), optionally averaged
+    over samples (``H̄ ← averaging·H̄ + (1 − averaging)·H``, bias-corrected by
+    ``1 − averagingᵗ`` so that early steps use the mean of the samples so far; the state holds
+    the uncorrected ``H̄``). ``τ`` is the smallest shift
+    that makes ``H̄ + τI`` positive definite (:func:`regularised_cholesky`). With
+    ``H = ∇Q∇Qᵀ`` (rank one) and ``averaging = 0`` the step is
+    ``α τ_TD ∇Q / (‖∇Q‖² + τ)``: a normalised TD step, mpcrl's ``NewtonMethod`` on its
+    ``LstdQLearningAgent`` with one sample per update.
+
+    Parameters
+    ----------
+    learning_rate : float or callable
+        ``α > 0`` or a schedule.
+    beta : float
+        Smallest shift of the regularisation.
+    averaging : float
+        Exponential averaging factor in ``[0, 1)`` of the Hessian (0: this sample only).
+    growth : float
+        Growth factor of the shift.
+    """
+    _check_lr(learning_rate)
+    if not 0.0 <= averaging < 1.0:
+        raise ParameterError(f"averaging must lie in [0, 1); got {averaging!r}")
+
+    def init(params):
+        del params
+        return NewtonState(0, None, 0.0)
+
+    def update(updates, state, params=None, hessian=None):
+        del params
+        if hessian is None:
+            raise ParameterError("newton needs the loss Hessian: call update(..., hessian=H)")
+        H = np.asarray(hessian, dtype=float)
+        if H.shape != (updates.size, updates.size):
+            raise DimensionError(
+                f"hessian must have shape ({updates.size}, {updates.size}); got {H.shape}"
+            )
+        Hbar = H
+        if averaging > 0:
+            prev = np.zeros_like(H) if state.hessian is None else state.hessian
+            Hbar = averaging * prev + (1.0 - averaging) * H
+            # bias correction (as in Adam): the average of the samples seen so far
+            H = Hbar / (1.0 - averaging ** (state.count + 1))
+        L, tau = regularised_cholesky(H, beta=beta, growth=growth)
+        # solve (L Lᵀ) d = g with two triangular solves
+        y = _forward(L, updates)
+        d = _backward(L, y)
+        step = -_lr(learning_rate, state.count) * d
+        return step, NewtonState(state.count + 1, Hbar if averaging > 0 else None, tau)
+
+    return GradientTransformation(init, update)
+
+
+def _forward(L: Array, b: Array) -> Array:
+    import scipy.linalg as sla
+
+    return sla.solve_triangular(L, b, lower=True, check_finite=False)
+
+
+def _backward(L: Array, y: Array) -> Array:
+    import scipy.linalg as sla
+
+    return sla.solve_triangular(L.T, y, lower=False, check_finite=False)
+
+
+# ---------------------------------------------------------------------- safeguards
+
+
+def clip(max_delta: float) -> GradientTransformation:
+    """Clip every entry of the step to ``[−max_delta, max_delta]``."""
+    if not float(max_delta) > 0:
+        raise ParameterError(f"max_delta must be positive; got {max_delta!r}")
+
+    def init(params):
+        del params
+        return EmptyState()
+
+    def update(updates, state, params=None, hessian=None):
+        del params, hessian
+        return np.clip(updates, -max_delta, max_delta), state
+
+    return GradientTransformation(init, update)
+
+
+def clip_by_norm(max_norm: float) -> GradientTransformation:
+    """Scale the step down so that its Euclidean norm is at most ``max_norm``."""
+    if not float(max_norm) > 0:
+        raise ParameterError(f"max_norm must be positive; got {max_norm!r}")
+
+    def init(params):
+        del params
+        return EmptyState()
+
+    def update(updates, state, params=None, hessian=None):
+        del params, hessian
+        n = float(np.linalg.norm(updates))
+        if n > max_norm:
+            updates = updates * (max_norm / n)
+        return updates, state
+
+    return GradientTransformation(init, update)
+
+
+def project_box(lower: ArrayLike, upper: ArrayLike) -> GradientTransformation:
+    """Change the step so that ``params + step`` lies in ``[lower, upper]`` (parameter bounds).
+
+    Parameters
+    ----------
+    lower, upper : array_like
+        Bounds on the flat θ (``±inf`` for none); scalars broadcast.
+    """
+    lo = np.asarray(lower, dtype=float)
+    hi = np.asarray(upper, dtype=float)
+    if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or np.any(lo > hi):
+        raise ParameterError("project_box needs lower ≤ upper without NaN")
+
+    def init(params):
+        p = np.asarray(params, dtype=float)
+        for name, b in (("lower", lo), ("upper", hi)):
+            if b.ndim and b.shape != p.shape:
+                raise DimensionError(f"{name} must have shape {p.shape}; got {b.shape}")
+        return EmptyState()
+
+    def update(updates, state, params=None, hessian=None):
+        del hessian
+        if params is None:
+            raise ParameterError("project_box needs params in update()")
+        return np.clip(params + updates, lo, hi) - params, state
+
+    return GradientTransformation(init, update)
+
+
+def project_spd(
+    theta: Theta, fields: Sequence[str] = ("H_lam", "H_l", "H_Vf"), *, min_eigenvalue: float = 1e-6
+) -> GradientTransformation:
+    """Keep designated symmetric θ fields positive definite by eigenvalue projection.
+
+    After the step, every learnable field of ``fields`` (a square block of the flat θ) is
+    symmetrised and its eigenvalues are raised to at least ``min_eigenvalue`` (the nearest
+    matrix in Frobenius norm with that spectrum bound); the step is changed accordingly.
+    The paper checks ``H_l, H_Vf ≻ 0`` at every step of its evaporation example.
+
+    Parameters
+    ----------
+    theta : Theta
+        Template giving the layout of the flat vector (its ``learnable``).
+    fields : sequence of str
+        Symmetric fields to keep positive definite (those not learnable are ignored).
+    min_eigenvalue : float
+        Lower bound on the eigenvalues.
+    """
+    blocks = []
+    i = 0
+    for k in theta.learnable:
+        arr = theta[k]
+        if k in fields:
+            if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
+                raise ParameterError(f"project_spd: θ field {k} is not a square matrix")
+            blocks.append((i, arr.shape[0]))
+        i += arr.size
+    n_total = theta.n_learnable
+
+    def init(params):
+        if np.asarray(params).shape != (n_total,):
+            raise DimensionError(f"params must have shape ({n_total},) to match theta")
+        return EmptyState()
+
+    def update(updates, state, params=None, hessian=None):
+        del hessian
+        if params is None:
+            raise ParameterError("project_spd needs params in update()")
+        if not blocks:
+            return updates, state
+        new = params + updates
+        for start, m in blocks:
+            M = new[start : start + m * m].reshape(m, m)
+            M = 0.5 * (M + M.T)
+            lam, V = np.linalg.eigh(M)
+            if lam.min() < min_eigenvalue:
+                M = (V * np.maximum(lam, min_eigenvalue)) @ V.T
+                M = 0.5 * (M + M.T)
+            new[start : start + m * m] = M.ravel()
+        return new - params, state
+
+    return GradientTransformation(init, update)
+
+
+def skip_nonfinite() -> GradientTransformation:
+    """Replace a step with NaN/inf entries by zero and count it (so θ never becomes NaN)."""
+
+    def init(params):
+        del params
+        return SkipState(0)
+
+    def update(updates, state, params=None, hessian=None):
+        del params, hessian
+        if np.all(np.isfinite(updates)):
+            return updates, state
+        return np.zeros_like(updates), SkipState(state.skipped + 1)
+
+    return GradientTransformation(init, update)
