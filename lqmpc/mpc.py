@@ -24,6 +24,7 @@ strongly active set. Multiplier sign conventions are those of :class:`lqmpc.qp.S
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import numpy as np
@@ -32,6 +33,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import ArrayLike, NDArray
 
+from ._kernels import kkt_dense
 from ._validation import as_scalar, as_vector, check_choice, check_gamma
 from .exceptions import (
     DifferentiationError,
@@ -94,7 +96,7 @@ class MPCSolution:
     theta: Theta
     value: float
     u0: Array
-    primal_dual: Structured
+    _pd: Any = dataclasses.field(repr=False)
     status: str
     success: bool
     iterations: int
@@ -107,6 +109,12 @@ class MPCSolution:
     message: str = ""
     _z: Array | None = dataclasses.field(default=None, repr=False)
     _y: Array | None = dataclasses.field(default=None, repr=False)
+
+    @functools.cached_property
+    def primal_dual(self) -> Structured:
+        """States, inputs, slacks and multipliers (recovered from the QP on first access)."""
+        pd = self._pd
+        return pd() if callable(pd) else pd
 
     @property
     def x(self) -> Array:
@@ -416,42 +424,61 @@ class LinearMPC:
         return sol
 
     def _solve_once(self, kind: str, s: ArrayLike, a: Array | None, theta: Theta, warm: bool):
-        s_arr = as_vector(s, "s", self.nx, context=f"(nx={self.nx})")
+        if (isinstance(s, np.ndarray) and s.dtype == np.float64 and s.shape == (self.nx,)
+                and np.isfinite(s).all()):
+            s_arr = s.copy()  # fast path: already a finite float vector
+        else:
+            s_arr = as_vector(s, "s", self.nx, context=f"(nx={self.nx})")
         theta = self._check_theta(theta)
         data = self._data(theta)
         builder = self.builder
-        nan_u = np.full(self.nu, np.nan)
         if a is not None and (np.any(a < self.u_lb) or np.any(a > self.u_ub)):
             return self._failed(kind, s_arr, a, theta, "infeasible",
                                 "a lies outside the hard input bounds [u_lb, u_ub]")
         vec = builder.vectors(data, s_arr, a)
-        raw = self._backend(kind).solve(data, vec, warm)
-        if raw.status not in ("optimal", "inaccurate", "max_iter") or not np.all(
-            np.isfinite(raw.z)
-        ):
+        backend = self._backend(kind)
+        raw = backend.solve(data, vec, warm)
+        if raw.status not in ("optimal", "inaccurate", "max_iter"):
             return self._failed(kind, s_arr, a, theta, raw.status, raw.message, raw)
         z, y = raw.z, raw.y
-        needs_refine = self.refine
-        if needs_refine:
+        chk = _kkt_check(data, vec, builder, z, y, self.tol)
+        # an active-set backend's point is exact unless its check says otherwise; other
+        # backends' iterates are only close to the active-set point, so always refine
+        exact = getattr(backend, "exact_active_set", False)
+        if self.refine and (chk[0] > 1e-11 or not exact):
+            # not exact: re-solve the KKT system on the identified (repaired) active set
             refined = _refine(data, vec, builder, z, y, self.tol)
             if refined is not None:
                 z, y = refined
-        res, weak, licq = _verify(data, vec, builder, z, y, self.tol, needs_licq=True)
-        sigma0, mu_lb0, mu_ub0, cost0, weak0 = builder.stage0(theta, s_arr)
+                chk = _kkt_check(data, vec, builder, z, y, self.tol)
+        res, n_weak, quad = chk
         success = res <= self.tol * 100
-        status = "optimal" if success else "inaccurate"
-        pd = builder.recover(data, theta, s_arr, z, y, kind == "Q")
-        pd.sigma[0] = sigma0
-        pd.mu_lb[0] = mu_lb0
-        pd.mu_ub[0] = mu_ub0
-        P = data.P
-        Pz = P @ z if not sp.issparse(P) else _sym_matvec(P, z)
-        value = float(0.5 * z @ Pz + vec.q @ z + vec.const + cost0)
-        n_weak = int(weak + int(np.count_nonzero(weak0)))
+        licq = True
+        if n_weak:
+            licq = _licq(data, vec, builder, z, self.tol)
+        sigma0, mu_lb0, mu_ub0, cost0, weak0 = builder.stage0(theta, s_arr)
+        n_weak += weak0
+        value = quad + vec.const + cost0
+        is_q = kind == "Q"
+
+        def recover(z=z, y=y):
+            pd = builder.recover(data, theta, s_arr, z, y, is_q)
+            pd.sigma[0] = sigma0
+            pd.mu_lb[0] = mu_lb0
+            pd.mu_ub[0] = mu_ub0
+            return pd
+
+        if success:
+            u0 = z[: self.nu].copy()
+            K = data.extra.get("K")
+            if K is not None:
+                u0 -= K @ s_arr
+        else:
+            u0 = np.full(self.nu, np.nan)
+            value = float("nan")
         return MPCSolution(
-            kind, s_arr, a, theta, value if success else float("nan"),
-            pd.u[0].copy() if success else nan_u, pd, status, bool(success),
-            raw.iterations, raw.solve_time, float(res), n_weak, bool(licq),
+            kind, s_arr, a, theta, value, u0, recover, "optimal" if success else "inaccurate",
+            bool(success), raw.iterations, raw.solve_time, float(res), n_weak, bool(licq),
             self.solver if self.solver != "qpsolvers" else "qpsolvers:clarabel",
             self.form, raw.message, z, y,
         )
@@ -828,49 +855,58 @@ def _refine(data, vec, builder, z, y, tol, max_repairs: int = 40):
     return None
 
 
-def _verify(data, vec, builder, z, y, tol, needs_licq=True):
-    """KKT residual (scaled max of infeasibility, stationarity, dual sign, complementarity)."""
+def _kkt_check(data, vec, builder, z, y, tol):
+    """Return ``(residual, n_weakly_active, ½zᵀPz + qᵀz)``; see :func:`_kkt_check_sparse`."""
+    if not sp.issparse(data.P):
+        return kkt_dense(data.P, data.C, vec.q, vec.lo_all, vec.hi_all, vec.eq_all, z, y,
+                         builder.n_bounded, tol)
+    return _kkt_check_sparse(data, vec, builder, z, y, tol)
+
+
+def _kkt_check_sparse(data, vec, builder, z, y, tol):
+    """Scaled KKT residual, number of weakly active constraints and ``P z``.
+
+    The residual is the max of stationarity ``‖Pz + q + [I 0]ᵀy_b + Cᵀy_g‖∞``, primal
+    infeasibility and complementarity/dual-sign violation (``y < 0`` only at an active lower
+    bound, ``y > 0`` only at an active upper bound), each scaled by the data magnitude.
+    A constraint is weakly active when it is at its bound (within ``1e3·tol``) with a
+    multiplier below ``1e3·tol`` (relative); equality rows never are.
+    """
     nb = builder.n_bounded
     P = data.P
+    C = data.C
     Pz = _sym_matvec(P, z) if sp.issparse(P) else P @ z
+    stat = Pz + vec.q
+    stat[:nb] += y[:nb]
+    stat += C.T @ y[nb:]
+    zz = np.concatenate((z[:nb], C @ z))
+    absy = np.abs(y)
+    ymax = absy.max() if absy.size else 0.0
+    scale = 1.0 + max(np.abs(vec.q).max(), ymax)
+    d_lo = np.minimum(zz - vec.lo_all, 1e6)
+    d_hi = np.minimum(vec.hi_all - zz, 1e6)
+    zscale = 1.0 + np.abs(z).max()
+    r = max(
+        np.abs(stat).max() / scale,
+        -min(d_lo.min(), d_hi.min(), 0.0) / zscale,
+        np.maximum(-y * d_lo, y * d_hi).max() / scale if y.size else 0.0,
+    )
+    ptol = 1e3 * tol * (1.0 + np.abs(zz))
+    weak = (np.minimum(d_lo, d_hi) <= ptol) & (absy <= 1e3 * tol * (1.0 + ymax))
+    weak &= ~vec.eq_all
+    return float(r), int(np.count_nonzero(weak)), float(0.5 * z @ Pz + vec.q @ z)
+
+
+def _licq(data, vec, builder, z, tol) -> bool:
+    """Whether the constraints at their bounds are linearly independent (rank test)."""
+    nb, n = builder.n_bounded, builder.n
     Cz = data.C @ z
-    yb, yg = y[:nb], y[nb:]
-    stat = Pz + vec.q + data.C.T @ yg
-    stat[:nb] += yb
-    scale = 1.0 + max(np.max(np.abs(vec.q), initial=0.0), np.max(np.abs(y), initial=0.0))
-    r_stat = np.max(np.abs(stat), initial=0.0) / scale
-    zb = z[:nb]
-    r_prim = max(
-        np.max(vec.lb - zb, initial=0.0), np.max(zb - vec.ub, initial=0.0),
-        np.max(vec.l - Cz, initial=0.0), np.max(Cz - vec.u, initial=0.0),
-    ) / (1.0 + np.max(np.abs(z), initial=0.0))
-    # dual sign + complementarity: y<0 only at lower, y>0 only at upper
-    with np.errstate(invalid="ignore"):
-        gap_lo_b = np.where(yb < 0, -yb * np.minimum(np.abs(zb - vec.lb), 1e6), 0.0)
-        gap_up_b = np.where(yb > 0, yb * np.minimum(np.abs(vec.ub - zb), 1e6), 0.0)
-        gap_lo_g = np.where(yg < 0, -yg * np.minimum(np.abs(Cz - vec.l), 1e6), 0.0)
-        gap_up_g = np.where(yg > 0, yg * np.minimum(np.abs(vec.u - Cz), 1e6), 0.0)
-    r_comp = max(
-        np.max(gap_lo_b, initial=0.0), np.max(gap_up_b, initial=0.0),
-        np.max(gap_lo_g, initial=0.0), np.max(gap_up_g, initial=0.0),
-    ) / scale
-    act_b, act_g, n_weak = _active_sets(vec, data, builder, z, y, tol)
-    licq = True
-    if needs_licq and n_weak:
-        # rank test of every constraint at its bound (only needed in degenerate cases)
-        n = builder.n
-        at_b = act_b.copy()
-        Cd = data.C.toarray() if sp.issparse(data.C) else data.C
-        zb = z[:nb]
-        ptol = 1e3 * tol
-        at_b |= (np.abs(zb - vec.lb) <= ptol * (1 + np.abs(zb))) | (
-            np.abs(zb - vec.ub) <= ptol * (1 + np.abs(zb)))
-        at_g = act_g | (np.abs(Cz - vec.l) <= ptol * (1 + np.abs(Cz))) | (
-            np.abs(Cz - vec.u) <= ptol * (1 + np.abs(Cz)))
-        J = np.vstack([np.eye(nb, n)[at_b], Cd[at_g]])
-        if J.shape[0]:
-            licq = bool(np.linalg.matrix_rank(J) == J.shape[0])
-    return max(r_stat, r_prim, r_comp), n_weak, licq
+    zz = np.concatenate((z[:nb], Cz))
+    ptol = 1e3 * tol * (1.0 + np.abs(zz))
+    at = (np.abs(zz - vec.lo_all) <= ptol) | (np.abs(vec.hi_all - zz) <= ptol) | vec.eq_all
+    Cd = data.C.toarray() if sp.issparse(data.C) else np.asarray(data.C)
+    J = np.vstack([np.eye(nb, n), Cd])[at]
+    return bool(J.shape[0] == 0 or np.linalg.matrix_rank(J) == J.shape[0])
 
 
 def _raise_infeasible(sol: MPCSolution) -> None:  # pragma: no cover - helper for users

@@ -34,6 +34,8 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from ._kernels import stage0 as _stage0
+
 if TYPE_CHECKING:  # pragma: no cover
     from .mpc import LinearMPC
     from .theta import Theta
@@ -68,14 +70,34 @@ class QPData:
 
 @dataclasses.dataclass
 class QPVectors:
-    """Per-solve vectors of the QP."""
+    """Per-solve vectors of the QP: ``lo_all ≤ [z_b; C z] ≤ hi_all`` (bounds first)."""
 
     q: Array
-    l: Array  # noqa: E741
-    u: Array
-    lb: Array
-    ub: Array
+    lo_all: Array
+    hi_all: Array
+    eq_all: NDArray[np.bool_]
     const: float
+    nb: int
+
+    @property
+    def lb(self) -> Array:
+        """Lower simple bounds."""
+        return self.lo_all[: self.nb]
+
+    @property
+    def ub(self) -> Array:
+        """Upper simple bounds."""
+        return self.hi_all[: self.nb]
+
+    @property
+    def l(self) -> Array:  # noqa: E743
+        """Lower bounds of the general rows."""
+        return self.lo_all[self.nb :]
+
+    @property
+    def u(self) -> Array:
+        """Upper bounds of the general rows."""
+        return self.hi_all[self.nb :]
 
 
 @dataclasses.dataclass
@@ -145,6 +167,9 @@ class _Common:
             d = self.gpow[k] if mpc.discount_slack else 1.0
             wl.append(d * w[self.bi])
             wq.append(d * w2[self.bi])
+        self._zeros_nx = np.zeros(nx)
+        self._zeros_nx.setflags(write=False)
+        self._false_nx = np.zeros(nx, dtype=bool)
         self.w_lin = np.concatenate(wl) if wl else np.zeros(0)
         self.w_quad = np.concatenate(wq) if wq else np.zeros(0)
 
@@ -169,26 +194,46 @@ class _Common:
         M = blocks.transpose(0, 2, 1, 3).reshape(N * nx, N * nx)
         return Apow, M
 
-    def stage0(self, theta: Theta, s: Array) -> tuple[Array, Array, Array, float, Array]:
-        """Closed-form stage-0 slack and multipliers; returns (σ0, μlb0, μub0, cost, weak)."""
-        nx = self.nx
+    def stage0(self, theta: Theta, s: Array) -> tuple[Array, Array, Array, float, int]:
+        """Closed-form stage-0 slack and multipliers: ``(σ0, μlb0, μub0, cost, n_weak)``."""
         if not self.mpc.constrain_x0:
-            z = np.zeros(nx)
-            return z, z, z, 0.0, np.zeros(nx, dtype=bool)
+            z = self._zeros_nx
+            return z, z, z, 0.0, 0
         lo, hi = self.bounds_offsets(theta)
-        w0 = self.mpc.w
-        viol_lo = lo - s
-        viol_hi = s - hi
-        sigma0 = np.maximum(0.0, np.maximum(viol_lo, viol_hi))
-        mu_lb0 = np.where(viol_lo > 0, w0, 0.0)
-        mu_ub0 = np.where(viol_hi > 0, w0, 0.0)
-        cost = float(w0 @ sigma0 + 0.5 * (self.mpc.w2 @ sigma0**2))
-        if np.any(self.mpc.w2 > 0):
-            mu_lb0 = np.where(viol_lo > 0, w0 + self.mpc.w2 * sigma0, 0.0)
-            mu_ub0 = np.where(viol_hi > 0, w0 + self.mpc.w2 * sigma0, 0.0)
-        tol = 1e-12 * (1.0 + np.abs(s))
-        weak = (np.abs(viol_lo) <= tol) | (np.abs(viol_hi) <= tol)
-        return sigma0, mu_lb0, mu_ub0, cost, weak
+        return _stage0(lo, hi, self.mpc.w, self.mpc.w2, s)
+
+    def vectors(self, data: QPData, s: Array, a: Array | None) -> QPVectors:
+        """Per-solve vectors for state ``s`` (and ``u0 = a`` for Qθ); a few products."""
+        ex = data.extra
+        if "LS_all" not in ex:
+            nb = self.n_bounded
+            LS = np.zeros((nb + data.Ls.shape[0], self.nx))
+            LS[nb:] = data.Ls
+            LBs = ex.get("LBs")
+            if LBs is not None:
+                LS[:nb] = LBs
+            ex["LS_all"] = LS
+            ex["lo0"] = np.concatenate((data.lb, data.l0))
+            ex["hi0"] = np.concatenate((data.ub, data.u0))
+            eq = ex["lo0"] == ex["hi0"]
+            ex["eqV"] = eq
+            eqq = eq.copy()
+            eqq[: self.nu] = True
+            ex["eqQ"] = eqq
+            ex["Css_half"] = 0.5 * data.Css
+        sh = ex["LS_all"] @ s
+        lo = ex["lo0"] + sh
+        hi = ex["hi0"] + sh
+        if a is None:
+            eq = ex["eqV"]
+        else:
+            a0 = a + sh[: self.nu]
+            lo[: self.nu] = a0
+            hi[: self.nu] = a0
+            eq = ex["eqQ"]
+        q = data.q0 + data.Qs @ s
+        const = data.c0 + s @ (data.cs + ex["Css_half"] @ s)
+        return QPVectors(q, lo, hi, eq, float(const), self.n_bounded)
 
     def value_constant(
         self, theta: Theta, H_l: Array | None = None, h_l: Array | None = None,
@@ -416,25 +461,6 @@ class CondensedBuilder(_Common):
              "Puu": Puu, "K": K, "LBs": LBs},
         )
 
-    def vectors(self, data: QPData, s: Array, a: Array | None) -> QPVectors:
-        """Per-solve vectors for state ``s`` (and ``u0 = a`` for Qθ)."""
-        q = data.q0 + data.Qs @ s
-        shift = data.Ls @ s
-        lb, ub = data.lb, data.ub
-        LBs = data.extra.get("LBs")
-        if LBs is not None:
-            sh = LBs @ s
-            lb = lb + sh
-            ub = ub + sh
-        if a is not None:
-            lb = lb.copy()
-            ub = ub.copy()
-            a0 = a if LBs is None else a + LBs[: self.nu] @ s
-            lb[: self.nu] = a0
-            ub[: self.nu] = a0
-        const = data.c0 + data.cs @ s + 0.5 * s @ data.Css @ s
-        return QPVectors(q, data.l0 + shift, data.u0 + shift, lb, ub, const)
-
     def recover(self, data: QPData, theta: Theta, s: Array, z: Array, y: Array, is_q: bool):
         """Structured primal-dual solution from the QP's ``z`` and ``y``."""
         nx, nu, N = self.nx, self.nu, self.N
@@ -632,8 +658,6 @@ class SparseBuilder(_Common):
         ub = np.concatenate([ubu, inf])
         c0, cs, Css = self.value_constant(theta)
         return QPData(P, C, q0, Qs, l0, u0, Ls, lb, ub, c0, cs, Css, {})
-
-    vectors = CondensedBuilder.vectors
 
     def recover(self, data: QPData, theta: Theta, s: Array, z: Array, y: Array, is_q: bool):
         """Structured primal-dual solution; χ comes straight from the dynamics duals."""

@@ -25,6 +25,8 @@ class DaqpBackend:
     """Persistent :class:`daqp.Model` for one problem kind (Vθ or Qθ)."""
 
     name = "daqp"
+    #: DAQP's point solves its final working set exactly (LDLᵀ), up to rounding
+    exact_active_set = True
 
     def __init__(self, builder, options: dict, is_q: bool) -> None:
         try:
@@ -47,10 +49,8 @@ class DaqpBackend:
 
     def solve(self, data, vec, warm: bool = True) -> RawResult:
         """Solve the QP ``data``/``vec``; only changed numbers are sent to DAQP."""
-        bu = np.concatenate([vec.ub, vec.u])
-        bl = np.concatenate([vec.lb, vec.l])
-        np.clip(bu, -_INF, _INF, out=bu)
-        np.clip(bl, -_INF, _INF, out=bl)
+        bu = vec.hi_all
+        bl = vec.lo_all
         t0 = time.perf_counter()
         if self.model is None or not warm:
             self.model = self._daqp.Model()

@@ -86,8 +86,8 @@ class OsqpBackend:
 
     def solve(self, data, vec, warm: bool = True) -> RawResult:
         """Solve; a new ``data`` object means new matrix values (same pattern)."""
-        lo = np.concatenate([vec.lb, vec.l])
-        hi = np.concatenate([vec.ub, vec.u])
+        lo = vec.lo_all
+        hi = vec.hi_all
         t0 = time.perf_counter()
         if self.solver is None:
             P, A = self._matrices(data)

@@ -1,0 +1,48 @@
+"""The compiled kernels agree with their numpy twins (same definitions, independent code)."""
+
+import numpy as np
+import pytest
+
+from lqmpc import _kernels as K
+
+
+@pytest.mark.skipif(not K.HAVE_NUMBA, reason="numba not importable; numpy path in use")
+@pytest.mark.parametrize("seed", range(20))
+def test_kkt_kernel_matches_numpy(seed):
+    rng = np.random.default_rng(seed)
+    n, m, nb = 6, 5, 4
+    M = rng.standard_normal((n, n))
+    P = M @ M.T
+    C = rng.standard_normal((m, n))
+    q = rng.standard_normal(n)
+    z = rng.standard_normal(n)
+    zz = np.concatenate([z[:nb], C @ z])
+    lo = zz - rng.uniform(0, 1, nb + m) * (rng.random(nb + m) < 0.6)
+    hi = zz + rng.uniform(0, 1, nb + m) * (rng.random(nb + m) < 0.6)
+    lo[rng.random(nb + m) < 0.2] = -np.inf
+    hi[rng.random(nb + m) < 0.2] = np.inf
+    eq = lo == hi
+    y = rng.standard_normal(nb + m) * (rng.random(nb + m) < 0.5)
+    a = K.kkt_dense(P, C, q, lo, hi, eq, z, y, nb, 1e-8)
+    b = K.kkt_dense_numpy(P, C, q, lo, hi, eq, z, y, nb, 1e-8)
+    assert a[1] == b[1]
+    assert a[0] == pytest.approx(b[0], rel=1e-12, abs=1e-15)
+    assert a[2] == pytest.approx(b[2], rel=1e-12, abs=1e-15)
+
+
+@pytest.mark.skipif(not K.HAVE_NUMBA, reason="numba not importable; numpy path in use")
+def test_stage0_kernel_matches_numpy():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        lo = np.array([0.0, -1.0, -np.inf])
+        hi = np.array([1.0, np.inf, 2.0])
+        s = rng.uniform(-2, 3, 3)
+        s[rng.random(3) < 0.2] = 0.0  # exactly on a bound sometimes
+        w = rng.uniform(1, 5, 3)
+        w2 = rng.uniform(0, 1, 3) * (rng.random() < 0.5)
+        a = K.stage0(lo, hi, w, w2, s)
+        b = K.stage0_numpy(lo, hi, w, w2, s)
+        for x, y in zip(a[:3], b[:3], strict=True):
+            assert np.allclose(x, y, rtol=1e-14, atol=0)
+        assert a[3] == pytest.approx(b[3], rel=1e-14)
+        assert a[4] == b[4]
