@@ -444,7 +444,7 @@ class LinearMPC:
         chk = _kkt_check(data, vec, builder, z, y, self.tol)
         # an active-set backend's point is exact unless its check says otherwise; other
         # backends' iterates are only close to the active-set point, so always refine
-        exact = getattr(backend, "exact_active_set", False)
+        exact = raw.exact
         if self.refine and (chk[0] > 1e-11 or not exact):
             # not exact: re-solve the KKT system on the identified (repaired) active set
             refined = _refine(data, vec, builder, z, y, self.tol)

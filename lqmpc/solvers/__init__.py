@@ -33,6 +33,9 @@ class RawResult:
     iterations: int
     solve_time: float
     message: str = ""
+    #: the point solves the KKT system of its active set exactly (active-set solve or a
+    #: successful polish); otherwise lqmpc refines it
+    exact: bool = False
 
 
 #: Backend names accepted by :class:`lqmpc.LinearMPC` (``"qpsolvers:<name>"`` also works).

@@ -77,7 +77,7 @@ class DaqpBackend:
             )
         return RawResult(
             np.array(x, dtype=float), np.array(info["lam"], dtype=float), "optimal",
-            int(info["iterations"]), elapsed,
+            int(info["iterations"]), elapsed, exact=True,
         )
 
     def _fail(self, flag: int, t0: float) -> RawResult:

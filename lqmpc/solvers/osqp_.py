@@ -17,9 +17,12 @@ import scipy.sparse as sp
 from ..exceptions import MissingDependencyError
 from . import RawResult
 
+#: OSQP only has to identify the active set: polishing (or lqmpc's own active-set
+#: refinement when polishing fails) then makes the point exact, so moderate tolerances
+#: are the fast choice (≈80 instead of ≈130 iterations at 1e-7 on the paper example).
 DEFAULTS = {
-    "eps_abs": 1e-7,
-    "eps_rel": 1e-7,
+    "eps_abs": 1e-4,
+    "eps_rel": 1e-4,
     "polishing": True,
     "polish_refine_iter": 5,
     "max_iter": 4000,
@@ -119,7 +122,8 @@ class OsqpBackend:
             status = "max_iter"
         else:
             status = "failed"
+        polished = int(getattr(res.info, "status_polish", 0)) == 1
         return RawResult(
             np.array(res.x, dtype=float), np.array(res.y, dtype=float), status,
-            int(res.info.iter), elapsed, str(res.info.status),
+            int(res.info.iter), elapsed, str(res.info.status), exact=polished,
         )
