@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import warnings
 from typing import Any
 
 import numpy as np
@@ -363,8 +364,6 @@ class LinearMPC:
                 d = np.abs(np.diag(Lc))
                 cond = float((d.max() / d.min()) ** 2)
                 if cond > 1e12 and not self._warned_cond:
-                    import warnings
-
                     warnings.warn(
                         f"the condensed Hessian is ill-conditioned (≈{cond:.1e}), typically an "
                         "unstable model over a long horizon; use prestabilize=True or "
@@ -450,6 +449,14 @@ class LinearMPC:
             refined = _refine(data, vec, builder, z, y, self.tol)
             if refined is not None:
                 z, y = refined
+                chk = _kkt_check(data, vec, builder, z, y, self.tol)
+            if chk[0] > self.tol and hasattr(backend, "solve_tight"):
+                # the active set was not identified: solve to tight tolerances, refine again
+                raw = backend.solve_tight(data, vec)
+                z, y = raw.z, raw.y
+                refined = _refine(data, vec, builder, z, y, self.tol)
+                if refined is not None:
+                    z, y = refined
                 chk = _kkt_check(data, vec, builder, z, y, self.tol)
         res, n_weak, quad = chk
         success = res <= self.tol * 100
@@ -813,7 +820,10 @@ def _refine(data, vec, builder, z, y, tol, max_repairs: int = 40):
                 Ca = np.vstack([Ib[rb], data.C[rg]])
                 na = Ca.shape[0]
                 K = np.block([[data.P, Ca.T], [Ca, np.zeros((na, na))]])
-                sol = sla.solve(K, rhs, check_finite=False)
+                with warnings.catch_warnings():
+                    # a singular working set shows in the residual check below
+                    warnings.simplefilter("ignore", sla.LinAlgWarning)
+                    sol = sla.solve(K, rhs, check_finite=False)
         except (RuntimeError, np.linalg.LinAlgError, sla.LinAlgError, ValueError):
             return None
         if not np.all(np.isfinite(sol)):

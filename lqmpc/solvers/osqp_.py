@@ -87,6 +87,17 @@ class OsqpBackend:
         P.sort_indices()
         return P, A
 
+    def solve_tight(self, data, vec) -> RawResult:
+        """Re-solve to tight tolerances (the fallback when the active set was not found)."""
+        self.solver.update_settings(eps_abs=1e-10, eps_rel=1e-10, max_iter=50000)
+        try:
+            return self.solve(data, vec, True)
+        finally:
+            self.solver.update_settings(
+                eps_abs=self.settings["eps_abs"], eps_rel=self.settings["eps_rel"],
+                max_iter=self.settings["max_iter"],
+            )
+
     def solve(self, data, vec, warm: bool = True) -> RawResult:
         """Solve; a new ``data`` object means new matrix values (same pattern)."""
         lo = vec.lo_all
