@@ -13,7 +13,7 @@ import sys
 from collections.abc import Sequence
 
 #: Modules implementing a subcommand, in the order ``--help`` lists them.
-SUBCOMMAND_MODULES: tuple[str, ...] = ("lqmpc.lqr_report",)
+SUBCOMMAND_MODULES: tuple[str, ...] = ("lqmpc.lqr_report", "lqmpc.reproduce")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,190 @@
+"""The paper's three figures of the linear example (matplotlib, Agg backend).
+
+* ``trajectories.png`` — state and input trajectories (``fig:Altogether_Traj``);
+* ``parameters.png`` — θ trajectories, the real A, B entries dashed (``fig:Altogether_Param``);
+* ``cost_td.png`` — stage cost with its ℓ1 penalties and TD error (``fig:Altogether_CostDelta``).
+
+The ``*_band`` variants draw the mean ± one standard deviation across seeds.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..envs import PaperLinearSystem
+
+__all__ = ["plot_run", "plot_seeds", "running_mean"]
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def running_mean(x: np.ndarray, window: int) -> np.ndarray:
+    """Trailing mean over ``window`` samples (NaNs ignored), same length as ``x``."""
+    x = np.asarray(x, dtype=float)
+    ok = np.isfinite(x)
+    c = np.concatenate([[0.0], np.cumsum(np.where(ok, x, 0.0))])
+    n = np.concatenate([[0], np.cumsum(ok)])
+    idx = np.arange(1, x.size + 1)
+    lo = np.maximum(0, idx - window)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (c[idx] - c[lo]) / (n[idx] - n[lo])
+
+
+def _groups(labels):
+    groups: dict[str, list[int]] = {}
+    for i, lab in enumerate(labels):
+        groups.setdefault(lab.split("[")[0], []).append(i)
+    return groups
+
+
+def _real_value(label: str) -> float | None:
+    name = label.split("[")[0]
+    if name not in ("A", "B"):
+        return None
+    idx = tuple(int(i) for i in label[label.index("[") + 1 : -1].split(","))
+    true = PaperLinearSystem.A_TRUE if name == "A" else PaperLinearSystem.B_TRUE
+    return float(true[idx])
+
+
+def plot_run(arrays: dict[str, np.ndarray], out: Path, *, title: str = "") -> list[Path]:
+    """Write the three figures of one run into ``out``; return their paths."""
+    plt = _plt()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    states, actions = arrays["states"], arrays["actions"]
+    costs, td, theta = arrays["costs"], arrays["td_errors"], arrays["theta"]
+    labels = [str(s) for s in arrays["labels"]]
+    k = np.arange(costs.size)
+    paths = []
+
+    fig, ax = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
+    for i, (lo, hi) in enumerate(zip(PaperLinearSystem.X_LB, PaperLinearSystem.X_UB,
+                                     strict=True)):
+        ax[i].plot(k, states[:, i], lw=0.5)
+        ax[i].axhline(lo, color="k", ls="--", lw=0.8)
+        ax[i].axhline(hi, color="k", ls="--", lw=0.8)
+        ax[i].set_ylabel(f"$x_{i + 1}$")
+    ax[2].plot(k, actions[:, 0], lw=0.5, color="C2")
+    ax[2].set_ylabel("$u$")
+    ax[2].set_xlabel("time step")
+    ax[0].set_title(title or "State and input trajectories")
+    fig.tight_layout()
+    paths.append(out / "trajectories.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    groups = _groups(labels)
+    fig, axes = plt.subplots(len(groups), 1, figsize=(7, 1.6 * len(groups) + 1), sharex=True)
+    axes = np.atleast_1d(axes)
+    kt = np.arange(theta.shape[0])
+    for ax, (name, idx) in zip(axes, groups.items(), strict=True):
+        for j, i in enumerate(idx):
+            ax.plot(kt, theta[:, i], lw=1.0, color=f"C{j}", label=labels[i])
+            real = _real_value(labels[i])
+            if real is not None:
+                ax.axhline(real, color=f"C{j}", ls="--", lw=0.8)
+        ax.set_ylabel(name)
+        ax.legend(fontsize=6, loc="upper left", ncol=4)
+    axes[-1].set_xlabel("time step")
+    axes[0].set_title((title + ": " if title else "") + "parameters θ (real A, B dashed)")
+    fig.tight_layout()
+    paths.append(out / "parameters.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    win = max(10, costs.size // 100)
+    fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    ax[0].semilogy(k, np.maximum(costs, 1e-6), lw=0.4, alpha=0.6, label="L(s, a)")
+    ax[0].semilogy(k, running_mean(costs, win), lw=1.2, color="k", label=f"mean over {win}")
+    ax[0].set_ylabel("stage cost")
+    ax[0].legend(fontsize=7)
+    ax[1].plot(k, td, lw=0.4, alpha=0.6, label="τ")
+    ax[1].plot(k, running_mean(td, win), lw=1.2, color="k", label=f"mean over {win}")
+    ax[1].axhline(0.0, color="grey", lw=0.8)
+    ax[1].set_ylabel("TD error")
+    ax[1].set_xlabel("time step")
+    ax[1].legend(fontsize=7)
+    ax[0].set_title(title or "Stage cost and TD error")
+    fig.tight_layout()
+    paths.append(out / "cost_td.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    return paths
+
+
+def _band(ax, k, data, color, label):
+    m, s = np.nanmean(data, axis=0), np.nanstd(data, axis=0)
+    ax.plot(k, m, color=color, lw=1.2, label=label)
+    ax.fill_between(k, m - s, m + s, color=color, alpha=0.25, lw=0)
+
+
+def plot_seeds(per_seed: list[dict[str, np.ndarray]], out: Path, *, title: str = "") -> list[Path]:
+    """Mean ± std across seeds of the three figures' quantities; return the paths."""
+    plt = _plt()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    n = min(a["costs"].size for a in per_seed)
+    k = np.arange(n)
+    win = max(10, n // 100)
+    labels = [str(s) for s in per_seed[0]["labels"]]
+    paths = []
+
+    fig, ax = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
+    for i in range(2):
+        _band(ax[i], k, np.array([a["states"][:n, i] for a in per_seed]), "C0", "mean ± std")
+        ax[i].axhline(PaperLinearSystem.X_LB[i], color="k", ls="--", lw=0.8)
+        ax[i].set_ylabel(f"$x_{i + 1}$")
+    _band(ax[2], k, np.array([a["actions"][:n, 0] for a in per_seed]), "C2", "mean ± std")
+    ax[2].set_ylabel("$u$")
+    ax[2].set_xlabel("time step")
+    ax[0].set_title(title or f"State and input ({len(per_seed)} seeds)")
+    fig.tight_layout()
+    paths.append(out / "trajectories_band.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    groups = _groups(labels)
+    fig, axes = plt.subplots(len(groups), 1, figsize=(7, 1.6 * len(groups) + 1), sharex=True)
+    axes = np.atleast_1d(axes)
+    kt = np.arange(n + 1)
+    for ax, (name, idx) in zip(axes, groups.items(), strict=True):
+        for j, i in enumerate(idx):
+            _band(ax, kt, np.array([a["theta"][: n + 1, i] for a in per_seed]), f"C{j}",
+                  labels[i])
+            real = _real_value(labels[i])
+            if real is not None:
+                ax.axhline(real, color=f"C{j}", ls="--", lw=0.8)
+        ax.set_ylabel(name)
+        ax.legend(fontsize=6, loc="upper left", ncol=4)
+    axes[-1].set_xlabel("time step")
+    axes[0].set_title(title or f"Parameters θ ({len(per_seed)} seeds, real A, B dashed)")
+    fig.tight_layout()
+    paths.append(out / "parameters_band.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    _band(ax[0], k, np.array([running_mean(a["costs"][:n], win) for a in per_seed]), "C0",
+          f"stage cost, mean over {win}")
+    ax[0].set_yscale("log")
+    ax[0].legend(fontsize=7)
+    _band(ax[1], k, np.array([running_mean(a["td_errors"][:n], win) for a in per_seed]), "C1",
+          f"TD error, mean over {win}")
+    ax[1].axhline(0.0, color="grey", lw=0.8)
+    ax[1].legend(fontsize=7)
+    ax[1].set_xlabel("time step")
+    ax[0].set_title(title or f"Stage cost and TD error ({len(per_seed)} seeds)")
+    fig.tight_layout()
+    paths.append(out / "cost_td_band.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    return paths

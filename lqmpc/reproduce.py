@@ -1,0 +1,110 @@
+"""``lqmpc reproduce linear``: the paper's linear MPC example, learned end to end.
+
+Runs Q-learning (or batch Q-learning, LSTD-type second-order Q-learning, DPG) on the MPC of
+``eq:MPC:Example1`` against the "real" plant, with and without model adaptation, and writes
+figures, ``metrics.json``, the θ trajectory and a comparison table to ``--out``. See
+:mod:`lqmpc.experiments`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["COMMAND", "HELP", "add_arguments", "run", "parse_seeds"]
+
+COMMAND = "reproduce"
+HELP = "Reproduce the paper's linear MPC example (learning, figures, metrics)."
+
+#: Default run length: shows the paper's behaviour (violations die out, cost falls) and
+#: takes about a minute per variant on two cores.
+DEFAULT_STEPS = 20_000
+
+
+def parse_seeds(text: str) -> list[int]:
+    """Parse ``"A..B"`` (inclusive), ``"A,B,C"`` or ``"A"`` into a list of seeds."""
+    text = text.strip()
+    try:
+        if ".." in text:
+            a, b = text.split("..", 1)
+            lo, hi = int(a), int(b)
+            if hi < lo:
+                raise ValueError
+            return list(range(lo, hi + 1))
+        return [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"seeds must look like 'A..B' or 'A,B,C'; got {text!r}"
+        ) from None
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the options of ``lqmpc reproduce``."""
+    from .experiments import ALGORITHMS, PRESETS
+
+    parser.add_argument("example", choices=["linear"], help="which example (only 'linear')")
+    parser.add_argument("--steps", type=int, default=DEFAULT_STEPS,
+                        help=f"learning steps (default {DEFAULT_STEPS})")
+    parser.add_argument("--seed", type=int, default=1, help="seed (default 1)")
+    parser.add_argument("--seeds", type=parse_seeds, default=None, metavar="A..B",
+                        help="run several seeds (in parallel with --jobs); overrides --seed")
+    parser.add_argument("--jobs", type=int, default=1, help="parallel processes (joblib)")
+    parser.add_argument("--out", type=Path, default=Path("reproduce-linear"),
+                        help="output folder (default ./reproduce-linear)")
+    parser.add_argument("--algorithm", choices=ALGORITHMS, default="q-learning",
+                        help="learning algorithm (default q-learning, the paper's)")
+    parser.add_argument("--preset", choices=PRESETS, default="paper",
+                        help="MPC formulation (default paper; mpcrl = mpcrl's example)")
+    parser.add_argument("--learning-rate", type=float, default=None,
+                        help="step size (default 1e-6; lstd-q 5e-2; dpg 1e-3)")
+    parser.add_argument("--policy-update-every", type=int, default=1000,
+                        help="N_upd of batch-q (default 1000)")
+    parser.add_argument("--exploration", choices=["none", "epsilon-greedy", "gaussian"],
+                        default=None, help="default none (dpg: gaussian)")
+    parser.add_argument("--epsilon", type=float, default=0.1)
+    parser.add_argument("--explore-scale", type=float, default=0.1)
+    parser.add_argument("--clip-step", type=float, default=None,
+                        help="clip the norm of every θ step")
+    parser.add_argument("--variants", choices=["both", "full", "no-model"], default="both",
+                        help="learn the full θ, θ without the model, or both (default)")
+    parser.add_argument("--checkpoint-every", type=int, default=1000,
+                        help="steps between checkpoints (0: only at the end)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue from the checkpoints in --out")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the reproduction; print the comparison table. Returns 0, or 2 on divergence."""
+    from .experiments import VARIANTS, LinearConfig, reproduce_linear, reproduce_seeds
+
+    config = LinearConfig(
+        preset=args.preset, algorithm=args.algorithm, steps=args.steps, seed=args.seed,
+        learning_rate=args.learning_rate, policy_update_every=args.policy_update_every,
+        exploration=args.exploration, epsilon=args.epsilon, explore_scale=args.explore_scale,
+        clip_step=args.clip_step,
+    )
+    variants = VARIANTS if args.variants == "both" else (args.variants,)
+    if args.seeds:
+        summary = reproduce_seeds(
+            config, args.seeds, args.out, variants=variants,
+            checkpoint_every=args.checkpoint_every, resume=args.resume, jobs=args.jobs,
+            progress=not args.no_progress, seed_figures=not args.no_figures,
+        )
+        print((args.out / "comparison.md").read_text())
+        return 0
+    summary = reproduce_linear(
+        config, args.out, variants=variants, checkpoint_every=args.checkpoint_every,
+        resume=args.resume, progress=not args.no_progress, jobs=args.jobs,
+        figures=not args.no_figures,
+    )
+    print((args.out / "comparison.md").read_text())
+    rc = 0
+    for v, m in summary["variants"].items():
+        if "diverged" in m:
+            print(f"{v}: {m['diverged']}", file=sys.stderr)
+            rc = 2
+    print(f"results in {args.out}/")
+    return rc

@@ -1,0 +1,184 @@
+"""Tests of lqmpc.experiments and ``lqmpc reproduce``: outputs, determinism, exact resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from lqmpc.cli import main
+from lqmpc.experiments import (
+    LinearConfig,
+    env_seed,
+    load_checkpoint,
+    reproduce_linear,
+    reproduce_seeds,
+    run_learning,
+)
+from lqmpc.reproduce import parse_seeds
+
+
+def _strip_timing(m):
+    if isinstance(m, dict):
+        return {k: _strip_timing(v) for k, v in m.items() if k != "timing"}
+    return m
+
+
+def test_parse_seeds():
+    assert parse_seeds("3..6") == [3, 4, 5, 6]
+    assert parse_seeds("1,4") == [1, 4]
+    assert parse_seeds("7") == [7]
+    with pytest.raises(Exception, match="A..B"):
+        parse_seeds("6..3")
+
+
+def test_mpcrl_seed_derivation():
+    assert env_seed(LinearConfig(preset="mpcrl", seed=69)) == 228341314
+    assert env_seed(LinearConfig(preset="paper", seed=69)) == 69
+
+
+def test_cli_writes_figures_metrics_and_comparison(tmp_path):
+    out = tmp_path / "r"
+    rc = main(["reproduce", "linear", "--steps", "60", "--out", str(out), "--no-progress",
+               "--checkpoint-every", "25"])
+    assert rc == 0
+    for v in ("full", "no-model"):
+        for f in ("trajectories.png", "parameters.png", "cost_td.png", "metrics.json",
+                  "history.npz", "checkpoint.pkl"):
+            assert (out / v / f).stat().st_size > 0, f
+    summary = json.loads((out / "metrics.json").read_text())
+    full = summary["variants"]["full"]
+    assert full["steps"] == 60
+    assert set(full["windows"]) == {"window_steps", "early", "late"}
+    assert "violations_x1_ge_0" in full["windows"]["late"]
+    assert full["timing"]["steps_per_second"] > 0
+    assert set(full["final_theta"]) >= {"A[0,0]", "b[0]", "x_lb[0]", "f[2]", "V0"}
+    assert "b[0]" not in summary["variants"]["no-model"]["final_theta"]
+    assert "stage cost, last 10 %" in (out / "comparison.md").read_text()
+    hist = np.load(out / "full" / "history.npz")
+    assert hist["theta"].shape == (61, 16)
+
+
+@pytest.mark.parametrize("algorithm", ["q-learning", "batch-q", "lstd-q", "dpg"])
+def test_same_seed_identical_metrics(tmp_path, algorithm):
+    cfg = LinearConfig(algorithm=algorithm, steps=40, seed=3, policy_update_every=15)
+    a = run_learning(cfg, tmp_path / "a", figures=False)
+    b = run_learning(cfg, tmp_path / "b", figures=False)
+    assert _strip_timing(a.metrics) == _strip_timing(b.metrics)
+    np.testing.assert_array_equal(a.history.theta, b.history.theta)
+    c = run_learning(cfg.replace(seed=4), None)
+    assert not np.array_equal(a.history.costs, c.history.costs)
+
+
+@pytest.mark.parametrize("algorithm", ["q-learning", "lstd-q"])
+def test_resume_from_checkpoint_reproduces_uninterrupted_run(tmp_path, algorithm):
+    cfg = LinearConfig(algorithm=algorithm, steps=50, seed=2)
+    full = run_learning(cfg, tmp_path / "full", checkpoint_every=10, figures=False)
+    # "interrupted" after 20 steps: a shorter run leaves its checkpoint behind
+    part = tmp_path / "part"
+    run_learning(cfg.replace(steps=20), part, checkpoint_every=10, figures=False)
+    assert load_checkpoint(part / "checkpoint.pkl")["history"]["costs"].size == 20
+    resumed = run_learning(cfg, part, checkpoint_every=10, resume=True, figures=False)
+    np.testing.assert_array_equal(resumed.history.theta, full.history.theta)
+    np.testing.assert_array_equal(resumed.history.states, full.history.states)
+    assert _strip_timing(resumed.metrics) == _strip_timing(full.metrics)
+
+
+def test_resume_refuses_other_configuration(tmp_path):
+    run_learning(LinearConfig(steps=10), tmp_path, checkpoint_every=5, figures=False)
+    with pytest.raises(ValueError, match="different configuration"):
+        run_learning(LinearConfig(steps=20, seed=9), tmp_path, resume=True)
+
+
+def test_kill_and_resume_subprocess(tmp_path):
+    """SIGKILL a real run after a checkpoint; --resume gives the uninterrupted θ trajectory."""
+    args = [sys.executable, "-m", "lqmpc", "reproduce", "linear", "--steps", "800",
+            "--variants", "full", "--checkpoint-every", "100", "--no-progress", "--no-figures"]
+    ref = tmp_path / "ref"
+    subprocess.run([*args, "--out", str(ref)], check=True, capture_output=True)
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([*args, "--out", str(out)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    ckpt = out / "full" / "checkpoint.pkl"
+    t0 = time.time()
+    while not ckpt.exists() and time.time() - t0 < 60 and proc.poll() is None:
+        time.sleep(0.02)
+    killed = proc.poll() is None
+    if killed:
+        os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    if killed:
+        n = load_checkpoint(ckpt)["history"]["costs"].size
+        assert 100 <= n < 800
+    subprocess.run([*args, "--out", str(out), "--resume"], check=True, capture_output=True)
+    a = np.load(ref / "full" / "history.npz")
+    b = np.load(out / "full" / "history.npz")
+    np.testing.assert_array_equal(a["theta"], b["theta"])
+    np.testing.assert_array_equal(a["costs"], b["costs"])
+
+
+def test_divergence_stops_with_last_good_checkpoint(tmp_path, capsys):
+    rc = main(["reproduce", "linear", "--steps", "200", "--learning-rate", "10",
+               "--variants", "full", "--out", str(tmp_path), "--no-progress", "--no-figures"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "diverged" in err and "checkpoint-last-good.pkl" in err
+    data = load_checkpoint(tmp_path / "full" / "checkpoint-last-good.pkl")
+    assert np.all(np.isfinite(data["agent"]["vec"]))
+    m = json.loads((tmp_path / "full" / "metrics.json").read_text())
+    assert m["steps"] < 200 and "diverged" in m
+
+
+def test_several_seeds_in_parallel(tmp_path):
+    summary = reproduce_seeds(LinearConfig(steps=30), [1, 2], tmp_path, jobs=2,
+                              progress=False)
+    assert summary["seeds"] == [1, 2]
+    for v in ("full", "no-model"):
+        assert (tmp_path / v / "cost_td_band.png").exists()
+        assert (tmp_path / v / "parameters_band.png").exists()
+        assert len(summary["variants"][v]["late"]["stage_cost"]["values"]) == 2
+    assert (tmp_path / "seed-2" / "full" / "metrics.json").exists()
+    assert "±" in (tmp_path / "comparison.md").read_text()
+
+
+def _check_paper_behaviour(summary, *, steps):
+    """The acceptance points of the paper's narrative (section "Linear MPC")."""
+    full = summary["variants"]["full"]
+    nomodel = summary["variants"]["no-model"]
+    early, late = full["windows"]["early"], full["windows"]["late"]
+    # the stage cost falls, violations of x1 >= 0 become rarer
+    assert late["stage_cost"]["mean"] < 0.4 * early["stage_cost"]["mean"]
+    assert late["violations_x1_ge_0"] < 0.5 * early["violations_x1_ge_0"]
+    # the TD error shrinks towards zero
+    assert abs(late["td_error"]["mean"]) < 0.25 * abs(early["td_error"]["mean"])
+    # b adapts mostly in its first entry
+    db = full["b_change"]
+    assert abs(db["b[0]"]) > 3 * abs(db["b[1]"])
+    # no system identification: the model does not approach the real A, B
+    for name in ("A", "B"):
+        mv = full["model_vs_real"][name]
+        assert mv["distance_final"] > 0.8 * mv["distance_initial"]
+    # learning without model adaptation ends worse
+    assert nomodel["windows"]["late"]["stage_cost"]["mean"] > late["stage_cost"]["mean"]
+    assert full["steps"] == nomodel["steps"] == steps
+
+
+def test_reproduction_shows_paper_behaviour_short(tmp_path):
+    summary = reproduce_linear(LinearConfig(steps=3000), tmp_path, progress=False, jobs=1,
+                               figures=False)
+    _check_paper_behaviour(summary, steps=3000)
+
+
+@pytest.mark.slow
+def test_reproduction_shows_paper_behaviour_default_length(tmp_path):
+    from lqmpc.reproduce import DEFAULT_STEPS
+
+    summary = reproduce_linear(LinearConfig(steps=DEFAULT_STEPS), tmp_path, progress=False,
+                               jobs=2)
+    _check_paper_behaviour(summary, steps=DEFAULT_STEPS)
