@@ -34,7 +34,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import ArrayLike, NDArray
 
-from ._kernels import kkt_dense
+from ._kernels import kkt_dense, kkt_dense_numpy
 from ._validation import as_scalar, as_vector, check_choice, check_gamma
 from .exceptions import (
     DifferentiationError,
@@ -866,15 +866,7 @@ def _refine(data, vec, builder, z, y, tol, max_repairs: int = 40):
 
 
 def _kkt_check(data, vec, builder, z, y, tol):
-    """Return ``(residual, n_weakly_active, ½zᵀPz + qᵀz)``; see :func:`_kkt_check_sparse`."""
-    if not sp.issparse(data.P):
-        return kkt_dense(data.P, data.C, vec.q, vec.lo_all, vec.hi_all, vec.eq_all, z, y,
-                         builder.n_bounded, tol)
-    return _kkt_check_sparse(data, vec, builder, z, y, tol)
-
-
-def _kkt_check_sparse(data, vec, builder, z, y, tol):
-    """Scaled KKT residual, number of weakly active constraints and ``P z``.
+    """Return ``(residual, n_weakly_active, ½zᵀPz + qᵀz)``.
 
     The residual is the max of stationarity ``‖Pz + q + [I 0]ᵀy_b + Cᵀy_g‖∞``, primal
     infeasibility and complementarity/dual-sign violation (``y < 0`` only at an active lower
@@ -882,29 +874,33 @@ def _kkt_check_sparse(data, vec, builder, z, y, tol):
     A constraint is weakly active when it is at its bound (within ``1e3·tol``) with a
     multiplier below ``1e3·tol`` (relative); equality rows never are.
     """
-    nb = builder.n_bounded
-    P = data.P
-    C = data.C
-    Pz = _sym_matvec(P, z) if sp.issparse(P) else P @ z
-    stat = Pz + vec.q
-    stat[:nb] += y[:nb]
-    stat += C.T @ y[nb:]
-    zz = np.concatenate((z[:nb], C @ z))
-    absy = np.abs(y)
-    ymax = absy.max() if absy.size else 0.0
-    scale = 1.0 + max(np.abs(vec.q).max(), ymax)
-    d_lo = np.minimum(zz - vec.lo_all, 1e6)
-    d_hi = np.minimum(vec.hi_all - zz, 1e6)
-    zscale = 1.0 + np.abs(z).max()
-    r = max(
-        np.abs(stat).max() / scale,
-        -min(d_lo.min(), d_hi.min(), 0.0) / zscale,
-        np.maximum(-y * d_lo, y * d_hi).max() / scale if y.size else 0.0,
-    )
-    ptol = 1e3 * tol * (1.0 + np.abs(zz))
-    weak = (np.minimum(d_lo, d_hi) <= ptol) & (absy <= 1e3 * tol * (1.0 + ymax))
-    weak &= ~vec.eq_all
-    return float(r), int(np.count_nonzero(weak)), float(0.5 * z @ Pz + vec.q @ z)
+    if not sp.issparse(data.P):
+        return kkt_dense(data.P, data.C, vec.q, vec.lo_all, vec.hi_all, vec.eq_all, z, y,
+                         builder.n_bounded, tol)
+    ex = data.extra
+    if "P_csr" not in ex:  # full symmetric P and C in CSR, built once per θ
+        ex["P_csr"] = sp.csr_matrix(data.P + sp.triu(data.P, 1).T)
+        ex["C_csr"] = sp.csr_matrix(data.C)
+        ex["CT_csr"] = sp.csr_matrix(data.C.T)
+    return kkt_dense_numpy(ex["P_csr"], _CT(ex), vec.q, vec.lo_all, vec.hi_all, vec.eq_all,
+                           z, y, builder.n_bounded, tol)
+
+
+class _CT:
+    """``C`` with a cached transpose, for the sparse KKT check (``C @ z`` and ``C.T @ y``)."""
+
+    __slots__ = ("C", "T")
+
+    def __init__(self, ex: dict) -> None:
+        self.C = ex["C_csr"]
+        self.T = ex["CT_csr"]
+
+    def __matmul__(self, z):
+        return self.C @ z
+
+    @property
+    def shape(self):
+        return self.C.shape
 
 
 def _licq(data, vec, builder, z, tol) -> bool:
