@@ -1,0 +1,1430 @@
+r"""Economic NMPC as the function approximator: SQP on sparse OSQP QPs, exact gradients.
+
+:class:`NonlinearMPC` is the ENMPC scheme of section "Evaporation Process"
+(``eq:param_nmpc:valuefunction`` with a nonlinear model)
+
+.. math::
+
+    V_θ(s) = \min_{x,u,σ}\; λ_θ(x_0)
+        + \sum_{k=0}^{N-1} γ^k \big(l_θ(x_k,u_k) + w^\top σ_k\big)
+        + γ^N \big(V^f_θ(x_N) + w_f^\top σ_N\big)
+
+subject to ``x_{k+1} = f(x_k, u_k) + c_f``, ``x_0 = s``, ``u_lb ≤ u_k ≤ u_ub`` (hard) and
+``x_l − σ_k ≤ x_k ≤ x_u + σ_k``, ``σ_k ≥ 0`` (``eq:Const:Relaxation``), where
+``λ_θ, V^f_θ, l_θ`` are full quadratics ``½ vᵀH v + hᵀv + c`` (``v = x`` or ``v = [x; u]``) and
+θ is :class:`NMPCTheta`, the paper's
+``θ = (H_λ, h_λ, c_λ, H_Vf, h_Vf, c_Vf, H_l, h_l, c_l, c_f, x_l, x_u)``. ``Qθ(s, a)`` adds
+``u_0 = a`` (``eq:Input:Embedding``) and ``πθ(s) = u_0⋆`` (``eq:ENMPC:Policy``).
+
+Algorithm (SQP, exact Hessian)
+------------------------------
+Each iteration linearises the model along the current iterate ``(x̄, ū)`` (time-varying
+``A_k, B_k`` and ``c_k = f(x̄_k, ū_k) + c_f − A_k x̄_k − B_k ū_k``) and solves the sparse QP
+
+``min ½ zᵀ(P_J + M) z + (q_J − M z̄)ᵀ z  s.t.  x_{k+1} = A_k x_k + B_k u_k + c_k``, bounds,
+
+in the *new iterate* ``z = (u, σ, x)``, with ``½zᵀP_J z + q_Jᵀz`` the (quadratic) cost and
+``M = blockdiag_k ∇²_{(x_k,u_k)} (χ_{k+1}ᵀ f(x_k, u_k))`` the model curvature weighted by the
+current dynamics multipliers (exact Hessian of the Lagrangian: the costs are quadratic, so
+the model's second derivatives are the only non-trivial part). Every stage block
+``γᵏ H_l + M_k`` (and ``γᴺ H_Vf``) is projected onto the PSD cone by eigenvalue clipping, so
+OSQP always gets a convex QP; near a solution with a positive definite reduced Hessian the
+blocks are PD and the method is Newton's (quadratic convergence). ``hessian="gauss-newton"``
+drops ``M`` (linear convergence, robust when the multipliers are large).
+
+The QP's sparsity pattern (``A_k, B_k`` and all Hessian blocks dense and structural) is
+fixed at construction, so every iteration is an OSQP ``update(q, l, u, Px, Ax)``, warm-
+started from the current primal-dual iterate; across time steps the previous solution is
+shifted by one stage. Each OSQP solution is refined by solving the equality-constrained QP on
+its active set (accepted only when primal and dual feasible).
+
+Globalisation: backtracking (Armijo) line search on the ℓ1 merit function
+``φ(z) = J(z) + ρ ‖x_{k+1} − f(x_k, u_k) − c_f‖₁`` with ``ρ ≥ 1.1 ‖χ‖∞`` (inequalities are
+linear, so every trial point satisfies them). Convergence: the scaled KKT residual of the NLP
+(stationarity with exact Jacobians, dynamics defect, dual sign and complementarity) below
+``tol``. A solve that does not converge has ``success=False`` and NaN value/``u0``.
+
+Multipliers and gradients
+-------------------------
+Signs follow :mod:`lqmpc.qp`: ``chi[k]`` multiplies ``f(x_k, u_k) + c_f − x_{k+1}`` (the paper's
+χ_{k+1}), ``mu_lb, mu_ub ≥ 0`` the rows ``x_l − σ − x ≤ 0`` and ``x − σ − x_u ≤ 0`` (stage 0,
+where ``x_0 = s``, in closed form), ``nu_lb, nu_ub ≥ 0`` the input bounds and ``zeta`` the
+embedding ``u_0 − a = 0``. :meth:`NonlinearMPC.gradient` is ``∇θℒ`` at the converged primal-dual
+solution (``eq:NMPCQgradient``, ``eq:NMPCVgradient``), e.g. ``∇_{c_f} = Σ_k χ_{k+1}``,
+``∇_{x_l} = Σ_k μ_lb,k``, ``∇_{H_l} = ½ Σ_k γᵏ z_k z_kᵀ``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Iterable, Mapping
+from typing import Any, NamedTuple, Protocol
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from numpy.typing import ArrayLike, NDArray
+
+from ._validation import as_matrix, as_scalar, as_vector, check_choice, check_gamma
+from .exceptions import (
+    DifferentiationError,
+    DimensionError,
+    InfeasibleError,
+    MissingDependencyError,
+    OptionError,
+    ParameterError,
+    SolverError,
+)
+
+__all__ = [
+    "NMPC_THETA_FIELDS",
+    "nmpc_theta_shapes",
+    "NMPCTheta",
+    "DiscreteModel",
+    "NMPCSolution",
+    "NonlinearMPC",
+    "TuningResult",
+    "economic_tuning",
+]
+
+Array = NDArray[np.float64]
+
+#: θ of the ENMPC in the order of the paper (section "Evaporation Process").
+NMPC_THETA_FIELDS: dict[str, str] = {
+    "H_lam": "Hessian of the initial cost λθ(x0) = ½x0ᵀH x0 + hᵀx0 + c",
+    "h_lam": "gradient of λθ",
+    "c_lam": "constant of λθ",
+    "H_Vf": "Hessian of the terminal cost Vfθ(x) = ½xᵀHx + hᵀx + c",
+    "h_Vf": "gradient of Vfθ",
+    "c_Vf": "constant of Vfθ",
+    "H_l": "Hessian of the stage cost lθ(x,u) = ½zᵀHz + hᵀz + c, z = [x; u]",
+    "h_l": "gradient of lθ",
+    "c_l": "constant of lθ",
+    "c_f": "model offset, fθ(x, u) = f(x, u) + c_f",
+    "x_l": "state lower bound (relaxed)",
+    "x_u": "state upper bound (relaxed)",
+}
+_SYMMETRIC = ("H_lam", "H_Vf", "H_l")
+_BOUNDS = ("x_l", "x_u")
+
+
+def nmpc_theta_shapes(nx: int, nu: int) -> dict[str, tuple[int, ...]]:
+    """Return the shape of every :class:`NMPCTheta` field for ``nx`` states, ``nu`` inputs."""
+    nz = nx + nu
+    return {
+        "H_lam": (nx, nx), "h_lam": (nx,), "c_lam": (),
+        "H_Vf": (nx, nx), "h_Vf": (nx,), "c_Vf": (),
+        "H_l": (nz, nz), "h_l": (nz,), "c_l": (),
+        "c_f": (nx,), "x_l": (nx,), "x_u": (nx,),
+    }
+
+
+def _readonly(a: ArrayLike) -> Array:
+    arr = np.array(a, dtype=float, copy=True)
+    arr.setflags(write=False)
+    return arr
+
+
+def _check_field(name: str, value: ArrayLike, shape: tuple[int, ...], nx: int, nu: int) -> Array:
+    ctx = f"for nx={nx}, nu={nu}"
+    finite = name not in _BOUNDS
+    if len(shape) == 0:
+        arr = np.asarray(value, dtype=float)
+        if arr.size != 1:
+            raise DimensionError(f"θ field {name} must be a scalar; got shape {arr.shape}")
+        arr = arr.reshape(())
+        if not np.isfinite(arr):
+            raise ParameterError(f"θ field {name} must be finite; got {float(arr)}")
+    elif len(shape) == 1:
+        arr = as_vector(value, f"θ field {name}", shape[0], context=ctx, finite=finite)
+        if np.any(np.isnan(arr)):
+            raise ParameterError(f"θ field {name} must not contain NaN")
+    else:
+        arr = as_matrix(value, f"θ field {name}", shape, context=ctx, symmetric=name in _SYMMETRIC)
+    return _readonly(arr)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class NMPCTheta:
+    """Parameters θ of the ENMPC (frozen, arrays read-only), the paper's list of fields.
+
+    Not :class:`lqmpc.Theta`: that record holds a *linear* model (``A, B, b``) and bound
+    *offsets*, whereas the ENMPC's model is ``f + c_f`` with ``f`` fixed and the paper learns
+    the bounds ``x_l, x_u`` themselves. The API is the same (``create``, ``replace``,
+    ``flatten``/``unflatten``, ``labels``, ``learnable``, ``to_dict``/``from_dict``), so a
+    learning rule written against it works with either.
+
+    Parameters
+    ----------
+    nx, nu : int
+        State and input dimensions.
+    values : dict of str to ndarray
+        One array per field of :data:`NMPC_THETA_FIELDS`.
+    learnable : tuple of str
+        Fields :meth:`flatten` concatenates (canonical order, row-major). Default: all.
+
+    Examples
+    --------
+    >>> th = NMPCTheta.create(2, 2, H_l=np.eye(4), x_l=[25, 40], x_u=[100, 80])
+    >>> th.n_learnable
+    41
+    >>> th.unflatten(th.flatten()).allclose(th)
+    True
+    """
+
+    nx: int
+    nu: int
+    values: Mapping[str, Array]
+    learnable: tuple[str, ...] = tuple(NMPC_THETA_FIELDS)
+
+    @classmethod
+    def create(
+        cls, nx: int, nu: int, *, learnable: Iterable[str] | None = None, **fields: ArrayLike
+    ) -> NMPCTheta:
+        """Create θ from keyword fields; missing fields are zero (bounds ``∓inf``).
+
+        Raises
+        ------
+        ParameterError
+            Unknown field, NaN/inf (``x_l``/``x_u`` may be infinite), non-symmetric Hessian,
+            or ``x_l > x_u``.
+        DimensionError
+            A field of the wrong shape.
+        """
+        unknown = set(fields) - set(NMPC_THETA_FIELDS)
+        if unknown:
+            raise ParameterError(
+                f"unknown θ field(s) {sorted(unknown)}; known fields: {list(NMPC_THETA_FIELDS)}"
+            )
+        values = {}
+        for name, shape in nmpc_theta_shapes(nx, nu).items():
+            if name in fields:
+                values[name] = _check_field(name, fields[name], shape, nx, nu)
+            else:
+                fill = -np.inf if name == "x_l" else np.inf if name == "x_u" else 0.0
+                values[name] = _readonly(np.full(shape, fill))
+        learn = tuple(NMPC_THETA_FIELDS) if learnable is None else learnable
+        return cls(int(nx), int(nu), values, _check_learnable(learn))
+
+    def __post_init__(self) -> None:
+        if set(self.values) != set(NMPC_THETA_FIELDS):
+            raise ParameterError("NMPCTheta.values must hold every field of NMPC_THETA_FIELDS")
+        object.__setattr__(self, "learnable", _check_learnable(self.learnable))
+        if np.any(self.values["x_l"] > self.values["x_u"]):
+            raise ParameterError("θ fields x_l and x_u must satisfy x_l ≤ x_u elementwise")
+
+    def __getitem__(self, name: str) -> Array:
+        """Return the array of field ``name``."""
+        try:
+            return self.values[name]
+        except KeyError:
+            raise KeyError(f"unknown θ field {name!r}; known: {list(NMPC_THETA_FIELDS)}") from None
+
+    def __getattr__(self, name: str) -> Any:
+        """Give attribute access to fields, e.g. ``theta.H_l``."""
+        values = object.__getattribute__(self, "values")
+        if name in values:
+            return values[name]
+        raise AttributeError(name)
+
+    def __repr__(self) -> str:
+        return f"NMPCTheta(nx={self.nx}, nu={self.nu}, learnable={list(self.learnable)})"
+
+    def replace(self, *, learnable: Iterable[str] | None = None, **fields: ArrayLike) -> NMPCTheta:
+        """Return a copy with some fields (and optionally ``learnable``) replaced."""
+        unknown = set(fields) - set(NMPC_THETA_FIELDS)
+        if unknown:
+            raise ParameterError(f"unknown θ field(s) {sorted(unknown)}")
+        shapes = nmpc_theta_shapes(self.nx, self.nu)
+        values = dict(self.values)
+        for name, val in fields.items():
+            values[name] = _check_field(name, val, shapes[name], self.nx, self.nu)
+        learn = self.learnable if learnable is None else _check_learnable(learnable)
+        return NMPCTheta(self.nx, self.nu, values, learn)
+
+    @property
+    def n_learnable(self) -> int:
+        """Length of :meth:`flatten`'s vector."""
+        return int(sum(self.values[k].size for k in self.learnable))
+
+    def labels(self) -> list[str]:
+        """Names of the entries of :meth:`flatten`, e.g. ``["H_lam[0,0]", ..., "x_u[1]"]``."""
+        out: list[str] = []
+        for k in self.learnable:
+            arr = self.values[k]
+            if arr.ndim == 0:
+                out.append(k)
+            else:
+                out.extend(f"{k}[{','.join(map(str, idx))}]" for idx in np.ndindex(arr.shape))
+        return out
+
+    def flatten(self) -> Array:
+        """Concatenate the learnable fields (canonical order, row-major)."""
+        if not self.learnable:
+            return np.zeros(0)
+        return np.concatenate([self.values[k].ravel() for k in self.learnable])
+
+    def unflatten(self, vector: ArrayLike) -> NMPCTheta:
+        """Inverse of :meth:`flatten` (symmetric fields are symmetrised)."""
+        vec = as_vector(vector, "vector", self.n_learnable, context="(NMPCTheta.n_learnable)",
+                        finite=False)
+        if np.any(np.isnan(vec)):
+            raise ParameterError("vector must not contain NaN")
+        values = dict(self.values)
+        i = 0
+        for k in self.learnable:
+            shape = self.values[k].shape
+            n = self.values[k].size
+            arr = vec[i : i + n].reshape(shape)
+            if k in _SYMMETRIC:
+                arr = 0.5 * (arr + arr.T)
+            values[k] = _check_field(k, arr, shape, self.nx, self.nu)
+            i += n
+        return NMPCTheta(self.nx, self.nu, values, self.learnable)
+
+    def min_eigenvalues(self) -> dict[str, float]:
+        """Smallest eigenvalues of ``H_l`` and ``H_Vf`` (the paper checks both ``≻ 0``)."""
+        return {k: float(np.linalg.eigvalsh(self.values[k]).min()) for k in ("H_l", "H_Vf")}
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-Python representation (lists; infinite bounds as ``±inf`` floats)."""
+        return {
+            "nx": self.nx, "nu": self.nu, "learnable": list(self.learnable),
+            "values": {k: np.asarray(v).tolist() for k, v in self.values.items()},
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> NMPCTheta:
+        """Inverse of :meth:`to_dict`."""
+        return cls.create(
+            int(data["nx"]), int(data["nu"]), learnable=data["learnable"], **data["values"]
+        )
+
+    def allclose(self, other: NMPCTheta, *, rtol: float = 1e-12, atol: float = 0.0) -> bool:
+        """Whether every field of ``other`` is close to this one's."""
+        return all(
+            np.allclose(self.values[k], other.values[k], rtol=rtol, atol=atol)
+            for k in NMPC_THETA_FIELDS
+        )
+
+
+def _check_learnable(learnable: Iterable[str]) -> tuple[str, ...]:
+    names = tuple(learnable)
+    unknown = set(names) - set(NMPC_THETA_FIELDS)
+    if unknown:
+        raise ParameterError(
+            f"learnable names unknown θ field(s) {sorted(unknown)}; "
+            f"known: {list(NMPC_THETA_FIELDS)}"
+        )
+    return tuple(k for k in NMPC_THETA_FIELDS if k in names)
+
+
+class DiscreteModel(Protocol):
+    """What :class:`NonlinearMPC` needs from a model ``x⁺ = f(x, u)`` (batched over stages).
+
+    ``linearize(x, u)`` with ``x (N, nx)``, ``u (N, nu)`` returns ``(f (N, nx), A (N, nx, nx),
+    B (N, nx, nu))``; ``hessian_vector(x, u, lam)`` returns ``∇²_{(x,u)}(lamᵀ f)`` of shape
+    ``(N, nx + nu, nx + nu)``; ``step(x, u)`` returns ``f``. :class:`lqmpc.evaporator.Evaporator`
+    implements it.
+    """
+
+    nx: int
+    nu: int
+
+    def step(self, x: Array, u: Array) -> Array:  # pragma: no cover - protocol
+        """``f(x, u)``."""
+        ...
+
+    def linearize(self, x: Array, u: Array) -> tuple[Array, Array, Array]:  # pragma: no cover
+        """``(f, ∂f/∂x, ∂f/∂u)``."""
+        ...
+
+    def hessian_vector(self, x: Array, u: Array, lam: Array) -> Array:  # pragma: no cover
+        """``∇²(lamᵀ f)``."""
+        ...
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class NMPCSolution:
+    """Solution of Vθ(s) or Qθ(s, a) by SQP.
+
+    Attributes
+    ----------
+    kind : {"V", "Q"}
+        Which problem was solved.
+    s, a : ndarray
+        State (and, for Qθ, the imposed first input).
+    theta : NMPCTheta
+        The parameters.
+    value : float
+        Optimal value; NaN unless ``success``.
+    u0 : ndarray
+        First input, πθ(s) for ``kind="V"``; NaN unless ``success``.
+    x, u, sigma : ndarray
+        Predicted states ``(N+1, nx)`` (``x[0] = s``), inputs ``(N, nu)`` and slacks
+        ``(N+1, nx)`` of the last iterate (``sigma[0]`` is the closed-form stage-0 slack).
+    chi : ndarray, shape (N, nx)
+        ``chi[k]`` multiplies ``f(x_k, u_k) + c_f − x_{k+1}`` (the paper's χ_{k+1}).
+    mu_lb, mu_ub : ndarray, shape (N+1, nx)
+        ``≥ 0``; multiply ``x_l − σ_k − x_k ≤ 0`` and ``x_k − σ_k − x_u ≤ 0``.
+    nu_lb, nu_ub : ndarray, shape (N, nu)
+        ``≥ 0``; multiply ``u_lb − u_k ≤ 0`` and ``u_k − u_ub ≤ 0`` (zero at ``k = 0`` for Qθ).
+    zeta : ndarray, shape (nu,)
+        Multiplier of ``u_0 − a = 0`` (zero for Vθ).
+    mu_sigma : ndarray, shape (N+1, nx)
+        ``≥ 0``; multiplies ``−σ_k ≤ 0``.
+    status : str
+        ``"optimal"``, ``"infeasible"`` (Qθ with ``a`` outside the input bounds),
+        ``"max_iter"``, ``"line_search_failed"``, ``"qp_failed"`` or ``"nonfinite"``.
+    success : bool
+        True only when the KKT residual is below the tolerance.
+    iterations : int
+        SQP iterations.
+    qp_iterations : int
+        OSQP iterations summed over the SQP iterations.
+    solve_time : float
+        Wall-clock seconds of the whole solve.
+    kkt_residual : float
+        Scaled KKT residual of the NLP at the returned point.
+    n_weakly_active : int
+        Inequalities at their bound with a numerically zero multiplier.
+    message : str
+        Details on failure.
+    """
+
+    kind: str
+    s: Array
+    a: Array | None
+    theta: NMPCTheta
+    value: float
+    u0: Array
+    x: Array
+    u: Array
+    sigma: Array
+    chi: Array
+    mu_lb: Array
+    mu_ub: Array
+    nu_lb: Array
+    nu_ub: Array
+    zeta: Array
+    mu_sigma: Array
+    status: str
+    success: bool
+    iterations: int
+    qp_iterations: int
+    solve_time: float
+    kkt_residual: float
+    n_weakly_active: int
+    message: str = ""
+
+    def is_optimal(self) -> bool:
+        """Whether the solve converged."""
+        return self.success
+
+
+class _Guess(NamedTuple):
+    x: Array  # (N+1, nx), x[0] ignored
+    u: Array  # (N, nu)
+    y: Array  # OSQP-layout duals (may be zeros)
+
+
+# ---------------------------------------------------------------------------- QP builder
+
+
+class _SparseNLPQP:
+    """Fixed-pattern sparse QP of one SQP iteration (OSQP layout).
+
+    Variables ``z = [u_0..u_{N-1}, σ_1..σ_N, x_1..x_N]``; rows ``[I_{n_b} 0; C]`` with the
+    ``n_b = N(nu + nx)`` simple bounds (inputs, slacks) first, then the dynamics
+    ``x_{k+1} − A_k x_k − B_k u_k = c_k`` (``x_1 − B_0 u_0 = c_0``), then
+    ``x_k + σ_k ≥ x_l`` and ``x_k − σ_k ≤ x_u`` for ``k = 1..N``.
+    """
+
+    def __init__(self, nx: int, nu: int, N: int) -> None:
+        self.nx, self.nu, self.N = nx, nu, N
+        nz = nx + nu
+        self.n_u = N * nu
+        self.n_s = N * nx
+        self.n_b = self.n_u + self.n_s
+        self.ix0 = self.n_b
+        self.n = self.n_b + N * nx
+        self.m_dyn = N * nx
+        self.m = self.n_b + 3 * N * nx  # all rows of OSQP's A
+        self.r_dyn = self.n_b
+        self.r_lo = self.n_b + N * nx
+        self.r_up = self.n_b + 2 * N * nx
+        # ---- P (upper triangle): values from v = [Hs.ravel(), HN.ravel()]
+        pr, pc, ps = [], [], []
+        for k in range(N):
+            if k == 0:
+                loc = [(nx + j, self.iu(0) + j) for j in range(nu)]
+            else:
+                loc = [(i, self.ixk(k) + i) for i in range(nx)]
+                loc += [(nx + j, self.iu(k) + j) for j in range(nu)]
+            for p_loc, gp in loc:
+                for q_loc, gq in loc:
+                    if gp <= gq:
+                        pr.append(gp)
+                        pc.append(gq)
+                        ps.append(k * nz * nz + p_loc * nz + q_loc)
+        baseN = N * nz * nz
+        for i in range(nx):
+            for j in range(nx):
+                gi, gj = self.ixk(N) + i, self.ixk(N) + j
+                if gi <= gj:
+                    pr.append(gi)
+                    pc.append(gj)
+                    ps.append(baseN + i * nx + j)
+        self.P_pattern, self.P_src = _pattern(pr, pc, ps, (self.n, self.n))
+        # ---- A (OSQP): values from v = [1, -1, (-A).ravel(), (-B).ravel()]
+        ar, ac, asrc = [], [], []
+        for i in range(self.n_b):
+            ar.append(i)
+            ac.append(i)
+            asrc.append(0)
+        offA, offB = 2, 2 + N * nx * nx
+        for k in range(N):
+            for i in range(nx):
+                r = self.r_dyn + k * nx + i
+                ar.append(r)
+                ac.append(self.ixk(k + 1) + i)
+                asrc.append(0)
+                for j in range(nu):
+                    ar.append(r)
+                    ac.append(self.iu(k) + j)
+                    asrc.append(offB + k * nx * nu + i * nu + j)
+                if k >= 1:
+                    for j in range(nx):
+                        ar.append(r)
+                        ac.append(self.ixk(k) + j)
+                        asrc.append(offA + k * nx * nx + i * nx + j)
+        for k in range(1, N + 1):
+            for i in range(nx):
+                for r0, sgn in ((self.r_lo, 0), (self.r_up, 1)):
+                    r = r0 + (k - 1) * nx + i
+                    ar.append(r)
+                    ac.append(self.ixk(k) + i)
+                    asrc.append(0)
+                    ar.append(r)
+                    ac.append(self.isk(k) + i)
+                    asrc.append(sgn)
+        self.A_pattern, self.A_src = _pattern(ar, ac, asrc, (self.m, self.n))
+        self._Pfull_cache: tuple | None = None
+
+    def iu(self, k: int) -> int:
+        """Index of ``u_k``."""
+        return k * self.nu
+
+    def isk(self, k: int) -> int:
+        """Index of ``σ_k`` (``k ≥ 1``)."""
+        return self.n_u + (k - 1) * self.nx
+
+    def ixk(self, k: int) -> int:
+        """Index of ``x_k`` (``k ≥ 1``)."""
+        return self.ix0 + (k - 1) * self.nx
+
+    def P_values(self, Hs: Array, HN: Array) -> Array:
+        """Return the data of ``P`` (CSC order) from the stage and terminal blocks."""
+        return np.concatenate([Hs.ravel(), HN.ravel()])[self.P_src]
+
+    def A_values(self, A: Array, B: Array) -> Array:
+        """Return the data of OSQP's constraint matrix (CSC order) from the linearisation."""
+        return np.concatenate([[1.0, -1.0], (-A).ravel(), (-B).ravel()])[self.A_src]
+
+    def pack(self, x: Array, u: Array, sig: Array) -> Array:
+        """``z`` from states ``(N+1, nx)``, inputs ``(N, nu)`` and slacks ``(N+1, nx)``."""
+        return np.concatenate([u.ravel(), sig[1:].ravel(), x[1:].ravel()])
+
+    def unpack(self, z: Array, s: Array) -> tuple[Array, Array, Array]:
+        """States (with ``x_0 = s``), inputs, slacks (stage-0 slack left zero)."""
+        N, nx, nu = self.N, self.nx, self.nu
+        u = z[: self.n_u].reshape(N, nu)
+        sig = np.vstack([np.zeros(nx), z[self.n_u : self.n_b].reshape(N, nx)])
+        x = np.vstack([s, z[self.ix0 :].reshape(N, nx)])
+        return x, u, sig
+
+
+def _pattern(rows, cols, src, shape) -> tuple[sp.csc_matrix, Array]:
+    order = np.arange(len(rows), dtype=float) + 1.0
+    M = sp.coo_matrix((order, (rows, cols)), shape=shape).tocsc()
+    M.sort_indices()
+    perm = M.data.astype(int) - 1
+    if perm.size != len(rows):  # pragma: no cover - duplicate entries would be a bug
+        raise RuntimeError("duplicate entries in a QP pattern; this is a bug in lqmpc")
+    return M, np.asarray(src, dtype=int)[perm]
+
+
+def _sym_matvec(P: sp.csc_matrix, z: Array) -> Array:
+    """``P_full @ z`` for ``P`` storing the upper triangle."""
+    return P @ z + P.T @ z - P.diagonal() * z
+
+
+def _psd_project(H: Array, floor: float) -> tuple[Array, bool]:
+    """Batched eigenvalue clipping of symmetric blocks at ``floor``; returns (H, modified)."""
+    lam, V = np.linalg.eigh(H)
+    if np.all(lam >= floor):
+        return H, False
+    lam = np.maximum(lam, floor)
+    return np.einsum("...ij,...j,...kj->...ik", V, lam, V), True
+
+
+# ---------------------------------------------------------------------------- the scheme
+
+
+_HESSIANS = ("exact", "gauss-newton")
+
+_OSQP_DEFAULTS = {
+    "eps_abs": 1e-9,
+    "eps_rel": 1e-9,
+    "polishing": True,
+    "polish_refine_iter": 5,
+    "max_iter": 20000,
+    "verbose": False,
+    "warm_starting": True,
+    "check_termination": 5,
+}
+
+
+class NonlinearMPC:
+    """Parametric ENMPC scheme Vθ, Qθ, πθ for a nonlinear model, solved by SQP with OSQP.
+
+    Parameters
+    ----------
+    model : DiscreteModel
+        Nominal discrete-time model ``f`` (e.g. :class:`lqmpc.evaporator.Evaporator`).
+    horizon : int
+        Prediction horizon ``N ≥ 1``.
+    gamma : float
+        Discount in ``(0, 1]``.
+    u_lb, u_ub : array_like
+        Hard input bounds (finite).
+    w : float or array_like
+        ℓ1 slack weight of the stage state bounds (the paper's ``w = 1``).
+    w_f : float or array_like, optional
+        Terminal slack weight (default ``w``).
+    hessian : {"exact", "gauss-newton"}
+        Lagrangian Hessian of the QPs (see the module notes).
+    tol : float
+        KKT tolerance of the SQP (scaled; see :attr:`NMPCSolution.kkt_residual`).
+    max_iter : int
+        SQP iteration limit.
+    u_guess : array_like, optional
+        Input of the cold-start guess (default: the midpoint of the input bounds); the
+        states of the cold guess are simulated from ``s`` with it.
+    osqp_options : dict, optional
+        OSQP settings overriding the defaults (``eps_abs = eps_rel = 1e-9``, polishing).
+
+    Examples
+    --------
+    >>> from lqmpc.evaporator import Evaporator, initial_theta
+    >>> tune = initial_theta(gamma=0.99)
+    >>> mpc = NonlinearMPC(Evaporator(), 10, gamma=0.99, u_lb=[100, 100], u_ub=[400, 400])
+    >>> sol = mpc.value([25.0, 49.7], tune.theta)
+    >>> sol.success, sol.status
+    (True, 'optimal')
+    """
+
+    def __init__(
+        self,
+        model: DiscreteModel,
+        horizon: int,
+        *,
+        gamma: float = 1.0,
+        u_lb: ArrayLike,
+        u_ub: ArrayLike,
+        w: ArrayLike | float = 1.0,
+        w_f: ArrayLike | float | None = None,
+        hessian: str = "exact",
+        tol: float = 1e-9,
+        max_iter: int = 50,
+        u_guess: ArrayLike | None = None,
+        osqp_options: dict | None = None,
+    ) -> None:
+        try:
+            import osqp
+        except ImportError as exc:  # pragma: no cover
+            raise MissingDependencyError("NonlinearMPC needs `pip install osqp`") from exc
+        self._osqp = osqp
+        for name in ("nx", "nu"):
+            if not hasattr(model, name):
+                raise ParameterError(f"model must have an attribute {name!r} (DiscreteModel)")
+        self.model = model
+        self.nx, self.nu = int(model.nx), int(model.nu)
+        if int(horizon) != horizon or horizon < 1:
+            raise ParameterError(f"horizon must be a positive integer; got {horizon!r}")
+        self.horizon = N = int(horizon)
+        self.gamma = check_gamma(gamma)
+        self.u_lb = as_vector(u_lb, "u_lb", self.nu, context=f"(nu={self.nu})")
+        self.u_ub = as_vector(u_ub, "u_ub", self.nu, context=f"(nu={self.nu})")
+        if np.any(self.u_lb > self.u_ub):
+            raise ParameterError("u_lb must be ≤ u_ub elementwise")
+
+        def weight(v, name):
+            arr = np.asarray(v, dtype=float)
+            if arr.ndim == 0:
+                arr = np.full(self.nx, float(arr))
+            arr = as_vector(arr, name, self.nx, context=f"(nx={self.nx})")
+            if np.any(arr < 0):
+                raise ParameterError(f"{name} must be ≥ 0")
+            return arr
+
+        self.w = weight(w, "w")
+        self.w_f = self.w.copy() if w_f is None else weight(w_f, "w_f")
+        self.hessian = check_choice(hessian, "hessian", _HESSIANS)
+        self.tol = as_scalar(tol, "tol")
+        if self.tol <= 0:
+            raise ParameterError(f"tol must be positive; got {self.tol}")
+        if int(max_iter) != max_iter or max_iter < 1:
+            raise ParameterError(f"max_iter must be a positive integer; got {max_iter!r}")
+        self.max_iter = int(max_iter)
+        ug = 0.5 * (self.u_lb + self.u_ub) if u_guess is None else u_guess
+        self.u_guess = np.clip(as_vector(ug, "u_guess", self.nu), self.u_lb, self.u_ub)
+        self.osqp_settings = dict(_OSQP_DEFAULTS)
+        if osqp_options:
+            self.osqp_settings.update(osqp_options)
+        self.qp = _SparseNLPQP(self.nx, self.nu, N)
+        self.gpow = self.gamma ** np.arange(N + 1)
+        wk = np.tile(self.w, (N + 1, 1)) * self.gpow[:, None]
+        wk[N] = self.gpow[N] * self.w_f
+        self._wk = wk  # discounted slack weights per stage (N+1, nx)
+        self._solver = None
+        self._last: _Guess | None = None
+        self._last_s: Array | None = None
+
+    # ------------------------------------------------------------------ θ helpers
+    def default_theta(self, **fields: ArrayLike) -> NMPCTheta:
+        """Return an :class:`NMPCTheta` for this scheme (zeros except the given fields)."""
+        return NMPCTheta.create(self.nx, self.nu, **fields)
+
+    def _check_theta(self, theta: NMPCTheta) -> NMPCTheta:
+        if not isinstance(theta, NMPCTheta):
+            raise ParameterError(f"theta must be an NMPCTheta; got {type(theta).__name__}")
+        if theta.nx != self.nx or theta.nu != self.nu:
+            raise DimensionError(
+                f"theta has nx={theta.nx}, nu={theta.nu}; this scheme has nx={self.nx}, "
+                f"nu={self.nu}"
+            )
+        return theta
+
+    # ------------------------------------------------------------------ evaluation
+    def objective(
+        self, s: ArrayLike, theta: NMPCTheta, x: ArrayLike, u: ArrayLike,
+        sigma: ArrayLike | None = None,
+    ) -> float:
+        """Cost ``eq:param_nmpc:cost`` of a trajectory (``x[0]`` is replaced by ``s``).
+
+        ``sigma`` (shape ``(N+1, nx)``) defaults to the smallest feasible slacks
+        ``max(0, x_l − x, x − x_u)``; ``sigma[0]`` is always the closed-form stage-0 slack.
+        """
+        s_arr = as_vector(s, "s", self.nx)
+        X = np.array(as_matrix(x, "x", (self.horizon + 1, self.nx)))
+        X[0] = s_arr
+        U = as_matrix(u, "u", (self.horizon, self.nu))
+        if sigma is None:
+            sig = self._min_slack(theta, X)
+        else:
+            sig = np.array(as_matrix(sigma, "sigma", (self.horizon + 1, self.nx)))
+            sig[0] = self._min_slack(theta, X[:1])[0]
+        return self._objective(s_arr, theta, X, U, sig)
+
+    def _min_slack(self, theta: NMPCTheta, X: Array) -> Array:
+        v = theta.values
+        with np.errstate(invalid="ignore"):
+            return np.maximum(0.0, np.maximum(v["x_l"] - X, X - v["x_u"]))
+
+    def _objective(self, s, theta, X, U, sig) -> float:
+        v = theta.values
+        N, g = self.horizon, self.gpow
+        Z = np.hstack([X[:N], U])
+        stage = 0.5 * np.einsum("ki,ij,kj->k", Z, v["H_l"], Z) + Z @ v["h_l"] + v["c_l"]
+        xN = X[N]
+        term = 0.5 * xN @ v["H_Vf"] @ xN + v["h_Vf"] @ xN + v["c_Vf"]
+        lam = 0.5 * s @ v["H_lam"] @ s + v["h_lam"] @ s + v["c_lam"]
+        return float(lam + g[:N] @ stage + g[N] * term + np.sum(self._wk * sig))
+
+    def _gradient_z(self, s, theta, X, U) -> Array:
+        """∇_z J in the QP layout (slack part: discounted weights)."""
+        v = theta.values
+        N, nx, g = self.horizon, self.nx, self.gpow
+        Z = np.hstack([X[:N], U])
+        G = g[:N, None] * (Z @ v["H_l"] + v["h_l"])
+        gx = np.empty((N, nx))
+        gx[: N - 1] = G[1:, :nx]
+        gx[N - 1] = g[N] * (v["H_Vf"] @ X[N] + v["h_Vf"])
+        return np.concatenate([G[:, nx:].ravel(), self._wk[1:].ravel(), gx.ravel()])
+
+    # ------------------------------------------------------------------ public API
+    def value(
+        self, s: ArrayLike, theta: NMPCTheta, *, warm: bool = True,
+        guess: NMPCSolution | None = None,
+    ) -> NMPCSolution:
+        """Solve Vθ(s) (``eq:param_nmpc:valuefunction``).
+
+        Parameters
+        ----------
+        s : array_like
+            Current state.
+        theta : NMPCTheta
+            Parameters.
+        warm : bool
+            Start from the previous solve of this scheme, shifted by one stage when ``s`` is
+            closer to its predicted ``x_1`` than to its ``x_0`` (the next time step), and
+            retry from a cold guess if that fails. ``False`` always starts cold.
+        guess : NMPCSolution, optional
+            Start from this solution (unshifted) instead.
+        """
+        return self._solve("V", s, None, theta, warm, guess)
+
+    def action_value(
+        self, s: ArrayLike, a: ArrayLike, theta: NMPCTheta, *, warm: bool = True,
+        guess: NMPCSolution | None = None,
+    ) -> NMPCSolution:
+        """Solve Qθ(s, a) (``eq:param_nmpc`` with ``u_0 = a``); see :meth:`value`.
+
+        An ``a`` outside the hard input bounds gives ``status="infeasible"``.
+        """
+        a_arr = as_vector(a, "a", self.nu, context=f"(nu={self.nu})")
+        return self._solve("Q", s, a_arr, theta, warm, guess)
+
+    def policy(self, s: ArrayLike, theta: NMPCTheta) -> Array:
+        """πθ(s) = u0⋆; raises :class:`SolverError` when the solve fails."""
+        sol = self.value(s, theta)
+        if not sol.success:
+            raise SolverError(f"Vθ(s) solve failed with status {sol.status!r}: {sol.message}")
+        return sol.u0.copy()
+
+    def reset_warm_start(self) -> None:
+        """Forget the stored warm start (the next solve starts cold)."""
+        self._last = None
+        self._last_s = None
+
+    # ------------------------------------------------------------------ guesses
+    def _cold_guess(self, s: Array, a: Array | None) -> _Guess:
+        N = self.horizon
+        U = np.tile(self.u_guess, (N, 1))
+        if a is not None:
+            U[0] = a
+        X = np.empty((N + 1, self.nx))
+        X[0] = s
+        for k in range(N):
+            X[k + 1] = self.model.step(X[k], U[k])
+        if not np.all(np.isfinite(X)):
+            X[1:] = s
+        return _Guess(X, U, np.zeros(self.qp.m))
+
+    def _shift(self, g: _Guess) -> _Guess:
+        qp, N, nx, nu = self.qp, self.horizon, self.nx, self.nu
+        X = np.vstack([g.x[1:], g.x[-1:]])
+        U = np.vstack([g.u[1:], g.u[-1:]])
+        xN = self.model.step(g.x[N], g.u[N - 1])
+        if np.all(np.isfinite(xN)):
+            X[N] = xN
+        y = g.y.copy()
+        gi = 1.0 / self.gamma
+
+        def shift_block(start, width):
+            blk = g.y[start : start + N * width].reshape(N, width)
+            y[start : start + N * width] = (gi * np.vstack([blk[1:], blk[-1:]])).ravel()
+
+        shift_block(0, nu)
+        shift_block(qp.n_u, nx)
+        for r0 in (qp.r_dyn, qp.r_lo, qp.r_up):
+            shift_block(r0, nx)
+        return _Guess(X, U, y)
+
+    def _initial(self, s, a, warm, guess) -> tuple[_Guess, str]:
+        if guess is not None:
+            if not isinstance(guess, NMPCSolution) or guess.x.shape != (self.horizon + 1, self.nx):
+                raise ParameterError("guess must be an NMPCSolution of this scheme")
+            y = getattr(guess, "_y", None)
+            y = np.zeros(self.qp.m) if y is None else y
+            g, how = _Guess(guess.x.copy(), guess.u.copy(), y.copy()), "guess"
+        elif warm and self._last is not None:
+            last = self._last
+            d0 = np.linalg.norm(s - last.x[0])
+            d1 = np.linalg.norm(s - last.x[1])
+            if d1 < d0:
+                g, how = self._shift(last), "shifted"
+            else:
+                g, how = _Guess(last.x.copy(), last.u.copy(), last.y.copy()), "previous"
+        else:
+            return self._cold_guess(s, a), "cold"
+        U = np.clip(g.u, self.u_lb, self.u_ub)
+        if a is not None:
+            U[0] = a
+        X = g.x.copy()
+        X[0] = s
+        return _Guess(X, U, g.y), how
+
+    # ------------------------------------------------------------------ solve
+    def _solve(self, kind, s, a, theta, warm, guess) -> NMPCSolution:
+        t0 = time.perf_counter()
+        s_arr = as_vector(s, "s", self.nx, context=f"(nx={self.nx})")
+        theta = self._check_theta(theta)
+        if a is not None and (np.any(a < self.u_lb - 1e-12) or np.any(a > self.u_ub + 1e-12)):
+            return self._failed(kind, s_arr, a, theta, "infeasible", t0,
+                                "a lies outside the hard input bounds")
+        init, how = self._initial(s_arr, a, warm, guess)
+        sol = self._sqp(kind, s_arr, a, theta, init, t0)
+        if not sol.success and how != "cold":
+            retry = self._sqp(kind, s_arr, a, theta, self._cold_guess(s_arr, a), t0)
+            if retry.success:
+                sol = retry
+        return sol
+
+    def _failed(self, kind, s, a, theta, status, t0, message) -> NMPCSolution:
+        N, nx, nu = self.horizon, self.nx, self.nu
+        nan = np.full(nu, np.nan)
+        z = np.zeros
+        return NMPCSolution(
+            kind, s, a, theta, float("nan"), nan, np.vstack([s, np.full((N, nx), np.nan)]),
+            np.full((N, nu), np.nan), z((N + 1, nx)), z((N, nx)), z((N + 1, nx)),
+            z((N + 1, nx)), z((N, nu)), z((N, nu)), z(nu), z((N + 1, nx)), status, False, 0, 0,
+            time.perf_counter() - t0, float("inf"), 0, message,
+        )
+
+    def _qp_data(self, s, theta, X, U, y, a):
+        """Linearise at (X, U), build the QP numbers; return a dict."""
+        v = theta.values
+        qp, N, nx, nu, g = self.qp, self.horizon, self.nx, self.nu, self.gpow
+        F, A, B = self.model.linearize(X[:N], U)
+        F = np.asarray(F, dtype=float) + v["c_f"]
+        A = np.asarray(A, dtype=float)
+        B = np.asarray(B, dtype=float)
+        Hl = v["H_l"]
+        Hs = g[:N, None, None] * Hl
+        if self.hessian == "exact":
+            chi = -y[qp.r_dyn : qp.r_dyn + N * nx].reshape(N, nx)
+            if np.any(chi != 0.0):
+                Hs = Hs + np.asarray(self.model.hessian_vector(X[:N], U, chi), dtype=float)
+        Hs = np.array(Hs)
+        # convexify: stage 0 only through its input block, the others as a whole
+        H0, _ = _psd_project(Hs[0][nx:, nx:], 0.0)
+        Hs[0][nx:, nx:] = H0
+        if N > 1:
+            Hrest, _ = _psd_project(Hs[1:], 0.0)
+            Hs[1:] = Hrest
+        HN = g[N] * v["H_Vf"]
+        HN, _ = _psd_project(HN, 0.0)
+        dH = Hs - g[:N, None, None] * Hl
+        # linear term q = q_J − ΔH z̄
+        Z = np.hstack([X[:N], U])
+        corr = np.einsum("kij,kj->ki", dH, Z)
+        corr[0, :nx] = 0.0
+        corr[0, nx:] = dH[0][nx:, nx:] @ U[0]
+        qu = g[:N, None] * v["h_l"][nx:]
+        qu[0] = qu[0] + Hl[nx:, :nx] @ s
+        qx = np.empty((N, nx))
+        qx[: N - 1] = g[1:N, None] * v["h_l"][:nx]
+        qx[N - 1] = g[N] * v["h_Vf"]
+        qu = qu - corr[:, nx:]
+        qx[: N - 1] = qx[: N - 1] - corr[1:, :nx]
+        dHN = HN - g[N] * v["H_Vf"]
+        qx[N - 1] = qx[N - 1] - dHN @ X[N]
+        q = np.concatenate([qu.ravel(), self._wk[1:].ravel(), qx.ravel()])
+        # rows
+        c = F - np.einsum("kij,kj->ki", A, X[:N]) - np.einsum("kij,kj->ki", B, U)
+        c[0] = F[0] - B[0] @ U[0]
+        lbu = np.tile(self.u_lb, N)
+        ubu = np.tile(self.u_ub, N)
+        if a is not None:
+            lbu[:nu] = a
+            ubu[:nu] = a
+        xl = np.tile(v["x_l"], N)
+        xu = np.tile(v["x_u"], N)
+        inf = np.full(N * nx, np.inf)
+        lo = np.concatenate([lbu, np.zeros(N * nx), c.ravel(), xl, -inf])
+        hi = np.concatenate([ubu, inf, c.ravel(), inf, xu])
+        Pdata = qp.P_values(Hs, HN)
+        Adata = qp.A_values(A, B)
+        return {"F": F, "A": A, "B": B, "q": q, "lo": lo, "hi": hi, "P": Pdata, "Ax": Adata}
+
+    def _matrices(self, d):
+        P = self.qp.P_pattern.copy()
+        P.data = d["P"].copy()
+        Am = self.qp.A_pattern.copy()
+        Am.data = d["Ax"].copy()
+        return P, Am
+
+    def _kkt(self, s, theta, X, U, z, y, d) -> tuple[float, float, float, int]:
+        """Scaled KKT residual of the NLP at (z, y) with the linearisation ``d`` at z."""
+        qp, N = self.qp, self.horizon
+        P, Am = self._matrices(d)
+        grad = _sym_matvec(P, z) + d["q"]  # = ∇J(z): the curvature cancels at z = z̄
+        stat = grad + Am.T @ y
+        scale_d = 1.0 + max(np.abs(grad).max(initial=0.0), np.abs(y).max(initial=0.0))
+        r_stat = float(np.abs(stat).max(initial=0.0)) / scale_d
+        defect = d["F"] - X[1:]
+        r_dyn = float(np.abs(defect).max()) / (1.0 + float(np.abs(X).max()))
+        Az = Am @ z
+        lo, hi = d["lo"], d["hi"]
+        rows = np.r_[0 : qp.r_dyn, qp.r_lo : qp.m]  # inequality rows
+        Azr, lr, hr, yr = Az[rows], lo[rows], hi[rows], y[rows]
+        sc = 1.0 + np.abs(Azr)
+        with np.errstate(invalid="ignore"):
+            r_feas = max(float(np.max((lr - Azr) / sc, initial=0.0)),
+                         float(np.max((Azr - hr) / sc, initial=0.0)))
+            gap_lo = np.where(yr < 0, -yr * np.minimum(np.abs(Azr - lr), 1e6), 0.0)
+            gap_hi = np.where(yr > 0, yr * np.minimum(np.abs(hr - Azr), 1e6), 0.0)
+            # a nonzero multiplier on an unbounded side is a dual-sign violation
+            bad = np.where((yr < 0) & ~np.isfinite(lr), -yr, 0.0) + np.where(
+                (yr > 0) & ~np.isfinite(hr), yr, 0.0)
+        r_comp = max(float(gap_lo.max(initial=0.0)), float(gap_hi.max(initial=0.0)),
+                     float(bad.max(initial=0.0))) / scale_d
+        res = max(r_stat, r_dyn, r_feas, r_comp)
+        # weakly active inequalities
+        ytol = 1e-7 * scale_d
+        with np.errstate(invalid="ignore"):
+            at = (np.abs(Azr - lr) <= 1e-7 * sc) | (np.abs(Azr - hr) <= 1e-7 * sc)
+        eq = lr == hr
+        n_weak = int(np.count_nonzero(at & ~eq & (np.abs(yr) <= ytol)))
+        del N, s, theta, U
+        return res, r_stat, r_dyn, n_weak
+
+    def _qp_solve(self, d, z0, y0) -> tuple[Array, Array, str, int]:
+        if self._solver is None:
+            P, Am = self._matrices(d)
+            self._solver = self._osqp.OSQP()
+            self._solver.setup(P, d["q"], Am, d["lo"], d["hi"], **self.osqp_settings)
+        else:
+            self._solver.update(q=d["q"], l=d["lo"], u=d["hi"], Px=d["P"], Ax=d["Ax"])
+        self._solver.warm_start(x=z0, y=y0)
+        res = self._solver.solve()
+        st = str(res.info.status).lower()
+        z = np.array(res.x, dtype=float)
+        y = np.array(res.y, dtype=float)
+        if st != "solved" and "inaccurate" not in st:
+            return z, y, st, int(res.info.iter)
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(y))):
+            return z, y, "nonfinite", int(res.info.iter)
+        ref = self._refine(d, z, y)
+        if ref is not None:
+            z, y = ref
+        return z, y, "solved", int(res.info.iter)
+
+    def _refine(self, d, z, y) -> tuple[Array, Array] | None:
+        """Equality-constrained QP on the active set identified from (z, y)."""
+        P, Am = self._matrices(d)
+        lo, hi = d["lo"], d["hi"]
+        Az = Am @ z
+        ymax = 1.0 + np.abs(y).max(initial=0.0)
+        ytol = 1e-7 * ymax
+        ptol = 1e-6 * (1.0 + np.abs(Az))
+        eq = lo == hi
+        with np.errstate(invalid="ignore"):
+            low = eq | (y < -ytol) | ((np.abs(Az - lo) < ptol) & (y < 0))
+            up = ~eq & ((y > ytol) | ((np.abs(Az - hi) < ptol) & (y > 0)))
+        rows = np.flatnonzero(low | up)
+        b = np.where(low, lo, hi)[rows]
+        if not np.all(np.isfinite(b)):
+            return None
+        Pf = P + sp.triu(P, 1).T
+        Aa = Am[rows]
+        K = sp.bmat([[Pf, Aa.T], [Aa, None]], format="csc")
+        rhs = np.concatenate([-d["q"], b])
+        try:
+            sol = spla.splu(K).solve(rhs)
+        except RuntimeError:
+            return None
+        if not np.all(np.isfinite(sol)):
+            return None
+        n = self.qp.n
+        zr = sol[:n]
+        yr = np.zeros_like(y)
+        yr[rows] = sol[n:]
+        Azr = Am @ zr
+        tol = 1e-9 * (1.0 + np.abs(Azr))
+        with np.errstate(invalid="ignore"):
+            feas = np.all(Azr >= lo - tol) and np.all(Azr <= hi + tol)
+        sign_ok = np.all(yr[low & ~eq] <= 1e-9 * ymax) and np.all(yr[up] >= -1e-9 * ymax)
+        if not (feas and sign_ok):
+            return None
+        return zr, yr
+
+    def _merit(self, s, theta, X, U, sig, rho) -> tuple[float, float]:
+        v = theta.values
+        F = self.model.step(X[:-1], U) + v["c_f"]
+        cnorm = float(np.abs(F - X[1:]).sum())
+        return self._objective(s, theta, X, U, sig) + rho * cnorm, cnorm
+
+    def _sqp(self, kind, s, a, theta, init: _Guess, t0) -> NMPCSolution:
+        qp, N, nx = self.qp, self.horizon, self.nx
+        X, U, y = init.x.copy(), init.u.copy(), init.y.copy()
+        sig = self._min_slack(theta, X)
+        sig[0] = 0.0
+        z = qp.pack(X, U, sig)
+        rho = 0.0
+        qp_iters = 0
+        status, message = "max_iter", f"no convergence in {self.max_iter} SQP iterations"
+        res = float("inf")
+        n_weak = 0
+        it = 0
+        for it in range(self.max_iter + 1):  # noqa: B007 - `it` is reported
+            d = self._qp_data(s, theta, X, U, y, a)
+            if not (np.all(np.isfinite(d["P"])) and np.all(np.isfinite(d["Ax"]))
+                    and np.all(np.isfinite(d["q"]))):
+                status, message = "nonfinite", "the model or its derivatives returned NaN/inf"
+                break
+            res, _, _, n_weak = self._kkt(s, theta, X, U, z, y, d)
+            if res <= self.tol:
+                status, message = "optimal", ""
+                break
+            if it == self.max_iter:
+                break
+            zq, yq, st, nit = self._qp_solve(d, z, y)
+            qp_iters += nit
+            if st != "solved":
+                status, message = "qp_failed", f"OSQP returned {st!r} at SQP iteration {it}"
+                break
+            dz = zq - z
+            ydyn = yq[qp.r_dyn : qp.r_dyn + N * nx]
+            rho = max(rho, 1.1 * float(np.abs(ydyn).max(initial=0.0)) + 1e-8)
+            phi0, c0 = self._merit(s, theta, X, U, sig, rho)
+            grad = self._gradient_z(s, theta, X, U)
+            D = float(grad @ dz) - rho * c0
+            alpha = 1.0
+            accepted = False
+            noise = 1e-13 * (1.0 + abs(phi0))
+            while alpha >= 1e-8:
+                zt = z + alpha * dz
+                Xt, Ut, st_ = qp.unpack(zt, s)
+                phit, _ = self._merit(s, theta, Xt, Ut, st_, rho)
+                if np.isfinite(phit) and (
+                    phit <= phi0 + 1e-4 * alpha * min(D, 0.0) or abs(alpha * D) <= noise
+                ):
+                    accepted = True
+                    break
+                alpha *= 0.5
+            if not accepted:
+                status = "line_search_failed"
+                message = f"no acceptable step at SQP iteration {it} (D = {D:.3g})"
+                break
+            z = zt
+            y = y + alpha * (yq - y)
+            X, U, sig = qp.unpack(z, s)
+        X, U, sig = qp.unpack(z, s)
+        success = status == "optimal"
+        return self._package(kind, s, a, theta, X, U, sig, z, y, status, success, it, qp_iters,
+                             t0, res, n_weak, message)
+
+    def _package(self, kind, s, a, theta, X, U, sig, z, y, status, success, it, qp_iters, t0,
+                 res, n_weak, message) -> NMPCSolution:
+        qp, N, nx, nu = self.qp, self.horizon, self.nx, self.nu
+        v = theta.values
+        sig = sig.copy()
+        sig[0] = self._min_slack(theta, X[:1])[0]
+        yb_u = y[: qp.n_u].reshape(N, nu)
+        nu_lb = np.maximum(-yb_u, 0.0)
+        nu_ub = np.maximum(yb_u, 0.0)
+        zeta = np.zeros(nu)
+        if kind == "Q":
+            zeta = yb_u[0].copy()
+            nu_lb[0] = 0.0
+            nu_ub[0] = 0.0
+        mu_sigma = np.zeros((N + 1, nx))
+        mu_sigma[1:] = np.maximum(-y[qp.n_u : qp.n_b].reshape(N, nx), 0.0)
+        chi = -y[qp.r_dyn : qp.r_dyn + N * nx].reshape(N, nx)
+        mu_lb = np.zeros((N + 1, nx))
+        mu_ub = np.zeros((N + 1, nx))
+        mu_lb[1:] = np.maximum(-y[qp.r_lo : qp.r_lo + N * nx].reshape(N, nx), 0.0)
+        mu_ub[1:] = np.maximum(y[qp.r_up : qp.r_up + N * nx].reshape(N, nx), 0.0)
+        # stage 0 (x0 = s): closed form, μ = w where the bound is violated
+        with np.errstate(invalid="ignore"):
+            mu_lb[0] = np.where(v["x_l"] > s, self._wk[0], 0.0)
+            mu_ub[0] = np.where(s > v["x_u"], self._wk[0], 0.0)
+            mu_sigma[0] = np.where((v["x_l"] > s) | (s > v["x_u"]), 0.0, self._wk[0])
+            n_weak += int(np.count_nonzero((s == v["x_l"]) | (s == v["x_u"])))
+        value = self._objective(s, theta, X, U, sig) if success else float("nan")
+        u0 = U[0].copy() if success else np.full(nu, np.nan)
+        if success:
+            self._last = _Guess(X.copy(), U.copy(), y.copy())
+        sol = NMPCSolution(
+            kind, s.copy(), None if a is None else a.copy(), theta, value, u0, X, U, sig, chi,
+            mu_lb, mu_ub, nu_lb, nu_ub, zeta, mu_sigma, status, success, it, qp_iters,
+            time.perf_counter() - t0, res, n_weak, message,
+        )
+        object.__setattr__(sol, "_y", y.copy())
+        return sol
+
+    # ------------------------------------------------------------------ sensitivities
+    def gradient(
+        self, solution: NMPCSolution, *, allow_subgradient: bool = False
+    ) -> NMPCTheta:
+        """``∇θ Vθ(s)`` or ``∇θ Qθ(s, a)`` as ``∇θℒ`` at the primal-dual solution.
+
+        ``eq:NMPCVgradient`` / ``eq:NMPCQgradient``: the partial derivative of the
+        Lagrangian w.r.t. θ at the converged solution, e.g. ``∇_{H_l} = ½ Σ_k γᵏ z_k z_kᵀ``,
+        ``∇_{c_f} = Σ_k χ_{k+1}``, ``∇_{x_l} = Σ_k μ_lb,k``, ``∇_{x_u} = −Σ_k μ_ub,k``.
+
+        Returns
+        -------
+        NMPCTheta
+            Same ``learnable`` as the solution's θ; ``.flatten()`` is the learning vector.
+            (Its ``x_l``/``x_u`` entries are gradients, so the ``x_l ≤ x_u`` check of a θ
+            does not apply; it is skipped.)
+
+        Raises
+        ------
+        DifferentiationError
+            The solve failed, or (unless ``allow_subgradient``) a constraint is weakly
+            active, so that the value function is not differentiable.
+        """
+        if not isinstance(solution, NMPCSolution):
+            raise DifferentiationError("expected an NMPCSolution")
+        if not solution.success:
+            raise DifferentiationError(
+                f"cannot differentiate a failed solve (status {solution.status!r}); "
+                "its numbers are not an optimum"
+            )
+        if solution.n_weakly_active and not allow_subgradient:
+            raise DifferentiationError(
+                f"{solution.n_weakly_active} weakly active constraint(s): the value function "
+                "is not differentiable here; pass allow_subgradient=True to accept a subgradient"
+            )
+        N, g = self.horizon, self.gpow
+        s, X, U = solution.s, solution.x, solution.u
+        Z = np.hstack([X[:N], U])
+        gZ = g[:N, None] * Z
+        grads = {
+            "H_lam": 0.5 * np.outer(s, s), "h_lam": s.copy(), "c_lam": np.ones(()),
+            "H_Vf": 0.5 * g[N] * np.outer(X[N], X[N]), "h_Vf": g[N] * X[N],
+            "c_Vf": np.asarray(g[N]),
+            "H_l": 0.5 * (gZ.T @ Z), "h_l": gZ.sum(axis=0), "c_l": np.asarray(g[:N].sum()),
+            "c_f": solution.chi.sum(axis=0),
+            "x_l": solution.mu_lb.sum(axis=0), "x_u": -solution.mu_ub.sum(axis=0),
+        }
+        out = object.__new__(NMPCTheta)
+        vals = {k: _readonly(v) for k, v in grads.items()}
+        object.__setattr__(out, "nx", self.nx)
+        object.__setattr__(out, "nu", self.nu)
+        object.__setattr__(out, "values", vals)
+        object.__setattr__(out, "learnable", solution.theta.learnable)
+        return out
+
+
+# ---------------------------------------------------------------------------- tuning
+
+
+class TuningResult(NamedTuple):
+    """Result of :func:`economic_tuning`.
+
+    Attributes
+    ----------
+    theta : NMPCTheta
+        The initial parameters (``c_f = 0``, nominal bounds).
+    x_s, u_s : ndarray
+        The steady state the tuning is built around.
+    W : ndarray, shape (nz, nz)
+        ``½ ∇²(L + νᵀf)`` at the steady state (the economic Lagrangian Hessian, cost form
+        ``dzᵀ W dz``).
+    q : ndarray, shape (nz,)
+        Gradient of the rotated economic cost at the steady state, ``= μ_lb − μ_ub``.
+    H : ndarray, shape (nz, nz)
+        Positive definite tracking Hessian (``H_l``), ``2 (W + dW(dS) + Σ ρ_i e_i e_iᵀ)``.
+    P : ndarray, shape (nx, nx)
+        Terminal Hessian ``H_Vf``, twice the DARE solution of the tracking cost.
+    K : ndarray, shape (nu, nx)
+        The LQR gain of the tracking cost (``du = −K dx``).
+    dS : ndarray, shape (nx, nx)
+        Quadratic storage of the rotation, ``Λ(x) = pᵀdx + dxᵀ dS dx``.
+    p : ndarray, shape (nx,)
+        Linear storage ``−ν/γ``.
+    rho : ndarray
+        Weights on the strongly active bounds (one per active bound, in ``active`` order).
+    active : tuple of str
+        The active bounds, e.g. ``("lb:x[0]",)``.
+    min_eig : float
+        Smallest eigenvalue of ``H / 2``.
+    status : str
+        SDP status.
+    """
+
+    theta: NMPCTheta
+    x_s: Array
+    u_s: Array
+    W: Array
+    q: Array
+    H: Array
+    P: Array
+    K: Array
+    dS: Array
+    p: Array
+    rho: Array
+    active: tuple[str, ...]
+    min_eig: float
+    status: str
+
+
+def economic_tuning(
+    model: DiscreteModel,
+    steady: Any,
+    *,
+    cost_gradient: ArrayLike,
+    cost_hessian: ArrayLike,
+    gamma: float,
+    x_l: ArrayLike,
+    x_u: ArrayLike,
+    margin: float = 1e-6,
+    bound: float = 1e3,
+    solver: str | None = None,
+) -> TuningResult:
+    r"""Positive definite tracking θ locally equivalent to the economic NMPC (Zanon et al. 2016).
+
+    The economic-based tuning the paper initialises its ENMPC with. Around the (discounted)
+    economic optimal steady state ``w_s = (x_s, u_s)`` with multipliers ``ν`` (dynamics) and
+    ``μ`` (bounds), rotate the economic cost with the storage
+    ``Λ(x) = pᵀ(x − x_s) + (x − x_s)ᵀ dS (x − x_s)``, ``p = −ν/γ``:
+    ``L̄ = L + Λ(x) − γ Λ(f(x, u))`` (``eq:PiPreservation`` with ``Λ(s, a) = λ(s)``, as in
+    section "Economic Reward and NMPC Parametrization"). Its second-order expansion is
+
+    ``L̄ ≈ L(w_s) + qᵀdw + dwᵀ (W + dW(dS)) dw``,  ``q = ∇L + [f_xᵀ − I/γ; f_uᵀ] ν = μ_lb − μ_ub``,
+
+    ``W = ½∇²(L + νᵀf)`` and ``dW(dS) = −[[γAᵀdSA − dS, γAᵀdSB], [γBᵀdSA, γBᵀdSB]]``
+    (:func:`lqmpc.lqr.cost_rotation` with ``dR = 0``). On its own ``W + dW`` cannot be made
+    positive definite when the economic optimum sits on a bound (here ``X2 = 25``): the
+    curvature there comes from the active constraint. A weight ``ρ_i e_i e_iᵀ`` on every
+    strongly active bound direction leaves the locally optimal solution unchanged while the
+    bound stays active, so the SDP (cvxpy, Clarabel)
+
+    ``max t  s.t.  W + dW(dS) + Σ ρ_i e_i e_iᵀ ⪰ t I,  ρ ≥ 0,  ‖dS‖_F ≤ bound,  ρ_i ≤ bound``
+
+    gives the tracking Hessian ``H = 2(W + dW + Σρ_i e_i e_iᵀ)``. The a-dependent part ``dR`` of
+    :func:`lqmpc.lqr.rotation_lmi` is not used: it would shift Qθ by a term in ``a`` that
+    ``λθ(s)`` cannot undo, and it needs an LQR gain that the indefinite economic LQ problem
+    does not have. The terminal Hessian is twice the DARE solution of the tracking cost
+    (:func:`lqmpc.lqr.dlqr`). The initial θ is then (``dz = z − z_s``, ``dx = x − x_s``)
+
+    * ``lθ = ½ dzᵀ H dz + qᵀ dz + L(w_s)``,
+    * ``Vfθ = ½ dxᵀ P dx + q_xᵀ dx + L(w_s)/(1 − γ)`` (constant 0 for ``γ = 1``),
+    * ``λθ = −Λ(x)`` (so that Vθ approximates the *economic* value, ``V̄ = V̂ + Λ``),
+    * ``c_f = 0`` and the nominal bounds ``x_l, x_u``.
+
+    Parameters
+    ----------
+    model : DiscreteModel
+        The nominal model.
+    steady : SteadyState-like
+        Needs ``x, u, cost, nu, mu_lb, mu_ub, active_lb, active_ub`` (see
+        :func:`lqmpc.evaporator.optimal_steady_state`, which must use the same ``gamma``).
+    cost_gradient, cost_hessian : array_like
+        ``∇L`` and ``∇²L`` at the steady state.
+    gamma : float
+        Discount of the ENMPC.
+    x_l, x_u : array_like
+        Nominal state bounds (θ's initial ``x_l, x_u``).
+    margin : float
+        Required smallest eigenvalue of ``H/2``.
+    bound : float
+        Norm bound of the SDP variables.
+    solver : str, optional
+        cvxpy solver (default Clarabel).
+
+    Returns
+    -------
+    TuningResult
+
+    Raises
+    ------
+    InfeasibleError
+        The SDP finds no positive definite tracking cost (smallest eigenvalue ≤ margin).
+    """
+    from . import lqr
+
+    try:
+        import cvxpy as cp
+    except ImportError as exc:  # pragma: no cover
+        raise MissingDependencyError("economic_tuning needs `pip install cvxpy`") from exc
+    g = check_gamma(gamma)
+    nx, nu = int(model.nx), int(model.nu)
+    nz = nx + nu
+    xs = as_vector(steady.x, "steady.x", nx)
+    us = as_vector(steady.u, "steady.u", nu)
+    nu_s = as_vector(steady.nu, "steady.nu", nx)
+    mu_lb = as_vector(steady.mu_lb, "steady.mu_lb", nz)
+    mu_ub = as_vector(steady.mu_ub, "steady.mu_ub", nz)
+    gL = as_vector(cost_gradient, "cost_gradient", nz)
+    HL = as_matrix(cost_hessian, "cost_hessian", (nz, nz), symmetric=True)
+    _, A, B = model.linearize(xs[None, :], us[None, :])
+    A, B = np.asarray(A[0], dtype=float), np.asarray(B[0], dtype=float)
+    Hf = np.asarray(model.hessian_vector(xs[None, :], us[None, :], nu_s[None, :])[0])
+    W = 0.5 * (HL + Hf)
+    W = 0.5 * (W + W.T)
+    q = gL + np.concatenate([A.T @ nu_s - nu_s / g, B.T @ nu_s])
+    mismatch = float(np.abs(q - (mu_lb - mu_ub)).max())
+    if mismatch > 1e-6 * (1.0 + float(np.abs(gL).max())):
+        raise ParameterError(
+            "steady.nu, steady.mu_lb/mu_ub do not satisfy the stationarity condition of the "
+            f"steady state for gamma={g} (mismatch {mismatch:.3g}); compute the steady state "
+            "with the same gamma"
+        )
+    active = []
+    E = []
+    for side, flags in (("lb", steady.active_lb), ("ub", steady.active_ub)):
+        for i in np.flatnonzero(np.asarray(flags, dtype=bool)):
+            name = f"x[{i}]" if i < nx else f"u[{i - nx}]"
+            active.append(f"{side}:{name}")
+            e = np.zeros((nz, nz))
+            e[i, i] = 1.0
+            E.append(e)
+    dS = cp.Variable((nx, nx), symmetric=True)
+    t = cp.Variable()
+    rho = cp.Variable(len(E), nonneg=True) if E else None
+    rot = cp.bmat([
+        [dS - g * A.T @ dS @ A, -g * A.T @ dS @ B],
+        [-g * B.T @ dS @ A, -g * B.T @ dS @ B],
+    ])
+    Mexpr = W + rot
+    if E:
+        Mexpr = Mexpr + sum(rho[i] * E[i] for i in range(len(E)))
+    Mexpr = 0.5 * (Mexpr + Mexpr.T)
+    cons = [Mexpr - t * np.eye(nz) >> 0, cp.norm(dS, "fro") <= bound]
+    if E:
+        cons.append(rho <= bound)
+    prob = cp.Problem(cp.Maximize(t), cons)
+    name = "CLARABEL" if solver is None else str(solver).upper()
+    if name not in cp.installed_solvers():
+        raise OptionError(f"unknown solver {solver!r}; choose one of {cp.installed_solvers()}")
+    try:
+        prob.solve(solver=name)
+    except cp.error.SolverError as exc:
+        raise SolverError(f"{name} failed on the tuning SDP: {exc}") from exc
+    if dS.value is None:
+        raise InfeasibleError(f"the tuning SDP returned no solution (status {prob.status})")
+    dS_v = 0.5 * (dS.value + dS.value.T)
+    rho_v = np.maximum(np.asarray(rho.value), 0.0) if E else np.zeros(0)
+    Mv = W + lqr.cost_rotation(np.zeros((nu, nx)), dS_v, np.zeros((nu, nu)), A, B, gamma=g)
+    for i, e in enumerate(E):
+        Mv = Mv + rho_v[i] * e
+    Mv = 0.5 * (Mv + Mv.T)
+    min_eig = float(np.linalg.eigvalsh(Mv).min())
+    if min_eig <= margin:
+        raise InfeasibleError(
+            f"no positive definite tracking cost found: smallest eigenvalue {min_eig:.3g} ≤ "
+            f"margin {margin:g} (SDP status {prob.status})"
+        )
+    H = 2.0 * Mv
+    lq = lqr.dlqr(A, B, Mv[:nx, :nx], Mv[nx:, nx:], Mv[:nx, nx:], gamma=g)
+    P = 2.0 * lq.S
+    zs = np.concatenate([xs, us])
+    Ls = float(steady.cost)
+    Vs = Ls / (1.0 - g) if g < 1.0 else 0.0
+    p = -nu_s / g
+    qx = q[:nx]
+    theta = NMPCTheta.create(
+        nx, nu,
+        H_lam=-2.0 * dS_v,
+        h_lam=-p + 2.0 * dS_v @ xs,
+        c_lam=p @ xs - xs @ dS_v @ xs,
+        H_Vf=P,
+        h_Vf=qx - P @ xs,
+        c_Vf=0.5 * xs @ P @ xs - qx @ xs + Vs,
+        H_l=H,
+        h_l=q - H @ zs,
+        c_l=0.5 * zs @ H @ zs - q @ zs + Ls,
+        c_f=np.zeros(nx),
+        x_l=as_vector(x_l, "x_l", nx, finite=False),
+        x_u=as_vector(x_u, "x_u", nx, finite=False),
+    )
+    return TuningResult(theta, xs, us, W, q, H, P, lq.K, dS_v, p, rho_v, tuple(active),
+                        min_eig, str(prob.status))
