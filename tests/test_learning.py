@@ -386,7 +386,7 @@ def test_policy_fallback_when_v_solve_fails(monkeypatch):
     agent = QLearning(PaperLinearSystem(), mpc, th, rules.sgd(1e-6))
     agent.reset(seed=0)
     agent.run(2)
-    plan = agent._plan.copy()
+    plan = np.array(agent._plan.u)
     real = mpc.value
 
     def broken(s, theta, **kw):

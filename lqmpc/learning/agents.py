@@ -240,7 +240,7 @@ class _Agent:
         self.counters = Counters()
         self._explore_state: ExplorationState | None = None
         self._action: Array | None = None
-        self._plan: Array | None = None
+        self._plan: Array | MPCSolution | None = None
         self._plan_index = 0
         self._s: Array | None = None
         self.behaviour_mpc = mpc
@@ -265,13 +265,13 @@ class _Agent:
         flags = 0
         if sol is not None and _solution_ok(sol):
             u0 = sol.u0
-            self._plan = sol.u
+            self._plan = sol  # its input sequence is read only if a later solve fails
             self._plan_index = 1
         else:
             flags |= FLAG_FALLBACK
-            self.counters = self.counters._replace(
-                fallback_actions=self.counters.fallback_actions + 1
-            )
+            self._count(fallback_actions=1)
+            if isinstance(self._plan, MPCSolution):
+                self._plan = np.array(self._plan.u)
             if self._plan is not None and self._plan_index < self._plan.shape[0]:
                 u0 = self._plan[self._plan_index]
                 self._plan_index += 1
@@ -340,9 +340,19 @@ class _Agent:
         flags = FLAG_SUBGRADIENT if (sol.n_weakly_active or not sol.licq) else 0
         return g.flatten(), flags
 
+    @property
+    def counters(self) -> Counters:
+        """Event counts of the run so far."""
+        return Counters(**self._counts)
+
+    @counters.setter
+    def counters(self, value: Counters) -> None:
+        self._counts = dict(value._asdict())
+
     def _count(self, **inc: int) -> None:
-        c = self.counters
-        self.counters = c._replace(**{k: getattr(c, k) + v for k, v in inc.items()})
+        c = self._counts
+        for k, v in inc.items():
+            c[k] += v
 
     # -------------------------------------------------------------- running
     def step(self) -> StepRecord:  # pragma: no cover - abstract
@@ -386,7 +396,9 @@ class _Agent:
             "counters": self.counters,
             "explore_state": self._explore_state,
             "action": None if self._action is None else self._action.copy(),
-            "plan": None if self._plan is None else self._plan.copy(),
+            "plan": None if self._plan is None else np.array(
+                self._plan.u if isinstance(self._plan, MPCSolution) else self._plan
+            ),
             "plan_index": self._plan_index,
             "obs": None if self._s is None else self._s.copy(),
             "env": pickle.dumps(self.env),

@@ -229,7 +229,7 @@ def regularised_cholesky(
     Returns
     -------
     L : ndarray
-        Lower-triangular factor, ``L Lᵀ = H + τ I``.
+        Lower-triangular factor, ``L Lᵀ = H + τ I`` (Fortran-ordered, upper part zero).
     tau : float
         The shift used.
 
@@ -238,17 +238,35 @@ def regularised_cholesky(
     ParameterError
         ``H`` is not finite or no shift worked within ``max_tries``.
     """
+    H = np.asarray(H, dtype=float)
     if not np.all(np.isfinite(H)):
         raise ParameterError("the Hessian contains NaN or inf")
     dmin = float(np.min(np.diag(H))) if H.size else 1.0
     tau = 0.0 if dmin > 0 else -dmin + beta
-    eye = np.eye(H.shape[0])
+    diag = np.arange(H.shape[0])
     for _ in range(max_tries):
-        try:
-            return np.linalg.cholesky(H + tau * eye), tau
-        except np.linalg.LinAlgError:
-            tau = max(growth * tau, beta)
+        M = np.array(H, order="F")
+        M[diag, diag] += tau
+        c, info = _potrf(M, lower=1, clean=1, overwrite_a=1)
+        if info == 0:
+            return c, tau
+        tau = max(growth * tau, beta)
     raise ParameterError(f"could not make the Hessian positive definite in {max_tries} shifts")
+
+
+def _potrf(*args, **kwargs):
+    from scipy.linalg import lapack
+
+    return lapack.dpotrf(*args, **kwargs)
+
+
+def _potrs(L: Array, b: Array) -> Array:
+    from scipy.linalg import lapack
+
+    x, info = lapack.dpotrs(L, b, lower=1)
+    if info != 0:  # pragma: no cover - only for invalid arguments
+        raise ParameterError(f"LAPACK dpotrs failed (info={info})")
+    return x
 
 
 def newton(
@@ -304,25 +322,11 @@ def newton(
             # bias correction (as in Adam): the average of the samples seen so far
             H = Hbar / (1.0 - averaging ** (state.count + 1))
         L, tau = regularised_cholesky(H, beta=beta, growth=growth)
-        # solve (L Lᵀ) d = g with two triangular solves
-        y = _forward(L, updates)
-        d = _backward(L, y)
+        d = _potrs(L, updates)  # (L Lᵀ) d = g
         step = -_lr(learning_rate, state.count) * d
         return step, NewtonState(state.count + 1, Hbar if averaging > 0 else None, tau)
 
     return GradientTransformation(init, update)
-
-
-def _forward(L: Array, b: Array) -> Array:
-    import scipy.linalg as sla
-
-    return sla.solve_triangular(L, b, lower=True, check_finite=False)
-
-
-def _backward(L: Array, y: Array) -> Array:
-    import scipy.linalg as sla
-
-    return sla.solve_triangular(L.T, y, lower=False, check_finite=False)
 
 
 # ---------------------------------------------------------------------- safeguards

@@ -1,0 +1,293 @@
+"""Learning benchmark on mpcrl's linear example: steps per second and learning quality.
+
+Runs, on the same problem (mpcrl's formulation, ``lqmpc.examples.mpcrl_linear_mpc``), the same
+algorithm (second-order LSTD Q-learning, Newton step, α = 5e-2, one sample per update, no
+exploration), the same plant noise (seed 69 → env seed 228341314) and the same length (5000
+steps from x0 = [0, 0.15]):
+
+* lqmpc (``lqmpc.learning.lstd_q_learning``), with a breakdown of where the time goes
+  (QP solves vs gradient, learning rule, plant and bookkeeping);
+* mpcrl (optional ``bench`` extra: ``pip install mpcrl "casadi>=3.7,<3.8"``) with its default
+  solver (FATROP) and with qpOASES (its fastest option), the MPC built with csnlp from the facts
+  of ``/work/notes/mpcrl_example.md`` (no mpcrl code copied).
+
+It prints a table and writes ``bench_learning.json``, ``bench_learning.csv`` (timings) and
+``bench_learning_curves.csv`` (stage cost and TD error of each run) to ``--out``.
+
+Usage::
+
+    python benchmarks/bench_learning.py                # 5000 steps, all configurations
+    python benchmarks/bench_learning.py --steps 500 --mpcrl-steps 200 --no-mpcrl
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lqmpc.envs import PaperLinearSystem
+from lqmpc.examples import PAPER_A0, PAPER_B0, mpcrl_linear_mpc
+from lqmpc.learning import lstd_q_learning
+
+ENV_SEED = 228341314  # mpcrl: default_rng(69).integers(2**32)
+
+
+# ---------------------------------------------------------------------- lqmpc
+
+
+class _Timed:
+    """Wrap a callable and accumulate its wall time."""
+
+    def __init__(self, fn):
+        self.fn, self.t, self.n, self.backend = fn, 0.0, 0, 0.0
+
+    def __call__(self, *a, **k):
+        t0 = time.perf_counter()
+        try:
+            out = self.fn(*a, **k)
+        finally:
+            self.t += time.perf_counter() - t0
+            self.n += 1
+        self.backend += float(getattr(out, "solve_time", 0.0) or 0.0)
+        return out
+
+
+def run_lqmpc(steps: int, *, profile: bool) -> dict:
+    mpc, theta = mpcrl_linear_mpc()
+    env = PaperLinearSystem(cost="mpcrl")
+    agent = lstd_q_learning(env, mpc, theta, learning_rate=5e-2)
+    timers = {}
+    if profile:
+        for name in ("value", "action_value", "grad_theta"):
+            timers[name] = _Timed(getattr(mpc, name))
+            setattr(mpc, name, timers[name])
+        timers["env.step"] = _Timed(env.step)
+        env.step = timers["env.step"]
+        timers["rule.update"] = _Timed(agent.rule.update)
+        agent.rule = agent.rule._replace(update=timers["rule.update"])
+    agent.reset(seed=ENV_SEED)
+    t0 = time.perf_counter()
+    hist = agent.run(steps)
+    wall = time.perf_counter() - t0
+    out = {
+        "name": "lqmpc" + (" (profiled)" if profile else ""),
+        "steps": steps, "wall_s": wall, "us_per_step": 1e6 * wall / steps,
+        "steps_per_s": steps / wall, "costs": hist.costs, "td": hist.td_errors,
+        "failed_solves": agent.counters.failed_solves,
+    }
+    if profile:
+        parts = {f"mpc.{k}" if k in ("value", "action_value", "grad_theta") else k:
+                 1e6 * v.t / steps for k, v in timers.items()}
+        backend = 1e6 * (timers["value"].backend + timers["action_value"].backend) / steps
+        parts["  of which QP backend (DAQP) inside value + action_value"] = backend
+        parts["learning overhead (TD, unflatten, checks, history, exploration)"] = (
+            out["us_per_step"] - sum(v for k, v in parts.items() if not k.startswith("  "))
+        )
+        out["breakdown_us_per_step"] = parts
+    return out
+
+
+# ---------------------------------------------------------------------- mpcrl
+
+
+def _mpcrl_available() -> str | None:
+    try:
+        import casadi
+        import mpcrl  # noqa: F401
+    except ImportError as exc:
+        return f"mpcrl not installed ({exc}); pip install mpcrl 'casadi>=3.7,<3.8'"
+    if not casadi.__version__.startswith("3.7"):
+        return f"casadi {casadi.__version__}: mpcrl's FATROP fails with 3.8; pin casadi 3.7.x"
+    return None
+
+
+def _build_mpcrl_mpc(solver: str):
+    """mpcrl's linear-example MPC, written with csnlp from the facts of the notes."""
+    import casadi as cs
+    from csnlp import Nlp
+    from csnlp.wrappers import Mpc
+
+    N, gamma = 10, 0.9
+    w = np.array([[1e2], [1e2]])
+    x_lb_nom, x_ub_nom = np.array([[0.0], [-1.0]]), np.array([[1.0], [1.0]])
+    nlp = Nlp[cs.SX](sym_type="SX")
+    mpc = Mpc[cs.SX](nlp, prediction_horizon=N, shooting="multi")
+    # learnable parameters, in mpcrl's creation order
+    V0 = mpc.parameter("V0")
+    x_lb = mpc.parameter("x_lb", (2,))
+    x_ub = mpc.parameter("x_ub", (2,))
+    b = mpc.parameter("b", (2, 1))
+    f = mpc.parameter("f", (3, 1))
+    A = mpc.parameter("A", (2, 2))
+    B = mpc.parameter("B", (2, 1))
+    x, _ = mpc.state("x", 2, bound_initial=False)
+    u, _ = mpc.action("u", 1, lb=-1.0, ub=1.0)
+    sigma, _, _ = mpc.variable("s", (2, N), lb=0)
+    mpc.constraint("dyn", x[:, 1:], "==", A @ x[:, :-1] + B @ u + b)
+    mpc.constraint("x_lb", x_lb_nom + x_lb - sigma, "<=", x[:, 1:])
+    mpc.constraint("x_ub", x[:, 1:], "<=", x_ub_nom + x_ub + sigma)
+    S = _solve_dare(PAPER_A0, PAPER_B0, 0.5 * np.eye(2), 0.25 * np.eye(1))
+    gp = (gamma ** np.arange(N)).reshape(1, N)
+    J = V0 + cs.bilin(S, x[:, -1], x[:, -1])
+    J += cs.sum2(f.T @ cs.vertcat(x[:, :-1], u))
+    J += 0.5 * cs.sum2(gp * (cs.sum1(x[:, :-1] ** 2) + 0.5 * cs.sum1(u**2) + w.T @ sigma))
+    mpc.minimize(J)
+    if solver == "fatrop":
+        opts = {"expand": True, "print_time": False, "bound_consistency": True,
+                "calc_lam_x": True, "calc_lam_p": False,
+                "fatrop": {"max_iter": 500, "print_level": 0}}
+        mpc.init_solver(opts, solver="fatrop", type="nlp")
+    else:
+        opts = {"print_time": False, "printLevel": "none", "error_on_fail": False}
+        mpc.init_solver(opts, solver="qpoases", type="conic")
+    return mpc
+
+
+def _solve_dare(A, B, Q, R):
+    import scipy.linalg as sla
+
+    return sla.solve_discrete_are(A, B, Q, R)
+
+
+def run_mpcrl(steps: int, solver: str) -> dict:
+    import gymnasium as gym
+    from mpcrl import LearnableParameter, LearnableParametersDict, LstdQLearningAgent
+    from mpcrl.optim import NewtonMethod
+    from mpcrl.wrappers.envs import MonitorEpisodes
+
+    class CostAsReward(gym.Wrapper):
+        """mpcrl minimises the 'reward': hand it the stage cost L(s, a)."""
+
+        def step(self, action):
+            s, _, term, trunc, info = self.env.step(np.asarray(action, float).reshape(-1))
+            return s, info["cost"], term, trunc, info
+
+    mpc = _build_mpcrl_mpc(solver)
+    init = {"V0": 0.0, "x_lb": [0.0, 0.0], "x_ub": [1.0, 0.0], "b": [0.0, 0.0],
+            "f": [0.0, 0.0, 0.0], "A": PAPER_A0, "B": PAPER_B0}
+    pars = LearnableParametersDict(
+        LearnableParameter(name, mpc.parameters[name].shape,
+                           np.asarray(val, float).reshape(mpc.parameters[name].shape))
+        for name, val in init.items()
+    )
+    agent = LstdQLearningAgent(
+        mpc=mpc, learnable_parameters=pars, discount_factor=0.9, update_strategy=1,
+        optimizer=NewtonMethod(learning_rate=5e-2), hessian_type="approx",
+        record_td_errors=True, remove_bounds_on_initial_action=True,
+    )
+    env = MonitorEpisodes(gym.wrappers.TimeLimit(
+        CostAsReward(PaperLinearSystem(cost="mpcrl")), max_episode_steps=steps))
+    t0 = time.perf_counter()
+    agent.train(env=env, episodes=1, seed=69, raises=False)
+    wall = time.perf_counter() - t0
+    costs = np.asarray(env.rewards[0], float) if env.rewards else np.array([])
+    td = np.asarray(agent.td_errors, float).ravel()
+    return {
+        "name": f"mpcrl ({solver})", "steps": steps, "wall_s": wall,
+        "us_per_step": 1e6 * wall / steps, "steps_per_s": steps / wall, "costs": costs,
+        "td": td,
+        "failed_solves": int(np.count_nonzero(~np.isfinite(td))),
+        "final_theta": {k: np.asarray(v.value).ravel().tolist() for k, v in pars.items()},
+    }
+
+
+# ---------------------------------------------------------------------- main
+
+
+def _last_mean(costs, n=1000):
+    c = np.asarray(costs, float)
+    return float(c[-n:].mean()) if c.size else float("nan")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=int, default=5000, help="lqmpc steps (default 5000)")
+    p.add_argument("--mpcrl-steps", type=int, default=None,
+                   help="mpcrl steps (default: same as --steps)")
+    p.add_argument("--no-mpcrl", action="store_true", help="skip mpcrl")
+    p.add_argument("--repeat", type=int, default=3, help="timed lqmpc repeats (best kept)")
+    p.add_argument("--mpcrl-solvers", default="fatrop,qpoases")
+    p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
+    a = p.parse_args(argv)
+    a.out.mkdir(parents=True, exist_ok=True)
+    msteps = a.mpcrl_steps or a.steps
+    # timing: best of --repeat runs (the machine may be shared); the runs are deterministic
+    reps = [run_lqmpc(a.steps, profile=False) for _ in range(max(1, a.repeat))]
+    best = min(reps, key=lambda r: r["wall_s"])
+    best["repeats_us_per_step"] = [r["us_per_step"] for r in reps]
+    runs = [best, run_lqmpc(a.steps, profile=True)]
+    note = None
+    if not a.no_mpcrl:
+        note = _mpcrl_available()
+        if note is None:
+            for solver in a.mpcrl_solvers.split(","):
+                runs.append(run_mpcrl(msteps, solver.strip()))
+        else:
+            print("skipping mpcrl:", note)
+    ours = runs[0]
+    fastest_mpcrl = min((r for r in runs if r["name"].startswith("mpcrl")),
+                        key=lambda r: r["us_per_step"], default=None)
+    print(f"\n{'run':24s} {'steps':>6s} {'µs/step':>10s} {'steps/s':>9s} "
+          f"{'mean L last 1000':>17s} {'failed':>7s}")
+    for r in runs:
+        print(f"{r['name']:24s} {r['steps']:6d} {r['us_per_step']:10.1f} "
+              f"{r['steps_per_s']:9.1f} {_last_mean(r['costs']):17.4f} {r['failed_solves']:7d}")
+    ratios = {}
+    for r in runs:
+        if r["name"].startswith("mpcrl"):
+            ratios[r["name"]] = r["us_per_step"] / ours["us_per_step"]
+    if ratios:
+        print("\nspeed-up of lqmpc (µs/step of mpcrl / ours):",
+              ", ".join(f"{k}: {v:.0f}x" for k, v in ratios.items()))
+    bd = runs[1].get("breakdown_us_per_step", {})
+    if bd:
+        print("\nwhere lqmpc's time goes (µs per step, profiled run):")
+        for k, v in bd.items():
+            print(f"  {k:55s} {v:8.1f}")
+    summary = {
+        "machine": {"platform": platform.platform(), "python": platform.python_version(),
+                    "processor": platform.processor()},
+        "problem": "mpcrl linear example (lqmpc.examples.mpcrl_linear_mpc), LSTD Q-learning, "
+                   "Newton lr 5e-2, env seed 228341314, x0 = [0, 0.15]",
+        "mpcrl_note": note,
+        "runs": [{k: v for k, v in r.items() if k not in ("costs", "td")}
+                 | {"mean_stage_cost_last_1000": _last_mean(r["costs"]),
+                    "mean_stage_cost_all": float(np.mean(r["costs"])) if len(r["costs"])
+                    else None}
+                 for r in runs],
+        "speedup_vs_mpcrl": ratios,
+        "speedup_vs_fastest_mpcrl": (fastest_mpcrl["us_per_step"] / ours["us_per_step"]
+                                     if fastest_mpcrl else None),
+        "lqmpc_breakdown_us_per_step": bd,
+    }
+    (a.out / "bench_learning.json").write_text(json.dumps(summary, indent=2, default=float))
+    with open(a.out / "bench_learning.csv", "w", newline="") as fh:
+        wr = csv.writer(fh)
+        wr.writerow(["run", "steps", "wall_s", "us_per_step", "steps_per_s",
+                     "mean_stage_cost_last_1000", "failed_solves"])
+        for r in runs:
+            wr.writerow([r["name"], r["steps"], f"{r['wall_s']:.4f}", f"{r['us_per_step']:.2f}",
+                         f"{r['steps_per_s']:.2f}", f"{_last_mean(r['costs']):.6f}",
+                         r["failed_solves"]])
+    n = max(len(r["costs"]) for r in runs)
+    with open(a.out / "bench_learning_curves.csv", "w", newline="") as fh:
+        wr = csv.writer(fh)
+        wr.writerow(["step"] + [f"{r['name']} {q}" for r in runs for q in ("cost", "td")])
+        for k in range(n):
+            row = [k]
+            for r in runs:
+                for q in ("costs", "td"):
+                    row.append(f"{r[q][k]:.6g}" if k < len(r[q]) else "")
+            wr.writerow(row)
+    print(f"\nwrote {a.out}/bench_learning.json, .csv, _curves.csv")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
