@@ -176,8 +176,14 @@ def test_reproduction_shows_paper_behaviour_short(tmp_path):
 
 
 @pytest.mark.slow
-def test_reproduction_shows_paper_behaviour_default_length(tmp_path):
+def test_reproduction_shows_paper_behaviour_default_length(tmp_path, request):
+    """The README's main run (≈ 90 s on 2 cores): only with ``-m slow`` or LQMPC_SLOW=1."""
     from lqmpc.reproduce import DEFAULT_STEPS
+
+    if "slow" not in (request.config.getoption("markexpr") or "") and not os.environ.get(
+        "LQMPC_SLOW"
+    ):
+        pytest.skip("long reproduction run: select it with -m slow (or LQMPC_SLOW=1)")
 
     summary = reproduce_linear(LinearConfig(steps=DEFAULT_STEPS), tmp_path, progress=False,
                                jobs=2)
