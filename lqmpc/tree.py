@@ -49,9 +49,11 @@ Examples
 >>> mpc, theta = paper_tree_mpc()
 >>> theta.W
 array([0.33333333, 0.33333333, 0.33333333])
->>> sol = mpc.value([0.0, 0.15], theta)
+>>> sol = mpc.value([0.1, 0.15], theta)
 >>> sol.success, mpc.grad_theta(sol).flatten().shape == (theta.n_learnable,)
 (True, True)
+>>> float(theta.W @ mpc.scenario_costs(sol) - sol.value) == 0.0
+True
 """
 
 from __future__ import annotations
@@ -193,6 +195,10 @@ def _infer_ns(n_scenarios: int | None, given: Mapping[str, Any]) -> int:
     else:
         raise ParameterError("give n_scenarios, or one of W, logits, dA, dB, db")
     for name, k in found.items():
+        if k != ns and name in ("W", "logits") and n_scenarios is not None:
+            raise DimensionError(
+                f"{name} must have length {ns} (one entry per scenario); got {k}"
+            )
         if k != ns:
             what = "n_scenarios" if n_scenarios is not None else next(iter(found))
             raise DimensionError(
