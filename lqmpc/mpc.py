@@ -458,6 +458,15 @@ class LinearMPC:
                 if refined is not None:
                     z, y = refined
                 chk = _kkt_check(data, vec, builder, z, y, self.tol)
+                if chk[0] > self.tol and builder.n <= 2000:
+                    # last resort: an exact active-set solve of the same QP
+                    raw = backend.solve_exact(data, vec)
+                    if raw.status == "optimal":
+                        z, y = raw.z, raw.y
+                        refined = _refine(data, vec, builder, z, y, self.tol)
+                        if refined is not None:
+                            z, y = refined
+                        chk = _kkt_check(data, vec, builder, z, y, self.tol)
         res, n_weak, quad = chk
         success = res <= self.tol * 100
         licq = True

@@ -335,6 +335,55 @@ class CondensedBuilder(_Common):
         self.prestab = mpc.prestabilize
         self.n_in = (self.N - 1) * self.nu if self.prestab is not None else 0
         self.m = 2 * self.n_sigma + self.n_in
+        self._precompute()
+
+    def _precompute(self) -> None:
+        """Index maps that turn per-stage blocks into the condensed matrices in one take."""
+        nx, nu, N = self.nx, self.nu, self.N
+
+        def toeplitz(p, r, shift=0, diag_only=False):
+            # block (k, j) = T[k - j - shift] for k - j - shift >= 0 (diag_only: == 0), else
+            # the zero block T[N]; returns flat indices into T.reshape(-1), T: (N+1, p, r)
+            k = np.arange(N)[:, None, None, None]
+            j = np.arange(N)[None, :, None, None]
+            i = np.arange(p)[None, None, :, None]
+            l_ = np.arange(r)[None, None, None, :]
+            d = k - j - shift
+            if diag_only:  # block diagonal: block (k, k) = T[k]
+                blk = np.where(d == 0, k + 0 * j, N)
+            else:
+                blk = np.where(d >= 0, d, N)
+            idx = blk * p * r + i * r + l_
+            return idx.transpose(0, 2, 1, 3).reshape(N * p, N * r)
+
+        self._idx_M = toeplitz(nx, nx)
+        self._idx_G = toeplitz(nx, nu)
+        self._idx_R = toeplitz(nu, nu, diag_only=True)
+        # Sxu: rows x_k (block k-1), cols u_k (block k), k = 1..N-1, value g_k Hxu at T[k-1]
+        kk = np.arange(N)[:, None, None, None]
+        jj = np.arange(N)[None, :, None, None]
+        ii = np.arange(nx)[None, None, :, None]
+        ll = np.arange(nu)[None, None, None, :]
+        ok = (jj == kk + 1)
+        blk = np.where(ok, kk, N)
+        self._idx_S = (blk * nx * nu + ii * nu + ll).transpose(0, 2, 1, 3).reshape(
+            N * nx, N * nu)
+        self._has_w_quad = bool(self.n_sigma and np.any(self.w_quad))
+        self._zero_xx = np.zeros((1, nx, nx))
+        self._zero_xu = np.zeros((1, nx, nu))
+        self._zero_xu2 = np.zeros((2, nx, nu))
+        self._zero_uu = np.zeros((1, nu, nu))
+        self._rows_x = ((self.cstages[:, None] - 1) * nx + self.bi[None, :]).ravel()
+        ns = self.n_sigma
+        C = np.zeros((2 * ns, self.n))
+        C[:ns, self.n_u :] = np.eye(ns)
+        C[ns:, self.n_u :] = -np.eye(ns)
+        self._C_template = C
+        self._inf_s = np.full(ns, np.inf)
+        self._minf_s = np.full(ns, -np.inf)
+        lbu, ubu = self.input_bounds()
+        self._lb_template = np.concatenate([lbu, np.zeros(ns)])
+        self._ub_template = np.concatenate([ubu, np.full(ns, np.inf)])
 
     def gain(self, A: Array, B: Array) -> Array:
         """Prestabilising gain ``K`` (``u = −K x + v``): the user's, or the LQR gain of (A, B).
@@ -376,59 +425,56 @@ class CondensedBuilder(_Common):
             H_l, h_l, f = T.T @ H_l @ T, T.T @ h_l, T.T @ f
             M_orig = self.powers(A)[1]
             A = A - B @ K
-        Apow, M = self.powers(A)
-        Bd = np.kron(np.eye(N), B)
-        Gam = M @ Bd  # (N nx, N nu): x_{1..N} = Phi s + Gam U + cvec
+        g = self.gpow
+        Apow = np.empty((N + 1, nx, nx))
+        Apow[0] = np.eye(nx)
+        for k in range(1, N + 1):
+            Apow[k] = A @ Apow[k - 1]
+        Ta = np.concatenate((Apow[:N], self._zero_xx))  # padded: index N is a zero block
+        M = Ta.reshape(-1)[self._idx_M]  # block Toeplitz, block (k, j) = A^(k-j)
+        Tb = np.concatenate((Apow[:N] @ B, self._zero_xu))
+        Gam = Tb.reshape(-1)[self._idx_G]  # x_{1..N} = Phi s + Gam U + cvec
         Phi = Apow[1:].reshape(N * nx, nx)
         cvec = M @ np.tile(b, N)
-        g = self.gpow
         Hxx, Hxu, Huu = H_l[:nx, :nx], H_l[:nx, nx:], H_l[nx:, nx:]
-        # block-diagonal weights over x_1..x_N and u_0..u_{N-1}
-        Qx = np.zeros((N * nx, N * nx))
-        for k in range(1, N):
-            Qx[(k - 1) * nx : k * nx, (k - 1) * nx : k * nx] = g[k] * Hxx
-        Qx[(N - 1) * nx :, (N - 1) * nx :] = g[N] * v["H_Vf"]
-        Ru = np.kron(np.diag(g[:N]), Huu)
-        Sxu = np.zeros((N * nx, N * nu))  # x_k u_k cross terms, k = 1..N-1
-        for k in range(1, N):
-            Sxu[(k - 1) * nx : k * nx, k * nu : (k + 1) * nu] = g[k] * Hxu
+        # per-stage weights of x_1..x_N (batched), u_0..u_{N-1} and the x_k u_k cross terms
+        Qb = np.concatenate((g[1:N, None, None] * Hxx, (g[N] * v["H_Vf"])[None]))
+        QG = (Qb @ Gam.reshape(N, nx, self.n_u)).reshape(N * nx, self.n_u)
+        Ru = np.concatenate((g[:N, None, None] * Huu, self._zero_uu)).reshape(-1)[self._idx_R]
+        Sxu = np.concatenate((g[1:N, None, None] * Hxu, self._zero_xu2)).reshape(-1)[self._idx_S]
+        GS = Gam.T @ Sxu
+        Puu = Gam.T @ QG + GS + GS.T + Ru
+        Puu = 0.5 * (Puu + Puu.T)
         qx = np.empty(N * nx)
         qx[: (N - 1) * nx] = (g[1:N, None] * h_l[:nx] + self.disc_f[1:N, None] * f[:nx]).ravel()
         qx[(N - 1) * nx :] = g[N] * v["h_Vf"]
         qu = (g[:N, None] * h_l[nx:] + self.disc_f[:, None] * f[nx:]).ravel()
-        QG = Qx @ Gam
-        Puu = Gam.T @ QG + Gam.T @ Sxu + Sxu.T @ Gam + Ru
-        Puu = 0.5 * (Puu + Puu.T)
         n = self.n
         P = np.zeros((n, n))
         P[: self.n_u, : self.n_u] = Puu
-        if self.n_sigma:
+        if self._has_w_quad:
             P[self.n_u :, self.n_u :] = np.diag(self.w_quad)
         # q(s) = q0 + Qs s
-        E0 = np.zeros((N * nu, nx))
-        E0[:nu] = Hxu.T  # stage-0 cross term x0ᵀ Hxu u0
-        q_u0 = Gam.T @ (Qx @ cvec + qx) + Sxu.T @ cvec + qu
-        Qs_u = (QG + Sxu).T @ Phi + E0
-        q0 = np.concatenate([q_u0, self.w_lin])
-        Qs = np.vstack([Qs_u, np.zeros((self.n_sigma, nx))])
-        # general rows
+        Qc = (Qb @ cvec.reshape(N, nx, 1)).ravel()  # Qx @ cvec
+        Qs = np.zeros((n, nx))
+        Qs[: self.n_u] = (QG + Sxu).T @ Phi
+        Qs[:nu] += Hxu.T  # stage-0 cross term x0ᵀ Hxu u0
+        q0 = np.concatenate((Gam.T @ (Qc + qx) + Sxu.T @ cvec + qu, self.w_lin))
+        # general rows: x_k + σ_k ≥ lo, then x_k − σ_k ≤ hi, for the constrained stages
         lo, hi = self.bounds_offsets(theta)
-        rows_x = (self.cstages[:, None] - 1) * nx + self.bi[None, :]
-        rows_x = rows_x.ravel()
+        rows_x = self._rows_x
+        C = self._C_template.copy()
         Gc = Gam[rows_x]
-        Isig = np.eye(self.n_sigma)
-        C = np.vstack([np.hstack([Gc, Isig]), np.hstack([Gc, -Isig])])
-        Ls_half = -Phi[rows_x]
+        ns = self.n_sigma
+        C[:ns, : self.n_u] = Gc
+        C[ns : 2 * ns, : self.n_u] = Gc
         c_half = cvec[rows_x]
-        lo_t = np.tile(lo[self.bi], self.ncs)
-        hi_t = np.tile(hi[self.bi], self.ncs)
-        inf = np.full(self.n_sigma, np.inf)
-        l0 = np.concatenate([lo_t - c_half, -inf])
-        u0 = np.concatenate([inf, hi_t - c_half])
-        Ls = np.vstack([Ls_half, Ls_half])
-        lbu, ubu = self.input_bounds()
-        lb = np.concatenate([lbu, np.zeros(self.n_sigma)])
-        ub = np.concatenate([ubu, np.full(self.n_sigma, np.inf)])
+        l0 = np.concatenate((np.tile(lo[self.bi], self.ncs) - c_half, self._minf_s))
+        u0 = np.concatenate((self._inf_s, np.tile(hi[self.bi], self.ncs) - c_half))
+        Ls_half = -Phi[rows_x]
+        Ls = np.concatenate((Ls_half, Ls_half))
+        lb = self._lb_template.copy()
+        ub = self._ub_template.copy()
         LBs = None
         if K is not None:
             # u_k = −K x_k + v_k, k = 1..N−1, as rows; v_0 ∈ [u_lb + K s, u_ub + K s]
@@ -452,9 +498,10 @@ class CondensedBuilder(_Common):
             LBs[:nu] = K
         c0, cs, Css = self.value_constant(theta, H_l, h_l, f)
         # constant from the eliminated states: ½ X0ᵀQx X0 + qxᵀX0, X0 = Phi s + cvec
-        c0 += float(0.5 * cvec @ Qx @ cvec + qx @ cvec)
-        cs = cs + Phi.T @ (Qx @ cvec + qx)
-        Css = Css + Phi.T @ Qx @ Phi
+        c0 += float(0.5 * cvec @ Qc + qx @ cvec)
+        cs = cs + Phi.T @ (Qc + qx)
+        P3 = Apow[1:]
+        Css = Css + (P3.transpose(0, 2, 1) @ Qb @ P3).sum(axis=0)
         return QPData(
             P, C, q0, Qs, l0, u0, Ls, lb, ub, c0, cs, Css,
             {"M": M if M_orig is None else M_orig, "Gam": Gam, "Phi": Phi, "cvec": cvec,

@@ -28,6 +28,9 @@ DEFAULTS = {
     "max_iter": 4000,
     "verbose": False,
     "warm_starting": True,
+    # a fixed ρ-update interval: OSQP's automatic one is derived from measured times,
+    # which makes iterates (and so results) depend on machine load
+    "adaptive_rho_interval": 25,
     "check_termination": 5,
 }
 
@@ -86,6 +89,29 @@ class OsqpBackend:
         A.sort_indices()
         P.sort_indices()
         return P, A
+
+    def solve_exact(self, data, vec) -> RawResult:
+        """Last resort: DAQP's active-set solve on the dense form of the same QP."""
+        import daqp
+
+        P = data.P.toarray() if sp.issparse(data.P) else np.asarray(data.P)
+        if sp.issparse(data.P):
+            P = P + np.triu(P, 1).T
+        C = data.C.toarray() if sp.issparse(data.C) else np.asarray(data.C)
+        nb, n = self.builder.n_bounded, self.builder.n
+        # DAQP wants the simple bounds on the leading variables: all of z gets bounds
+        lo = np.concatenate([vec.lb, np.full(n - nb, -np.inf), vec.l])
+        hi = np.concatenate([vec.ub, np.full(n - nb, np.inf), vec.u])
+        sense = np.where(lo == hi, 5, 0).astype(np.int32)
+        t0 = time.perf_counter()
+        x, _f, flag, info = daqp.solve(P, vec.q, C, hi, lo, sense, eps_prox=-1.0,
+                                       iter_limit=10000)
+        lam = np.asarray(info["lam"], dtype=float)
+        y = np.concatenate([lam[:nb], lam[n:]])
+        status = "optimal" if flag > 0 else "failed"
+        return RawResult(np.asarray(x, dtype=float), y, status, int(info["iterations"]),
+                         time.perf_counter() - t0, f"DAQP fallback exitflag {flag}",
+                         exact=flag > 0)
 
     def solve_tight(self, data, vec) -> RawResult:
         """Re-solve to tight tolerances (the fallback when the active set was not found)."""
