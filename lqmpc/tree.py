@@ -724,8 +724,8 @@ class TreeMPC(LinearMPC):
         (worst-case penalty).
     **options
         Every keyword option of :class:`~lqmpc.LinearMPC` except ``prestabilize``.
-        ``form="auto"`` applies the nominal rule to the tree's sizes (condensed when the
-        tree has ``≤ 60`` input variables and ``≤ 200`` states).
+        ``form="auto"`` picks condensed when the tree has ``≤ 250`` input variables and
+        ``≤ 400`` predicted states (from the timings of ``benchmarks/bench_tree.py``).
     """
 
     def __init__(
@@ -758,7 +758,9 @@ class TreeMPC(LinearMPC):
         form = options.pop("form", "auto")
         if form == "auto":
             n_u = (self.robust_horizon + self.n_scenarios * (horizon - self.robust_horizon)) * nu
-            small = n_u <= 60 and self.n_scenarios * horizon * nx <= 200
+            # measured (benchmarks/bench_tree.py, N = 10): condensed/DAQP is 4-7x faster
+            # than sparse/OSQP up to N_s = 8 (233 variables); the nominal rule (60) is too low
+            small = n_u <= 250 and self.n_scenarios * horizon * nx <= 400
             form = "condensed" if small else "sparse"
         super().__init__(nx, nu, horizon, form=form, **options)
         self.nominal_builder = self.builder
