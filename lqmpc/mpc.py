@@ -322,6 +322,31 @@ class LinearMPC:
         self._sens_map: dict | None = None
         self._warned_cond = False
 
+    # ------------------------------------------------------------------ copies
+    def __getstate__(self) -> dict:
+        """Pickle the scheme without its solver workspaces and caches (rebuilt on use)."""
+        state = dict(self.__dict__)
+        state["_backends"] = {}
+        state["_cache"] = _Cache()
+        state["_sens_map"] = None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.builder.mpc = self
+        if self._sparse_ref is not None:
+            self._sparse_ref.mpc = self
+
+    def clone(self) -> LinearMPC:
+        """Return an independent scheme with the same options and fresh solver workspaces.
+
+        Useful when two θ are solved in alternation (e.g. batch Q-learning's behaviour θ and
+        learned θ̃), so that each keeps its own warm start and assembled QP.
+        """
+        import copy
+
+        return copy.deepcopy(self)
+
     # ------------------------------------------------------------------ θ helpers
     def default_theta(self, *, learnable: tuple[str, ...] = (), **fields: ArrayLike) -> Theta:
         """Return a θ for this scheme (zeros except the given fields)."""

@@ -403,6 +403,28 @@ def test_warm_and_cold_give_same_solution(states):
         assert abs(w.value - c.value) <= 1e-9 and np.allclose(w.u0, c.u0, atol=1e-9)
 
 
+def test_daqp_theta_update_without_state_rows():
+    """Regression: DAQP cannot update an empty constraint matrix (no bounded state)."""
+    mpc = LinearMPC(2, 1, 1, gamma=0.9, w=0.0)
+    th = Theta.create(2, 1, A=np.eye(2), B=[[0], [1]], H_l=np.eye(3), H_Vf=np.eye(2))
+    assert mpc.action_value([1, 0], [0.1], th).success
+    th2 = th.replace(A=1.1 * np.eye(2))
+    ref = LinearMPC(2, 1, 1, gamma=0.9, w=0.0).action_value([1, 0], [0.1], th2)
+    assert mpc.action_value([1, 0], [0.1], th2).value == pytest.approx(ref.value, abs=1e-12)
+
+
+def test_clone_and_pickle_after_solving():
+    import pickle
+
+    mpc, th = paper_linear_mpc()
+    s = np.array([0.2, -0.1])
+    v = mpc.value(s, th)
+    for other in (mpc.clone(), pickle.loads(pickle.dumps(mpc))):
+        w = other.value(s, th)
+        assert w.success and w.value == pytest.approx(v.value, abs=1e-12)
+        assert other._backends is not mpc._backends
+
+
 def test_no_constraints_and_long_horizon_sparse_default():
     mpc = LinearMPC(2, 1, 200)
     assert mpc.form == "sparse" and mpc.solver == "osqp"

@@ -64,7 +64,10 @@ class DaqpBackend:
             if flag < 0:
                 return self._fail(flag, t0)
         elif self._data_id != id(data):
-            self.model.update(H=data.P, f=vec.q, A=data.C, bupper=bu, blower=bl)
+            if data.C.shape[0]:
+                self.model.update(H=data.P, f=vec.q, A=data.C, bupper=bu, blower=bl)
+            else:  # DAQP cannot update an empty constraint matrix
+                self.model.update(H=data.P, f=vec.q, bupper=bu, blower=bl)
             self._data_id = id(data)
         else:
             self.model.update(f=vec.q, bupper=bu, blower=bl)
