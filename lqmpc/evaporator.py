@@ -339,20 +339,22 @@ class Evaporator:
         xdot = np.stack([(F1 * X1 - F2 * X2) / p.M, (F4 - F5) / p.C], axis=-1)
         if not jac:
             return xdot, None, None
-        # derivatives w.r.t. (X2, P2, P100, F200)
-        one = np.ones_like(X2 + P100 + F1)
-        zero = 0.0 * one
-        dT2 = [p.b * one, p.a * one, zero, zero]
-        dT100 = [zero, zero, p.f * one, zero]
-        dQ100 = [UA1 * (dT100[i] - dT2[i]) for i in range(4)]
-        dF4 = [(dQ100[i] - F1 * p.Cp * dT2[i]) / p.lam for i in range(4)]
-        dr = kappa / (F200 + kappa) ** 2
-        dQ200 = [zero, p.UA2 * p.d * r, zero, p.UA2 * (T3 - T200) * dr]
-        dF5 = [q / p.lam for q in dQ200]
-        dX2dot = [(dF4[i] * X2) / p.M for i in range(4)]  # -dF2 = dF4
-        dX2dot[0] = dX2dot[0] - F2 / p.M
-        dP2dot = [(dF4[i] - dF5[i]) / p.C for i in range(4)]
-        J = np.stack([np.stack(dX2dot, axis=-1), np.stack(dP2dot, axis=-1)], axis=-2)
+        # analytic derivatives w.r.t. (X2, P2, P100, F200):
+        # dF4 = (−(UA1 + F1 Cp) b, −(UA1 + F1 Cp) a, UA1 f, 0)/λ,
+        # dF5 = (0, UA2 d r, 0, UA2 (T3 − T200) r')/λ with r' = κ/(F200 + κ)²
+        J = np.zeros((*xdot.shape[:-1], 2, 4), dtype=xdot.dtype)
+        cT2 = -(UA1 + F1 * p.Cp) / p.lam
+        dF4 = (cT2 * p.b, cT2 * p.a, UA1 * p.f / p.lam)
+        dF5_P2 = p.UA2 * p.d * r / p.lam
+        dF5_F200 = p.UA2 * (T3 - T200) * kappa / (F200 + kappa) ** 2 / p.lam
+        xm = X2 / p.M
+        J[..., 0, 0] = dF4[0] * xm - F2 / p.M
+        J[..., 0, 1] = dF4[1] * xm
+        J[..., 0, 2] = dF4[2] * xm
+        J[..., 1, 0] = dF4[0] / p.C
+        J[..., 1, 1] = (dF4[1] - dF5_P2) / p.C
+        J[..., 1, 2] = dF4[2] / p.C
+        J[..., 1, 3] = -dF5_F200 / p.C
         return xdot, J[..., :2], J[..., 2:]
 
     # ------------------------------------------------------------------ discrete model
@@ -386,15 +388,15 @@ class Evaporator:
         dtype = np.result_type(x, u, dd, float)
         x = np.broadcast_to(x, (*shape, 2)).astype(dtype)
         u = np.broadcast_to(u, (*shape, 2)).astype(dtype)
-        E = np.zeros((2, 4))
-        E[:, 2:] = np.eye(2)
         S = np.zeros((*shape, 2, 4), dtype=dtype)
         S[..., :, :2] = np.eye(2)
         h = self.sample_time / self.substeps
 
         def stage(xs, Ss):
             f, Jx, Ju = self.rhs_jacobian(xs, u, dd)
-            return f, Jx @ Ss + Ju @ E
+            dk = Jx @ Ss
+            dk[..., 2:] += Ju
+            return f, dk
 
         for _ in range(self.substeps):
             k1, dk1 = stage(x, S)

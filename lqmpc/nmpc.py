@@ -579,7 +579,7 @@ _OSQP_DEFAULTS = {
     "eps_rel": 1e-9,
     "polishing": True,
     "polish_refine_iter": 5,
-    "max_iter": 20000,
+    "max_iter": 4000,
     "verbose": False,
     "warm_starting": True,
     "check_termination": 5,
@@ -990,18 +990,21 @@ class NonlinearMPC:
         else:
             self._solver.update(q=d["q"], l=d["lo"], u=d["hi"], Px=d["P"], Ax=d["Ax"])
         self._solver.warm_start(x=z0, y=y0)
-        res = self._solver.solve()
+        res = self._solver.solve(raise_error=False)
         st = str(res.info.status).lower()
         z = np.array(res.x, dtype=float)
         y = np.array(res.y, dtype=float)
-        if st != "solved" and "inaccurate" not in st:
-            return z, y, st, int(res.info.iter)
+        nit = int(res.info.iter)
         if not (np.all(np.isfinite(z)) and np.all(np.isfinite(y))):
-            return z, y, "nonfinite", int(res.info.iter)
+            return z, y, "nonfinite", nit
         ref = self._refine(d, z, y)
         if ref is not None:
-            z, y = ref
-        return z, y, "solved", int(res.info.iter)
+            # the refined point satisfies the QP's KKT conditions exactly on its active set and
+            # is primal and dual feasible: a certificate of optimality, whatever OSQP's status
+            return ref[0], ref[1], "solved", nit
+        if st != "solved":
+            return z, y, st, nit
+        return z, y, "solved", nit
 
     def _refine(self, d, z, y) -> tuple[Array, Array] | None:
         """Equality-constrained QP on the active set identified from (z, y)."""
@@ -1297,7 +1300,9 @@ def economic_tuning(
 
     * ``lθ = ½ dzᵀ H dz + qᵀ dz + L(w_s)``,
     * ``Vfθ = ½ dxᵀ P dx + q_xᵀ dx + L(w_s)/(1 − γ)`` (constant 0 for ``γ = 1``),
-    * ``λθ = −Λ(x)`` (so that Vθ approximates the *economic* value, ``V̄ = V̂ + Λ``),
+    * ``λθ = −Λ(x) − Σ_{state bounds} ρ_i (x_i − x_{s,i})²`` (so that Vθ approximates the
+      *economic* value, ``V̄ = V̂ + Λ``; the ρ-term of ``lθ`` at stage 0 is a constant of
+      the problem since ``x_0 = s``),
     * ``c_f = 0`` and the nominal bounds ``x_l, x_u``.
 
     Parameters
@@ -1411,11 +1416,16 @@ def economic_tuning(
     Vs = Ls / (1.0 - g) if g < 1.0 else 0.0
     p = -nu_s / g
     qx = q[:nx]
+    # λθ = −Λ(x) − Σ ρ_i dx_i² over the active *state* bounds: the ρ-term of lθ at stage 0
+    # (x0 = s fixed) is a constant of the problem; removing it keeps Vθ ≈ V̂ to second order
+    Dl = dS_v.copy()
+    for i, e in enumerate(E):
+        Dl = Dl + rho_v[i] * e[:nx, :nx]
     theta = NMPCTheta.create(
         nx, nu,
-        H_lam=-2.0 * dS_v,
-        h_lam=-p + 2.0 * dS_v @ xs,
-        c_lam=p @ xs - xs @ dS_v @ xs,
+        H_lam=-2.0 * Dl,
+        h_lam=-p + 2.0 * Dl @ xs,
+        c_lam=p @ xs - xs @ Dl @ xs,
         H_Vf=P,
         h_Vf=qx - P @ xs,
         c_Vf=0.5 * xs @ P @ xs - qx @ xs + Vs,

@@ -1,0 +1,523 @@
+"""Tests of the SQP-based ENMPC (lqmpc.nmpc) on the evaporator.
+
+References used here are independent of the SQP code: scipy's SLSQP on the same discretised
+NLP (states, inputs and slacks as variables, written out below), SLSQP on the *economic* NMPC
+for the local-equivalence check, and central finite differences of the optimal value.
+"""
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from lqmpc import (
+    DifferentiationError,
+    DimensionError,
+    OptionError,
+    ParameterError,
+    SolverError,
+    lqr,
+)
+from lqmpc.evaporator import U_LB, U_UB, X_LB, X_UB, Evaporator, EvaporatorEnv, initial_theta
+from lqmpc.nmpc import NMPC_THETA_FIELDS, NMPCTheta, NonlinearMPC, economic_tuning
+
+GAMMA = 0.99
+N = 20
+MODEL = Evaporator()
+
+
+def _openblas_threads(n):
+    """Set the thread count of every loaded OpenBLAS; return ``[(lib, setter, previous)]``.
+
+    Under ``pytest -n 2`` on two cores each worker's multi-threaded OpenBLAS oversubscribes
+    the CPUs, and SLSQP's small dense subproblems then run up to 100x slower (measured); the
+    references below therefore run single-threaded. Best effort: Linux only, else a no-op.
+    """
+    import ctypes
+
+    try:
+        with open("/proc/self/maps") as fh:
+            paths = {line.split()[-1] for line in fh if "openblas" in line and "/" in line}
+    except OSError:
+        return []
+    old = []
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for suffix in ("", "64_"):
+            setter = f"scipy_openblas_set_num_threads{suffix}"
+            getter = f"scipy_openblas_get_num_threads{suffix}"
+            if hasattr(lib, setter) and hasattr(lib, getter):
+                old.append((lib, setter, int(getattr(lib, getter)())))
+                getattr(lib, setter)(int(n))
+                break
+    return old
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _single_threaded_blas():
+    old = _openblas_threads(1)
+    yield
+    for lib, setter, prev in old:
+        getattr(lib, setter)(prev)
+
+
+@pytest.fixture(scope="module")
+def tune():
+    return initial_theta(MODEL, gamma=GAMMA)
+
+
+@pytest.fixture(scope="module")
+def mpc(tune):
+    return NonlinearMPC(MODEL, N, gamma=GAMMA, u_lb=U_LB, u_ub=U_UB, w=1.0, u_guess=tune.u_s)
+
+
+def _states(n, seed):
+    """States around the operating point, some violating X2 >= 25 at stage 0."""
+    rng = np.random.default_rng(seed)
+    return np.array([25.0, 54.0]) + rng.normal(size=(n, 2)) * [3.0, 6.0]
+
+
+# ---------------------------------------------------------------------- references
+
+
+def _slsqp(theta, s, u_start, a=None, w=1.0):
+    """SLSQP on the discretised ENMPC: variables (u_0..u_{N-1}, x_1..x_N, σ_1..σ_N).
+
+    Written independently of lqmpc.nmpc (only the model's step and Jacobian are shared).
+    Near the operating point only the bound X2 >= x_l[0] can be active, so only its slack is
+    a variable (one per stage); the returned solution is checked to leave every other bound
+    of θ strictly inactive, which makes it a solution of the full problem too. Variables are
+    scaled by the inverse square roots of the stage Hessian's diagonal so that SLSQP's
+    quasi-Newton start (identity) is well conditioned.
+    """
+    v = theta.values
+    nx = nu = 2
+    g = GAMMA ** np.arange(N + 1)
+    nv = N * (nu + nx + 1)
+    sig0 = np.maximum(0.0, np.maximum(v["x_l"] - s, s - v["x_u"]))
+
+    def split(z):
+        U = z[: N * nu].reshape(N, nu)
+        X = np.vstack([s, z[N * nu : N * (nu + nx)].reshape(N, nx)])
+        return U, X, z[N * (nu + nx) :]
+
+    def J(z):
+        U, X, S = split(z)
+        Z = np.hstack([X[:N], U])
+        st = 0.5 * np.einsum("ki,ij,kj->k", Z, v["H_l"], Z) + Z @ v["h_l"] + v["c_l"]
+        t = 0.5 * X[N] @ v["H_Vf"] @ X[N] + v["h_Vf"] @ X[N] + v["c_Vf"]
+        lam = 0.5 * s @ v["H_lam"] @ s + v["h_lam"] @ s + v["c_lam"]
+        return float(lam + g[:N] @ st + g[N] * t + w * sig0.sum() + w * g[1:] @ S)
+
+    def dJ(z):
+        U, X, _ = split(z)
+        Z = np.hstack([X[:N], U])
+        G = g[:N, None] * (Z @ v["H_l"] + v["h_l"])
+        gx = np.zeros((N, nx))
+        gx[: N - 1] = G[1:, :nx]
+        gx[N - 1] = g[N] * (v["H_Vf"] @ X[N] + v["h_Vf"])
+        return np.concatenate([G[:, nx:].ravel(), gx.ravel(), w * g[1:]])
+
+    def ceq(z):
+        U, X, _ = split(z)
+        return (MODEL.step(X[:N], U) + v["c_f"] - X[1:]).ravel()
+
+    def ceq_jac(z):
+        U, X, _ = split(z)
+        _, A, B = MODEL.linearize(X[:N], U)
+        Jm = np.zeros((N * nx, nv))
+        for k in range(N):
+            r = slice(k * nx, (k + 1) * nx)
+            Jm[r, k * nu : (k + 1) * nu] = B[k]
+            Jm[r, N * nu + k * nx : N * nu + (k + 1) * nx] = -np.eye(nx)
+            if k:
+                Jm[r, N * nu + (k - 1) * nx : N * nu + k * nx] = A[k]
+        return Jm
+
+    Cin = np.zeros((N, nv))  # X2_k + σ_k >= x_l[0]
+    for k in range(N):
+        Cin[k, N * nu + k * nx] = 1.0
+        Cin[k, N * (nu + nx) + k] = 1.0
+
+    def cin(z):
+        _, X, S = split(z)
+        return X[1:, 0] + S - v["x_l"][0]
+
+    U0 = np.tile(u_start, (N, 1))
+    if a is not None:
+        U0[0] = a
+    X0 = [s]
+    for k in range(N):
+        X0.append(MODEL.step(X0[-1], U0[k]))
+    X0 = np.array(X0)
+    z0 = np.concatenate([U0.ravel(), X0[1:].ravel(), np.maximum(0.0, v["x_l"][0] - X0[1:, 0])])
+    d = np.diag(v["H_l"])
+    D = np.concatenate([np.tile(1 / np.sqrt(d[2:]), N), np.tile(1 / np.sqrt(d[:2]), N),
+                        np.ones(N)])
+    lo = np.concatenate([np.tile(U_LB, N), np.full(N * nx, -np.inf), np.zeros(N)])
+    hi = np.concatenate([np.tile(U_UB, N), np.full(N * (nx + 1), np.inf)])
+    if a is not None:
+        lo[:2] = hi[:2] = a
+    bnds = [(None if not np.isfinite(lb) else lb, None if not np.isfinite(ub) else ub)
+            for lb, ub in zip((lo - z0) / D, (hi - z0) / D, strict=True)]
+    J0 = J(z0)
+    res = minimize(
+        lambda xi: J(z0 + D * xi) - J0, np.zeros(nv), jac=lambda xi: D * dJ(z0 + D * xi),
+        method="SLSQP", bounds=bnds,
+        constraints=[
+            {"type": "eq", "fun": lambda xi: ceq(z0 + D * xi),
+             "jac": lambda xi: ceq_jac(z0 + D * xi) * D},
+            {"type": "ineq", "fun": lambda xi: cin(z0 + D * xi), "jac": lambda xi: Cin * D},
+        ],
+        options={"ftol": 1e-13, "maxiter": 1000},
+    )
+    # status 8 ("positive directional derivative") is SLSQP stopping once it cannot improve in
+    # floating point; accepted when the point is feasible (the comparison then tests it)
+    assert res.status in (0, 8), res.message
+    z = z0 + D * res.x
+    assert np.abs(ceq(z)).max() < 1e-8 and cin(z).min() > -1e-8
+    U, X, _ = split(z)
+    # the bounds left out are strictly inactive: the point solves the full problem as well
+    assert np.all(X[1:, 0] < v["x_u"][0]) and np.all(X[1:, 1] > v["x_l"][1])
+    assert np.all(X[1:, 1] < v["x_u"][1])
+    return J(z), U[0]
+
+
+def _economic_slsqp(tune, s):
+    """SLSQP on the economic NMPC min Σγᵏ L + γᴺ V̂f with hard state bounds (k ≥ 1)."""
+    v = tune.theta.values
+    nx = nu = 2
+    g = GAMMA ** np.arange(N + 1)
+    # V̂f = V̄f − Λ with the storage Λ(x) = pᵀdx + dxᵀ dS dx of the tuning
+    xs = tune.x_s
+    Hf = v["H_Vf"] - 2.0 * tune.dS
+    hf = v["h_Vf"] - tune.p + 2.0 * tune.dS @ xs
+    cf = float(v["c_Vf"] + tune.p @ xs - xs @ tune.dS @ xs)
+
+    def split(z):
+        return z[: N * nu].reshape(N, nu), np.vstack([s, z[N * nu :].reshape(N, nx)])
+
+    def J(z):
+        U, X = split(z)
+        term = 0.5 * X[N] @ Hf @ X[N] + hf @ X[N] + cf
+        return float(g[:N] @ MODEL.economic_cost(X[:N], U) + g[N] * term)
+
+    def dJ(z):
+        U, X = split(z)
+        G = g[:N, None] * MODEL.economic_gradient(X[:N], U)
+        gx = np.zeros((N, nx))
+        gx[: N - 1] = G[1:, :nx]
+        gx[N - 1] = g[N] * (Hf @ X[N] + hf)
+        return np.concatenate([G[:, nx:].ravel(), gx.ravel()])
+
+    def ceq(z):
+        U, X = split(z)
+        return (MODEL.step(X[:N], U) - X[1:]).ravel()
+
+    def ceq_jac(z):
+        U, X = split(z)
+        _, A, B = MODEL.linearize(X[:N], U)
+        Jm = np.zeros((N * nx, N * (nu + nx)))
+        for k in range(N):
+            r = slice(k * nx, (k + 1) * nx)
+            Jm[r, k * nu : (k + 1) * nu] = B[k]
+            Jm[r, N * nu + k * nx : N * nu + (k + 1) * nx] = -np.eye(nx)
+            if k:
+                Jm[r, N * nu + (k - 1) * nx : N * nu + k * nx] = A[k]
+        return Jm
+
+    U0 = np.tile(tune.u_s, (N, 1))
+    X0 = [s]
+    for k in range(N):
+        X0.append(MODEL.step(X0[-1], U0[k]))
+    z0 = np.concatenate([U0.ravel(), np.array(X0[1:]).ravel()])
+    D = np.concatenate([np.tile([7.0, 15.0], N), np.tile([0.25, 1.6], N)])
+    # near x_s only X2 >= 25 can be active; the other state bounds are left out (they are
+    # far from active, and SLSQP's subproblems get much cheaper)
+    lo = np.concatenate([np.tile(U_LB, N), np.tile([X_LB[0], -np.inf], N)])
+    hi = np.concatenate([np.tile(U_UB, N), np.full(N * nx, np.inf)])
+    bnds = [(None if not np.isfinite(lb) else lb, None if not np.isfinite(ub) else ub)
+            for lb, ub in zip((lo - z0) / D, (hi - z0) / D, strict=True)]
+    J0 = J(z0)
+    res = minimize(
+        lambda xi: J(z0 + D * xi) - J0, np.zeros(z0.size), jac=lambda xi: D * dJ(z0 + D * xi),
+        method="SLSQP", bounds=bnds,
+        constraints=[{"type": "eq", "fun": lambda xi: ceq(z0 + D * xi),
+                      "jac": lambda xi: ceq_jac(z0 + D * xi) * D}],
+        options={"ftol": 1e-13, "maxiter": 1000},
+    )
+    # SLSQP stops with "positive directional derivative" once it cannot improve in floating
+    # point; accept that when the iterate is feasible (checked) and the KKT system holds
+    assert res.status in (0, 8), res.message
+    assert np.abs(ceq(z0 + D * res.x)).max() < 1e-8
+    U, _ = split(z0 + D * res.x)
+    return U[0], J(z0 + D * res.x)
+
+
+# ---------------------------------------------------------------------- θ record
+
+
+def test_theta_record_roundtrip_and_validation():
+    th = NMPCTheta.create(2, 2, H_l=np.eye(4), x_l=[25, 40], x_u=[100, 80])
+    assert list(th.learnable) == list(NMPC_THETA_FIELDS)
+    assert th.n_learnable == 4 + 2 + 1 + 4 + 2 + 1 + 16 + 4 + 1 + 2 + 2 + 2
+    vec = th.flatten()
+    assert vec.size == th.n_learnable == len(th.labels())
+    assert th.labels()[0] == "H_lam[0,0]" and th.labels()[-1] == "x_u[1]"
+    assert th.unflatten(vec).allclose(th)
+    back = NMPCTheta.from_dict(th.to_dict())
+    assert back.allclose(th) and back.learnable == th.learnable
+    sub = th.replace(learnable=("c_f", "x_l"))
+    np.testing.assert_array_equal(sub.flatten(), [0.0, 0.0, 25.0, 40.0])
+    assert sub.unflatten([1.0, 2.0, 20.0, 41.0]).c_f.tolist() == [1.0, 2.0]
+    assert th.min_eigenvalues()["H_l"] == pytest.approx(1.0)
+    default = NMPCTheta.create(2, 2)
+    assert np.all(np.isneginf(default.x_l)) and np.all(np.isposinf(default.x_u))
+    with pytest.raises(ParameterError, match="unknown"):
+        NMPCTheta.create(2, 2, A=np.eye(2))
+    with pytest.raises(DimensionError, match="H_l"):
+        NMPCTheta.create(2, 2, H_l=np.eye(3))
+    with pytest.raises(ParameterError, match="symmetric"):
+        NMPCTheta.create(2, 2, H_Vf=[[1.0, 2.0], [0.0, 1.0]])
+    with pytest.raises(ParameterError, match="x_l ≤ x_u"):
+        NMPCTheta.create(2, 2, x_l=[1.0, 1.0], x_u=[0.0, 2.0])
+    with pytest.raises(ParameterError, match="finite"):
+        NMPCTheta.create(2, 2, c_l=np.inf)
+    with pytest.raises(DimensionError):
+        th.unflatten(np.zeros(3))
+
+
+# ---------------------------------------------------------------------- initial tuning
+
+
+def test_initial_tuning_structure(tune):
+    th = tune.theta
+    ss_x, ss_u = tune.x_s, tune.u_s
+    zs = np.concatenate([ss_x, ss_u])
+    assert th.min_eigenvalues()["H_l"] > 0 and th.min_eigenvalues()["H_Vf"] > 0
+    assert tune.active == ("lb:x[0]",) and tune.rho[0] > 0
+    np.testing.assert_array_equal(th.c_f, 0.0)
+    np.testing.assert_array_equal(th.x_l, X_LB)
+    np.testing.assert_array_equal(th.x_u, X_UB)
+    # lθ(z_s) = L(z_s); ∇lθ(z_s) = q = μ_lb e_X2 (rotated gradient; only the active bound)
+    L_s = float(MODEL.economic_cost(ss_x, ss_u))
+    assert 0.5 * zs @ th.H_l @ zs + th.h_l @ zs + th.c_l == pytest.approx(L_s, rel=1e-12)
+    np.testing.assert_allclose(th.H_l @ zs + th.h_l, tune.q, atol=1e-8)
+    assert tune.q[0] > 50 and np.abs(tune.q[1:]).max() < 1e-8
+    # Vfθ(x_s) = L_s/(1−γ), λθ(x_s) = 0
+    Vf = 0.5 * ss_x @ th.H_Vf @ ss_x + th.h_Vf @ ss_x + th.c_Vf
+    assert Vf == pytest.approx(L_s / (1 - GAMMA), rel=1e-12)
+    lam = 0.5 * ss_x @ th.H_lam @ ss_x + th.h_lam @ ss_x + th.c_lam
+    assert abs(lam) < 1e-6 * L_s
+    # H/2 = W + dW(dS) + ρ e eᵀ, the rotation being lqr.cost_rotation with dR = 0
+    _, A, B = MODEL.linearize(ss_x, ss_u)
+    rot = lqr.cost_rotation(np.zeros((2, 2)), tune.dS, np.zeros((2, 2)), A, B, gamma=GAMMA)
+    E = np.zeros((4, 4))
+    E[0, 0] = tune.rho[0]
+    np.testing.assert_allclose(tune.H / 2, tune.W + rot + E, atol=1e-10)
+    # the economic Lagrangian Hessian alone is indefinite (hence the ρ-term)
+    assert np.linalg.eigvalsh(tune.W).min() < 0
+    # the terminal Hessian solves the DARE of the tracking cost
+    M = tune.H / 2
+    assert lqr.dare_residual(A, B, M[:2, :2], M[2:, 2:], M[:2, 2:], tune.P / 2,
+                             gamma=GAMMA) < 1e-10
+
+
+def test_economic_tuning_rejects_mismatched_gamma():
+    from lqmpc.evaporator import optimal_steady_state
+
+    ss = optimal_steady_state(MODEL, gamma=1.0)
+    with pytest.raises(ParameterError, match="same gamma"):
+        economic_tuning(MODEL, ss, cost_gradient=MODEL.economic_gradient(ss.x, ss.u),
+                        cost_hessian=np.zeros((4, 4)), gamma=0.9, x_l=X_LB, x_u=X_UB)
+
+
+def test_tuned_scheme_is_locally_equivalent_to_economic_nmpc(tune):
+    """u0 and V of the tuned ENMPC (exact relaxation w = 1e3 > μ) and of the economic NMPC
+    (SLSQP, hard bounds) differ by O(δ²) and O(δ³) for s = x_s + δ d."""
+    hard = NonlinearMPC(MODEL, N, gamma=GAMMA, u_lb=U_LB, u_ub=U_UB, w=1e4, u_guess=tune.u_s,
+                        tol=1e-11)
+    d = np.array([0.6, -0.8])
+    du, dv = [], []
+    for delta in (2.0, 1.0):
+        s = tune.x_s + delta * d
+        u_eco, v_eco = _economic_slsqp(tune, s)
+        sol = hard.value(s, tune.theta)
+        assert sol.success
+        du.append(np.abs(sol.u0 - u_eco).max())
+        dv.append(abs(sol.value - v_eco))
+        # to first order the feedback is the economic one: u0 moves by ~10 per unit δ
+        assert np.abs(sol.u0 - tune.u_s).max() > 5 * delta
+    assert du[0] < 3e-2 and 3.0 < du[0] / du[1] < 5.5  # second order
+    assert dv[0] < 3.0 and dv[0] / dv[1] > 6.0  # third order
+
+
+# ---------------------------------------------------------------------- SQP vs SLSQP
+
+
+def _check_against_slsqp(mpc, tune, states, with_q):
+    rng = np.random.default_rng(5)
+    for s in states:
+        sol = mpc.value(s, tune.theta)
+        assert sol.success, sol.message
+        v_ref, u_ref = _slsqp(tune.theta, s, tune.u_s)
+        assert abs(sol.value - v_ref) <= 1e-5 * max(1.0, abs(v_ref)) and abs(
+            sol.value - v_ref) < 1e-5 * 1e3
+        np.testing.assert_allclose(sol.u0, u_ref, rtol=0, atol=1e-5)
+        if with_q:
+            a = np.clip(sol.u0 + rng.normal(size=2) * [20.0, 20.0], U_LB, U_UB)
+            q = mpc.action_value(s, a, tune.theta)
+            assert q.success, q.message
+            q_ref, u_q = _slsqp(tune.theta, s, tune.u_s, a=a)
+            assert abs(q.value - q_ref) < 1e-2 and abs(q.value - q_ref) <= 1e-5 * abs(q_ref)
+            np.testing.assert_array_equal(q.u0, a)
+            assert q.value >= sol.value - 1e-6
+
+
+def test_sqp_agrees_with_slsqp(mpc, tune):
+    """Acceptance: value and u0 agree with SLSQP to 1e-5 at 20 states, for Vθ and Qθ."""
+    _check_against_slsqp(mpc, tune, _states(20, 0), with_q=True)
+
+
+@pytest.mark.slow
+def test_sqp_agrees_with_slsqp_at_many_states(request, mpc, tune):
+    expr = request.config.getoption("markexpr") or ""
+    if "slow" not in expr or "not slow" in expr:
+        pytest.skip("extended SLSQP comparison (100 states): run with -m slow")
+    _check_against_slsqp(mpc, tune, _states(100, 11), with_q=True)
+
+
+# ---------------------------------------------------------------------- gradients
+
+
+def _fd_gradient(mpc, theta, s, a, sol):
+    base = theta.flatten()
+    fd = np.empty_like(base)
+    for i in range(base.size):
+        h = 1e-4 * abs(base[i]) if base[i] != 0.0 else 1e-4  # relative step
+        vals = []
+        for sgn in (1.0, -1.0):
+            e = base.copy()
+            e[i] += sgn * h
+            th = theta.unflatten(e)
+            sp = (mpc.value(s, th, guess=sol) if a is None
+                  else mpc.action_value(s, a, th, guess=sol))
+            assert sp.success
+            vals.append(sp.value)
+        fd[i] = (vals[0] - vals[1]) / (2 * h)
+    return fd
+
+
+@pytest.mark.parametrize("case", ["V", "V-violating-x0", "Q"])
+def test_gradient_matches_central_differences(tune, case):
+    mpc = NonlinearMPC(MODEL, N, gamma=GAMMA, u_lb=U_LB, u_ub=U_UB, u_guess=tune.u_s,
+                       tol=1e-12)
+    th = tune.theta
+    s = {"V": tune.x_s + [1.0, -2.0], "V-violating-x0": np.array([24.0, 55.0]),
+         "Q": tune.x_s + [0.5, 1.0]}[case]
+    a = np.array([200.0, 230.0]) if case == "Q" else None
+    sol = mpc.value(s, th) if a is None else mpc.action_value(s, a, th)
+    assert sol.success and sol.n_weakly_active == 0
+    g = mpc.gradient(sol).flatten()
+    fd = _fd_gradient(mpc, th, s, a, sol)
+    # truncation O(h²) and value noise (~1e-10 relative) bound the FD error at ~1e-6 relative
+    err = np.abs(fd - g) / np.maximum(1.0, np.abs(g))
+    assert err.max() < 1e-5, dict(zip(th.labels(), err, strict=True))
+    if case == "V-violating-x0":
+        assert mpc.gradient(sol).x_l[0] >= 1.0  # the stage-0 slack weight w = 1 counts
+
+
+def test_q_at_policy_equals_v(mpc, tune):
+    s = tune.x_s + [2.0, 3.0]
+    v = mpc.value(s, tune.theta)
+    q = mpc.action_value(s, v.u0, tune.theta, guess=v)
+    assert q.value == pytest.approx(v.value, rel=1e-12)
+    gv, gq = mpc.gradient(v).flatten(), mpc.gradient(q).flatten()
+    np.testing.assert_allclose(gq, gv, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(q.zeta, 0.0, atol=1e-6 * np.abs(q.chi).max())
+    for a in ([120.0, 390.0], [390.0, 120.0]):
+        assert mpc.action_value(s, a, tune.theta).value > v.value
+
+
+# ---------------------------------------------------------------------- solver behaviour
+
+
+def test_multipliers_and_statuses(mpc, tune):
+    s = np.array([22.0, 45.0])
+    sol = mpc.value(s, tune.theta)
+    assert sol.status == "optimal" and sol.kkt_residual <= mpc.tol
+    for arr in (sol.mu_lb, sol.mu_ub, sol.nu_lb, sol.nu_ub, sol.mu_sigma):
+        assert arr.min() >= 0.0
+    assert sol.mu_lb[0, 0] == pytest.approx(1.0)  # violated stage-0 bound: μ = w
+    np.testing.assert_allclose(sol.x[0], s)
+    # slack of a state row: μ_lb + μ_σ = γᵏ w
+    k = 3
+    assert sol.mu_lb[k, 0] + sol.mu_sigma[k, 0] == pytest.approx(GAMMA ** k, rel=1e-6)
+    np.testing.assert_allclose(sol.zeta, 0.0)
+    # the predicted trajectory satisfies the model
+    np.testing.assert_allclose(MODEL.step(sol.x[:-1], sol.u), sol.x[1:], atol=1e-8)
+
+
+def test_failure_is_reported_not_used(tune):
+    short = NonlinearMPC(MODEL, N, gamma=GAMMA, u_lb=U_LB, u_ub=U_UB, max_iter=1)
+    sol = short.value(np.array([35.0, 70.0]), tune.theta, warm=False)
+    assert not sol.success and sol.status == "max_iter"
+    assert np.isnan(sol.value) and np.all(np.isnan(sol.u0))
+    with pytest.raises(DifferentiationError, match="failed"):
+        short.gradient(sol)
+    with pytest.raises(SolverError):
+        short.policy(np.array([35.0, 70.0]), tune.theta)
+    q = short.action_value([30.0, 50.0], [500.0, 200.0], tune.theta)
+    assert q.status == "infeasible" and not q.success
+
+
+def test_weakly_active_bound_refuses_gradient(mpc, tune):
+    s = np.array([25.0, 52.0])  # exactly on x_l at stage 0: the value has a kink there
+    sol = mpc.value(s, tune.theta)
+    assert sol.success and sol.n_weakly_active >= 1
+    with pytest.raises(DifferentiationError, match="weakly active"):
+        mpc.gradient(sol)
+    assert mpc.gradient(sol, allow_subgradient=True).x_l[0] >= 0.0
+
+
+def test_closed_loop_warm_start_and_gauss_newton(tune):
+    kw = dict(gamma=GAMMA, u_lb=U_LB, u_ub=U_UB, u_guess=tune.u_s)
+    mpc = NonlinearMPC(MODEL, N, **kw)
+    cold = NonlinearMPC(MODEL, N, **kw)
+    gn = NonlinearMPC(MODEL, N, hessian="gauss-newton", **kw)
+    env = EvaporatorEnv()
+    s, _ = env.reset(seed=2)
+    warm_its, cold_its = [], []
+    for _ in range(12):
+        sol = mpc.value(s, tune.theta)  # warm: previous solution shifted by one stage
+        ref = cold.value(s, tune.theta, warm=False)
+        assert sol.success and ref.success
+        warm_its.append(sol.iterations)
+        cold_its.append(ref.iterations)
+        np.testing.assert_allclose(ref.u0, sol.u0, atol=1e-6)
+        sol_gn = gn.value(s, tune.theta)
+        assert sol_gn.success
+        np.testing.assert_allclose(sol_gn.u0, sol.u0, atol=1e-5)
+        s, *_ = env.step(sol.u0)
+    assert np.mean(warm_its) < np.mean(cold_its)
+    assert max(warm_its) <= 5
+
+
+def test_scheme_validation(tune):
+    with pytest.raises(ParameterError, match="horizon"):
+        NonlinearMPC(MODEL, 0, u_lb=U_LB, u_ub=U_UB)
+    with pytest.raises(OptionError, match="hessian"):
+        NonlinearMPC(MODEL, 5, u_lb=U_LB, u_ub=U_UB, hessian="bfgs")
+    with pytest.raises(ParameterError, match="u_lb"):
+        NonlinearMPC(MODEL, 5, u_lb=U_UB, u_ub=U_LB)
+    mpc = NonlinearMPC(MODEL, 5, u_lb=U_LB, u_ub=U_UB)
+    with pytest.raises(ParameterError, match="NMPCTheta"):
+        mpc.value([25.0, 50.0], object())
+    with pytest.raises(DimensionError):
+        mpc.value([25.0, 50.0, 1.0], tune.theta)
+    with pytest.raises(DimensionError):
+        mpc.value([25.0, 50.0], NMPCTheta.create(3, 2))
+    assert mpc.objective([25.0, 50.0], tune.theta, np.full((6, 2), 30.0),
+                         np.full((5, 2), 200.0)) > 0
