@@ -39,14 +39,17 @@ operating point. :class:`EvaporatorParameters` therefore defaults to ``g = 90``.
 Discretisation
 --------------
 Time is in minutes (flows in kg/min, ``M`` in kg, ``C`` in kg/kPa). The sampling time is
-``Ts = 1 min``, the sample time of Amrit et al. and of Zanon et al. (TuneMPC integrates the
-ODE over ``tf = 1`` per MPC stage). The control model is the explicit classic Runge–Kutta
-(RK4) map over ``Ts`` with ``substeps`` equal sub-intervals (default 2) and the input and
-disturbance held constant over the interval (zero-order hold). The slowest and fastest
-linearised time constants near the steady state are about 18 min and 5 min, so two RK4
-substeps give a one-step error below ``1e-8`` against a tight adaptive reference
-(``tests/test_evaporator.py``). The *same* map is used by the plant
-(:class:`EvaporatorEnv`), so a noise-free plant coincides with the control model.
+``Ts = 1 min``: the TuneMPC implementation of Zanon et al.'s evaporator example integrates the
+ODE over ``tf = 1`` per MPC stage (Amrit et al. are reported to use a 1 min sample too; that
+was not checked against their paper here). The control model is the explicit classic
+Runge–Kutta (RK4) map over ``Ts`` with ``substeps`` equal sub-intervals (default 2), input
+and disturbance held constant over the interval (zero-order hold). At the optimal steady
+state the linearised time constants are about 4.4 min and 30 min. Against a tight adaptive
+reference (DOP853, tolerance 1e-13) the one-step error of the default map is about 1e-4 near
+the operating point and below 5e-3 anywhere in the state/input box (``substeps=4``: 4e-6 and
+2e-4); it is small next to the one-step effect of the plant's disturbances (≈0.5 in X2). The
+*same* map is used by the plant (:class:`EvaporatorEnv`), so a noise-free plant coincides
+with the control model exactly.
 
 Derivatives
 -----------
@@ -66,6 +69,15 @@ A new draw is made at every sampling instant and held over the interval (i.i.d. 
 Draws of the two non-negative quantities ``X1`` and ``F1`` are clipped at 0 (a 5σ event for
 ``X1``). The paper's sentence lists the feed flow as "F_2"; ``F2`` is the product flow,
 computed by the model, so the random flow is the feed flow ``F1``.
+
+The penalty weight w = 1
+------------------------
+The paper fixes ``w = 1`` for the ℓ1 relaxation of the state bounds, in the plant cost and in
+the ENMPC. At the optimal steady state the multiplier of ``X2 ≥ 25`` is ``μ ≈ 60.3``
+(:attr:`SteadyState.mu_lb`), so with ``w = 1`` the relaxation is far from exact: the optimal
+steady state of the *relaxed* economic problem is ``X2 ≈ 13.4`` at ``u = (100, 100)`` with
+``L ≈ 4998`` (versus 6210 with the bound enforced). A scheme or a plant cost with ``w = 1``
+therefore trades product quality for cost; keep this in mind when reading closed-loop results.
 """
 
 from __future__ import annotations

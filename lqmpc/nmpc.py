@@ -51,7 +51,9 @@ Signs follow :mod:`lqmpc.qp`: ``chi[k]`` multiplies ``f(x_k, u_k) + c_f − x_{k
 where ``x_0 = s``, in closed form), ``nu_lb, nu_ub ≥ 0`` the input bounds and ``zeta`` the
 embedding ``u_0 − a = 0``. :meth:`NonlinearMPC.gradient` is ``∇θℒ`` at the converged primal-dual
 solution (``eq:NMPCQgradient``, ``eq:NMPCVgradient``), e.g. ``∇_{c_f} = Σ_k χ_{k+1}``,
-``∇_{x_l} = Σ_k μ_lb,k``, ``∇_{H_l} = ½ Σ_k γᵏ z_k z_kᵀ``.
+``∇_{x_l} = Σ_k μ_lb,k``, ``∇_{H_l} = ½ Σ_k γᵏ z_k z_kᵀ``;
+:meth:`NonlinearMPC.policy_sensitivity` is ``∇θπθ`` (``eq:dpolicy_dtheta``) from the KKT
+system on the strongly active set with the exact (unconvexified) Lagrangian Hessian.
 """
 
 from __future__ import annotations
@@ -1173,18 +1175,7 @@ class NonlinearMPC:
             The solve failed, or (unless ``allow_subgradient``) a constraint is weakly
             active, so that the value function is not differentiable.
         """
-        if not isinstance(solution, NMPCSolution):
-            raise DifferentiationError("expected an NMPCSolution")
-        if not solution.success:
-            raise DifferentiationError(
-                f"cannot differentiate a failed solve (status {solution.status!r}); "
-                "its numbers are not an optimum"
-            )
-        if solution.n_weakly_active and not allow_subgradient:
-            raise DifferentiationError(
-                f"{solution.n_weakly_active} weakly active constraint(s): the value function "
-                "is not differentiable here; pass allow_subgradient=True to accept a subgradient"
-            )
+        _check_differentiable(solution, allow_subgradient)
         N, g = self.horizon, self.gpow
         s, X, U = solution.s, solution.x, solution.u
         Z = np.hstack([X[:N], U])
@@ -1204,6 +1195,118 @@ class NonlinearMPC:
         object.__setattr__(out, "values", vals)
         object.__setattr__(out, "learnable", solution.theta.learnable)
         return out
+
+    def policy_sensitivity(
+        self, solution: NMPCSolution, *, allow_subgradient: bool = False
+    ) -> Array:
+        r"""∇θ πθ(s), shape ``(theta.n_learnable, nu)`` (``eq:dpolicy_dtheta``).
+
+        Differentiates the KKT conditions of Vθ(s) on the strongly active set at the
+        converged primal-dual solution, ``K [dz; dy] = −[∂θ ∇_z ℒ; ∂θ (A_a z − b_a)]``, with the
+        *exact* Lagrangian Hessian (``γᵏ H_l + ∇²(χᵀf)``, not convexified) and returns the rows
+        ``∂u0/∂θ`` for the learnable entries (a symmetric entry ``H[i, j]`` is the direction
+        ``½(E_ij + E_ji)``, as in :meth:`NMPCTheta.unflatten`).
+
+        Raises
+        ------
+        DifferentiationError
+            Not a converged Vθ solution, a weakly active constraint (unless
+            ``allow_subgradient``), or a singular KKT matrix (LICQ or second-order
+            sufficient conditions fail).
+        """
+        _check_differentiable(solution, allow_subgradient)
+        if solution.kind != "V":
+            raise DifferentiationError("policy_sensitivity needs a Vθ(s) solution (kind 'V')")
+        qp, N, nx, nu, g = self.qp, self.horizon, self.nx, self.nu, self.gpow
+        th = solution.theta
+        v = th.values
+        s, X, U = solution.s, solution.x, solution.u
+        y = solution._y  # type: ignore[attr-defined]
+        d = self._qp_data(s, th, X, U, y, None)
+        Hs = g[:N, None, None] * v["H_l"] + np.asarray(
+            self.model.hessian_vector(X[:N], U, solution.chi), dtype=float)
+        P = qp.P_pattern.copy()
+        P.data = qp.P_values(Hs, g[N] * v["H_Vf"])
+        Pf = P + sp.triu(P, 1).T
+        Am = qp.A_pattern.copy()
+        Am.data = d["Ax"]
+        lo, hi = d["lo"], d["hi"]
+        ytol = 1e-7 * (1.0 + np.abs(y).max(initial=0.0))
+        eq = lo == hi
+        rows = np.flatnonzero(eq | (np.abs(y) > ytol))
+        Aa = Am.tocsr()[rows]
+        K = sp.bmat([[Pf, Aa.T], [Aa, None]], format="csc")
+        # right-hand side: one column per learnable entry of θ
+        labels = []
+        for name in th.learnable:
+            shape = v[name].shape
+            labels.extend((name, idx) for idx in (np.ndindex(shape) if shape else [()]))
+        n, na = qp.n, rows.size
+        T = np.zeros((n, len(labels)))
+        Db = np.zeros((self.qp.m, len(labels)))
+        Z = np.hstack([X[:N], U])
+
+        def put_stage(col, k, vec):  # vec: derivative of ∇_{z_k} (length nx + nu)
+            if k >= 1:
+                T[qp.ixk(k) : qp.ixk(k) + nx, col] += vec[:nx]
+            T[qp.iu(k) : qp.iu(k) + nu, col] += vec[nx:]
+
+        lo_rows = qp.r_lo + np.arange(N * nx).reshape(N, nx)
+        up_rows = qp.r_up + np.arange(N * nx).reshape(N, nx)
+        for col, (name, idx) in enumerate(labels):
+            if name in ("H_l", "h_l"):
+                for k in range(N):
+                    if name == "H_l":
+                        i, j = idx
+                        vec = np.zeros(nx + nu)
+                        vec[i] += 0.5 * Z[k, j]
+                        vec[j] += 0.5 * Z[k, i]
+                    else:
+                        vec = np.zeros(nx + nu)
+                        vec[idx[0]] = 1.0
+                    put_stage(col, k, g[k] * vec)
+            elif name in ("H_Vf", "h_Vf"):
+                vec = np.zeros(nx)
+                if name == "H_Vf":
+                    i, j = idx
+                    vec[i] += 0.5 * X[N, j]
+                    vec[j] += 0.5 * X[N, i]
+                else:
+                    vec[idx[0]] = 1.0
+                T[qp.ixk(N) : qp.ixk(N) + nx, col] += g[N] * vec
+            elif name == "c_f":
+                Db[qp.r_dyn + np.arange(N) * nx + idx[0], col] = 1.0
+            elif name == "x_l":
+                Db[lo_rows[:, idx[0]], col] = 1.0
+            elif name == "x_u":
+                Db[up_rows[:, idx[0]], col] = 1.0
+        rhs = -np.vstack([T, -Db[rows]])
+        try:
+            sol = spla.splu(K).solve(rhs)
+        except RuntimeError as exc:
+            raise DifferentiationError(
+                "the KKT matrix on the active set is singular (LICQ or second-order "
+                "sufficient conditions fail); ∇θπθ is not defined here"
+            ) from exc
+        if not np.all(np.isfinite(sol)):
+            raise DifferentiationError("the KKT solve for ∇θπθ returned non-finite values")
+        del na
+        return sol[:nu].T.copy()
+
+
+def _check_differentiable(solution: NMPCSolution, allow_subgradient: bool) -> None:
+    if not isinstance(solution, NMPCSolution):
+        raise DifferentiationError("expected an NMPCSolution")
+    if not solution.success:
+        raise DifferentiationError(
+            f"cannot differentiate a failed solve (status {solution.status!r}); "
+            "its numbers are not an optimum"
+        )
+    if solution.n_weakly_active and not allow_subgradient:
+        raise DifferentiationError(
+            f"{solution.n_weakly_active} weakly active constraint(s): the value function "
+            "is not differentiable here; pass allow_subgradient=True to accept a subgradient"
+        )
 
 
 # ---------------------------------------------------------------------------- tuning

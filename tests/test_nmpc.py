@@ -429,6 +429,37 @@ def test_gradient_matches_central_differences(tune, case):
         assert mpc.gradient(sol).x_l[0] >= 1.0  # the stage-0 slack weight w = 1 counts
 
 
+def test_policy_sensitivity_matches_central_differences(tune):
+    mpc = NonlinearMPC(MODEL, N, gamma=GAMMA, u_lb=U_LB, u_ub=U_UB, u_guess=tune.u_s,
+                       tol=1e-12)
+    th = tune.theta
+    s = np.array([24.0, 55.0])
+    sol = mpc.value(s, th)
+    S = mpc.policy_sensitivity(sol)
+    assert S.shape == (th.n_learnable, 2)
+    base = th.flatten()
+    fd = np.empty_like(S)
+    for i in range(base.size):
+        h = 1e-4 * abs(base[i]) if base[i] != 0.0 else 1e-4
+        us = []
+        for sgn in (1.0, -1.0):
+            e = base.copy()
+            e[i] += sgn * h
+            sp = mpc.value(s, th.unflatten(e), guess=sol)
+            assert sp.success
+            us.append(sp.u0)
+        fd[i] = (us[0] - us[1]) / (2 * h)
+    err = np.abs(fd - S) / np.maximum(1.0, np.abs(S))
+    assert err.max() < 1e-5, dict(zip(th.labels(), err.max(axis=1), strict=True))
+    # λθ and the constants do not move the policy
+    for name in ("H_lam", "h_lam", "c_lam", "c_l", "c_Vf"):
+        rows = [i for i, lab in enumerate(th.labels()) if lab.split("[")[0] == name]
+        np.testing.assert_array_equal(S[rows], 0.0)
+    q = mpc.action_value(s, sol.u0, th)
+    with pytest.raises(DifferentiationError, match="kind 'V'"):
+        mpc.policy_sensitivity(q)
+
+
 def test_q_at_policy_equals_v(mpc, tune):
     s = tune.x_s + [2.0, 3.0]
     v = mpc.value(s, tune.theta)
