@@ -367,7 +367,8 @@ class LinearMPC:
         if c.theta is theta:
             return c.data
         if c.theta is not None and all(
-            np.array_equal(c.theta.values[k], theta.values[k]) for k in THETA_FIELDS
+            a is b or np.array_equal(a, b)
+            for a, b in ((c.theta.values[k], theta.values[k]) for k in THETA_FIELDS)
         ):
             c.theta = theta
             return c.data
@@ -469,6 +470,14 @@ class LinearMPC:
         # an active-set backend's point is exact unless its check says otherwise; other
         # backends' iterates are only close to the active-set point, so always refine
         exact = raw.exact
+        if exact and chk[0] > 1e-11 and warm:
+            # an active-set solve that is not exact was misled by its warm start (DAQP's
+            # proximal iterations after a θ update): a cold solve is cheaper than a repair
+            cold = backend.solve(data, vec, False)
+            if cold.status == "optimal":
+                chk_cold = _kkt_check(data, vec, builder, cold.z, cold.y, self.tol)
+                if chk_cold[0] < chk[0]:
+                    raw, z, y, chk = cold, cold.z, cold.y, chk_cold
         if self.refine and (chk[0] > 1e-11 or not exact):
             # not exact: re-solve the KKT system on the identified (repaired) active set
             refined = _refine(data, vec, builder, z, y, self.tol)
@@ -803,7 +812,7 @@ def _active_sets(vec, data, builder, z, y, tol):
     return act_b, act_g, n_weak
 
 
-def _refine(data, vec, builder, z, y, tol, max_repairs: int = 40):
+def _refine(data, vec, builder, z, y, tol, max_repairs: int = 8):
     """Exact primal-dual solution on an active set identified from ``(z, y)``; None on failure.
 
     The starting working set is read from the duals' signs (and the primal at its bound).

@@ -200,7 +200,11 @@ class Theta:
         Symmetric fields are symmetrised (½(M + Mᵀ)) so that a gradient step, which is
         symmetric up to rounding, keeps them exactly symmetric.
         """
-        vec = as_vector(vector, "vector", self.n_learnable, context="(Theta.n_learnable)")
+        vec = np.array(vector, dtype=float)  # one copy; the fields are read-only views of it
+        if vec.shape != (self.n_learnable,) or not np.isfinite(vec).all():
+            vec = as_vector(vec, "vector", self.n_learnable, context="(Theta.n_learnable)")
+            vec = vec.copy()
+        vec.setflags(write=False)
         values = dict(self.values)
         i = 0
         for k in self.learnable:
@@ -208,8 +212,8 @@ class Theta:
             n = self.values[k].size
             arr = vec[i : i + n].reshape(shape)
             if k in _SYMMETRIC:
-                arr = 0.5 * (arr + arr.T)
-            values[k] = _readonly(arr)
+                arr = _readonly(0.5 * (arr + arr.T))
+            values[k] = arr
             i += n
         return Theta(self.nx, self.nu, values, self.learnable)
 
