@@ -428,6 +428,17 @@ class Evaporator:
         ``w = (x, u)``, column ``j`` is ``Im(λᵀ ∂F/∂w (w + i ε e_j)) / ε`` for ``ε = 1e-30``,
         exact to rounding. The result is symmetrised.
         """
+        return self.linearize_hessian(x, u, lam, d)[3]
+
+    def linearize_hessian(
+        self, x: ArrayLike, u: ArrayLike, lam: ArrayLike, d: ArrayLike | None = None
+    ) -> tuple[Array, Array, Array, Array]:
+        """Return ``(F, ∂F/∂x, ∂F/∂u, ∇²(λᵀF))`` from one complex-step evaluation.
+
+        The real parts of the complex-step evaluation are the exact real values (the
+        perturbation ``1e-30`` vanishes in rounding), so this costs one call instead of
+        :meth:`linearize` plus :meth:`hessian_vector`.
+        """
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
         lam = np.asarray(lam, dtype=float)
@@ -439,10 +450,11 @@ class Evaporator:
         wc = np.broadcast_to(w[..., None, :], (*shape, 4, 4)).astype(complex)
         wc = wc + 1j * eps * np.eye(4)
         dd = None if d is None else np.asarray(d, dtype=float)[..., None, :]
-        _, A, B = self.linearize(wc[..., :2], wc[..., 2:], dd)
+        Fc, A, B = self.linearize(wc[..., :2], wc[..., 2:], dd)
         J = np.concatenate([A, B], axis=-1)  # (..., 4 (direction j), 2, 4)
         Hc = np.einsum("...i,...jik->...kj", lam, J.imag) / eps
-        return 0.5 * (Hc + np.swapaxes(Hc, -1, -2))
+        H = 0.5 * (Hc + np.swapaxes(Hc, -1, -2))
+        return Fc[..., 0, :].real, A[..., 0, :, :].real, B[..., 0, :, :].real, H
 
     # ------------------------------------------------------------------ economic cost
     def economic_cost(self, x: ArrayLike, u: ArrayLike, d: ArrayLike | None = None) -> Array:

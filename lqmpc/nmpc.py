@@ -327,8 +327,9 @@ class DiscreteModel(Protocol):
 
     ``linearize(x, u)`` with ``x (N, nx)``, ``u (N, nu)`` returns ``(f (N, nx), A (N, nx, nx),
     B (N, nx, nu))``; ``hessian_vector(x, u, lam)`` returns ``∇²_{(x,u)}(lamᵀ f)`` of shape
-    ``(N, nx + nu, nx + nu)``; ``step(x, u)`` returns ``f``. :class:`lqmpc.evaporator.Evaporator`
-    implements it.
+    ``(N, nx + nu, nx + nu)``; ``step(x, u)`` returns ``f``. An optional
+    ``linearize_hessian(x, u, lam)`` returning ``(f, A, B, ∇²(lamᵀf))`` in one call is used when
+    present. :class:`lqmpc.evaporator.Evaporator` implements all of them.
     """
 
     nx: int
@@ -512,7 +513,8 @@ class _SparseNLPQP:
                     ac.append(self.isk(k) + i)
                     asrc.append(sgn)
         self.A_pattern, self.A_src = _pattern(ar, ac, asrc, (self.m, self.n))
-        self._Pfull_cache: tuple | None = None
+        self.P_rc = _rowcol(self.P_pattern)
+        self.A_rc = _rowcol(self.A_pattern)
 
     def iu(self, k: int) -> int:
         """Index of ``u_k``."""
@@ -555,6 +557,11 @@ def _pattern(rows, cols, src, shape) -> tuple[sp.csc_matrix, Array]:
     if perm.size != len(rows):  # pragma: no cover - duplicate entries would be a bug
         raise RuntimeError("duplicate entries in a QP pattern; this is a bug in lqmpc")
     return M, np.asarray(src, dtype=int)[perm]
+
+
+def _rowcol(M: sp.csc_matrix) -> tuple[Array, Array]:
+    """Row and column of every stored entry of ``M`` (CSC order)."""
+    return M.indices.astype(int), np.repeat(np.arange(M.shape[1]), np.diff(M.indptr))
 
 
 def _sym_matvec(P: sp.csc_matrix, z: Array) -> Array:
@@ -890,16 +897,21 @@ class NonlinearMPC:
         """Linearise at (X, U), build the QP numbers; return a dict."""
         v = theta.values
         qp, N, nx, nu, g = self.qp, self.horizon, self.nx, self.nu, self.gpow
-        F, A, B = self.model.linearize(X[:N], U)
+        Hl = v["H_l"]
+        Hs = g[:N, None, None] * Hl
+        chi = -y[qp.r_dyn : qp.r_dyn + N * nx].reshape(N, nx)
+        if self.hessian == "exact" and np.any(chi != 0.0):
+            if hasattr(self.model, "linearize_hessian"):  # one call for both (optional API)
+                F, A, B, Hm = self.model.linearize_hessian(X[:N], U, chi)
+            else:
+                F, A, B = self.model.linearize(X[:N], U)
+                Hm = self.model.hessian_vector(X[:N], U, chi)
+            Hs = Hs + np.asarray(Hm, dtype=float)
+        else:
+            F, A, B = self.model.linearize(X[:N], U)
         F = np.asarray(F, dtype=float) + v["c_f"]
         A = np.asarray(A, dtype=float)
         B = np.asarray(B, dtype=float)
-        Hl = v["H_l"]
-        Hs = g[:N, None, None] * Hl
-        if self.hessian == "exact":
-            chi = -y[qp.r_dyn : qp.r_dyn + N * nx].reshape(N, nx)
-            if np.any(chi != 0.0):
-                Hs = Hs + np.asarray(self.model.hessian_vector(X[:N], U, chi), dtype=float)
         Hs = np.array(Hs)
         # convexify: stage 0 only through its input block, the others as a whole
         H0, _ = _psd_project(Hs[0][nx:, nx:], 0.0)
@@ -1008,6 +1020,25 @@ class NonlinearMPC:
             return z, y, st, nit
         return z, y, "solved", nit
 
+    def _kkt_matrix(self, d, rows: Array, P_data: Array | None = None) -> sp.csc_matrix:
+        """``[[P, A_aᵀ], [A_a, 0]]`` (CSC) for the active ``rows``, assembled from the patterns."""
+        qp = self.qp
+        pr, pc = qp.P_rc
+        pv = d["P"] if P_data is None else P_data
+        off = pr != pc
+        ar, ac = qp.A_rc
+        pos = np.full(qp.m, -1)
+        pos[rows] = np.arange(rows.size)
+        sel = pos[ar] >= 0
+        ra = qp.n + pos[ar[sel]]
+        ca = ac[sel]
+        va = d["Ax"][sel]
+        r = np.concatenate([pr, pc[off], ra, ca])
+        c = np.concatenate([pc, pr[off], ca, ra])
+        vals = np.concatenate([pv, pv[off], va, va])
+        size = qp.n + rows.size
+        return sp.csc_matrix((vals, (r, c)), shape=(size, size))
+
     def _refine(self, d, z, y) -> tuple[Array, Array] | None:
         """Equality-constrained QP on the active set identified from (z, y)."""
         P, Am = self._matrices(d)
@@ -1024,9 +1055,7 @@ class NonlinearMPC:
         b = np.where(low, lo, hi)[rows]
         if not np.all(np.isfinite(b)):
             return None
-        Pf = P + sp.triu(P, 1).T
-        Aa = Am[rows]
-        K = sp.bmat([[Pf, Aa.T], [Aa, None]], format="csc")
+        K = self._kkt_matrix(d, rows)
         rhs = np.concatenate([-d["q"], b])
         try:
             sol = spla.splu(K).solve(rhs)
@@ -1225,17 +1254,11 @@ class NonlinearMPC:
         d = self._qp_data(s, th, X, U, y, None)
         Hs = g[:N, None, None] * v["H_l"] + np.asarray(
             self.model.hessian_vector(X[:N], U, solution.chi), dtype=float)
-        P = qp.P_pattern.copy()
-        P.data = qp.P_values(Hs, g[N] * v["H_Vf"])
-        Pf = P + sp.triu(P, 1).T
-        Am = qp.A_pattern.copy()
-        Am.data = d["Ax"]
         lo, hi = d["lo"], d["hi"]
         ytol = 1e-7 * (1.0 + np.abs(y).max(initial=0.0))
         eq = lo == hi
         rows = np.flatnonzero(eq | (np.abs(y) > ytol))
-        Aa = Am.tocsr()[rows]
-        K = sp.bmat([[Pf, Aa.T], [Aa, None]], format="csc")
+        K = self._kkt_matrix(d, rows, qp.P_values(Hs, g[N] * v["H_Vf"]))
         # right-hand side: one column per learnable entry of θ
         labels = []
         for name in th.learnable:
