@@ -357,36 +357,40 @@ def test_tuned_scheme_is_locally_equivalent_to_economic_nmpc(tune):
 # ---------------------------------------------------------------------- SQP vs SLSQP
 
 
-def _check_against_slsqp(mpc, tune, states, with_q):
+def _check_against_slsqp(mpc, tune, states, q_every=1):
+    """|ΔV| ≤ 1e-5 and |Δu0| ≤ 1e-5 in absolute terms (values are ≈6e5, inputs ≈200; the
+    measured worst cases over 100 states are 6e-7 and 3.5e-6, SLSQP's own accuracy)."""
     rng = np.random.default_rng(5)
-    for s in states:
+    for i, s in enumerate(states):
         sol = mpc.value(s, tune.theta)
         assert sol.success, sol.message
         v_ref, u_ref = _slsqp(tune.theta, s, tune.u_s)
-        assert abs(sol.value - v_ref) <= 1e-5 * max(1.0, abs(v_ref)) and abs(
-            sol.value - v_ref) < 1e-5 * 1e3
+        assert abs(sol.value - v_ref) <= 1e-5
         np.testing.assert_allclose(sol.u0, u_ref, rtol=0, atol=1e-5)
-        if with_q:
+        if i % q_every == 0:
             a = np.clip(sol.u0 + rng.normal(size=2) * [20.0, 20.0], U_LB, U_UB)
             q = mpc.action_value(s, a, tune.theta)
             assert q.success, q.message
-            q_ref, u_q = _slsqp(tune.theta, s, tune.u_s, a=a)
-            assert abs(q.value - q_ref) < 1e-2 and abs(q.value - q_ref) <= 1e-5 * abs(q_ref)
+            q_ref, _ = _slsqp(tune.theta, s, tune.u_s, a=a)
+            assert abs(q.value - q_ref) <= 1e-5
             np.testing.assert_array_equal(q.u0, a)
             assert q.value >= sol.value - 1e-6
 
 
 def test_sqp_agrees_with_slsqp(mpc, tune):
-    """Acceptance: value and u0 agree with SLSQP to 1e-5 at 20 states, for Vθ and Qθ."""
-    _check_against_slsqp(mpc, tune, _states(20, 0), with_q=True)
+    """Acceptance: value and u0 of Vθ agree with SLSQP to 1e-5 at 20 states (Qθ at 10)."""
+    _check_against_slsqp(mpc, tune, _states(20, 0), q_every=2)
 
 
 @pytest.mark.slow
 def test_sqp_agrees_with_slsqp_at_many_states(request, mpc, tune):
+    import os
+
     expr = request.config.getoption("markexpr") or ""
-    if "slow" not in expr or "not slow" in expr:
-        pytest.skip("extended SLSQP comparison (100 states): run with -m slow")
-    _check_against_slsqp(mpc, tune, _states(100, 11), with_q=True)
+    wanted = ("slow" in expr and "not slow" not in expr) or os.environ.get("LQMPC_SLOW") == "1"
+    if not wanted:
+        pytest.skip("extended SLSQP comparison (100 states): run with -m slow (or LQMPC_SLOW=1)")
+    _check_against_slsqp(mpc, tune, _states(100, 11))
 
 
 # ---------------------------------------------------------------------- gradients
