@@ -420,6 +420,7 @@ class NMPCSolution:
     kkt_residual: float
     n_weakly_active: int
     message: str = ""
+    _y: Array | None = dataclasses.field(default=None, repr=False)  # QP-layout duals
 
     def is_optimal(self) -> bool:
         """Whether the solve converged."""
@@ -846,8 +847,7 @@ class NonlinearMPC:
         if guess is not None:
             if not isinstance(guess, NMPCSolution) or guess.x.shape != (self.horizon + 1, self.nx):
                 raise ParameterError("guess must be an NMPCSolution of this scheme")
-            y = getattr(guess, "_y", None)
-            y = np.zeros(self.qp.m) if y is None else y
+            y = np.zeros(self.qp.m) if guess._y is None else guess._y
             g, how = _Guess(guess.x.copy(), guess.u.copy(), y.copy()), "guess"
         elif warm and self._last is not None:
             last = self._last
@@ -961,9 +961,9 @@ class NonlinearMPC:
         Am.data = d["Ax"].copy()
         return P, Am
 
-    def _kkt(self, s, theta, X, U, z, y, d) -> tuple[float, float, float, int]:
+    def _kkt(self, X, z, y, d) -> tuple[float, float, float, int]:
         """Scaled KKT residual of the NLP at (z, y) with the linearisation ``d`` at z."""
-        qp, N = self.qp, self.horizon
+        qp = self.qp
         P, Am = self._matrices(d)
         grad = _sym_matvec(P, z) + d["q"]  # = ∇J(z): the curvature cancels at z = z̄
         stat = grad + Am.T @ y
@@ -993,7 +993,6 @@ class NonlinearMPC:
             at = (np.abs(Azr - lr) <= 1e-7 * sc) | (np.abs(Azr - hr) <= 1e-7 * sc)
         eq = lr == hr
         n_weak = int(np.count_nonzero(at & ~eq & (np.abs(yr) <= ytol)))
-        del N, s, theta, U
         return res, r_stat, r_dyn, n_weak
 
     def _qp_solve(self, d, z0, y0) -> tuple[Array, Array, str, int]:
@@ -1100,7 +1099,7 @@ class NonlinearMPC:
                     and np.all(np.isfinite(d["q"]))):
                 status, message = "nonfinite", "the model or its derivatives returned NaN/inf"
                 break
-            res, _, _, n_weak = self._kkt(s, theta, X, U, z, y, d)
+            res, _, _, n_weak = self._kkt(X, z, y, d)
             if res <= self.tol:
                 status, message = "optimal", ""
                 break
@@ -1176,9 +1175,8 @@ class NonlinearMPC:
         sol = NMPCSolution(
             kind, s.copy(), None if a is None else a.copy(), theta, value, u0, X, U, sig, chi,
             mu_lb, mu_ub, nu_lb, nu_ub, zeta, mu_sigma, status, success, it, qp_iters,
-            time.perf_counter() - t0, res, n_weak, message,
+            time.perf_counter() - t0, res, n_weak, message, y.copy(),
         )
-        object.__setattr__(sol, "_y", y.copy())
         return sol
 
     # ------------------------------------------------------------------ sensitivities
@@ -1250,7 +1248,8 @@ class NonlinearMPC:
         th = solution.theta
         v = th.values
         s, X, U = solution.s, solution.x, solution.u
-        y = solution._y  # type: ignore[attr-defined]
+        y = solution._y
+        assert y is not None  # set for every converged solution
         d = self._qp_data(s, th, X, U, y, None)
         Hs = g[:N, None, None] * v["H_l"] + np.asarray(
             self.model.hessian_vector(X[:N], U, solution.chi), dtype=float)
@@ -1264,7 +1263,7 @@ class NonlinearMPC:
         for name in th.learnable:
             shape = v[name].shape
             labels.extend((name, idx) for idx in (np.ndindex(shape) if shape else [()]))
-        n, na = qp.n, rows.size
+        n = qp.n
         T = np.zeros((n, len(labels)))
         Db = np.zeros((self.qp.m, len(labels)))
         Z = np.hstack([X[:N], U])
@@ -1303,6 +1302,16 @@ class NonlinearMPC:
                 Db[lo_rows[:, idx[0]], col] = 1.0
             elif name == "x_u":
                 Db[up_rows[:, idx[0]], col] = 1.0
+        # second-order sufficient conditions and LICQ ⇔ inertia (n, n_active, 0) of K
+        ev = np.linalg.eigvalsh(K.toarray())
+        tol_ev = 1e-10 * max(1.0, float(np.abs(ev).max()))
+        n_pos, n_neg = int(np.sum(ev > tol_ev)), int(np.sum(ev < -tol_ev))
+        if (n_pos, n_neg) != (n, rows.size):
+            raise DifferentiationError(
+                f"the KKT matrix has inertia ({n_pos}, {n_neg}, {ev.size - n_pos - n_neg}), not "
+                f"({n}, {rows.size}, 0): LICQ or the second-order sufficient conditions fail, "
+                "so ∇θπθ is not defined here"
+            )
         rhs = -np.vstack([T, -Db[rows]])
         try:
             sol = spla.splu(K).solve(rhs)
@@ -1313,7 +1322,6 @@ class NonlinearMPC:
             ) from exc
         if not np.all(np.isfinite(sol)):
             raise DifferentiationError("the KKT solve for ∇θπθ returned non-finite values")
-        del na
         return sol[:nu].T.copy()
 
 
