@@ -10,7 +10,67 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["HAVE_NUMBA", "kkt_dense", "kkt_dense_numpy", "stage0", "stage0_numpy"]
+__all__ = [
+    "HAVE_NUMBA",
+    "condense",
+    "condense_numpy",
+    "kkt_dense",
+    "kkt_dense_numpy",
+    "stage0",
+    "stage0_numpy",
+]
+
+
+def condense_numpy(A, B, b, H_l, h_l, f, H_Vf, h_Vf, g, df):
+    """Condensing of the linear MPC: eliminate ``x_1..x_N`` (reference implementation).
+
+    With ``x_{1..N} = Phi s + Gam U + cvec`` and the discounted stage costs
+    ``g_k (½zᵀH_l z + h_lᵀz) + df_k fᵀz`` (terminal ``g_N(½xᵀH_Vf x + h_Vfᵀx)``), returns
+    ``(M, Gam, Phi, cvec, Puu, Qs_u, q_u, c0x, csx, Cssx)``: the block-Toeplitz powers of A,
+    the condensing maps, the reduced Hessian, ``∂q/∂s`` and ``q`` of the inputs, and the
+    parts of the value constant contributed by the eliminated states.
+    """
+    N = df.size
+    nx, nu = B.shape
+    Apow = np.empty((N + 1, nx, nx))
+    Apow[0] = np.eye(nx)
+    for k in range(1, N + 1):
+        Apow[k] = A @ Apow[k - 1]
+    M = np.zeros((N * nx, N * nx))
+    Gam = np.zeros((N * nx, N * nu))
+    AkB = Apow[:N] @ B
+    for k in range(N):
+        for j in range(k + 1):
+            M[k * nx:(k + 1) * nx, j * nx:(j + 1) * nx] = Apow[k - j]
+            Gam[k * nx:(k + 1) * nx, j * nu:(j + 1) * nu] = AkB[k - j]
+    Phi = Apow[1:].reshape(N * nx, nx)
+    cvec = M @ np.tile(b, N)
+    Hxx, Hxu, Huu = H_l[:nx, :nx], H_l[:nx, nx:], H_l[nx:, nx:]
+    Qx = np.zeros((N * nx, N * nx))
+    Sxu = np.zeros((N * nx, N * nu))
+    Ru = np.zeros((N * nu, N * nu))
+    qx = np.zeros(N * nx)
+    qu = np.zeros(N * nu)
+    for k in range(N):
+        Ru[k * nu:(k + 1) * nu, k * nu:(k + 1) * nu] = g[k] * Huu
+        qu[k * nu:(k + 1) * nu] = g[k] * h_l[nx:] + df[k] * f[nx:]
+        if k >= 1:
+            Qx[(k - 1) * nx:k * nx, (k - 1) * nx:k * nx] = g[k] * Hxx
+            Sxu[(k - 1) * nx:k * nx, k * nu:(k + 1) * nu] = g[k] * Hxu
+            qx[(k - 1) * nx:k * nx] = g[k] * h_l[:nx] + df[k] * f[:nx]
+    Qx[(N - 1) * nx:, (N - 1) * nx:] = g[N] * H_Vf
+    qx[(N - 1) * nx:] = g[N] * h_Vf
+    QG = Qx @ Gam
+    Puu = Gam.T @ QG + Gam.T @ Sxu + Sxu.T @ Gam + Ru
+    Puu = 0.5 * (Puu + Puu.T)
+    Qs_u = (QG + Sxu).T @ Phi
+    Qs_u[:nu] += Hxu.T
+    Qc = Qx @ cvec
+    q_u = Gam.T @ (Qc + qx) + Sxu.T @ cvec + qu
+    c0x = 0.5 * cvec @ Qc + qx @ cvec
+    csx = Phi.T @ (Qc + qx)
+    Cssx = Phi.T @ Qx @ Phi
+    return M, Gam, Phi, cvec, Puu, Qs_u, q_u, float(c0x), csx, Cssx
 
 
 def stage0_numpy(lo, hi, w, w2, s):
@@ -159,8 +219,174 @@ try:  # pragma: no cover - exercised when numba is installed (a runtime dependen
         a, b, c, cost, weak = _stage0_nb(lo, hi, w, w2, s)
         return a, b, c, float(cost), int(weak)
 
+    @numba.njit(cache=True, nogil=True)
+    def _condense_nb(A, B, b, H_l, h_l, f, H_Vf, h_Vf, g, df):  # noqa: D103
+        N = df.size
+        nx = B.shape[0]
+        nu = B.shape[1]
+        Apow = np.zeros((N + 1, nx, nx))
+        for i in range(nx):
+            Apow[0, i, i] = 1.0
+        for k in range(1, N + 1):
+            for i in range(nx):
+                for j in range(nx):
+                    acc = 0.0
+                    for m in range(nx):
+                        acc += A[i, m] * Apow[k - 1, m, j]
+                    Apow[k, i, j] = acc
+        AkB = np.zeros((N, nx, nu))
+        for k in range(N):
+            for i in range(nx):
+                for j in range(nu):
+                    acc = 0.0
+                    for m in range(nx):
+                        acc += Apow[k, i, m] * B[m, j]
+                    AkB[k, i, j] = acc
+        Nx = N * nx
+        Nu = N * nu
+        M = np.zeros((Nx, Nx))
+        Gam = np.zeros((Nx, Nu))
+        for k in range(N):
+            for jb in range(k + 1):
+                for i in range(nx):
+                    for j in range(nx):
+                        M[k * nx + i, jb * nx + j] = Apow[k - jb, i, j]
+                    for j in range(nu):
+                        Gam[k * nx + i, jb * nu + j] = AkB[k - jb, i, j]
+        Phi = np.zeros((Nx, nx))
+        for k in range(N):
+            for i in range(nx):
+                for j in range(nx):
+                    Phi[k * nx + i, j] = Apow[k + 1, i, j]
+        # cvec_k = A cvec_{k-1} + b
+        cvec = np.zeros(Nx)
+        for i in range(nx):
+            cvec[i] = b[i]
+        for k in range(1, N):
+            for i in range(nx):
+                acc = b[i]
+                for m in range(nx):
+                    acc += A[i, m] * cvec[(k - 1) * nx + m]
+                cvec[k * nx + i] = acc
+        # per-stage weights of x_{k+1} (block k): Qb_k
+        Qb = np.zeros((N, nx, nx))
+        qx = np.zeros(Nx)
+        for k in range(N - 1):
+            for i in range(nx):
+                for j in range(nx):
+                    Qb[k, i, j] = g[k + 1] * H_l[i, j]
+                qx[k * nx + i] = g[k + 1] * h_l[i] + df[k + 1] * f[i]
+        for i in range(nx):
+            for j in range(nx):
+                Qb[N - 1, i, j] = g[N] * H_Vf[i, j]
+            qx[(N - 1) * nx + i] = g[N] * h_Vf[i]
+        # QG_k = Qb_k Gam_k  (Gam_k: rows of x_{k+1})
+        QG = np.zeros((Nx, Nu))
+        for k in range(N):
+            for i in range(nx):
+                for c in range(Nu):
+                    acc = 0.0
+                    for m in range(nx):
+                        acc += Qb[k, i, m] * Gam[k * nx + m, c]
+                    QG[k * nx + i, c] = acc
+        Puu = np.zeros((Nu, Nu))
+        for r in range(Nu):
+            for c in range(r, Nu):
+                acc = 0.0
+                for t in range(Nx):
+                    acc += Gam[t, r] * QG[t, c]
+                Puu[r, c] = acc
+        # cross terms Sxu: block (x_k, u_k) = g_k Hxu, k = 1..N-1 -> GS[:, u_k] = Gam_{k-1}ᵀ g_k Hxu
+        GS = np.zeros((Nu, Nu))
+        for k in range(1, N):
+            for r in range(Nu):
+                for j in range(nu):
+                    acc = 0.0
+                    for m in range(nx):
+                        acc += Gam[(k - 1) * nx + m, r] * H_l[m, nx + j]
+                    GS[r, k * nu + j] = g[k] * acc
+        for r in range(Nu):
+            for c in range(r, Nu):
+                val = Puu[r, c] + GS[r, c] + GS[c, r]
+                Puu[r, c] = val
+                Puu[c, r] = val
+        for k in range(N):
+            for i in range(nu):
+                for j in range(nu):
+                    Puu[k * nu + i, k * nu + j] += g[k] * H_l[nx + i, nx + j]
+        # Qc = Qx cvec, q_u, Qs_u, value-constant parts
+        Qc = np.zeros(Nx)
+        for k in range(N):
+            for i in range(nx):
+                acc = 0.0
+                for m in range(nx):
+                    acc += Qb[k, i, m] * cvec[k * nx + m]
+                Qc[k * nx + i] = acc
+        w = Qc + qx
+        q_u = np.zeros(Nu)
+        for c in range(Nu):
+            acc = 0.0
+            for t in range(Nx):
+                acc += Gam[t, c] * w[t]
+            q_u[c] = acc
+        for k in range(N):
+            for j in range(nu):
+                q_u[k * nu + j] += g[k] * h_l[nx + j] + df[k] * f[nx + j]
+        for k in range(1, N):
+            for j in range(nu):
+                acc = 0.0
+                for m in range(nx):
+                    acc += H_l[m, nx + j] * cvec[(k - 1) * nx + m]
+                q_u[k * nu + j] += g[k] * acc
+        Qs_u = np.zeros((Nu, nx))
+        for c in range(Nu):
+            for j in range(nx):
+                acc = 0.0
+                for t in range(Nx):
+                    acc += QG[t, c] * Phi[t, j]
+                Qs_u[c, j] = acc
+        for k in range(1, N):
+            for jj in range(nu):
+                for j in range(nx):
+                    acc = 0.0
+                    for m in range(nx):
+                        acc += H_l[m, nx + jj] * Phi[(k - 1) * nx + m, j]
+                    Qs_u[k * nu + jj, j] += g[k] * acc
+        for jj in range(nu):
+            for j in range(nx):
+                Qs_u[jj, j] += H_l[j, nx + jj]
+        c0x = 0.0
+        for t in range(Nx):
+            c0x += 0.5 * cvec[t] * Qc[t] + qx[t] * cvec[t]
+        csx = np.zeros(nx)
+        for j in range(nx):
+            acc = 0.0
+            for t in range(Nx):
+                acc += Phi[t, j] * w[t]
+            csx[j] = acc
+        Cssx = np.zeros((nx, nx))
+        for k in range(N):
+            for i in range(nx):
+                for j in range(nx):
+                    acc = 0.0
+                    for m in range(nx):
+                        for l2 in range(nx):
+                            acc += Phi[k * nx + m, i] * Qb[k, m, l2] * Phi[k * nx + l2, j]
+                    Cssx[i, j] += acc
+        return M, Gam, Phi, cvec, Puu, Qs_u, q_u, c0x, csx, Cssx
+
+    def condense(A, B, b, H_l, h_l, f, H_Vf, h_Vf, g, df):
+        """Compiled :func:`condense_numpy`."""
+        out = _condense_nb(
+            np.ascontiguousarray(A), np.ascontiguousarray(B), np.ascontiguousarray(b),
+            np.ascontiguousarray(H_l), np.ascontiguousarray(h_l), np.ascontiguousarray(f),
+            np.ascontiguousarray(H_Vf), np.ascontiguousarray(h_Vf), g, df,
+        )
+        return (*out[:7], float(out[7]), out[8], out[9])
+
     HAVE_NUMBA = True
 except Exception:  # noqa: BLE001 - any import/compile problem falls back to numpy
     kkt_dense = kkt_dense_numpy
     stage0 = stage0_numpy
+    condense = condense_numpy
     HAVE_NUMBA = False

@@ -389,6 +389,8 @@ class LinearMPC:
                 Lc = np.linalg.cholesky(Puu)
                 d = np.abs(np.diag(Lc))
                 cond = float((d.max() / d.min()) ** 2)
+                if not cond < 1e15:  # beyond 1/ε: not positive definite in floating point
+                    raise np.linalg.LinAlgError
                 if cond > 1e12 and not self._warned_cond:
                     warnings.warn(
                         f"the condensed Hessian is ill-conditioned (≈{cond:.1e}), typically an "

@@ -34,6 +34,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from ._kernels import condense as _condense
 from ._kernels import stage0 as _stage0
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -338,41 +339,10 @@ class CondensedBuilder(_Common):
         self._precompute()
 
     def _precompute(self) -> None:
-        """Index maps that turn per-stage blocks into the condensed matrices in one take."""
-        nx, nu, N = self.nx, self.nu, self.N
+        """Templates of the per-θ matrices (constraint rows, simple bounds)."""
+        nx = self.nx
 
-        def toeplitz(p, r, shift=0, diag_only=False):
-            # block (k, j) = T[k - j - shift] for k - j - shift >= 0 (diag_only: == 0), else
-            # the zero block T[N]; returns flat indices into T.reshape(-1), T: (N+1, p, r)
-            k = np.arange(N)[:, None, None, None]
-            j = np.arange(N)[None, :, None, None]
-            i = np.arange(p)[None, None, :, None]
-            l_ = np.arange(r)[None, None, None, :]
-            d = k - j - shift
-            if diag_only:  # block diagonal: block (k, k) = T[k]
-                blk = np.where(d == 0, k + 0 * j, N)
-            else:
-                blk = np.where(d >= 0, d, N)
-            idx = blk * p * r + i * r + l_
-            return idx.transpose(0, 2, 1, 3).reshape(N * p, N * r)
-
-        self._idx_M = toeplitz(nx, nx)
-        self._idx_G = toeplitz(nx, nu)
-        self._idx_R = toeplitz(nu, nu, diag_only=True)
-        # Sxu: rows x_k (block k-1), cols u_k (block k), k = 1..N-1, value g_k Hxu at T[k-1]
-        kk = np.arange(N)[:, None, None, None]
-        jj = np.arange(N)[None, :, None, None]
-        ii = np.arange(nx)[None, None, :, None]
-        ll = np.arange(nu)[None, None, None, :]
-        ok = (jj == kk + 1)
-        blk = np.where(ok, kk, N)
-        self._idx_S = (blk * nx * nu + ii * nu + ll).transpose(0, 2, 1, 3).reshape(
-            N * nx, N * nu)
         self._has_w_quad = bool(self.n_sigma and np.any(self.w_quad))
-        self._zero_xx = np.zeros((1, nx, nx))
-        self._zero_xu = np.zeros((1, nx, nu))
-        self._zero_xu2 = np.zeros((2, nx, nu))
-        self._zero_uu = np.zeros((1, nu, nu))
         self._rows_x = ((self.cstages[:, None] - 1) * nx + self.bi[None, :]).ravel()
         ns = self.n_sigma
         C = np.zeros((2 * ns, self.n))
@@ -425,41 +395,18 @@ class CondensedBuilder(_Common):
             H_l, h_l, f = T.T @ H_l @ T, T.T @ h_l, T.T @ f
             M_orig = self.powers(A)[1]
             A = A - B @ K
-        g = self.gpow
-        Apow = np.empty((N + 1, nx, nx))
-        Apow[0] = np.eye(nx)
-        for k in range(1, N + 1):
-            Apow[k] = A @ Apow[k - 1]
-        Ta = np.concatenate((Apow[:N], self._zero_xx))  # padded: index N is a zero block
-        M = Ta.reshape(-1)[self._idx_M]  # block Toeplitz, block (k, j) = A^(k-j)
-        Tb = np.concatenate((Apow[:N] @ B, self._zero_xu))
-        Gam = Tb.reshape(-1)[self._idx_G]  # x_{1..N} = Phi s + Gam U + cvec
-        Phi = Apow[1:].reshape(N * nx, nx)
-        cvec = M @ np.tile(b, N)
-        Hxx, Hxu, Huu = H_l[:nx, :nx], H_l[:nx, nx:], H_l[nx:, nx:]
-        # per-stage weights of x_1..x_N (batched), u_0..u_{N-1} and the x_k u_k cross terms
-        Qb = np.concatenate((g[1:N, None, None] * Hxx, (g[N] * v["H_Vf"])[None]))
-        QG = (Qb @ Gam.reshape(N, nx, self.n_u)).reshape(N * nx, self.n_u)
-        Ru = np.concatenate((g[:N, None, None] * Huu, self._zero_uu)).reshape(-1)[self._idx_R]
-        Sxu = np.concatenate((g[1:N, None, None] * Hxu, self._zero_xu2)).reshape(-1)[self._idx_S]
-        GS = Gam.T @ Sxu
-        Puu = Gam.T @ QG + GS + GS.T + Ru
-        Puu = 0.5 * (Puu + Puu.T)
-        qx = np.empty(N * nx)
-        qx[: (N - 1) * nx] = (g[1:N, None] * h_l[:nx] + self.disc_f[1:N, None] * f[:nx]).ravel()
-        qx[(N - 1) * nx :] = g[N] * v["h_Vf"]
-        qu = (g[:N, None] * h_l[nx:] + self.disc_f[:, None] * f[nx:]).ravel()
+        M, Gam, Phi, cvec, Puu, Qs_u, q_u, c0x, csx, Cssx = _condense(
+            A, B, b, H_l, h_l, f, v["H_Vf"], v["h_Vf"], self.gpow, self.disc_f
+        )
         n = self.n
         P = np.zeros((n, n))
         P[: self.n_u, : self.n_u] = Puu
         if self._has_w_quad:
             P[self.n_u :, self.n_u :] = np.diag(self.w_quad)
         # q(s) = q0 + Qs s
-        Qc = (Qb @ cvec.reshape(N, nx, 1)).ravel()  # Qx @ cvec
         Qs = np.zeros((n, nx))
-        Qs[: self.n_u] = (QG + Sxu).T @ Phi
-        Qs[:nu] += Hxu.T  # stage-0 cross term x0ᵀ Hxu u0
-        q0 = np.concatenate((Gam.T @ (Qc + qx) + Sxu.T @ cvec + qu, self.w_lin))
+        Qs[: self.n_u] = Qs_u
+        q0 = np.concatenate((q_u, self.w_lin))
         # general rows: x_k + σ_k ≥ lo, then x_k − σ_k ≤ hi, for the constrained stages
         lo, hi = self.bounds_offsets(theta)
         rows_x = self._rows_x
@@ -498,10 +445,9 @@ class CondensedBuilder(_Common):
             LBs[:nu] = K
         c0, cs, Css = self.value_constant(theta, H_l, h_l, f)
         # constant from the eliminated states: ½ X0ᵀQx X0 + qxᵀX0, X0 = Phi s + cvec
-        c0 += float(0.5 * cvec @ Qc + qx @ cvec)
-        cs = cs + Phi.T @ (Qc + qx)
-        P3 = Apow[1:]
-        Css = Css + (P3.transpose(0, 2, 1) @ Qb @ P3).sum(axis=0)
+        c0 += c0x
+        cs = cs + csx
+        Css = Css + Cssx
         return QPData(
             P, C, q0, Qs, l0, u0, Ls, lb, ub, c0, cs, Css,
             {"M": M if M_orig is None else M_orig, "Gam": Gam, "Phi": Phi, "cvec": cvec,

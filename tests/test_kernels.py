@@ -46,3 +46,19 @@ def test_stage0_kernel_matches_numpy():
             assert np.allclose(x, y, rtol=1e-14, atol=0)
         assert a[3] == pytest.approx(b[3], rel=1e-14)
         assert a[4] == b[4]
+
+
+@pytest.mark.skipif(not K.HAVE_NUMBA, reason="numba not importable; numpy path in use")
+@pytest.mark.parametrize("seed", range(12))
+def test_condense_kernel_matches_numpy(seed):
+    rng = np.random.default_rng(seed)
+    nx, nu, N = 1 + seed % 4, 1 + seed % 2, 1 + seed % 7
+    A = rng.standard_normal((nx, nx))
+    B = rng.standard_normal((nx, nu))
+    H = rng.standard_normal((nx + nu, nx + nu))
+    HV = rng.standard_normal((nx, nx))
+    args = (A, B, rng.standard_normal(nx), H + H.T, rng.standard_normal(nx + nu),
+            rng.standard_normal(nx + nu), HV + HV.T, rng.standard_normal(nx),
+            0.9 ** np.arange(N + 1), rng.uniform(0.5, 1, N))
+    for x, y in zip(K.condense(*args), K.condense_numpy(*args), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12)

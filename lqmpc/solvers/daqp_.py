@@ -62,6 +62,7 @@ class DaqpBackend:
             flag, _ = self.model.setup(data.P, vec.q, data.C, bu, bl, sense)
             self._data_id = id(data)
             if flag < 0:
+                self.model = None  # a failed setup leaves no usable workspace
                 return self._fail(flag, t0)
         elif self._data_id != id(data):
             if data.C.shape[0]:
