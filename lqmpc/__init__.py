@@ -20,13 +20,29 @@ from .exceptions import (
 )
 from .mpc import LinearMPC, MPCSolution
 from .theta import THETA_FIELDS, Theta
+from .tree import TreeMPC, TreeTheta
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    """Lazy access to the nonlinear (evaporator) classes, which cost more to import."""
+    if name in ("NonlinearMPC", "NMPCTheta", "NMPCSolution"):
+        from . import nmpc
+
+        return getattr(nmpc, name)
+    if name in ("Evaporator", "EvaporatorEnv"):
+        from . import evaporator
+
+        return getattr(evaporator, name)
+    raise AttributeError(f"module 'lqmpc' has no attribute {name!r}")
 
 __all__ = [
     "__version__",
     "LinearMPC",
     "MPCSolution",
+    "TreeMPC",
+    "TreeTheta",
     "THETA_FIELDS",
     "Theta",
     "DifferentiationError",
