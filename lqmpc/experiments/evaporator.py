@@ -1,0 +1,700 @@
+r"""Batch Q-learning of the evaporator's ENMPC (paper, section "Evaporation Process").
+
+The pipeline of :mod:`lqmpc.reproduce_evaporator`:
+
+1. **Learning** (:func:`run_learning`). Batch Q-learning ``eq:Qlearning:OffPolicy``: the plant
+   (:class:`lqmpc.evaporator.EvaporatorEnv`) runs the behaviour policy ``πθ`` while ``θ̃`` is
+   learned from ``τ_k = L(s_k, a_k) + γ V_θ̃(s_{k+1}) − Q_θ̃(s_k, a_k)``; ``θ ← θ̃`` every
+   ``N_upd`` steps. Exploration is the paper's ε-greedy, ``a = sat(u0⋆ + e)`` in 10 % of the
+   steps with ``e ~ N(0, σ² I)``, ``σ = explore_scale = 1`` **in physical units** (kPa of
+   steam pressure, kg/min of cooling water), as the paper writes it. On inputs that range over
+   ``[100, 400]`` this is a small perturbation (≈ 0.3 % of the range). ``H_l, H_Vf ≻ 0`` is
+   checked after every update; a candidate that fails is projected back (eigenvalues raised to
+   ``min_eigenvalue``) and the event counted (``counters["pd_projections"]``).
+2. **Evaluation** (:func:`evaluate`). The nominal (initial) and the learned θ run greedily on
+   the *same* held-out noise realisations (plant seeds disjoint from the learning seeds; the
+   plant draws its disturbance independently of the action, so both schemes see the same
+   disturbance sequence); the closed-loop differences in ``X2`` and in economic cost are the
+   paper's Figure ``fig:nmpc_cl``.
+
+Why not :class:`lqmpc.learning.QLearning`
+------------------------------------------
+The agents of :mod:`lqmpc.learning.agents` are typed to :class:`lqmpc.LinearMPC` and
+:class:`lqmpc.Theta` (``isinstance`` checks in the constructor, ``MPCSolution`` in the action
+fallback, ``grad_theta``/``licq`` in the gradient). An adapter would have to subclass
+``LinearMPC``, which is not thin. The loop below is short; it reuses the learning rules
+(:mod:`lqmpc.learning.rules`: ``sgd``, ``chain``, ``project_spd``) and the exploration
+strategy (:func:`lqmpc.learning.exploration.epsilon_greedy`) unchanged.
+
+The learning rate (α = 1e-4)
+----------------------------
+With the raw θ of the paper the plain step ``α τ ∇θQ`` cannot be used with ``α = 1e-4``: at
+the economic tuning ``|τ| ≈ 800`` and ``‖∇θQ‖∞ ≈ 3·10⁵`` (the ``H_l`` entries collect
+``½ Σ γᵏ z zᵀ`` with ``z ≈ (25, 50, 190, 215)``), so the first step moves θ by ``≈ 2·10⁴``
+(``rule="sgd"`` keeps that literal rule; it diverges at once, see the tests). The paper does
+not give its scaling. The default ``rule="normalised"`` applies ``α`` in normalised
+coordinates, ``Δθ_i = α · (τ / τ_s) · (g_i / rms_i) · s_i``, where ``g = ∇θQ``, ``rms_i`` is the
+running root-mean-square of ``g_i`` over the samples so far, ``τ_s = td_scale`` a fixed cost
+scale (default 1000 ≈ the TD errors of the initial tuning, fixed so that a zero TD error
+gives a zero step: the deterministic side experiment must leave θ unchanged) and ``s_i`` the
+magnitude of the initial entry (``√|H_ii H_jj|`` for a Hessian entry ``H_ij``, ``max(|θ_i|,
+1)`` otherwise). Each step then moves an entry by at most ``≈ α |τ|/τ_s`` of its own size.
+
+The constraint weight w
+-----------------------
+The paper's ``w = 1`` is far below the steady-state multiplier of ``X2 ≥ 25`` (≈ 60.3), so
+with ``w = 1`` (plant penalty and ENMPC slack alike) violating the quality bound is *cheap*:
+the initial ENMPC already drives ``X2`` to ≈ 22 and the cost-optimal behaviour is to lower
+``X2`` further. RL then lowers the cost by keeping ``X2`` *lower*, the opposite of the paper's
+Figure. ``config.w`` (CLI ``--w``) sets both weights; ``w = 100 > 60.3`` makes the relaxation
+exact at the steady state and the bound meaningful, and reproduces the paper's qualitative
+statement. ``w = 1`` stays the default of the library (the paper's number).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pickle
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..evaporator import U_LB, U_UB, X_LB, X_UB, Evaporator, EvaporatorEnv, initial_theta
+from ..exceptions import DifferentiationError, DivergenceError, ParameterError
+from ..learning import rules as _rules
+from ..learning.exploration import epsilon_greedy
+from ..nmpc import NMPCTheta, NonlinearMPC
+
+__all__ = [
+    "EvaporatorConfig",
+    "naive_theta",
+    "closed_loop",
+    "INITS",
+    "RULES",
+    "normalised_sgd",
+    "theta_scales",
+    "build",
+    "run_learning",
+    "evaluate",
+    "run_seed",
+    "reproduce_evaporator",
+    "FULL_RUN",
+]
+
+Array = NDArray[np.float64]
+
+INITS = ("economic", "naive")
+RULES = ("normalised", "sgd")
+
+#: The paper's run: 1e5 samples, θ replaced every 2000 (naive guess: 20000).
+FULL_RUN = {"steps": 100_000, "policy_update_every": 2000, "naive_policy_update_every": 20_000}
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaporatorConfig:
+    """Settings of one learning run (defaults: the *reduced* run, see :data:`FULL_RUN`).
+
+    Attributes
+    ----------
+    steps : int
+        Learning steps (paper 1e5; default 4000, reduced).
+    policy_update_every : int
+        ``N_upd`` (paper 2000; default 1000, reduced).
+    learning_rate : float
+        ``α`` (paper 1e-4).
+    rule : {"normalised", "sgd"}
+        See the module notes; ``"sgd"`` is the literal ``θ̃ ← θ̃ + α τ ∇Q``.
+    td_scale : float
+        ``τ_s`` of the normalised rule.
+    epsilon, explore_scale : float
+        ε-greedy: probability and standard deviation (physical units) of ``e``.
+    horizon, gamma : int, float
+        ENMPC horizon and discount (the paper gives neither; N = 20, γ = 0.99).
+    w : float
+        ℓ1 weight of the state bounds, plant and ENMPC (paper 1).
+    init : {"economic", "naive"}
+        Initial θ: economic tuning (Zanon et al. 2016) or the naive guess.
+    noise_scale : float
+        Plant disturbance scale (0: plant = model, deterministic).
+    seed : int
+        Seed of the learning plant and of the exploration.
+    eval_steps, eval_episodes : int
+        Length and number of the held-out closed-loop comparisons.
+    min_eigenvalue : float
+        ``H_l, H_Vf ≻ 0`` means smallest eigenvalue ≥ this.
+    """
+
+    steps: int = 4000
+    policy_update_every: int = 1000
+    learning_rate: float = 1e-4
+    rule: str = "normalised"
+    td_scale: float = 1000.0
+    epsilon: float = 0.1
+    explore_scale: float = 1.0
+    horizon: int = 20
+    gamma: float = 0.99
+    w: float = 1.0
+    init: str = "economic"
+    noise_scale: float = 1.0
+    seed: int = 0
+    eval_steps: int = 500
+    eval_episodes: int = 2
+    min_eigenvalue: float = 1e-8
+
+    def __post_init__(self) -> None:
+        """Validate the settings."""
+        if self.init not in INITS:
+            raise ParameterError(f"init must be one of {INITS}; got {self.init!r}")
+        if self.rule not in RULES:
+            raise ParameterError(f"rule must be one of {RULES}; got {self.rule!r}")
+        for name in ("steps", "policy_update_every", "horizon", "eval_episodes"):
+            if int(getattr(self, name)) < 1:
+                raise ParameterError(f"{name} must be ≥ 1")
+        if self.eval_steps < 0 or self.learning_rate <= 0 or self.td_scale <= 0:
+            raise ParameterError("eval_steps ≥ 0, learning_rate > 0 and td_scale > 0 needed")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dictionary (JSON-ready)."""
+        return dataclasses.asdict(self)
+
+
+# ---------------------------------------------------------------------- θ and the rule
+
+
+def theta_scales(theta: NMPCTheta) -> Array:
+    """Per-entry magnitude ``s_i`` of the flat θ (see the module notes)."""
+    out = []
+    for k in theta.learnable:
+        arr = np.asarray(theta[k], dtype=float)
+        if arr.ndim == 2:
+            d = np.maximum(np.abs(np.diag(arr)), 1e-12)
+            sc = np.sqrt(np.outer(d, d))
+        else:
+            with np.errstate(invalid="ignore"):
+                sc = np.where(np.isfinite(arr), np.maximum(np.abs(arr), 1.0), 1.0)
+        out.append(np.asarray(sc, dtype=float).ravel())
+    return np.concatenate(out)
+
+
+def normalised_sgd(learning_rate: float, scales: Array, td_scale: float):
+    """``Δθ_i = α (τ/τ_s) (g_i/rms_i) s_i`` as a rule on ``td_gradient(τ, g) = −τ g``.
+
+    The update receives ``−τ g``; ``g`` itself is passed as ``hessian`` (a vector, used only
+    for the running root-mean-square ``rms_i``). The state is ``(count, Σ g_i²)``.
+    """
+    scales = np.asarray(scales, dtype=float)
+
+    def init(params):
+        del params
+        return (0, np.zeros_like(scales))
+
+    def update(updates, state, params=None, hessian=None):
+        del params
+        count, sq = state
+        g = np.asarray(hessian, dtype=float)
+        sq = sq + g * g
+        count += 1
+        rms = np.sqrt(sq / count)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            direction = np.where(rms > 0, -np.asarray(updates) / rms, 0.0)
+        # −τ g / rms → step = −α (−τ g/rms)/τ_s · s = α τ (g/rms) s / τ_s
+        return learning_rate * direction * scales / td_scale, (count, sq)
+
+    return _rules.GradientTransformation(init, update)
+
+
+def naive_theta(w_lb: Array = X_LB, w_ub: Array = X_UB) -> NMPCTheta:
+    """Return the paper's naive guess: ``H_l = I``, nominal bounds, all else 0."""
+    return NMPCTheta.create(2, 2, H_l=np.eye(4), x_l=w_lb, x_u=w_ub)
+
+
+def build(config: EvaporatorConfig) -> dict[str, Any]:
+    """Model, plant, learning scheme, behaviour scheme and initial θ for ``config``."""
+    model = Evaporator()
+    tune = initial_theta(model, gamma=config.gamma)
+    theta0 = tune.theta if config.init == "economic" else naive_theta()
+    kw = dict(gamma=config.gamma, u_lb=U_LB, u_ub=U_UB, w=config.w, u_guess=tune.u_s)
+    return {
+        "model": model,
+        "tune": tune,
+        "theta0": theta0,
+        "mpc": NonlinearMPC(model, config.horizon, **kw),  # Qθ̃ and Vθ̃ of the TD error
+        "mpc_q": NonlinearMPC(model, config.horizon, **kw),
+        "behaviour": NonlinearMPC(model, config.horizon, **kw),
+        "env": EvaporatorEnv(model=model, noise_scale=config.noise_scale,
+                             constraint_weight=config.w),
+    }
+
+
+def _rule(config: EvaporatorConfig, theta0: NMPCTheta):
+    base = (normalised_sgd(config.learning_rate, theta_scales(theta0), config.td_scale)
+            if config.rule == "normalised" else _rules.sgd(config.learning_rate))
+    return base
+
+
+def _pd_ok(theta: NMPCTheta, floor: float) -> bool:
+    return min(theta.min_eigenvalues().values()) >= floor
+
+
+# ---------------------------------------------------------------------- learning
+
+
+def _retry(fn, args, guess):
+    """Solve warm; on failure retry from ``guess`` (e.g. Vθ(s) for Qθ(s, a)), then cold."""
+    sol = fn(*args)
+    if sol.success:
+        return sol
+    if guess is not None:
+        sol = fn(*args, guess=guess)
+        if sol.success:
+            return sol
+    return fn(*args, warm=False)
+
+
+def _fresh_state(config: EvaporatorConfig, parts: dict[str, Any]) -> dict[str, Any]:
+    theta0 = parts["theta0"]
+    vec0 = theta0.flatten()
+    if not _pd_ok(theta0, config.min_eigenvalue):  # the naive guess has H_Vf = 0
+        proj = _rules.project_spd(theta0, ("H_l", "H_Vf"), min_eigenvalue=config.min_eigenvalue)
+        vec0 = vec0 + proj.update(np.zeros_like(vec0), proj.init(vec0), vec0)[0]
+    env = parts["env"]
+    s, _ = env.reset(seed=config.seed)
+    ss = np.random.SeedSequence(config.seed)
+    explore = epsilon_greedy(config.epsilon, config.explore_scale)
+    return {
+        "k": 0, "vec0": vec0, "vec": vec0.copy(), "bvec": vec0.copy(), "s": np.asarray(s),
+        "rule_state": _rule(config, theta0).init(vec0),
+        "explore_state": explore.init(ss.spawn(1)[0]), "env": pickle.dumps(env),
+        "prev_u": None, "vb": None,
+        "hist": {"theta": [vec0.copy()], "td": [], "cost": [], "x": [], "u": [], "flags": []},
+        "counters": {"updates": 0, "skipped": 0, "failed_solves": 0, "subgradients": 0,
+                     "fallback_actions": 0, "replacements": 0, "pd_projections": 0,
+                     "explored": 0},
+        "wall_s": 0.0,
+    }
+
+
+def _save(path: Path, state: dict[str, Any], config: EvaporatorConfig) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_bytes(pickle.dumps({"config": config.to_dict(), "state": state}))
+    os.replace(tmp, path)
+
+
+def run_learning(
+    config: EvaporatorConfig,
+    *,
+    checkpoint: Path | None = None,
+    checkpoint_every: int = 500,
+    resume: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Batch Q-learning for ``config.steps`` steps; returns the run state (histories, θ).
+
+    Parameters
+    ----------
+    config : EvaporatorConfig
+        The run.
+    checkpoint : Path, optional
+        Pickle file written atomically every ``checkpoint_every`` steps and at the end.
+    checkpoint_every : int
+        Steps between checkpoints (0: only at the end).
+    resume : bool
+        Continue from ``checkpoint`` if it exists (same config required). The solvers' warm
+        starts are not stored: a resumed run agrees with an uninterrupted one to the SQP
+        tolerance, not bit for bit.
+    progress : callable, optional
+        ``progress(k, steps)`` after every step.
+
+    Returns
+    -------
+    dict
+        ``theta0``/``theta`` (:class:`NMPCTheta`), ``hist`` (arrays ``theta (k+1, n)``,
+        ``td``, ``cost``, ``x``, ``u``, ``flags``), ``counters``, ``labels``, ``wall_s``.
+    """
+    parts = build(config)
+    theta0: NMPCTheta = parts["theta0"]
+    state = None
+    if resume and checkpoint is not None and Path(checkpoint).exists():
+        saved = pickle.loads(Path(checkpoint).read_bytes())
+        if saved["config"] != config.to_dict():
+            raise ParameterError(f"checkpoint {checkpoint} was written for another config")
+        state = saved["state"]
+    if state is None:
+        state = _fresh_state(config, parts)
+    env: EvaporatorEnv = pickle.loads(state["env"])
+    rule = _rule(config, theta0)
+    explore = epsilon_greedy(config.epsilon, config.explore_scale)
+    proj = _rules.project_spd(theta0, ("H_l", "H_Vf"), min_eigenvalue=config.min_eigenvalue)
+    mpc, mpc_q, beh = parts["mpc"], parts["mpc_q"], parts["behaviour"]
+    gamma = config.gamma
+    c, h = state["counters"], state["hist"]
+    theta = theta0.unflatten(state["vec"])
+    btheta = theta0.unflatten(state["bvec"])
+    s = np.asarray(state["s"], dtype=float)
+    t0 = time.perf_counter()
+
+    def act(s_now, bth):
+        vb = _retry(beh.value, (s_now, bth), None)
+        state["vb"] = vb if vb.success else None
+        if vb.success:
+            u0 = vb.u0.copy()
+            state["prev_u"] = u0
+        else:
+            c["failed_solves"] += 1
+            c["fallback_actions"] += 1
+            u0 = state["prev_u"] if state["prev_u"] is not None else 0.5 * (U_LB + U_UB)
+        moves = state["explore_state"].moves
+        a, state["explore_state"] = explore.sample(u0, state["explore_state"], U_LB, U_UB)
+        c["explored"] += int(state["explore_state"].moves != moves)
+        return a
+
+    a = act(s, btheta)
+    while state["k"] < config.steps:
+        s_next, _, _, _, info = env.step(a)
+        a_app = np.asarray(info["action"], dtype=float)
+        L = float(info["cost"])
+        q = _retry(mpc_q.action_value, (s, a_app, theta), state.get("vb"))
+        v = _retry(mpc.value, (s_next, theta), None)
+        tau = float("nan")
+        flag = 0
+        if q.success and v.success:
+            tau = L + gamma * v.value - q.value
+            try:
+                g = mpc_q.gradient(q, allow_subgradient=True).flatten()
+            except DifferentiationError:
+                g = None
+            if g is not None and np.isfinite(tau) and np.all(np.isfinite(g)):
+                c["subgradients"] += int(q.n_weakly_active > 0)
+                step, rs = rule.update(_rules.td_gradient(tau, g), state["rule_state"],
+                                       state["vec"], g)
+                new = state["vec"] + step
+                if not np.all(np.isfinite(new)) or np.abs(new).max() > 1e12:
+                    raise DivergenceError(
+                        f"step {state['k']}: θ became non-finite or > 1e12 (rule "
+                        f"{config.rule!r}, α = {config.learning_rate:g}); the run diverged")
+                cand = theta0.unflatten(new)
+                if not _pd_ok(cand, config.min_eigenvalue):
+                    new = new + proj.update(np.zeros_like(new), proj.init(new), new)[0]
+                    cand = theta0.unflatten(new)
+                    c["pd_projections"] += 1
+                state["vec"], state["rule_state"], theta = new, rs, cand
+                c["updates"] += 1
+                flag = 1
+            else:
+                c["skipped"] += 1
+        else:
+            c["failed_solves"] += int(not q.success) + int(not v.success)
+            c["skipped"] += 1
+        h["td"].append(tau)
+        h["cost"].append(L)
+        h["x"].append(s.copy())
+        h["u"].append(a_app.copy())
+        h["flags"].append(flag)
+        h["theta"].append(state["vec"].copy())
+        state["k"] += 1
+        s = np.asarray(s_next, dtype=float)
+        state["s"] = s
+        if state["k"] % config.policy_update_every == 0:
+            state["bvec"] = state["vec"].copy()
+            btheta = theta
+            c["replacements"] += 1
+        a = act(s, btheta)
+        if progress is not None:
+            progress(state["k"], config.steps)
+        if checkpoint is not None and checkpoint_every and state["k"] % checkpoint_every == 0:
+            state["env"] = pickle.dumps(env)
+            state["wall_s"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            _save(Path(checkpoint), state, config)
+    state["env"] = pickle.dumps(env)
+    state["wall_s"] += time.perf_counter() - t0
+    if checkpoint is not None:
+        _save(Path(checkpoint), state, config)
+    return {
+        "theta0": theta0.unflatten(state["vec0"]),
+        "theta": theta0.unflatten(state["vec"]),
+        "hist": {k: np.asarray(v, dtype=float) for k, v in h.items()},
+        "counters": dict(c),
+        "labels": theta0.labels(),
+        "wall_s": state["wall_s"],
+    }
+
+
+# ---------------------------------------------------------------------- evaluation
+
+
+def closed_loop(config: EvaporatorConfig, theta: NMPCTheta, env_seed: int) -> dict[str, Array]:
+    """Greedy closed loop of ``θ`` on the plant seeded with ``env_seed``."""
+    parts = build(config)
+    mpc, env = parts["behaviour"], parts["env"]
+    s, _ = env.reset(seed=env_seed)
+    X, U, eco, cost = [], [], [], []
+    u_prev = parts["tune"].u_s
+    fails = 0
+    for _ in range(config.eval_steps):
+        sol = mpc.value(s, theta)
+        if sol.success:
+            u_prev = sol.u0.copy()
+        else:
+            fails += 1
+        X.append(np.asarray(s, dtype=float))
+        s, _, _, _, info = env.step(u_prev)
+        U.append(info["action"])
+        eco.append(info["economic_cost"])
+        cost.append(info["cost"])
+    return {"x": np.array(X), "u": np.array(U), "economic_cost": np.array(eco),
+            "cost": np.array(cost), "failed_solves": np.array(fails)}
+
+
+def evaluate(config: EvaporatorConfig, theta0: NMPCTheta, theta: NMPCTheta) -> dict[str, Any]:
+    """Nominal vs learned θ on ``config.eval_episodes`` held-out noise realisations.
+
+    Plant seeds ``10_000 + 100·seed + e`` never occur in learning (which uses ``seed``).
+    """
+    per = []
+    for e in range(config.eval_episodes):
+        es = 10_000 + 100 * config.seed + e
+        nom = closed_loop(config, theta0, es)
+        rl = closed_loop(config, theta, es)
+        per.append({"env_seed": es, "nominal": nom, "rl": rl})
+    def agg(key, which):
+        return float(np.mean([p[which][key].mean() for p in per]))
+    def agg_x2(which):
+        return float(np.mean([p[which]["x"][:, 0].mean() for p in per]))
+    def viol(which):
+        return float(np.mean([np.maximum(0.0, X_LB[0] - p[which]["x"][:, 0]).mean()
+                              for p in per]))
+    out = {
+        "episodes": per,
+        "nominal": {"economic_cost": agg("economic_cost", "nominal"),
+                    "cost": agg("cost", "nominal"), "X2": agg_x2("nominal"),
+                    "X2_violation": viol("nominal")},
+        "rl": {"economic_cost": agg("economic_cost", "rl"), "cost": agg("cost", "rl"),
+               "X2": agg_x2("rl"), "X2_violation": viol("rl")},
+    }
+    n, r = out["nominal"], out["rl"]
+    out["improvement_pct"] = {
+        "economic_cost": 100.0 * (n["economic_cost"] - r["economic_cost"]) / n["economic_cost"],
+        "cost": 100.0 * (n["cost"] - r["cost"]) / n["cost"],
+    }
+    out["X2_difference"] = r["X2"] - n["X2"]
+    return out
+
+
+# ---------------------------------------------------------------------- one seed, figures
+
+
+def _json_ready(o: Any) -> Any:
+    if isinstance(o, dict):
+        return {k: _json_ready(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_json_ready(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    return o
+
+
+def running_mean(x: Array, window: int) -> Array:
+    """Trailing mean over ``window`` samples (NaN ignored)."""
+    x = np.asarray(x, dtype=float)
+    ok = np.isfinite(x)
+    cs = np.concatenate([[0.0], np.cumsum(np.where(ok, x, 0.0))])
+    cn = np.concatenate([[0], np.cumsum(ok)])
+    idx = np.arange(1, x.size + 1)
+    lo = np.maximum(0, idx - window)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (cs[idx] - cs[lo]) / (cn[idx] - cn[lo])
+
+
+def plot_learning(result: dict[str, Any], out: Path, scales: Array) -> Path:
+    """Figure ``fig:nmpc_learn``: increments θ − θ₀ (relative to s_i) and mean |τ| (1000)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    th = result["hist"]["theta"]
+    inc = (th - th[0]) / scales
+    fig, ax = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    ax[0].plot(np.arange(th.shape[0]), inc, lw=0.8)
+    ax[0].set_ylabel("(θ − θ₀) / s")
+    ax[0].set_title("parameter increments (relative to each entry's scale)")
+    td = result["hist"]["td"]
+    ax[1].plot(np.arange(1, td.size + 1), running_mean(np.abs(td), 1000))
+    ax[1].set_ylabel("mean |τ| (preceding 1000)")
+    ax[1].set_xlabel("step")
+    fig.tight_layout()
+    path = out / "learning.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_closed_loop(ev: dict[str, Any], out: Path) -> Path:
+    """Figure ``fig:nmpc_cl``: RL − nominal in X2 and in economic cost (first episode)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    ep = ev["episodes"][0]
+    fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    ax[0].plot(ep["rl"]["x"][:, 0] - ep["nominal"]["x"][:, 0])
+    ax[0].axhline(0, color="k", lw=0.5)
+    ax[0].set_ylabel("ΔX2 (RL − nominal)")
+    ax[1].plot(ep["rl"]["economic_cost"] - ep["nominal"]["economic_cost"])
+    ax[1].axhline(0, color="k", lw=0.5)
+    ax[1].set_ylabel("Δ economic cost")
+    ax[1].set_xlabel("step")
+    fig.tight_layout()
+    path = out / "closed_loop.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def run_seed(
+    config: EvaporatorConfig,
+    out: Path,
+    *,
+    checkpoint_every: int = 500,
+    resume: bool = False,
+    figures: bool = True,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Learn, evaluate and write ``metrics.json`` (+ figures, θ) for one seed to ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    bar = None
+    cb = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.steps, desc=f"seed {config.seed}", leave=False)
+
+        def cb(k, n):
+            bar.n = k
+            bar.refresh() if k % 50 == 0 or k == n else None
+
+    try:
+        res = run_learning(config, checkpoint=out / "checkpoint.pkl",
+                           checkpoint_every=checkpoint_every, resume=resume, progress=cb)
+    except DivergenceError as exc:
+        m = {"config": config.to_dict(), "diverged": str(exc)}
+        (out / "metrics.json").write_text(json.dumps(_json_ready(m), indent=2))
+        return m
+    finally:
+        if bar is not None:
+            bar.close()
+    t1 = time.perf_counter()
+    ev = evaluate(config, res["theta0"], res["theta"]) if config.eval_steps else None
+    eval_wall = time.perf_counter() - t1
+    th = res["hist"]["theta"]
+    scales = theta_scales(res["theta0"])
+    rel = np.abs(th[-1] - th[0]) / scales
+    td = res["hist"]["td"]
+    n_tail = max(1, min(1000, td.size // 4))
+    m: dict[str, Any] = {
+        "config": config.to_dict(),
+        "counters": res["counters"],
+        "learning_wall_s": res["wall_s"],
+        "eval_wall_s": eval_wall,
+        "s_per_step": res["wall_s"] / max(1, config.steps),
+        "theta_rel_change_max": float(rel.max()),
+        "theta_rel_change": dict(zip(res["labels"], rel.tolist(), strict=True)),
+        "td_abs_mean_first": float(np.nanmean(np.abs(td[:n_tail]))),
+        "td_abs_mean_last": float(np.nanmean(np.abs(td[-n_tail:])))
+        if np.isfinite(td[-n_tail:]).any() else float("nan"),
+        "min_eigenvalues_final": res["theta"].min_eigenvalues(),
+        "train_X2_mean": float(res["hist"]["x"][:, 0].mean()),
+    }
+    if ev is not None:
+        m["evaluation"] = {k: v for k, v in ev.items() if k != "episodes"}
+    (out / "metrics.json").write_text(json.dumps(_json_ready(m), indent=2))
+    (out / "theta.json").write_text(json.dumps(
+        {"initial": res["theta0"].to_dict(), "learned": res["theta"].to_dict()}, default=float))
+    np.savez_compressed(out / "history.npz", **res["hist"])
+    if figures:
+        plot_learning(res, out, scales)
+        if ev is not None:
+            plot_closed_loop(ev, out)
+    return m
+
+
+def _run_one(args):
+    config, out, kw = args
+    return run_seed(config, out, **kw)
+
+
+def _stats(x: list[float]) -> dict[str, float]:
+    a = np.asarray(x, dtype=float)
+    return {"mean": float(a.mean()), "std": float(a.std(ddof=1)) if a.size > 1 else 0.0,
+            "min": float(a.min()), "max": float(a.max()), "n": int(a.size)}
+
+
+def reproduce_evaporator(
+    config: EvaporatorConfig,
+    seeds: list[int],
+    out: Path,
+    *,
+    jobs: int = 1,
+    checkpoint_every: int = 500,
+    resume: bool = False,
+    figures: bool = True,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run ``seeds`` (in ``jobs`` processes), write ``out/seed-K/`` and ``out/metrics.json``.
+
+    Returns the summary: per-seed improvement (economic cost and total cost, %), X2
+    difference, and their mean/std/min/max across seeds.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    tasks = [(dataclasses.replace(config, seed=s), out / f"seed-{s}",
+              {"checkpoint_every": checkpoint_every, "resume": resume, "figures": figures,
+               "progress": progress and jobs == 1}) for s in seeds]
+    t0 = time.perf_counter()
+    if jobs > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=jobs) as ex:
+            per = list(ex.map(_run_one, tasks))
+    else:
+        per = [_run_one(t) for t in tasks]
+    wall = time.perf_counter() - t0
+    ok = [m for m in per if "evaluation" in m]
+    summary: dict[str, Any] = {
+        "config": {k: v for k, v in config.to_dict().items() if k != "seed"},
+        "seeds": list(seeds),
+        "wall_s": wall,
+        "diverged": {s: m["diverged"] for s, m in zip(seeds, per, strict=True)
+                     if "diverged" in m},
+    }
+    if ok:
+        ev = [m["evaluation"] for m in ok]
+        sps = float(np.mean([m["s_per_step"] for m in ok]))
+        summary.update({
+            "improvement_economic_cost_pct": _stats(
+                [e["improvement_pct"]["economic_cost"] for e in ev]),
+            "improvement_cost_pct": _stats([e["improvement_pct"]["cost"] for e in ev]),
+            "X2_difference": _stats([e["X2_difference"] for e in ev]),
+            "X2_violation_nominal": _stats([e["nominal"]["X2_violation"] for e in ev]),
+            "X2_violation_rl": _stats([e["rl"]["X2_violation"] for e in ev]),
+            "theta_rel_change_max": _stats([m["theta_rel_change_max"] for m in ok]),
+            "s_per_learning_step": sps,
+            "full_run_estimate_s": sps * FULL_RUN["steps"],
+            "per_seed": {int(m["config"]["seed"]): {
+                "improvement_pct": m["evaluation"]["improvement_pct"],
+                "X2_difference": m["evaluation"]["X2_difference"],
+                "counters": m["counters"]} for m in ok},
+        })
+    (out / "metrics.json").write_text(json.dumps(_json_ready(summary), indent=2))
+    return summary

@@ -1,0 +1,76 @@
+"""``lqmpc reproduce-evaporator``: batch Q-learning of the evaporator's ENMPC.
+
+Runs :func:`lqmpc.experiments.evaporator.reproduce_evaporator` (learning with checkpoints,
+held-out closed-loop comparison of the RL-tuned and the nominally tuned ENMPC, figures and
+``metrics.json`` per seed and across seeds). ``--experiment deterministic`` is the side
+experiment plant = model without noise; ``--experiment naive`` starts from the naive guess
+(``H_l = I``, nominal bounds, rest 0). The defaults are a *reduced* run (4000 steps,
+``N_upd = 1000``; the paper: 1e5 steps, ``N_upd = 2000``); ``metrics.json`` reports the
+measured time per step and the wall-time estimate of the full run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+__all__ = ["COMMAND", "HELP", "add_arguments", "run"]
+
+COMMAND = "reproduce-evaporator"
+HELP = "Reproduce the paper's evaporation-process example (batch Q-learning of an ENMPC)."
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the options."""
+    from .experiments.evaporator import RULES, EvaporatorConfig
+    from .reproduce import parse_seeds
+
+    d = EvaporatorConfig()
+    parser.add_argument("--experiment", choices=["main", "deterministic", "naive"],
+                        default="main", help="main (default), plant = model, naive guess")
+    parser.add_argument("--steps", type=int, default=d.steps,
+                        help=f"learning steps (default {d.steps}, reduced; paper 1e5)")
+    parser.add_argument("--n-upd", type=int, default=None,
+                        help=f"N_upd (default {d.policy_update_every}; paper 2000, naive 20000)")
+    parser.add_argument("--seeds", type=parse_seeds, default=[0], metavar="A..B",
+                        help="seeds (default 0)")
+    parser.add_argument("--jobs", type=int, default=1, help="parallel processes")
+    parser.add_argument("--w", type=float, default=d.w,
+                        help="ℓ1 weight of the state bounds, plant and ENMPC (default 1, the "
+                        "paper's; 100 makes X2 ≥ 25 meaningful, see the module notes)")
+    parser.add_argument("--learning-rate", type=float, default=d.learning_rate)
+    parser.add_argument("--rule", choices=RULES, default=d.rule)
+    parser.add_argument("--horizon", type=int, default=d.horizon)
+    parser.add_argument("--eval-steps", type=int, default=d.eval_steps)
+    parser.add_argument("--eval-episodes", type=int, default=d.eval_episodes)
+    parser.add_argument("--out", type=Path, default=Path("reproduce-evaporator"))
+    parser.add_argument("--checkpoint-every", type=int, default=500)
+    parser.add_argument("--resume", action="store_true", help="continue from --out")
+    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--no-figures", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run; print the summary. Returns 0, or 2 if a seed diverged."""
+    from .experiments.evaporator import EvaporatorConfig, reproduce_evaporator
+
+    cfg = EvaporatorConfig(
+        steps=args.steps, learning_rate=args.learning_rate, rule=args.rule, w=args.w,
+        horizon=args.horizon, eval_steps=args.eval_steps, eval_episodes=args.eval_episodes,
+    )
+    if args.experiment == "deterministic":
+        cfg = dataclasses.replace(cfg, noise_scale=0.0)
+    elif args.experiment == "naive":
+        cfg = dataclasses.replace(cfg, init="naive")
+    if args.n_upd is not None:
+        cfg = dataclasses.replace(cfg, policy_update_every=args.n_upd)
+    summary = reproduce_evaporator(
+        cfg, args.seeds, args.out, jobs=args.jobs, checkpoint_every=args.checkpoint_every,
+        resume=args.resume, figures=not args.no_figures, progress=not args.no_progress,
+    )
+    brief = {k: v for k, v in summary.items() if k != "per_seed"}
+    print(json.dumps(brief, indent=2, default=float))
+    print(f"results in {args.out}/")
+    return 2 if summary["diverged"] else 0
