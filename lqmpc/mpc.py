@@ -34,6 +34,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import ArrayLike, NDArray
 
+from ._kernels import grad_condensed as _grad_condensed
 from ._kernels import kkt_dense, kkt_dense_numpy
 from ._validation import as_scalar, as_vector, check_choice, check_gamma
 from .exceptions import (
@@ -110,6 +111,7 @@ class MPCSolution:
     message: str = ""
     _z: Array | None = dataclasses.field(default=None, repr=False)
     _y: Array | None = dataclasses.field(default=None, repr=False)
+    _aux: Any = dataclasses.field(default=None, repr=False)
 
     @functools.cached_property
     def primal_dual(self) -> Structured:
@@ -321,6 +323,7 @@ class LinearMPC:
         self._cache = _Cache()
         self._sens_map: dict | None = None
         self._warned_cond = False
+        self._grad_layout: tuple | None = None
 
     # ------------------------------------------------------------------ copies
     def __getstate__(self) -> dict:
@@ -532,7 +535,7 @@ class LinearMPC:
             kind, s_arr, a, theta, value, u0, recover, "optimal" if success else "inaccurate",
             bool(success), raw.iterations, raw.solve_time, float(res), n_weak, bool(licq),
             self.solver if self.solver != "qpsolvers" else "qpsolvers:clarabel",
-            self.form, raw.message, z, y,
+            self.form, raw.message, z, y, (data, mu_lb0, mu_ub0),
         )
 
     def _failed(self, kind, s, a, theta, status, message, raw=None):
@@ -571,6 +574,9 @@ class LinearMPC:
         """
         _check_differentiable(solution, allow_subgradient)
         th = solution.theta
+        if (_grad_condensed is not None and type(self.builder) is CondensedBuilder
+                and solution._aux is not None):
+            return self._grad_compiled(solution)
         pd = solution.primal_dual
         N, nx = self.horizon, self.nx
         g = self.builder.gpow
@@ -598,6 +604,34 @@ class LinearMPC:
             "x_ub": -pd.mu_ub.sum(axis=0),
         }
         del nx
+        return Theta(th.nx, th.nu, grads, th.learnable)
+
+    def _grad_compiled(self, solution: MPCSolution) -> Theta:
+        """:meth:`grad_theta` for the condensed form in one compiled kernel (same values)."""
+        data, mu_lb0, mu_ub0 = solution._aux
+        b = self.builder
+        v = solution.theta.values
+        ex = data.extra
+        K = ex.get("K")
+        if self._grad_layout is None:
+            shapes = theta_shapes(self.nx, self.nu)
+            sizes = [int(np.prod(sh)) if sh else 1 for sh in shapes.values()]
+            self._grad_layout = (shapes, np.cumsum([0, *sizes]))
+        shapes, offs = self._grad_layout
+        out = np.empty(offs[-1])
+        nb = b.n_bounded
+        _grad_condensed(
+            solution.s, solution._z[: b.n_u], ex["Phi"], ex["Gam"], ex["cvec"], ex["M"],
+            np.zeros((0, self.nx)) if K is None else K, solution._y[nb:], b._row_stage,
+            b._row_state, b.n_sigma, mu_lb0, mu_ub0, v["H_l"], v["h_l"], v["f"], v["H_Vf"],
+            v["h_Vf"], b.gpow, b.disc_f, out,
+        )
+        out.setflags(write=False)
+        grads = {
+            name: out[offs[i] : offs[i + 1]].reshape(shape)
+            for i, (name, shape) in enumerate(shapes.items())
+        }
+        th = solution.theta
         return Theta(th.nx, th.nu, grads, th.learnable)
 
     def policy_sensitivity(

@@ -344,6 +344,9 @@ class CondensedBuilder(_Common):
 
         self._has_w_quad = bool(self.n_sigma and np.any(self.w_quad))
         self._rows_x = ((self.cstages[:, None] - 1) * nx + self.bi[None, :]).ravel()
+        # (stage, state) of every lower state-bound row, for the compiled gradient
+        self._row_stage = np.repeat(self.cstages, self.nbs).astype(np.int64)
+        self._row_state = np.tile(self.bi, self.ncs).astype(np.int64)
         ns = self.n_sigma
         C = np.zeros((2 * ns, self.n))
         C[:ns, self.n_u :] = np.eye(ns)

@@ -62,3 +62,25 @@ def test_condense_kernel_matches_numpy(seed):
             0.9 ** np.arange(N + 1), rng.uniform(0.5, 1, N))
     for x, y in zip(K.condense(*args), K.condense_numpy(*args), strict=True):
         np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.skipif(not K.HAVE_NUMBA, reason="numba not importable; numpy path in use")
+@pytest.mark.parametrize("prestabilize", [False, True])
+def test_compiled_gradient_matches_structured_gradient(prestabilize, monkeypatch):
+    import lqmpc.mpc as mpc_module
+    from lqmpc.examples import paper_linear_mpc
+    from lqmpc.theta import THETA_FIELDS
+
+    rng = np.random.default_rng(7)
+    for trial in range(20):
+        mpc, th0 = paper_linear_mpc(prestabilize=prestabilize, horizon=1 + trial % 12,
+                                    discount_f=trial % 2 == 0)
+        th0 = th0.replace(learnable=tuple(THETA_FIELDS))
+        th = th0.unflatten(th0.flatten() + 0.02 * rng.standard_normal(th0.n_learnable))
+        s = rng.uniform([-0.3, -0.8], [1.2, 0.8])
+        for sol in (mpc.value(s, th), mpc.action_value(s, rng.uniform(-1, 1, 1), th)):
+            fast = mpc.grad_theta(sol, allow_subgradient=True).flatten()
+            with monkeypatch.context() as m:
+                m.setattr(mpc_module, "_grad_condensed", None)
+                ref = mpc.grad_theta(sol, allow_subgradient=True).flatten()
+            np.testing.assert_allclose(fast, ref, rtol=1e-12, atol=1e-12)

@@ -65,14 +65,16 @@ def test_one_scenario_reduces_exactly_to_linear_mpc(form):
         np.testing.assert_array_equal(a.u0, b.u0)
         ga = mpc.grad_theta(a, allow_subgradient=True)
         gb = tree.grad_theta(b, allow_subgradient=True)
-        np.testing.assert_array_equal(ga.flatten(), gb.flatten()[:-1])
+        # same numbers; LinearMPC's condensed gradient is a compiled kernel whose summation
+        # order differs from the structured one, hence rounding-level (not bitwise) equality
+        np.testing.assert_allclose(ga.flatten(), gb.flatten()[:-1], rtol=1e-13, atol=1e-15)
         assert gb["logits"].tolist() == [0.0]  # one scenario: W ≡ 1
         np.testing.assert_array_equal(a.x, b.x)
         qa, qb = mpc.action_value(s, [0.3], th), tree.action_value(s, [0.3], tth)
         assert qa.value == qb.value
-        np.testing.assert_array_equal(
+        np.testing.assert_allclose(
             mpc.grad_theta(qa, allow_subgradient=True).flatten(),
-            tree.grad_theta(qb, allow_subgradient=True).flatten()[:-1],
+            tree.grad_theta(qb, allow_subgradient=True).flatten()[:-1], rtol=1e-13, atol=1e-15,
         )
 
 
