@@ -13,7 +13,9 @@ import sys
 from collections.abc import Sequence
 
 #: Modules implementing a subcommand, in the order ``--help`` lists them.
-SUBCOMMAND_MODULES: tuple[str, ...] = ("lqmpc.lqr_report", "lqmpc.reproduce")
+SUBCOMMAND_MODULES: tuple[str, ...] = (
+    "lqmpc.lqr_report", "lqmpc.reproduce", "lqmpc.sweep", "lqmpc.reproduce_evaporator",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -3,6 +3,7 @@
 * :mod:`.config` — :class:`LinearConfig` and :func:`build_agent` (presets, algorithms);
 * :mod:`.runner` — learning with atomic checkpoints and exact resume, the two variants
   (full θ / no model adaptation), several seeds in parallel with joblib;
+* :mod:`.store` — the history on disk in chunks (constant memory), read back exactly;
 * :mod:`.metrics` — the statistics the paper reports, comparison tables;
 * :mod:`.figures` — the paper's three figures (and mean ± band across seeds).
 """
@@ -28,6 +29,7 @@ from .runner import (
     run_learning,
     save_checkpoint,
 )
+from .store import ChunkedHistory, HistoryReader
 
 __all__ = [
     "ALGORITHMS",
@@ -37,6 +39,8 @@ __all__ = [
     "VARIANTS",
     "LinearConfig",
     "RunResult",
+    "ChunkedHistory",
+    "HistoryReader",
     "build_agent",
     "env_seed",
     "comparison_table",

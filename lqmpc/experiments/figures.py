@@ -56,14 +56,20 @@ def _real_value(label: str) -> float | None:
 
 
 def plot_run(arrays: dict[str, np.ndarray], out: Path, *, title: str = "") -> list[Path]:
-    """Write the three figures of one run into ``out``; return their paths."""
+    """Write the three figures of one run into ``out``; return their paths.
+
+    ``arrays`` holds the keys of :meth:`lqmpc.learning.History.to_arrays`; a subsample
+    (:meth:`lqmpc.experiments.HistoryReader.to_arrays` with ``max_points``) adds ``steps``
+    and ``theta_steps``, the time steps of its rows (the running means are then over
+    subsampled points).
+    """
     plt = _plt()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     states, actions = arrays["states"], arrays["actions"]
     costs, td, theta = arrays["costs"], arrays["td_errors"], arrays["theta"]
     labels = [str(s) for s in arrays["labels"]]
-    k = np.arange(costs.size)
+    k = np.asarray(arrays["steps"]) if "steps" in arrays else np.arange(costs.size)
     paths = []
 
     fig, ax = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
@@ -85,7 +91,8 @@ def plot_run(arrays: dict[str, np.ndarray], out: Path, *, title: str = "") -> li
     groups = _groups(labels)
     fig, axes = plt.subplots(len(groups), 1, figsize=(7, 1.6 * len(groups) + 1), sharex=True)
     axes = np.atleast_1d(axes)
-    kt = np.arange(theta.shape[0])
+    kt = (np.asarray(arrays["theta_steps"]) if "theta_steps" in arrays
+          else np.arange(theta.shape[0]))
     for ax, (name, idx) in zip(axes, groups.items(), strict=True):
         for j, i in enumerate(idx):
             ax.plot(kt, theta[:, i], lw=1.0, color=f"C{j}", label=labels[i])

@@ -6,6 +6,7 @@ the recorded history, so the same seed gives identical metrics.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -27,16 +28,45 @@ def _stats(x: np.ndarray) -> dict[str, float]:
     }
 
 
+def _window(history, start: int, stop: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``x₁``, stage costs and TD errors of steps ``[start, stop)`` (in memory or on disk)."""
+    if hasattr(history, "read"):  # HistoryReader: read only the window
+        d = history.read(start, stop, ("states", "costs", "td_errors"))
+        return d["states"][:, 0], d["costs"], d["td_errors"]
+    sl = slice(start, stop)
+    return history.states[sl, 0], history.costs[sl], history.td_errors[sl]
+
+
+def _theta_at(history, k: int) -> np.ndarray:
+    if hasattr(history, "theta_at"):
+        return history.theta_at(k)
+    return history.theta[k]
+
+
+def _cost_mean(history) -> float:
+    """Mean stage cost of the run, exactly rounded sum (the same in memory and in chunks)."""
+    n = history.n
+    if n == 0:
+        return float("nan")
+    if hasattr(history, "cost_sum"):
+        return history.cost_sum() / n
+    return math.fsum(history.costs[:n].tolist()) / n
+
+
 def window_stats(history: History, frac: float = 0.1) -> dict[str, Any]:
-    """Stage cost, TD error and x₁ ≥ 0 violations over the first and last ``frac`` of steps."""
+    """Stage cost, TD error and x₁ ≥ 0 violations over the first and last ``frac`` of steps.
+
+    ``history`` is a :class:`~lqmpc.learning.History` or a chunked
+    :class:`~lqmpc.experiments.HistoryReader` (only the two windows are read from disk).
+    """
     n = history.n
     w = max(1, int(round(frac * n)))
     out: dict[str, Any] = {"window_steps": w}
-    for name, sl in (("early", slice(0, w)), ("late", slice(n - w, n))):
-        x1 = history.states[sl, 0]
+    for name, (a, b) in (("early", (0, w)), ("late", (n - w, n))):
+        x1, costs, td = _window(history, a, b)
         out[name] = {
-            "stage_cost": _stats(history.costs[sl]),
-            "td_error": _stats(history.td_errors[sl]),
+            "stage_cost": _stats(costs),
+            "td_error": _stats(td),
             "violations_x1_ge_0": int(np.count_nonzero(x1 < 0)),
             "violation_rate": float(np.mean(x1 < 0)),
         }
@@ -55,8 +85,8 @@ def run_metrics(
 
     Parameters
     ----------
-    history : History
-        The recorded run.
+    history : History or HistoryReader
+        The recorded run (in memory, or chunks on disk: read window by window).
     config : dict
         The run's configuration (stored alongside).
     counters : Counters, optional
@@ -67,12 +97,12 @@ def run_metrics(
         Fraction of steps of the early and late windows (default 10 %).
     """
     labels = list(history.labels)
-    th0, th1 = history.theta[0], history.theta[history.n]
+    th0, th1 = _theta_at(history, 0), _theta_at(history, history.n)
     m: dict[str, Any] = {
         "config": config,
         "steps": int(history.n),
         "windows": window_stats(history, frac),
-        "stage_cost_total_mean": float(np.mean(history.costs[: history.n])),
+        "stage_cost_total_mean": _cost_mean(history),
         "initial_theta": _named(labels, th0),
         "final_theta": _named(labels, th1),
     }

@@ -7,8 +7,15 @@ Layout of an output folder (one seed)::
       comparison.md         side-by-side table: full θ vs no model adaptation
       full/                 θ = (V0, x̲, x̄, b, f, A, B)
         metrics.json  history.npz  checkpoint.pkl  trajectories.png  parameters.png  cost_td.png
+        history/            the steps in chunk files (written during the run)
       no-model/             θ = (V0, x̲, x̄, f)
         ...
+
+Memory stays constant however long the run: with an output folder the steps go to
+``history/`` in chunks of ``history_chunk`` steps (:class:`~.store.ChunkedHistory`), the
+checkpoints hold only the unwritten tail, the metrics read the first and last 10 % back
+(exactly), ``history.npz`` is streamed from the chunks and the figures use a subsample of at
+most ``FIGURE_POINTS`` steps.
 
 With several seeds each seed gets ``out/seed-<k>/`` and ``out/`` holds the aggregated metrics
 and the mean ± band figures. Checkpoints are written atomically (temporary file + rename), so a
@@ -23,7 +30,7 @@ import json
 import os
 import pickle
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -33,6 +40,7 @@ from ..exceptions import DivergenceError, ParameterError
 from ..learning import History
 from .config import NO_MODEL_LEARNABLE, LinearConfig, build_agent
 from .metrics import aggregate_metrics, comparison_table, run_metrics
+from .store import DEFAULT_CHUNK, FIELDS, ChunkedHistory, HistoryReader
 
 __all__ = [
     "RunResult",
@@ -46,15 +54,23 @@ __all__ = [
 
 CHECKPOINT = "checkpoint.pkl"
 LAST_GOOD = "checkpoint-last-good.pkl"
+HISTORY_DIR = "history"
+#: Most time steps drawn per figure (every s-th step beyond it).
+FIGURE_POINTS = 20_000
 #: The two variants of the paper's linear example.
 VARIANTS = ("full", "no-model")
 
 
 class RunResult(NamedTuple):
-    """Outcome of :func:`run_learning`."""
+    """Outcome of :func:`run_learning`.
+
+    ``history`` is an in-memory :class:`~lqmpc.learning.History` when the run had no output
+    folder, otherwise a :class:`~.store.HistoryReader` of its chunks (same attributes,
+    loaded from disk on access).
+    """
 
     metrics: dict[str, Any]
-    history: History
+    history: History | HistoryReader
     out: Path | None
     diverged: str | None
 
@@ -68,25 +84,77 @@ def _atomic_write(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def save_checkpoint(path: Path, config: LinearConfig, agent, history: History,
-                    wall_time: float) -> None:
-    """Write config, agent state and the recorded history to ``path`` atomically."""
+def save_checkpoint(path: Path, config: LinearConfig, agent,
+                    history: History | ChunkedHistory, wall_time: float) -> None:
+    """Write config, agent state and the recorded history to ``path`` atomically.
+
+    An in-memory :class:`~lqmpc.learning.History` is stored whole (format 1); a
+    :class:`~.store.ChunkedHistory` only by its layout and unwritten tail (format 2: the
+    chunk files hold the rest), so a checkpoint costs the same at step 10⁵ as at step 10³.
+    """
+    path = Path(path)
+    if isinstance(history, ChunkedHistory):
+        hstate = history.state()
+        folder = Path(history.folder)
+        try:
+            hstate["folder"] = str(folder.resolve().relative_to(path.parent.resolve()))
+        except ValueError:
+            hstate["folder"] = str(folder.resolve())
+        fmt, hist = 2, hstate
+    else:
+        fmt, hist = 1, history.to_arrays()
     blob = pickle.dumps({
-        "format": 1,
+        "format": fmt,
         "config": config.to_dict(),
         "agent": agent.state_dict(),
-        "history": history.to_arrays(),
+        "history": hist,
         "wall_time": float(wall_time),
     })
-    _atomic_write(Path(path), blob)
+    _atomic_write(path, blob)
+
+
+class _CheckpointHistory(Mapping):
+    """The ``history`` arrays of a format-2 checkpoint, read from its chunks on access."""
+
+    def __init__(self, folder: Path, state: dict[str, Any]) -> None:
+        self.state = state
+        self._reader = HistoryReader(folder, n=int(state["n_flushed"]), tail=state["tail"])
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        if key == "labels":
+            return np.array(self._reader.labels)
+        return self._reader.read(fields=(key,))[key]
+
+    def __iter__(self):
+        return iter((*FIELDS, "labels"))
+
+    def __len__(self) -> int:
+        return len(FIELDS) + 1
+
+
+def _read_checkpoint(path: Path) -> dict[str, Any]:
+    with open(path, "rb") as fh:
+        data = pickle.load(fh)
+    if not isinstance(data, dict) or data.get("format") not in (1, 2):
+        raise ParameterError(f"{path} is not an lqmpc checkpoint")
+    return data
+
+
+def _history_folder(path: Path, state: dict[str, Any]) -> Path:
+    folder = Path(state["folder"])
+    return folder if folder.is_absolute() else Path(path).parent / folder
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
-    """Read a checkpoint written by :func:`save_checkpoint`."""
-    with open(path, "rb") as fh:
-        data = pickle.load(fh)
-    if data.get("format") != 1:
-        raise ParameterError(f"{path} is not an lqmpc checkpoint")
+    """Read a checkpoint written by :func:`save_checkpoint`.
+
+    ``data["history"]`` maps the names of :meth:`~lqmpc.learning.History.to_arrays` to the
+    recorded arrays; for a chunked history they are read from its chunk files on access.
+    """
+    data = _read_checkpoint(Path(path))
+    if data["format"] == 2:
+        state = data["history"]
+        data["history"] = _CheckpointHistory(_history_folder(path, state), state)
     return data
 
 
@@ -106,6 +174,39 @@ def _history_from_arrays(arr: dict[str, np.ndarray], capacity: int) -> History:
     return h
 
 
+def _start_history(config: LinearConfig, agent, out: Path | None, chunk: int):
+    if out is None:
+        history = History.allocate(config.steps, agent.mpc.nx, agent.mpc.nu, agent.theta)
+        history.theta[0] = agent.theta_vector
+        return history
+    return ChunkedHistory(out / HISTORY_DIR, agent.mpc.nx, agent.mpc.nu, agent.theta,
+                          chunk=chunk)
+
+
+def _resume(ckpt: Path, config: LinearConfig, agent, out: Path | None, chunk: int):
+    data = _read_checkpoint(ckpt)
+    saved = LinearConfig.from_dict(data["config"])
+    if saved.replace(steps=config.steps) != config:
+        raise ParameterError(
+            f"{ckpt} was written for a different configuration: {data['config']}"
+        )
+    agent.load_state_dict(data["agent"])
+    if data["format"] == 2:
+        state = data["history"]
+        history = ChunkedHistory.restore(_history_folder(ckpt, state), state)
+    else:  # a whole in-memory history: carry it over into chunks
+        arr = data["history"]
+        history = _start_history(config, agent, out, chunk)
+        if isinstance(history, ChunkedHistory):
+            history.theta0[:] = arr["theta"][0]
+            history.__init__(history.folder, history.nx, history.nu,
+                             agent.theta.unflatten(arr["theta"][0]), chunk=chunk)
+            history.extend({**arr, "theta": arr["theta"][1:]})
+        else:  # pragma: no cover - resume needs an output folder
+            history = _history_from_arrays(arr, max(config.steps, arr["costs"].size))
+    return history, float(data["wall_time"])
+
+
 def run_learning(
     config: LinearConfig,
     out: Path | None = None,
@@ -116,6 +217,7 @@ def run_learning(
     chunk: int = 250,
     desc: str = "",
     figures: bool = True,
+    history_chunk: int = DEFAULT_CHUNK,
 ) -> RunResult:
     """Learn for ``config.steps`` steps; write metrics, history, figures into ``out``.
 
@@ -124,7 +226,7 @@ def run_learning(
     config : LinearConfig
         The run.
     out : Path, optional
-        Output folder (nothing is written if None).
+        Output folder (nothing is written if None; the history is then kept in memory).
     checkpoint_every : int
         Write ``out/checkpoint.pkl`` every this many steps (0: only at the end).
     resume : bool
@@ -136,7 +238,9 @@ def run_learning(
     desc : str
         Label of the progress bar.
     figures : bool
-        Write the three PNG figures.
+        Write the three PNG figures (from at most :data:`FIGURE_POINTS` steps).
+    history_chunk : int
+        Steps per history chunk file in ``out/history/`` (the most steps held in memory).
 
     Returns
     -------
@@ -148,21 +252,12 @@ def run_learning(
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     agent = build_agent(config)
-    history = History.allocate(config.steps, 2, 1, agent.theta)
-    history.theta[0] = agent.theta_vector
     elapsed = 0.0
     ckpt = None if out is None else out / CHECKPOINT
     if resume and ckpt is not None and ckpt.exists():
-        data = load_checkpoint(ckpt)
-        saved = LinearConfig.from_dict(data["config"])
-        if saved.replace(steps=config.steps) != config:
-            raise ParameterError(
-                f"{ckpt} was written for a different configuration: {data['config']}"
-            )
-        agent.load_state_dict(data["agent"])
-        history = _history_from_arrays(data["history"], max(config.steps,
-                                                             data["history"]["costs"].size))
-        elapsed = float(data["wall_time"])
+        history, elapsed = _resume(ckpt, config, agent, out, history_chunk)
+    else:
+        history = _start_history(config, agent, out, history_chunk)
     bar = None
     if progress is True:
         from tqdm.auto import tqdm
@@ -199,19 +294,22 @@ def run_learning(
     finally:
         if bar is not None:
             bar.close()
-    hist = history.trimmed()
+    if isinstance(history, ChunkedHistory):
+        hist: History | HistoryReader = history.close()
+    else:
+        hist = history.trimmed()
     metrics = run_metrics(hist, config.to_dict(), counters=agent.counters, wall_time=elapsed)
     if diverged is not None:
         metrics["diverged"] = diverged
     if out is not None:
         if diverged is None:
             save_checkpoint(ckpt, config, agent, history, elapsed)
-        np.savez_compressed(out / "history.npz", **hist.to_arrays())
+        hist.export_npz(out / "history.npz")
         _write_json(out / "metrics.json", metrics)
         if figures:
             from .figures import plot_run
 
-            plot_run(hist.to_arrays(), out, title=desc)
+            plot_run(hist.to_arrays(max_points=FIGURE_POINTS), out, title=desc)
     return RunResult(metrics, hist, out, diverged)
 
 

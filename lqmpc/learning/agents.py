@@ -168,6 +168,11 @@ class History:
         self.flags = pad(self.flags, extra, 0)
         self.theta = pad(self.theta, extra, np.nan)
 
+    def reserve(self, steps: int) -> None:
+        """Make sure ``steps`` more steps fit (grows once if needed)."""
+        if self.n + steps > self.capacity:
+            self.grow(self.n + steps - self.capacity)
+
     def record(self, rec: StepRecord, theta_after: Array) -> None:
         """Store one step and the θ after it."""
         k = self.n
@@ -369,7 +374,10 @@ class _Agent:
         steps : int
             Number of steps.
         history : History, optional
-            Continue recording into this one (it grows if needed).
+            Continue recording into this one (it grows if needed). Any recorder with
+            ``n``, ``reserve(steps)`` and ``record(record, theta_after)`` works, e.g.
+            :class:`lqmpc.experiments.ChunkedHistory`, which writes the steps to disk in
+            chunks and keeps memory constant.
         callback : callable, optional
             ``callback(agent, record)`` after every step (e.g. a progress bar).
         """
@@ -378,8 +386,8 @@ class _Agent:
         if history is None:
             history = History.allocate(steps, self.mpc.nx, self.mpc.nu, self._theta)
             history.theta[0] = self._vec
-        elif history.n + steps > history.capacity:
-            history.grow(history.n + steps - history.capacity)
+        else:
+            history.reserve(steps)
         for _ in range(steps):
             rec = self.step()
             history.record(rec, self._vec)
