@@ -1,0 +1,144 @@
+"""Reduced-length tests of the evaporator's batch Q-learning (lqmpc.experiments.evaporator)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from lqmpc.exceptions import DivergenceError, ParameterError
+from lqmpc.experiments.evaporator import (
+    EvaporatorConfig,
+    build,
+    naive_theta,
+    normalised_sgd,
+    reproduce_evaporator,
+    run_learning,
+    theta_scales,
+)
+
+
+def _openblas_threads(n):
+    """Limit every loaded OpenBLAS to ``n`` threads (see tests/test_nmpc.py); best effort."""
+    import ctypes
+
+    try:
+        with open("/proc/self/maps") as fh:
+            paths = {line.split()[-1] for line in fh if "openblas" in line and "/" in line}
+    except OSError:
+        return []
+    old = []
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for suffix in ("", "64_"):
+            setter = f"scipy_openblas_set_num_threads{suffix}"
+            getter = f"scipy_openblas_get_num_threads{suffix}"
+            if hasattr(lib, setter) and hasattr(lib, getter):
+                old.append((lib, setter, int(getattr(lib, getter)())))
+                getattr(lib, setter)(int(n))
+                break
+    return old
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _single_threaded_blas():
+    old = _openblas_threads(1)
+    yield
+    for lib, setter, n in old:
+        getattr(lib, setter)(n)
+
+
+SHORT = EvaporatorConfig(steps=40, policy_update_every=20, horizon=10, eval_steps=15,
+                         eval_episodes=1, w=100.0, learning_rate=1e-3)
+
+
+def test_config_validation():
+    with pytest.raises(ParameterError):
+        EvaporatorConfig(init="bogus")
+    with pytest.raises(ParameterError):
+        EvaporatorConfig(rule="adam")
+    with pytest.raises(ParameterError):
+        EvaporatorConfig(steps=0)
+
+
+def test_scales_and_naive_guess():
+    th = naive_theta()
+    s = theta_scales(th)
+    assert s.shape == (th.n_learnable,) and np.all(s > 0)
+    assert np.allclose(th.H_l, np.eye(4)) and np.all(th.c_f == 0) and np.all(th.H_Vf == 0)
+
+
+def test_normalised_rule_zero_td_gives_zero_step():
+    rule = normalised_sgd(1e-4, np.ones(3), 1000.0)
+    st = rule.init(np.zeros(3))
+    g = np.array([1e5, 1.0, 0.0])
+    step, st = rule.update(-0.0 * g, st, np.zeros(3), g)
+    assert np.all(step == 0)
+    step, st = rule.update(-500.0 * g, st, np.zeros(3), g)
+    # relative step α τ/τ_s · g/rms: ±α/2 on the non-zero entries, 0 where g = 0
+    assert np.allclose(step, [5e-5, 5e-5, 0.0])
+
+
+def test_literal_sgd_with_paper_alpha_is_unusable():
+    # θ̃ ← θ̃ + α τ ∇Q on the raw θ with α = 1e-4: one step moves entries by many times
+    # their own size (|τ| ≈ 1e3, |∇Q| ≈ 3e5), which is why the default rule is normalised
+    cfg = EvaporatorConfig(steps=1, horizon=10, rule="sgd", learning_rate=1e-4, eval_steps=0)
+    try:
+        res = run_learning(cfg)
+    except DivergenceError:
+        return
+    th = res["hist"]["theta"]
+    assert (np.abs(th[-1] - th[0]) / theta_scales(res["theta0"])).max() > 10.0
+
+
+def test_reduced_learning_run_and_resume(tmp_path):
+    res = run_learning(SHORT, checkpoint=tmp_path / "ck.pkl", checkpoint_every=20)
+    h = res["hist"]
+    assert h["theta"].shape == (SHORT.steps + 1, res["theta0"].n_learnable)
+    c = res["counters"]
+    assert c["replacements"] == 2 and c["updates"] >= 35
+    assert c["explored"] >= 1
+    ev = res["theta"].min_eigenvalues()
+    assert ev["H_l"] > 0 and ev["H_Vf"] > 0
+    assert not res["theta"].allclose(res["theta0"])  # learning moved θ
+    # resume: extending the run from its final checkpoint continues where it stopped
+    longer = EvaporatorConfig(**{**SHORT.to_dict(), "steps": 50})
+    import pickle
+
+    saved = pickle.loads((tmp_path / "ck.pkl").read_bytes())
+    saved["config"] = longer.to_dict()
+    (tmp_path / "ck.pkl").write_bytes(pickle.dumps(saved))
+    res2 = run_learning(longer, checkpoint=tmp_path / "ck.pkl", resume=True)
+    assert res2["hist"]["theta"].shape[0] == 51
+    assert np.array_equal(res2["hist"]["theta"][:41], h["theta"])
+    with pytest.raises(ParameterError, match="another config"):
+        run_learning(SHORT, checkpoint=tmp_path / "ck.pkl", resume=True)
+
+
+def test_deterministic_plant_leaves_theta_essentially_unchanged():
+    cfg = EvaporatorConfig(**{**SHORT.to_dict(), "noise_scale": 0.0, "steps": 8,
+                              "eval_steps": 0})
+    res = run_learning(cfg)
+    th = res["hist"]["theta"]
+    rel = np.abs(th[-1] - th[0]) / theta_scales(res["theta0"])
+    assert rel.max() < 1e-4
+
+
+def test_reproduce_writes_metrics_and_figures(tmp_path):
+    summary = reproduce_evaporator(SHORT, [0], tmp_path, progress=False)
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["seeds"] == [0] and not m["diverged"]
+    for k in ("improvement_economic_cost_pct", "X2_difference", "full_run_estimate_s"):
+        assert k in m and k in summary
+    seed = tmp_path / "seed-0"
+    assert (seed / "learning.png").exists() and (seed / "closed_loop.png").exists()
+    per = json.loads((seed / "metrics.json").read_text())
+    assert np.isfinite(per["evaluation"]["improvement_pct"]["economic_cost"])
+
+
+def test_build_uses_the_same_weight_in_plant_and_scheme():
+    parts = build(EvaporatorConfig(w=100.0, horizon=5))
+    assert np.all(parts["env"].constraint_weight == 100.0)
+    assert np.all(parts["mpc"].w == 100.0)
