@@ -14,7 +14,7 @@ from collections.abc import Sequence
 
 #: Modules implementing a subcommand, in the order ``--help`` lists them.
 SUBCOMMAND_MODULES: tuple[str, ...] = (
-    "lqmpc.lqr_report", "lqmpc.reproduce", "lqmpc.reproduce_evaporator",
+    "lqmpc.lqr_report", "lqmpc.reproduce", "lqmpc.sweep", "lqmpc.reproduce_evaporator",
 )
 
 
