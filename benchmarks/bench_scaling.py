@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -27,6 +28,8 @@ from lqmpc import LinearMPC, Theta
 
 HORIZONS = [10, 20, 40, 80, 160, 320]
 STATES = [2, 4, 8, 16, 32]
+#: Target of the sparse path: t(N=320)/t(N=10) <= 40 (no faster than linear growth).
+TARGET_RATIO = 40.0
 
 
 def random_problem(nx: int, nu: int, horizon: int, form: str, seed: int):
@@ -139,10 +142,16 @@ def main() -> None:
     ratio = sparse_n[max(sparse_n)] / sparse_n[min(sparse_n)]
     print(f"sparse t(N={max(sparse_n)})/t(N={min(sparse_n)}) = {ratio:.1f} "
           f"(N ratio {max(sparse_n) / min(sparse_n):.0f})")
+    target_met = bool(max(sparse_n) != 320 or min(sparse_n) != 10 or ratio <= TARGET_RATIO)
+    print(f"target t(320)/t(10) <= {TARGET_RATIO}: "
+          + ("n/a (--quick)" if max(sparse_n) != 320 else ("met" if target_met else "NOT met")))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench_scaling.json").write_text(json.dumps(
-        {"machine": platform.platform(), "rows": rows, "sparse_time_ratio": ratio}, indent=2))
+        {"machine": platform.platform(), "rows": rows, "sparse_time_ratio": ratio,
+         "ratio_horizons": [min(sparse_n), max(sparse_n)], "target_ratio": TARGET_RATIO,
+         "target_met": target_met, "states_per_size": n_states,
+         "load_average_at_end": list(os.getloadavg())}, indent=2))
     plot(rows, out / "bench_scaling.png")
     print(f"wrote {out / 'bench_scaling.json'} and {out / 'bench_scaling.png'}")
 

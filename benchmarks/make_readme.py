@@ -1,0 +1,378 @@
+"""Write ``benchmarks/README.md`` from the benchmarks' JSON results.
+
+Reads ``benchmarks/results/`` (``bench_qp.json``, ``bench_scaling.json``,
+``bench_learning.json``, ``bench_tree.json``, ``bench_memory.json``; a missing file leaves
+its section saying how to produce it) and writes the tables with the explanations.
+
+Usage::
+
+    python benchmarks/make_readme.py [--results benchmarks/results] [--out benchmarks/README.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def _load(results: Path, name: str):
+    path = results / f"{name}.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _table(header, rows, align=None) -> str:
+    align = align or ["---"] + ["---:"] * (len(header) - 1)
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join(align) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _us(x) -> str:
+    if x is None or x != x:
+        return "—"
+    return f"{x:,.0f}" if x >= 100 else f"{x:.1f}"
+
+
+def _missing(script: str) -> str:
+    return f"*No results yet: run `python benchmarks/{script}`.*\n"
+
+
+# ---------------------------------------------------------------------- sections
+
+INTRO = """# Benchmarks
+
+Scripts that print a table and write their results under `benchmarks/results/` (ignored by
+git). Timings are never asserted in tests. **This file is generated** by
+`python benchmarks/make_readme.py` from those results; edit the generator, not this file.
+
+The machine is a 2-core CPU container shared with other jobs: every timing is a median
+over many evaluations, but absolute numbers move by tens of percent with the load (quoted
+per section where the script records it). Compare numbers within a table, not across runs.
+"""
+
+
+def section_qp(d) -> str:
+    out = ["## Per-evaluation time: `bench_qp.py`", "",
+           "Vθ and Qθ of the paper example on a closed-loop state sequence, per form and "
+           "backend: the full public call (QP vector update, warm-started solve, exact "
+           "multipliers, structured primal-dual solution); `grad_theta` separately. Medians "
+           "in µs.", ""]
+    if d is None:
+        return "\n".join(out) + "\n" + _missing("bench_qp.py")
+    res = d["results"]
+    base = next(iter(res.values()))["V_us"]
+    rows = [(name, _us(r["V_us"]), _us(r["Q_us"]), _us(r["grad_us"]),
+             _us(r.get("backend_us")), f"{r.get('iterations', float('nan')):.0f}",
+             _us(r.get("V_p90_us")), f"{r['V_us'] / base:.1f}×")
+            for name, r in res.items()]
+    out.append(_table(["configuration", "V", "Q", "grad", "backend", "iterations", "V p90",
+                       "V vs default"], rows))
+    out += ["", f"{d.get('states', '?')} states, best of {d.get('repeat', '?')} repeats. "
+            f"Raw DAQP on the same condensed QP (no lqmpc post-processing): "
+            f"{_us(d.get('raw_daqp_floor_us'))} µs; `grad_theta` costs "
+            f"{100 * d.get('grad_fraction_of_Q', float('nan')):.0f} % of a Q evaluation.", ""]
+    return "\n".join(out)
+
+
+def _crossover(rows):
+    """Where sparse beats condensed (V time), per sweep."""
+    by = {}
+    for r in rows:
+        by.setdefault((r["nx"], r["nu"], r["N"]), {})[r["form"]] = r
+    lines = []
+    for (nx, nu, n), forms in sorted(by.items()):
+        if "sparse" in forms and "condensed" in forms:
+            s, c = forms["sparse"]["V_us"], forms["condensed"]["V_us"]
+            lines.append((nx, nu, n, s, c, "sparse" if s < c else "condensed",
+                          forms["sparse"].get("default_form", "?")))
+        elif "sparse" in forms:
+            lines.append((nx, nu, n, forms["sparse"]["V_us"], float("nan"), "sparse (only)",
+                          forms["sparse"].get("default_form", "?")))
+    return lines
+
+
+def section_scaling(d) -> str:
+    out = ["## Scaling with N and nx: `bench_scaling.py`", "",
+           "```", "python benchmarks/bench_scaling.py            # full sweep (minutes)",
+           "python benchmarks/bench_scaling.py --quick    # N ≤ 80, nx ≤ 8", "```", "",
+           "Random stabilizable systems (seeded) with input bounds and relaxed state bounds "
+           "that are active part of the time; states from a noisy closed loop of the scheme; "
+           "both forms timed on the same states. nu = max(1, nx/2). Medians in µs; the dense "
+           "QP is skipped when N·(nx + nu) > 1500. Plot: `results/bench_scaling.png`.", ""]
+    if d is None:
+        return "\n".join(out) + "\n" + _missing("bench_scaling.py")
+    rows = d["rows"]
+    load = d.get("load_average_at_end")
+    lines = _crossover(rows)
+    tab = [(nx, nu, n, _us(s), _us(c), f"{c / s:.2f}" if c == c else "—", best, dflt)
+           for nx, nu, n, s, c, best, dflt in lines]
+    out.append(_table(["nx", "nu", "N", "sparse V", "condensed V", "condensed/sparse",
+                       "faster", "default form"], tab))
+    out += ["", "Q and ∇θ (µs):", ""]
+    by = {}
+    for r in rows:
+        by.setdefault((r["nx"], r["nu"], r["N"]), {})[r["form"]] = r
+    tab = []
+    for key, forms in sorted(by.items()):
+        s, c = forms.get("sparse", {}), forms.get("condensed", {})
+        tab.append((*key, _us(s.get("Q_us")), _us(c.get("Q_us")), _us(s.get("grad_us")),
+                    _us(c.get("grad_us"))))
+    out.append(_table(["nx", "nu", "N", "sparse Q", "condensed Q", "sparse ∇θ",
+                       "condensed ∇θ"], tab))
+    sp = {r["N"]: r["V_us"] for r in rows if r["form"] == "sparse" and r["nx"] == 2}
+    ratio = d.get("sparse_time_ratio", sp[max(sp)] / sp[min(sp)] if sp else float("nan"))
+    target = d.get("target_ratio", 40.0)
+    met = ratio <= target if max(sp, default=0) == 320 and min(sp, default=0) == 10 else None
+    verdict = {True: "**met**", False: "**not met**", None: "n/a (not the full sweep)"}[met]
+    out += ["", f"Sparse path, nx = 2: t(N={max(sp)})/t(N={min(sp)}) = **{ratio:.1f}** "
+            f"(N ratio {max(sp) // min(sp)}; target ≤ {target:.0f}, i.e. no worse than "
+            f"linear): {verdict}."]
+    cross = [(nx, nu, n) for nx, nu, n, s, c, best, _ in lines if best == "sparse"]
+    if cross:
+        out += ["", "Sparse beats condensed at (nx, nu, N) = "
+                + ", ".join(f"({a}, {b}, {c})" for a, b, c in cross) + "."]
+    else:
+        out += ["", "Condensed is faster (or as fast) at every measured size."]
+    if load:
+        out += ["", f"Load average at the end of the run: {load[0]:.1f} (2 cores)."]
+    out.append("")
+    return "\n".join(out)
+
+
+def section_tree(d) -> str:
+    out = ["## Scenario-tree MPC: `bench_tree.py`", "",
+           "Time per evaluation vs the number of scenarios N_s (paper example, "
+           "`b_i = b + [e_i, 0]`), both forms: `V`, `Q`, `grad` and `assemble` (the QP's "
+           "numbers for a new θ). Medians in µs.", ""]
+    if d is None:
+        return "\n".join(out) + "\n" + _missing("bench_tree.py")
+    rows = [(r["n_scenarios"], f"{r['form']}/{r['solver']}", r.get("n_vars", "?"),
+             r.get("n_rows", "?"), _us(r["V_us"]), _us(r["Q_us"]), _us(r["grad_us"]),
+             _us(r.get("assemble_us"))) for r in d["rows"]]
+    out.append(_table(["N_s", "form/solver", "vars", "rows", "V", "Q", "grad", "assemble"],
+                      rows))
+    out += ["", f"{d.get('states', '?')} states per configuration.", ""]
+    return "\n".join(out)
+
+
+def section_learning(d) -> str:
+    out = ["## Learning: `bench_learning.py`", "", "```",
+           "pip install -e .[bench]          # mpcrl and casadi 3.7.x (mpcrl's FATROP fails "
+           "on most solves with 3.8)",
+           "python benchmarks/bench_learning.py            # 5000 steps, lqmpc + mpcrl "
+           "(FATROP, qpOASES)",
+           "python benchmarks/bench_learning.py --no-mpcrl --steps 1000", "```", "",
+           """The problem is mpcrl's linear example
+(`examples/gradient-based-onpolicy/q_learning.py`): `lqmpc.examples.mpcrl_linear_mpc()`
+on `PaperLinearSystem(cost="mpcrl")`, second-order LSTD Q-learning with a regularised Newton
+step (α = 5·10⁻², one sample per update, `H = ∇Q∇Qᵀ`), no exploration, 5000 steps from
+x0 = [0, 0.15], the noise of mpcrl's seed 69 (env seed 228341314). mpcrl's side is built
+with csnlp/mpcrl's public API from the facts in `/work/notes/mpcrl_example.md` (same
+formulation, `LstdQLearningAgent`, `NewtonMethod(5e-2)`, `hessian_type="approx"`,
+`remove_bounds_on_initial_action=True`), once with FATROP (mpcrl's default) and once with
+qpOASES (its fastest option). Outputs: `bench_learning.json` (timings, ratios, breakdown,
+final θ of mpcrl), `bench_learning.csv`, `bench_learning_curves.csv` (stage cost and TD
+error per step of every run).
+
+lqmpc's timing is the best of `--repeat` (3) runs; a fourth, profiled run wraps the MPC calls,
+the plant and the rule with timers to show where the time goes.""", ""]
+    if d is None:
+        return "\n".join(out) + "\n" + _missing("bench_learning.py")
+    runs = {r["name"]: r for r in d["runs"]}
+    names = {"lqmpc": "lqmpc (DAQP, condensed)", "mpcrl (fatrop)": "mpcrl, FATROP",
+             "mpcrl (qpoases)": "mpcrl, qpOASES"}
+    last = min(r["steps"] for r in d["runs"])
+    rows = [(names.get(n, n), _us(r["us_per_step"]), f"{r['steps_per_s']:.0f}",
+             f"{r['mean_stage_cost_last_1000']:.4f}", r["failed_solves"])
+            for n, r in runs.items() if n != "lqmpc (profiled)"]
+    out += ["### Results", "",
+            _table(["run", "µs / step", "steps / s",
+                    f"mean stage cost, last 1000 of {last}", "failed solves"], rows), ""]
+    sp = d.get("speedup_vs_mpcrl", {})
+    if "lqmpc" in runs and sp:
+        lq = runs["lqmpc"]["mean_stage_cost_last_1000"]
+        parts = [f"{v:.1f}× faster than {names.get(k, k)}" for k, v in sp.items()]
+        others = " / ".join(f"{runs[k]['mean_stage_cost_last_1000']:.4f}" for k in sp
+                            if k in runs)
+        out += [f"lqmpc is {' and '.join(parts)}, and on the same run its mean stage cost "
+                f"over the last 1000 steps is {lq:.4f} (mpcrl: {others}). Its first five "
+                "steps reproduce mpcrl's stored regression data to 5 digits "
+                "(`tests/test_examples.py`).", ""]
+    bd = d.get("lqmpc_breakdown_us_per_step")
+    if bd:
+        label = {
+            "mpc.action_value": "`mpc.action_value` (Q solve, includes re-assembling the QP "
+                                "for the new θ)",
+            "mpc.value": "`mpc.value` (V solve; gives a_{k+1} and V(s_{k+1}))",
+            "mpc.grad_theta": "`mpc.grad_theta` (∇θQ from the primal-dual solution)",
+            "env.step": "plant `env.step`",
+            "rule.update": "learning rule (regularised Cholesky + solve, LAPACK)",
+        }
+        rows = [(label.get(k, k.strip()), _us(v)) for k, v in bd.items()]
+        total = runs.get("lqmpc (profiled)", {}).get("us_per_step")
+        out += ["Where lqmpc's time goes (µs per step, profiled run"
+                + (f", {_us(total)} µs per step in all" if total else "") + "):", "",
+                _table(["part", "µs / step"], rows), ""]
+        if total:
+            mpc = sum(bd.get(k, 0.0) for k in ("mpc.value", "mpc.action_value",
+                                                "mpc.grad_theta"))
+            out += [f"The MPC layer (V, Q, ∇θ) takes {100 * mpc / total:.0f} % of a step, "
+                    f"the plant {100 * bd.get('env.step', 0) / total:.0f} % and the learning "
+                    f"loop (rule + overhead) the rest.", ""]
+    return "\n".join(out)
+
+
+def section_memory(d) -> str:
+    out = ["## Memory of a long run: `bench_memory.py`", "", "```",
+           "python benchmarks/bench_memory.py             # 10⁵ steps (several minutes)",
+           "python benchmarks/bench_memory.py --steps 20000 --warmup 2000", "```", "",
+           "The paper preset, on-policy Q-learning, no figures, a checkpoint every 1000 "
+           "steps; the history goes to `history/` in chunk files of 1000 steps "
+           "(`lqmpc.experiments.ChunkedHistory`): one chunk in memory, checkpoints carry only "
+           "the unwritten tail, the metrics read back just the first and last 10 %, "
+           "`history.npz` is streamed from the chunks. RSS is `VmRSS` of `/proc/self/status` "
+           "(peak: `VmHWM`).", ""]
+    if d is None:
+        return "\n".join(out) + "\n" + _missing("bench_memory.py")
+    t = d.get("traced", {})
+    rows = [
+        ("steps", f"{d['steps']:,}"),
+        ("steps / s (machine shared)", f"{d['steps_per_s']:.0f}"),
+        ("RSS before the run (imports)", f"{d['rss_before_run_mb']:.1f} MB"),
+        (f"RSS after warm-up ({d['warmup_steps']:,} steps)", f"{d['rss_warmup_mb']:.1f} MB"),
+        ("RSS at the last step", f"{d['rss_end_of_loop_mb']:.1f} MB"),
+        ("RSS at the end (metrics, `history.npz`, checkpoint written)",
+         f"{d['rss_end_mb']:.1f} MB"),
+        ("peak RSS (VmHWM)", f"{d['peak_rss_mb']:.1f} MB"),
+        ("growth after warm-up, to the last step", f"{d['growth_loop_mb']:+.2f} MB"),
+        ("… of which kept by `scipy.linalg.solve` (tracemalloc, extrapolated)",
+         f"{d['growth_explained_by_scipy_leak_mb']:.2f} MB "
+         f"({t.get('scipy_solve_bytes_per_step', float('nan')):.0f} B / step)"),
+        ("… the rest", f"{d['growth_excess_mb']:+.2f} MB"),
+        ("history in memory / if kept whole",
+         f"{d['history_rows_in_memory']} rows / {d['history_rows_if_in_memory_mb']:.1f} MB"),
+        ("history on disk", f"{d['history_chunks']} chunks, {d['history_disk_mb']:.1f} MB "
+         f"(`history.npz` {d['history_npz_mb']:.1f} MB)"),
+    ]
+    out += [_table(["", ""], rows, ["---", "---:"]), ""]
+    per_step = d["growth_loop_mb"] * 2**20 / max(1, d["steps"] - d["warmup_steps"])
+    out += [f"The run grows by {per_step:.0f} B per step after warm-up, not in the "
+            "history. Diagnostic runs (2·10⁴ steps, RSS slope fitted after 2000 steps; not "
+            "regenerated): with the history on disk 62.0 B/step, with it preallocated in memory "
+            "(no per-step allocation at all) 62.1 B/step — the same; with `scipy.linalg.solve` "
+            "replaced by `numpy.linalg.solve` for the run 1.2 B/step. tracemalloc puts the "
+            "kept Python allocations in `scipy.linalg.solve` (scipy "
+            f"{d.get('scipy', '?')}), which leaks on calls that raise `LinAlgError`; lqmpc "
+            "calls it on the KKT system of a guessed active set in `lqmpc.mpc._refine`, which "
+            "may be singular. The rest is outside Python's tracing (C heap) in the same "
+            "path. Fixing that call in `lqmpc/mpc.py` makes the run flat.", ""]
+    load = d.get("load_average_at_end")
+    if load:
+        out += [f"Load average at the end: {load[0]:.1f} on {d.get('cpus', '?')} cores.", ""]
+    return "\n".join(out)
+
+
+REPRODUCTION = """## Reproduction of the paper's linear example: `lqmpc reproduce linear`
+
+*Not regenerated by `make_readme.py`: numbers of `lqmpc reproduce linear` runs (see the
+command's `comparison.md`); rerun it to check them.*
+
+`lqmpc reproduce linear` (defaults: preset `paper`, on-policy Q-learning `eq:Qlearning:OnPolicy`,
+α = 10⁻⁶, no exploration, 20 000 steps, seed 1; both variants, about 40 s each with `--jobs 2`
+on this machine, ≈ 490 steps/s per process while two run). Seed 1 / seeds 1..4 (mean ± std):
+
+| | full θ (V0, x̲, x̄, b, f, A, B) | no model adaptation (V0, x̲, x̄, f) |
+|---|---:|---:|
+| stage cost, first 10 % | 0.715 / 0.678 ± 0.036 | 1.141 / 1.108 ± 0.035 |
+| stage cost, last 10 % | **0.119** / 0.111 ± 0.006 | 0.183 / 0.169 ± 0.010 |
+| x₁ < 0 (of 2000 steps), first 10 % | 551 / 528 ± 20 | 784 / 767 ± 25 |
+| x₁ < 0, last 10 % | **116** / 116 ± 3 | 151 / 147 ± 9 |
+| TD error mean, first 10 % | 0.693 / 0.655 ± 0.035 | 1.12 / 1.09 ± 0.04 |
+| TD error mean, last 10 % | 0.098 / 0.091 ± 0.005 | 0.153 / 0.140 ± 0.009 |
+
+Seed 1, full θ: b changes by (−0.0289, +0.0057) (mostly its first entry, the noisy state);
+A goes from [[1, 0.25], [0, 1]] to [[1.0017, 0.2445], [0.0001, 1.0010]] and B from
+[0.0312, 0.25] to [0.0141, 0.2498]: the distance to the real A stays 0.173 → 0.177 and to the
+real B grows 0.071 → 0.084 (no system identification). The TD error falls 7× but its mean
+stays ≈ +0.1: the offset it still carries is the stochastic part of the cost-to-go
+(≈ E[L]/(1 − γ)), which V0 would absorb, but with α = 10⁻⁶ and ∇V0 = 1 V0 moves only 0.0035
+in 20 000 steps. The second-order rule removes it quickly on the mpcrl preset (mean TD error
+over the last 10 % ≈ −0.003).
+
+Preset `paper-literal` (the bounds on x_0..x_{N-1}, as the sum of eq:MPC:Example1:Cost reads):
+with the learned offset x̲ in the bound of the fixed x_0 = s, Qθ(s, a) carries a cost of the
+current state that no action changes and L does not have; Q-learning then tightens x̲ and
+the run gets *worse*: stage cost 0.630 → 1.157 and violations 506 → 918 (first vs last 10 %,
+seed 1, 20 000 steps). Hence the default `paper` preset bounds x_1..x_N (the terminal
+constraint of eq:Const:Relaxation included), as mpcrl does.
+
+Known limitation: `--algorithm lstd-q` (Newton, α = 5·10⁻²) is robust on `--preset mpcrl`
+but on `--preset paper` (ℓ1 penalty 100 in L vs 50 in the MPC) seed 1 falls into a bad
+attractor after ≈ 2500 steps (B₂ collapses to 0.016, x₁ stays near −0.9, stage cost ≈ 90);
+smaller steps or step clipping do not prevent it.
+"""
+
+SWEEPS = """## Sweeps: `lqmpc sweep`
+
+A grid of settings × seeds of the linear example, one folder per cell, in parallel with
+joblib (`loky` processes); finished cells (marker `DONE.json`) are skipped on a rerun and
+unfinished ones resume from their checkpoints; `summary.csv` and `summary.md` tabulate every
+cell and the mean ± std across seeds per setting:
+
+```
+lqmpc sweep --grid learning_rate=1e-6,1e-5 --grid algorithm=q-learning,batch-q \\
+    --set steps=20000 --seeds 1..4 --jobs 2 --out sweep-out
+```
+
+From Python, `lqmpc.sweep.run_sweep(grid, seeds, out, base=..., jobs=..., backend=...)`.
+To use a cluster, select a joblib backend around the call (Dask and Ray are not lqmpc
+dependencies; the output folder must be shared by the workers):
+
+```python
+import joblib
+from dask.distributed import Client          # pip install "dask[distributed]"
+client = Client("tcp://scheduler:8786")
+with joblib.parallel_config(backend="dask"):
+    run_sweep(grid, seeds, "/shared/sweep-out", jobs=-1)
+
+import ray                                     # pip install ray
+from ray.util.joblib import register_ray
+ray.init(address="auto"); register_ray()
+with joblib.parallel_config(backend="ray"):
+    run_sweep(grid, seeds, "/shared/sweep-out", jobs=-1)
+```
+
+(`lqmpc sweep --backend dask --address tcp://scheduler:8786` / `--backend ray --address auto`
+from the command line.)
+"""
+
+
+def render(results: Path) -> str:
+    parts = [
+        INTRO,
+        section_learning(_load(results, "bench_learning")),
+        section_qp(_load(results, "bench_qp")),
+        section_scaling(_load(results, "bench_scaling")),
+        section_tree(_load(results, "bench_tree")),
+        section_memory(_load(results, "bench_memory")),
+        SWEEPS,
+        REPRODUCTION,
+    ]
+    return "\n".join(p.rstrip("\n") + "\n" for p in parts)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--results", type=Path, default=HERE / "results")
+    p.add_argument("--out", type=Path, default=HERE / "README.md")
+    args = p.parse_args(argv)
+    text = render(args.results)
+    args.out.write_text(text)
+    print(f"wrote {args.out} ({len(text.splitlines())} lines)")
+
+
+if __name__ == "__main__":
+    main()
