@@ -15,7 +15,7 @@ from pathlib import Path
 __all__ = ["COMMAND", "HELP", "add_arguments", "run", "parse_seeds"]
 
 COMMAND = "reproduce"
-HELP = "Reproduce the paper's linear MPC example (learning, figures, metrics)."
+HELP = "Reproduce the paper's examples: 'linear' (the main job) or 'evaporator'."
 
 #: Default run length: shows the paper's behaviour (violations die out, cost falls) and
 #: takes about a minute per variant on two cores.
@@ -40,10 +40,24 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Register the options of ``lqmpc reproduce``."""
+    """Register the examples of ``lqmpc reproduce``: ``linear`` and ``evaporator``."""
+    from . import reproduce_evaporator
+
+    examples = parser.add_subparsers(dest="example", metavar="EXAMPLE", required=True)
+    linear = examples.add_parser(
+        "linear", help="the linear MPC example (section 'Linear MPC', eq:MPC:Example1)",
+        description="The paper's linear MPC example, learned on the real plant.",
+    )
+    _add_linear_arguments(linear)
+    evap = examples.add_parser(
+        "evaporator", help=reproduce_evaporator.HELP, description=reproduce_evaporator.HELP
+    )
+    reproduce_evaporator.add_arguments(evap)
+
+
+def _add_linear_arguments(parser: argparse.ArgumentParser) -> None:
     from .experiments import ALGORITHMS, PRESETS
 
-    parser.add_argument("example", choices=["linear"], help="which example (only 'linear')")
     parser.add_argument("--steps", type=int, default=DEFAULT_STEPS,
                         help=f"learning steps (default {DEFAULT_STEPS})")
     parser.add_argument("--seed", type=int, default=1, help="seed (default 1)")
@@ -78,6 +92,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the reproduction; print the comparison table. Returns 0, or 2 on divergence."""
+    if args.example == "evaporator":
+        from . import reproduce_evaporator
+
+        return reproduce_evaporator.run(args)
     from .experiments import VARIANTS, LinearConfig, reproduce_linear, reproduce_seeds
 
     config = LinearConfig(
