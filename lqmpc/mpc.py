@@ -180,8 +180,9 @@ class LinearMPC:
     discount_slack : bool
         Discount slack penalties by ``γ^k`` (as in ``eq:param_nmpc:cost``). Default True.
     form : {"auto", "condensed", "sparse"}
-        QP form. ``"auto"`` picks condensed when ``N·nu ≤ 60`` and ``nx·N ≤ 200`` (small
-        dense problems, fastest with an active-set solver) and sparse otherwise.
+        QP form. ``"auto"`` picks condensed when ``N·nx ≤ 320`` and ``N·nu ≤ 160`` (small
+        dense problems, fastest with an active-set solver; the crossover measured by
+        ``benchmarks/bench_scaling.py``) and sparse otherwise.
     solver : str
         ``"auto"`` (DAQP for condensed, OSQP for sparse), ``"daqp"``, ``"osqp"``,
         ``"qpsolvers"`` (Clarabel) or ``"qpsolvers:<name>"``.
@@ -283,7 +284,9 @@ class LinearMPC:
         self.refine = bool(refine)
         check_choice(form, "form", _FORMS)
         if form == "auto":
-            small = self.horizon * self.nu <= 60 and self.horizon * self.nx <= 200
+            # measured crossover (benchmarks/bench_scaling.py): the dense condensed QP with
+            # DAQP is faster up to N·nx ≈ 320 (nx = 2: N ≤ 160; N = 20: nx ≤ 16)
+            small = self.horizon * self.nx <= 320 and self.horizon * self.nu <= 160
             form = "condensed" if small else "sparse"
         self.form = form
         if prestabilize is False or prestabilize is None:
@@ -899,10 +902,9 @@ def _refine(data, vec, builder, z, y, tol, max_repairs: int = 8):
                 Ca = np.vstack([Ib[rb], data.C[rg]])
                 na = Ca.shape[0]
                 K = np.block([[data.P, Ca.T], [Ca, np.zeros((na, na))]])
-                with warnings.catch_warnings():
-                    # a singular working set shows in the residual check below
-                    warnings.simplefilter("ignore", sla.LinAlgWarning)
-                    sol = sla.solve(K, rhs, check_finite=False)
+                # numpy, not scipy.linalg.solve: the latter leaks ~700 B on every
+                # LinAlgError (scipy 1.17.1), and singular working sets are routine here
+                sol = np.linalg.solve(K, rhs)
         except (RuntimeError, np.linalg.LinAlgError, sla.LinAlgError, ValueError):
             return None
         if not np.all(np.isfinite(sol)):
@@ -982,6 +984,10 @@ class _CT:
         return self.C.shape
 
 
+#: above this many variables the LICQ test uses a sparse LU instead of a dense SVD
+_LICQ_DENSE_MAX = 300
+
+
 def _licq(data, vec, builder, z, tol) -> bool:
     """Whether the constraints at their bounds are linearly independent (rank test)."""
     nb, n = builder.n_bounded, builder.n
@@ -989,9 +995,20 @@ def _licq(data, vec, builder, z, tol) -> bool:
     zz = np.concatenate((z[:nb], Cz))
     ptol = 1e3 * tol * (1.0 + np.abs(zz))
     at = (np.abs(zz - vec.lo_all) <= ptol) | (np.abs(vec.hi_all - zz) <= ptol) | vec.eq_all
-    Cd = data.C.toarray() if sp.issparse(data.C) else np.asarray(data.C)
-    J = np.vstack([np.eye(nb, n), Cd])[at]
-    return bool(J.shape[0] == 0 or np.linalg.matrix_rank(J) == J.shape[0])
+    if not at.any():
+        return True
+    if n <= _LICQ_DENSE_MAX:  # small: a dense rank test
+        Cd = data.C.toarray() if sp.issparse(data.C) else np.asarray(data.C)
+        J = np.vstack([np.eye(nb, n), Cd])[at]
+        return bool(np.linalg.matrix_rank(J) == J.shape[0])
+    # large: full row rank of the sparse J ⇔ J Jᵀ nonsingular (sparse LU detects it)
+    J = sp.vstack([sp.eye(nb, n, format="csr"), sp.csr_matrix(data.C)], format="csr")[at]
+    try:
+        lu = spla.splu(sp.csc_matrix(J @ J.T))
+    except RuntimeError:  # "matrix is exactly singular"
+        return False
+    d = np.abs(lu.U.diagonal())
+    return bool(d.min() > 1e-12 * max(1.0, d.max()))
 
 
 def _raise_infeasible(sol: MPCSolution) -> None:  # pragma: no cover - helper for users

@@ -433,3 +433,31 @@ def test_no_constraints_and_long_horizon_sparse_default():
     assert sol.success
     small = LinearMPC(2, 1, 10)
     assert small.form == "condensed" and small.solver == "daqp"
+
+
+@pytest.mark.parametrize("dependent", [False, True])
+def test_licq_sparse_and_dense_tests_agree(dependent, monkeypatch):
+    """The sparse LICQ test (large problems) agrees with the dense rank test."""
+    import lqmpc.mpc as mpc_module
+    from lqmpc.mpc import _licq
+
+    mpc, th = paper_linear_mpc(form="sparse", solver="osqp")
+    s = np.array([0.5, 0.0])
+    sol = mpc.value(s, th)
+    data = mpc._data(th)
+    vec = mpc.builder.vectors(data, s, None)
+    z = sol._z.copy()
+    b = mpc.builder
+    if dependent:
+        # x_1[0] at both its lower and upper bound rows (x + σ ≥ v, x − σ ≤ v) with σ_1[0] = 0
+        # at its bound: three constraints on two variables, linearly dependent
+        z[b.n_u] = 0.0
+        v = z[b.ix0]
+        lo_row = b.n_bounded + b.N * b.nx
+        hi_row = lo_row + b.n_sigma
+        vec.lo_all[lo_row] = v
+        vec.hi_all[hi_row] = v
+    dense = _licq(data, vec, b, z, 1e-8)
+    assert dense is (not dependent)
+    monkeypatch.setattr(mpc_module, "_LICQ_DENSE_MAX", 0)
+    assert _licq(data, vec, b, z, 1e-8) == dense
