@@ -70,6 +70,11 @@ def _add_linear_arguments(parser: argparse.ArgumentParser) -> None:
                         help="learning algorithm (default q-learning, the paper's)")
     parser.add_argument("--preset", choices=PRESETS, default="paper",
                         help="MPC formulation (default paper; mpcrl = mpcrl's example)")
+    parser.add_argument("--scheme", choices=["nominal", "tree"], default="nominal",
+                        help="nominal MPC or the scenario tree (lqmpc.tree.paper_tree_mpc)")
+    parser.add_argument("--tree-weights", type=lambda t: tuple(float(x) for x in t.split(",")),
+                        default=None, metavar="W1,W2,W3",
+                        help="initial scenario probabilities of the tree (default uniform)")
     parser.add_argument("--learning-rate", type=float, default=None,
                         help="step size (default 1e-6; lstd-q 5e-2; dpg 1e-3)")
     parser.add_argument("--policy-update-every", type=int, default=1000,
@@ -102,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
         preset=args.preset, algorithm=args.algorithm, steps=args.steps, seed=args.seed,
         learning_rate=args.learning_rate, policy_update_every=args.policy_update_every,
         exploration=args.exploration, epsilon=args.epsilon, explore_scale=args.explore_scale,
-        clip_step=args.clip_step,
+        clip_step=args.clip_step, scheme=args.scheme, tree_weights=args.tree_weights,
     )
     variants = VARIANTS if args.variants == "both" else (args.variants,)
     if args.seeds:

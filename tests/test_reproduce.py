@@ -188,3 +188,17 @@ def test_reproduction_shows_paper_behaviour_default_length(tmp_path, request):
     summary = reproduce_linear(LinearConfig(steps=DEFAULT_STEPS), tmp_path, progress=False,
                                jobs=2)
     _check_paper_behaviour(summary, steps=DEFAULT_STEPS)
+
+
+def test_cli_tree_scheme(tmp_path):
+    from lqmpc.cli import main
+
+    out = tmp_path / "tree"
+    rc = main(["reproduce", "linear", "--scheme", "tree", "--tree-weights", "0.2,0.3,0.5",
+               "--steps", "40", "--variants", "full", "--out", str(out), "--no-progress",
+               "--no-figures"])
+    assert rc == 0
+    metrics = json.loads((out / "full" / "metrics.json").read_text())
+    assert metrics["steps"] == 40
+    assert metrics["config"]["scheme"] == "tree"
+    assert {"logits[0]", "logits[1]", "logits[2]"} <= set(metrics["final_theta"])

@@ -343,3 +343,22 @@ def test_learning_tree_vs_nominal():
     assert t1 < 0.7 * n1  # the learned tree beats the learned nominal scheme
     assert v1 < nv1  # with fewer x₁ ≥ 0 violations
     assert abs(t1 - t0) < 0.1 * t0  # the tree barely moves from its start
+
+
+def test_learning_improves_a_misweighted_tree():
+    """Q-learning (eq:Qlearning:OnPolicy, α = 1e-4) of a tree whose W overweights e = 0.
+
+    Start W = (0.02, 0.08, 0.9) on e ∈ {−0.1, −0.05, 0}: the tree underestimates the noise
+    and violates x₁ ≥ 0. Measured over 5000 steps and seeds 1–3 (``/`` = start → learned,
+    1000 evaluation steps): cost 0.083 → 0.034, 0.082 → 0.032, 0.088 → 0.035 and violations
+    57 → 14, 54 → 12, 60 → 16, where the nominal scheme learned the same way reached 0.035
+    (0 violations), 0.088 (32) and diverged. Short version: 800 steps (measured 0.095 → 0.040,
+    16 → 4 violations on all three seeds); thresholds at half the measured gain.
+    """
+    tree, th = paper_tree_mpc(W=[0.02, 0.08, 0.9], constrain_x0=False, constrain_terminal=True)
+    agent = QLearning(PaperLinearSystem(), tree, th,
+                      rules.chain(rules.sgd(1e-4), rules.skip_nonfinite()))
+    agent.reset(seed=2)
+    agent.run(800)
+    (c0, v0), (c1, v1) = _rollout(tree, th, 103, 300), _rollout(tree, agent.theta, 103, 300)
+    assert c1 < 0.7 * c0 and v1 < v0

@@ -39,6 +39,8 @@ __all__ = [
 
 #: MPC formulations of the linear example.
 PRESETS = ("paper", "paper-literal", "mpcrl")
+#: Function approximators: the nominal scheme or the scenario tree (section sec:Tree).
+SCHEMES = ("nominal", "tree")
 #: Learning algorithms.
 ALGORITHMS = ("q-learning", "batch-q", "lstd-q", "dpg")
 #: θ of the variant without model adaptation (section "Linear MPC": V0, x̲, x̄, f).
@@ -86,6 +88,11 @@ class LinearConfig:
         DPG critic step.
     clip_step : float, optional
         Clip the norm of every θ step.
+    scheme : {"nominal", "tree"}
+        The nominal MPC or the scenario tree of :func:`lqmpc.tree.paper_tree_mpc` (noise
+        scenarios e ∈ {−0.1, −0.05, 0} of b, learned probabilities).
+    tree_weights : tuple of float, optional
+        Initial scenario probabilities of the tree (default uniform).
     """
 
     preset: str = "paper"
@@ -100,9 +107,16 @@ class LinearConfig:
     explore_scale: float = 0.1
     critic_learning_rate: float = 1e-2
     clip_step: float | None = None
+    scheme: str = "nominal"
+    tree_weights: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         check_choice(self.preset, "preset", PRESETS)
+        check_choice(self.scheme, "scheme", SCHEMES)
+        if self.scheme == "tree" and self.preset == "mpcrl":
+            raise ParameterError("scheme 'tree' is built on the paper presets, not 'mpcrl'")
+        if self.tree_weights is not None and self.scheme != "tree":
+            raise ParameterError("tree_weights needs scheme='tree'")
         check_choice(self.algorithm, "algorithm", ALGORITHMS)
         if self.exploration is not None:
             check_choice(self.exploration, "exploration", _EXPLORATIONS)
@@ -164,6 +178,13 @@ def env_seed(config: LinearConfig) -> int:
 
 
 def _scheme(config: LinearConfig):
+    if config.scheme == "tree":
+        from ..tree import paper_tree_mpc
+
+        opts = dict(constrain_x0=False, constrain_terminal=True) if config.preset == "paper" else {}
+        return paper_tree_mpc(
+            W=config.tree_weights, learnable=(*config.learnable, "logits"), **opts
+        )
     if config.preset == "mpcrl":
         return mpcrl_linear_mpc(learnable=config.learnable)
     if config.preset == "paper":
