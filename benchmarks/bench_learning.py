@@ -9,7 +9,7 @@ steps from x0 = [0, 0.15]):
   (QP solves vs gradient, learning rule, plant and bookkeeping);
 * mpcrl (optional ``bench`` extra: ``pip install mpcrl "casadi>=3.7,<3.8"``) with its default
   solver (FATROP) and with qpOASES (its fastest option), the MPC built with csnlp from the facts
-  of ``/work/notes/mpcrl_example.md`` (no mpcrl code copied).
+  of mpcrl's own example (read for facts; no mpcrl code copied).
 
 It prints a table and writes ``bench_learning.json``, ``bench_learning.csv`` (timings) and
 ``bench_learning_curves.csv`` (stage cost and TD error of each run) to ``--out``.

@@ -170,7 +170,7 @@ def section_learning(d) -> str:
 on `PaperLinearSystem(cost="mpcrl")`, second-order LSTD Q-learning with a regularised Newton
 step (α = 5·10⁻², one sample per update, `H = ∇Q∇Qᵀ`), no exploration, 5000 steps from
 x0 = [0, 0.15], the noise of mpcrl's seed 69 (env seed 228341314). mpcrl's side is built
-with csnlp/mpcrl's public API from the facts in `/work/notes/mpcrl_example.md` (same
+with csnlp/mpcrl's public API from the facts of its example (read, not copied: same
 formulation, `LstdQLearningAgent`, `NewtonMethod(5e-2)`, `hessian_type="approx"`,
 `remove_bounds_on_initial_action=True`), once with FATROP (mpcrl's default) and once with
 qpOASES (its fastest option). Outputs: `bench_learning.json` (timings, ratios, breakdown,
