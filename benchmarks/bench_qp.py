@@ -77,6 +77,7 @@ def raw_daqp(states, mpc, theta) -> list[float]:
 def time_config(opts, states, actions, repeat, warm=True):
     mpc, th = paper_linear_mpc(**opts)
     tv, tq, tg, its, solve_t = [], [], [], [], []
+    failed = 0
     for _ in range(repeat):
         for s, a in zip(states, actions, strict=True):
             t0 = time.perf_counter()
@@ -91,7 +92,7 @@ def time_config(opts, states, actions, repeat, warm=True):
             tq.append(t2 - t1)
             its.append(v.iterations)
             solve_t.append(v.solve_time)
-            assert v.success and q.success, (opts, v.status, q.status)
+            failed += (not v.success) + (not q.success)
     return {
         "V_us": float(np.median(tv) * 1e6),
         "Q_us": float(np.median(tq) * 1e6),
@@ -99,6 +100,8 @@ def time_config(opts, states, actions, repeat, warm=True):
         "backend_us": float(np.median(solve_t) * 1e6),
         "iterations": float(np.median(its)),
         "V_p90_us": float(np.percentile(tv, 90) * 1e6),
+        "failed_solves": failed,
+        "solves": 2 * len(tv),
     }
 
 
@@ -123,10 +126,11 @@ def main() -> None:
     floor = raw_daqp(states, mpc, th)
     ref = rows["default (condensed+daqp)"]["V_us"]
     print(f"{'configuration':34s} {'V µs':>8s} {'Q µs':>8s} {'grad µs':>8s} "
-          f"{'backend µs':>10s} {'iters':>6s} {'V/default':>9s}")
+          f"{'backend µs':>10s} {'iters':>6s} {'V/default':>9s} {'failed':>7s}")
     for name, r in rows.items():
         print(f"{name:34s} {r['V_us']:8.1f} {r['Q_us']:8.1f} {r['grad_us']:8.1f} "
-              f"{r['backend_us']:10.1f} {r['iterations']:6.0f} {r['V_us'] / ref:9.2f}")
+              f"{r['backend_us']:10.1f} {r['iterations']:6.0f} {r['V_us'] / ref:9.2f} "
+              f"{r['failed_solves']:7d}")
     print(f"{'raw daqp.Model floor':34s} {np.median(floor) * 1e6:8.1f}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
