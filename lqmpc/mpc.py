@@ -206,6 +206,9 @@ class LinearMPC:
     Theorem 1 is indefinite).
     """
 
+    #: θ fields that define the QP's numbers (the per-θ cache compares them)
+    _theta_fields: tuple[str, ...] = tuple(THETA_FIELDS)
+
     def __init__(
         self,
         nx: int,
@@ -374,7 +377,7 @@ class LinearMPC:
             return c.data
         if c.theta is not None and all(
             a is b or np.array_equal(a, b)
-            for a, b in ((c.theta.values[k], theta.values[k]) for k in THETA_FIELDS)
+            for a, b in ((c.theta.values[k], theta.values[k]) for k in self._theta_fields)
         ):
             c.theta = theta
             return c.data

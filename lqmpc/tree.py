@@ -728,6 +728,9 @@ class TreeMPC(LinearMPC):
         ``≤ 400`` predicted states (from the timings of ``benchmarks/bench_tree.py``).
     """
 
+    _theta_fields = _ALL_FIELDS
+
+
     def __init__(
         self,
         nx: int,
@@ -814,38 +817,6 @@ class TreeMPC(LinearMPC):
                 f"n_scenarios={self.n_scenarios}"
             )
         return theta
-
-    def _data(self, theta: TreeTheta) -> QPData:
-        c = self._cache
-        if c.theta is theta:
-            return c.data
-        if c.theta is not None and all(
-            np.array_equal(c.theta.values[k], theta.values[k]) for k in _ALL_FIELDS
-        ):
-            c.theta = theta
-            return c.data
-        if self.form == "sparse":
-            for name in ("H_l", "H_Vf"):
-                lam = float(np.linalg.eigvalsh(theta.values[name]).min())
-                scale = max(1.0, float(np.abs(theta.values[name]).max()))
-                if lam < -1e-10 * scale:
-                    raise ParameterError(
-                        f"θ field {name} is indefinite (smallest eigenvalue {lam:.3g}); the "
-                        "sparse form needs convex stage and terminal costs — use "
-                        "form='condensed'"
-                    )
-        data = self.builder.assemble(theta)
-        if self.form == "condensed":
-            try:
-                np.linalg.cholesky(data.extra["Puu"])
-            except np.linalg.LinAlgError:
-                lam = float(np.linalg.eigvalsh(data.extra["Puu"]).min())
-                raise ParameterError(
-                    "the reduced (condensed) Hessian of the tree is not positive definite "
-                    f"(smallest eigenvalue {lam:.3g}); the MPC problem is not convex for this θ"
-                ) from None
-        c.theta, c.data = theta, data
-        return data
 
     # ------------------------------------------------------------------ solving
     def _solve_once(self, kind: str, s: ArrayLike, a: Array | None, theta: TreeTheta,
