@@ -16,40 +16,6 @@ from lqmpc.experiments.evaporator import (
     theta_scales,
 )
 
-
-def _openblas_threads(n):
-    """Limit every loaded OpenBLAS to ``n`` threads (see tests/test_nmpc.py); best effort."""
-    import ctypes
-
-    try:
-        with open("/proc/self/maps") as fh:
-            paths = {line.split()[-1] for line in fh if "openblas" in line and "/" in line}
-    except OSError:
-        return []
-    old = []
-    for path in sorted(paths):
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for suffix in ("", "64_"):
-            setter = f"scipy_openblas_set_num_threads{suffix}"
-            getter = f"scipy_openblas_get_num_threads{suffix}"
-            if hasattr(lib, setter) and hasattr(lib, getter):
-                old.append((lib, setter, int(getattr(lib, getter)())))
-                getattr(lib, setter)(int(n))
-                break
-    return old
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _single_threaded_blas():
-    old = _openblas_threads(1)
-    yield
-    for lib, setter, n in old:
-        getattr(lib, setter)(n)
-
-
 SHORT = EvaporatorConfig(steps=40, policy_update_every=20, horizon=10, eval_steps=15,
                          eval_episodes=1, w=100.0, learning_rate=1e-3)
 

@@ -25,44 +25,6 @@ N = 20
 MODEL = Evaporator()
 
 
-def _openblas_threads(n):
-    """Set the thread count of every loaded OpenBLAS; return ``[(lib, setter, previous)]``.
-
-    Under ``pytest -n 2`` on two cores each worker's multi-threaded OpenBLAS oversubscribes
-    the CPUs, and SLSQP's small dense subproblems then run up to 100x slower (measured); the
-    references below therefore run single-threaded. Best effort: Linux only, else a no-op.
-    """
-    import ctypes
-
-    try:
-        with open("/proc/self/maps") as fh:
-            paths = {line.split()[-1] for line in fh if "openblas" in line and "/" in line}
-    except OSError:
-        return []
-    old = []
-    for path in sorted(paths):
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for suffix in ("", "64_"):
-            setter = f"scipy_openblas_set_num_threads{suffix}"
-            getter = f"scipy_openblas_get_num_threads{suffix}"
-            if hasattr(lib, setter) and hasattr(lib, getter):
-                old.append((lib, setter, int(getattr(lib, getter)())))
-                getattr(lib, setter)(int(n))
-                break
-    return old
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _single_threaded_blas():
-    old = _openblas_threads(1)
-    yield
-    for lib, setter, prev in old:
-        getattr(lib, setter)(prev)
-
-
 @pytest.fixture(scope="module")
 def tune():
     return initial_theta(MODEL, gamma=GAMMA)
