@@ -476,6 +476,47 @@ class LinearMPC:
         raw = backend.solve(data, vec, warm)
         if raw.status not in ("optimal", "inaccurate", "max_iter"):
             return self._failed(kind, s_arr, a, theta, raw.status, raw.message, raw)
+        raw, z, y, chk = self._verified_point(data, vec, backend, raw, warm)
+        res, n_weak, quad = chk
+        success = res <= self.tol * 100
+        licq = True
+        if n_weak:
+            licq = _licq(data, vec, builder, z, self.tol)
+        sigma0, mu_lb0, mu_ub0, cost0, weak0 = builder.stage0(theta, s_arr)
+        n_weak += weak0
+        value = quad + vec.const + cost0
+        is_q = kind == "Q"
+
+        def recover(z=z, y=y):
+            pd = builder.recover(data, theta, s_arr, z, y, is_q)
+            pd.sigma[0] = sigma0
+            pd.mu_lb[0] = mu_lb0
+            pd.mu_ub[0] = mu_ub0
+            return pd
+
+        if success:
+            u0 = z[: self.nu].copy()
+            K = data.extra.get("K")
+            if K is not None:
+                u0 -= K @ s_arr
+        else:
+            u0 = np.full(self.nu, np.nan)
+            value = float("nan")
+        return MPCSolution(
+            kind, s_arr, a, theta, value, u0, recover, "optimal" if success else "inaccurate",
+            bool(success), raw.iterations, raw.solve_time, float(res), n_weak, bool(licq),
+            self.solver if self.solver != "qpsolvers" else "qpsolvers:clarabel",
+            self.form, raw.message, z, y, (data, mu_lb0, mu_ub0),
+        )
+
+    def _verified_point(self, data, vec, backend, raw, warm: bool):
+        """Make the backend's point an exact KKT point: ``(raw, z, y, (residual, n_weak, quad))``.
+
+        Exact active-set points are checked; others (or a failed check) are re-solved on
+        their repaired active set; OSQP then falls back to a tight re-solve and finally to
+        an exact active-set solve of the same QP. Shared by every scheme (nominal, tree).
+        """
+        builder = self.builder
         z, y = raw.z, raw.y
         chk = _kkt_check(data, vec, builder, z, y, self.tol)
         # an active-set backend's point is exact unless its check says otherwise; other
@@ -512,37 +553,7 @@ class LinearMPC:
                         if refined is not None:
                             z, y = refined
                         chk = _kkt_check(data, vec, builder, z, y, self.tol)
-        res, n_weak, quad = chk
-        success = res <= self.tol * 100
-        licq = True
-        if n_weak:
-            licq = _licq(data, vec, builder, z, self.tol)
-        sigma0, mu_lb0, mu_ub0, cost0, weak0 = builder.stage0(theta, s_arr)
-        n_weak += weak0
-        value = quad + vec.const + cost0
-        is_q = kind == "Q"
-
-        def recover(z=z, y=y):
-            pd = builder.recover(data, theta, s_arr, z, y, is_q)
-            pd.sigma[0] = sigma0
-            pd.mu_lb[0] = mu_lb0
-            pd.mu_ub[0] = mu_ub0
-            return pd
-
-        if success:
-            u0 = z[: self.nu].copy()
-            K = data.extra.get("K")
-            if K is not None:
-                u0 -= K @ s_arr
-        else:
-            u0 = np.full(self.nu, np.nan)
-            value = float("nan")
-        return MPCSolution(
-            kind, s_arr, a, theta, value, u0, recover, "optimal" if success else "inaccurate",
-            bool(success), raw.iterations, raw.solve_time, float(res), n_weak, bool(licq),
-            self.solver if self.solver != "qpsolvers" else "qpsolvers:clarabel",
-            self.form, raw.message, z, y, (data, mu_lb0, mu_ub0),
-        )
+        return raw, z, y, chk
 
     def _failed(self, kind, s, a, theta, status, message, raw=None):
         N, nx, nu = self.horizon, self.nx, self.nu

@@ -74,9 +74,7 @@ from .mpc import (
     MPCSolution,
     _active_sets,
     _check_differentiable,
-    _kkt_check,
     _licq,
-    _refine,
     _to_sparse_pd,
 )
 from .qp import CondensedBuilder, QPData, SparseBuilder, Structured, _Common
@@ -833,20 +831,7 @@ class TreeMPC(LinearMPC):
         raw = backend.solve(data, vec, warm)
         if raw.status not in ("optimal", "inaccurate", "max_iter"):
             return self._failed(kind, s_arr, a, theta, raw.status, raw.message, raw)
-        z, y = raw.z, raw.y
-        chk = _kkt_check(data, vec, builder, z, y, self.tol)
-        if self.refine and (chk[0] > 1e-11 or not raw.exact):
-            refined = _refine(data, vec, builder, z, y, self.tol)
-            if refined is not None:
-                z, y = refined
-                chk = _kkt_check(data, vec, builder, z, y, self.tol)
-            if chk[0] > self.tol and hasattr(backend, "solve_tight"):
-                raw = backend.solve_tight(data, vec)
-                z, y = raw.z, raw.y
-                refined = _refine(data, vec, builder, z, y, self.tol)
-                if refined is not None:
-                    z, y = refined
-                chk = _kkt_check(data, vec, builder, z, y, self.tol)
+        raw, z, y, chk = self._verified_point(data, vec, backend, raw, warm)
         res, n_weak, quad = chk
         success = res <= self.tol * 100
         licq = True
