@@ -43,6 +43,7 @@ from .exceptions import (
     InfeasibleError,
     OptionError,
     ParameterError,
+    SolverError,
 )
 from .qp import CondensedBuilder, SparseBuilder, Structured
 from .solvers import make_backend
@@ -442,12 +443,19 @@ class LinearMPC:
         return self._solve("Q", s, a_arr, theta, warm)
 
     def policy(self, s: ArrayLike, theta: Theta) -> Array:
-        """πθ(s) = u0⋆ (``eq:ENMPC:Policy``); raises :class:`SolverError` on a failed solve."""
+        """πθ(s) = u0⋆ (``eq:ENMPC:Policy``).
+
+        Raises
+        ------
+        InfeasibleError
+            The problem is infeasible (a :class:`SolverError`).
+        SolverError
+            The solve failed or could not be verified.
+        """
         sol = self.value(s, theta)
         if not sol.success:
-            from .exceptions import SolverError
-
-            raise SolverError(f"Vθ(s) solve failed with status {sol.status!r}: {sol.message}")
+            cls = InfeasibleError if sol.status == "infeasible" else SolverError
+            raise cls(f"Vθ(s) solve failed with status {sol.status!r}: {sol.message}")
         return sol.u0.copy()
 
     def _solve(self, kind: str, s: ArrayLike, a: Array | None, theta: Theta, warm: bool):
@@ -595,7 +603,7 @@ class LinearMPC:
                 and solution._aux is not None):
             return self._grad_compiled(solution)
         pd = solution.primal_dual
-        N, nx = self.horizon, self.nx
+        N = self.horizon
         g = self.builder.gpow
         x, u, chi = pd.x, pd.u, pd.chi
         z = np.hstack([x[:N], u])  # stages 0..N-1
@@ -620,7 +628,6 @@ class LinearMPC:
             "x_lb": pd.mu_lb.sum(axis=0),
             "x_ub": -pd.mu_ub.sum(axis=0),
         }
-        del nx
         return Theta(th.nx, th.nu, grads, th.learnable)
 
     def _grad_compiled(self, solution: MPCSolution) -> Theta:
@@ -719,12 +726,9 @@ class LinearMPC:
         sizes = [d0.P.data.size, d0.C.data.size, d0.q0.size, d0.Qs.size, d0.l0.size,
                  d0.u0.size, d0.Ls.size]
         offs = np.cumsum([0, *sizes])
-        Pc = d0.P.tocoo()
-        Cc = d0.C.tocoo()
         # entries of P.data/C.data in CSC order -> (row, col) via the pattern
         P_rows, P_cols = _csc_rowcol(d0.P)
         C_rows, C_cols = _csc_rowcol(d0.C)
-        del Pc, Cc
         self._sens_map = {
             "D": D, "offs": offs, "P_rc": (P_rows, P_cols), "C_rc": (C_rows, C_cols),
             "shapes": shapes,
@@ -782,7 +786,6 @@ class LinearMPC:
         rows_b = np.flatnonzero(act_b)
         rows_g = np.flatnonzero(act_g)
         Ca = sp.vstack([Ib[rows_b], sp.csr_matrix(data.C)[rows_g]], format="csc")
-        na = Ca.shape[0]
         K = sp.bmat([[Pfull, Ca.T], [Ca, None]], format="csc")
         rhs = np.vstack([J, np.zeros((rows_b.size, nth)), Jg[rows_g]])
         try:
@@ -793,7 +796,6 @@ class LinearMPC:
                 "the KKT matrix on the active set is singular (LICQ or second-order "
                 "sufficient conditions fail); ∇θπθ is not defined here"
             ) from exc
-        del na
         return sol_kkt[:n].T  # (nth, n): u0 occupies the first nu columns
 
 
@@ -831,7 +833,6 @@ def _check_differentiable(solution: MPCSolution, allow_subgradient: bool) -> Non
 
 def _to_sparse_pd(sb: SparseBuilder, pd: Structured, is_q: bool) -> tuple[Array, Array]:
     """Primal-dual vectors of the sparse form from a structured solution."""
-    N, nx = sb.N, sb.nx
     ix = sb._ix_c
     z = np.concatenate([pd.u.ravel(), pd.sigma[ix].ravel(), pd.x[1:].ravel()])
     yu = pd.nu_ub - pd.nu_lb
@@ -840,7 +841,6 @@ def _to_sparse_pd(sb: SparseBuilder, pd: Structured, is_q: bool) -> tuple[Array,
         yu[0] = pd.zeta
     yb = np.concatenate([yu.ravel(), -pd.mu_sigma[ix].ravel()])
     yg = np.concatenate([-pd.chi.ravel(), -pd.mu_lb[ix].ravel(), pd.mu_ub[ix].ravel()])
-    del N, nx
     return z, np.concatenate([yb, yg])
 
 
@@ -1023,7 +1023,3 @@ def _licq(data, vec, builder, z, tol) -> bool:
         return False
     d = np.abs(lu.U.diagonal())
     return bool(d.min() > 1e-12 * max(1.0, d.max()))
-
-
-def _raise_infeasible(sol: MPCSolution) -> None:  # pragma: no cover - helper for users
-    raise InfeasibleError(sol.message or "infeasible")
