@@ -26,7 +26,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import warnings
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.linalg as sla
@@ -138,6 +138,24 @@ class MPCSolution:
     def is_optimal(self) -> bool:
         """Whether the solve succeeded and was verified."""
         return self.success
+
+
+class _Core(NamedTuple):
+    """A verified solve before it becomes an :class:`MPCSolution` (see ``_solve_core``)."""
+
+    s: Array
+    theta: Theta
+    data: Any
+    vec: Any
+    raw: Any
+    z: Array
+    y: Array
+    res: float
+    n_weak: int
+    quad: float
+    licq: bool
+    success: bool
+    stage0: tuple
 
 
 @dataclasses.dataclass
@@ -467,7 +485,12 @@ class LinearMPC:
                 return retry
         return sol
 
-    def _solve_once(self, kind: str, s: ArrayLike, a: Array | None, theta: Theta, warm: bool):
+    def _solve_core(self, kind: str, s: ArrayLike, a: Array | None, theta: Theta, warm: bool):
+        """Validate, solve and verify; a failed :class:`MPCSolution` or a :class:`_Core`.
+
+        Shared by every scheme (nominal, tree): only the value and the structured recovery
+        differ between them.
+        """
         if (isinstance(s, np.ndarray) and s.dtype == np.float64 and s.shape == (self.nx,)
                 and np.isfinite(s).all()):
             s_arr = s.copy()  # fast path: already a finite float vector
@@ -484,14 +507,24 @@ class LinearMPC:
         raw = backend.solve(data, vec, warm)
         if raw.status not in ("optimal", "inaccurate", "max_iter"):
             return self._failed(kind, s_arr, a, theta, raw.status, raw.message, raw)
-        raw, z, y, chk = self._verified_point(data, vec, backend, raw, warm)
-        res, n_weak, quad = chk
-        success = res <= self.tol * 100
+        raw, z, y, (res, n_weak, quad) = self._verified_point(data, vec, backend, raw, warm)
         licq = True
         if n_weak:
             licq = _licq(data, vec, builder, z, self.tol)
-        sigma0, mu_lb0, mu_ub0, cost0, weak0 = builder.stage0(theta, s_arr)
-        n_weak += weak0
+        st0 = builder.stage0(theta, s_arr)
+        return _Core(s_arr, theta, data, vec, raw, z, y, res, n_weak + st0[4], quad, licq,
+                     res <= self.tol * 100, st0)
+
+    def _solve_once(self, kind: str, s: ArrayLike, a: Array | None, theta: Theta, warm: bool):
+        core = self._solve_core(kind, s, a, theta, warm)
+        if isinstance(core, MPCSolution):
+            return core
+        s_arr, theta, data, vec, raw, z, y = (core.s, core.theta, core.data, core.vec,
+                                              core.raw, core.z, core.y)
+        res, n_weak, quad, licq, success = core.res, core.n_weak, core.quad, core.licq, \
+            core.success
+        sigma0, mu_lb0, mu_ub0, cost0, _ = core.stage0
+        builder = self.builder
         value = quad + vec.const + cost0
         is_q = kind == "Q"
 

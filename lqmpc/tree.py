@@ -74,7 +74,6 @@ from .mpc import (
     MPCSolution,
     _active_sets,
     _check_differentiable,
-    _licq,
     _to_sparse_pd,
 )
 from .qp import CondensedBuilder, QPData, SparseBuilder, Structured, _Common
@@ -819,26 +818,15 @@ class TreeMPC(LinearMPC):
     # ------------------------------------------------------------------ solving
     def _solve_once(self, kind: str, s: ArrayLike, a: Array | None, theta: TreeTheta,
                     warm: bool) -> MPCSolution:
-        s_arr = as_vector(s, "s", self.nx, context=f"(nx={self.nx})").copy()
-        theta = self._check_theta(theta)
-        data = self._data(theta)
+        core = self._solve_core(kind, s, a, theta, warm)
+        if isinstance(core, MPCSolution):
+            return core
+        s_arr, theta, data, vec, raw, z, y = (core.s, core.theta, core.data, core.vec,
+                                              core.raw, core.z, core.y)
+        res, n_weak, quad, licq, success = core.res, core.n_weak, core.quad, core.licq, \
+            core.success
+        sigma0, mu_lb0, mu_ub0, cost0, _ = core.stage0
         builder = self.builder
-        if a is not None and (np.any(a < self.u_lb) or np.any(a > self.u_ub)):
-            return self._failed(kind, s_arr, a, theta, "infeasible",
-                                "a lies outside the hard input bounds [u_lb, u_ub]")
-        vec = builder.vectors(data, s_arr, a)
-        backend = self._backend(kind)
-        raw = backend.solve(data, vec, warm)
-        if raw.status not in ("optimal", "inaccurate", "max_iter"):
-            return self._failed(kind, s_arr, a, theta, raw.status, raw.message, raw)
-        raw, z, y, chk = self._verified_point(data, vec, backend, raw, warm)
-        res, n_weak, quad = chk
-        success = res <= self.tol * 100
-        licq = True
-        if n_weak:
-            licq = _licq(data, vec, builder, z, self.tol)
-        sigma0, mu_lb0, mu_ub0, cost0, weak0 = builder.stage0(theta, s_arr)
-        n_weak += weak0
         W = data.extra["W"]
         value = quad + vec.const + float(W.sum()) * cost0
         is_q = kind == "Q"
