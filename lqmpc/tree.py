@@ -52,7 +52,7 @@ array([0.33333333, 0.33333333, 0.33333333])
 >>> sol = mpc.value([0.1, 0.15], theta)
 >>> sol.success, mpc.grad_theta(sol).flatten().shape == (theta.n_learnable,)
 (True, True)
->>> float(theta.W @ mpc.scenario_costs(sol) - sol.value) == 0.0
+>>> bool(abs(theta.W @ mpc.scenario_costs(sol) - sol.value) < 1e-12)  # V = Σ W_i J_i
 True
 """
 
