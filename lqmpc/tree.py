@@ -964,24 +964,6 @@ class TreeMPC(LinearMPC):
         grads["logits"] = W * (J - W @ J)
         return TreeTheta(th.nx, th.nu, grads, th.learnable)
 
-    def policy_sensitivity(
-        self, s: ArrayLike, theta: TreeTheta, *, solution: MPCSolution | None = None,
-        allow_subgradient: bool = False,
-    ) -> Array:
-        """∇θ πθ(s), shape ``(theta.n_learnable, nu)`` (``eq:dpolicy_dtheta``).
-
-        As :meth:`lqmpc.LinearMPC.policy_sensitivity`, on the sparse tree QP. Its data are
-        affine along every θ coordinate and along ``W`` (not jointly: costs are ``W_i``
-        times cost fields), so the data Jacobian at θ is exact from unit steps; the logits
-        enter through ``∂W_i/∂logit_j = W_i (δ_ij − W_j)``.
-        """
-        if solution is None:
-            solution = self.value(s, theta)
-        if solution.kind != "V":
-            raise DifferentiationError("policy_sensitivity needs a Vθ(s) solution (kind 'V')")
-        _check_differentiable(solution, allow_subgradient)
-        return self._sensitivity(solution)[:, : self.nu]
-
     def _sparse_tree_builder(self) -> TreeSparseBuilder:
         if self.form == "sparse":
             return self.builder  # type: ignore[return-value]
@@ -990,7 +972,13 @@ class TreeMPC(LinearMPC):
         return self._sparse_tree
 
     def _sensitivity(self, sol: MPCSolution) -> Array:
-        """d(z_sparse)/dθ_learnable, shape (n_learnable, n_sparse)."""
+        """d(z_sparse)/dθ_learnable, shape (n_learnable, n_sparse), on the sparse tree QP.
+
+        Used by :meth:`lqmpc.LinearMPC.policy_sensitivity` (``eq:dpolicy_dtheta``). The tree's
+        data are affine along every θ coordinate and along ``W`` (not jointly: costs are
+        ``W_i`` times cost fields), so the data Jacobian at θ is exact from unit steps; the
+        logits enter through ``∂W_i/∂logit_j = W_i (δ_ij − W_j)``.
+        """
         sb = self._sparse_tree_builder()
         th: TreeTheta = sol.theta
         data = self._data(th) if self.form == "sparse" else sb.assemble(th)
