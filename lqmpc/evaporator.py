@@ -287,6 +287,9 @@ class Evaporator:
         d = NOMINAL_DISTURBANCE if disturbance is None else disturbance
         self.disturbance = as_vector(d, "disturbance", 4).copy()
         self.disturbance.setflags(write=False)
+        p = self.params
+        self._pvec = np.array([p.a, p.b, p.c, p.d, p.e, p.f, p.g, p.h, p.M, p.C, p.UA2, p.Cp,
+                               p.lam, p.lam_s, p.F3])
 
     def __repr__(self) -> str:
         return (
@@ -297,6 +300,24 @@ class Evaporator:
     # ------------------------------------------------------------------ continuous model
     def _d(self, d: ArrayLike | None) -> Array:
         return self.disturbance if d is None else _batch(d, 4, "d")
+
+    @staticmethod
+    def _flat(x: Array, u: Array, d: Array, *more: Array) -> tuple | None:
+        """Real inputs broadcast and flattened to ``(n, ·)`` for the compiled kernels.
+
+        Returns ``(batch_shape, x, u, d, *more)`` or None when the compiled path does not
+        apply (numba missing, or complex inputs: the complex-step callers use numpy).
+        """
+        if not HAVE_NUMBA:
+            return None
+        arrs = (x, u, d, *more)
+        if any(a.dtype != np.float64 for a in arrs):
+            return None
+        shape = np.broadcast_shapes(*(a.shape[:-1] for a in arrs))
+        n = int(np.prod(shape, dtype=int))
+        out = [np.ascontiguousarray(np.broadcast_to(a, (*shape, a.shape[-1]))).reshape(n, -1)
+               for a in arrs]
+        return (shape, *out)
 
     def algebraic(self, x: ArrayLike, u: ArrayLike, d: ArrayLike | None = None) -> AlgebraicStates:
         """Return the algebraic variables ``T2 ... F2`` at ``(x, u, d)``."""
@@ -375,6 +396,15 @@ class Evaporator:
         x = _batch(x, 2, "x")
         u = _batch(u, 2, "u")
         dd = self._d(d)
+        flat = self._flat(x, u, dd)
+        if flat is not None:
+            shape, xf, uf, df = flat
+            return _step_nb(self._pvec, self.sample_time / self.substeps, self.substeps,
+                            xf, uf, df).reshape(*shape, 2)
+        return self._step_numpy(x, u, dd)
+
+    def _step_numpy(self, x: Array, u: Array, dd: Array) -> Array:
+        """Evaluate the RK4 map with numpy (twin of the kernel; the complex-step path)."""
         h = self.sample_time / self.substeps
         for _ in range(self.substeps):
             k1 = self.rhs(x, u, dd)
@@ -396,6 +426,16 @@ class Evaporator:
         x = _batch(x, 2, "x")
         u = _batch(u, 2, "u")
         dd = self._d(d)
+        flat = self._flat(x, u, dd)
+        if flat is not None:
+            shape, xf, uf, df = flat
+            F, A, B = _linearize_nb(self._pvec, self.sample_time / self.substeps,
+                                    self.substeps, xf, uf, df)
+            return F.reshape(*shape, 2), A.reshape(*shape, 2, 2), B.reshape(*shape, 2, 2)
+        return self._linearize_numpy(x, u, dd)
+
+    def _linearize_numpy(self, x: Array, u: Array, dd: Array) -> tuple[Array, Array, Array]:
+        """Linearise with numpy (twin of the kernel; the complex-step path)."""
         shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1], dd.shape[:-1])
         dtype = np.result_type(x, u, dd, float)
         x = np.broadcast_to(x, (*shape, 2)).astype(dtype)
@@ -442,6 +482,21 @@ class Evaporator:
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
         lam = np.asarray(lam, dtype=float)
+        if HAVE_NUMBA and lam.shape[-1:] == (2,):
+            dd = self._d(d)
+            flat = self._flat(_batch(x, 2, "x"), _batch(u, 2, "u"), dd, lam)
+            if flat is not None:
+                shape, xf, uf, df, lf = flat
+                F, A, B, H = _linearize_hessian_nb(
+                    self._pvec, self.sample_time / self.substeps, self.substeps, xf, uf, df, lf)
+                return (F.reshape(*shape, 2), A.reshape(*shape, 2, 2),
+                        B.reshape(*shape, 2, 2), H.reshape(*shape, 4, 4))
+        return self._linearize_hessian_numpy(x, u, lam, d)
+
+    def _linearize_hessian_numpy(
+        self, x: Array, u: Array, lam: Array, d: ArrayLike | None
+    ) -> tuple[Array, Array, Array, Array]:
+        """Evaluate :meth:`linearize_hessian` with numpy (twin of the kernel)."""
         shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1], lam.shape[:-1])
         w = np.concatenate(
             [np.broadcast_to(x, (*shape, 2)), np.broadcast_to(u, (*shape, 2))], axis=-1
@@ -450,7 +505,8 @@ class Evaporator:
         wc = np.broadcast_to(w[..., None, :], (*shape, 4, 4)).astype(complex)
         wc = wc + 1j * eps * np.eye(4)
         dd = None if d is None else np.asarray(d, dtype=float)[..., None, :]
-        Fc, A, B = self.linearize(wc[..., :2], wc[..., 2:], dd)
+        Fc, A, B = self._linearize_numpy(_batch(wc[..., :2], 2, "x"), _batch(wc[..., 2:], 2, "u"),
+                                         self._d(dd))
         J = np.concatenate([A, B], axis=-1)  # (..., 4 (direction j), 2, 4)
         Hc = np.einsum("...i,...jik->...kj", lam, J.imag) / eps
         H = 0.5 * (Hc + np.swapaxes(Hc, -1, -2))
@@ -485,6 +541,160 @@ class Evaporator:
         u = np.asarray(u, dtype=float)
         shape = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
         return np.zeros((*shape, 4, 4))
+
+
+# ---------------------------------------------------------------------- compiled kernels
+#
+# The per-stage RK4 with forward sensitivities, compiled (numba). On the paper's horizon
+# (N = 20) one numpy evaluation costs ~100 small array operations (~1 ms with the complex
+# step of the Hessian); the same loop compiled costs ~20 µs. The numpy methods
+# ``Evaporator._step_numpy``, ``_linearize_numpy`` and ``_linearize_hessian_numpy`` are the
+# reference twins (``tests/test_evaporator.py`` checks that they agree to rounding); they
+# are used for complex inputs and when numba is missing.
+
+try:  # pragma: no cover - exercised when numba is installed (a runtime dependency)
+    import numba
+
+    @numba.njit(cache=True, nogil=True)
+    def _rhs_point(p, X2, P2, P100, F200, X1, F1, T1, T200):  # noqa: D103
+        a, b, c, dd, e, f, g, hh, M, C, UA2, Cp, lam, _lam_s, F3 = (
+            p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], p[11],
+            p[12], p[13], p[14])
+        T2 = a * P2 + b * X2 + c
+        T3 = dd * P2 + e
+        T100 = f * P100 + g
+        UA1 = hh * (F1 + F3)
+        Q100 = UA1 * (T100 - T2)
+        kappa = UA2 / (2.0 * Cp)
+        r = F200 / (F200 + kappa)
+        Q200 = UA2 * (T3 - T200) * r
+        F4 = (Q100 - F1 * Cp * (T2 - T1)) / lam
+        F5 = Q200 / lam
+        F2 = F1 - F4
+        f0 = (F1 * X1 - F2 * X2) / M
+        f1 = (F4 - F5) / C
+        cT2 = -(UA1 + F1 * Cp) / lam
+        dF4_0 = cT2 * b
+        dF4_1 = cT2 * a
+        dF4_2 = UA1 * f / lam
+        dF5_P2 = UA2 * dd * r / lam
+        dF5_F200 = UA2 * (T3 - T200) * kappa / (F200 + kappa) ** 2 / lam
+        xm = X2 / M
+        j00 = dF4_0 * xm - F2 / M
+        j01 = dF4_1 * xm
+        j02 = dF4_2 * xm
+        j10 = dF4_0 / C
+        j11 = (dF4_1 - dF5_P2) / C
+        j12 = dF4_2 / C
+        j13 = -dF5_F200 / C
+        return f0, f1, j00, j01, j02, j10, j11, j12, j13
+
+    @numba.njit(cache=True, nogil=True)
+    def _rk4_point(p, h, ns, x0, x1, u0, u1, d, S, jac):  # noqa: D103
+        """RK4 over ``ns`` substeps from (x0, x1); S (2, 4) holds the sensitivities."""
+        X1, F1, T1, T200 = d[0], d[1], d[2], d[3]
+        dk = np.empty((4, 2, 4), dtype=S.dtype)
+        kk = np.empty((4, 2), dtype=S.dtype)
+        St = np.empty((2, 4), dtype=S.dtype)
+        for i in range(2):
+            for j in range(4):
+                S[i, j] = 1.0 if i == j else 0.0
+        for _ in range(ns):
+            xs0, xs1 = x0, x1
+            for i in range(2):
+                for j in range(4):
+                    St[i, j] = S[i, j]
+            for st in range(4):
+                f0, f1, j00, j01, j02, j10, j11, j12, j13 = _rhs_point(
+                    p, xs0, xs1, u0, u1, X1, F1, T1, T200)
+                kk[st, 0] = f0
+                kk[st, 1] = f1
+                if jac:
+                    for j in range(4):
+                        dk[st, 0, j] = j00 * St[0, j] + j01 * St[1, j]
+                        dk[st, 1, j] = j10 * St[0, j] + j11 * St[1, j]
+                    dk[st, 0, 2] += j02
+                    dk[st, 1, 2] += j12
+                    dk[st, 1, 3] += j13
+                if st < 3:
+                    cst = 0.5 * h if st < 2 else h
+                    xs0 = x0 + cst * f0
+                    xs1 = x1 + cst * f1
+                    if jac:
+                        for i in range(2):
+                            for j in range(4):
+                                St[i, j] = S[i, j] + cst * dk[st, i, j]
+            x0 = x0 + (h / 6.0) * (kk[0, 0] + 2.0 * kk[1, 0] + 2.0 * kk[2, 0] + kk[3, 0])
+            x1 = x1 + (h / 6.0) * (kk[0, 1] + 2.0 * kk[1, 1] + 2.0 * kk[2, 1] + kk[3, 1])
+            if jac:
+                for i in range(2):
+                    for j in range(4):
+                        S[i, j] = S[i, j] + (h / 6.0) * (
+                            dk[0, i, j] + 2.0 * dk[1, i, j] + 2.0 * dk[2, i, j] + dk[3, i, j])
+        return x0, x1
+
+    @numba.njit(cache=True, nogil=True)
+    def _step_nb(p, h, ns, x, u, d):  # noqa: D103
+        n = x.shape[0]
+        out = np.empty((n, 2))
+        S = np.empty((2, 4))
+        for k in range(n):
+            out[k, 0], out[k, 1] = _rk4_point(p, h, ns, x[k, 0], x[k, 1], u[k, 0], u[k, 1],
+                                              d[k], S, False)
+        return out
+
+    @numba.njit(cache=True, nogil=True)
+    def _linearize_nb(p, h, ns, x, u, d):  # noqa: D103
+        n = x.shape[0]
+        F = np.empty((n, 2))
+        A = np.empty((n, 2, 2))
+        B = np.empty((n, 2, 2))
+        S = np.empty((2, 4))
+        for k in range(n):
+            F[k, 0], F[k, 1] = _rk4_point(p, h, ns, x[k, 0], x[k, 1], u[k, 0], u[k, 1],
+                                          d[k], S, True)
+            for i in range(2):
+                for j in range(2):
+                    A[k, i, j] = S[i, j]
+                    B[k, i, j] = S[i, 2 + j]
+        return F, A, B
+
+    @numba.njit(cache=True, nogil=True)
+    def _linearize_hessian_nb(p, h, ns, x, u, d, lam):  # noqa: D103
+        """Complex step of the exact Jacobian along each of the 4 directions (ε = 1e-30)."""
+        n = x.shape[0]
+        eps = 1e-30
+        F = np.empty((n, 2))
+        A = np.empty((n, 2, 2))
+        B = np.empty((n, 2, 2))
+        H = np.empty((n, 4, 4))
+        Hc = np.empty((4, 4))
+        S = np.empty((2, 4), dtype=np.complex128)
+        dc = np.empty(4, dtype=np.complex128)
+        w = np.empty(4, dtype=np.complex128)
+        for k in range(n):
+            for i in range(4):
+                dc[i] = d[k, i]
+            for jd in range(4):
+                w[0], w[1], w[2], w[3] = x[k, 0], x[k, 1], u[k, 0], u[k, 1]
+                w[jd] += 1j * eps
+                f0, f1 = _rk4_point(p, h, ns, w[0], w[1], w[2], w[3], dc, S, True)
+                if jd == 0:
+                    F[k, 0], F[k, 1] = f0.real, f1.real
+                    for i in range(2):
+                        for j in range(2):
+                            A[k, i, j] = S[i, j].real
+                            B[k, i, j] = S[i, 2 + j].real
+                for kk in range(4):
+                    Hc[kk, jd] = (lam[k, 0] * S[0, kk].imag + lam[k, 1] * S[1, kk].imag) / eps
+            for i in range(4):
+                for j in range(4):
+                    H[k, i, j] = 0.5 * (Hc[i, j] + Hc[j, i])
+        return F, A, B, H
+
+    HAVE_NUMBA = True
+except Exception:  # pragma: no cover - numba missing or broken: the numpy twins are used
+    HAVE_NUMBA = False
 
 
 # ---------------------------------------------------------------------- steady state

@@ -571,7 +571,18 @@ def _sym_matvec(P: sp.csc_matrix, z: Array) -> Array:
 
 
 def _psd_project(H: Array, floor: float) -> tuple[Array, bool]:
-    """Batched eigenvalue clipping of symmetric blocks at ``floor``; returns (H, modified)."""
+    """Batched eigenvalue clipping of symmetric blocks at ``floor``; returns (H, modified).
+
+    For ``floor = 0`` a (cheap) batched Cholesky factorisation that succeeds proves every
+    block positive definite, and the blocks are returned unchanged without an eigensolve.
+    """
+    if floor == 0.0:
+        try:
+            np.linalg.cholesky(H)
+        except np.linalg.LinAlgError:
+            pass
+        else:
+            return H, False
     lam, V = np.linalg.eigh(H)
     if np.all(lam >= floor):
         return H, False
@@ -583,6 +594,7 @@ def _psd_project(H: Array, floor: float) -> tuple[Array, bool]:
 
 
 _HESSIANS = ("exact", "gauss-newton")
+_QP_METHODS = ("active-set", "osqp")
 
 _OSQP_DEFAULTS = {
     "eps_abs": 1e-9,
@@ -593,6 +605,21 @@ _OSQP_DEFAULTS = {
     "verbose": False,
     "warm_starting": True,
     "check_termination": 5,
+}
+
+#: Settings of the loose OSQP solve of ``qp_method="active-set"``: its only job is to find
+#: the active set, which the exact equality-constrained solve then certifies. A fixed
+#: ``adaptive_rho_interval`` makes the iteration count deterministic (OSQP's default times
+#: the setup to choose it).
+_OSQP_SCREEN = {
+    "eps_abs": 1e-6,
+    "eps_rel": 1e-6,
+    "polishing": False,
+    "max_iter": 4000,
+    "verbose": False,
+    "warm_starting": True,
+    "check_termination": 10,
+    "adaptive_rho_interval": 25,
 }
 
 
@@ -623,7 +650,20 @@ class NonlinearMPC:
         Input of the cold-start guess (default: the midpoint of the input bounds); the
         states of the cold guess are simulated from ``s`` with it.
     osqp_options : dict, optional
-        OSQP settings overriding the defaults (``eps_abs = eps_rel = 1e-9``, polishing).
+        OSQP settings overriding the defaults (``eps_abs = eps_rel = 1e-9``, polishing) of the
+        tight OSQP solve.
+    qp_method : {"active-set", "osqp"}
+        How each SQP subproblem is solved. ``"osqp"``: OSQP with ``osqp_options``, its
+        solution refined on its active set. ``"active-set"`` (default, same results, several
+        times faster): primal-dual active-set iterations on the equality-constrained QP,
+        started from the active set of the current SQP iterate (the warm start of the
+        previous time step); if they do not certify an optimum within
+        ``active_set_iter`` solves, a loose OSQP solve (tolerance 1e-6) supplies the active
+        set, and only if that fails too the tight OSQP solve of ``"osqp"`` is used. Every
+        accepted QP solution is an exact KKT point of the QP on its active set, primal and
+        dual feasible; the SQP's own convergence test is unchanged.
+    active_set_iter : int
+        Most equality-constrained solves per active-set attempt.
 
     Examples
     --------
@@ -650,6 +690,8 @@ class NonlinearMPC:
         max_iter: int = 50,
         u_guess: ArrayLike | None = None,
         osqp_options: dict | None = None,
+        qp_method: str = "active-set",
+        active_set_iter: int = 8,
     ) -> None:
         try:
             import osqp
@@ -693,12 +735,20 @@ class NonlinearMPC:
         self.osqp_settings = dict(_OSQP_DEFAULTS)
         if osqp_options:
             self.osqp_settings.update(osqp_options)
+        self.qp_method = check_choice(qp_method, "qp_method", _QP_METHODS)
+        if int(active_set_iter) != active_set_iter or active_set_iter < 1:
+            raise ParameterError(
+                f"active_set_iter must be a positive integer; got {active_set_iter!r}")
+        self.active_set_iter = int(active_set_iter)
         self.qp = _SparseNLPQP(self.nx, self.nu, N)
         self.gpow = self.gamma ** np.arange(N + 1)
         wk = np.tile(self.w, (N + 1, 1)) * self.gpow[:, None]
         wk[N] = self.gpow[N] * self.w_f
         self._wk = wk  # discounted slack weights per stage (N+1, nx)
+        self._init_structures()
         self._solver = None
+        self._solver_screen = None
+        self._theta_cache: dict[str, Any] | None = None
         self._last: _Guess | None = None
         self._last_s: Array | None = None
 
@@ -893,73 +943,131 @@ class NonlinearMPC:
             time.perf_counter() - t0, float("inf"), 0, message,
         )
 
+    def _theta_data(self, theta: NMPCTheta) -> dict[str, Array]:
+        """Return the QP numbers that depend on θ only (cached for the last θ seen)."""
+        cache = self._theta_cache
+        if cache is not None and cache["theta"] is theta:
+            return cache
+        v = theta.values
+        N, nx, g = self.horizon, self.nx, self.gpow
+        Hl = v["H_l"]
+        HN, _ = _psd_project(g[N] * v["H_Vf"], 0.0)
+        qu = g[:N, None] * v["h_l"][nx:]
+        qx = np.empty((N, nx))
+        qx[: N - 1] = g[1:N, None] * v["h_l"][:nx]
+        qx[N - 1] = g[N] * v["h_Vf"]
+        cache = {
+            "theta": theta,
+            "Hs": g[:N, None, None] * Hl,
+            "HN": HN,
+            "dHN": HN - g[N] * v["H_Vf"],
+            "qu": qu,
+            "qx": qx,
+            "xl": np.tile(v["x_l"], N),
+            "xu": np.tile(v["x_u"], N),
+        }
+        self._theta_cache = cache
+        return cache
+
     def _qp_data(self, s, theta, X, U, y, a):
         """Linearise at (X, U), build the QP numbers; return a dict."""
         v = theta.values
-        qp, N, nx, nu, g = self.qp, self.horizon, self.nx, self.nu, self.gpow
+        qp, N, nx, nu = self.qp, self.horizon, self.nx, self.nu
+        td = self._theta_data(theta)
         Hl = v["H_l"]
-        Hs = g[:N, None, None] * Hl
         chi = -y[qp.r_dyn : qp.r_dyn + N * nx].reshape(N, nx)
+        Hm = None
         if self.hessian == "exact" and np.any(chi != 0.0):
             if hasattr(self.model, "linearize_hessian"):  # one call for both (optional API)
                 F, A, B, Hm = self.model.linearize_hessian(X[:N], U, chi)
             else:
                 F, A, B = self.model.linearize(X[:N], U)
                 Hm = self.model.hessian_vector(X[:N], U, chi)
-            Hs = Hs + np.asarray(Hm, dtype=float)
         else:
             F, A, B = self.model.linearize(X[:N], U)
         F = np.asarray(F, dtype=float) + v["c_f"]
         A = np.asarray(A, dtype=float)
         B = np.asarray(B, dtype=float)
-        Hs = np.array(Hs)
+        HN, dHN = td["HN"], td["dHN"]
+        if Hm is None:
+            # no model curvature: the blocks are γᵏ H_l (θ keeps H_l ≻ 0 in practice)
+            Hs = td["Hs"].copy()
+        else:
+            Hs = td["Hs"] + np.asarray(Hm, dtype=float)
         # convexify: stage 0 only through its input block, the others as a whole
-        H0, _ = _psd_project(Hs[0][nx:, nx:], 0.0)
-        Hs[0][nx:, nx:] = H0
+        Hs[0][nx:, nx:], _ = _psd_project(Hs[0][nx:, nx:], 0.0)
         if N > 1:
-            Hrest, _ = _psd_project(Hs[1:], 0.0)
-            Hs[1:] = Hrest
-        HN = g[N] * v["H_Vf"]
-        HN, _ = _psd_project(HN, 0.0)
-        dH = Hs - g[:N, None, None] * Hl
+            Hs[1:], _ = _psd_project(Hs[1:], 0.0)
+        dH = Hs - td["Hs"]
         # linear term q = q_J − ΔH z̄
-        Z = np.hstack([X[:N], U])
-        corr = np.einsum("kij,kj->ki", dH, Z)
-        corr[0, :nx] = 0.0
-        corr[0, nx:] = dH[0][nx:, nx:] @ U[0]
-        qu = g[:N, None] * v["h_l"][nx:]
-        qu[0] = qu[0] + Hl[nx:, :nx] @ s
-        qx = np.empty((N, nx))
-        qx[: N - 1] = g[1:N, None] * v["h_l"][:nx]
-        qx[N - 1] = g[N] * v["h_Vf"]
-        qu = qu - corr[:, nx:]
-        qx[: N - 1] = qx[: N - 1] - corr[1:, :nx]
-        dHN = HN - g[N] * v["H_Vf"]
-        qx[N - 1] = qx[N - 1] - dHN @ X[N]
-        q = np.concatenate([qu.ravel(), self._wk[1:].ravel(), qx.ravel()])
+        qu = td["qu"].copy()
+        qu[0] += Hl[nx:, :nx] @ s
+        qx = td["qx"].copy()
+        qu -= np.einsum("kij,kj->ki", dH[:, nx:, nx:], U)
+        if N > 1:
+            Z = np.concatenate([X[1:N], U[1:]], axis=1)
+            qu[1:] -= np.einsum("kij,kj->ki", dH[1:, nx:, :nx], X[1:N])
+            qx[: N - 1] -= np.einsum("kij,kj->ki", dH[1:, :nx, :], Z)
+        qx[N - 1] -= dHN @ X[N]
+        q = np.concatenate([qu.ravel(), self._q_slack, qx.ravel()])
         # rows
         c = F - np.einsum("kij,kj->ki", A, X[:N]) - np.einsum("kij,kj->ki", B, U)
         c[0] = F[0] - B[0] @ U[0]
-        lbu = np.tile(self.u_lb, N)
-        ubu = np.tile(self.u_ub, N)
+        c = c.ravel()
+        lbu, ubu = self._lbu, self._ubu
         if a is not None:
+            lbu = lbu.copy()
+            ubu = ubu.copy()
             lbu[:nu] = a
             ubu[:nu] = a
-        xl = np.tile(v["x_l"], N)
-        xu = np.tile(v["x_u"], N)
-        inf = np.full(N * nx, np.inf)
-        lo = np.concatenate([lbu, np.zeros(N * nx), c.ravel(), xl, -inf])
-        hi = np.concatenate([ubu, inf, c.ravel(), inf, xu])
+        lo = np.concatenate([lbu, self._zeros_s, c, td["xl"], -self._inf_s])
+        hi = np.concatenate([ubu, self._inf_s, c, self._inf_s, td["xu"]])
         Pdata = qp.P_values(Hs, HN)
         Adata = qp.A_values(A, B)
         return {"F": F, "A": A, "B": B, "q": q, "lo": lo, "hi": hi, "P": Pdata, "Ax": Adata}
 
+    def _init_structures(self) -> None:
+        """Build the fixed patterns once: the QP matrices and the full KKT matrix."""
+        qp, N, nx, nu = self.qp, self.horizon, self.nx, self.nu
+        self._P = qp.P_pattern.copy()
+        self._P.data = self._P.data.astype(float)
+        self._Am = qp.A_pattern.copy()
+        self._Am.data = self._Am.data.astype(float)
+        self._P_diag = np.flatnonzero(qp.P_rc[0] == qp.P_rc[1])
+        self._ineq_rows = np.r_[0 : qp.r_dyn, qp.r_lo : qp.m]
+        self._eq_template = np.zeros(qp.m, dtype=bool)
+        self._eq_template[qp.r_dyn : qp.r_lo] = True
+        # bounds that do not depend on θ or the linearisation
+        self._lbu = np.tile(self.u_lb, N)
+        self._ubu = np.tile(self.u_ub, N)
+        self._zeros_s = np.zeros(N * nx)
+        self._inf_s = np.full(N * nx, np.inf)
+        self._q_slack = self._wk[1:].ravel()
+        # full KKT matrix [[P, Aᵀ], [A, 0]] of size n + m; values from [P data, A data]
+        pr, pc = qp.P_rc
+        ar, ac = qp.A_rc
+        n, m = qp.n, qp.m
+        nP = pr.size
+        off = np.flatnonzero(pr != pc)
+        rows = np.concatenate([pr, pc[off], n + ar, ac])
+        cols = np.concatenate([pc, pr[off], ac, n + ar])
+        src = np.concatenate([np.arange(nP), off, nP + np.arange(ar.size),
+                              nP + np.arange(ar.size)])
+        K, ksrc = _pattern(rows, cols, src, (n + m, n + m))
+        self._K_rows = K.indices.astype(np.int64)
+        self._K_cols = np.repeat(np.arange(n + m), np.diff(K.indptr))
+        self._K_src = ksrc
+        del nu
+
     def _matrices(self, d):
-        P = self.qp.P_pattern.copy()
-        P.data = d["P"].copy()
-        Am = self.qp.A_pattern.copy()
-        Am.data = d["Ax"].copy()
-        return P, Am
+        """Return the QP's ``P`` (upper triangle) and constraint matrix with ``d``'s numbers.
+
+        The two matrices are kept by the scheme and refilled in place (fixed pattern), so
+        they are valid until the next call.
+        """
+        self._P.data[:] = d["P"]
+        self._Am.data[:] = d["Ax"]
+        return self._P, self._Am
 
     def _kkt(self, X, z, y, d) -> tuple[float, float, float, int]:
         """Scaled KKT residual of the NLP at (z, y) with the linearisation ``d`` at z."""
@@ -995,26 +1103,55 @@ class NonlinearMPC:
         n_weak = int(np.count_nonzero(at & ~eq & (np.abs(yr) <= ytol)))
         return res, r_stat, r_dyn, n_weak
 
-    def _qp_solve(self, d, z0, y0) -> tuple[Array, Array, str, int]:
-        if self._solver is None:
+    def _osqp_solve(self, d, z0, y0, screen: bool) -> tuple[Array, Array, str, int]:
+        """One OSQP solve (the loose screening solver or the tight one), warm-started."""
+        attr = "_solver_screen" if screen else "_solver"
+        solver = getattr(self, attr)
+        if solver is None:
             P, Am = self._matrices(d)
-            self._solver = self._osqp.OSQP()
-            self._solver.setup(P, d["q"], Am, d["lo"], d["hi"], **self.osqp_settings)
+            solver = self._osqp.OSQP()
+            settings = _OSQP_SCREEN if screen else self.osqp_settings
+            solver.setup(P, d["q"], Am, d["lo"], d["hi"], **settings)
+            setattr(self, attr, solver)
         else:
-            self._solver.update(q=d["q"], l=d["lo"], u=d["hi"], Px=d["P"], Ax=d["Ax"])
-        self._solver.warm_start(x=z0, y=y0)
-        res = self._solver.solve(raise_error=False)
+            solver.update(q=d["q"], l=d["lo"], u=d["hi"], Px=d["P"], Ax=d["Ax"])
+        solver.warm_start(x=z0, y=y0)
+        res = solver.solve(raise_error=False)
         st = str(res.info.status).lower()
         z = np.array(res.x, dtype=float)
         y = np.array(res.y, dtype=float)
         nit = int(res.info.iter)
         if not (np.all(np.isfinite(z)) and np.all(np.isfinite(y))):
             return z, y, "nonfinite", nit
-        ref = self._refine(d, z, y)
+        return z, y, st, nit
+
+    def _qp_solve(self, d, z0, y0) -> tuple[Array, Array, str, int]:
+        """Solve the SQP subproblem; returns ``(z, y, status, iterations)``.
+
+        ``iterations`` counts OSQP iterations plus equality-constrained (active-set) solves.
+        """
+        nit = 0
+        if self.qp_method == "active-set":
+            ref = self._refine(d, z0, y0, self.active_set_iter)
+            if ref is not None:
+                return ref[0], ref[1], "solved", ref[2]
+            nit += self.active_set_iter
+            z, y, st, n_os = self._osqp_solve(d, z0, y0, screen=True)
+            nit += n_os
+            if st != "nonfinite":
+                ref = self._refine(d, z, y, self.active_set_iter)
+                if ref is not None:
+                    return ref[0], ref[1], "solved", nit + ref[2]
+                nit += self.active_set_iter
+        z, y, st, n_os = self._osqp_solve(d, z0, y0, screen=False)
+        nit += n_os
+        if st == "nonfinite":
+            return z, y, st, nit
+        ref = self._refine(d, z, y, 1)
         if ref is not None:
             # the refined point satisfies the QP's KKT conditions exactly on its active set and
             # is primal and dual feasible: a certificate of optimality, whatever OSQP's status
-            return ref[0], ref[1], "solved", nit
+            return ref[0], ref[1], "solved", nit + ref[2]
         if st != "solved":
             return z, y, st, nit
         return z, y, "solved", nit
@@ -1022,24 +1159,32 @@ class NonlinearMPC:
     def _kkt_matrix(self, d, rows: Array, P_data: Array | None = None) -> sp.csc_matrix:
         """``[[P, A_aᵀ], [A_a, 0]]`` (CSC) for the active ``rows``, assembled from the patterns."""
         qp = self.qp
-        pr, pc = qp.P_rc
+        n = qp.n
         pv = d["P"] if P_data is None else P_data
-        off = pr != pc
-        ar, ac = qp.A_rc
-        pos = np.full(qp.m, -1)
-        pos[rows] = np.arange(rows.size)
-        sel = pos[ar] >= 0
-        ra = qp.n + pos[ar[sel]]
-        ca = ac[sel]
-        va = d["Ax"][sel]
-        r = np.concatenate([pr, pc[off], ra, ca])
-        c = np.concatenate([pc, pr[off], ca, ra])
-        vals = np.concatenate([pv, pv[off], va, va])
-        size = qp.n + rows.size
-        return sp.csc_matrix((vals, (r, c)), shape=(size, size))
+        keep = np.zeros(n + qp.m, dtype=bool)
+        keep[:n] = True
+        keep[n + rows] = True
+        remap = np.cumsum(keep) - 1
+        sel = keep[self._K_rows] & keep[self._K_cols]
+        vals = np.concatenate([pv, d["Ax"]])[self._K_src[sel]]
+        size = n + rows.size
+        counts = np.bincount(self._K_cols[sel], minlength=n + qp.m)[keep]
+        indptr = np.zeros(size + 1, dtype=np.int32)
+        np.cumsum(counts, out=indptr[1:])
+        indices = remap[self._K_rows[sel]].astype(np.int32)
+        return sp.csc_matrix((vals, indices, indptr), shape=(size, size))
 
-    def _refine(self, d, z, y) -> tuple[Array, Array] | None:
-        """Equality-constrained QP on the active set identified from (z, y)."""
+    def _refine(self, d, z, y, max_solves: int) -> tuple[Array, Array, int] | None:
+        """Primal-dual active-set iterations on the QP, from the active set of ``(z, y)``.
+
+        The first active set is read from ``(z, y)`` (rows with a multiplier of the right
+        sign, or at their bound with a right-signed multiplier); each iteration solves the
+        equality-constrained QP on it exactly (sparse LU of the KKT matrix) and stops when
+        the solution is primal feasible with multipliers of the right sign, a certificate of
+        optimality for the convex QP. Otherwise the rows with a wrong-signed multiplier
+        leave, the violated rows enter (the primal-dual active-set update) and it solves
+        again, at most ``max_solves`` times. Returns ``(z, y, solves)`` or None.
+        """
         P, Am = self._matrices(d)
         lo, hi = d["lo"], d["hi"]
         Az = Am @ z
@@ -1050,30 +1195,36 @@ class NonlinearMPC:
         with np.errstate(invalid="ignore"):
             low = eq | (y < -ytol) | ((np.abs(Az - lo) < ptol) & (y < 0))
             up = ~eq & ((y > ytol) | ((np.abs(Az - hi) < ptol) & (y > 0)))
-        rows = np.flatnonzero(low | up)
-        b = np.where(low, lo, hi)[rows]
-        if not np.all(np.isfinite(b)):
-            return None
-        K = self._kkt_matrix(d, rows)
-        rhs = np.concatenate([-d["q"], b])
-        try:
-            sol = spla.splu(K).solve(rhs)
-        except RuntimeError:
-            return None
-        if not np.all(np.isfinite(sol)):
-            return None
         n = self.qp.n
-        zr = sol[:n]
-        yr = np.zeros_like(y)
-        yr[rows] = sol[n:]
-        Azr = Am @ zr
-        tol = 1e-9 * (1.0 + np.abs(Azr))
-        with np.errstate(invalid="ignore"):
-            feas = np.all(Azr >= lo - tol) and np.all(Azr <= hi + tol)
-        sign_ok = np.all(yr[low & ~eq] <= 1e-9 * ymax) and np.all(yr[up] >= -1e-9 * ymax)
-        if not (feas and sign_ok):
-            return None
-        return zr, yr
+        rhs_q = -d["q"]
+        for it in range(1, max_solves + 1):
+            rows = np.flatnonzero(low | up)
+            b = np.where(low, lo, hi)[rows]
+            if not np.all(np.isfinite(b)):
+                return None
+            K = self._kkt_matrix(d, rows)
+            try:
+                sol = spla.splu(K).solve(np.concatenate([rhs_q, b]))
+            except RuntimeError:
+                return None
+            if not np.all(np.isfinite(sol)):
+                return None
+            zr = sol[:n]
+            yr = np.zeros_like(y)
+            yr[rows] = sol[n:]
+            Azr = Am @ zr
+            tol = 1e-9 * (1.0 + np.abs(Azr))
+            with np.errstate(invalid="ignore"):
+                viol_lo = Azr < lo - tol
+                viol_hi = Azr > hi + tol
+            wrong_lo = low & ~eq & (yr > 1e-9 * ymax)
+            wrong_up = up & (yr < -1e-9 * ymax)
+            if not (viol_lo.any() or viol_hi.any() or wrong_lo.any() or wrong_up.any()):
+                return zr, yr, it
+            # primal-dual active-set update: wrong-signed rows leave, violated rows enter
+            low = (low & ~wrong_lo) | (viol_lo & ~up)
+            up = (up & ~wrong_up) | (viol_hi & ~low)
+        return None
 
     def _merit(self, s, theta, X, U, sig, rho) -> tuple[float, float]:
         v = theta.values
