@@ -12,6 +12,7 @@ import numpy as np
 
 __all__ = [
     "HAVE_NUMBA",
+    "assemble_condensed",
     "condense",
     "condense_numpy",
     "grad_condensed",
@@ -512,6 +513,124 @@ try:  # pragma: no cover - exercised when numba is installed (a runtime dependen
             o += 1
         return out
 
+    @numba.njit(cache=True, nogil=True)
+    def _assemble_condensed_nb(A, B, b, H_l, h_l, f, H_Vf, h_Vf, g, df, x_lb, dx_lb, x_ub,
+                               dx_ub, rows_x, row_state, w_lin, w_quad, lb_t, ub_t, h_lam,
+                               H_lam, consts):  # noqa: D103
+        M, Gam, Phi, cvec, Puu, Qs_u, q_u, c0x, csx, Cssx = _condense_nb(
+            A, B, b, H_l, h_l, f, H_Vf, h_Vf, g, df
+        )
+        nx = B.shape[0]
+        nu = B.shape[1]
+        Nu = Puu.shape[0]
+        ns = rows_x.size
+        n = Nu + ns
+        m = 2 * ns
+        P = np.zeros((n, n))
+        for i in range(Nu):
+            for j in range(Nu):
+                P[i, j] = Puu[i, j]
+        if consts[4] != 0.0:
+            for i in range(ns):
+                P[Nu + i, Nu + i] = w_quad[i]
+        Qs = np.zeros((n, nx))
+        for i in range(Nu):
+            for j in range(nx):
+                Qs[i, j] = Qs_u[i, j]
+        q0 = np.empty(n)
+        for i in range(Nu):
+            q0[i] = q_u[i]
+        for i in range(ns):
+            q0[Nu + i] = w_lin[i]
+        lo = np.empty(nx)
+        hi = np.empty(nx)
+        for i in range(nx):
+            lo[i] = x_lb[i] + dx_lb[i]
+            hi[i] = x_ub[i] + dx_ub[i]
+        C = np.zeros((m, n))
+        l0 = np.empty(m)
+        u0 = np.empty(m)
+        Ls = np.empty((m, nx))
+        for r in range(ns):
+            t = rows_x[r]
+            C[r, Nu + r] = 1.0
+            C[ns + r, Nu + r] = -1.0
+            for j in range(Nu):
+                C[r, j] = Gam[t, j]
+                C[ns + r, j] = Gam[t, j]
+            l0[r] = lo[row_state[r]] - cvec[t]
+            l0[ns + r] = -np.inf
+            u0[r] = np.inf
+            u0[ns + r] = hi[row_state[r]] - cvec[t]
+            for j in range(nx):
+                Ls[r, j] = -Phi[t, j]
+                Ls[ns + r, j] = -Phi[t, j]
+        lb = lb_t.copy()
+        ub = ub_t.copy()
+        # the per-solve maps of QPVectors (see _Common.vectors): bounds first, then rows
+        LS_all = np.zeros((n + m, nx))
+        lo0 = np.empty(n + m)
+        hi0 = np.empty(n + m)
+        for i in range(n):
+            lo0[i] = lb[i]
+            hi0[i] = ub[i]
+        for r in range(m):
+            lo0[n + r] = l0[r]
+            hi0[n + r] = u0[r]
+            for j in range(nx):
+                LS_all[n + r, j] = Ls[r, j]
+        eqV = np.empty(n + m, dtype=np.bool_)
+        for i in range(n + m):
+            eqV[i] = lo0[i] == hi0[i]
+        eqQ = eqV.copy()
+        for i in range(nu):
+            eqQ[i] = True
+        # value constant c0 + csᵀs + ½sᵀCss s (same operations as value_constant)
+        c0 = consts[0] + consts[1] + consts[2] * consts[5] + consts[6] * consts[3]
+        c0 += c0x
+        cs = np.empty(nx)
+        Css = np.empty((nx, nx))
+        Css_half = np.empty((nx, nx))
+        for i in range(nx):
+            cs[i] = (h_lam[i] + h_l[i] + df[0] * f[i]) + csx[i]
+            for j in range(nx):
+                Css[i, j] = (H_lam[i, j] + H_l[i, j]) + Cssx[i, j]
+                Css_half[i, j] = 0.5 * Css[i, j]
+        # condition of the reduced Hessian from its Cholesky factor (inf: not PD)
+        Lc = np.zeros((Nu, Nu))
+        dmin = np.inf
+        dmax = 0.0
+        cond = 0.0
+        for j in range(Nu):
+            acc = Puu[j, j]
+            for k in range(j):
+                acc -= Lc[j, k] * Lc[j, k]
+            if not acc > 0.0:
+                cond = np.inf
+                break
+            d = np.sqrt(acc)
+            Lc[j, j] = d
+            dmin = min(dmin, d)
+            dmax = max(dmax, d)
+            for i in range(j + 1, Nu):
+                acc = Puu[i, j]
+                for k in range(j):
+                    acc -= Lc[i, k] * Lc[j, k]
+                Lc[i, j] = acc / d
+        if cond == 0.0:
+            cond = (dmax / dmin) ** 2
+        return (M, Gam, Phi, cvec, Puu, P, C, q0, Qs, l0, u0, Ls, lb, ub, c0, cs, Css,
+                LS_all, lo0, hi0, eqV, eqQ, Css_half, cond)
+
+    def assemble_condensed(*args):
+        """Condensing plus the whole per-θ condensed QP in one kernel (see ``CondensedBuilder``).
+
+        Returns ``(M, Gam, Phi, cvec, Puu, P, C, q0, Qs, l0, u0, Ls, lb, ub, c0, cs, Css,
+        LS_all, lo0, hi0, eqV, eqQ, Css_half, cond)``; ``cond`` is the condition number of
+        ``Puu`` from its Cholesky factor (``inf`` if it is not positive definite).
+        """
+        return _assemble_condensed_nb(*args)
+
     def condense(A, B, b, H_l, h_l, f, H_Vf, h_Vf, g, df):
         """Compiled :func:`condense_numpy`."""
         out = _condense_nb(
@@ -527,4 +646,5 @@ except Exception:  # noqa: BLE001 - any import/compile problem falls back to num
     stage0 = stage0_numpy
     condense = condense_numpy
     grad_condensed = None
+    assemble_condensed = None
     HAVE_NUMBA = False

@@ -330,12 +330,14 @@ class LinearSystemEnv(gym.Env[FloatArray, FloatArray]):
         """
         x_ = as_vector(x, "x", self.nx)
         u_ = as_vector(u, "u", self.nu)
+        return self._l_value(x_, u_) + float(self._w @ self.constraint_violation(x_))
+
+    def _l_value(self, x: FloatArray, u: FloatArray) -> float:
+        """``l(x, u)`` for validated ``x`` and ``u`` (the user's function gets copies)."""
         if self._l is not None:
-            l_val = as_scalar(self._l(x_.copy(), u_.copy()), "stage_cost(x, u)")
-        else:
-            assert self._Q is not None and self._R is not None
-            l_val = float(x_ @ self._Q @ x_ + u_ @ self._R @ u_)
-        return l_val + float(self._w @ self.constraint_violation(x_))
+            return as_scalar(self._l(x.copy(), u.copy()), "stage_cost(x, u)")
+        assert self._Q is not None and self._R is not None
+        return float(x @ self._Q @ x + u @ self._R @ u)
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(
@@ -385,16 +387,26 @@ class LinearSystemEnv(gym.Env[FloatArray, FloatArray]):
         """
         if self._x is None:
             raise ResetNeeded("call reset() before step()")
-        a = as_vector(action, "action", self.nu)
+        a = action if _is_finite_vector(action, self.nu) else as_vector(action, "action", self.nu)
         a_applied = np.clip(a, self._u_lb, self._u_ub)
-        clipped = bool(np.any(a_applied != a))
+        clipped = bool((a_applied != a).any())
         x = self._x
-        cost = self.stage_cost(x, a_applied)
-        violation = self.constraint_violation(x)
+        cls = type(self)
+        if (cls.stage_cost is LinearSystemEnv.stage_cost
+                and cls.constraint_violation is LinearSystemEnv.constraint_violation
+                and np.isfinite(x).all()):
+            # the public methods' numbers without re-validating the plant's own arrays
+            violation = np.maximum(0.0, np.concatenate([self._lb - x, x - self._ub]))
+            cost = self._l_value(x, a_applied) + float(self._w @ violation)
+        else:
+            cost = self.stage_cost(x, a_applied)
+            violation = self.constraint_violation(x)
         if self._noise is None:
             e = np.zeros(self.nx)
         else:
-            e = as_vector(self._noise(self.np_random), "noise(rng)", self.nx)
+            e = self._noise(self.np_random)
+            if not _is_finite_vector(e, self.nx):
+                e = as_vector(e, "noise(rng)", self.nx)
         x_next = self._A @ x + self._B @ a_applied + e
         self._x = x_next
         self._steps += 1
@@ -407,6 +419,12 @@ class LinearSystemEnv(gym.Env[FloatArray, FloatArray]):
             "noise": np.array(e, dtype=np.float64),
         }
         return x_next.copy(), -cost, False, bool(truncated), info
+
+
+def _is_finite_vector(value: object, n: int) -> bool:
+    """Whether ``value`` is already what ``as_vector(value, name, n)`` returns (itself)."""
+    return (type(value) is np.ndarray and value.dtype == np.float64  # type: ignore[union-attr]
+            and value.shape == (n,) and bool(np.isfinite(value).all()))  # type: ignore[union-attr]
 
 
 # ---------------------------------------------------------------------- the paper's plant

@@ -349,6 +349,7 @@ class LinearMPC:
         self._sens_map: dict | None = None
         self._warned_cond = False
         self._grad_layout: tuple | None = None
+        self._no_gain = np.zeros((0, self.nx))
 
     # ------------------------------------------------------------------ copies
     def __getstate__(self) -> dict:
@@ -361,6 +362,8 @@ class LinearMPC:
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
+        self._grad_layout = None  # a cache (its layout changed between versions)
+        self._no_gain = np.zeros((0, self.nx))
         self.builder.mpc = self
         if self._sparse_ref is not None:
             self._sparse_ref.mpc = self
@@ -414,9 +417,11 @@ class LinearMPC:
         if self.form == "condensed":
             Puu = data.extra["Puu"]
             try:
-                Lc = np.linalg.cholesky(Puu)
-                d = np.abs(np.diag(Lc))
-                cond = float((d.max() / d.min()) ** 2)
+                cond = data.extra.get("cond")  # computed by the compiled assembly
+                if cond is None:
+                    Lc = np.linalg.cholesky(Puu)
+                    d = np.abs(np.diag(Lc))
+                    cond = float((d.max() / d.min()) ** 2)
                 if not cond < 1e15:  # beyond 1/ε: not positive definite in floating point
                     raise np.linalg.LinAlgError
                 if cond > 1e12 and not self._warned_cond:
@@ -663,33 +668,66 @@ class LinearMPC:
         }
         return Theta(th.nx, th.nu, grads, th.learnable)
 
-    def _grad_compiled(self, solution: MPCSolution) -> Theta:
-        """:meth:`grad_theta` for the condensed form in one compiled kernel (same values)."""
+    def _layout(self) -> tuple[dict, Array]:
+        """Shapes of every θ field and their offsets in the all-fields gradient vector."""
+        if self._grad_layout is None:
+            shapes = theta_shapes(self.nx, self.nu)
+            sizes = [int(np.prod(sh)) if sh else 1 for sh in shapes.values()]
+            self._grad_layout = (shapes, np.cumsum([0, *sizes]), {})
+        return self._grad_layout
+
+    def _grad_all(self, solution: MPCSolution) -> Array:
+        """∇θℒ of every θ field, flattened in canonical order (compiled, condensed form)."""
         data, mu_lb0, mu_ub0 = solution._aux
         b = self.builder
         v = solution.theta.values
         ex = data.extra
         K = ex.get("K")
-        if self._grad_layout is None:
-            shapes = theta_shapes(self.nx, self.nu)
-            sizes = [int(np.prod(sh)) if sh else 1 for sh in shapes.values()]
-            self._grad_layout = (shapes, np.cumsum([0, *sizes]))
-        shapes, offs = self._grad_layout
+        offs = self._layout()[1]
         out = np.empty(offs[-1])
         nb = b.n_bounded
         _grad_condensed(
             solution.s, solution._z[: b.n_u], ex["Phi"], ex["Gam"], ex["cvec"], ex["M"],
-            np.zeros((0, self.nx)) if K is None else K, solution._y[nb:], b._row_stage,
+            self._no_gain if K is None else K, solution._y[nb:], b._row_stage,
             b._row_state, b.n_sigma, mu_lb0, mu_ub0, v["H_l"], v["h_l"], v["f"], v["H_Vf"],
             v["h_Vf"], b.gpow, b.disc_f, out,
         )
+        return out
+
+    def _grad_compiled(self, solution: MPCSolution) -> Theta:
+        """:meth:`grad_theta` for the condensed form in one compiled kernel (same values)."""
+        out = self._grad_all(solution)
         out.setflags(write=False)
+        shapes, offs, _ = self._layout()
         grads = {
             name: out[offs[i] : offs[i + 1]].reshape(shape)
             for i, (name, shape) in enumerate(shapes.items())
         }
         th = solution.theta
         return Theta(th.nx, th.nu, grads, th.learnable)
+
+    def _grad_vector(self, solution: MPCSolution, *, allow_subgradient: bool = False) -> Array:
+        """``grad_theta(solution, ...).flatten()`` without building the :class:`Theta`.
+
+        Internal fast path of the learning agents: the same numbers (and the same refusal to
+        differentiate an unverified or non-differentiable solve). Schemes that override
+        :meth:`grad_theta` (e.g. the tree) go through it.
+        """
+        if (_grad_condensed is None or type(self).grad_theta is not LinearMPC.grad_theta
+                or type(self.builder) is not CondensedBuilder or solution._aux is None):
+            return self.grad_theta(solution, allow_subgradient=allow_subgradient).flatten()
+        _check_differentiable(solution, allow_subgradient)
+        learnable = solution.theta.learnable
+        index = self._layout()[2].get(learnable)
+        if index is None:
+            shapes, offs, cache = self._layout()
+            names = list(shapes)
+            index = np.concatenate(
+                [np.arange(offs[i], offs[i + 1]) for i, k in enumerate(names) if k in learnable]
+                or [np.zeros(0, dtype=np.intp)]
+            ).astype(np.intp)
+            cache[learnable] = index
+        return self._grad_all(solution)[index]
 
     def policy_sensitivity(
         self, s: ArrayLike, theta: Theta, *, solution: MPCSolution | None = None,

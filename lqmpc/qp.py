@@ -34,6 +34,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from ._kernels import assemble_condensed as _assemble_condensed
 from ._kernels import condense as _condense
 from ._kernels import stage0 as _stage0
 
@@ -206,7 +207,8 @@ class _Common:
     def vectors(self, data: QPData, s: Array, a: Array | None) -> QPVectors:
         """Per-solve vectors for state ``s`` (and ``u0 = a`` for Qθ); a few products."""
         ex = data.extra
-        if "LS_all" not in ex:
+        LS = ex.get("LS_all")
+        if LS is None:
             nb = self.n_bounded
             LS = np.zeros((nb + data.Ls.shape[0], self.nx))
             LS[nb:] = data.Ls
@@ -222,15 +224,16 @@ class _Common:
             eqq[: self.nu] = True
             ex["eqQ"] = eqq
             ex["Css_half"] = 0.5 * data.Css
-        sh = ex["LS_all"] @ s
+        sh = LS @ s
         lo = ex["lo0"] + sh
         hi = ex["hi0"] + sh
         if a is None:
             eq = ex["eqV"]
         else:
-            a0 = a + sh[: self.nu]
-            lo[: self.nu] = a0
-            hi[: self.nu] = a0
+            nu = self.nu
+            a0 = a + sh[:nu]
+            lo[:nu] = a0
+            hi[:nu] = a0
             eq = ex["eqQ"]
         q = data.q0 + data.Qs @ s
         const = data.c0 + s @ (data.cs + ex["Css_half"] @ s)
@@ -357,6 +360,10 @@ class CondensedBuilder(_Common):
         lbu, ubu = self.input_bounds()
         self._lb_template = np.concatenate([lbu, np.zeros(ns)])
         self._ub_template = np.concatenate([ubu, np.full(ns, np.inf)])
+        # scalars of the compiled assembly: V0, c_lam, c_l, c_Vf (per θ), then the quadratic
+        # slack flag, Σ_{k<N} γ^k (numpy's sum, as in value_constant) and γ^N
+        self._consts = np.array([0.0, 0.0, 0.0, 0.0, float(self._has_w_quad),
+                                 self.gpow[: self.N].sum(), self.gpow[self.N]])
 
     def gain(self, A: Array, B: Array) -> Array:
         """Prestabilising gain ``K`` (``u = −K x + v``): the user's, or the LQR gain of (A, B).
@@ -387,6 +394,8 @@ class CondensedBuilder(_Common):
         ``u_1..u_{N−1}`` general rows.
         """
         v = theta.values
+        if self.prestab is None and _assemble_condensed is not None:
+            return self._assemble_compiled(v)
         nx, nu, N = self.nx, self.nu, self.N
         A, B, b = v["A"], v["B"], v["b"]
         H_l, h_l, f = v["H_l"], v["h_l"], v["f"]
@@ -456,6 +465,31 @@ class CondensedBuilder(_Common):
             {"M": M if M_orig is None else M_orig, "Gam": Gam, "Phi": Phi, "cvec": cvec,
              "Puu": Puu, "K": K, "LBs": LBs},
         )
+
+    def _assemble_compiled(self, v) -> QPData:
+        """:meth:`assemble` without prestabilisation in one compiled kernel (same numbers).
+
+        Also fills the per-solve maps of :meth:`vectors` and ``extra["cond"]``, the
+        condition number of ``Puu`` (``inf`` when it is not positive definite).
+        """
+        c = np.ascontiguousarray
+        mpc = self.mpc
+        consts = self._consts
+        consts[0] = v["V0"]
+        consts[1] = v["c_lam"]
+        consts[2] = v["c_l"]
+        consts[3] = v["c_Vf"]
+        (M, Gam, Phi, cvec, Puu, P, C, q0, Qs, l0, u0, Ls, lb, ub, c0, cs, Css, LS_all, lo0,
+         hi0, eqV, eqQ, Css_half, cond) = _assemble_condensed(
+            c(v["A"]), c(v["B"]), c(v["b"]), c(v["H_l"]), c(v["h_l"]), c(v["f"]),
+            c(v["H_Vf"]), c(v["h_Vf"]), self.gpow, self.disc_f, mpc.x_lb, c(v["x_lb"]),
+            mpc.x_ub, c(v["x_ub"]), self._rows_x, self._row_state, self.w_lin, self.w_quad,
+            self._lb_template, self._ub_template, c(v["h_lam"]), c(v["H_lam"]), consts,
+        )
+        extra = {"M": M, "Gam": Gam, "Phi": Phi, "cvec": cvec, "Puu": Puu, "K": None,
+                 "LBs": None, "LS_all": LS_all, "lo0": lo0, "hi0": hi0, "eqV": eqV,
+                 "eqQ": eqQ, "Css_half": Css_half, "cond": float(cond)}
+        return QPData(P, C, q0, Qs, l0, u0, Ls, lb, ub, float(c0), cs, Css, extra)
 
     def recover(self, data: QPData, theta: Theta, s: Array, z: Array, y: Array, is_q: bool):
         """Structured primal-dual solution from the QP's ``z`` and ``y``."""

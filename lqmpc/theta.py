@@ -9,6 +9,7 @@ are the one explicit, invertible map between θ and the flat vector a learning r
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Iterable, Mapping
 from typing import Any
 
@@ -201,20 +202,20 @@ class Theta:
         symmetric up to rounding, keeps them exactly symmetric.
         """
         vec = np.array(vector, dtype=float)  # one copy; the fields are read-only views of it
-        if vec.shape != (self.n_learnable,) or not np.isfinite(vec).all():
+        vals = self.values
+        layout = _layout(self.learnable, tuple(vals[k].shape for k in self.learnable))
+        if vec.shape != (layout[0],) or not np.isfinite(vec).all():
             vec = as_vector(vec, "vector", self.n_learnable, context="(Theta.n_learnable)")
             vec = vec.copy()
         vec.setflags(write=False)
-        values = dict(self.values)
-        i = 0
-        for k in self.learnable:
-            shape = self.values[k].shape
-            n = self.values[k].size
-            arr = vec[i : i + n].reshape(shape)
-            if k in _SYMMETRIC:
+        values = dict(vals)
+        for k, i, j, shape, sym in layout[1]:
+            arr = vec[i:j].reshape(shape)
+            if sym:
                 arr = _readonly(0.5 * (arr + arr.T))
             values[k] = arr
-            i += n
+        if type(self) is Theta:  # the fields are valid by construction: skip __post_init__
+            return _trusted(self.nx, self.nu, values, self.learnable)
         return Theta(self.nx, self.nu, values, self.learnable)
 
     def to_dict(self) -> dict[str, Any]:
@@ -239,6 +240,32 @@ class Theta:
             np.allclose(self.values[k], other.values[k], rtol=rtol, atol=atol)
             for k in THETA_FIELDS
         )
+
+
+@functools.cache
+def _layout(
+    learnable: tuple[str, ...], shapes: tuple[tuple[int, ...], ...]
+) -> tuple[int, tuple]:
+    """``(n_learnable, ((name, start, stop, shape, symmetric), ...))`` of :meth:`Theta.flatten`."""
+    out = []
+    i = 0
+    for k, shape in zip(learnable, shapes, strict=True):
+        n = int(np.prod(shape)) if shape else 1
+        out.append((k, i, i + n, shape, k in _SYMMETRIC))
+        i += n
+    return i, tuple(out)
+
+
+def _trusted(
+    nx: int, nu: int, values: dict[str, NDArray[np.float64]], learnable: tuple[str, ...]
+) -> Theta:
+    """Build a :class:`Theta` from fields already validated (``learnable`` canonical)."""
+    th = object.__new__(Theta)
+    object.__setattr__(th, "nx", nx)
+    object.__setattr__(th, "nu", nu)
+    object.__setattr__(th, "values", values)
+    object.__setattr__(th, "learnable", learnable)
+    return th
 
 
 def _check_learnable(learnable: Iterable[str]) -> tuple[str, ...]:

@@ -33,6 +33,7 @@ array([0.05, 0.  ])
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
@@ -239,31 +240,36 @@ def regularised_cholesky(
         ``H`` is not finite or no shift worked within ``max_tries``.
     """
     H = np.asarray(H, dtype=float)
-    if not np.all(np.isfinite(H)):
+    if not np.isfinite(H).all():
         raise ParameterError("the Hessian contains NaN or inf")
-    dmin = float(np.min(np.diag(H))) if H.size else 1.0
+    dmin = float(H.diagonal().min()) if H.size else 1.0
     tau = 0.0 if dmin > 0 else -dmin + beta
-    diag = np.arange(H.shape[0])
+    potrf = _lapack().dpotrf
+    step = H.shape[0] + 1
     for _ in range(max_tries):
         M = np.array(H, order="F")
-        M[diag, diag] += tau
-        c, info = _potrf(M, lower=1, clean=1, overwrite_a=1)
+        if tau != 0.0:  # adding 0 changes no entry (the diagonal is then > 0)
+            M.T.flat[::step] += tau
+        c, info = potrf(M, lower=1, clean=1, overwrite_a=1)
         if info == 0:
             return c, tau
         tau = max(growth * tau, beta)
     raise ParameterError(f"could not make the Hessian positive definite in {max_tries} shifts")
 
 
-def _potrf(*args, **kwargs):
+@functools.cache
+def _lapack():
     from scipy.linalg import lapack
 
-    return lapack.dpotrf(*args, **kwargs)
+    return lapack
+
+
+def _potrf(*args, **kwargs):
+    return _lapack().dpotrf(*args, **kwargs)
 
 
 def _potrs(L: Array, b: Array) -> Array:
-    from scipy.linalg import lapack
-
-    x, info = lapack.dpotrs(L, b, lower=1)
+    x, info = _lapack().dpotrs(L, b, lower=1)
     if info != 0:  # pragma: no cover - only for invalid arguments
         raise ParameterError(f"LAPACK dpotrs failed (info={info})")
     return x
@@ -310,7 +316,8 @@ def newton(
         del params
         if hessian is None:
             raise ParameterError("newton needs the loss Hessian: call update(..., hessian=H)")
-        H = np.asarray(hessian, dtype=float)
+        H = hessian if type(hessian) is np.ndarray and hessian.dtype == np.float64 else \
+            np.asarray(hessian, dtype=float)
         if H.shape != (updates.size, updates.size):
             raise DimensionError(
                 f"hessian must have shape ({updates.size}, {updates.size}); got {H.shape}"
