@@ -310,6 +310,11 @@ class Evaporator:
         """
         if not HAVE_NUMBA:
             return None
+        if (x.ndim == 2 and d.ndim == 1 and x.dtype == np.float64 and d.dtype == np.float64
+                and all(a.shape == x.shape and a.dtype == np.float64 for a in (u, *more))):
+            # the common case (one stage per row, one disturbance): no broadcasting
+            return (x.shape[:1], np.ascontiguousarray(x), np.ascontiguousarray(u), d[None, :],
+                    *(np.ascontiguousarray(a) for a in more))
         arrs = (x, u, d, *more)
         if any(a.dtype != np.float64 for a in arrs):
             return None
@@ -590,12 +595,12 @@ try:  # pragma: no cover - exercised when numba is installed (a runtime dependen
         return f0, f1, j00, j01, j02, j10, j11, j12, j13
 
     @numba.njit(cache=True, nogil=True)
-    def _rk4_point(p, h, ns, x0, x1, u0, u1, d, S, jac):  # noqa: D103
-        """RK4 over ``ns`` substeps from (x0, x1); S (2, 4) holds the sensitivities."""
+    def _rk4_point(p, h, ns, x0, x1, u0, u1, d, S, dk, kk, St, jac):  # noqa: D103
+        """RK4 over ``ns`` substeps from (x0, x1); S (2, 4) receives the sensitivities.
+
+        ``dk (4, 2, 4)``, ``kk (4, 2)`` and ``St (2, 4)`` are scratch arrays of S's dtype.
+        """
         X1, F1, T1, T200 = d[0], d[1], d[2], d[3]
-        dk = np.empty((4, 2, 4), dtype=S.dtype)
-        kk = np.empty((4, 2), dtype=S.dtype)
-        St = np.empty((2, 4), dtype=S.dtype)
         for i in range(2):
             for j in range(4):
                 S[i, j] = 1.0 if i == j else 0.0
@@ -637,10 +642,10 @@ try:  # pragma: no cover - exercised when numba is installed (a runtime dependen
     def _step_nb(p, h, ns, x, u, d):  # noqa: D103
         n = x.shape[0]
         out = np.empty((n, 2))
-        S = np.empty((2, 4))
+        S, St, kk, dk = np.empty((2, 4)), np.empty((2, 4)), np.empty((4, 2)), np.empty((4, 2, 4))
         for k in range(n):
             out[k, 0], out[k, 1] = _rk4_point(p, h, ns, x[k, 0], x[k, 1], u[k, 0], u[k, 1],
-                                              d[k], S, False)
+                                              d[k % d.shape[0]], S, dk, kk, St, False)
         return out
 
     @numba.njit(cache=True, nogil=True)
@@ -649,10 +654,10 @@ try:  # pragma: no cover - exercised when numba is installed (a runtime dependen
         F = np.empty((n, 2))
         A = np.empty((n, 2, 2))
         B = np.empty((n, 2, 2))
-        S = np.empty((2, 4))
+        S, St, kk, dk = np.empty((2, 4)), np.empty((2, 4)), np.empty((4, 2)), np.empty((4, 2, 4))
         for k in range(n):
             F[k, 0], F[k, 1] = _rk4_point(p, h, ns, x[k, 0], x[k, 1], u[k, 0], u[k, 1],
-                                          d[k], S, True)
+                                          d[k % d.shape[0]], S, dk, kk, St, True)
             for i in range(2):
                 for j in range(2):
                     A[k, i, j] = S[i, j]
@@ -670,23 +675,26 @@ try:  # pragma: no cover - exercised when numba is installed (a runtime dependen
         H = np.empty((n, 4, 4))
         Hc = np.empty((4, 4))
         S = np.empty((2, 4), dtype=np.complex128)
+        St = np.empty((2, 4), dtype=np.complex128)
+        kk = np.empty((4, 2), dtype=np.complex128)
+        dk = np.empty((4, 2, 4), dtype=np.complex128)
         dc = np.empty(4, dtype=np.complex128)
         w = np.empty(4, dtype=np.complex128)
         for k in range(n):
             for i in range(4):
-                dc[i] = d[k, i]
+                dc[i] = d[k % d.shape[0], i]
             for jd in range(4):
                 w[0], w[1], w[2], w[3] = x[k, 0], x[k, 1], u[k, 0], u[k, 1]
                 w[jd] += 1j * eps
-                f0, f1 = _rk4_point(p, h, ns, w[0], w[1], w[2], w[3], dc, S, True)
+                f0, f1 = _rk4_point(p, h, ns, w[0], w[1], w[2], w[3], dc, S, dk, kk, St, True)
                 if jd == 0:
                     F[k, 0], F[k, 1] = f0.real, f1.real
                     for i in range(2):
                         for j in range(2):
                             A[k, i, j] = S[i, j].real
                             B[k, i, j] = S[i, 2 + j].real
-                for kk in range(4):
-                    Hc[kk, jd] = (lam[k, 0] * S[0, kk].imag + lam[k, 1] * S[1, kk].imag) / eps
+                for r in range(4):
+                    Hc[r, jd] = (lam[k, 0] * S[0, r].imag + lam[k, 1] * S[1, r].imag) / eps
             for i in range(4):
                 for j in range(4):
                     H[k, i, j] = 0.5 * (Hc[i, j] + Hc[j, i])

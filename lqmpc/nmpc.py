@@ -565,11 +565,6 @@ def _rowcol(M: sp.csc_matrix) -> tuple[Array, Array]:
     return M.indices.astype(int), np.repeat(np.arange(M.shape[1]), np.diff(M.indptr))
 
 
-def _sym_matvec(P: sp.csc_matrix, z: Array) -> Array:
-    """``P_full @ z`` for ``P`` storing the upper triangle."""
-    return P @ z + P.T @ z - P.diagonal() * z
-
-
 def _psd_project(H: Array, floor: float) -> tuple[Array, bool]:
     """Batched eigenvalue clipping of symmetric blocks at ``floor``; returns (H, modified).
 
@@ -588,6 +583,78 @@ def _psd_project(H: Array, floor: float) -> tuple[Array, bool]:
         return H, False
     lam = np.maximum(lam, floor)
     return np.einsum("...ij,...j,...kj->...ik", V, lam, V), True
+
+
+
+try:  # pragma: no cover - exercised when numba is installed (a runtime dependency)
+    import numba
+
+    @numba.njit(cache=True, nogil=True)
+    def _csc_matvec(indptr, indices, data, x, nrows):  # noqa: D103
+        out = np.zeros(nrows)
+        for j in range(indptr.size - 1):
+            xj = x[j]
+            for e in range(indptr[j], indptr[j + 1]):
+                out[indices[e]] += data[e] * xj
+        return out
+
+    @numba.njit(cache=True, nogil=True)
+    def _kkt_nb(Pp, Pi, Px, Tp, Ti, Tx, Ap, Ai, Ax, z, y, q, lo, hi, F, X,
+                ineq):  # noqa: D103
+        """Compiled twin of :meth:`NonlinearMPC._kkt_numpy` (same formulas, one pass)."""
+        n = z.size
+        m = y.size
+        grad = _csc_matvec(Pp, Pi, Px, z, n)
+        aty = _csc_matvec(Tp, Ti, Tx, y, n)
+        Az = _csc_matvec(Ap, Ai, Ax, z, m)
+        gmax = 0.0
+        smax = 0.0
+        for i in range(n):
+            g = grad[i] + q[i]
+            gmax = max(gmax, abs(g))
+            smax = max(smax, abs(g + aty[i]))
+        ymax = 0.0
+        for i in range(m):
+            ymax = max(ymax, abs(y[i]))
+        scale_d = 1.0 + max(gmax, ymax)
+        r_stat = smax / scale_d
+        dmax = 0.0
+        for k in range(F.shape[0]):
+            for i in range(F.shape[1]):
+                dmax = max(dmax, abs(F[k, i] - X[k + 1, i]))
+        xmax = 0.0
+        for k in range(X.shape[0]):
+            for i in range(X.shape[1]):
+                xmax = max(xmax, abs(X[k, i]))
+        r_dyn = dmax / (1.0 + xmax)
+        r_feas = 0.0
+        r_comp = 0.0
+        ytol = 1e-7 * scale_d
+        n_weak = 0
+        for r in range(m):
+            if not ineq[r]:
+                continue
+            a, lr, hr, yr = Az[r], lo[r], hi[r], y[r]
+            sc = 1.0 + abs(a)
+            r_feas = max(r_feas, (lr - a) / sc, (a - hr) / sc)
+            if yr < 0:
+                r_comp = max(r_comp, -yr * min(abs(a - lr), 1e6))
+                if not np.isfinite(lr):
+                    r_comp = max(r_comp, -yr)
+            elif yr > 0:
+                r_comp = max(r_comp, yr * min(abs(hr - a), 1e6))
+                if not np.isfinite(hr):
+                    r_comp = max(r_comp, yr)
+            at = abs(a - lr) <= 1e-7 * sc or abs(a - hr) <= 1e-7 * sc
+            if at and lr != hr and abs(yr) <= ytol:
+                n_weak += 1
+        r_comp = r_comp / scale_d
+        res = max(max(r_stat, r_dyn), max(r_feas, r_comp))
+        return res, r_stat, r_dyn, n_weak
+
+    HAVE_NUMBA = True
+except Exception:  # pragma: no cover - numba missing or broken: the numpy twin is used
+    HAVE_NUMBA = False
 
 
 # ---------------------------------------------------------------------------- the scheme
@@ -1035,6 +1102,8 @@ class NonlinearMPC:
         self._Am.data = self._Am.data.astype(float)
         self._P_diag = np.flatnonzero(qp.P_rc[0] == qp.P_rc[1])
         self._ineq_rows = np.r_[0 : qp.r_dyn, qp.r_lo : qp.m]
+        self._ineq_mask = np.zeros(qp.m, dtype=np.bool_)
+        self._ineq_mask[self._ineq_rows] = True
         self._eq_template = np.zeros(qp.m, dtype=bool)
         self._eq_template[qp.r_dyn : qp.r_lo] = True
         # bounds that do not depend on θ or the linearisation
@@ -1054,6 +1123,13 @@ class NonlinearMPC:
         src = np.concatenate([np.arange(nP), off, nP + np.arange(ar.size),
                               nP + np.arange(ar.size)])
         K, ksrc = _pattern(rows, cols, src, (n + m, n + m))
+        # the full symmetric P and Aᵀ (CSC), for the matrix-vector products of the KKT test
+        self._Pfull, self._Pfull_src = _pattern(
+            np.concatenate([pr, pc[off]]), np.concatenate([pc, pr[off]]),
+            np.concatenate([np.arange(nP), off]), (n, n))
+        self._Pfull.data = self._Pfull.data.astype(float)
+        self._AT, self._AT_src = _pattern(ac, ar, np.arange(ar.size), (n, m))
+        self._AT.data = self._AT.data.astype(float)
         self._K_rows = K.indices.astype(np.int64)
         self._K_cols = np.repeat(np.arange(n + m), np.diff(K.indptr))
         self._K_src = ksrc
@@ -1067,21 +1143,38 @@ class NonlinearMPC:
         """
         self._P.data[:] = d["P"]
         self._Am.data[:] = d["Ax"]
+        self._Pfull.data[:] = d["P"][self._Pfull_src]
+        self._AT.data[:] = d["Ax"][self._AT_src]
         return self._P, self._Am
 
     def _kkt(self, X, z, y, d) -> tuple[float, float, float, int]:
-        """Scaled KKT residual of the NLP at (z, y) with the linearisation ``d`` at z."""
-        qp = self.qp
-        P, Am = self._matrices(d)
-        grad = _sym_matvec(P, z) + d["q"]  # = ∇J(z): the curvature cancels at z = z̄
-        stat = grad + Am.T @ y
+        """Scaled KKT residual of the NLP at (z, y) with the linearisation ``d`` at z.
+
+        Returns ``(residual, stationarity, dynamics defect, weakly active count)``; the
+        compiled kernel :func:`_kkt_nb` when numba is present, else :meth:`_kkt_numpy`.
+        """
+        if not HAVE_NUMBA:
+            return self._kkt_numpy(X, z, y, d)
+        self._matrices(d)
+        Pf, AT, Am = self._Pfull, self._AT, self._Am
+        res, r_stat, r_dyn, n_weak = _kkt_nb(
+            Pf.indptr, Pf.indices, Pf.data, AT.indptr, AT.indices, AT.data,
+            Am.indptr, Am.indices, Am.data, z, y, d["q"], d["lo"], d["hi"], d["F"], X,
+            self._ineq_mask)
+        return float(res), float(r_stat), float(r_dyn), int(n_weak)
+
+    def _kkt_numpy(self, X, z, y, d) -> tuple[float, float, float, int]:
+        """Evaluate :meth:`_kkt` with numpy (twin of the compiled kernel)."""
+        _, Am = self._matrices(d)
+        grad = self._Pfull @ z + d["q"]  # = ∇J(z): the curvature cancels at z = z̄
+        stat = grad + self._AT @ y
         scale_d = 1.0 + max(np.abs(grad).max(initial=0.0), np.abs(y).max(initial=0.0))
         r_stat = float(np.abs(stat).max(initial=0.0)) / scale_d
         defect = d["F"] - X[1:]
         r_dyn = float(np.abs(defect).max()) / (1.0 + float(np.abs(X).max()))
         Az = Am @ z
         lo, hi = d["lo"], d["hi"]
-        rows = np.r_[0 : qp.r_dyn, qp.r_lo : qp.m]  # inequality rows
+        rows = self._ineq_rows
         Azr, lr, hr, yr = Az[rows], lo[rows], hi[rows], y[rows]
         sc = 1.0 + np.abs(Azr)
         with np.errstate(invalid="ignore"):
