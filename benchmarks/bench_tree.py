@@ -44,6 +44,10 @@ RESULTS = Path(__file__).parent / "results"
 N_SCENARIOS = (1, 2, 3, 5, 8)
 FORMS = ("condensed", "sparse")
 OPTS = dict(constrain_x0=False, constrain_terminal=True)
+#: Schemes of the learning comparison: the nominal preset, the tree with uniform W on
+#: e ∈ {−0.1, −0.05, 0}, and the same tree with W overweighting e = 0 (underestimates noise).
+SCHEMES = ("nominal", "tree", "tree-misweighted")
+MISWEIGHTED = (0.02, 0.08, 0.9)
 
 
 def _states(n: int) -> np.ndarray:
@@ -139,8 +143,12 @@ def learn_one(scheme: str, alpha: float, seed: int, steps: int, eval_steps: int)
     """Learn one scheme with one step size and seed; evaluate the start and learned θ."""
     if scheme == "tree":
         mpc, th = paper_tree_mpc(**OPTS)
-    else:
+    elif scheme == "tree-misweighted":
+        mpc, th = paper_tree_mpc(W=MISWEIGHTED, **OPTS)
+    elif scheme == "nominal":
         mpc, th = paper_linear_mpc(**OPTS)
+    else:
+        raise ValueError(f"unknown scheme {scheme!r}; choose from {SCHEMES}")
     agent = QLearning(PaperLinearSystem(), mpc, th,
                       rules.chain(rules.sgd(alpha), rules.skip_nonfinite()))
     agent.reset(seed=seed)
@@ -162,39 +170,43 @@ def learn_one(scheme: str, alpha: float, seed: int, steps: int, eval_steps: int)
     out["eval_learned"] = _rollout(mpc, agent.theta, 1000 + seed, eval_steps)
     out["theta"] = dict(zip(agent.theta.labels(), agent.theta.flatten().tolist(),
                             strict=True))
-    if scheme == "tree":
+    if scheme.startswith("tree"):
         out["W"] = agent.theta.W.tolist()
     return out
 
 
 def run_learning(steps: int, seeds: list[int], alphas: list[float], eval_steps: int,
-                 jobs: int) -> dict:
+                 jobs: int, schemes: tuple[str, ...] = SCHEMES) -> dict:
     """Run the grid (schemes × step sizes × seeds), print the summary and return it."""
-    tasks = [(sc, a, sd) for sc in ("nominal", "tree") for a in alphas for sd in seeds]
+    tasks = [(sc, a, sd) for sc in schemes for a in alphas for sd in seeds]
     with ProcessPoolExecutor(max_workers=jobs) as ex:
         futs = [ex.submit(learn_one, sc, a, sd, steps, eval_steps) for sc, a, sd in tasks]
         runs = [f.result() for f in futs]
     print(f"{steps} learning steps, evaluation {eval_steps} steps; cost = mean stage cost, "
           "viol = steps with x1 < 0")
-    head = (f"{'scheme':>8} {'alpha':>7} {'seed':>4} {'start cost':>10} {'viol':>5} "
+    head = (f"{'scheme':>16} {'alpha':>7} {'seed':>4} {'start cost':>10} {'viol':>5} "
             f"{'learned cost':>12} {'viol':>5} {'viol while learning':>20}")
     print(head)
     print("-" * len(head))
     for r in runs:
         if "diverged" in r:
-            print(f"{r['scheme']:>8} {r['alpha']:>7.0e} {r['seed']:>4}  diverged")
+            print(f"{r['scheme']:>16} {r['alpha']:>7.0e} {r['seed']:>4}  diverged")
             continue
         (c0, v0), (c1, v1) = r["eval_start"], r["eval_learned"]
-        print(f"{r['scheme']:>8} {r['alpha']:>7.0e} {r['seed']:>4} {c0:>10.4f} {v0:>5d} "
+        print(f"{r['scheme']:>16} {r['alpha']:>7.0e} {r['seed']:>4} {c0:>10.4f} {v0:>5d} "
               f"{c1:>12.4f} {v1:>5d} {r['learn_viol_total']:>20d}")
     summary = {}
-    for sc in ("nominal", "tree"):
+    for sc in schemes:
         for a in alphas:
             rs = [r for r in runs if r["scheme"] == sc and r["alpha"] == a]
-            if any("diverged" in r for r in rs):
+            bad = [r["seed"] for r in rs if "diverged" in r]
+            rs = [r for r in rs if "diverged" not in r]
+            if not rs:
                 summary[f"{sc}@{a:g}"] = "diverged"
                 continue
             summary[f"{sc}@{a:g}"] = {
+                "diverged_seeds": bad,
+                "learned_viol_per_seed": [r["eval_learned"][1] for r in rs],
                 "start_cost": float(np.mean([r["eval_start"][0] for r in rs])),
                 "learned_cost": float(np.mean([r["eval_learned"][0] for r in rs])),
                 "learned_cost_per_seed": [r["eval_learned"][0] for r in rs],
@@ -205,12 +217,14 @@ def run_learning(steps: int, seeds: list[int], alphas: list[float], eval_steps: 
     print("\nmean over seeds")
     for k, v in summary.items():
         if isinstance(v, str):
-            print(f"{k:>16}: {v}")
+            print(f"{k:>24}: {v}")
         else:
-            print(f"{k:>16}: start {v['start_cost']:.4f} ({v['start_viol']:.0f} viol)  "
+            print(f"{k:>24}: start {v['start_cost']:.4f} ({v['start_viol']:.0f} viol)  "
                   f"learned {v['learned_cost']:.4f} ({v['learned_viol']:.1f} viol)  "
-                  f"violations while learning {v['learning_viol']:.0f}")
-    return {"steps": steps, "seeds": seeds, "alphas": alphas, "eval_steps": eval_steps,
+                  f"violations while learning {v['learning_viol']:.0f}"
+                  + (f"  diverged: seeds {v['diverged_seeds']}" if v["diverged_seeds"] else ""))
+    return {"steps": steps, "seeds": seeds, "alphas": alphas, "schemes": list(schemes),
+            "eval_steps": eval_steps,
             "runs": runs, "summary": summary}
 
 
@@ -224,6 +238,8 @@ def main() -> None:
     p.add_argument("--alphas", default="1e-5,1e-4,1e-3")
     p.add_argument("--eval-steps", type=int, default=1000)
     p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--schemes", default=",".join(SCHEMES),
+                   help=f"comma-separated subset of {', '.join(SCHEMES)}")
     args = p.parse_args()
     RESULTS.mkdir(parents=True, exist_ok=True)
     meta = {"python": platform.python_version(), "machine": platform.machine(),
@@ -231,7 +247,7 @@ def main() -> None:
     if args.learning:
         res = run_learning(args.steps, [int(s) for s in args.seeds.split(",")],
                            [float(a) for a in args.alphas.split(",")], args.eval_steps,
-                           args.jobs)
+                           args.jobs, tuple(args.schemes.split(",")))
         path = RESULTS / "bench_tree_learning.json"
     else:
         res = run_timing(args.repeats)

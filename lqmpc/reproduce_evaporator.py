@@ -38,8 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seeds (default 0)")
     parser.add_argument("--jobs", type=int, default=1, help="parallel processes")
     parser.add_argument("--w", type=float, default=d.w,
-                        help="ℓ1 weight of the state bounds, plant and ENMPC (default 1, the "
-                        "paper's; 100 makes X2 ≥ 25 meaningful, see the module notes)")
+                        help=f"ℓ1 weight of the state bounds, plant and ENMPC (default {d.w:g}; "
+                        "the paper's 1 makes violating X2 ≥ 25 cheaper than meeting it, see "
+                        "lqmpc.experiments.evaporator)")
     parser.add_argument("--learning-rate", type=float, default=d.learning_rate)
     parser.add_argument("--rule", choices=RULES, default=d.rule)
     parser.add_argument("--horizon", type=int, default=d.horizon)

@@ -40,15 +40,33 @@ gives a zero step: the deterministic side experiment must leave θ unchanged) an
 magnitude of the initial entry (``√|H_ii H_jj|`` for a Hessian entry ``H_ij``, ``max(|θ_i|,
 1)`` otherwise). Each step then moves an entry by at most ``≈ α |τ|/τ_s`` of its own size.
 
-The constraint weight w
------------------------
-The paper's ``w = 1`` is far below the steady-state multiplier of ``X2 ≥ 25`` (≈ 60.3), so
-with ``w = 1`` (plant penalty and ENMPC slack alike) violating the quality bound is *cheap*:
-the initial ENMPC already drives ``X2`` to ≈ 22 and the cost-optimal behaviour is to lower
-``X2`` further. RL then lowers the cost by keeping ``X2`` *lower*, the opposite of the paper's
-Figure. ``config.w`` (CLI ``--w``) sets both weights; ``w = 100 > 60.3`` makes the relaxation
-exact at the steady state and the bound meaningful, and reproduces the paper's qualitative
-statement. ``w = 1`` stays the default of the library (the paper's number).
+The constraint weight w (default 1000, not the paper's 1)
+--------------------------------------------------------
+The paper fixes ``w = 1`` for the ℓ1 relaxation of the state bounds, in the plant cost and in
+the ENMPC. At the optimal steady state the multiplier of ``X2 ≥ 25`` is ``μ ≈ 60.3``, and the
+plant's disturbances make ``X2`` fluctuate with a standard deviation of ≈ 1.7 around what
+the scheme aims at. Whether backing off from the bound pays is then a one-line argument:
+raising the mean of ``X2`` by δ costs ``≈ μ δ`` economically and saves
+``≈ w P(X2 < 25) δ`` of penalty, so the cost-optimal operation has ``P(X2 < 25) ≈ μ / w``.
+
+* ``w = 1`` (the paper's number): ``μ / w > 1``, violating is *cheaper* than meeting the
+  bound. The initial ENMPC already drives ``X2`` to ≈ 22 and RL lowers the cost by lowering
+  ``X2`` further, the opposite of the paper's Figure ``fig:nmpc_cl``.
+* ``w = 100``: ``P ≈ 0.6``, the optimum sits slightly *below* the bound; measured, RL lowers
+  ``X2`` by ≈ 0.25 and gains ≈ 0.2 %.
+* ``w = 1000``: ``P ≈ 0.06``, i.e. a back-off of ≈ 1.5 standard deviations. Measured with the
+  nominal tuning and a shifted bound ``x_l = (25 + δ, 40)`` on the same two held-out noise
+  realisations (400 steps): δ = 0, 0.5, 1, 2 give ``L`` = 6857, 6677, 6555, 6422 (the
+  economic part alone 6211, 6240, 6269, 6323). That is the paper's qualitative statement (RL
+  keeps ``X2`` higher to reduce the violation of the quality constraint) and its size
+  (about 7 %).
+
+So the reproduction uses ``w = 1000`` by default (``--w`` sets it; ``--w 1`` is the literal
+reading) for the plant penalty and the ENMPC slacks alike. Note the consequence for the
+comparison: at the economic optimum the bound is active, so keeping ``X2`` higher *must*
+raise the economic part of the cost; the improvement the paper reports is in the stage cost
+``L`` including the penalty, which :func:`evaluate` reports as ``cost``, next to the
+economic part alone (``economic_cost``).
 """
 
 from __future__ import annotations
@@ -117,7 +135,8 @@ class EvaporatorConfig:
     horizon, gamma : int, float
         ENMPC horizon and discount (the paper gives neither; N = 20, γ = 0.99).
     w : float
-        ℓ1 weight of the state bounds, plant and ENMPC (paper 1).
+        ℓ1 weight of the state bounds, plant and ENMPC (default 1000; the paper's 1 makes
+        violating ``X2 ≥ 25`` cheaper than meeting it, see the module notes).
     init : {"economic", "naive"}
         Initial θ: economic tuning (Zanon et al. 2016) or the naive guess.
     noise_scale : float
@@ -139,7 +158,7 @@ class EvaporatorConfig:
     explore_scale: float = 1.0
     horizon: int = 20
     gamma: float = 0.99
-    w: float = 1.0
+    w: float = 1000.0
     init: str = "economic"
     noise_scale: float = 1.0
     seed: int = 0
