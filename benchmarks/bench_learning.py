@@ -64,7 +64,8 @@ def run_lqmpc(steps: int, *, profile: bool) -> dict:
     agent = lstd_q_learning(env, mpc, theta, learning_rate=5e-2)
     timers = {}
     if profile:
-        for name in ("value", "action_value", "grad_theta"):
+        # the agent's gradient is mpc._grad_vector (grad_theta(...).flatten() without the Theta)
+        for name in ("value", "action_value", "_grad_vector", "_data"):
             timers[name] = _Timed(getattr(mpc, name))
             setattr(mpc, name, timers[name])
         timers["env.step"] = _Timed(env.step)
@@ -82,10 +83,13 @@ def run_lqmpc(steps: int, *, profile: bool) -> dict:
         "failed_solves": agent.counters.failed_solves,
     }
     if profile:
-        parts = {f"mpc.{k}" if k in ("value", "action_value", "grad_theta") else k:
-                 1e6 * v.t / steps for k, v in timers.items()}
+        names = {"value": "mpc.value (Vθ solve)", "action_value": "mpc.action_value (Qθ solve)",
+                 "_grad_vector": "mpc gradient ∇θQ (flat)"}
+        parts = {names.get(k, k): 1e6 * v.t / steps for k, v in timers.items() if k != "_data"}
         backend = 1e6 * (timers["value"].backend + timers["action_value"].backend) / steps
-        parts["  of which QP backend (DAQP) inside value + action_value"] = backend
+        parts["  of which QP backend (DAQP update + solve) in the solves"] = backend
+        parts["  of which per-θ QP assembly (condensing) in the solves"] = (
+            1e6 * timers["_data"].t / steps)
         parts["learning overhead (TD, unflatten, checks, history, exploration)"] = (
             out["us_per_step"] - sum(v for k, v in parts.items() if not k.startswith("  "))
         )

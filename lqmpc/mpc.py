@@ -462,8 +462,10 @@ class LinearMPC:
         An ``a`` outside the hard input bounds makes the problem infeasible: the solution
         then has ``status="infeasible"`` and ``success=False``.
         """
-        a_arr = as_vector(a, "a", self.nu, context=f"(nu={self.nu})")
-        return self._solve("Q", s, a_arr, theta, warm)
+        if not (type(a) is np.ndarray and a.dtype == np.float64 and a.shape == (self.nu,)
+                and np.isfinite(a).all()):  # else: already what as_vector returns (itself)
+            a = as_vector(a, "a", self.nu, context=f"(nu={self.nu})")
+        return self._solve("Q", s, a, theta, warm)
 
     def policy(self, s: ArrayLike, theta: Theta) -> Array:
         """πθ(s) = u0⋆ (``eq:ENMPC:Policy``).
@@ -504,7 +506,7 @@ class LinearMPC:
         theta = self._check_theta(theta)
         data = self._data(theta)
         builder = self.builder
-        if a is not None and (np.any(a < self.u_lb) or np.any(a > self.u_ub)):
+        if a is not None and ((a < self.u_lb).any() or (a > self.u_ub).any()):
             return self._failed(kind, s_arr, a, theta, "infeasible",
                                 "a lies outside the hard input bounds [u_lb, u_ub]")
         vec = builder.vectors(data, s_arr, a)

@@ -356,3 +356,39 @@ def test_paper_matrices_are_read_only():
     with pytest.raises(ValueError):
         env.A[0, 0] = 2.0
     np.testing.assert_array_equal(PaperLinearSystem.A_TRUE, [[0.9, 0.35], [0.0, 1.1]])
+
+
+def test_step_fast_path_gives_the_validated_numbers():
+    """A finite float action takes the unvalidated path; other forms are validated: same step."""
+    runs = []
+    for form in (np.array([0.3]), [0.3], np.array([[0.3]]), 0.3):
+        env = PaperLinearSystem(cost="mpcrl")
+        env.reset(seed=5)
+        out = []
+        for _ in range(3):
+            s, r, _, _, info = env.step(form)
+            out.append((s, r, info["cost"], info["violation"], info["noise"]))
+        runs.append(out)
+    for other in runs[1:]:
+        for (s, r, c, v, e), (s2, r2, c2, v2, e2) in zip(runs[0], other, strict=True):
+            np.testing.assert_array_equal(s, s2)
+            assert (r, c) == (r2, c2)
+            np.testing.assert_array_equal(v, v2)
+            np.testing.assert_array_equal(e, e2)
+    env = PaperLinearSystem()
+    env.reset(seed=0)
+    x = env.state
+    _, r, _, _, info = env.step(np.array([0.5]))
+    assert -r == env.stage_cost(x, [0.5])  # step costs exactly what stage_cost says
+    np.testing.assert_array_equal(info["violation"], env.constraint_violation(x))
+
+
+def test_step_uses_overridden_cost_methods():
+    class Doubled(PaperLinearSystem):
+        def stage_cost(self, x, u):
+            return 2.0 * super().stage_cost(x, u)
+
+    env, ref = Doubled(), PaperLinearSystem()
+    env.reset(seed=1)
+    ref.reset(seed=1)
+    assert env.step(np.array([0.2]))[1] == 2.0 * ref.step(np.array([0.2]))[1]

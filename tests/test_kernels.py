@@ -84,3 +84,49 @@ def test_compiled_gradient_matches_structured_gradient(prestabilize, monkeypatch
                 m.setattr(mpc_module, "_grad_condensed", None)
                 ref = mpc.grad_theta(sol, allow_subgradient=True).flatten()
             np.testing.assert_allclose(fast, ref, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.skipif(not K.HAVE_NUMBA, reason="numba not importable; numpy path in use")
+@pytest.mark.parametrize("seed", range(8))
+def test_compiled_assembly_is_bitwise_the_numpy_assembly(seed, monkeypatch):
+    """The one-kernel condensed QP equals the numpy assembly entry for entry (not just close:
+    the learning runs are chaotic, so the numbers must not change by one rounding)."""
+    import lqmpc.qp as qp_module
+    from lqmpc.examples import paper_linear_mpc
+    from lqmpc.theta import THETA_FIELDS
+
+    rng = np.random.default_rng(seed)
+    mpc, th0 = paper_linear_mpc(horizon=1 + seed, discount_f=seed % 2 == 0)
+    th0 = th0.replace(learnable=tuple(THETA_FIELDS))
+    th = th0.unflatten(th0.flatten() + 0.05 * rng.standard_normal(th0.n_learnable))
+    b = mpc.builder
+    fast = b.assemble(th)
+    assert "cond" in fast.extra
+    with monkeypatch.context() as m:
+        m.setattr(qp_module, "_assemble_condensed", None)
+        ref = b.assemble(th)
+    for name in ("P", "C", "q0", "Qs", "l0", "u0", "Ls", "lb", "ub", "cs", "Css"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(ref, name), err_msg=name)
+    assert fast.c0 == ref.c0
+    for key in ("M", "Gam", "Phi", "cvec", "Puu"):
+        np.testing.assert_array_equal(fast.extra[key], ref.extra[key], err_msg=key)
+    d = np.abs(np.diag(np.linalg.cholesky(ref.extra["Puu"])))
+    assert fast.extra["cond"] == pytest.approx((d.max() / d.min()) ** 2, rel=1e-9)
+    s = rng.uniform([-0.3, -0.8], [1.2, 0.8])
+    for a in (None, rng.uniform(-1, 1, 1)):
+        vf, vr = b.vectors(fast, s, a), b.vectors(ref, s, a)  # precomputed vs lazy maps
+        for name in ("q", "lo_all", "hi_all", "eq_all"):
+            np.testing.assert_array_equal(getattr(vf, name), getattr(vr, name), err_msg=name)
+        assert vf.const == vr.const
+
+
+@pytest.mark.skipif(not K.HAVE_NUMBA, reason="numba not importable; numpy path in use")
+def test_compiled_assembly_flags_a_non_convex_reduced_hessian():
+    from lqmpc import ParameterError
+    from lqmpc.examples import paper_linear_mpc
+
+    mpc, th = paper_linear_mpc()
+    bad = th.replace(H_l=-np.eye(3))
+    assert mpc.builder.assemble(bad).extra["cond"] == np.inf
+    with pytest.raises(ParameterError, match="not positive definite"):
+        mpc.value(np.zeros(2), bad)

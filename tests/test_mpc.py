@@ -319,6 +319,23 @@ def test_infeasible_action_is_a_status_and_grad_refuses():
     assert sol.status == "infeasible" and not sol.success and np.isnan(sol.value)
     with pytest.raises(DifferentiationError, match="failed solve"):
         mpc.grad_theta(sol)
+    with pytest.raises(DifferentiationError, match="failed solve"):
+        mpc._grad_vector(sol)  # the agents' fast path refuses too
+    with pytest.raises(ParameterError, match="a must be finite"):
+        mpc.action_value([0.1, 0.1], np.array([np.nan]), th)
+
+
+@pytest.mark.parametrize("prestabilize", [False, True])
+def test_flat_gradient_is_grad_theta_flattened(prestabilize):
+    mpc, th0 = paper_linear_mpc(prestabilize=prestabilize)
+    rng = np.random.default_rng(3)
+    for learnable in (("V0", "A", "b"), tuple(THETA_FIELDS), ("x_ub", "H_l")):
+        th = th0.replace(learnable=learnable)
+        th = th.unflatten(th.flatten() + 0.01 * rng.standard_normal(th.n_learnable))
+        s = rng.uniform([-0.3, -0.8], [1.2, 0.8])
+        for sol in (mpc.value(s, th), mpc.action_value(s, rng.uniform(-1, 1, 1), th)):
+            ref = mpc.grad_theta(sol, allow_subgradient=True).flatten()
+            np.testing.assert_array_equal(mpc._grad_vector(sol, allow_subgradient=True), ref)
 
 
 def test_bad_state_and_theta_shapes():
@@ -461,3 +478,21 @@ def test_licq_sparse_and_dense_tests_agree(dependent, monkeypatch):
     assert dense is (not dependent)
     monkeypatch.setattr(mpc_module, "_LICQ_DENSE_MAX", 0)
     assert _licq(data, vec, b, z, 1e-8) == dense
+
+
+def test_unflatten_fast_construction_keeps_the_invariants():
+    th = Theta.create(2, 1, learnable=("H_l", "A", "x_ub"))
+    vec = np.arange(th.n_learnable, dtype=float)
+    new = th.unflatten(vec)
+    assert type(new) is Theta and new.learnable == th.learnable
+    np.testing.assert_array_equal(new.H_l, new.H_l.T)  # symmetrised
+    np.testing.assert_array_equal(new.A, vec[9:13].reshape(2, 2))
+    for k in THETA_FIELDS:
+        assert not new[k].flags.writeable
+    vec[0] = 99.0  # the caller's vector is copied
+    assert new.H_l[0, 0] == 0.0
+    np.testing.assert_array_equal(new.unflatten(new.flatten()).flatten(), new.flatten())
+    with pytest.raises(DimensionError, match="vector must have length 15"):
+        th.unflatten(np.zeros(3))
+    with pytest.raises(ParameterError, match="vector must be finite"):
+        th.unflatten(np.full(15, np.nan))

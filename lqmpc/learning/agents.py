@@ -27,6 +27,7 @@ checkpoint written then). Projections and step clipping are rules (:mod:`.rules`
 
 from __future__ import annotations
 
+import math
 import pickle
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -206,7 +207,7 @@ class History:
 
 
 def _solution_ok(sol: MPCSolution) -> bool:
-    return bool(sol.success) and np.isfinite(sol.value)
+    return bool(sol.success) and math.isfinite(sol.value)
 
 
 class _Agent:
@@ -292,12 +293,12 @@ class _Agent:
 
     def _check_new_theta(self, vec: Array) -> Theta:
         """Validate a candidate θ; raise DivergenceError (agent unchanged) if unusable."""
-        if not np.all(np.isfinite(vec)):
+        if not np.isfinite(vec).all():
             raise DivergenceError(
                 f"step {self.counters.steps}: the update made θ non-finite; it was rejected "
                 "and the agent keeps its last good θ"
             )
-        big = float(np.max(np.abs(vec), initial=0.0))
+        big = float(np.abs(vec).max(initial=0.0))
         if big > self.max_abs_theta:
             raise DivergenceError(
                 f"step {self.counters.steps}: |θ| reached {big:.3g} > max_abs_theta="
@@ -338,12 +339,12 @@ class _Agent:
             ) from exc
 
     def _grad(self, sol: MPCSolution) -> tuple[Array | None, int]:
-        try:
-            g = self.mpc.grad_theta(sol, allow_subgradient=self.allow_subgradient)
+        try:  # grad_theta(...).flatten(), without building the Theta
+            g = self.mpc._grad_vector(sol, allow_subgradient=self.allow_subgradient)
         except DifferentiationError:
             return None, FLAG_SKIPPED
         flags = FLAG_SUBGRADIENT if (sol.n_weakly_active or not sol.licq) else 0
-        return g.flatten(), flags
+        return g, flags
 
     @property
     def counters(self) -> Counters:
@@ -358,6 +359,7 @@ class _Agent:
         c = self._counts
         for k, v in inc.items():
             c[k] += v
+
 
     # -------------------------------------------------------------- running
     def step(self) -> StepRecord:  # pragma: no cover - abstract
@@ -595,7 +597,9 @@ class QLearning(_Agent):
         q = self._solve("mpc", s, a, theta)
         v = self._solve("mpc", s_next, None, theta)
         flags = 0
-        failed = (not _solution_ok(q)) + (not _solution_ok(v))
+        q_ok = _solution_ok(q)
+        v_ok = _solution_ok(v)
+        failed = (not q_ok) + (not v_ok)
         # behaviour policy for the next action
         if self.on_policy:
             vb = v
@@ -603,14 +607,15 @@ class QLearning(_Agent):
             vb = self._solve("behaviour", s_next, None, self._btheta)
             failed += not _solution_ok(vb)
         tau = float("nan")
+        counts = self._counts
         if failed:
-            self._count(failed_solves=failed)
+            counts["failed_solves"] += failed
             flags |= FLAG_FAILED_SOLVE
-        if _solution_ok(q) and _solution_ok(v):
+        if q_ok and v_ok:
             tau = L + (0.0 if terminated else self.gamma * v.value) - q.value
             g, gflags = self._grad(q)
             flags |= gflags
-            if g is not None and np.isfinite(tau) and np.all(np.isfinite(g)):
+            if g is not None and math.isfinite(tau) and np.isfinite(g).all():
                 hess = None
                 if callable(self.second_order):
                     hess = _rules.td_hessian(tau, g, self.second_order(mpc, q))
@@ -623,17 +628,19 @@ class QLearning(_Agent):
                 new_theta = self._check_new_theta(new_vec)
                 self._vec, self._theta, self._rule_state = new_vec, new_theta, rule_state
                 flags |= FLAG_UPDATED
-                self._count(updates=1, subgradients=int(bool(gflags & FLAG_SUBGRADIENT)))
+                counts["updates"] += 1
+                if gflags & FLAG_SUBGRADIENT:
+                    counts["subgradients"] += 1
             else:
                 flags |= FLAG_SKIPPED
         if not flags & FLAG_UPDATED:
             flags |= FLAG_SKIPPED
-            self._count(skipped_updates=1)
-        self._count(steps=1)
+            counts["skipped_updates"] += 1
+        counts["steps"] += 1
         if (
             not self.on_policy
             and self.policy_update_every is not None
-            and self.counters.steps % self.policy_update_every == 0
+            and counts["steps"] % self.policy_update_every == 0
         ):
             self.replace_policy()
             flags |= FLAG_REPLACED
