@@ -1,8 +1,9 @@
 """Write ``benchmarks/README.md`` from the benchmarks' JSON results.
 
 Reads ``benchmarks/results/`` (``bench_qp.json``, ``bench_scaling.json``,
-``bench_learning.json``, ``bench_tree.json``, ``bench_memory.json``; a missing file leaves
-its section saying how to produce it) and writes the tables with the explanations.
+``bench_learning.json``, ``bench_tree.json``, ``bench_memory.json``, ``nmpc.json``; a
+missing file leaves its section saying how to produce it) and writes the tables with the
+explanations.
 
 Usage::
 
@@ -350,6 +351,36 @@ from the command line.)
 """
 
 
+def section_nmpc(d) -> str:
+    out = ["## Economic NMPC of the evaporator: `bench_nmpc.py`", "",
+           "The solves of one learning step of the evaporator example (behaviour Vθ(s), "
+           "Qθ(s, a) at the ε-greedy action, Vθ(s⁺); θ fixed at the economic tuning, "
+           "N = 20) along a closed loop, per QP strategy of `NonlinearMPC`: `osqp` (every "
+           "SQP subproblem by OSQP at eps = 1e-9, then refined on its active set) and "
+           "`active-set` (the default: equality-constrained solves on the active set of the "
+           "SQP iterate, OSQP only as the fallback). Wall time per solve (the whole public "
+           "call, the experiment's retries included), mean SQP and QP iterations per solve "
+           "(QP iterations: OSQP iterations plus equality-constrained solves), failed solves "
+           "after the retries (in brackets: first attempts) and the largest difference of "
+           "the values and first inputs to the first strategy on the same loop.", ""]
+    if d is None:
+        return "\n".join(out) + "\n" + _missing("bench_nmpc.py")
+    rows = []
+    for scen, res in d["results"].items():
+        for name, r in res.items():
+            f = r["failures"]
+            rows.append((scen, name, f"{r['ms_median']:.2f}", f"{r['ms_p90']:.2f}",
+                         f"{r['sqp_iterations']:.2f}", f"{r['qp_iterations']:.1f}",
+                         f"{f['V']}/{f['Q']} ({f['V_first']}/{f['Q_first']})",
+                         f"{r['max_abs_dvalue'] or 0.0:.1e}", f"{r['max_abs_du0'] or 0.0:.1e}"))
+    out.append(_table(["plant", "QP strategy", "median ms", "p90 ms", "SQP it", "QP it",
+                       "failed V/Q (first)", "max abs dV", "max abs du0"], rows,
+                      ["---", "---"] + ["---:"] * 7))
+    out += ["", f"{d.get('steps', '?')} learning steps (3 solves each), seed "
+            f"{d.get('seed', '?')}, slack weight w = {d.get('w', '?')}.", ""]
+    return "\n".join(out)
+
+
 def render(results: Path) -> str:
     parts = [
         INTRO,
@@ -358,6 +389,7 @@ def render(results: Path) -> str:
         section_scaling(_load(results, "bench_scaling")),
         section_tree(_load(results, "bench_tree")),
         section_memory(_load(results, "bench_memory")),
+        section_nmpc(_load(results, "nmpc")),
         SWEEPS,
         REPRODUCTION,
     ]

@@ -33,10 +33,18 @@ blocks are PD and the method is Newton's (quadratic convergence). ``hessian="gau
 drops ``M`` (linear convergence, robust when the multipliers are large).
 
 The QP's sparsity pattern (``A_k, B_k`` and all Hessian blocks dense and structural) is
-fixed at construction, so every iteration is an OSQP ``update(q, l, u, Px, Ax)``, warm-
-started from the current primal-dual iterate; across time steps the previous solution is
-shifted by one stage. Each OSQP solution is refined by solving the equality-constrained QP on
-its active set (accepted only when primal and dual feasible).
+fixed at construction; every iteration only refills the numbers. Across time steps the
+previous primal-dual solution is shifted by one stage. Each QP (``qp_method="active-set"``,
+the default) is first solved by primal-dual active-set iterations: the equality-constrained
+QP on the active set read from the current SQP iterate (sparse LU of its KKT matrix),
+accepted only when primal feasible with multipliers of the right sign (a certificate of
+optimality of the convex QP), else the wrong-signed rows leave, the violated rows enter and
+it solves again. Near a solution the active set rarely changes, so one solve usually
+suffices. When that fails, a loose OSQP solve (``eps = 1e-6``) supplies the active set for
+the same iterations, and only then the tight OSQP solve of ``qp_method="osqp"`` (every QP an
+OSQP ``update(q, l, u, Px, Ax)`` at ``eps = 1e-9``, warm-started from the current
+primal-dual iterate, then refined on its active set). The model's RK4 map, sensitivities and
+the NLP's KKT residual are compiled (numba) kernels with numpy twins.
 
 Globalisation: backtracking (Armijo) line search on the ℓ1 merit function
 ``φ(z) = J(z) + ρ ‖x_{k+1} − f(x_k, u_k) − c_f‖₁`` with ``ρ ≥ 1.1 ‖χ‖∞`` (inequalities are
@@ -385,7 +393,8 @@ class NMPCSolution:
     iterations : int
         SQP iterations.
     qp_iterations : int
-        OSQP iterations summed over the SQP iterations.
+        QP iterations summed over the SQP iterations: OSQP iterations plus
+        equality-constrained (active-set) solves.
     solve_time : float
         Wall-clock seconds of the whole solve.
     kkt_residual : float
@@ -652,9 +661,139 @@ try:  # pragma: no cover - exercised when numba is installed (a runtime dependen
         res = max(max(r_stat, r_dyn), max(r_feas, r_comp))
         return res, r_stat, r_dyn, n_weak
 
+    @numba.njit(cache=True, nogil=True)
+    def _identify_nb(Az, y, lo, hi):  # noqa: D103
+        m = y.size
+        ymax = 0.0
+        for i in range(m):
+            ymax = max(ymax, abs(y[i]))
+        ymax += 1.0
+        ytol = 1e-7 * ymax
+        low = np.zeros(m, dtype=np.bool_)
+        up = np.zeros(m, dtype=np.bool_)
+        for i in range(m):
+            ptol = 1e-6 * (1.0 + abs(Az[i]))
+            if lo[i] == hi[i]:
+                low[i] = True
+                continue
+            low[i] = y[i] < -ytol or (abs(Az[i] - lo[i]) < ptol and y[i] < 0)
+            up[i] = y[i] > ytol or (abs(Az[i] - hi[i]) < ptol and y[i] > 0)
+        return low, up, ymax
+
+    @numba.njit(cache=True, nogil=True)
+    def _as_update_nb(Azr, yr, lo, hi, low, up, ymax):  # noqa: D103
+        m = yr.size
+        ok = True
+        new_low = np.empty(m, dtype=np.bool_)
+        new_up = np.empty(m, dtype=np.bool_)
+        for i in range(m):
+            eq = lo[i] == hi[i]
+            tol = 1e-9 * (1.0 + abs(Azr[i]))
+            viol_lo = Azr[i] < lo[i] - tol
+            viol_hi = Azr[i] > hi[i] + tol
+            wrong_lo = low[i] and not eq and yr[i] > 1e-9 * ymax
+            wrong_up = up[i] and yr[i] < -1e-9 * ymax
+            if viol_lo or viol_hi or wrong_lo or wrong_up:
+                ok = False
+            new_low[i] = (low[i] and not wrong_lo) or (viol_lo and not up[i])
+            new_up[i] = (up[i] and not wrong_up) or (viol_hi and not new_low[i])
+        if ok:
+            return True
+        for i in range(m):
+            low[i] = new_low[i]
+            up[i] = new_up[i]
+        return False
+
+    @numba.njit(cache=True, nogil=True)
+    def _kkt_select_nb(K_rows, K_cols, K_src, vals, keep):  # noqa: D103
+        nk = keep.size
+        remap = np.empty(nk, dtype=np.int64)
+        c = 0
+        for i in range(nk):
+            remap[i] = c
+            if keep[i]:
+                c += 1
+        size = c
+        cnt = 0
+        for e in range(K_rows.size):
+            if keep[K_rows[e]] and keep[K_cols[e]]:
+                cnt += 1
+        data = np.empty(cnt)
+        indices = np.empty(cnt, dtype=np.int32)
+        indptr = np.zeros(size + 1, dtype=np.int32)
+        t = 0
+        for e in range(K_rows.size):
+            r, col = K_rows[e], K_cols[e]
+            if keep[r] and keep[col]:
+                data[t] = vals[K_src[e]]
+                indices[t] = remap[r]
+                indptr[remap[col] + 1] += 1
+                t += 1
+        for j in range(size):
+            indptr[j + 1] += indptr[j]
+        return data, indices, indptr
+
     HAVE_NUMBA = True
 except Exception:  # pragma: no cover - numba missing or broken: the numpy twin is used
     HAVE_NUMBA = False
+
+
+def _identify_numpy(Az: Array, y: Array, lo: Array, hi: Array) -> tuple[Array, Array, float]:
+    """Active set read from a primal-dual point: ``(low, up, 1 + ‖y‖∞)``.
+
+    A row is active at its lower bound when it is an equality, has a multiplier
+    ``y < −1e-7 (1 + ‖y‖∞)``, or lies at the bound (relative ``1e-6``) with ``y < 0``;
+    likewise at its upper bound with ``y > 0``.
+    """
+    ymax = 1.0 + np.abs(y).max(initial=0.0)
+    ytol = 1e-7 * ymax
+    ptol = 1e-6 * (1.0 + np.abs(Az))
+    eq = lo == hi
+    with np.errstate(invalid="ignore"):
+        low = eq | (y < -ytol) | ((np.abs(Az - lo) < ptol) & (y < 0))
+        up = ~eq & ((y > ytol) | ((np.abs(Az - hi) < ptol) & (y > 0)))
+    return low, up, float(ymax)
+
+
+def _as_update_numpy(Azr: Array, yr: Array, lo: Array, hi: Array, low: Array, up: Array,
+                     ymax: float) -> bool:
+    """Certify the equality-constrained solution or update ``low, up`` in place.
+
+    Returns True when ``Azr`` is feasible (relative ``1e-9``) and every multiplier has the
+    right sign (``1e-9 ymax``): the QP's optimality certificate. Otherwise the rows with a
+    wrong-signed multiplier leave and the violated rows enter (primal-dual active-set step).
+    """
+    eq = lo == hi
+    tol = 1e-9 * (1.0 + np.abs(Azr))
+    with np.errstate(invalid="ignore"):
+        viol_lo = Azr < lo - tol
+        viol_hi = Azr > hi + tol
+    wrong_lo = low & ~eq & (yr > 1e-9 * ymax)
+    wrong_up = up & (yr < -1e-9 * ymax)
+    if not (viol_lo.any() or viol_hi.any() or wrong_lo.any() or wrong_up.any()):
+        return True
+    new_low = (low & ~wrong_lo) | (viol_lo & ~up)
+    up[:] = (up & ~wrong_up) | (viol_hi & ~new_low)
+    low[:] = new_low
+    return False
+
+
+def _kkt_select_numpy(K_rows: Array, K_cols: Array, K_src: Array, vals: Array, keep: Array
+                      ) -> tuple[Array, Array, Array]:
+    """CSC arrays ``(data, indices, indptr)`` of the rows and columns ``keep`` of the KKT."""
+    remap = np.cumsum(keep) - 1
+    sel = keep[K_rows] & keep[K_cols]
+    data = vals[K_src[sel]]
+    counts = np.bincount(K_cols[sel], minlength=keep.size)[keep]
+    indptr = np.zeros(counts.size + 1, dtype=np.int32)
+    np.cumsum(counts, out=indptr[1:])
+    return data, remap[K_rows[sel]].astype(np.int32), indptr
+
+
+if HAVE_NUMBA:  # pragma: no cover - the choice depends on the installation
+    _identify, _as_update, _kkt_select = _identify_nb, _as_update_nb, _kkt_select_nb
+else:  # pragma: no cover
+    _identify, _as_update, _kkt_select = _identify_numpy, _as_update_numpy, _kkt_select_numpy
 
 
 # ---------------------------------------------------------------------------- the scheme
@@ -1257,15 +1396,10 @@ class NonlinearMPC:
         keep = np.zeros(n + qp.m, dtype=bool)
         keep[:n] = True
         keep[n + rows] = True
-        remap = np.cumsum(keep) - 1
-        sel = keep[self._K_rows] & keep[self._K_cols]
-        vals = np.concatenate([pv, d["Ax"]])[self._K_src[sel]]
+        data, indices, indptr = _kkt_select(self._K_rows, self._K_cols, self._K_src,
+                                            np.concatenate([pv, d["Ax"]]), keep)
         size = n + rows.size
-        counts = np.bincount(self._K_cols[sel], minlength=n + qp.m)[keep]
-        indptr = np.zeros(size + 1, dtype=np.int32)
-        np.cumsum(counts, out=indptr[1:])
-        indices = remap[self._K_rows[sel]].astype(np.int32)
-        return sp.csc_matrix((vals, indices, indptr), shape=(size, size))
+        return sp.csc_matrix((data, indices, indptr), shape=(size, size))
 
     def _refine(self, d, z, y, max_solves: int) -> tuple[Array, Array, int] | None:
         """Primal-dual active-set iterations on the QP, from the active set of ``(z, y)``.
@@ -1278,16 +1412,9 @@ class NonlinearMPC:
         leave, the violated rows enter (the primal-dual active-set update) and it solves
         again, at most ``max_solves`` times. Returns ``(z, y, solves)`` or None.
         """
-        P, Am = self._matrices(d)
+        _, Am = self._matrices(d)
         lo, hi = d["lo"], d["hi"]
-        Az = Am @ z
-        ymax = 1.0 + np.abs(y).max(initial=0.0)
-        ytol = 1e-7 * ymax
-        ptol = 1e-6 * (1.0 + np.abs(Az))
-        eq = lo == hi
-        with np.errstate(invalid="ignore"):
-            low = eq | (y < -ytol) | ((np.abs(Az - lo) < ptol) & (y < 0))
-            up = ~eq & ((y > ytol) | ((np.abs(Az - hi) < ptol) & (y > 0)))
+        low, up, ymax = _identify(Am @ z, y, lo, hi)
         n = self.qp.n
         rhs_q = -d["q"]
         for it in range(1, max_solves + 1):
@@ -1305,18 +1432,9 @@ class NonlinearMPC:
             zr = sol[:n]
             yr = np.zeros_like(y)
             yr[rows] = sol[n:]
-            Azr = Am @ zr
-            tol = 1e-9 * (1.0 + np.abs(Azr))
-            with np.errstate(invalid="ignore"):
-                viol_lo = Azr < lo - tol
-                viol_hi = Azr > hi + tol
-            wrong_lo = low & ~eq & (yr > 1e-9 * ymax)
-            wrong_up = up & (yr < -1e-9 * ymax)
-            if not (viol_lo.any() or viol_hi.any() or wrong_lo.any() or wrong_up.any()):
+            # certified optimal, or the primal-dual active-set update of (low, up)
+            if _as_update(Am @ zr, yr, lo, hi, low, up, ymax):
                 return zr, yr, it
-            # primal-dual active-set update: wrong-signed rows leave, violated rows enter
-            low = (low & ~wrong_lo) | (viol_lo & ~up)
-            up = (up & ~wrong_up) | (viol_hi & ~low)
         return None
 
     def _merit(self, s, theta, X, U, sig, rho) -> tuple[float, float]:

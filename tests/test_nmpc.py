@@ -518,3 +518,98 @@ def test_scheme_validation(tune):
         mpc.value([25.0, 50.0], NMPCTheta.create(3, 2))
     assert mpc.objective([25.0, 50.0], tune.theta, np.full((6, 2), 30.0),
                          np.full((5, 2), 200.0)) > 0
+
+
+# ---------------------------------------------------------------------- QP strategies
+
+
+def test_active_set_qp_method_matches_osqp_in_closed_loop(tune):
+    """The default QP strategy (active-set solves, OSQP as fallback) and the OSQP path give
+    the same SQP solutions: both end at a verified KKT point (tol 1e-9), and each accepted
+    QP solution is the exact equality-constrained solve on its active set, so the closed
+    loops agree to rounding (1e-8 on values of ~6e5, 1e-7 on inputs of ~200)."""
+    kw = dict(gamma=GAMMA, u_lb=U_LB, u_ub=U_UB, u_guess=tune.u_s)
+    fast = NonlinearMPC(MODEL, N, **kw)
+    ref = NonlinearMPC(MODEL, N, qp_method="osqp", **kw)
+    assert fast.qp_method == "active-set"
+    env = EvaporatorEnv()
+    s, _ = env.reset(seed=5)
+    rng = np.random.default_rng(0)
+    for _ in range(8):
+        a, b = fast.value(s, tune.theta), ref.value(s, tune.theta)
+        assert a.success and b.success
+        assert a.kkt_residual <= fast.tol and b.kkt_residual <= ref.tol
+        np.testing.assert_allclose(a.value, b.value, rtol=1e-12, atol=1e-8)
+        np.testing.assert_allclose(a.u0, b.u0, rtol=0, atol=1e-7)
+        act = np.clip(a.u0 + rng.normal(size=2) * 5.0, U_LB, U_UB)
+        qa, qb = fast.action_value(s, act, tune.theta), ref.action_value(s, act, tune.theta)
+        assert qa.success and qb.success
+        np.testing.assert_allclose(qa.value, qb.value, rtol=1e-12, atol=1e-8)
+        np.testing.assert_allclose(fast.gradient(qa, allow_subgradient=True).flatten(),
+                                   ref.gradient(qb, allow_subgradient=True).flatten(),
+                                   rtol=1e-6, atol=1e-6)
+        s, *_ = env.step(a.u0)
+
+
+def test_deterministic_plant_at_the_kink_solves(tune):
+    """On the noise-free plant started at the economic steady state (X2 = 25, the bound
+    active at the optimum), Vθ and Qθ solves with exploratory actions all converge."""
+    mpc = NonlinearMPC(MODEL, N, gamma=GAMMA, u_lb=U_LB, u_ub=U_UB, u_guess=tune.u_s)
+    mq = NonlinearMPC(MODEL, N, gamma=GAMMA, u_lb=U_LB, u_ub=U_UB, u_guess=tune.u_s)
+    env = EvaporatorEnv(noise_scale=0.0)
+    s, _ = env.reset(seed=0)
+    rng = np.random.default_rng(1)
+    for _ in range(15):
+        v = mpc.value(s, tune.theta)
+        assert v.success, v.message
+        a = np.clip(v.u0 + rng.normal(size=2), U_LB, U_UB)
+        q = mq.action_value(s, a, tune.theta)
+        assert q.success, q.message
+        s, *_ = env.step(a)
+
+
+def test_compiled_kernels_agree_with_numpy_twins(mpc, tune):
+    from lqmpc import nmpc as M
+
+    if not M.HAVE_NUMBA:
+        pytest.skip("numba not importable; numpy path in use")
+    rng = np.random.default_rng(3)
+    sol = mpc.value([26.0, 52.0], tune.theta, warm=False)
+    assert sol.success
+    qp = mpc.qp
+    for scale in (0.0, 1e-3, 1.0):
+        X = sol.x + scale * rng.normal(size=sol.x.shape)
+        X[0] = sol.s
+        U = sol.u + scale * rng.normal(size=sol.u.shape)
+        y = sol._y + scale * rng.normal(size=sol._y.shape)
+        z = qp.pack(X, U, sol.sigma)
+        d = mpc._qp_data(sol.s, tune.theta, X, U, y, None)
+        r1, r2 = mpc._kkt(X, z, y, d), mpc._kkt_numpy(X, z, y, d)
+        np.testing.assert_allclose(r1[:3], r2[:3], rtol=1e-12, atol=1e-300)
+        assert r1[3] == r2[3]
+        Az = mpc._matrices(d)[1] @ z
+        lo, hi = d["lo"], d["hi"]
+        ida, idb = M._identify_nb(Az, y, lo, hi), M._identify_numpy(Az, y, lo, hi)
+        for p, q in zip(ida, idb, strict=True):
+            np.testing.assert_array_equal(p, q)
+        low_a, up_a, ymax = ida
+        low_b, up_b = low_a.copy(), up_a.copy()
+        yr = y * (rng.random(y.size) < 0.5)
+        ok_a = M._as_update_nb(Az, yr, lo, hi, low_a, up_a, ymax)
+        ok_b = M._as_update_numpy(Az, yr, lo, hi, low_b, up_b, ymax)
+        assert ok_a == ok_b
+        np.testing.assert_array_equal(low_a, low_b)
+        np.testing.assert_array_equal(up_a, up_b)
+        keep = np.ones(qp.n + qp.m, dtype=bool)
+        keep[qp.n:] = rng.random(qp.m) < 0.5
+        vals = rng.normal(size=d["P"].size + d["Ax"].size)
+        args = (mpc._K_rows, mpc._K_cols, mpc._K_src, vals, keep)
+        for p, q in zip(M._kkt_select_nb(*args), M._kkt_select_numpy(*args), strict=True):
+            np.testing.assert_array_equal(p, q)
+
+
+def test_qp_method_validation():
+    with pytest.raises(OptionError, match="qp_method"):
+        NonlinearMPC(MODEL, 5, u_lb=U_LB, u_ub=U_UB, qp_method="daqp")
+    with pytest.raises(ParameterError, match="active_set_iter"):
+        NonlinearMPC(MODEL, 5, u_lb=U_LB, u_ub=U_UB, active_set_iter=0)
