@@ -1241,6 +1241,8 @@ class NonlinearMPC:
         self._Am.data = self._Am.data.astype(float)
         self._P_diag = np.flatnonzero(qp.P_rc[0] == qp.P_rc[1])
         self._ineq_rows = np.r_[0 : qp.r_dyn, qp.r_lo : qp.m]
+        j = np.arange(N * nx)
+        self._slack_rows = (qp.n_u + j, qp.r_lo + j, qp.r_up + j)
         self._ineq_mask = np.zeros(qp.m, dtype=np.bool_)
         self._ineq_mask[self._ineq_rows] = True
         self._eq_template = np.zeros(qp.m, dtype=bool)
@@ -1415,9 +1417,19 @@ class NonlinearMPC:
         _, Am = self._matrices(d)
         lo, hi = d["lo"], d["hi"]
         low, up, ymax = _identify(Am @ z, y, lo, hi)
+        if self.qp_method == "active-set":  # a wrong-signed dual on an infinite side: inactive
+            low &= lo > -np.inf
+            up &= hi < np.inf
         n = self.qp.n
         rhs_q = -d["q"]
+        sr, lr_, ur = self._slack_rows
         for it in range(1, max_solves + 1):
+            if self.qp_method == "active-set":
+                # a slack in no active row has no curvature and no constraint (singular KKT):
+                # fix it at its bound σ = 0; the active-set step frees it when that is wrong
+                act = low | up
+                free = ~(act[sr] | act[lr_] | act[ur])
+                low[sr[free]] = True
             rows = np.flatnonzero(low | up)
             b = np.where(low, lo, hi)[rows]
             if not np.all(np.isfinite(b)):
