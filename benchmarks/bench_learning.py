@@ -58,7 +58,12 @@ class _Timed:
         return out
 
 
-def run_lqmpc(steps: int, *, profile: bool) -> dict:
+def env_seed(mpcrl_seed: int) -> int:
+    """The plant seed mpcrl's ``agent.train(seed=...)`` gives the environment's reset."""
+    return int(np.random.default_rng(mpcrl_seed).integers(2**32))
+
+
+def run_lqmpc(steps: int, *, profile: bool, seed: int = ENV_SEED) -> dict:
     mpc, theta = mpcrl_linear_mpc()
     env = PaperLinearSystem(cost="mpcrl")
     agent = lstd_q_learning(env, mpc, theta, learning_rate=5e-2)
@@ -72,7 +77,7 @@ def run_lqmpc(steps: int, *, profile: bool) -> dict:
         env.step = timers["env.step"]
         timers["rule.update"] = _Timed(agent.rule.update)
         agent.rule = agent.rule._replace(update=timers["rule.update"])
-    agent.reset(seed=ENV_SEED)
+    agent.reset(seed=seed)
     t0 = time.perf_counter()
     hist = agent.run(steps)
     wall = time.perf_counter() - t0
@@ -159,7 +164,7 @@ def _solve_dare(A, B, Q, R):
     return sla.solve_discrete_are(A, B, Q, R)
 
 
-def run_mpcrl(steps: int, solver: str) -> dict:
+def run_mpcrl(steps: int, solver: str, seed: int = 69) -> dict:
     import gymnasium as gym
     from mpcrl import LearnableParameter, LearnableParametersDict, LstdQLearningAgent
     from mpcrl.optim import NewtonMethod
@@ -188,7 +193,7 @@ def run_mpcrl(steps: int, solver: str) -> dict:
     env = MonitorEpisodes(gym.wrappers.TimeLimit(
         CostAsReward(PaperLinearSystem(cost="mpcrl")), max_episode_steps=steps))
     t0 = time.perf_counter()
-    agent.train(env=env, episodes=1, seed=69, raises=False)
+    agent.train(env=env, episodes=1, seed=seed, raises=False)
     wall = time.perf_counter() - t0
     costs = np.asarray(env.rewards[0], float) if env.rewards else np.array([])
     td = np.asarray(agent.td_errors, float).ravel()
@@ -209,6 +214,43 @@ def _last_mean(costs, n=1000):
     return float(c[-n:].mean()) if c.size else float("nan")
 
 
+def quality(a: argparse.Namespace, seeds: list[int]) -> int:
+    """Learning quality over several noise realisations (the run is chaotic: one seed is noise).
+
+    Each seed ``s`` is mpcrl's ``agent.train(seed=s)``; lqmpc runs on the same plant noise
+    (:func:`env_seed`). Writes ``bench_learning_quality.json``.
+    """
+    note = None if a.no_mpcrl else _mpcrl_available()
+    names = ["lqmpc"] + ([f"mpcrl ({v.strip()})" for v in a.mpcrl_solvers.split(",")]
+                         if note is None and not a.no_mpcrl else [])
+    if note:
+        print("skipping mpcrl:", note)
+    table = {n: [] for n in names}
+    for sd in seeds:
+        table["lqmpc"].append(_last_mean(run_lqmpc(a.steps, profile=False,
+                                                   seed=env_seed(sd))["costs"]))
+        for v in a.mpcrl_solvers.split(",") if len(names) > 1 else []:
+            table[f"mpcrl ({v.strip()})"].append(
+                _last_mean(run_mpcrl(a.mpcrl_steps or a.steps, v.strip(), seed=sd)["costs"]))
+        print(f"seed {sd}: " + ", ".join(f"{n} {table[n][-1]:.4f}" for n in names), flush=True)
+    stats = {n: {"per_seed": v, "mean": float(np.mean(v)), "std": float(np.std(v, ddof=1))
+                 if len(v) > 1 else 0.0, "median": float(np.median(v))}
+             for n, v in table.items()}
+    print(f"\nmean stage cost over the last 1000 of {a.steps} steps, seeds {seeds}")
+    for n, st in stats.items():
+        print(f"  {n:20s} mean {st['mean']:.4f} ± {st['std']:.4f}  median {st['median']:.4f}")
+    diffs = {n: (np.asarray(table["lqmpc"]) - np.asarray(v)).tolist()
+             for n, v in table.items() if n != "lqmpc"}
+    for n, d in diffs.items():
+        print(f"  lqmpc − {n}: mean {np.mean(d):+.4f}, lqmpc lower on "
+              f"{int(np.sum(np.asarray(d) < 0))}/{len(d)} seeds")
+    out = {"steps": a.steps, "seeds": seeds, "env_seeds": [env_seed(s) for s in seeds],
+           "stats": stats, "lqmpc_minus": diffs, "mpcrl_note": note}
+    (a.out / "bench_learning_quality.json").write_text(json.dumps(out, indent=2))
+    print(f"wrote {a.out}/bench_learning_quality.json")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=5000, help="lqmpc steps (default 5000)")
@@ -218,8 +260,13 @@ def main(argv=None) -> int:
     p.add_argument("--repeat", type=int, default=3, help="timed lqmpc repeats (best kept)")
     p.add_argument("--mpcrl-solvers", default="fatrop,qpoases")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
+    p.add_argument("--quality-seeds", default=None, metavar="S1,S2,...",
+                   help="instead of the timing run: learning quality (mean stage cost over the "
+                   "last 1000 steps) of lqmpc and mpcrl on the noise of each mpcrl seed")
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
+    if a.quality_seeds:
+        return quality(a, [int(v) for v in a.quality_seeds.split(",")])
     msteps = a.mpcrl_steps or a.steps
     # timing: best of --repeat runs (the machine may be shared); the runs are deterministic
     reps = [run_lqmpc(a.steps, profile=False) for _ in range(max(1, a.repeat))]

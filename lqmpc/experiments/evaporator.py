@@ -534,7 +534,7 @@ def running_mean(x: Array, window: int) -> Array:
 
 
 def plot_learning(result: dict[str, Any], out: Path, scales: Array) -> Path:
-    """Figure ``fig:nmpc_learn``: increments θ − θ₀ (relative to s_i) and mean |τ| (1000)."""
+    """Figure ``fig:nmpc_learn``: increments θ − θ₀ (relative to s_i) and τ averaged (1000)."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -547,9 +547,13 @@ def plot_learning(result: dict[str, Any], out: Path, scales: Array) -> Path:
     ax[0].set_ylabel("(θ − θ₀) / s")
     ax[0].set_title("parameter increments (relative to each entry's scale)")
     td = result["hist"]["td"]
-    ax[1].plot(np.arange(1, td.size + 1), running_mean(np.abs(td), 1000))
-    ax[1].set_ylabel("mean |τ| (preceding 1000)")
+    k = np.arange(1, td.size + 1)
+    ax[1].plot(k, running_mean(td, 1000), label="mean τ")
+    ax[1].plot(k, running_mean(np.abs(td), 1000), label="mean |τ|", alpha=0.7)
+    ax[1].axhline(0, color="k", lw=0.5)
+    ax[1].set_ylabel("TD error (preceding 1000)")
     ax[1].set_xlabel("step")
+    ax[1].legend(loc="upper right")
     fig.tight_layout()
     path = out / "learning.png"
     fig.savefig(path, dpi=120)
@@ -558,21 +562,29 @@ def plot_learning(result: dict[str, Any], out: Path, scales: Array) -> Path:
 
 
 def plot_closed_loop(ev: dict[str, Any], out: Path) -> Path:
-    """Figure ``fig:nmpc_cl``: RL − nominal in X2 and in economic cost (first episode)."""
+    """Figure ``fig:nmpc_cl``: RL − nominal in X2, in ``L`` and in its economic part.
+
+    First held-out episode, with the running mean of the cost differences (dashed).
+    """
     import matplotlib
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 
     ep = ev["episodes"][0]
-    fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    fig, ax = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
     ax[0].plot(ep["rl"]["x"][:, 0] - ep["nominal"]["x"][:, 0])
-    ax[0].axhline(0, color="k", lw=0.5)
     ax[0].set_ylabel("ΔX2 (RL − nominal)")
-    ax[1].plot(ep["rl"]["economic_cost"] - ep["nominal"]["economic_cost"])
-    ax[1].axhline(0, color="k", lw=0.5)
-    ax[1].set_ylabel("Δ economic cost")
-    ax[1].set_xlabel("step")
+    for a, key, label in ((ax[1], "cost", "Δ L (with penalty)"),
+                          (ax[2], "economic_cost", "Δ economic cost")):
+        d = ep["rl"][key] - ep["nominal"][key]
+        a.plot(d, lw=0.8)
+        a.plot(np.cumsum(d) / np.arange(1, d.size + 1), "k--", lw=1.0, label="running mean")
+        a.set_ylabel(label)
+        a.legend(loc="upper right")
+    for a in ax:
+        a.axhline(0, color="k", lw=0.5)
+    ax[2].set_xlabel("step")
     fig.tight_layout()
     path = out / "closed_loop.png"
     fig.savefig(path, dpi=120)
@@ -629,6 +641,9 @@ def run_seed(
         "s_per_step": res["wall_s"] / max(1, config.steps),
         "theta_rel_change_max": float(rel.max()),
         "theta_rel_change": dict(zip(res["labels"], rel.tolist(), strict=True)),
+        "td_mean_first": float(np.nanmean(td[:n_tail])),
+        "td_mean_last": float(np.nanmean(td[-n_tail:]))
+        if np.isfinite(td[-n_tail:]).any() else float("nan"),
         "td_abs_mean_first": float(np.nanmean(np.abs(td[:n_tail]))),
         "td_abs_mean_last": float(np.nanmean(np.abs(td[-n_tail:])))
         if np.isfinite(td[-n_tail:]).any() else float("nan"),
