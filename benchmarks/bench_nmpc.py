@@ -18,8 +18,14 @@ subproblem by OSQP at ``eps = 1e-9`` then refined; ``"active-set"``: active-set 
 warm-started from the SQP iterate, OSQP only as the fallback) it reports the median and
 90th percentile wall time per solve (the whole public call, retries included), the mean
 SQP and QP iterations per solve (QP iterations: OSQP iterations plus equality-constrained
-solves), failed solves (before and after the retries) and the largest difference of the
-values and first inputs to the first strategy along the same closed loop (same seeds).
+solves), failed solves (before and after the retries), the largest difference of the
+values and first inputs to the first strategy along the same closed loop (same seeds), and
+of the multipliers (relative to ``1 + max |y|``; they are unique only where LICQ holds: a
+Qθ whose ``x_1 = f(s, a) + c_f`` sits on its bound has a one-parameter family of them, and
+the strategies may return different members). The JSON also has the mean times per V and
+Q solve and per learning step (the three solves) and, per strategy, how the SQP
+subproblems were solved (:attr:`lqmpc.nmpc.NonlinearMPC.qp_paths`: from the iterate's
+active set, from the loose OSQP solve's, by tight OSQP).
 Writes ``benchmarks/results/nmpc.json``. Timings are not asserted anywhere.
 """
 
@@ -81,7 +87,7 @@ def run(setting: str, noise: float, steps: int, seed: int, w: float | None = Non
     env = EvaporatorEnv(model=parts["model"], noise_scale=noise, constraint_weight=cfg.w)
     s, _ = env.reset(seed=seed)
     rng = np.random.default_rng(seed)
-    rec = {k: [] for k in ("V_s", "Q_s", "sqp", "qp", "values", "u0")}
+    rec = {k: [] for k in ("V_s", "Q_s", "step_s", "sqp", "qp", "values", "u0", "mult")}
     fails = {"V_first": 0, "Q_first": 0, "V": 0, "Q": 0}
     prev_u = 0.5 * (U_LB + U_UB)
     # warm-up (numba compilation, first OSQP setup), not timed
@@ -110,15 +116,26 @@ def run(setting: str, noise: float, steps: int, seed: int, w: float | None = Non
         for sol in (vb, q, v):
             rec["sqp"].append(sol.iterations)
             rec["qp"].append(sol.qp_iterations)
+        rec["step_s"].append(t + tq + tv)
         rec["values"].append([vb.value, q.value, v.value])
+        rec["mult"].append(np.concatenate([_multipliers(sol) for sol in (vb, q, v)]))
         rec["u0"].append(np.concatenate([vb.u0, v.u0]))
         s = s_next
     all_s = np.array(rec["V_s"] + rec["Q_s"])
+    paths: dict[str, int] = {}
+    for name, sch in zip(("behaviour", "Q", "V"), schemes, strict=True):
+        for k, n in getattr(sch, "qp_paths", {}).items():
+            paths[f"{name}:{k}"] = n
     return {
         "ms_median": 1e3 * float(np.median(all_s)),
         "ms_p90": 1e3 * float(np.percentile(all_s, 90)),
         "V_ms_median": 1e3 * float(np.median(rec["V_s"])),
         "Q_ms_median": 1e3 * float(np.median(rec["Q_s"])),
+        "V_ms_mean": 1e3 * float(np.mean(rec["V_s"])),
+        "Q_ms_mean": 1e3 * float(np.mean(rec["Q_s"])),
+        "step_ms_median": 1e3 * float(np.median(rec["step_s"])),
+        "step_ms_mean": 1e3 * float(np.mean(rec["step_s"])),
+        "qp_paths": paths,
         "ms_mean": 1e3 * float(all_s.mean()),
         "sqp_iterations": float(np.mean(rec["sqp"])),
         "qp_iterations": float(np.mean(rec["qp"])),
@@ -126,7 +143,17 @@ def run(setting: str, noise: float, steps: int, seed: int, w: float | None = Non
         "failures": fails,
         "_values": np.array(rec["values"]),
         "_u0": np.array(rec["u0"]),
+        "_mult": np.array(rec["mult"]),
     }
+
+
+def _multipliers(sol) -> np.ndarray:
+    """All multipliers of a solution, scaled by ``1 + max |y|`` (NaN for a failed one)."""
+    y = np.concatenate([np.ravel(getattr(sol, k)) for k in
+                        ("chi", "mu_lb", "mu_ub", "nu_lb", "nu_ub", "zeta", "mu_sigma")])
+    if not sol.success:
+        return np.full(y.size, np.nan)
+    return y / (1.0 + np.abs(y).max())
 
 
 def main() -> None:
@@ -144,7 +171,7 @@ def main() -> None:
            "processor": platform.processor(), "results": {}}
     header = (f"{'scenario':<14}{'setting':<12}{'median ms':>10}{'p90 ms':>9}{'V ms':>8}"
               f"{'Q ms':>8}{'SQP it':>8}{'QP it':>8}{'fail V/Q (first)':>18}{'max |dV|':>10}"
-              f"{'max |du0|':>10}")
+              f"{'max |du0|':>10}{'max |dy|':>10}{'step ms':>9}")
     print(header)
     for scen, noise in SCENARIOS.items():
         res = {}
@@ -154,12 +181,16 @@ def main() -> None:
             if r is None:
                 print(f"{scen:<14}{setting:<12}  (not available in this version)")
                 continue
-            vals, u0 = r.pop("_values"), r.pop("_u0")
+            vals, u0, mult = r.pop("_values"), r.pop("_u0"), r.pop("_mult")
             if ref is None:
-                ref = (vals, u0)
+                ref = (vals, u0, mult)
             with np.errstate(invalid="ignore"):
                 dv = np.abs(vals - ref[0])
                 du = np.abs(u0 - ref[1])
+                dy = np.abs(mult - ref[2])
+            r["max_rel_dmult"] = float(np.nanmax(dy)) if np.any(np.isfinite(dy)) else None
+            # learning steps whose multipliers (of any of the three solves) differ by > 1e-6
+            r["steps_dmult_gt_1e-6"] = int(np.sum(np.nanmax(dy, axis=1) > 1e-6))
             r["max_abs_dvalue"] = float(np.nanmax(dv)) if np.any(np.isfinite(dv)) else None
             r["max_abs_du0"] = float(np.nanmax(du)) if np.any(np.isfinite(du)) else None
             res[setting] = r
@@ -168,7 +199,10 @@ def main() -> None:
                   f"{r['V_ms_median']:>8.2f}{r['Q_ms_median']:>8.2f}"
                   f"{r['sqp_iterations']:>8.2f}{r['qp_iterations']:>8.1f}"
                   f"{f['V']:>6}/{f['Q']:<3}({f['V_first']}/{f['Q_first']})".rjust(18)
-                  + f"{r['max_abs_dvalue'] or 0.0:>10.1e}{r['max_abs_du0'] or 0.0:>10.1e}")
+                  + f"{r['max_abs_dvalue'] or 0.0:>10.1e}{r['max_abs_du0'] or 0.0:>10.1e}"
+                  f"{r['max_rel_dmult'] or 0.0:>10.1e}{r['step_ms_mean']:>9.2f}")
+            print(f"{'':<26}paths {r['qp_paths']}; V/Q ms mean {r['V_ms_mean']:.2f}/"
+                  f"{r['Q_ms_mean']:.2f}, step ms median {r['step_ms_median']:.2f}")
         out["results"][scen] = res
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))

@@ -40,11 +40,15 @@ QP on the active set read from the current SQP iterate (sparse LU of its KKT mat
 accepted only when primal feasible with multipliers of the right sign (a certificate of
 optimality of the convex QP), else the wrong-signed rows leave, the violated rows enter and
 it solves again. Near a solution the active set rarely changes, so one solve usually
-suffices. When that fails, a loose OSQP solve (``eps = 1e-6``) supplies the active set for
-the same iterations, and only then the tight OSQP solve of ``qp_method="osqp"`` (every QP an
-OSQP ``update(q, l, u, Px, Ax)`` at ``eps = 1e-9``, warm-started from the current
-primal-dual iterate, then refined on its active set). The model's RK4 map, sensitivities and
-the NLP's KKT residual are compiled (numba) kernels with numpy twins.
+suffices. A state that the active input rows fix (``x_1`` of Qθ, whose ``u_0 = a``) keeps
+only the one of its slack rows (``σ ≥ 0``, ``x + σ ≥ x_l``, ``x − σ ≤ x_u``) that the known
+state selects: two of them would be linearly dependent (a singular KKT matrix, a non-unique
+split of the slack weight). When the iterations fail, a loose OSQP solve (``eps = 1e-6``) supplies
+the active set for the same iterations, and only then the tight OSQP solve of
+``qp_method="osqp"`` (every QP an OSQP ``update(q, l, u, Px, Ax)`` at ``eps = 1e-9``,
+warm-started from the current primal-dual iterate, then refined on its active set). The
+model's RK4 map, sensitivities and the NLP's KKT residual are compiled (numba) kernels with
+numpy twins.
 
 Globalisation: backtracking (Armijo) line search on the ℓ1 merit function
 ``φ(z) = J(z) + ρ ‖x_{k+1} − f(x_k, u_k) − c_f‖₁`` with ``ρ ≥ 1.1 ‖χ‖∞`` (inequalities are
@@ -871,6 +875,14 @@ class NonlinearMPC:
     active_set_iter : int
         Most equality-constrained solves per active-set attempt.
 
+    Attributes
+    ----------
+    qp_paths : dict of str to int
+        How the SQP subproblems of this scheme were solved so far: ``"active_set"`` (from
+        the SQP iterate's active set), ``"screen"`` (from the loose OSQP solve's active
+        set), ``"osqp"`` (the tight OSQP solve, refined or not) and ``"failed"``. A
+        diagnostic; the counts are never reset by the scheme.
+
     Examples
     --------
     >>> from lqmpc.evaporator import Evaporator, initial_theta
@@ -957,6 +969,7 @@ class NonlinearMPC:
         self._theta_cache: dict[str, Any] | None = None
         self._last: _Guess | None = None
         self._last_s: Array | None = None
+        self.qp_paths = {"active_set": 0, "screen": 0, "osqp": 0, "failed": 0}
 
     # ------------------------------------------------------------------ θ helpers
     def default_theta(self, **fields: ArrayLike) -> NMPCTheta:
@@ -1365,9 +1378,11 @@ class NonlinearMPC:
         ``iterations`` counts OSQP iterations plus equality-constrained (active-set) solves.
         """
         nit = 0
+        paths = self.qp_paths
         if self.qp_method == "active-set":
             ref = self._refine(d, z0, y0, self.active_set_iter)
             if ref is not None:
+                paths["active_set"] += 1
                 return ref[0], ref[1], "solved", ref[2]
             nit += self.active_set_iter
             z, y, st, n_os = self._osqp_solve(d, z0, y0, screen=True)
@@ -1375,19 +1390,24 @@ class NonlinearMPC:
             if st != "nonfinite":
                 ref = self._refine(d, z, y, self.active_set_iter)
                 if ref is not None:
+                    paths["screen"] += 1
                     return ref[0], ref[1], "solved", nit + ref[2]
                 nit += self.active_set_iter
         z, y, st, n_os = self._osqp_solve(d, z0, y0, screen=False)
         nit += n_os
         if st == "nonfinite":
+            paths["failed"] += 1
             return z, y, st, nit
         ref = self._refine(d, z, y, 1)
         if ref is not None:
             # the refined point satisfies the QP's KKT conditions exactly on its active set and
             # is primal and dual feasible: a certificate of optimality, whatever OSQP's status
+            paths["osqp"] += 1
             return ref[0], ref[1], "solved", nit + ref[2]
         if st != "solved":
+            paths["failed"] += 1
             return z, y, st, nit
+        paths["osqp"] += 1
         return z, y, "solved", nit
 
     def _kkt_matrix(self, d, rows: Array, P_data: Array | None = None) -> sp.csc_matrix:
@@ -1402,6 +1422,53 @@ class NonlinearMPC:
                                             np.concatenate([pv, d["Ax"]]), keep)
         size = n + rows.size
         return sp.csc_matrix((data, indices, indptr), shape=(size, size))
+
+    def _resolve_determined_slacks(self, d, low: Array, up: Array) -> None:
+        r"""Keep one row per slack of a state that the active input rows determine.
+
+        When every input ``u_0..u_{k-1}`` lies on an active row (always ``u_0`` for Qθ,
+        whose embedding ``u_0 = a`` is the equality ``lo = hi = a`` of its bound rows), the
+        dynamics rows fix the state: ``x_1 = c_0 + B_0 u_0`` and
+        ``x_{j+1} = c_j + A_j x_j + B_j u_j``. Of the three rows of one slack, ``σ ≥ 0``,
+        ``x + σ ≥ x_l`` and ``x − σ ≤ x_u`` (the slack is in no other row), any two active
+        ones are then linearly dependent with the input and dynamics rows: the KKT matrix is
+        singular and the split of the slack weight ``γᵏ w_i = μ_σ + μ_lb + μ_ub`` is not
+        unique. Such a pair (or triple) is replaced by the single row that the known state
+        selects: the ``x_l`` row when ``x < x_l`` (``σ > 0``, ``μ_lb = γᵏ w_i``), the ``x_u``
+        row when ``x > x_u``, else ``σ ≥ 0`` (``μ_lb = μ_ub = 0``), each by more than half
+        the certificate's feasibility tolerance ``1e-9 (1 + |x|)``. That is the exact
+        solution of the component, so the active-set step keeps it. A single active row is
+        left to the certificate. Updates ``low, up`` in place.
+        """
+        qp, N, nx, nu = self.qp, self.horizon, self.nx, self.nu
+        lo, hi = d["lo"], d["hi"]
+        A, B = d["A"], d["B"]
+        sr, lr_, ur = self._slack_rows
+        x = None
+        for k in range(N):
+            iu = slice(qp.iu(k), qp.iu(k) + nu)
+            lu, uu = low[iu], up[iu]
+            if not np.all(lu | uu):
+                return
+            u = np.where(lu, lo[iu], hi[iu])
+            c = lo[qp.r_dyn + k * nx : qp.r_dyn + (k + 1) * nx]
+            x = c + B[k] @ u if k == 0 else c + A[k] @ x + B[k] @ u
+            j = slice(k * nx, (k + 1) * nx)
+            rs, rl, ru = sr[j], lr_[j], ur[j]
+            n_act = (low[rs] | up[rs]).astype(int) + low[rl] + up[ru]
+            conflict = n_act >= 2
+            if not conflict.any():
+                continue
+            tol = 0.5e-9 * (1.0 + np.abs(x))
+            with np.errstate(invalid="ignore"):
+                pick_l = x < lo[rl] - tol
+                pick_u = ~pick_l & (x > hi[ru] + tol)
+            pick_s = ~(pick_l | pick_u)
+            for rows_, pick, side in ((rs, pick_s, low), (rl, pick_l, low), (ru, pick_u, up)):
+                r = rows_[conflict]
+                low[r] = False
+                up[r] = False
+                side[r] = pick[conflict]
 
     def _refine(self, d, z, y, max_solves: int) -> tuple[Array, Array, int] | None:
         """Primal-dual active-set iterations on the QP, from the active set of ``(z, y)``.
@@ -1430,6 +1497,7 @@ class NonlinearMPC:
                 act = low | up
                 free = ~(act[sr] | act[lr_] | act[ur])
                 low[sr[free]] = True
+                self._resolve_determined_slacks(d, low, up)
             rows = np.flatnonzero(low | up)
             b = np.where(low, lo, hi)[rows]
             if not np.all(np.isfinite(b)):

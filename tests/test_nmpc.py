@@ -568,6 +568,100 @@ def test_deterministic_plant_at_the_kink_solves(tune):
         s, *_ = env.step(a)
 
 
+def _w1000(tune, **kw):
+    return NonlinearMPC(MODEL, N, gamma=GAMMA, u_lb=U_LB, u_ub=U_UB, w=1000.0,
+                        u_guess=tune.u_s, **kw)
+
+
+def test_q_with_its_first_state_on_the_bound_is_solved_on_the_active_set_path(tune):
+    """Qθ(s, πθ(s)) at w = 1000, where Vθ's x_1 sits on x_l (X2 = 25): with u_0 = a fixed,
+    x_1 = f(s, a) + c_f is fixed too, so the rows σ_1 ≥ 0 and x_1 + σ_1 ≥ x_l are linearly
+    dependent with the embedding and the dynamics (the split of γw between μ_σ and μ_lb is
+    not unique; the KKT matrix on both rows is singular). The active-set path keeps only
+    σ_1 ≥ 0 there, so every QP is solved exactly without OSQP; the returned multiplier is
+    the left derivative in x_l, the right one is larger by the whole weight γw."""
+    s = tune.x_s + [0.3, 1.0]
+    th = tune.theta
+    v = _w1000(tune).value(s, th)
+    assert v.success
+    assert abs(v.x[1, 0] - th.x_l[0]) < 1e-9 and v.mu_lb[1, 0] > 1.0  # the premise
+    mq = _w1000(tune)
+    q = mq.action_value(s, v.u0, th)
+    assert q.success and q.kkt_residual <= mq.tol
+    assert q.value == pytest.approx(v.value, rel=1e-12)
+    assert mq.qp_paths["active_set"] == q.iterations
+    assert mq.qp_paths["screen"] == mq.qp_paths["osqp"] == mq.qp_paths["failed"] == 0
+    assert q.mu_lb[1, 0] == 0.0
+    assert q.mu_sigma[1, 0] == pytest.approx(GAMMA * 1000.0, rel=1e-12)
+    assert q.n_weakly_active >= 1  # x_1 on x_l with μ_lb = 0: Qθ has a kink in x_l here
+    g = mq.gradient(q, allow_subgradient=True).x_l[0]
+    h = 1e-4
+    lower = mq.action_value(s, v.u0, th.replace(x_l=th.x_l - [h, 0.0]), guess=q)
+    upper = mq.action_value(s, v.u0, th.replace(x_l=th.x_l + [h, 0.0]), guess=q)
+    assert lower.success and upper.success
+    left, right = (q.value - lower.value) / h, (upper.value - q.value) / h
+    # one-sided differences: O(h) truncation (curvature ~2e2 of the smooth part) ≈ 2e-5 rel
+    assert left == pytest.approx(g, rel=1e-4)
+    assert right - left == pytest.approx(GAMMA * 1000.0, rel=1e-3)
+
+
+def test_determined_slack_rows_are_resolved_by_the_known_state(tune):
+    """The resolution of :meth:`NonlinearMPC._resolve_determined_slacks` on its own: with
+    u_0 fixed and both σ_1 ≥ 0 and x_1 + σ_1 ≥ x_l active, the row the known x_1 selects
+    stays (σ row when x_1 ≥ x_l, else the x_l row); rows of free inputs are untouched."""
+    mpc = _w1000(tune)
+    s = tune.x_s + [0.3, 1.0]
+    v = mpc.value(s, tune.theta)
+    qp = mpc.qp
+    sr, lr_, ur = mpc._slack_rows
+    for shift, keep_sigma in ((-1.0, True), (1.0, False)):
+        th = tune.theta.replace(x_l=tune.theta.x_l + [shift, 0.0])
+        d = mpc._qp_data(s, th, v.x, v.u, v._y, v.u0)  # Qθ data: u_0 = a
+        low = np.zeros(qp.m, dtype=bool)
+        up = np.zeros(qp.m, dtype=bool)
+        low[: qp.nu] = True  # the embedding rows
+        low[qp.r_dyn : qp.r_lo] = True
+        low[sr] = True  # every slack at σ = 0 ...
+        low[lr_[0]] = True  # ... and X2's stage-1 row too: dependent, singular KKT
+        rank = np.linalg.matrix_rank(mpc._kkt_matrix(d, np.flatnonzero(low)).toarray())
+        assert rank == qp.n + np.count_nonzero(low) - 1
+        mpc._resolve_determined_slacks(d, low, up)
+        assert low[sr[0]] == keep_sigma and low[lr_[0]] == (not keep_sigma)
+        assert low[sr[1:]].all() and not low[lr_[1:]].any()  # single rows are left alone
+        assert not up.any()
+        rows = np.flatnonzero(low)
+        assert np.linalg.matrix_rank(mpc._kkt_matrix(d, rows).toarray()) == qp.n + rows.size
+        # with u_0 free (Vθ data, no active input row) nothing is determined
+        d = mpc._qp_data(s, th, v.x, v.u, v._y, None)
+        low = np.zeros(qp.m, dtype=bool)
+        low[[sr[0], lr_[0]]] = True
+        mpc._resolve_determined_slacks(d, low, np.zeros(qp.m, dtype=bool))
+        assert low[sr[0]] and low[lr_[0]]
+
+
+@pytest.mark.parametrize("noise", [0.0, 1.0])
+def test_closed_loop_at_w1000_needs_no_osqp(tune, noise):
+    """At the experiment's w = 1000 (the optimum hugs X2 = 25, so Qθ's determined x_1 is
+    often on its bound) Vθ and Qθ with greedy and exploratory actions all converge, and the
+    SQP subproblems are solved on the active-set path; the loose OSQP solve is a rare
+    fallback (≤ 10 %), the tight one is not needed."""
+    mpc, mq = _w1000(tune), _w1000(tune)
+    env = EvaporatorEnv(noise_scale=noise, constraint_weight=1000.0)
+    s, _ = env.reset(seed=0)
+    rng = np.random.default_rng(1)
+    for k in range(12):
+        v = mpc.value(s, tune.theta)
+        assert v.success, v.message
+        a = v.u0 if k % 2 else np.clip(v.u0 + rng.normal(size=2), U_LB, U_UB)
+        q = mq.action_value(s, a, tune.theta)
+        assert q.success and q.kkt_residual <= mq.tol, q.message
+        s, *_ = env.step(a)
+    for sch in (mpc, mq):
+        p = sch.qp_paths
+        assert p["osqp"] == p["failed"] == 0
+        assert p["screen"] <= 0.1 * p["active_set"]
+
+
 def test_compiled_kernels_agree_with_numpy_twins(mpc, tune):
     from lqmpc import nmpc as M
 
