@@ -159,6 +159,34 @@ def section_tree(d) -> str:
     return "\n".join(out)
 
 
+def section_tree_learning(d) -> str:
+    out = ["## Scenario-tree learning: `bench_tree.py --learning`", "", "```",
+           "python benchmarks/bench_tree.py --learning --steps 20000 --seeds 1,2,3,4,5 "
+           "--alphas 1e-5", "```", "",
+           "On-policy Q-learning (`eq:Qlearning:OnPolicy`, no exploration) of the nominal "
+           "scheme, of the tree with uniform W on e ∈ {−0.1, −0.05, 0} and of the same tree "
+           "with W = (0.02, 0.08, 0.9) (overweights e = 0, underestimates the noise). Start and "
+           "learned θ run on the same evaluation noise (plant seed 1000 + seed): mean stage cost "
+           "and number of steps with x₁ < 0.", ""]
+    if d is None:
+        return "\n".join(out) + "\n" + _missing("bench_tree.py --learning")
+    rows = []
+    for key, v in d["summary"].items():
+        if isinstance(v, str):
+            rows.append((key, "diverged", "", "", "", ""))
+            continue
+        per = ", ".join(f"{c:.4f}" for c in v["learned_cost_per_seed"])
+        viol = ", ".join(str(int(x)) for x in v.get("learned_viol_per_seed", []))
+        rows.append((key, f"{v['start_cost']:.4f}", f"{v['start_viol']:.1f}",
+                     f"{v['learned_cost']:.4f}", f"{v['learned_viol']:.1f}",
+                     f"{per} / {viol}"))
+    out.append(_table(["scheme@α", "start cost", "start viol", "learned cost", "learned viol",
+                       "learned cost / viol per seed"], rows))
+    out += ["", f"{d['steps']} learning steps, seeds {d['seeds']}, {d['eval_steps']} "
+            "evaluation steps (means over seeds).", ""]
+    return "\n".join(out)
+
+
 def section_learning(d) -> str:
     out = ["## Learning: `bench_learning.py`", "", "```",
            "pip install -e .[bench]          # mpcrl and casadi 3.7.x (mpcrl's FATROP fails "
@@ -388,6 +416,7 @@ def render(results: Path) -> str:
         section_qp(_load(results, "bench_qp")),
         section_scaling(_load(results, "bench_scaling")),
         section_tree(_load(results, "bench_tree")),
+        section_tree_learning(_load(results, "bench_tree_learning")),
         section_memory(_load(results, "bench_memory")),
         section_nmpc(_load(results, "nmpc")),
         SWEEPS,
