@@ -17,9 +17,12 @@ __all__ = ["COMMAND", "HELP", "add_arguments", "run", "parse_seeds"]
 COMMAND = "reproduce"
 HELP = "Reproduce the paper's examples: 'linear' (the main job) or 'evaporator'."
 
-#: Default run length: shows the paper's behaviour (violations die out, cost falls, the mean
-#: TD error approaches zero: 0.039 over the last 10 % on seed 1) in about a minute per variant.
-DEFAULT_STEPS = 100_000
+#: Default run length: long enough for the paper's "TD error averaging to zero". Seed 1,
+#: mean TD error per 50 000 steps: 0.119 (first), 0.029 (at 10⁵), 0.013 (2·10⁵), 0.005
+#: (4·10⁵), 0.0046 (last), while x₁ < 0 violations go from ≈ 690 per 10⁴ steps to none. At
+#: 10⁵ steps the late mean is still 0.039: it is carried by the violations' penalty spikes
+#: (median τ 0.008), which die out only slowly at α = 1e-6.
+DEFAULT_STEPS = 500_000
 
 
 def parse_seeds(text: str) -> list[int]:

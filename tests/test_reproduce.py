@@ -157,9 +157,10 @@ def _check_paper_behaviour(summary, *, steps):
     assert late["violations_x1_ge_0"] < 0.5 * early["violations_x1_ge_0"]
     # the TD error shrinks towards zero
     assert abs(late["td_error"]["mean"]) < 0.25 * abs(early["td_error"]["mean"])
-    # b adapts mostly in its first entry
+    # b adapts mostly in its first entry (seed 1, |Δb₀|/|Δb₁|: 3.6 at 10⁵ steps, 2.8 at
+    # 5·10⁵, 2.4 at 10⁶)
     db = full["b_change"]
-    assert abs(db["b[0]"]) > 3 * abs(db["b[1]"])
+    assert abs(db["b[0]"]) > 2 * abs(db["b[1]"])
     # no system identification: the model does not approach the real A, B
     for name in ("A", "B"):
         mv = full["model_vs_real"][name]
@@ -177,7 +178,7 @@ def test_reproduction_shows_paper_behaviour_short(tmp_path):
 
 @pytest.mark.slow
 def test_reproduction_shows_paper_behaviour_default_length(tmp_path, request):
-    """The README's main run (≈ 90 s on 2 cores): only with ``-m slow`` or LQMPC_SLOW=1."""
+    """The README's main run (minutes on 2 cores): only with ``-m slow`` or LQMPC_SLOW=1."""
     from lqmpc.reproduce import DEFAULT_STEPS
 
     if "slow" not in (request.config.getoption("markexpr") or "") and not os.environ.get(
@@ -188,6 +189,11 @@ def test_reproduction_shows_paper_behaviour_default_length(tmp_path, request):
     summary = reproduce_linear(LinearConfig(steps=DEFAULT_STEPS), tmp_path, progress=False,
                                jobs=2)
     _check_paper_behaviour(summary, steps=DEFAULT_STEPS)
+    # at the default length the TD error averages to ≈ 0 and the violations die out
+    # (seed 1 measured: TD 0.119 → 0.0046 per 50 000 steps, violations ≈ 3400 → 0)
+    w = summary["variants"]["full"]["windows"]
+    assert abs(w["late"]["td_error"]["mean"]) < 0.1 * abs(w["early"]["td_error"]["mean"])
+    assert w["late"]["violations_x1_ge_0"] <= 0.02 * w["early"]["violations_x1_ge_0"]
 
 
 def test_cli_tree_scheme(tmp_path):
