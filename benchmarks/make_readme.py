@@ -254,6 +254,28 @@ the plant and the rule with timers to show where the time goes.""", ""]
     return "\n".join(out)
 
 
+def section_learning_quality(d) -> str:
+    out = ["### Learning quality over several noise realisations", "", "```",
+           "python benchmarks/bench_learning.py --quality-seeds 69,1,2,3,4", "```", "",
+           "The same run on the plant noise of several mpcrl seeds (`agent.train(seed=s)`; "
+           "lqmpc on the same noise): the run is sensitive to 1e-8 differences in the "
+           "solutions, so one seed says little. Mean stage cost over the last 1000 steps.", ""]
+    if d is None:
+        return "\n".join(out) + "\n" + _missing("bench_learning.py --quality-seeds ...")
+    st = d["stats"]
+    names = list(st)
+    rows = [(f"{s}", *(f"{st[n]['per_seed'][i]:.4f}" for n in names))
+            for i, s in enumerate(d["seeds"])]
+    rows.append(("mean ± std", *(f"{st[n]['mean']:.4f} ± {st[n]['std']:.4f}" for n in names)))
+    out.append(_table(["mpcrl seed", *names], rows))
+    for n, diff in d.get("lqmpc_minus", {}).items():
+        lower = sum(1 for v in diff if v < 0)
+        out.append(f"\nlqmpc − {n}: mean {sum(diff) / len(diff):+.4f}; lqmpc lower on "
+                   f"{lower} of {len(diff)} seeds.")
+    out.append("")
+    return "\n".join(out)
+
+
 def section_memory(d) -> str:
     out = ["## Memory of a long run: `bench_memory.py`", "", "```",
            "python benchmarks/bench_memory.py             # 10⁵ steps (several minutes)",
@@ -413,6 +435,7 @@ def render(results: Path) -> str:
     parts = [
         INTRO,
         section_learning(_load(results, "bench_learning")),
+        section_learning_quality(_load(results, "bench_learning_quality")),
         section_qp(_load(results, "bench_qp")),
         section_scaling(_load(results, "bench_scaling")),
         section_tree(_load(results, "bench_tree")),
