@@ -67,6 +67,23 @@ comparison: at the economic optimum the bound is active, so keeping ``X2`` highe
 raise the economic part of the cost; the improvement the paper reports is in the stage cost
 ``L`` including the penalty, which :func:`evaluate` reports as ``cost``, next to the
 economic part alone (``economic_cost``).
+
+What batch Q-learning achieves (measured, w = 1000)
+----------------------------------------------------
+``lqmpc reproduce evaporator --steps S --n-upd 2000 --seeds 1..5 --eval-episodes 4``
+(α = 1e-4, 500 held-out steps per episode):
+
+* after 2·10⁴ steps RL is better on every seed: ``L`` 0.90 ± 0.43 % lower (0.33 … 1.37),
+  ``X2`` 0.17 ± 0.08 higher, mean violation of ``X2 ≥ 25`` 0.66 → 0.58, and the economic
+  part 0.22 ± 0.08 % *higher* (the price of the back-off, ≈ μ δ);
+* the improvement does not last: over the first 10⁴ steps ``x_l[X2]`` rises to ≈ 25.3 and
+  the training ``X2`` to ≈ 25.4, then both drift back while the mean TD error stays ≈ 0 (the
+  Q-learning fixed point is not the best policy; ``c_f`` meanwhile learns the mean effect of
+  the disturbances on ``X2``). After the paper's 10⁵ steps: ``L`` +0.05, −0.89, −1.22, −1.54 %
+  (seeds 1–4, negative = RL worse), ``X2`` +0.03, −0.12, −0.17, −0.23.
+
+So the ≈ 6 % available from backing off is reached neither by the paper's α nor by 10× more
+(α = 1e-3, seed 1: after 10⁴ steps ``X2`` is 1.6 lower and ``L`` 14 % worse).
 """
 
 from __future__ import annotations
