@@ -332,26 +332,28 @@ REPRODUCTION = """## Reproduction of the paper's linear example: `lqmpc reproduc
 command's `comparison.md`); rerun it to check them.*
 
 `lqmpc reproduce linear` (defaults: preset `paper`, on-policy Q-learning `eq:Qlearning:OnPolicy`,
-α = 10⁻⁶, no exploration, 20 000 steps, seed 1; both variants, about 40 s each with `--jobs 2`
-on this machine, ≈ 490 steps/s per process while two run). Seed 1 / seeds 1..4 (mean ± std):
+α = 10⁻⁶, no exploration, 5·10⁵ steps, seed 1; both variants in parallel with `--jobs 2`, about
+4.5 min each, ≈ 2000 steps/s per process while another run shared the machine). First vs last
+10 % (50 000 steps each):
 
 | | full θ (V0, x̲, x̄, b, f, A, B) | no model adaptation (V0, x̲, x̄, f) |
 |---|---:|---:|
-| stage cost, first 10 % | 0.715 / 0.678 ± 0.036 | 1.141 / 1.108 ± 0.035 |
-| stage cost, last 10 % | **0.119** / 0.111 ± 0.006 | 0.183 / 0.169 ± 0.010 |
-| x₁ < 0 (of 2000 steps), first 10 % | 551 / 528 ± 20 | 784 / 767 ± 25 |
-| x₁ < 0, last 10 % | **116** / 116 ± 3 | 151 / 147 ± 9 |
-| TD error mean, first 10 % | 0.693 / 0.655 ± 0.035 | 1.12 / 1.09 ± 0.04 |
-| TD error mean, last 10 % | 0.098 / 0.091 ± 0.005 | 0.153 / 0.140 ± 0.009 |
+| stage cost, first 10 % | 0.140 | 0.235 |
+| stage cost, last 10 % | **0.0319** | 0.205 |
+| x₁ < 0, first 10 % | 3438 | 5070 |
+| x₁ < 0, last 10 % | **1** | 4462 |
+| TD error mean, first 10 % | 0.119 | 0.206 |
+| TD error mean, last 10 % | **0.0046** (median 0.0031, std 0.023) | 0.156 |
 
-Seed 1, full θ: b changes by (−0.0289, +0.0057) (mostly its first entry, the noisy state);
-A goes from [[1, 0.25], [0, 1]] to [[1.0017, 0.2445], [0.0001, 1.0010]] and B from
-[0.0312, 0.25] to [0.0141, 0.2498]: the distance to the real A stays 0.173 → 0.177 and to the
-real B grows 0.071 → 0.084 (no system identification). The TD error falls 7× but its mean
-stays ≈ +0.1: the offset it still carries is the stochastic part of the cost-to-go
-(≈ E[L]/(1 − γ)), which V0 would absorb, but with α = 10⁻⁶ and ∇V0 = 1 V0 moves only 0.0035
-in 20 000 steps. The second-order rule removes it quickly on the mpcrl preset (mean TD error
-over the last 10 % ≈ −0.003).
+Full θ: b changes by (−0.0552, +0.0198) (mostly its first entry, the noisy state); A goes
+from [[1, 0.25], [0, 1]] to [[1.0008, 0.2381], [0.0010, 1.0036]] and B from [0.0312, 0.25] to
+[0.0332, 0.2478]: the distance to the real A goes 0.173 → 0.179 and to the real B
+0.071 → 0.068 (no system identification).
+
+Why the run is this long: the TD error's mean is carried by the ℓ1-penalty spikes of the
+violations (its median is ≈ 0.008 throughout), and those die out slowly at α = 10⁻⁶. Mean TD
+error per 50 000 steps, seed 1: 0.119, 0.049, 0.029, 0.018, 0.013, 0.010, 0.008, 0.006, 0.005,
+0.0046; a 10⁶-step run goes on to 0.0018. At 10⁵ steps the late mean is still 0.039.
 
 Preset `paper-literal` (the bounds on x_0..x_{N-1}, as the sum of eq:MPC:Example1:Cost reads):
 with the learned offset x̲ in the bound of the fixed x_0 = s, Qθ(s, a) carries a cost of the
