@@ -79,8 +79,10 @@ What batch Q-learning achieves (measured, w = 1000)
 * the improvement does not last: over the first 10⁴ steps ``x_l[X2]`` rises to ≈ 25.3 and
   the training ``X2`` to ≈ 25.4, then both drift back while the mean TD error stays ≈ 0 (the
   Q-learning fixed point is not the best policy; ``c_f`` meanwhile learns the mean effect of
-  the disturbances on ``X2``). After the paper's 10⁵ steps: ``L`` +0.05, −0.89, −1.22, −1.54 %
-  (seeds 1–4, negative = RL worse), ``X2`` +0.03, −0.12, −0.17, −0.23.
+  the disturbances on ``X2``). After the paper's 10⁵ steps: ``L`` +0.05, −0.89, −1.22, −1.54,
+  −0.64 % (seeds 1–5, negative = RL worse; −0.85 ± 0.61 %), ``X2`` +0.03, −0.12, −0.17,
+  −0.23, −0.08, mean violation 0.66 → 0.72. A 10⁵-step seed took 18–25 min here (2–4
+  processes on 2 cores).
 
 So the ≈ 6 % available from backing off is reached neither by the paper's α nor by 10× more
 (α = 1e-3, seed 1: after 10⁴ steps ``X2`` is 1.6 lower and ``L`` 14 % worse).
