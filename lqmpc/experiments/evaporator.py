@@ -50,8 +50,10 @@ raising the mean of ``X2`` by δ costs ``≈ μ δ`` economically and saves
 ``≈ w P(X2 < 25) δ`` of penalty, so the cost-optimal operation has ``P(X2 < 25) ≈ μ / w``.
 
 * ``w = 1`` (the paper's number): ``μ / w > 1``, violating is *cheaper* than meeting the
-  bound. The initial ENMPC already drives ``X2`` to ≈ 22 and RL lowers the cost by lowering
-  ``X2`` further, the opposite of the paper's Figure ``fig:nmpc_cl``.
+  bound. The initial ENMPC already drives ``X2`` to ≈ 22, and the cost-optimal operation is
+  lower still (the relaxed steady-state optimum is ``X2 ≈ 13.4``, see
+  :mod:`lqmpc.evaporator`); a higher ``X2`` can only cost more. Measured in reduced runs
+  (600 steps, 5 seeds): RL ended with ``X2`` 0.74 higher and 0.88 ± 0.52 % *more* expensive.
 * ``w = 100``: ``P ≈ 0.6``, the optimum sits slightly *below* the bound; measured, RL lowers
   ``X2`` by ≈ 0.25 and gains ≈ 0.2 %.
 * ``w = 1000``: ``P ≈ 0.06``, i.e. a back-off of ≈ 1.5 standard deviations. Measured with the
