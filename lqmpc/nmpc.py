@@ -1247,19 +1247,16 @@ class NonlinearMPC:
 
     def _init_structures(self) -> None:
         """Build the fixed patterns once: the QP matrices and the full KKT matrix."""
-        qp, N, nx, nu = self.qp, self.horizon, self.nx, self.nu
+        qp, N, nx = self.qp, self.horizon, self.nx
         self._P = qp.P_pattern.copy()
         self._P.data = self._P.data.astype(float)
         self._Am = qp.A_pattern.copy()
         self._Am.data = self._Am.data.astype(float)
-        self._P_diag = np.flatnonzero(qp.P_rc[0] == qp.P_rc[1])
         self._ineq_rows = np.r_[0 : qp.r_dyn, qp.r_lo : qp.m]
         j = np.arange(N * nx)
         self._slack_rows = (qp.n_u + j, qp.r_lo + j, qp.r_up + j)
         self._ineq_mask = np.zeros(qp.m, dtype=np.bool_)
         self._ineq_mask[self._ineq_rows] = True
-        self._eq_template = np.zeros(qp.m, dtype=bool)
-        self._eq_template[qp.r_dyn : qp.r_lo] = True
         # bounds that do not depend on θ or the linearisation
         self._lbu = np.tile(self.u_lb, N)
         self._ubu = np.tile(self.u_ub, N)
@@ -1287,7 +1284,6 @@ class NonlinearMPC:
         self._K_rows = K.indices.astype(np.int64)
         self._K_cols = np.repeat(np.arange(n + m), np.diff(K.indptr))
         self._K_src = ksrc
-        del nu
 
     def _matrices(self, d):
         """Return the QP's ``P`` (upper triangle) and constraint matrix with ``d``'s numbers.
