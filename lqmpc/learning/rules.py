@@ -264,10 +264,6 @@ def _lapack():
     return lapack
 
 
-def _potrf(*args, **kwargs):
-    return _lapack().dpotrf(*args, **kwargs)
-
-
 def _potrs(L: Array, b: Array) -> Array:
     x, info = _lapack().dpotrs(L, b, lower=1)
     if info != 0:  # pragma: no cover - only for invalid arguments
