@@ -130,6 +130,16 @@ def as_vector(
     return arr
 
 
+def is_finite_vector(value: object, n: int) -> bool:
+    """Whether ``value`` is already what ``as_vector(value, name, n)`` returns (itself).
+
+    A cheap test for hot paths that may then skip :func:`as_vector`: an exact
+    ``numpy.ndarray`` of dtype float64, shape ``(n,)``, every entry finite.
+    """
+    return (type(value) is np.ndarray and value.dtype == np.float64  # type: ignore[union-attr]
+            and value.shape == (n,) and bool(np.isfinite(value).all()))  # type: ignore[union-attr]
+
+
 def as_scalar(value: ArrayLike, name: str, *, finite: bool = True) -> float:
     """Return ``value`` as a Python float, rejecting arrays with more than one entry."""
     arr = _as_float_array(value, name)

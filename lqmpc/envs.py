@@ -43,7 +43,14 @@ from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_matrix, as_scalar, as_vector, check_choice, check_psd
+from ._validation import (
+    as_matrix,
+    as_scalar,
+    as_vector,
+    check_choice,
+    check_psd,
+    is_finite_vector,
+)
 from .exceptions import DimensionError, OptionError, ParameterError
 
 __all__ = [
@@ -308,8 +315,11 @@ class LinearSystemEnv(gym.Env[FloatArray, FloatArray]):
         """Return ``max(0, h(x))`` with ``h(x) = (lb - x, x - ub)``, shape ``(2 nx,)``."""
         x_ = as_vector(x, "x", self.nx)
         with np.errstate(invalid="ignore"):
-            h = np.concatenate([self._lb - x_, x_ - self._ub])
-        return np.maximum(0.0, h)
+            return self._violation(x_)
+
+    def _violation(self, x: FloatArray) -> FloatArray:
+        """``max(0, h(x))`` for a validated ``x`` (no ``errstate``: callers choose)."""
+        return np.maximum(0.0, np.concatenate([self._lb - x, x - self._ub]))
 
     def stage_cost(self, x: ArrayLike, u: ArrayLike) -> float:
         """Return the stage cost ``L(x, u) = l(x, u) + wᵀ max(0, h(x))``.
@@ -387,7 +397,7 @@ class LinearSystemEnv(gym.Env[FloatArray, FloatArray]):
         """
         if self._x is None:
             raise ResetNeeded("call reset() before step()")
-        a = action if _is_finite_vector(action, self.nu) else as_vector(action, "action", self.nu)
+        a = action if is_finite_vector(action, self.nu) else as_vector(action, "action", self.nu)
         a_applied = np.clip(a, self._u_lb, self._u_ub)
         clipped = bool((a_applied != a).any())
         x = self._x
@@ -396,7 +406,7 @@ class LinearSystemEnv(gym.Env[FloatArray, FloatArray]):
                 and cls.constraint_violation is LinearSystemEnv.constraint_violation
                 and np.isfinite(x).all()):
             # the public methods' numbers without re-validating the plant's own arrays
-            violation = np.maximum(0.0, np.concatenate([self._lb - x, x - self._ub]))
+            violation = self._violation(x)
             cost = self._l_value(x, a_applied) + float(self._w @ violation)
         else:
             cost = self.stage_cost(x, a_applied)
@@ -405,7 +415,7 @@ class LinearSystemEnv(gym.Env[FloatArray, FloatArray]):
             e = np.zeros(self.nx)
         else:
             e = self._noise(self.np_random)
-            if not _is_finite_vector(e, self.nx):
+            if not is_finite_vector(e, self.nx):
                 e = as_vector(e, "noise(rng)", self.nx)
         x_next = self._A @ x + self._B @ a_applied + e
         self._x = x_next
@@ -419,12 +429,6 @@ class LinearSystemEnv(gym.Env[FloatArray, FloatArray]):
             "noise": np.array(e, dtype=np.float64),
         }
         return x_next.copy(), -cost, False, bool(truncated), info
-
-
-def _is_finite_vector(value: object, n: int) -> bool:
-    """Whether ``value`` is already what ``as_vector(value, name, n)`` returns (itself)."""
-    return (type(value) is np.ndarray and value.dtype == np.float64  # type: ignore[union-attr]
-            and value.shape == (n,) and bool(np.isfinite(value).all()))  # type: ignore[union-attr]
 
 
 # ---------------------------------------------------------------------- the paper's plant

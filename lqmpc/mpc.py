@@ -36,7 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ._kernels import grad_condensed as _grad_condensed
 from ._kernels import kkt_dense, kkt_dense_numpy
-from ._validation import as_scalar, as_vector, check_choice, check_gamma
+from ._validation import as_scalar, as_vector, check_choice, check_gamma, is_finite_vector
 from .exceptions import (
     DifferentiationError,
     DimensionError,
@@ -462,8 +462,7 @@ class LinearMPC:
         An ``a`` outside the hard input bounds makes the problem infeasible: the solution
         then has ``status="infeasible"`` and ``success=False``.
         """
-        if not (type(a) is np.ndarray and a.dtype == np.float64 and a.shape == (self.nu,)
-                and np.isfinite(a).all()):  # else: already what as_vector returns (itself)
+        if not is_finite_vector(a, self.nu):  # else: already what as_vector returns (itself)
             a = as_vector(a, "a", self.nu, context=f"(nu={self.nu})")
         return self._solve("Q", s, a, theta, warm)
 
