@@ -332,9 +332,8 @@ REPRODUCTION = """## Reproduction of the paper's linear example: `lqmpc reproduc
 command's `comparison.md`); rerun it to check them.*
 
 `lqmpc reproduce linear` (defaults: preset `paper`, on-policy Q-learning `eq:Qlearning:OnPolicy`,
-α = 10⁻⁶, no exploration, 5·10⁵ steps, seed 1; both variants in parallel with `--jobs 2`, about
-4.5 min each, ≈ 2000 steps/s per process while another run shared the machine). First vs last
-10 % (50 000 steps each):
+α = 10⁻⁶, no exploration, 5·10⁵ steps, seed 1; both variants in parallel with `--jobs 2`,
+about 3.5 min on an idle 2-core machine). First vs last 10 % (50 000 steps each):
 
 | | full θ (V0, x̲, x̄, b, f, A, B) | no model adaptation (V0, x̲, x̄, f) |
 |---|---:|---:|
