@@ -669,8 +669,12 @@ class LinearMPC:
         }
         return Theta(th.nx, th.nu, grads, th.learnable)
 
-    def _layout(self) -> tuple[dict, Array]:
-        """Shapes of every θ field and their offsets in the all-fields gradient vector."""
+    def _layout(self) -> tuple[dict, Array, dict]:
+        """θ field shapes, their offsets in the gradient vector, and an index-array cache.
+
+        The third item maps a ``learnable`` tuple to its indices (filled by
+        :meth:`_grad_vector`).
+        """
         if self._grad_layout is None:
             shapes = theta_shapes(self.nx, self.nu)
             sizes = [int(np.prod(sh)) if sh else 1 for sh in shapes.values()]
