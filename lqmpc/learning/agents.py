@@ -44,6 +44,7 @@ from ..exceptions import (
 )
 from ..mpc import LinearMPC, MPCSolution
 from ..theta import Theta
+from . import _fused
 from . import rules as _rules
 from .exploration import Exploration, ExplorationState, gaussian, no_exploration
 
@@ -186,6 +187,23 @@ class History:
         self.flags[k] = rec.flags
         self.theta[k + 1] = theta_after
         self.n = k + 1
+
+    def extend(self, states: Array, actions: Array, costs: Array, td_errors: Array,
+               flags: NDArray[np.uint8], theta_after: Array) -> None:
+        """Store a block of steps at once (row ``i`` of each array is one step).
+
+        Same result as :meth:`record` called for every row; used by the compiled backend.
+        """
+        m = costs.shape[0]
+        self.reserve(m)
+        k = self.n
+        self.states[k:k + m] = states
+        self.actions[k:k + m] = actions
+        self.costs[k:k + m] = costs
+        self.td_errors[k:k + m] = td_errors
+        self.flags[k:k + m] = flags
+        self.theta[k + 1:k + m + 1] = theta_after
+        self.n = k + m
 
     def trimmed(self) -> History:
         """Return a copy holding only the recorded steps."""
@@ -381,7 +399,9 @@ class _Agent:
             :class:`lqmpc.experiments.ChunkedHistory`, which writes the steps to disk in
             chunks and keeps memory constant.
         callback : callable, optional
-            ``callback(agent, record)`` after every step (e.g. a progress bar).
+            ``callback(agent, record)`` after every step (e.g. a progress bar). With
+            ``backend="compiled"`` it is called for every step after each compiled block,
+            with the agent at the end of the block.
         """
         if self._action is None:
             raise ParameterError("call reset(seed=...) before run()")
@@ -390,6 +410,9 @@ class _Agent:
             history.theta[0] = self._vec
         else:
             history.reserve(steps)
+        if getattr(self, "backend", "python") == "compiled":
+            _fused.run_compiled(self, steps, history, callback)
+            return history
         for _ in range(steps):
             rec = self.step()
             history.record(rec, self._vec)
@@ -499,6 +522,24 @@ class QLearning(_Agent):
         ``counters.subgradients``). False skips those updates.
     max_abs_theta : float
         Divergence threshold on ``|θ|``.
+    backend : {"python", "compiled"}
+        How :meth:`run` takes its steps. ``"python"`` (default): :meth:`step` by step, any
+        configuration. ``"compiled"``: whole blocks of steps in one numba loop
+        (:mod:`lqmpc.learning._fused`; about ten times faster on the paper example) for
+        on-policy Q-learning without exploration on a condensed :class:`LinearMPC` (no
+        prestabilisation, ℓ1 slacks only) with the rule ``rules.newton(α)`` (with
+        ``second_order=True``, as :func:`lstd_q_learning` builds it) or ``rules.sgd(α)``
+        (constant α, not chained), on an unwrapped :class:`lqmpc.envs.LinearSystemEnv` with a
+        quadratic stage cost (e.g. :class:`lqmpc.envs.PaperLinearSystem`). Its QPs are solved
+        by its own warm-started active-set solver and verified with the same KKT check; a
+        step it cannot take exactly as the Python path would (an unverified solve, a θ the
+        Python path rejects, ...) is taken by :meth:`step`, which counts, falls back and
+        raises as usual. The results agree with the Python path to rounding (the runs are
+        chaotic, so long runs drift apart like runs on two machines); the same seed gives
+        the same numbers, and checkpoints resume exactly. :meth:`step` itself is always
+        the Python step. Unsupported configurations raise
+        :class:`~lqmpc.exceptions.ParameterError` naming the argument; without numba,
+        :class:`~lqmpc.exceptions.MissingDependencyError`.
 
     Examples
     --------
@@ -527,12 +568,20 @@ class QLearning(_Agent):
         second_order: bool = False,
         allow_subgradient: bool = True,
         max_abs_theta: float = 1e6,
+        backend: str = "python",
     ) -> None:
         super().__init__(
             env, mpc, theta, gamma=gamma,
             exploration=no_exploration() if exploration is None else exploration,
             allow_subgradient=allow_subgradient, max_abs_theta=max_abs_theta,
         )
+        if backend not in _fused.BACKENDS:
+            raise ParameterError(
+                f"backend must be one of {', '.join(map(repr, _fused.BACKENDS))}; "
+                f"got {backend!r}"
+            )
+        self.backend = backend
+        self._fused_warm: _fused.FusedWarmStart | None = None
         if policy_update_every is not None and (
             int(policy_update_every) != policy_update_every or policy_update_every < 1
         ):
@@ -548,6 +597,8 @@ class QLearning(_Agent):
         self._rule_state: Any = None
         self._bvec = self._vec.copy()
         self._btheta = self._theta
+        if backend == "compiled":
+            _fused.check_compiled(self)
 
     @property
     def behaviour_theta(self) -> Theta:
@@ -569,6 +620,7 @@ class QLearning(_Agent):
         self.counters = Counters()
         self._plan = None
         self._last_solves = {}
+        self._fused_warm = None
         sol = self._solve("behaviour", s, None, self.behaviour_theta)
         if not _solution_ok(sol):
             self._count(failed_solves=1)
@@ -662,12 +714,16 @@ class QLearning(_Agent):
         del s_next
 
     def _extra_state(self) -> dict[str, Any]:
-        return {"rule_state": self._rule_state, "bvec": self._bvec.copy()}
+        warm = self._fused_warm
+        return {"rule_state": self._rule_state, "bvec": self._bvec.copy(),
+                "fused_warm": None if warm is None else warm.copy()}
 
     def _load_extra_state(self, extra: dict[str, Any]) -> None:
         self._rule_state = extra["rule_state"]
         self._bvec = np.asarray(extra["bvec"], dtype=float).copy()
         self._btheta = self._theta.unflatten(self._bvec)
+        warm = extra.get("fused_warm")
+        self._fused_warm = None if warm is None else warm.copy()
 
 
 def lstd_q_learning(

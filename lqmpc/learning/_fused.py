@@ -1,0 +1,316 @@
+"""The compiled backend of :class:`~lqmpc.learning.QLearning` (``backend="compiled"``).
+
+One numba loop (:func:`lqmpc._fused_kernels.fused_q_learning`) takes a whole block of
+learning steps: per-θ condensing (the kernel of :class:`lqmpc.qp.CondensedBuilder`), the
+Qθ and Vθ solves by a warm-started active-set solver verified with the KKT check of
+:class:`lqmpc.LinearMPC`, ∇θQ (the kernel of :meth:`LinearMPC.grad_theta`), the TD error,
+the rule (:func:`~lqmpc.learning.rules.newton` or :func:`~lqmpc.learning.rules.sgd`) and the
+plant step of :class:`lqmpc.envs.LinearSystemEnv`. The plant noise is drawn from the
+plant's own generator in blocks, one draw per step in the same order as the Python path,
+so the same seed gives the same noise.
+
+A step the loop cannot take exactly as the Python path would — a solve the active-set
+solver cannot verify, an action outside the MPC's input bounds, a θ that would be rejected
+(non-finite, too large, non-convex MPC), a Hessian that cannot be regularised — ends the
+block *before* that step, and the Python path (:meth:`QLearning.step`) takes it, with its
+own solver, fallbacks, counters and exceptions. The loop then continues compiled.
+"""
+
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .. import _fused_kernels as _fk
+from ..envs import LinearSystemEnv, paper_noise
+from ..exceptions import MissingDependencyError, ParameterError
+from ..mpc import LinearMPC, MPCSolution
+from ..qp import CondensedBuilder
+from ..theta import _SYMMETRIC, THETA_FIELDS, theta_shapes
+from . import rules as _rules
+from .rules import NewtonState, ScaleState
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .agents import QLearning
+
+__all__ = ["BACKENDS", "check_compiled", "run_compiled", "FusedWarmStart"]
+
+Array = NDArray[np.float64]
+
+#: Values of ``QLearning(backend=...)``.
+BACKENDS = ("python", "compiled")
+
+#: Most steps per compiled block (bounds the pre-drawn noise and the block outputs).
+_BLOCK = 4096
+
+
+@dataclass
+class FusedWarmStart:
+    """Working sets of the last Vθ and Qθ solves of the compiled loop (checkpointed)."""
+
+    fx_v: NDArray[np.int64]
+    pos_v: NDArray[np.int64]
+    fx_q: NDArray[np.int64]
+    pos_q: NDArray[np.int64]
+
+    @classmethod
+    def cold(cls, n_u: int, n_sigma: int) -> FusedWarmStart:
+        """Every input free, every row on its flat piece."""
+        z = np.zeros(n_u, np.int64)
+        p = np.full(n_sigma, 2, np.int64)
+        return cls(z.copy(), p.copy(), z.copy(), p.copy())
+
+    def copy(self) -> FusedWarmStart:
+        """Independent copy."""
+        return FusedWarmStart(self.fx_v.copy(), self.pos_v.copy(), self.fx_q.copy(),
+                              self.pos_q.copy())
+
+
+def _unsupported(argument: str, why: str) -> ParameterError:
+    return ParameterError(f"backend='compiled' does not support {argument}: {why}; "
+                          "use backend='python'")
+
+
+def rule_spec(rule: _rules.GradientTransformation) -> tuple[int, float, float, float, float]:
+    """``(kind, learning_rate, beta, averaging, growth)`` of a plain ``newton``/``sgd`` rule.
+
+    ``kind`` is 1 for :func:`~lqmpc.learning.rules.newton`, 0 for
+    :func:`~lqmpc.learning.rules.sgd`; the hyper-parameters are read from the rule's closure.
+    """
+    upd = getattr(rule, "update", None)
+    name = getattr(upd, "__qualname__", "")
+    if getattr(upd, "__module__", None) != _rules.__name__ or name not in (
+            "newton.<locals>.update", "sgd.<locals>.update"):
+        raise _unsupported("this rule", "only rules.newton(...) and rules.sgd(...), not "
+                           "chained or custom rules")
+    cv = inspect.getclosurevars(upd).nonlocals
+    lr = cv["learning_rate"]
+    if callable(lr):
+        raise _unsupported("a learning-rate schedule", "pass a constant learning_rate")
+    if name.startswith("newton"):
+        return 1, float(lr), float(cv["beta"]), float(cv["averaging"]), float(cv["growth"])
+    return 0, float(lr), 0.0, 0.0, 1.0
+
+
+def check_compiled(agent: QLearning) -> None:
+    """Raise if ``agent``'s configuration is outside what the compiled loop implements.
+
+    Raises
+    ------
+    MissingDependencyError
+        numba is not installed.
+    ParameterError
+        The argument named in the message is not supported (use ``backend="python"``).
+    """
+    if not _fk.HAVE_NUMBA:
+        raise MissingDependencyError(
+            "backend='compiled' needs numba (pip install numba); use backend='python'")
+    mpc = agent.mpc
+    if type(mpc) is not LinearMPC:
+        raise _unsupported(f"mpc={type(mpc).__name__}", "only a LinearMPC (no tree schemes)")
+    if mpc.form != "condensed" or type(mpc.builder) is not CondensedBuilder:
+        raise _unsupported(f"form={mpc.form!r}", "only form='condensed'")
+    if mpc.prestabilize is not None:
+        raise _unsupported("prestabilize", "only the plain condensed form")
+    b = mpc.builder
+    if b._has_w_quad:
+        raise _unsupported("w2/w2_f > 0", "only ℓ1 slack penalties")
+    if b.n_sigma == 0:
+        raise _unsupported("a scheme without state bounds", "the solver assumes slack rows")
+    if not agent.on_policy:
+        raise _unsupported(f"policy_update_every={agent.policy_update_every!r}",
+                           "only on-policy Q-learning (policy_update_every=1)")
+    if agent.exploration.name != "none":
+        raise _unsupported(f"exploration={agent.exploration.name!r}", "only greedy actions")
+    if callable(agent.second_order):
+        raise _unsupported("second_order=<callable>", "only second_order=True/False")
+    kind = rule_spec(agent.rule)[0]
+    if kind == 1 and not agent.second_order:
+        raise _unsupported("rules.newton without second_order=True",
+                           "the Newton rule needs the TD Hessian")
+    env = agent.env
+    cls = type(env)
+    if not isinstance(env, LinearSystemEnv) or any(
+            getattr(cls, m) is not getattr(LinearSystemEnv, m)
+            for m in ("step", "stage_cost", "constraint_violation", "_l_value", "_violation")):
+        raise _unsupported(f"env={cls.__name__}", "only an unwrapped LinearSystemEnv (e.g. "
+                           "PaperLinearSystem) with its own step")
+    if env._l is not None:
+        raise _unsupported("a callable stage_cost", "only the quadratic (Q, R) stage cost")
+
+
+class _Static(dict):
+    """The arrays of the compiled loop that do not change during a run."""
+
+
+def _static(agent: QLearning) -> _Static:
+    mpc = agent.mpc
+    b = mpc.builder
+    env = agent.env
+    th = agent.theta
+    nx, nu, N = mpc.nx, mpc.nu, mpc.horizon
+    shapes = theta_shapes(nx, nu)
+    sizes = [int(np.prod(sh)) if sh else 1 for sh in shapes.values()]
+    offs = np.cumsum([0, *sizes]).astype(np.int64)
+    full = np.concatenate([np.asarray(th.values[k], float).ravel() for k in THETA_FIELDS])
+    src1 = np.full(full.size, -1, np.int64)
+    src2 = np.full(full.size, -1, np.int64)
+    gidx = []
+    start = 0
+    names = list(shapes)
+    for k in th.learnable:  # θ's own flatten layout (canonical order, row-major)
+        i = names.index(k)
+        size = sizes[i]
+        loc = np.arange(size).reshape(shapes[k] or (1,))
+        src1[offs[i]:offs[i + 1]] = start + loc.ravel()
+        src2[offs[i]:offs[i + 1]] = start + (loc.T.ravel() if k in _SYMMETRIC else loc.ravel())
+        gidx.extend(range(offs[i], offs[i + 1]))
+        start += size
+    kind, lr, beta, averaging, growth = rule_spec(agent.rule)
+    iconf = np.array([nx, nu, N, b.n_u, b.n_sigma, th.n_learnable, int(mpc.constrain_x0),
+                      kind, int(agent.allow_subgradient)], np.int64)
+    fconf = np.array([agent.gamma, mpc.tol, lr, beta, averaging, growth,
+                      agent.max_abs_theta])
+    c = np.ascontiguousarray
+    return _Static(
+        iconf=iconf, fconf=fconf,
+        env=(c(env._A), c(env._B), c(env._Q), c(env._R), c(env._lb), c(env._ub),
+             c(env._w), c(env._u_lb), c(env._u_ub)),
+        mpc=(b.gpow, b.disc_f, mpc.x_lb, mpc.x_ub, b._rows_x, b._row_state, b._row_stage,
+             b.w_lin, b.w_quad, b._lb_template, b._ub_template, b._consts.copy(), mpc.u_lb,
+             mpc.u_ub, mpc.w, mpc.w2),
+        theta=(full, src1, src2, offs, np.array(gidx, np.int64)),
+        key=(id(agent.rule), id(agent.env), id(mpc), th.learnable),
+    )
+
+
+def _draw_noise(env: LinearSystemEnv, k: int) -> Array:
+    """Draw the next ``k`` noise vectors from the plant's generator, as ``step`` does."""
+    if env._noise is None:
+        return np.zeros((k, env.nx))
+    rng = env.np_random
+    if env._noise is paper_noise:  # one uniform(-0.1, 0) per step: one block draw
+        out = np.zeros((k, 2))
+        out[:, 0] = rng.uniform(-0.1, 0.0, size=k)
+        return out
+    out = np.empty((k, env.nx))
+    for i in range(k):
+        out[i] = env._noise(rng)
+    if not np.isfinite(out).all():
+        raise ParameterError("noise(rng) returned a non-finite value")
+    return out
+
+
+def _rule_arrays(agent: QLearning, nl: int) -> tuple[NDArray[np.int64], Array, Array]:
+    st = agent._rule_state
+    count = np.array([int(st.count)], np.int64)
+    shift = np.array([float(getattr(st, "shift", 0.0))])
+    hb = getattr(st, "hessian", None)
+    Hbar = np.zeros((nl, nl)) if hb is None else np.array(hb, dtype=float)
+    return count, shift, Hbar
+
+
+def _plan_array(agent: QLearning) -> Array:
+    plan = agent._plan
+    if isinstance(plan, MPCSolution):
+        plan = plan.u
+    if plan is None:
+        return np.zeros(agent.mpc.horizon * agent.mpc.nu)
+    return np.array(plan, dtype=float).ravel()
+
+
+def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> None:
+    """Take ``steps`` steps of ``agent`` with the compiled loop, recording into ``history``.
+
+    ``callback(agent, record)`` is called once per step after each compiled block (with the
+    agent at the block's end).
+    """
+    from .agents import StepRecord
+
+    check_compiled(agent)
+    st = getattr(agent, "_fused_static", None)
+    key = (id(agent.rule), id(agent.env), id(agent.mpc), agent.theta.learnable)
+    if st is None or st["key"] != key:
+        st = _static(agent)
+        agent._fused_static = st
+    b = agent.mpc.builder
+    if agent._fused_warm is None:
+        agent._fused_warm = FusedWarmStart.cold(b.n_u, b.n_sigma)
+    env = agent.env
+    nx, nu = agent.mpc.nx, agent.mpc.nu
+    nl = agent.theta.n_learnable
+    done = 0
+    while done < steps:
+        k = min(steps - done, _BLOCK)
+        if env.max_episode_steps is not None:  # the truncating step is the Python path's
+            k = min(k, env.max_episode_steps - env._steps - 1)
+        n = 0
+        if k > 0:
+            rng_state = env.np_random.bit_generator.state
+            noise = _draw_noise(env, k)
+            s = np.array(agent._s, dtype=float)
+            act = np.array(agent._action, dtype=float)
+            vec = agent._vec.copy()
+            plan = _plan_array(agent)
+            count, shift, Hbar = _rule_arrays(agent, nl)
+            w = agent._fused_warm.copy()
+            counts = np.zeros(4, np.int64)
+            out_s = np.empty((k, nx))
+            out_a = np.empty((k, nu))
+            out_L = np.empty(k)
+            out_td = np.empty(k)
+            out_flags = np.empty(k, np.uint8)
+            out_theta = np.empty((k, nl))
+            n, _code = _fk.fused_q_learning(
+                k, st["iconf"], st["fconf"], s, act, vec, plan, count, shift, Hbar, w.fx_v,
+                w.pos_v, w.fx_q, w.pos_q, counts, *st["env"], noise, *st["mpc"],
+                *st["theta"], out_s, out_a, out_L, out_td, out_flags, out_theta)
+            n = int(n)
+            if n < k:  # the noise of the untaken steps goes back to the generator
+                env.np_random.bit_generator.state = rng_state
+                _draw_noise(env, n)
+            if n:
+                agent._s = s
+                agent._action = act
+                agent._vec = vec
+                agent._theta = agent._theta.unflatten(vec)
+                agent._plan = plan.reshape(agent.mpc.horizon, nu)
+                agent._plan_index = 1
+                rs = agent._rule_state
+                if isinstance(rs, NewtonState):
+                    agent._rule_state = NewtonState(
+                        int(count[0]), Hbar.copy() if st["fconf"][4] > 0 else None,
+                        float(shift[0]))
+                elif isinstance(rs, ScaleState):
+                    agent._rule_state = ScaleState(int(count[0]))
+                agent._fused_warm = w
+                c = agent._counts
+                c["updates"] += int(counts[0])
+                c["skipped_updates"] += int(counts[1])
+                c["subgradients"] += int(counts[2])
+                c["steps"] += int(counts[3])
+                env._x = s.copy()
+                env._steps += n
+                if hasattr(history, "extend"):
+                    history.extend(out_s[:n], out_a[:n], out_L[:n], out_td[:n],
+                                   out_flags[:n], out_theta[:n])
+                else:
+                    for i in range(n):
+                        history.record(StepRecord(out_s[i], out_a[i], float(out_L[i]),
+                                                  float(out_td[i]), int(out_flags[i])),
+                                       out_theta[i])
+                if callback is not None:
+                    for i in range(n):
+                        callback(agent, StepRecord(out_s[i], out_a[i], float(out_L[i]),
+                                                   float(out_td[i]), int(out_flags[i])))
+            done += n
+        if done < steps and (n < k or k <= 0):
+            rec = agent.step()  # the Python path takes this step (and raises if it must)
+            history.record(rec, agent._vec)
+            if callback is not None:
+                callback(agent, rec)
+            done += 1
