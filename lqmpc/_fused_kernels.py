@@ -134,7 +134,14 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
         return 0
 
     @_nj
-    def _eqp(P, C, q, lo, hi, Nu, ns, fx, pos, bp, sl, U, nu_x, lam, free, kin, g, L, Y, S,
+    def _piece_of(t, bp, nbp):  # pragma: no cover - compiled
+        j = 0
+        while j < nbp and t > bp[j]:
+            j += 1
+        return 2 * j
+
+    @_nj
+    def _eqp(P, C, q, lo, hi, Nu, ns, fx, pos, bp, sl, nbp, U, nu_x, lam, free, kin, g, L, Y, S,
              Ls, sidx, rhs, tmp, v):  # pragma: no cover - compiled
         """Minimiser ``U`` of the working set's equality-constrained QP, its multipliers.
 
@@ -155,6 +162,18 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
             g[i] = q[i]
         for r in range(ns):
             lam[r] = 0.0
+            if pos[r] % 2 == 1:
+                moved = False
+                for a in range(nf):
+                    if C[r, free[a]] != 0.0:
+                        moved = True
+                        break
+                if not moved:
+                    # no free input moves this row: its t is fixed, so is its piece
+                    t = 0.0
+                    for i in range(Nu):
+                        t += C[r, i] * U[i]
+                    pos[r] = _piece_of(t, bp[r], nbp[r])
             if pos[r] % 2 == 1:
                 kin[nk] = r
                 nk += 1
@@ -253,14 +272,41 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
         return worst, kind, which
 
     @_nj
-    def _piece_of(t, bp, nbp):  # pragma: no cover - compiled
-        j = 0
-        while j < nbp and t > bp[j]:
-            j += 1
-        return 2 * j
+    def _primal_worst(C, lo, hi, Nu, ns, fx, pos, bp, nbp, U):  # pragma: no cover - compiled
+        """Worst primal violation of the working set's point: ``(violation, kind, index)``."""
+        umax = 0.0
+        for i in range(Nu):
+            umax = max(umax, abs(U[i]))
+        worst, kind, which = 0.0, 0, -1
+        for i in range(Nu):
+            if fx[i] != 0:
+                continue
+            v_lo = (lo[i] - U[i]) / (1.0 + umax)
+            v_hi = (U[i] - hi[i]) / (1.0 + umax)
+            if v_lo > 1e-9 and v_lo > worst:
+                worst, kind, which = v_lo, 1, i
+            if v_hi > 1e-9 and v_hi > worst:
+                worst, kind, which = v_hi, 2, i
+        for r in range(ns):
+            if pos[r] % 2 == 1 or nbp[r] == 0:
+                continue
+            t = 0.0
+            for i in range(Nu):
+                t += C[r, i] * U[i]
+            j = pos[r] // 2
+            sc = 1.0 + abs(t)
+            if j > 0:
+                v_lo = (bp[r, j - 1] - t) / sc
+                if v_lo > 1e-9 and v_lo > worst:
+                    worst, kind, which = v_lo, 3, r
+            if j < nbp[r]:
+                v_hi = (t - bp[r, j]) / sc
+                if v_hi > 1e-9 and v_hi > worst:
+                    worst, kind, which = v_hi, 4, r
+        return worst, kind, which
 
     @_nj
-    def _as_solve(P, C, q, lo, hi, Nu, ns, fx, pos, max_iter, z, y):  # pragma: no cover
+    def _as_solve(P, C, q, lo, hi, Nu, ns, fx, pos, max_iter, z, y, n_repair=4):  # pragma: no cover
         """Warm-started active-set solve of the condensed QP (see the module docstring).
 
         ``fx[i]`` (−1 lower, 0 free, +1 upper) and ``pos[r]`` (even ``2j``: on piece ``j``;
@@ -308,29 +354,33 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
         tmp = np.empty(Nu)
         v = np.empty(Nu)
         t_row = np.empty(ns)
-        # ---- phase 1: the guessed working set
-        ok, _ = _eqp(P, C, q, lo, hi, Nu, ns, fx, pos, bp, sl, U, nu_x, lam, free, kin, g, L,
-                     Y, S, Ls, sidx, rhs, tmp, v)
-        feasible = ok
-        if ok:
-            umax = 0.0
-            for i in range(Nu):
-                umax = max(umax, abs(U[i]))
-            for i in range(Nu):
-                if fx[i] == 0 and (lo[i] - U[i] > 1e-9 * (1.0 + umax)
-                                   or U[i] - hi[i] > 1e-9 * (1.0 + umax)):
-                    feasible = False
-            for r in range(ns):
-                if pos[r] % 2 == 1 or nbp[r] == 0:
-                    continue
-                t = 0.0
-                for i in range(Nu):
-                    t += C[r, i] * U[i]
-                j = pos[r] // 2
-                sc = 1e-9 * (1.0 + abs(t))
-                if (j > 0 and bp[r, j - 1] - t > sc) or (j < nbp[r] and t - bp[r, j] > sc):
-                    feasible = False
-        it = 1
+        # ---- phase 1: the guessed working set, repaired a few times (worst violation first)
+        it = 0
+        feasible = False
+        ok = False
+        while it < n_repair:
+            it += 1
+            ok, _ = _eqp(P, C, q, lo, hi, Nu, ns, fx, pos, bp, sl, nbp, U, nu_x, lam, free, kin, g,
+                         L, Y, S, Ls, sidx, rhs, tmp, v)
+            if not ok:
+                break
+            worst, kind, which = _primal_worst(C, lo, hi, Nu, ns, fx, pos, bp, nbp, U)
+            if kind == 0:
+                worst, kind, which = _dual_worst(Nu, ns, fx, pos, sl, lo, hi, nu_x, lam,
+                                                 dtol)
+                if kind == 0:
+                    feasible = True
+                    break
+            if kind == 1:
+                fx[which] = -1
+            elif kind == 2:
+                fx[which] = 1
+            elif kind == 3 or kind == 6:
+                pos[which] -= 1
+            elif kind == 4 or kind == 7:
+                pos[which] += 1
+            else:
+                fx[which] = 0
         if not feasible:
             # ---- phase 2 start: project onto the box, rows on the pieces they lie on
             for i in range(Nu):
@@ -358,6 +408,8 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
                 Ucur[i] = U[i]
         at_minimiser = feasible
         while it < max_iter:
+            if feasible:
+                break
             if at_minimiser:
                 worst, kind, which = _dual_worst(Nu, ns, fx, pos, sl, lo, hi, nu_x, lam, dtol)
                 if kind == 0:
@@ -369,7 +421,7 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
                 else:
                     pos[which] += 1
             it += 1
-            ok, _ = _eqp(P, C, q, lo, hi, Nu, ns, fx, pos, bp, sl, U, nu_x, lam, free, kin,
+            ok, _ = _eqp(P, C, q, lo, hi, Nu, ns, fx, pos, bp, sl, nbp, U, nu_x, lam, free, kin,
                          g, L, Y, S, Ls, sidx, rhs, tmp, v)
             if not ok:
                 return AS_SINGULAR, it
@@ -457,7 +509,8 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
                 y[Nu + r] = -w + sg
         return AS_OPTIMAL, it
 
-    def solve_condensed_qp(P, C, q, lo, hi, n_u, n_sigma, fx=None, pos=None, max_iter=None):
+    def solve_condensed_qp(P, C, q, lo, hi, n_u, n_sigma, fx=None, pos=None, max_iter=None,
+                           n_repair=4):
         """Solve one condensed QP with the active-set solver (tests, diagnostics).
 
         Parameters
@@ -486,7 +539,7 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
         y = np.zeros(n_u + 3 * n_sigma)
         mi = 3 * (n_u + n_sigma) + 10 if max_iter is None else int(max_iter)
         st, it = _as_solve(np.ascontiguousarray(P), np.ascontiguousarray(C), q, lo, hi,
-                           n_u, n_sigma, fx, pos, mi, z, y)
+                           n_u, n_sigma, fx, pos, mi, z, y, n_repair)
         return int(st), int(it), z, y
 
     def default_pos(lo, hi, n_u, n_sigma):

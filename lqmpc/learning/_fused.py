@@ -309,6 +309,7 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
                                                    float(out_td[i]), int(out_flags[i])))
             done += n
         if done < steps and (n < k or k <= 0):
+            agent._fused_python_steps = getattr(agent, "_fused_python_steps", 0) + 1
             rec = agent.step()  # the Python path takes this step (and raises if it must)
             history.record(rec, agent._vec)
             if callback is not None:
