@@ -407,12 +407,12 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
             for i in range(Nu):
                 Ucur[i] = U[i]
         at_minimiser = feasible
-        while it < max_iter:
-            if feasible:
-                break
+        converged = feasible
+        while not converged and it < max_iter:
             if at_minimiser:
                 worst, kind, which = _dual_worst(Nu, ns, fx, pos, sl, lo, hi, nu_x, lam, dtol)
                 if kind == 0:
+                    converged = True
                     break
                 if kind == 5:
                     fx[which] = 0
@@ -446,10 +446,15 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
                     continue
                 t = 0.0
                 dt = 0.0
+                gn = 0.0
                 for i in range(Nu):
                     t += C[r, i] * Ucur[i]
                     dt += C[r, i] * (U[i] - Ucur[i])
+                    if fx[i] == 0:
+                        gn += abs(C[r, i]) * abs(U[i] - Ucur[i])
                 t_row[r] = t
+                if abs(dt) <= 1e-12 * gn:  # numerically parallel to the step: not blocking
+                    continue
                 j = pos[r] // 2
                 if dt < 0.0 and j > 0:
                     al = max(0.0, (bp[r, j - 1] - t) / dt)
@@ -477,7 +482,7 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
                 pos[bwhich] -= 1
             else:
                 pos[bwhich] += 1
-        else:
+        if not converged:
             return AS_MAX_ITER, it
         # ---- optimal: z = [U, σ], y in the QP's convention
         for i in range(Nu):

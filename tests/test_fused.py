@@ -1,0 +1,236 @@
+"""The compiled backend of QLearning: its active-set QP solver and the fused loop.
+
+References: DAQP through :class:`lqmpc.LinearMPC` (verified KKT points) for the solver, the
+Python path (``backend="python"``) for the loop. The learning run is chaotic (a one-ulp
+change of θ grows about tenfold every ten steps), so the loop is compared with the Python
+path over the first steps only, at a tolerance that the Python path perturbed by one ulp
+meets too.
+"""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+
+from lqmpc import _fused_kernels as fk
+from lqmpc.envs import PaperLinearSystem, paper_noise
+from lqmpc.examples import mpcrl_linear_mpc, paper_linear_mpc
+from lqmpc.exceptions import MissingDependencyError, ParameterError
+from lqmpc.learning import QLearning, _fused, exploration, lstd_q_learning, rules
+
+pytestmark = pytest.mark.skipif(not fk.HAVE_NUMBA, reason="the compiled backend needs numba")
+
+SEED = 228341314
+
+
+def _agent(backend: str, preset: str = "mpcrl", **kw) -> QLearning:
+    if preset == "mpcrl":
+        mpc, theta = mpcrl_linear_mpc()
+        agent = lstd_q_learning(PaperLinearSystem(cost="mpcrl"), mpc, theta,
+                                learning_rate=5e-2, backend=backend, **kw)
+    else:
+        mpc, theta = paper_linear_mpc()
+        agent = QLearning(PaperLinearSystem(), mpc, theta, rules.sgd(1e-4), backend=backend,
+                          **kw)
+    agent.reset(seed=SEED)
+    return agent
+
+
+# ---------------------------------------------------------------------- the QP solver
+
+
+@pytest.mark.parametrize("preset", [mpcrl_linear_mpc, paper_linear_mpc])
+def test_solver_matches_daqp(preset):
+    """Value, inputs and every multiplier equal DAQP's verified solution (cold and warm)."""
+    mpc, theta = preset()
+    b = mpc.builder
+    rng = np.random.default_rng(1)
+    fx = pos = None
+    for trial in range(120):
+        th = theta.unflatten(theta.flatten() + 0.05 * rng.standard_normal(theta.n_learnable))
+        s = rng.uniform([-0.3, -1.2], [1.3, 1.2])
+        a = np.array([rng.uniform(-1, 1)]) if trial % 2 else None
+        ref = mpc.value(s, th) if a is None else mpc.action_value(s, a, th)
+        assert ref.success
+        data = mpc._data(th)
+        vec = b.vectors(data, s, a)
+        warm = trial % 3 == 0 and fx is not None
+        st, it, z, y = fk.solve_condensed_qp(
+            data.P, data.C, vec.q, vec.lo_all, vec.hi_all, b.n_u, b.n_sigma,
+            fx if warm else None, pos if warm else None)
+        assert st == fk.AS_OPTIMAL and it >= 1
+        np.testing.assert_allclose(z, ref._z, atol=1e-10)  # the QP has a unique solution
+        np.testing.assert_allclose(y, ref._y, atol=1e-9)  # unique unless degenerate
+        res, _, quad = fk._kkt_dense_nb(data.P, data.C, vec.q, vec.lo_all, vec.hi_all,
+                                        vec.eq_all, z, y, b.n, mpc.tol)
+        assert res < 1e-12
+        st0 = b.stage0(th, s)
+        assert quad + vec.const + st0[3] == pytest.approx(ref.value, rel=1e-12, abs=1e-12)
+        fx = np.zeros(b.n_u, np.int64)
+        pos = fk.default_pos(vec.lo_all, vec.hi_all, b.n_u, b.n_sigma)
+
+
+def test_solver_degenerate_and_crossed_bounds():
+    """A state exactly on a bound (weakly active) and crossed bounds (x̲ > x̄) still verify."""
+    mpc, theta = mpcrl_linear_mpc()
+    b = mpc.builder
+    cases = [
+        (theta, np.array([0.0, 0.0]), None),  # x1 on its lower bound, zero input
+        (theta.replace(x_lb=[0.6, 0.0], x_ub=[-0.7, 0.0]), np.array([0.3, 0.1]), None),
+        (theta, np.array([0.2, 0.1]), np.array([1.0])),  # u0 = a on the input bound
+    ]
+    for th, s, a in cases:
+        ref = mpc.value(s, th) if a is None else mpc.action_value(s, a, th)
+        data = mpc._data(th)
+        vec = b.vectors(data, s, a)
+        st, _, z, y = fk.solve_condensed_qp(data.P, data.C, vec.q, vec.lo_all, vec.hi_all,
+                                            b.n_u, b.n_sigma)
+        assert st == fk.AS_OPTIMAL
+        res, _, quad = fk._kkt_dense_nb(data.P, data.C, vec.q, vec.lo_all, vec.hi_all,
+                                        vec.eq_all, z, y, b.n, mpc.tol)
+        assert res < 1e-12
+        np.testing.assert_allclose(z, ref._z, atol=1e-10)
+        assert quad + vec.const + b.stage0(th, s)[3] == pytest.approx(ref.value, abs=1e-12)
+
+
+def test_solver_failure_status():
+    """Too few iterations or a dependent working set is a status, never a wrong point."""
+    mpc, theta = mpcrl_linear_mpc()
+    b = mpc.builder
+    # x̲ = x̄ for x1 (every x1 row a kink at the same point): the primal active-set phase
+    # meets a numerically dependent working set; reported, the loop hands the step over
+    th = theta.replace(x_lb=[0.5, 0.0], x_ub=[-0.5, 0.0])
+    data = mpc._data(th)
+    vec = b.vectors(data, np.array([0.5, 0.0]), None)
+    st, _, z, y = fk.solve_condensed_qp(data.P, data.C, vec.q, vec.lo_all, vec.hi_all,
+                                        b.n_u, b.n_sigma)
+    if st == fk.AS_OPTIMAL:  # pragma: no cover - would be an improvement of the solver
+        res = fk._kkt_dense_nb(data.P, data.C, vec.q, vec.lo_all, vec.hi_all, vec.eq_all,
+                               z, y, b.n, mpc.tol)[0]
+        assert res < 1e-12
+    else:
+        assert st == fk.AS_SINGULAR
+    data = mpc._data(theta)
+    vec = b.vectors(data, np.array([-0.5, 1.1]), None)  # far from the cold guess
+    st, it, _, _ = fk.solve_condensed_qp(data.P, data.C, vec.q, vec.lo_all, vec.hi_all,
+                                         b.n_u, b.n_sigma, max_iter=1, n_repair=1)
+    assert st == fk.AS_MAX_ITER and it == 1
+
+
+# ---------------------------------------------------------------------- the fused loop
+
+
+def test_block_noise_equals_scalar_draws():
+    """One block draw of the paper noise is the same stream as one draw per step."""
+    env_a, env_b = PaperLinearSystem(), PaperLinearSystem()
+    env_a.reset(seed=7)
+    env_b.reset(seed=7)
+    block = _fused._draw_noise(env_a, 50)
+    scalar = np.array([paper_noise(env_b.np_random) for _ in range(50)])
+    assert np.array_equal(block, scalar)
+    assert env_a.np_random.bit_generator.state == env_b.np_random.bit_generator.state
+
+
+@pytest.mark.parametrize("preset", ["mpcrl", "paper"])
+def test_compiled_matches_python_path(preset):
+    """θ and TD errors agree to 1e-8 over the first steps (then the chaos takes over)."""
+    steps = 50
+    hp = _agent("python", preset).run(steps)
+    ac = _agent("compiled", preset)
+    hc = ac.run(steps)
+    assert getattr(ac, "_fused_python_steps", 0) == 0
+    np.testing.assert_allclose(hc.theta, hp.theta, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(hc.td_errors, hp.td_errors, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(hc.states, hp.states, rtol=0, atol=1e-7)
+    assert np.array_equal(hc.flags & ~np.uint8(4), hp.flags & ~np.uint8(4))  # bar weak counts
+    assert ac.counters.updates == steps and ac.counters.steps == steps
+
+
+def test_same_seed_same_numbers_and_chunking():
+    """Same seed → identical runs; blocks of any size give the same run."""
+    h1 = _agent("compiled").run(300)
+    a2 = _agent("compiled")
+    h2 = a2.run(100)
+    a2.run(137, history=h2)
+    a2.run(63, history=h2)
+    for name in ("states", "actions", "costs", "td_errors", "flags", "theta"):
+        assert np.array_equal(getattr(h1, name)[:300], getattr(h2, name)[:300]), name
+
+
+def test_checkpoint_resume_exact():
+    """state_dict after a compiled block, restored in a fresh agent, continues bit for bit."""
+    a1 = _agent("compiled")
+    a1.run(120)
+    state = pickle.loads(pickle.dumps(a1.state_dict()))
+    cont = a1.run(80)
+    a2 = _agent("compiled")
+    a2.load_state_dict(state)
+    resumed = a2.run(80)
+    assert np.array_equal(cont.theta, resumed.theta)
+    assert np.array_equal(cont.td_errors, resumed.td_errors)
+    assert a1.counters == a2.counters
+
+
+def test_python_step_takes_what_the_loop_cannot(monkeypatch):
+    """A step the loop hands over (here: forced) is taken by the Python path, counted as usual."""
+    calls = []
+    real = fk.fused_q_learning
+
+    def stop_at_5(k, *args):
+        n, code = real(min(k, 5), *args)
+        return n, (fk.RUN_PYTHON_STEP if n < k else code)
+
+    monkeypatch.setattr(fk, "fused_q_learning", stop_at_5)
+    agent = _agent("compiled")
+    orig_step = agent.step
+
+    def step():
+        calls.append(agent.counters.steps)
+        return orig_step()
+
+    agent.step = step
+    hist = agent.run(12)
+    assert calls == [5, 11]
+    assert hist.n == 12 and agent.counters.steps == 12 and agent.counters.updates == 12
+    assert np.isfinite(hist.theta[:13]).all()
+
+
+def test_divergence_raises_like_python_path():
+    """A θ beyond max_abs_theta raises DivergenceError from the Python step, θ kept finite."""
+    from lqmpc.exceptions import DivergenceError
+
+    agent = _agent("compiled", max_abs_theta=1.0)
+    with pytest.raises(DivergenceError):
+        agent.run(500)
+    assert np.isfinite(agent.theta_vector).all()
+    assert np.abs(agent.theta_vector).max() <= 1.0
+
+
+def test_unsupported_configurations_name_the_argument():
+    mpc, theta = mpcrl_linear_mpc()
+    env = PaperLinearSystem(cost="mpcrl")
+    with pytest.raises(ParameterError, match="exploration"):
+        QLearning(env, mpc, theta, rules.sgd(1e-3), backend="compiled",
+                  exploration=exploration.gaussian(0.1))
+    with pytest.raises(ParameterError, match="policy_update_every"):
+        QLearning(env, mpc, theta, rules.sgd(1e-3), backend="compiled",
+                  policy_update_every=10)
+    with pytest.raises(ParameterError, match="rule"):
+        QLearning(env, mpc, theta, rules.chain(rules.sgd(1e-3), rules.clip(1.0)),
+                  backend="compiled")
+    with pytest.raises(ParameterError, match="schedule"):
+        QLearning(env, mpc, theta, rules.sgd(lambda k: 1e-3), backend="compiled")
+    with pytest.raises(ParameterError, match="form"):
+        m2, t2 = mpcrl_linear_mpc(form="sparse", solver="osqp")
+        QLearning(env, m2, t2, rules.sgd(1e-3), backend="compiled")
+    with pytest.raises(ParameterError, match="backend"):
+        QLearning(env, mpc, theta, rules.sgd(1e-3), backend="fast")
+
+
+def test_missing_numba_is_a_clear_error(monkeypatch):
+    monkeypatch.setattr(fk, "HAVE_NUMBA", False)
+    mpc, theta = mpcrl_linear_mpc()
+    with pytest.raises(MissingDependencyError, match="numba"):
+        QLearning(PaperLinearSystem(), mpc, theta, rules.sgd(1e-3), backend="compiled")
