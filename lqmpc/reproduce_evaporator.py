@@ -42,6 +42,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "the paper's 1 makes violating X2 ≥ 25 cheaper than meeting it, see "
                         "lqmpc.experiments.evaporator)")
     parser.add_argument("--learning-rate", type=float, default=d.learning_rate)
+    parser.add_argument("--step-decay", type=float, default=d.step_decay, metavar="KAPPA",
+                        help="Robbins–Monro step size α_k = α/(1 + k/KAPPA) (default 0: the "
+                        "paper's constant α)")
+    parser.add_argument("--explore-scale", type=float, default=d.explore_scale,
+                        help=f"standard deviation of the exploration e, physical units "
+                        f"(kPa, kg/min; default {d.explore_scale:g}, the paper's N(0, 1))")
     parser.add_argument("--rule", choices=RULES, default=d.rule)
     parser.add_argument("--horizon", type=int, default=d.horizon)
     parser.add_argument("--eval-steps", type=int, default=d.eval_steps)
@@ -60,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = EvaporatorConfig(
         steps=args.steps, learning_rate=args.learning_rate, rule=args.rule, w=args.w,
         horizon=args.horizon, eval_steps=args.eval_steps, eval_episodes=args.eval_episodes,
+        explore_scale=args.explore_scale, step_decay=args.step_decay,
     )
     if args.experiment == "deterministic":
         cfg = dataclasses.replace(cfg, noise_scale=0.0)

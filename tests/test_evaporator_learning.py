@@ -13,6 +13,7 @@ from lqmpc.experiments.evaporator import (
     normalised_sgd,
     reproduce_evaporator,
     run_learning,
+    step_factor,
     theta_scales,
 )
 
@@ -27,6 +28,19 @@ def test_config_validation():
         EvaporatorConfig(rule="adam")
     with pytest.raises(ParameterError):
         EvaporatorConfig(steps=0)
+    with pytest.raises(ParameterError, match="step_decay"):
+        EvaporatorConfig(step_decay=-1.0)
+    with pytest.raises(ParameterError, match="explore_scale"):
+        EvaporatorConfig(explore_scale=float("nan"))
+    with pytest.raises(ParameterError, match="epsilon"):
+        EvaporatorConfig(epsilon=1.5)
+
+
+def test_robbins_monro_factor():
+    assert step_factor(EvaporatorConfig(), 10**6) == 1.0  # κ = 0: the paper's constant α
+    cfg = EvaporatorConfig(step_decay=500.0)
+    assert step_factor(cfg, 0) == 1.0
+    assert step_factor(cfg, 1500) == pytest.approx(0.25)
 
 
 def test_scales_and_naive_guess():
@@ -108,3 +122,26 @@ def test_build_uses_the_same_weight_in_plant_and_scheme():
     parts = build(EvaporatorConfig(w=100.0, horizon=5))
     assert np.all(parts["env"].constraint_weight == 100.0)
     assert np.all(parts["mpc"].w == 100.0)
+
+
+def test_step_decay_shrinks_the_steps_and_is_reproducible():
+    # same seed → same plant, same exploration; with κ small the later steps are smaller
+    base = EvaporatorConfig(**{**SHORT.to_dict(), "steps": 12, "eval_steps": 0})
+    const = run_learning(base)["hist"]["theta"]
+    decayed = EvaporatorConfig(**{**base.to_dict(), "step_decay": 1.0})
+    rm = run_learning(decayed)["hist"]["theta"]
+    assert np.array_equal(rm, run_learning(decayed)["hist"]["theta"])
+    # the first step is α itself (factor 1), step k is scaled by 1/(1 + k)
+    assert np.allclose(rm[1], const[1])
+    assert np.abs(rm[-1] - rm[-2]).max() < np.abs(const[-1] - const[-2]).max()
+
+
+def test_cli_passes_the_learning_options():
+    import argparse
+
+    from lqmpc import reproduce_evaporator as cli
+
+    p = argparse.ArgumentParser()
+    cli.add_arguments(p)
+    a = p.parse_args(["--step-decay", "5000", "--explore-scale", "10"])
+    assert a.step_decay == 5000.0 and a.explore_scale == 10.0

@@ -117,6 +117,7 @@ __all__ = [
     "INITS",
     "RULES",
     "normalised_sgd",
+    "step_factor",
     "theta_scales",
     "build",
     "run_learning",
@@ -151,6 +152,9 @@ class EvaporatorConfig:
         See the module notes; ``"sgd"`` is the literal ``θ̃ ← θ̃ + α τ ∇Q``.
     td_scale : float
         ``τ_s`` of the normalised rule.
+    step_decay : float
+        ``κ`` of the Robbins–Monro step size ``α_k = α / (1 + k/κ)`` (``k`` the learning
+        step); 0 (default, the paper's constant ``α``) keeps ``α_k = α``.
     epsilon, explore_scale : float
         ε-greedy: probability and standard deviation (physical units) of ``e``.
     horizon, gamma : int, float
@@ -175,6 +179,7 @@ class EvaporatorConfig:
     learning_rate: float = 1e-4
     rule: str = "normalised"
     td_scale: float = 1000.0
+    step_decay: float = 0.0
     epsilon: float = 0.1
     explore_scale: float = 1.0
     horizon: int = 20
@@ -198,6 +203,14 @@ class EvaporatorConfig:
                 raise ParameterError(f"{name} must be ≥ 1")
         if self.eval_steps < 0 or self.learning_rate <= 0 or self.td_scale <= 0:
             raise ParameterError("eval_steps ≥ 0, learning_rate > 0 and td_scale > 0 needed")
+        if not (np.isfinite(self.step_decay) and self.step_decay >= 0):
+            raise ParameterError(
+                f"step_decay must be finite and ≥ 0 (0: constant α); got {self.step_decay!r}")
+        if not (np.isfinite(self.explore_scale) and self.explore_scale >= 0):
+            raise ParameterError(
+                f"explore_scale must be finite and ≥ 0; got {self.explore_scale!r}")
+        if not 0 <= self.epsilon <= 1:
+            raise ParameterError(f"epsilon must be in [0, 1]; got {self.epsilon!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dictionary (JSON-ready)."""
@@ -276,6 +289,30 @@ def _rule(config: EvaporatorConfig, theta0: NMPCTheta):
     base = (normalised_sgd(config.learning_rate, theta_scales(theta0), config.td_scale)
             if config.rule == "normalised" else _rules.sgd(config.learning_rate))
     return base
+
+
+def step_factor(config: EvaporatorConfig, k: int) -> float:
+    """Robbins–Monro factor ``α_k / α = 1 / (1 + k/κ)`` (1 when ``config.step_decay = 0``).
+
+    Parameters
+    ----------
+    config : EvaporatorConfig
+        Supplies ``κ = config.step_decay``.
+    k : int
+        Learning step (0-based).
+
+    Returns
+    -------
+    float
+        The factor applied to the rule's step at step ``k``.
+
+    Examples
+    --------
+    >>> step_factor(EvaporatorConfig(step_decay=1000.0), 3000)
+    0.25
+    """
+    kappa = float(config.step_decay)
+    return 1.0 if kappa == 0.0 else 1.0 / (1.0 + k / kappa)
 
 
 def _pd_ok(theta: NMPCTheta, floor: float) -> bool:
@@ -413,6 +450,7 @@ def run_learning(
                 c["subgradients"] += int(q.n_weakly_active > 0)
                 step, rs = rule.update(_rules.td_gradient(tau, g), state["rule_state"],
                                        state["vec"], g)
+                step = step * step_factor(config, state["k"])
                 new = state["vec"] + step
                 if not np.all(np.isfinite(new)) or np.abs(new).max() > 1e12:
                     raise DivergenceError(
