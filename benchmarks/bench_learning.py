@@ -7,6 +7,8 @@ steps from x0 = [0, 0.15]):
 
 * lqmpc (``lqmpc.learning.lstd_q_learning``), with a breakdown of where the time goes
   (QP solves vs gradient, learning rule, plant and bookkeeping);
+* lqmpc with ``backend="compiled"`` (the whole learning step in one numba loop; its JIT
+  compile/load time is reported apart and excluded from the per-step time);
 * mpcrl (optional ``bench`` extra: ``pip install mpcrl "casadi>=3.7,<3.8"``) with its default
   solver (FATROP) and with qpOASES (its fastest option), the MPC built with csnlp from the facts
   of mpcrl's own example (read for facts; no mpcrl code copied).
@@ -63,10 +65,21 @@ def env_seed(mpcrl_seed: int) -> int:
     return int(np.random.default_rng(mpcrl_seed).integers(2**32))
 
 
-def run_lqmpc(steps: int, *, profile: bool, seed: int = ENV_SEED) -> dict:
+def jit_warmup() -> float:
+    """Seconds to compile (or load from numba's cache) the compiled loop: a 2-step run."""
+    t0 = time.perf_counter()
+    mpc, theta = mpcrl_linear_mpc()
+    agent = lstd_q_learning(PaperLinearSystem(cost="mpcrl"), mpc, theta, backend="compiled")
+    agent.reset(seed=0)
+    agent.run(2)
+    return time.perf_counter() - t0
+
+
+def run_lqmpc(steps: int, *, profile: bool, seed: int = ENV_SEED,
+              backend: str = "python") -> dict:
     mpc, theta = mpcrl_linear_mpc()
     env = PaperLinearSystem(cost="mpcrl")
-    agent = lstd_q_learning(env, mpc, theta, learning_rate=5e-2)
+    agent = lstd_q_learning(env, mpc, theta, learning_rate=5e-2, backend=backend)
     timers = {}
     if profile:
         # the agent's gradient is mpc._grad_vector (grad_theta(...).flatten() without the Theta)
@@ -82,7 +95,9 @@ def run_lqmpc(steps: int, *, profile: bool, seed: int = ENV_SEED) -> dict:
     hist = agent.run(steps)
     wall = time.perf_counter() - t0
     out = {
-        "name": "lqmpc" + (" (profiled)" if profile else ""),
+        "name": "lqmpc" + (" compiled" if backend == "compiled" else "")
+        + (" (profiled)" if profile else ""),
+        "python_path_steps": int(getattr(agent, "_fused_python_steps", 0)),
         "steps": steps, "wall_s": wall, "us_per_step": 1e6 * wall / steps,
         "steps_per_s": steps / wall, "costs": hist.costs, "td": hist.td_errors,
         "failed_solves": agent.counters.failed_solves,
@@ -221,15 +236,18 @@ def quality(a: argparse.Namespace, seeds: list[int]) -> int:
     (:func:`env_seed`). Writes ``bench_learning_quality.json``.
     """
     note = None if a.no_mpcrl else _mpcrl_available()
-    names = ["lqmpc"] + ([f"mpcrl ({v.strip()})" for v in a.mpcrl_solvers.split(",")]
-                         if note is None and not a.no_mpcrl else [])
+    names = ["lqmpc", "lqmpc compiled"] + (
+        [f"mpcrl ({v.strip()})" for v in a.mpcrl_solvers.split(",")]
+        if note is None and not a.no_mpcrl else [])
     if note:
         print("skipping mpcrl:", note)
     table = {n: [] for n in names}
     for sd in seeds:
         table["lqmpc"].append(_last_mean(run_lqmpc(a.steps, profile=False,
                                                    seed=env_seed(sd))["costs"]))
-        for v in a.mpcrl_solvers.split(",") if len(names) > 1 else []:
+        table["lqmpc compiled"].append(_last_mean(run_lqmpc(
+            a.steps, profile=False, seed=env_seed(sd), backend="compiled")["costs"]))
+        for v in a.mpcrl_solvers.split(",") if len(names) > 2 else []:
             table[f"mpcrl ({v.strip()})"].append(
                 _last_mean(run_mpcrl(a.mpcrl_steps or a.steps, v.strip(), seed=sd)["costs"]))
         print(f"seed {sd}: " + ", ".join(f"{n} {table[n][-1]:.4f}" for n in names), flush=True)
@@ -241,8 +259,13 @@ def quality(a: argparse.Namespace, seeds: list[int]) -> int:
         print(f"  {n:20s} mean {st['mean']:.4f} ± {st['std']:.4f}  median {st['median']:.4f}")
     diffs = {n: (np.asarray(table["lqmpc"]) - np.asarray(v)).tolist()
              for n, v in table.items() if n != "lqmpc"}
+    diffs.update({f"compiled vs {n}": (np.asarray(table["lqmpc compiled"])
+                                       - np.asarray(v)).tolist()
+                  for n, v in table.items() if n.startswith("mpcrl")})
     for n, d in diffs.items():
-        print(f"  lqmpc − {n}: mean {np.mean(d):+.4f}, lqmpc lower on "
+        lhs = "lqmpc compiled" if n.startswith("compiled vs ") else "lqmpc"
+        rhs = n.removeprefix("compiled vs ")
+        print(f"  {lhs} − {rhs}: mean {np.mean(d):+.4f}, {lhs} lower on "
               f"{int(np.sum(np.asarray(d) < 0))}/{len(d)} seeds")
     out = {"steps": a.steps, "seeds": seeds, "env_seeds": [env_seed(s) for s in seeds],
            "stats": stats, "lqmpc_minus": diffs, "mpcrl_note": note}
@@ -269,10 +292,22 @@ def main(argv=None) -> int:
         return quality(a, [int(v) for v in a.quality_seeds.split(",")])
     msteps = a.mpcrl_steps or a.steps
     # timing: best of --repeat runs (the machine may be shared); the runs are deterministic
-    reps = [run_lqmpc(a.steps, profile=False) for _ in range(max(1, a.repeat))]
-    best = min(reps, key=lambda r: r["wall_s"])
-    best["repeats_us_per_step"] = [r["us_per_step"] for r in reps]
-    runs = [best, run_lqmpc(a.steps, profile=True)]
+    # the Python and compiled paths alternate, so that machine load hits both alike
+    jit_s = jit_warmup()
+    reps = {"python": [], "compiled": []}
+    for _ in range(max(1, a.repeat)):
+        for backend in reps:
+            reps[backend].append(run_lqmpc(a.steps, profile=False, backend=backend))
+    picked = {}
+    for backend, rr in reps.items():
+        times = [r["us_per_step"] for r in rr]
+        med = sorted(rr, key=lambda r: r["us_per_step"])[len(rr) // 2]  # the median run
+        med["repeats_us_per_step"] = times
+        med["median_us_per_step"] = float(np.median(times))
+        med["best_us_per_step"] = float(min(times))
+        picked[backend] = med
+    picked["compiled"]["jit_compile_or_load_s"] = jit_s
+    runs = [picked["python"], picked["compiled"], run_lqmpc(a.steps, profile=True)]
     note = None
     if not a.no_mpcrl:
         note = _mpcrl_available()
@@ -282,6 +317,7 @@ def main(argv=None) -> int:
         else:
             print("skipping mpcrl:", note)
     ours = runs[0]
+    comp = runs[1]
     fastest_mpcrl = min((r for r in runs if r["name"].startswith("mpcrl")),
                         key=lambda r: r["us_per_step"], default=None)
     print(f"\n{'run':24s} {'steps':>6s} {'µs/step':>10s} {'steps/s':>9s} "
@@ -290,13 +326,21 @@ def main(argv=None) -> int:
         print(f"{r['name']:24s} {r['steps']:6d} {r['us_per_step']:10.1f} "
               f"{r['steps_per_s']:9.1f} {_last_mean(r['costs']):17.4f} {r['failed_solves']:7d}")
     ratios = {}
+    ratios_compiled = {"lqmpc (python path)": ours["us_per_step"] / comp["us_per_step"]}
     for r in runs:
         if r["name"].startswith("mpcrl"):
             ratios[r["name"]] = r["us_per_step"] / ours["us_per_step"]
+            ratios_compiled[r["name"]] = r["us_per_step"] / comp["us_per_step"]
+    print(f"\nmedian of {max(1, a.repeat)} runs for lqmpc (python path "
+          f"{ours['repeats_us_per_step']}, compiled {comp['repeats_us_per_step']} µs/step); "
+          f"compiled loop: JIT compile/load {comp['jit_compile_or_load_s']:.2f} s (excluded), "
+          f"{comp['python_path_steps']} step(s) handed to the Python path")
     if ratios:
-        print("\nspeed-up of lqmpc (µs/step of mpcrl / ours):",
+        print("speed-up of lqmpc (µs/step of mpcrl / ours):",
               ", ".join(f"{k}: {v:.0f}x" for k, v in ratios.items()))
-    bd = runs[1].get("breakdown_us_per_step", {})
+    print("speed-up of lqmpc compiled (µs/step of the other / compiled):",
+          ", ".join(f"{k}: {v:.0f}x" for k, v in ratios_compiled.items()))
+    bd = runs[2].get("breakdown_us_per_step", {})
     if bd:
         print("\nwhere lqmpc's time goes (µs per step, profiled run):")
         for k, v in bd.items():
@@ -315,6 +359,9 @@ def main(argv=None) -> int:
         "speedup_vs_mpcrl": ratios,
         "speedup_vs_fastest_mpcrl": (fastest_mpcrl["us_per_step"] / ours["us_per_step"]
                                      if fastest_mpcrl else None),
+        "compiled_speedups": ratios_compiled,
+        "compiled_speedup_vs_fastest_mpcrl": (
+            fastest_mpcrl["us_per_step"] / comp["us_per_step"] if fastest_mpcrl else None),
         "lqmpc_breakdown_us_per_step": bd,
     }
     (a.out / "bench_learning.json").write_text(json.dumps(summary, indent=2, default=float))

@@ -206,12 +206,17 @@ qpOASES (its fastest option). Outputs: `bench_learning.json` (timings, ratios, b
 final θ of mpcrl), `bench_learning.csv`, `bench_learning_curves.csv` (stage cost and TD
 error per step of every run).
 
-lqmpc's timing is the best of `--repeat` (3) runs; a fourth, profiled run wraps the MPC calls,
-the plant and the rule with timers to show where the time goes.""", ""]
+lqmpc runs twice: the Python path (`backend="python"`) and the compiled path
+(`lstd_q_learning(..., backend="compiled")`: condensing, both QPs with a warm-started
+active-set solver, ∇θQ, the Newton step and the plant step in one numba loop). Each is the
+median of `--repeat` (3) alternating runs; the compiled loop's JIT compile/load time is
+reported apart, not in the per-step time. A profiled run of the Python path wraps the MPC
+calls, the plant and the rule with timers to show where its time goes.""", ""]
     if d is None:
         return "\n".join(out) + "\n" + _missing("bench_learning.py")
     runs = {r["name"]: r for r in d["runs"]}
-    names = {"lqmpc": "lqmpc (DAQP, condensed)", "mpcrl (fatrop)": "mpcrl, FATROP",
+    names = {"lqmpc": "lqmpc (DAQP, condensed)",
+             "lqmpc compiled": "lqmpc, backend=\"compiled\"", "mpcrl (fatrop)": "mpcrl, FATROP",
              "mpcrl (qpoases)": "mpcrl, qpOASES"}
     last = min(r["steps"] for r in d["runs"])
     rows = [(names.get(n, n), _us(r["us_per_step"]), f"{r['steps_per_s']:.0f}",
@@ -230,6 +235,13 @@ the plant and the rule with timers to show where the time goes.""", ""]
                 f"over the last 1000 steps is {lq:.4f} (mpcrl: {others}). Its first five "
                 "steps reproduce mpcrl's stored regression data to 5 digits "
                 "(`tests/test_examples.py`).", ""]
+    cs = d.get("compiled_speedups")
+    if cs and "lqmpc compiled" in runs:
+        c = runs["lqmpc compiled"]
+        parts = [f"{v:.0f}× faster than {names.get(k, k)}" for k, v in cs.items()]
+        out += [f"The compiled path is {', '.join(parts)}; JIT compile/load "
+                f"{c.get('jit_compile_or_load_s', float('nan')):.2f} s (once per process), "
+                f"{c.get('python_path_steps', 0)} step(s) handed to the Python path.", ""]
     bd = d.get("lqmpc_breakdown_us_per_step")
     if bd:
         label = {
