@@ -61,8 +61,7 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
     import numba
 
     from ._kernels import (
-        _assemble_condensed_nb,
-        _kkt_dense_nb,
+        _kkt_dense_nb,  # noqa: F401 - the reference check of the solver tests
         _stage0_nb,
         grad_condensed,
     )
@@ -141,13 +140,18 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
         return 2 * j
 
     @_nj
-    def _eqp(P, C, q, lo, hi, Nu, ns, fx, pos, bp, sl, nbp, U, nu_x, lam, free, kin, g, L, Y, S,
-             Ls, sidx, rhs, tmp, v):  # pragma: no cover - compiled
+    def _eqp(P, C, cend, q, lo, hi, Nu, ns, fx, pos, bp, sl, nbp, U, nu_x, lam, free, kin, g, L,
+             Y, S, Ls, sidx, rhs, tmp, v, lfree):  # pragma: no cover - compiled
         """Minimiser ``U`` of the working set's equality-constrained QP, its multipliers.
 
         Fixed inputs sit at their bound, kink rows at their breakpoint, the other rows add
         their piece's slope to the linear term. ``nu_x``: multipliers of the fixed inputs;
         ``lam``: total slopes of the kink rows. False if the working set is dependent.
+
+        ``cend[r]``: row ``r``'s inputs ``C[r, cend[r]:Nu]`` are zero (sums skip them: exact,
+        adding ``±0`` changes no sum). ``lfree``: ``lfree[0]`` is the number of free inputs
+        whose Cholesky factor ``L`` holds (``-1``: none), ``lfree[1:]`` their indices; the
+        factor is reused when the free set is the same (same numbers, no refactorisation).
         """
         nf = 0
         for i in range(Nu):
@@ -162,6 +166,7 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
             g[i] = q[i]
         for r in range(ns):
             lam[r] = 0.0
+            ce = cend[r]
             if pos[r] % 2 == 1:
                 moved = False
                 for a in range(nf):
@@ -171,7 +176,7 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
                 if not moved:
                     # no free input moves this row: its t is fixed, so is its piece
                     t = 0.0
-                    for i in range(Nu):
+                    for i in range(ce):
                         t += C[r, i] * U[i]
                     pos[r] = _piece_of(t, bp[r], nbp[r])
             if pos[r] % 2 == 1:
@@ -180,10 +185,23 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
             else:
                 s_r = sl[r, pos[r] // 2]
                 if s_r != 0.0:
-                    for i in range(Nu):
+                    for i in range(ce):
                         g[i] += s_r * C[r, i]
-        if nk > nf or not _chol(P, free, nf, L):
+        if nk > nf:
             return False, nk
+        same = lfree[0] == nf
+        if same:
+            for a in range(nf):
+                if lfree[1 + a] != free[a]:
+                    same = False
+                    break
+        if not same:
+            lfree[0] = -1
+            if not _chol(P, free, nf, L):
+                return False, nk
+            lfree[0] = nf
+            for a in range(nf):
+                lfree[1 + a] = free[a]
         # U0 = −P_FF⁻¹ (g_F + P_FX c_X)
         for a in range(nf):
             i = free[a]
@@ -272,7 +290,7 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
         return worst, kind, which
 
     @_nj
-    def _primal_worst(C, lo, hi, Nu, ns, fx, pos, bp, nbp, U):  # pragma: no cover - compiled
+    def _primal_worst(C, cend, lo, hi, Nu, ns, fx, pos, bp, nbp, U):  # pragma: no cover
         """Worst primal violation of the working set's point: ``(violation, kind, index)``."""
         umax = 0.0
         for i in range(Nu):
@@ -291,7 +309,7 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
             if pos[r] % 2 == 1 or nbp[r] == 0:
                 continue
             t = 0.0
-            for i in range(Nu):
+            for i in range(cend[r]):
                 t += C[r, i] * U[i]
             j = pos[r] // 2
             sc = 1.0 + abs(t)
@@ -306,7 +324,37 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
         return worst, kind, which
 
     @_nj
+    def _as_workspace(Nu, ns):  # pragma: no cover - compiled
+        """Work arrays of :func:`_as_solve_ws` (allocated once, reused by every solve)."""
+        lfree = np.empty(Nu + 1, np.int64)
+        lfree[0] = -1
+        return (np.zeros((ns, 2)), np.zeros((ns, 3)), np.zeros(ns, np.int64), np.zeros(Nu),
+                np.zeros(Nu), np.zeros(Nu), np.zeros(Nu), np.zeros(ns),
+                np.zeros(Nu, np.int64), np.zeros(ns, np.int64), np.zeros((Nu, Nu)),
+                np.zeros((Nu, ns)), np.zeros((ns, ns)), np.zeros((ns, ns)), np.arange(ns),
+                np.zeros(ns), np.zeros(Nu), np.zeros(Nu), lfree)
+
+    @_nj
+    def _row_ends(C, Nu, ns, cend):  # pragma: no cover - compiled
+        """``cend[r]``: one past the last nonzero input coefficient of row ``r`` of ``C``."""
+        for r in range(ns):
+            e = 0
+            for i in range(Nu):
+                if C[r, i] != 0.0:
+                    e = i + 1
+            cend[r] = e
+
+    @_nj
     def _as_solve(P, C, q, lo, hi, Nu, ns, fx, pos, max_iter, z, y, n_repair=4):  # pragma: no cover
+        """:func:`_as_solve_ws` with its own work arrays (tests, diagnostics)."""
+        cend = np.empty(ns, np.int64)
+        _row_ends(C, Nu, ns, cend)
+        return _as_solve_ws(P, C, cend, q, lo, hi, Nu, ns, fx, pos, max_iter, z, y, n_repair,
+                            _as_workspace(Nu, ns))
+
+    @_nj
+    def _as_solve_ws(P, C, cend, q, lo, hi, Nu, ns, fx, pos, max_iter, z, y, n_repair,
+                     ws):  # pragma: no cover - compiled
         """Warm-started active-set solve of the condensed QP (see the module docstring).
 
         ``fx[i]`` (−1 lower, 0 free, +1 upper) and ``pos[r]`` (even ``2j``: on piece ``j``;
@@ -315,11 +363,13 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
         point is not optimal, a primal active-set method (feasible iterates, blocking
         constraints added, wrong-signed multipliers dropped) starts from its projection.
         Fills ``z`` and ``y``; returns ``(status, iterations)``.
+
+        ``cend``: see :func:`_row_ends`; ``ws``: :func:`_as_workspace` (its cached Cholesky
+        factor must be invalidated, ``ws[-1][0] = -1``, whenever ``P`` changes).
         """
+        (bp, sl, nbp, g, U, Ucur, nu_x, lam, free, kin, L, Y, S, Ls, sidx, rhs, tmp, v,
+         lfree) = ws
         n = Nu + ns
-        bp = np.empty((ns, 2))
-        sl = np.empty((ns, 3))
-        nbp = np.empty(ns, np.int64)
         wmax = 0.0
         for r in range(ns):
             w = q[Nu + r]
@@ -338,33 +388,17 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
             elif fx[i] > 0 and not hi[i] < np.inf:
                 fx[i] = 0
         dtol = 1e-9 * (1.0 + max(qmax, wmax))
-        g = np.empty(Nu)
-        U = np.empty(Nu)
-        Ucur = np.empty(Nu)
-        nu_x = np.zeros(Nu)
-        lam = np.zeros(ns)
-        free = np.empty(Nu, np.int64)
-        kin = np.empty(ns, np.int64)
-        L = np.zeros((Nu, Nu))
-        Y = np.zeros((Nu, ns))
-        S = np.zeros((ns, ns))
-        Ls = np.zeros((ns, ns))
-        sidx = np.arange(ns)
-        rhs = np.empty(ns)
-        tmp = np.empty(Nu)
-        v = np.empty(Nu)
-        t_row = np.empty(ns)
         # ---- phase 1: the guessed working set, repaired a few times (worst violation first)
         it = 0
         feasible = False
         ok = False
         while it < n_repair:
             it += 1
-            ok, _ = _eqp(P, C, q, lo, hi, Nu, ns, fx, pos, bp, sl, nbp, U, nu_x, lam, free, kin, g,
-                         L, Y, S, Ls, sidx, rhs, tmp, v)
+            ok, _ = _eqp(P, C, cend, q, lo, hi, Nu, ns, fx, pos, bp, sl, nbp, U, nu_x, lam, free,
+                         kin, g, L, Y, S, Ls, sidx, rhs, tmp, v, lfree)
             if not ok:
                 break
-            worst, kind, which = _primal_worst(C, lo, hi, Nu, ns, fx, pos, bp, nbp, U)
+            worst, kind, which = _primal_worst(C, cend, lo, hi, Nu, ns, fx, pos, bp, nbp, U)
             if kind == 0:
                 worst, kind, which = _dual_worst(Nu, ns, fx, pos, sl, lo, hi, nu_x, lam,
                                                  dtol)
@@ -398,7 +432,7 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
                 U[i] = ui
             for r in range(ns):
                 t = 0.0
-                for i in range(Nu):
+                for i in range(cend[r]):
                     t += C[r, i] * U[i]
                 pos[r] = _piece_of(t, bp[r], nbp[r])
             for i in range(Nu):
@@ -421,8 +455,8 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
                 else:
                     pos[which] += 1
             it += 1
-            ok, _ = _eqp(P, C, q, lo, hi, Nu, ns, fx, pos, bp, sl, nbp, U, nu_x, lam, free, kin,
-                         g, L, Y, S, Ls, sidx, rhs, tmp, v)
+            ok, _ = _eqp(P, C, cend, q, lo, hi, Nu, ns, fx, pos, bp, sl, nbp, U, nu_x, lam, free,
+                         kin, g, L, Y, S, Ls, sidx, rhs, tmp, v, lfree)
             if not ok:
                 return AS_SINGULAR, it
             # step from the feasible Ucur towards U; the first blocking constraint stops it
@@ -447,12 +481,11 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
                 t = 0.0
                 dt = 0.0
                 gn = 0.0
-                for i in range(Nu):
+                for i in range(cend[r]):
                     t += C[r, i] * Ucur[i]
                     dt += C[r, i] * (U[i] - Ucur[i])
                     if fx[i] == 0:
                         gn += abs(C[r, i]) * abs(U[i] - Ucur[i])
-                t_row[r] = t
                 if abs(dt) <= 1e-12 * gn:  # numerically parallel to the step: not blocking
                     continue
                 j = pos[r] // 2
@@ -490,7 +523,7 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
             y[i] = nu_x[i]
         for r in range(ns):
             t = 0.0
-            for i in range(Nu):
+            for i in range(cend[r]):
                 t += C[r, i] * U[i]
             rl = lo[n + r]
             rh = hi[n + ns + r]
@@ -557,45 +590,369 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
             pos[r] = 2 if (lf and (hf and lo[n + r] < hi[n + n_sigma + r] or not hf)) else 0
         return pos
 
+    # ------------------------------------------------------------------ per-θ work, in place
+
+    @_nj
+    def _cond_workspace(nx, nu, N, ns):  # pragma: no cover - compiled
+        """Work arrays of :func:`_condense_into` (zero where the structure keeps them zero)."""
+        Nx, Nu = N * nx, N * nu
+        n = Nu + ns
+        m = 2 * ns
+        return (np.zeros((N + 1, nx, nx)), np.zeros((N, nx, nu)), np.zeros((Nx, Nx)),
+                np.zeros((Nx, Nu)), np.zeros((Nx, nx)), np.zeros(Nx), np.zeros((N, nx, nx)),
+                np.zeros(Nx), np.zeros((Nx, Nu)), np.zeros((Nu, Nu)), np.zeros((Nu, Nu)),
+                np.zeros(Nx), np.zeros(Nx), np.zeros(Nu), np.zeros((Nu, nx)), np.zeros(nx),
+                np.zeros((nx, nx)), np.zeros((n, n)), np.zeros((n, nx)), np.zeros(n),
+                np.zeros((m, n)), np.zeros(ns, np.int64), np.zeros((n + m, nx)),
+                np.zeros(n + m), np.zeros(n + m), np.zeros(n + m, np.bool_),
+                np.zeros(n + m, np.bool_), np.zeros(nx), np.zeros((nx, nx)))
+
+    @_nj
+    def _condense_into(A, B, b, H_l, h_l, f, H_Vf, h_Vf, g, df, x_lb, dx_lb, x_ub, dx_ub,
+                       rows_x, row_state, w_lin, w_quad, lb_t, ub_t, h_lam, H_lam, consts, ws,
+                       Lc):  # pragma: no cover - compiled
+        """``_kernels._assemble_condensed_nb`` into the work arrays ``ws``: same numbers.
+
+        Every sum is the one of ``_condense_nb``/``_assemble_condensed_nb`` in the same order,
+        with the terms the block-triangular structure makes exactly zero left out (adding
+        ``±0`` to a finite sum changes nothing), so the QP is bitwise the same. ``Lc``
+        receives the Cholesky factor of ``Puu`` (that kernel's condition check). Returns
+        ``(c0, cond)``; the arrays are in ``ws`` (see :func:`_cond_workspace`) and ``cend``
+        (``ws[21]``) gives the rows' nonzero input ranges (:func:`_row_ends`).
+        """
+        (Apow, AkB, M, Gam, Phi, cvec, Qb, qx, QG, Puu, GS, Qc, wv, q_u, Qs_u, csx, Cssx, P,
+         Qs, q0, C, cend, LS_all, lo0, hi0, eqV, eqQ, cs, Css_half) = ws
+        N = df.size
+        nx = B.shape[0]
+        nu = B.shape[1]
+        Nx = N * nx
+        Nu = N * nu
+        for i in range(nx):
+            for j in range(nx):
+                Apow[0, i, j] = 1.0 if i == j else 0.0
+        for k in range(1, N + 1):
+            for i in range(nx):
+                for j in range(nx):
+                    acc = 0.0
+                    for mm in range(nx):
+                        acc += A[i, mm] * Apow[k - 1, mm, j]
+                    Apow[k, i, j] = acc
+        for k in range(N):
+            for i in range(nx):
+                for j in range(nu):
+                    acc = 0.0
+                    for mm in range(nx):
+                        acc += Apow[k, i, mm] * B[mm, j]
+                    AkB[k, i, j] = acc
+        for k in range(N):  # the blocks above the diagonal stay zero
+            for jb in range(k + 1):
+                for i in range(nx):
+                    for j in range(nx):
+                        M[k * nx + i, jb * nx + j] = Apow[k - jb, i, j]
+                    for j in range(nu):
+                        Gam[k * nx + i, jb * nu + j] = AkB[k - jb, i, j]
+        for k in range(N):
+            for i in range(nx):
+                for j in range(nx):
+                    Phi[k * nx + i, j] = Apow[k + 1, i, j]
+        for i in range(nx):
+            cvec[i] = b[i]
+        for k in range(1, N):
+            for i in range(nx):
+                acc = b[i]
+                for mm in range(nx):
+                    acc += A[i, mm] * cvec[(k - 1) * nx + mm]
+                cvec[k * nx + i] = acc
+        for k in range(N - 1):
+            for i in range(nx):
+                for j in range(nx):
+                    Qb[k, i, j] = g[k + 1] * H_l[i, j]
+                qx[k * nx + i] = g[k + 1] * h_l[i] + df[k + 1] * f[i]
+        for i in range(nx):
+            for j in range(nx):
+                Qb[N - 1, i, j] = g[N] * H_Vf[i, j]
+            qx[(N - 1) * nx + i] = g[N] * h_Vf[i]
+        # QG_k = Qb_k Gam_k: zero right of the inputs u_0..u_k
+        for k in range(N):
+            for i in range(nx):
+                for c in range((k + 1) * nu):
+                    acc = 0.0
+                    for mm in range(nx):
+                        acc += Qb[k, i, mm] * Gam[k * nx + mm, c]
+                    QG[k * nx + i, c] = acc
+        # Puu = Gamᵀ QG: the rows t of stages before u_c's contribute zero
+        for r in range(Nu):
+            for c in range(r, Nu):
+                acc = 0.0
+                for t in range((c // nu) * nx, Nx):
+                    acc += Gam[t, r] * QG[t, c]
+                Puu[r, c] = acc
+        for k in range(1, N):
+            for r in range(k * nu):  # Gam_{k-1}'s columns of u_k.. are zero
+                for j in range(nu):
+                    acc = 0.0
+                    for mm in range(nx):
+                        acc += Gam[(k - 1) * nx + mm, r] * H_l[mm, nx + j]
+                    GS[r, k * nu + j] = g[k] * acc
+        for r in range(Nu):
+            for c in range(r, Nu):
+                val = Puu[r, c] + GS[r, c] + GS[c, r]
+                Puu[r, c] = val
+                Puu[c, r] = val
+        for k in range(N):
+            for i in range(nu):
+                for j in range(nu):
+                    Puu[k * nu + i, k * nu + j] += g[k] * H_l[nx + i, nx + j]
+        for k in range(N):
+            for i in range(nx):
+                acc = 0.0
+                for mm in range(nx):
+                    acc += Qb[k, i, mm] * cvec[k * nx + mm]
+                Qc[k * nx + i] = acc
+        for t in range(Nx):
+            wv[t] = Qc[t] + qx[t]
+        for c in range(Nu):
+            acc = 0.0
+            for t in range((c // nu) * nx, Nx):
+                acc += Gam[t, c] * wv[t]
+            q_u[c] = acc
+        for k in range(N):
+            for j in range(nu):
+                q_u[k * nu + j] += g[k] * h_l[nx + j] + df[k] * f[nx + j]
+        for k in range(1, N):
+            for j in range(nu):
+                acc = 0.0
+                for mm in range(nx):
+                    acc += H_l[mm, nx + j] * cvec[(k - 1) * nx + mm]
+                q_u[k * nu + j] += g[k] * acc
+        for c in range(Nu):
+            for j in range(nx):
+                acc = 0.0
+                for t in range((c // nu) * nx, Nx):
+                    acc += QG[t, c] * Phi[t, j]
+                Qs_u[c, j] = acc
+        for k in range(1, N):
+            for jj in range(nu):
+                for j in range(nx):
+                    acc = 0.0
+                    for mm in range(nx):
+                        acc += H_l[mm, nx + jj] * Phi[(k - 1) * nx + mm, j]
+                    Qs_u[k * nu + jj, j] += g[k] * acc
+        for jj in range(nu):
+            for j in range(nx):
+                Qs_u[jj, j] += H_l[j, nx + jj]
+        c0x = 0.0
+        for t in range(Nx):
+            c0x += 0.5 * cvec[t] * Qc[t] + qx[t] * cvec[t]
+        for j in range(nx):
+            acc = 0.0
+            for t in range(Nx):
+                acc += Phi[t, j] * wv[t]
+            csx[j] = acc
+        for i in range(nx):
+            for j in range(nx):
+                Cssx[i, j] = 0.0
+        for k in range(N):
+            for i in range(nx):
+                for j in range(nx):
+                    acc = 0.0
+                    for mm in range(nx):
+                        for l2 in range(nx):
+                            acc += Phi[k * nx + mm, i] * Qb[k, mm, l2] * Phi[k * nx + l2, j]
+                    Cssx[i, j] += acc
+        # ---- the condensed QP (as _assemble_condensed_nb)
+        ns = rows_x.size
+        n = Nu + ns
+        m = 2 * ns
+        for i in range(Nu):
+            for j in range(Nu):
+                P[i, j] = Puu[i, j]
+        if consts[4] != 0.0:
+            for i in range(ns):
+                P[Nu + i, Nu + i] = w_quad[i]
+        for i in range(Nu):
+            for j in range(nx):
+                Qs[i, j] = Qs_u[i, j]
+        for i in range(Nu):
+            q0[i] = q_u[i]
+        for i in range(ns):
+            q0[Nu + i] = w_lin[i]
+        for r in range(ns):
+            t = rows_x[r]
+            C[r, Nu + r] = 1.0
+            C[ns + r, Nu + r] = -1.0
+            e = 0
+            for j in range(Nu):
+                v = Gam[t, j]
+                C[r, j] = v
+                C[ns + r, j] = v
+                if v != 0.0:
+                    e = j + 1
+            cend[r] = e
+            st = row_state[r]
+            lo0[n + r] = (x_lb[st] + dx_lb[st]) - cvec[t]
+            lo0[n + ns + r] = -np.inf
+            hi0[n + r] = np.inf
+            hi0[n + ns + r] = (x_ub[st] + dx_ub[st]) - cvec[t]
+            for j in range(nx):
+                LS_all[n + r, j] = -Phi[t, j]
+                LS_all[n + ns + r, j] = -Phi[t, j]
+        for i in range(n):
+            lo0[i] = lb_t[i]
+            hi0[i] = ub_t[i]
+        for i in range(n + m):
+            eqV[i] = lo0[i] == hi0[i]
+            eqQ[i] = eqV[i]
+        for i in range(nu):
+            eqQ[i] = True
+        c0 = consts[0] + consts[1] + consts[2] * consts[5] + consts[6] * consts[3]
+        c0 += c0x
+        for i in range(nx):
+            cs[i] = (h_lam[i] + h_l[i] + df[0] * f[i]) + csx[i]
+            for j in range(nx):
+                Css_half[i, j] = 0.5 * ((H_lam[i, j] + H_l[i, j]) + Cssx[i, j])
+        dmin = np.inf
+        dmax = 0.0
+        cond = 0.0
+        for j in range(Nu):
+            acc = Puu[j, j]
+            for k in range(j):
+                acc -= Lc[j, k] * Lc[j, k]
+            if not acc > 0.0:
+                cond = np.inf
+                break
+            d = np.sqrt(acc)
+            Lc[j, j] = d
+            dmin = min(dmin, d)
+            dmax = max(dmax, d)
+            for i in range(j + 1, Nu):
+                acc = Puu[i, j]
+                for k in range(j):
+                    acc -= Lc[i, k] * Lc[j, k]
+                Lc[i, j] = acc / d
+        if cond == 0.0:
+            cond = (dmax / dmin) ** 2
+        return c0, cond
+
+    @_nj
+    def _kkt_fused(P, C, cend, q, lo, hi, eq, z, y, Nu, ns, tol, stat):  # pragma: no cover
+        """``_kernels._kkt_dense_nb`` for the condensed QP's structure: the same numbers.
+
+        ``P`` is zero outside its input block and its slack diagonal, row ``r`` of ``C`` is
+        zero outside its inputs ``:cend[r mod ns]`` and its slack column; the exact zeros
+        are left out of the sums (which change no sum), the order of the others is kept.
+        """
+        n = Nu + ns
+        m = 2 * ns
+        nb = n
+        quad = 0.0
+        for i in range(n):
+            acc = 0.0
+            if i < Nu:
+                for j in range(Nu):
+                    acc += P[i, j] * z[j]
+            else:
+                acc += P[i, i] * z[i]
+            quad += z[i] * (0.5 * acc + q[i])
+            stat[i] = acc + q[i]
+        for i in range(nb):
+            stat[i] += y[i]
+        ymax = 0.0
+        for i in range(nb + m):
+            a = abs(y[i])
+            if a > ymax:
+                ymax = a
+        qmax = 0.0
+        zmax = 0.0
+        for i in range(n):
+            if abs(q[i]) > qmax:
+                qmax = abs(q[i])
+            if abs(z[i]) > zmax:
+                zmax = abs(z[i])
+        scale = 1.0 + max(qmax, ymax)
+        thr_y = 1e3 * tol * (1.0 + ymax)
+        rprim = 0.0
+        comp = 0.0
+        nweak = 0
+        for i in range(nb + m):
+            if i < nb:
+                v = z[i]
+            else:
+                r = i - nb
+                rr = r % ns
+                ce = cend[rr]
+                sc = Nu + rr
+                v = 0.0
+                for j in range(ce):
+                    v += C[r, j] * z[j]
+                v += C[r, sc] * z[sc]
+                yr = y[i]
+                if yr != 0.0:
+                    for j in range(ce):
+                        stat[j] += C[r, j] * yr
+                    stat[sc] += C[r, sc] * yr
+            dl = min(v - lo[i], 1e6)
+            dh = min(hi[i] - v, 1e6)
+            if -dl > rprim:
+                rprim = -dl
+            if -dh > rprim:
+                rprim = -dh
+            yi = y[i]
+            if yi < 0.0:
+                c = -yi * dl
+            else:
+                c = yi * dh
+            if c > comp:
+                comp = c
+            if (not eq[i]) and abs(yi) <= thr_y and min(dl, dh) <= 1e3 * tol * (1.0 + abs(v)):
+                nweak += 1
+        smax = 0.0
+        for i in range(n):
+            if abs(stat[i]) > smax:
+                smax = abs(stat[i])
+        res = max(smax / scale, rprim / (1.0 + zmax), comp / scale)
+        return res, nweak, quad
+
+    @_nj
+    def _fields_into(full, offs, nx, nu, H_lam, h_lam, H_l, h_l, f, H_Vf, h_Vf, A, B, b, x_lb,
+                     x_ub):  # pragma: no cover - compiled
+        """Copy the θ fields of the canonical full flat vector into the given arrays."""
+        nz = nx + nu
+        for i in range(nx):
+            h_lam[i] = full[offs[2] + i]
+            h_Vf[i] = full[offs[9] + i]
+            b[i] = full[offs[13] + i]
+            x_lb[i] = full[offs[14] + i]
+            x_ub[i] = full[offs[15] + i]
+            for j in range(nx):
+                H_lam[i, j] = full[offs[1] + i * nx + j]
+                H_Vf[i, j] = full[offs[8] + i * nx + j]
+                A[i, j] = full[offs[11] + i * nx + j]
+            for j in range(nu):
+                B[i, j] = full[offs[12] + i * nu + j]
+        for i in range(nz):
+            h_l[i] = full[offs[5] + i]
+            f[i] = full[offs[7] + i]
+            for j in range(nz):
+                H_l[i, j] = full[offs[4] + i * nz + j]
+
     # ------------------------------------------------------------------ the fused loop
 
     @_nj
-    def _fields(full, offs, nx, nu):  # pragma: no cover - compiled
-        """Return the θ fields (contiguous copies) of the canonical full flat vector."""
-        nz = nx + nu
+    def _solve_mpc(P, C, cend, q0, Qs, LS_all, lo0, hi0, eq, c0, cs, Css_half, s, a, is_q, Nu, ns,
+                   nu, fx, pos, tol, z, y, q, lo, hi, stat, ws):  # pragma: no cover - compiled
+        """Vθ(s) or Qθ(s, a) of the assembled QP: ``(ok, quad + const, n_weak, iterations)``.
 
-        def take(k, shape0, shape1):
-            return full[offs[k] : offs[k + 1]].copy().reshape((shape0, shape1))
-
-        H_lam = take(1, nx, nx)
-        h_lam = full[offs[2] : offs[3]].copy()
-        H_l = take(4, nz, nz)
-        h_l = full[offs[5] : offs[6]].copy()
-        f = full[offs[7] : offs[8]].copy()
-        H_Vf = take(8, nx, nx)
-        h_Vf = full[offs[9] : offs[10]].copy()
-        A = take(11, nx, nx)
-        B = take(12, nx, nu)
-        b = full[offs[13] : offs[14]].copy()
-        x_lb = full[offs[14] : offs[15]].copy()
-        x_ub = full[offs[15] : offs[16]].copy()
-        return H_lam, h_lam, H_l, h_l, f, H_Vf, h_Vf, A, B, b, x_lb, x_ub
-
-    @_nj
-    def _solve_mpc(P, C, q0, Qs, LS_all, lo0, hi0, eq, c0, cs, Css_half, s, a, is_q, Nu, ns,
-                   nu, fx, pos, tol, z, y):  # pragma: no cover - compiled
-        """Vθ(s) or Qθ(s, a) of the assembled QP: ``(ok, quad + const, n_weak)``."""
+        ``q``, ``lo``, ``hi``, ``stat``: work vectors; ``ws``: :func:`_as_workspace`.
+        """
         n = Nu + ns
         ntot = n + 2 * ns
         nx = s.size
-        q = np.empty(n)
         for i in range(n):
             acc = q0[i]
             for j in range(nx):
                 acc += Qs[i, j] * s[j]
             q[i] = acc
-        lo = np.empty(ntot)
-        hi = np.empty(ntot)
         for i in range(ntot):
             sh = 0.0
             for j in range(nx):
@@ -612,33 +969,45 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
             for j in range(nx):
                 acc += Css_half[i, j] * s[j]
             const += s[i] * acc
-        st, _ = _as_solve(P, C, q, lo, hi, Nu, ns, fx, pos, 3 * n + 10, z, y)
+        st, it = _as_solve_ws(P, C, cend, q, lo, hi, Nu, ns, fx, pos, 3 * n + 10, z, y, 4, ws)
         if st != AS_OPTIMAL:
-            return False, np.nan, 0
-        res, nweak, quad = _kkt_dense_nb(P, C, q, lo, hi, eq, z, y, n, tol)
+            return False, np.nan, 0, it
+        res, nweak, quad = _kkt_fused(P, C, cend, q, lo, hi, eq, z, y, Nu, ns, tol, stat)
         if not res <= 100.0 * tol:
-            return False, np.nan, 0
-        return True, quad + const, nweak
+            return False, np.nan, 0, it
+        return True, quad + const, nweak, it
+
+    @_nj
+    def _chol_shift(H, tau, n, L):  # pragma: no cover - compiled
+        """Lower Cholesky factor of ``H + τI`` into ``L`` (as :func:`_chol` of the sum)."""
+        for j in range(n):
+            acc = H[j, j] + tau
+            for k in range(j):
+                acc -= L[j, k] * L[j, k]
+            if not acc > 0.0:
+                return False
+            d = np.sqrt(acc)
+            L[j, j] = d
+            for i in range(j + 1, n):
+                acc = H[i, j]
+                for k in range(j):
+                    acc -= L[i, k] * L[j, k]
+                L[i, j] = acc / d
+        return True
 
     @_nj
     def _reg_chol(H, beta, growth, L):  # pragma: no cover - compiled
-        """:func:`lqmpc.learning.rules.regularised_cholesky` (same shift sequence)."""
+        """:func:`lqmpc.learning.rules.regularised_cholesky` (same shift sequence).
+
+        Only the lower triangle of ``L`` is written (and read by :func:`_fwd`/:func:`_bwd`).
+        """
         n = H.shape[0]
         dmin = np.inf
         for i in range(n):
             dmin = min(dmin, H[i, i])
         tau = 0.0 if dmin > 0 else -dmin + beta
-        M = np.empty((n, n))
-        idx = np.arange(n)
         for _ in range(1000):
-            for i in range(n):
-                for j in range(n):
-                    M[i, j] = H[i, j]
-                M[i, i] += tau
-            for i in range(n):
-                for j in range(n):
-                    L[i, j] = 0.0
-            if _chol(M, idx, n, L):
+            if _chol_shift(H, tau, n, L):
                 return True, tau
             tau = max(growth * tau, beta)
         return False, tau
@@ -658,6 +1027,39 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
         ntot = n + 2 * ns
         full = fixed_full.copy()
         consts = consts_t.copy()
+        N = gpow.size - 1
+        nz = nx + nu
+        # work arrays, allocated once per block
+        cws = _cond_workspace(nx, nu, N, ns)
+        (_, _, M, Gam, Phi, cvec, _, _, _, _, _, _, _, _, _, _, _, P, Qs, q0, C, cend, LS_all,
+         lo0, hi0, eqV, eqQ, cs, Css_half) = cws
+        wsQ = _as_workspace(Nu, ns)
+        wsV = _as_workspace(Nu, ns)
+        LV = wsV[10]
+        lfV = wsV[18]
+        lfQ = wsQ[18]
+        qw = np.empty(n)
+        low = np.empty(ntot)
+        hiw = np.empty(ntot)
+        statw = np.empty(n)
+        H_lam = np.empty((nx, nx))
+        h_lam = np.empty(nx)
+        H_l = np.empty((nz, nz))
+        h_l = np.empty(nz)
+        f = np.empty(nz)
+        H_Vf = np.empty((nx, nx))
+        h_Vf = np.empty(nx)
+        A = np.empty((nx, nx))
+        B = np.empty((nx, nu))
+        b = np.empty(nx)
+        x_lb = np.empty(nx)
+        x_ub = np.empty(nx)
+        lo_x0 = np.empty(nx)
+        hi_x0 = np.empty(nx)
+        upd = np.empty(nl)
+        H = np.empty((nl, nl))
+        new_vec = np.empty(nl)
+        c0 = 0.0
         zq = np.zeros(n)
         yq = np.zeros(ntot)
         zv = np.zeros(n)
@@ -682,21 +1084,29 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
                 for i in range(full.size):
                     if src1[i] >= 0:
                         full[i] = 0.5 * (vec[src1[i]] + vec[src2[i]])
-                (H_lam, h_lam, H_l, h_l, f, H_Vf, h_Vf, A, B, b, x_lb,
-                 x_ub) = _fields(full, offs, nx, nu)
+                _fields_into(full, offs, nx, nu, H_lam, h_lam, H_l, h_l, f, H_Vf, h_Vf, A, B,
+                             b, x_lb, x_ub)
                 consts[0] = full[offs[0]]
                 consts[1] = full[offs[3]]
                 consts[2] = full[offs[6]]
                 consts[3] = full[offs[10]]
-                (M, Gam, Phi, cvec, Puu, P, C, q0, Qs, l0, u0, Ls, lb, ub, c0, cs, Css,
-                 LS_all, lo0, hi0, eqV, eqQ, Css_half, cond) = _assemble_condensed_nb(
+                # Puu's Cholesky factor (the condition check) is the V solve's factor while
+                # all inputs are free: the same numbers as _chol would compute
+                lfV[0] = -1
+                lfQ[0] = -1
+                c0, cond = _condense_into(
                     A, B, b, H_l, h_l, f, H_Vf, h_Vf, gpow, disc_f, x_lb_nom, x_lb,
                     x_ub_nom, x_ub, rows_x, row_state, w_lin, w_quad, lb_t, ub_t, h_lam,
-                    H_lam, consts)
+                    H_lam, consts, cws, LV)
+                counts[6] += 1
                 if not cond < 1e15:
                     return k, RUN_PYTHON_STEP  # Python raises DivergenceError
-                lo_x0 = x_lb_nom + x_lb
-                hi_x0 = x_ub_nom + x_ub
+                lfV[0] = Nu
+                for i in range(Nu):
+                    lfV[1 + i] = i
+                for i in range(nx):
+                    lo_x0[i] = x_lb_nom[i] + x_lb[i]
+                    hi_x0[i] = x_ub_nom[i] + x_ub[i]
                 dirty = False
             # ---- plant step (LinearSystemEnv.step with a quadratic stage cost)
             for i in range(nu):
@@ -733,14 +1143,16 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
                 fq[i] = fv[i]
             for r in range(ns):
                 pq[r] = pv[r]
-            ok_q, quad_q, weak_q = _solve_mpc(P, C, q0, Qs, LS_all, lo0, hi0, eqQ, c0, cs,
-                                              Css_half, s, a, True, Nu, ns, nu, fq, pq, tol,
-                                              zq, yq)
+            ok_q, quad_q, weak_q, it_q = _solve_mpc(
+                P, C, cend, q0, Qs, LS_all, lo0, hi0, eqQ, c0, cs, Css_half, s, a, True, Nu,
+                ns, nu, fq, pq, tol, zq, yq, qw, low, hiw, statw, wsQ)
+            counts[4] += it_q
             if not ok_q:
                 return k, RUN_PYTHON_STEP
-            ok_v, quad_v, weak_v = _solve_mpc(P, C, q0, Qs, LS_all, lo0, hi0, eqV, c0, cs,
-                                              Css_half, s_next, a, False, Nu, ns, nu, fv, pv,
-                                              tol, zv, yv)
+            ok_v, quad_v, weak_v, it_v = _solve_mpc(
+                P, C, cend, q0, Qs, LS_all, lo0, hi0, eqV, c0, cs, Css_half, s_next, a, False,
+                Nu, ns, nu, fv, pv, tol, zv, yv, qw, low, hiw, statw, wsV)
+            counts[5] += it_v
             if not ok_v:
                 return k, RUN_PYTHON_STEP
             if constrain_x0:
@@ -763,7 +1175,6 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
                 flags |= 8  # FLAG_SKIPPED
             elif weak_q > 0:
                 flags |= 4  # FLAG_SUBGRADIENT
-            new_vec = vec
             if have_g:
                 grad_condensed(s, zq[:Nu], Phi, Gam, cvec, M, no_gain, yq[n:], row_stage,
                                row_state, ns, mlq, muq, H_l, h_l, f, H_Vf, h_Vf, gpow,
@@ -774,11 +1185,23 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
                     if not np.isfinite(g[i]):
                         finite = False
                 if finite:
-                    upd = np.empty(nl)
                     for i in range(nl):
                         upd[i] = -tau * g[i]
-                    if rule_kind == 1:  # newton
-                        H = np.empty((nl, nl))
+                    gg = 0.0
+                    if rule_kind == 1 and averaging == 0.0 and beta > 0.0 and nl >= 2:
+                        for i in range(nl):
+                            gg += g[i] * g[i]
+                    if rule_kind == 1 and gg > 0.0 and gg <= 1e8 * beta:
+                        # H = ggᵀ, rank one with n ≥ 2: regularised_cholesky tries τ = 0 only
+                        # if every g_i ≠ 0, and H is then singular, so its shift is β; H + βI
+                        # is well conditioned here (‖g‖²/β ≤ 1e8: its Cholesky cannot fail),
+                        # and the step is (ggᵀ + βI)⁻¹u = u / (‖g‖² + β) for u ∥ g
+                        # (Sherman–Morrison; the formula of rules.newton's docstring)
+                        shift = beta
+                        den = gg + beta
+                        for i in range(nl):
+                            upd[i] = upd[i] / den
+                    elif rule_kind == 1:  # newton, general Hessian
                         for i in range(nl):
                             for j in range(nl):
                                 H[i, j] = g[i] * g[j]
@@ -799,7 +1222,6 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
                             return k, RUN_PYTHON_STEP
                         _fwd(Lr, nl, upd)
                         _bwd(Lr, nl, upd)
-                    new_vec = np.empty(nl)
                     big = 0.0
                     for i in range(nl):
                         new_vec[i] = vec[i] + (-lr * upd[i])

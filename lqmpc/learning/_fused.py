@@ -19,6 +19,7 @@ own solver, fallbacks, counters and exceptions. The loop then continues compiled
 from __future__ import annotations
 
 import inspect
+import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -223,6 +224,17 @@ def _plan_array(agent: QLearning) -> Array:
     return np.array(plan, dtype=float).ravel()
 
 
+def fused_stats() -> dict[str, float]:
+    """Zeroed counters of the compiled loop (``QLearning._fused_stats``; diagnostics only).
+
+    ``compiled_steps``: steps taken by the loop; ``q_iterations``/``v_iterations``: active-set
+    iterations of the Qθ/Vθ solves (including solves that were handed over); ``condensings``:
+    per-θ QP assemblies; ``kernel_s``: wall time inside the loop (``perf_counter``).
+    """
+    return {"compiled_steps": 0, "q_iterations": 0, "v_iterations": 0, "condensings": 0,
+            "kernel_s": 0.0}
+
+
 def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> None:
     """Take ``steps`` steps of ``agent`` with the compiled loop, recording into ``history``.
 
@@ -240,6 +252,8 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
     b = agent.mpc.builder
     if agent._fused_warm is None:
         agent._fused_warm = FusedWarmStart.cold(b.n_u, b.n_sigma)
+    if getattr(agent, "_fused_stats", None) is None:
+        agent._fused_stats = fused_stats()
     env = agent.env
     nx, nu = agent.mpc.nx, agent.mpc.nu
     nl = agent.theta.n_learnable
@@ -258,17 +272,19 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
             plan = _plan_array(agent)
             count, shift, Hbar = _rule_arrays(agent, nl)
             w = agent._fused_warm.copy()
-            counts = np.zeros(4, np.int64)
+            counts = np.zeros(8, np.int64)
             out_s = np.empty((k, nx))
             out_a = np.empty((k, nu))
             out_L = np.empty(k)
             out_td = np.empty(k)
             out_flags = np.empty(k, np.uint8)
             out_theta = np.empty((k, nl))
+            t0 = time.perf_counter()
             n, _code = _fk.fused_q_learning(
                 k, st["iconf"], st["fconf"], s, act, vec, plan, count, shift, Hbar, w.fx_v,
                 w.pos_v, w.fx_q, w.pos_q, counts, *st["env"], noise, *st["mpc"],
                 *st["theta"], out_s, out_a, out_L, out_td, out_flags, out_theta)
+            t_kernel = time.perf_counter() - t0
             n = int(n)
             if n < k:  # the noise of the untaken steps goes back to the generator
                 env.np_random.bit_generator.state = rng_state
@@ -293,6 +309,12 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
                 c["skipped_updates"] += int(counts[1])
                 c["subgradients"] += int(counts[2])
                 c["steps"] += int(counts[3])
+                fs = agent._fused_stats
+                fs["compiled_steps"] += n
+                fs["q_iterations"] += int(counts[4])
+                fs["v_iterations"] += int(counts[5])
+                fs["condensings"] += int(counts[6])
+                fs["kernel_s"] += t_kernel
                 env._x = s.copy()
                 env._steps += n
                 if hasattr(history, "extend"):
