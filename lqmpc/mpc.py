@@ -828,51 +828,56 @@ class LinearMPC:
             if name in th.learnable:
                 col_idx.extend(range(start, start + n))
             start += n
-        Dl = D[:, col_idx]
-        dP, dC = Dl[offs[0]:offs[1]], Dl[offs[1]:offs[2]]
-        dq0, dQs = Dl[offs[2]:offs[3]], Dl[offs[3]:offs[4]]
-        dl0, du0, dLs = Dl[offs[4]:offs[5]], Dl[offs[5]:offs[6]], Dl[offs[6]:offs[7]]
-        n, nb, m = sb.n, sb.n_bounded, sb.m
-        nth = Dl.shape[1]
-        nx = self.nx
-        Pr, Pc = mp["P_rc"]
-        Cr, Cc = mp["C_rc"]
-        yg = y[nb:]
-        # d(stationarity)/dθ = d(P) z (symmetric, stored upper) + dq + dCᵀ y_g
-        J = np.zeros((n, nth))
-        np.add.at(J, Pr, z[Pc, None] * dP)
-        off = Pr != Pc
-        np.add.at(J, Pc[off], z[Pr[off], None] * dP[off])
-        J += dq0 + np.einsum("inj,n->ij", dQs.reshape(n, nx, nth), sol.s)
-        np.add.at(J, Cc, yg[Cr, None] * dC)
-        # active set
-        act_b, act_g, _ = _active_sets(vec, data, sb, z, y, self.tol)
-        # d(primal residual)/dθ for active general rows: dC z − d(bound)
-        Jg = np.zeros((m, nth))
-        np.add.at(Jg, Cr, z[Cc, None] * dC)
-        dbound_lo = dl0 + np.einsum("inj,n->ij", dLs.reshape(m, nx, nth), sol.s)
-        dbound_hi = du0 + np.einsum("inj,n->ij", dLs.reshape(m, nx, nth), sol.s)
-        lower = yg < 0
-        eqrow = vec.l == vec.u
-        dbound = np.where((lower & ~eqrow)[:, None], dbound_lo, dbound_hi)
-        Jg -= dbound
-        # KKT on the active set
-        Pfull = data.P + sp.triu(data.P, 1).T
-        Ib = sp.eye(nb, n, format="csr")
-        rows_b = np.flatnonzero(act_b)
-        rows_g = np.flatnonzero(act_g)
-        Ca = sp.vstack([Ib[rows_b], sp.csr_matrix(data.C)[rows_g]], format="csc")
-        K = sp.bmat([[Pfull, Ca.T], [Ca, None]], format="csc")
-        rhs = np.vstack([J, np.zeros((rows_b.size, nth)), Jg[rows_g]])
-        try:
-            lu = spla.splu(K)
-            sol_kkt = lu.solve(-rhs)
-        except RuntimeError as exc:
-            raise DifferentiationError(
-                "the KKT matrix on the active set is singular (LICQ or second-order "
-                "sufficient conditions fail); ∇θπθ is not defined here"
-            ) from exc
-        return sol_kkt[:n].T  # (nth, n): u0 occupies the first nu columns
+        return _kkt_sensitivity(sb, data, vec, z, y, sol.s, D[:, col_idx], offs, self.tol,
+                                P_rc=mp["P_rc"], C_rc=mp["C_rc"])
+
+
+def _kkt_sensitivity(sb, data, vec, z, y, s, Dl, offs, tol, *, P_rc=None, C_rc=None) -> Array:
+    """``dz/dθ`` of a sparse-form QP solution by the KKT system on its active set.
+
+    ``Dl`` is the data Jacobian along the learnable coordinates, its rows the numbers of
+    ``P.data, C.data, q0, Qs, l0, u0, Ls`` (split at ``offs``); ``P_rc``, ``C_rc`` the (row,
+    column) of the stored entries of ``P`` (upper triangle) and ``C`` (computed if omitted).
+    Returns shape ``(n_learnable, n)``; ``u0`` occupies the first ``nu`` columns.
+    """
+    dP, dC = Dl[offs[0]:offs[1]], Dl[offs[1]:offs[2]]
+    dq0, dQs = Dl[offs[2]:offs[3]], Dl[offs[3]:offs[4]]
+    dl0, du0, dLs = Dl[offs[4]:offs[5]], Dl[offs[5]:offs[6]], Dl[offs[6]:offs[7]]
+    n, nb, m, nx = sb.n, sb.n_bounded, sb.m, s.size
+    nth = Dl.shape[1]
+    Pr, Pc = _csc_rowcol(data.P) if P_rc is None else P_rc
+    Cr, Cc = _csc_rowcol(data.C) if C_rc is None else C_rc
+    yg = y[nb:]
+    # d(stationarity)/dθ = dP z (P stores the upper triangle) + dq + dCᵀ y_g
+    J = np.zeros((n, nth))
+    np.add.at(J, Pr, z[Pc, None] * dP)
+    off = Pr != Pc
+    np.add.at(J, Pc[off], z[Pr[off], None] * dP[off])
+    J += dq0 + np.einsum("inj,n->ij", dQs.reshape(n, nx, nth), s)
+    np.add.at(J, Cc, yg[Cr, None] * dC)
+    act_b, act_g, _ = _active_sets(vec, data, sb, z, y, tol)
+    # d(primal residual)/dθ of the active rows: dC z − d(bound)
+    Jg = np.zeros((m, nth))
+    np.add.at(Jg, Cr, z[Cc, None] * dC)
+    dLs_s = np.einsum("inj,n->ij", dLs.reshape(m, nx, nth), s)
+    lower = (yg < 0) & (vec.l != vec.u)
+    Jg -= np.where(lower[:, None], dl0 + dLs_s, du0 + dLs_s)
+    # KKT on the active set
+    Pfull = data.P + sp.triu(data.P, 1).T
+    Ib = sp.eye(nb, n, format="csr")
+    rows_b = np.flatnonzero(act_b)
+    rows_g = np.flatnonzero(act_g)
+    Ca = sp.vstack([Ib[rows_b], sp.csr_matrix(data.C)[rows_g]], format="csc")
+    K = sp.bmat([[Pfull, Ca.T], [Ca, None]], format="csc")
+    rhs = np.vstack([J, np.zeros((rows_b.size, nth)), Jg[rows_g]])
+    try:
+        sol_kkt = spla.splu(K).solve(-rhs)
+    except RuntimeError as exc:
+        raise DifferentiationError(
+            "the KKT matrix on the active set is singular (LICQ or second-order "
+            "sufficient conditions fail); ∇θπθ is not defined here"
+        ) from exc
+    return sol_kkt[:n].T
 
 
 def _theta_raw(base: Theta, name: str, arr: Array) -> Theta:

@@ -64,7 +64,6 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 from numpy.typing import ArrayLike, NDArray
 
 from ._validation import as_vector, check_choice
@@ -72,8 +71,8 @@ from .exceptions import DifferentiationError, DimensionError, OptionError, Param
 from .mpc import (
     LinearMPC,
     MPCSolution,
-    _active_sets,
     _check_differentiable,
+    _kkt_sensitivity,
     _to_sparse_pd,
 )
 from .qp import CondensedBuilder, QPData, SparseBuilder, Structured, _Common
@@ -1013,47 +1012,9 @@ class TreeMPC(LinearMPC):
                 th_e = TreeTheta(th.nx, th.nu, vals, ())
                 cols.append((_flat(sb.assemble(th_e)) - base)[:, None])
         Dl = np.hstack(cols) if cols else np.zeros((base.size, 0))
-        nP, nC = data.P.nnz, data.C.nnz
-        n, nb, m, nx = sb.n, sb.n_bounded, sb.m, self.nx
+        nP, nC, n, m, nx = data.P.nnz, data.C.nnz, sb.n, sb.m, self.nx
         offs = np.cumsum([0, nP, nC, n, n * nx, m, m, m * nx])
-        dP, dC = Dl[offs[0]:offs[1]], Dl[offs[1]:offs[2]]
-        dq0, dQs = Dl[offs[2]:offs[3]], Dl[offs[3]:offs[4]]
-        dl0, du0, dLs = Dl[offs[4]:offs[5]], Dl[offs[5]:offs[6]], Dl[offs[6]:offs[7]]
-        nth = Dl.shape[1]
-        Pr = data.P.indices
-        Pc = np.repeat(np.arange(n), np.diff(data.P.indptr))
-        Cr = data.C.indices
-        Cc = np.repeat(np.arange(n), np.diff(data.C.indptr))
-        yg = y[nb:]
-        # d(stationarity)/dθ = dP z (P stores the upper triangle) + dq + dCᵀ y_g
-        Jz = np.zeros((n, nth))
-        np.add.at(Jz, Pr, z[Pc, None] * dP)
-        off = Pr != Pc
-        np.add.at(Jz, Pc[off], z[Pr[off], None] * dP[off])
-        Jz += dq0 + np.einsum("inj,n->ij", dQs.reshape(n, nx, nth), sol.s)
-        np.add.at(Jz, Cc, yg[Cr, None] * dC)
-        act_b, act_g, _ = _active_sets(vec, data, sb, z, y, self.tol)
-        # d(primal residual)/dθ of the active rows: dC z − d(bound)
-        Jg = np.zeros((m, nth))
-        np.add.at(Jg, Cr, z[Cc, None] * dC)
-        dLs_s = np.einsum("inj,n->ij", dLs.reshape(m, nx, nth), sol.s)
-        lower = (yg < 0) & (vec.l != vec.u)
-        Jg -= np.where(lower[:, None], dl0 + dLs_s, du0 + dLs_s)
-        Pfull = data.P + sp.triu(data.P, 1).T
-        Ib = sp.eye(nb, n, format="csr")
-        rows_b = np.flatnonzero(act_b)
-        rows_g = np.flatnonzero(act_g)
-        Ca = sp.vstack([Ib[rows_b], sp.csr_matrix(data.C)[rows_g]], format="csc")
-        K = sp.bmat([[Pfull, Ca.T], [Ca, None]], format="csc")
-        rhs = np.vstack([Jz, np.zeros((rows_b.size, nth)), Jg[rows_g]])
-        try:
-            sol_kkt = spla.splu(K).solve(-rhs)
-        except RuntimeError as exc:
-            raise DifferentiationError(
-                "the KKT matrix on the active set is singular (LICQ or second-order "
-                "sufficient conditions fail); ∇θπθ is not defined here"
-            ) from exc
-        return sol_kkt[:n].T
+        return _kkt_sensitivity(sb, data, vec, z, y, sol.s, Dl, offs, self.tol)
 
     @staticmethod
     def _to_sparse_tree_pd(sb: TreeSparseBuilder, pd: TreeStructured, is_q: bool
