@@ -88,6 +88,55 @@ What batch Q-learning achieves (measured, w = 1000)
 
 So the ≈ 6 % available from backing off is reached neither by the paper's α nor by 10× more
 (α = 1e-3, seed 1: after 10⁴ steps ``X2`` is 1.6 lower and ``L`` 14 % worse).
+
+Why it drifts back: the model bias learns the true mean disturbance effect
+--------------------------------------------------------------------------
+In all five 10⁵-step runs ``c_f[X2]`` moves steadily, not randomly, from ≈ −0.025 (10⁴
+steps) through ≈ +0.01 (4·10⁴) to +0.079, +0.078, +0.082, +0.115, +0.102 (10⁵, seeds 1–5),
+while ``x_l[X2]`` falls from 25.3–25.5 to 24.9–25.1. The mean one-step effect of the plant's
+disturbances on ``X2`` at the optimal steady state is ``E[F(x, u, d)] − F(x, u, d̄) =
+(+0.077, +0.0007)`` (2·10⁵ draws): Q-learning is making the model *correct*. The nominal
+model under-predicts ``X2`` by that much, which gives the nominal scheme a small free
+back-off (its held-out mean ``X2`` is ≈ 25.1, not 25); correcting the model removes it.
+Measured on seed 1's held-out episodes, the nominal θ with only ``c_f = (0.077, 0.0007)``
+is 0.48 % *worse* (``X2`` −0.08). The policy's gain lives almost entirely in ``x_l[X2]``
+(nominal θ with only ``x_l = (25.28, 40)``: +1.55 %, ``X2`` +0.28), which the TD fixed point
+keeps at ≈ 25. Averaging the iterates does not rescue the constant-α run either: the
+Polyak average of θ over steps 5·10⁴–10⁵ gives ``L`` −0.10, +0.16, −0.11, −0.52, −0.28 %
+(seeds 1–5, 4 episodes), and ``c_f`` is still rising at 10⁵, so a longer run would not
+improve.
+
+Exploration scale (``explore_scale``, ``--explore-scale``)
+----------------------------------------------------------
+The paper's ``e ~ N(0, 1)``, read in physical units, is ≈ 0.3 % of the input range. Reading
+it in scaled units does not help. Near the steady state (``s = (25.5, 49.74)``, nominal θ),
+``Q_θ(s, u0⋆ + σ e_1) − V_θ(s)`` is 2.7, 30 and 100 for σ = 1, 10, 30 (the ``F200``
+direction is 40–170× flatter), against a TD error of mean magnitude |τ| ≈ 1500 from the
+plant noise, so the action direction is barely seen. Measured on seed 3 (2 held-out
+episodes): the ``L`` improvement of θ_k at k = 10⁴, 2·10⁴, 3·10⁴ is +2.42, +0.61, +0.70 %
+(σ = 1), +2.39, +0.72, +0.78 % (σ = 10), +2.39, +0.58, +0.58 % (σ = 30); at 5·10⁴ steps
+−0.84 % with σ = 10 (4 episodes, ``X2`` −0.12) and −0.93 % with σ = 1 (2 episodes). On
+this seed the learning path does not depend on σ ≤ 30, so σ was not pursued at full
+length; the paper's σ = 1 stays the default.
+
+A decreasing step size (``step_decay``, ``--step-decay``)
+---------------------------------------------------------
+``α_k = α / (1 + k/κ)`` (Robbins–Monro). With κ = 10⁴ (the length of the initial transient;
+the step is α/11 at 10⁵) and everything else as above,
+``lqmpc reproduce evaporator --steps 100000 --n-upd 2000 --seeds 1..5 --eval-episodes 4
+--step-decay 10000``:
+
+* seed 1: ``L`` +1.67 % (RL better), ``X2`` +0.32, economic part −0.36 %, violation 0.69 →
+  0.55; seed 2: +1.31 %, +0.26, −0.30 %, 0.65 → 0.54 (seeds 3–5 still running when this
+  was written; a first-order preview from the constant-α increments, ``θ_0 + Σ_k Δθ_k/(1 +
+  k/κ)``, predicted +1.44, +1.35, +1.34, +1.34, +1.49 % for seeds 1–5).
+
+Read this honestly: the decreasing step does not reach a better fixed point; it stops the
+drift of ``c_f`` towards the true model bias and keeps the ``x_l[X2]`` of the early
+transient (``c_f[X2]`` ends at −0.035, −0.030 and ``x_l[X2]`` at 25.28, 25.23 on seeds 1,
+2). It is not the paper's rule (the paper gives a constant α) and it is not the default;
+the gain is about a fifth of the paper's 7 % and a quarter of what a plain back-off of the
+bound is worth.
 """
 
 from __future__ import annotations
