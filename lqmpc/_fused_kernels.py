@@ -644,13 +644,20 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
                     for mm in range(nx):
                         acc += Apow[k, i, mm] * B[mm, j]
                     AkB[k, i, j] = acc
-        for k in range(N):  # the blocks above the diagonal stay zero
-            for jb in range(k + 1):
-                for i in range(nx):
-                    for j in range(nx):
-                        M[k * nx + i, jb * nx + j] = Apow[k - jb, i, j]
-                    for j in range(nu):
-                        Gam[k * nx + i, jb * nu + j] = AkB[k - jb, i, j]
+        # block Toeplitz, lower triangular (the blocks above the diagonal stay zero): the
+        # first block column from the powers, every other one is the one before shifted
+        for k in range(N):
+            for i in range(nx):
+                for j in range(nx):
+                    M[k * nx + i, j] = Apow[k, i, j]
+                for j in range(nu):
+                    Gam[k * nx + i, j] = AkB[k, i, j]
+        for t in range(nx, Nx):
+            e = (t // nx + 1)
+            for c in range(nx, e * nx):
+                M[t, c] = M[t - nx, c - nx]
+            for c in range(nu, e * nu):
+                Gam[t, c] = Gam[t - nx, c - nu]
         for k in range(N):
             for i in range(nx):
                 for j in range(nx):
