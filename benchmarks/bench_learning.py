@@ -102,6 +102,16 @@ def run_lqmpc(steps: int, *, profile: bool, seed: int = ENV_SEED,
         "steps_per_s": steps / wall, "costs": hist.costs, "td": hist.td_errors,
         "failed_solves": agent.counters.failed_solves,
     }
+    fs = getattr(agent, "_fused_stats", None)
+    if backend == "compiled" and fs and fs["compiled_steps"]:
+        nc = fs["compiled_steps"]
+        out["compiled_breakdown"] = {
+            "kernel_us_per_step": 1e6 * fs["kernel_s"] / nc,
+            "outside_kernel_us_per_step": out["us_per_step"] - 1e6 * fs["kernel_s"] / steps,
+            "q_iterations_per_solve": fs["q_iterations"] / nc,
+            "v_iterations_per_solve": fs["v_iterations"] / nc,
+            "condensings_per_step": fs["condensings"] / nc,
+        }
     if profile:
         names = {"value": "mpc.value (Vθ solve)", "action_value": "mpc.action_value (Qθ solve)",
                  "_grad_vector": "mpc gradient ∇θQ (flat)"}
@@ -115,6 +125,127 @@ def run_lqmpc(steps: int, *, profile: bool, seed: int = ENV_SEED,
         )
         out["breakdown_us_per_step"] = parts
     return out
+
+
+def _loadavg() -> list[float] | None:
+    try:
+        import os
+
+        return [round(v, 2) for v in os.getloadavg()]
+    except (AttributeError, OSError):  # pragma: no cover - not on every platform
+        return None
+
+
+def component_times(n: int = 20000) -> dict[str, float]:
+    """µs per call of the compiled loop's pieces, each repeated ``n`` times in a numba loop.
+
+    The state is the one after 300 compiled steps (seed 228341314); the solves restart from
+    the working set the loop would use (the last Vθ solve's). Repeating one input is kinder
+    to the branch predictor than the loop is, so the pieces add up to less than a step.
+    """
+    import numba
+
+    from lqmpc import _fused_kernels as fk
+    from lqmpc._kernels import grad_condensed
+    from lqmpc.learning import _fused
+
+    mpc, theta = mpcrl_linear_mpc()
+    agent = lstd_q_learning(PaperLinearSystem(cost="mpcrl"), mpc, theta, learning_rate=5e-2,
+                            backend="compiled")
+    agent.reset(seed=ENV_SEED)
+    agent.run(300)
+    st = _fused._static(agent)
+    full, src1, src2, offs, _ = st["theta"]
+    (gpow, disc_f, x_lb_nom, x_ub_nom, rows_x, row_state, row_stage, w_lin, w_quad, lb_t,
+     ub_t, consts, *_) = st["mpc"]
+    full = full.copy()
+    vec = agent._vec
+    sel = src1 >= 0
+    full[sel] = 0.5 * (vec[src1[sel]] + vec[src2[sel]])
+    nx, nu, N = mpc.nx, mpc.nu, mpc.horizon
+    Nu, ns = mpc.builder.n_u, mpc.builder.n_sigma
+    nz = nx + nu
+    fields = [np.empty(sh) for sh in ((nx, nx), nx, (nz, nz), nz, nz, (nx, nx), nx, (nx, nx),
+                                      (nx, nu), nx, nx, nx)]
+    fk._fields_into(full, offs, nx, nu, *fields)
+    H_lam, h_lam, H_l, h_l, f, H_Vf, h_Vf, A, B, b, x_lb, x_ub = fields
+    cws = fk._cond_workspace(nx, nu, N, ns)
+    cargs = (A, B, b, H_l, h_l, f, H_Vf, h_Vf, gpow, disc_f, x_lb_nom, x_lb, x_ub_nom, x_ub,
+             rows_x, row_state, w_lin, w_quad, lb_t, ub_t, h_lam, H_lam, consts.copy(), cws,
+             np.zeros((Nu, Nu)))
+    tol = mpc.tol
+
+    @numba.njit
+    def loop_condense(k, cargs):  # pragma: no cover - compiled
+        for _ in range(k):
+            out = fk._condense_into(*cargs)
+        return out
+
+    @numba.njit
+    def loop_solve(k, qp, s, a, is_q, fx0, pos0, tol):  # pragma: no cover - compiled
+        P, C, cend, q0, Qs, LS_all, lo0, hi0, eq, c0, cs, Css_half = qp
+        Nu, ns = fx0.size, pos0.size
+        n = Nu + ns
+        z, y = np.zeros(n), np.zeros(n + 2 * ns)
+        q, lo, hi, stat = np.empty(n), np.empty(n + 2 * ns), np.empty(n + 2 * ns), np.empty(n)
+        ws = fk._as_workspace(Nu, ns)
+        fx, pos = fx0.copy(), pos0.copy()
+        for _ in range(k):
+            fx[:] = fx0
+            pos[:] = pos0
+            ws[18][0] = -1
+            out = fk._solve_mpc(P, C, cend, q0, Qs, LS_all, lo0, hi0, eq, c0, cs, Css_half, s,
+                                a, is_q, Nu, ns, a.size, fx, pos, tol, z, y, q, lo, hi, stat, ws)
+        return out, z, y, q, lo, hi
+
+    @numba.njit
+    def loop_kkt(k, P, C, cend, q, lo, hi, eq, z, y, tol):  # pragma: no cover - compiled
+        Nu, ns = C.shape[1] - cend.size, cend.size
+        stat = np.empty(Nu + ns)
+        for _ in range(k):
+            out = fk._kkt_fused(P, C, cend, q, lo, hi, eq, z, y, Nu, ns, tol, stat)
+        return out
+
+    @numba.njit
+    def loop_grad(k, s, U, Phi, Gam, cvec, M, yg, row_stage, row_state, ns, H_l, h_l, f, H_Vf,
+                  h_Vf, gpow, disc_f, out):  # pragma: no cover - compiled
+        no_gain, z2 = np.zeros((0, s.size)), np.zeros(s.size)
+        for _ in range(k):
+            grad_condensed(s, U, Phi, Gam, cvec, M, no_gain, yg, row_stage, row_state, ns, z2,
+                           z2, H_l, h_l, f, H_Vf, h_Vf, gpow, disc_f, out)
+
+    def timed(fn, *args):
+        fn(1, *args)
+        ts = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            out = fn(n, *args)
+            ts.append(1e6 * (time.perf_counter() - t0) / n)
+        return float(np.median(ts)), out
+
+    parts = {}
+    parts["condensing (new θ: QP, condition check)"], _ = timed(loop_condense, cargs)
+    (_, _, M, Gam, Phi, cvec, *_r, P, Qs, q0, C, cend, LS_all, lo0, hi0, eqV, eqQ, cs,
+     Css_half) = cws
+    c0 = float(fk._condense_into(*cargs)[0])
+    s = np.array(agent._s, float)
+    a = np.array(agent._action, float)
+    w = agent._fused_warm
+    s_next = s + np.array([-0.05, 0.01])  # a nearby state: the Vθ solve's warm start
+    zq = yq = None
+    for name, ss, is_q, eq in (("Qθ", s, True, eqQ), ("Vθ", s_next, False, eqV)):
+        qp = (P, C, cend, q0, Qs, LS_all, lo0, hi0, eq, c0, cs, Css_half)
+        t, (res, z, y, q, lo, hi) = timed(loop_solve, qp, ss, a, is_q, w.fx_v, w.pos_v, tol)
+        parts[f"{name} solve ({int(res[3])} active-set iteration(s), KKT check incl.)"] = t
+        parts[f"  of which the KKT check ({name})"], _ = timed(loop_kkt, P, C, cend, q, lo, hi,
+                                                               eq, z, y, tol)
+        if is_q:
+            zq, yq = z, y
+    gout = np.empty(int(offs[-1]))
+    parts["∇θQ (grad_condensed)"], _ = timed(
+        loop_grad, s, zq[:Nu].copy(), Phi, Gam, cvec, M, yq[Nu + ns:].copy(), row_stage,
+        row_state, ns, H_l, h_l, f, H_Vf, h_Vf, gpow, disc_f, gout)
+    return parts
 
 
 # ---------------------------------------------------------------------- mpcrl
@@ -340,6 +471,18 @@ def main(argv=None) -> int:
               ", ".join(f"{k}: {v:.0f}x" for k, v in ratios.items()))
     print("speed-up of lqmpc compiled (µs/step of the other / compiled):",
           ", ".join(f"{k}: {v:.0f}x" for k, v in ratios_compiled.items()))
+    cb = comp.get("compiled_breakdown")
+    if cb:
+        print(f"\ncompiled loop (median run): {cb['kernel_us_per_step']:.1f} µs/step in the numba "
+              f"loop, {cb['outside_kernel_us_per_step']:.1f} µs/step outside it (block set-up, "
+              f"noise draws, history); active-set iterations per solve: Qθ "
+              f"{cb['q_iterations_per_solve']:.2f}, Vθ {cb['v_iterations_per_solve']:.2f}; "
+              f"{cb['condensings_per_step']:.2f} condensings (new θ) per step")
+        parts = component_times()
+        comp["compiled_components_us"] = parts
+        print("compiled loop pieces (µs per call, micro-benchmark at the state after 300 steps):")
+        for k, v in parts.items():
+            print(f"  {k:55s} {v:8.2f}")
     bd = runs[2].get("breakdown_us_per_step", {})
     if bd:
         print("\nwhere lqmpc's time goes (µs per step, profiled run):")
@@ -363,6 +506,9 @@ def main(argv=None) -> int:
         "compiled_speedup_vs_fastest_mpcrl": (
             fastest_mpcrl["us_per_step"] / comp["us_per_step"] if fastest_mpcrl else None),
         "lqmpc_breakdown_us_per_step": bd,
+        "compiled_breakdown": cb,
+        "compiled_components_us": comp.get("compiled_components_us"),
+        "load_average": _loadavg(),
     }
     (a.out / "bench_learning.json").write_text(json.dumps(summary, indent=2, default=float))
     with open(a.out / "bench_learning.csv", "w", newline="") as fh:

@@ -242,6 +242,26 @@ calls, the plant and the rule with timers to show where its time goes.""", ""]
         out += [f"The compiled path is {', '.join(parts)}; JIT compile/load "
                 f"{c.get('jit_compile_or_load_s', float('nan')):.2f} s (once per process), "
                 f"{c.get('python_path_steps', 0)} step(s) handed to the Python path.", ""]
+    cb = d.get("compiled_breakdown")
+    if cb:
+        out += [f"Inside the compiled path: {cb['kernel_us_per_step']:.1f} µs per step in the "
+                f"numba loop and {cb['outside_kernel_us_per_step']:.1f} µs outside it (block "
+                "set-up, noise draws, history); the active-set solver takes "
+                f"{cb['q_iterations_per_solve']:.2f} iterations per Qθ solve and "
+                f"{cb['v_iterations_per_solve']:.2f} per Vθ solve (warm-started from the last "
+                f"Vθ working set); {cb['condensings_per_step']:.2f} condensings (new θ) per "
+                "step. Its pieces, each timed alone in a numba loop at the state after 300 "
+                "steps (a repeated input is kinder to the branch predictor than the run, so "
+                "they add up to less than a step; the Newton step of the rank-one `H` is the "
+                "closed form `α τ_TD ∇Q / (‖∇Q‖² + β)`, its plant step a few flops):", ""]
+        comp = d.get("compiled_components_us") or {}
+        if comp:
+            out += [_table(["piece", "µs / call"],
+                           [(k.strip(), f"{v:.2f}") for k, v in comp.items()]), ""]
+    load = d.get("load_average")
+    if load:
+        out += [f"Load average when the timings were written: {load[0]:.1f} / {load[1]:.1f} / "
+                f"{load[2]:.1f} (1 / 5 / 15 min) on 2 cores.", ""]
     bd = d.get("lqmpc_breakdown_us_per_step")
     if bd:
         label = {

@@ -743,6 +743,13 @@ def lstd_q_learning(
     with ``averaging``), the defaults being those of mpcrl's linear example (``α = 5·10⁻²``,
     one sample per update).
 
+    Pass ``backend="compiled"`` (see :class:`QLearning`) to take whole blocks of steps in
+    one numba loop: on mpcrl's linear example about twenty times faster than the default
+    Python path and more than a hundred times faster than mpcrl (``benchmarks/README.md``),
+    with the same results up to rounding (the run is chaotic, so long runs differ in detail,
+    not in quality). Chained ``extra_rules`` and a learning-rate schedule need the Python
+    path.
+
     Parameters
     ----------
     env, mpc, theta
