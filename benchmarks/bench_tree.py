@@ -14,13 +14,16 @@ solution) and ``assemble`` (a new θ: the QP's numbers). Medians in µs; writes
 Learning comparison::
 
     python benchmarks/bench_tree.py --learning [--steps 5000] [--seeds 1,2,3] [--jobs 2]
+        [--epsilon 0.2 --explore-scale 0.3] [--out PATH]
 
-On-policy Q-learning (``eq:Qlearning:OnPolicy``, no exploration) of the nominal preset
-(:func:`lqmpc.examples.paper_linear_mpc`) and of the tree preset
+On-policy Q-learning (``eq:Qlearning:OnPolicy``; no exploration, or ε-greedy with
+``--epsilon``: ``a = sat(πθ(s) + e)``, ``e ~ N(0, σ²)``, in a fraction ε of the steps) of
+the nominal preset (:func:`lqmpc.examples.paper_linear_mpc`) and of the tree preset
 (:func:`lqmpc.tree.paper_tree_mpc`) on :class:`lqmpc.envs.PaperLinearSystem`, for every step
 size of ``--alphas``; the frozen start and learned policies are then run on the same
-evaluation noise (``--eval-steps`` steps, plant seed ``1000 + seed``): mean stage cost and
-number of steps with ``x₁ < 0``. Writes ``benchmarks/results/bench_tree_learning.json``.
+evaluation noise (``--eval-steps`` greedy steps, plant seed ``1000 + seed``): mean stage cost
+and number of steps with ``x₁ < 0``. Writes ``benchmarks/results/bench_tree_learning.json``
+(or ``--out``). Measured results: :mod:`lqmpc.tree`, section "Learning the tree".
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ from lqmpc.envs import PaperLinearSystem
 from lqmpc.examples import paper_linear_mpc
 from lqmpc.exceptions import DivergenceError
 from lqmpc.learning import QLearning, rules
+from lqmpc.learning.exploration import epsilon_greedy, no_exploration
 from lqmpc.tree import paper_tree_mpc
 
 RESULTS = Path(__file__).parent / "results"
@@ -139,8 +143,14 @@ def _rollout(mpc, theta, seed: int, steps: int) -> tuple[float, int]:
     return cost / steps, viol
 
 
-def learn_one(scheme: str, alpha: float, seed: int, steps: int, eval_steps: int) -> dict:
-    """Learn one scheme with one step size and seed; evaluate the start and learned θ."""
+def learn_one(scheme: str, alpha: float, seed: int, steps: int, eval_steps: int,
+              epsilon: float = 0.0, explore_scale: float = 0.3) -> dict:
+    """Learn one scheme with one step size and seed; evaluate the start and learned θ.
+
+    ``epsilon > 0``: ε-greedy exploration while learning (``a = sat(π(s) + e)``,
+    ``e ~ N(0, explore_scale²)`` in a fraction ``epsilon`` of the steps); the evaluation
+    rollouts are always greedy.
+    """
     if scheme == "tree":
         mpc, th = paper_tree_mpc(**OPTS)
     elif scheme == "tree-misweighted":
@@ -149,11 +159,13 @@ def learn_one(scheme: str, alpha: float, seed: int, steps: int, eval_steps: int)
         mpc, th = paper_linear_mpc(**OPTS)
     else:
         raise ValueError(f"unknown scheme {scheme!r}; choose from {SCHEMES}")
+    explore = epsilon_greedy(epsilon, explore_scale) if epsilon > 0 else no_exploration()
     agent = QLearning(PaperLinearSystem(), mpc, th,
-                      rules.chain(rules.sgd(alpha), rules.skip_nonfinite()))
+                      rules.chain(rules.sgd(alpha), rules.skip_nonfinite()), exploration=explore)
     agent.reset(seed=seed)
     t0 = time.perf_counter()
-    out = {"scheme": scheme, "alpha": alpha, "seed": seed, "steps": steps}
+    out = {"scheme": scheme, "alpha": alpha, "seed": seed, "steps": steps,
+           "epsilon": epsilon, "explore_scale": explore_scale}
     try:
         hist = agent.run(steps)
     except DivergenceError as exc:
@@ -176,14 +188,18 @@ def learn_one(scheme: str, alpha: float, seed: int, steps: int, eval_steps: int)
 
 
 def run_learning(steps: int, seeds: list[int], alphas: list[float], eval_steps: int,
-                 jobs: int, schemes: tuple[str, ...] = SCHEMES) -> dict:
+                 jobs: int, schemes: tuple[str, ...] = SCHEMES, epsilon: float = 0.0,
+                 explore_scale: float = 0.3) -> dict:
     """Run the grid (schemes × step sizes × seeds), print the summary and return it."""
     tasks = [(sc, a, sd) for sc in schemes for a in alphas for sd in seeds]
     with ProcessPoolExecutor(max_workers=jobs) as ex:
-        futs = [ex.submit(learn_one, sc, a, sd, steps, eval_steps) for sc, a, sd in tasks]
+        futs = [ex.submit(learn_one, sc, a, sd, steps, eval_steps, epsilon, explore_scale)
+                for sc, a, sd in tasks]
         runs = [f.result() for f in futs]
-    print(f"{steps} learning steps, evaluation {eval_steps} steps; cost = mean stage cost, "
-          "viol = steps with x1 < 0")
+    explored = (f"ε-greedy exploration (ε = {epsilon:g}, σ = {explore_scale:g})" if epsilon > 0
+                else "no exploration")
+    print(f"{steps} learning steps, {explored}, evaluation {eval_steps} greedy steps; "
+          "cost = mean stage cost, viol = steps with x1 < 0")
     head = (f"{'scheme':>16} {'alpha':>7} {'seed':>4} {'start cost':>10} {'viol':>5} "
             f"{'learned cost':>12} {'viol':>5} {'viol while learning':>20}")
     print(head)
@@ -224,7 +240,7 @@ def run_learning(steps: int, seeds: list[int], alphas: list[float], eval_steps: 
                   f"violations while learning {v['learning_viol']:.0f}"
                   + (f"  diverged: seeds {v['diverged_seeds']}" if v["diverged_seeds"] else ""))
     return {"steps": steps, "seeds": seeds, "alphas": alphas, "schemes": list(schemes),
-            "eval_steps": eval_steps,
+            "eval_steps": eval_steps, "epsilon": epsilon, "explore_scale": explore_scale,
             "runs": runs, "summary": summary}
 
 
@@ -238,6 +254,11 @@ def main() -> None:
     p.add_argument("--alphas", default="1e-5,1e-4,1e-3")
     p.add_argument("--eval-steps", type=int, default=1000)
     p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--epsilon", type=float, default=0.0,
+                   help="ε-greedy exploration while learning (0: none, the default)")
+    p.add_argument("--explore-scale", type=float, default=0.3,
+                   help="standard deviation of the exploration perturbation")
+    p.add_argument("--out", type=Path, default=None, help="JSON path (default: results/)")
     p.add_argument("--schemes", default=",".join(SCHEMES),
                    help=f"comma-separated subset of {', '.join(SCHEMES)}")
     args = p.parse_args()
@@ -247,11 +268,12 @@ def main() -> None:
     if args.learning:
         res = run_learning(args.steps, [int(s) for s in args.seeds.split(",")],
                            [float(a) for a in args.alphas.split(",")], args.eval_steps,
-                           args.jobs, tuple(args.schemes.split(",")))
-        path = RESULTS / "bench_tree_learning.json"
+                           args.jobs, tuple(args.schemes.split(",")), args.epsilon,
+                           args.explore_scale)
+        path = args.out or RESULTS / "bench_tree_learning.json"
     else:
         res = run_timing(args.repeats)
-        path = RESULTS / "bench_tree.json"
+        path = args.out or RESULTS / "bench_tree.json"
     res["meta"] = meta
     path.write_text(json.dumps(res, indent=1))
     print(f"\nwrote {path}")

@@ -43,6 +43,42 @@ dynamics and bounds in the Lagrangian ``Σ_i W_i J_i + Σ_i χ^{iᵀ}(f_i − x^
 its multiplier is repeated in every scenario's record. The stage-0 bound multipliers (closed
 form, ``x_0 = s``) are split as ``W_i μ_0``.
 
+Learning the tree (measured)
+----------------------------
+``python benchmarks/bench_tree.py --learning --steps 20000 --seeds 1,2,3,4,5 --alphas 1e-5``
+runs on-policy Q-learning (``eq:Qlearning:OnPolicy``, SGD) of the nominal scheme, of the tree
+of :func:`paper_tree_mpc` (uniform ``W`` on ``e ∈ {−0.1, −0.05, 0}``) and of the same tree
+with ``W = (0.02, 0.08, 0.9)`` (underestimates the noise), then runs the start and learned θ
+greedily on the same evaluation noise (1000 steps; cost = mean stage cost, viol = steps with
+``x₁ < 0``). Means over the 5 seeds:
+
+=========================  ==============  ==================  =====================
+scheme                     start           learned, no         learned, ε-greedy
+                                           exploration         (``--epsilon 0.2``)
+=========================  ==============  ==================  =====================
+nominal                    1.732 (517)     0.0365 (1.4)        0.0369 (9.6)
+tree, uniform W            0.0367 (0)      0.0388 (0)          **0.0310 (0)**
+tree, misweighted W        0.0862 (57)     0.0329 (10.8)       0.0317 (0.2)
+=========================  ==============  ==================  =====================
+
+* **Exploration is what makes Q-learning improve the tree.** Without it ``a = πθ(s)`` at
+  every step, so ``Qθ(s, a) = Vθ(s)`` and the TD error carries no information on how ``Q``
+  depends on the action; Q-learning then fits ``Vθ`` along the closed loop, mostly through a
+  more pessimistic ``b`` (first entry → −0.004), and the well-weighted tree drifts 6 % *up*
+  (0.0367 → 0.0388, all seeds; also with the paper's α = 1e-6 over 5·10⁴ steps, with
+  ``H_l, H_Vf`` learnable too, and with the LSTD rule; learning only ``V0, x̲, x̄, f, W``
+  leaves it unchanged). With ε-greedy exploration (``a = sat(πθ(s) + e)`` in 20 % of the
+  steps, ``e ~ N(0, 0.3²)``; ``--epsilon 0.2 --explore-scale 0.3``) the learned tree is
+  better than its start on 5 of 5 seeds (0.0367 → 0.0310, −15 %; per seed 0.0307, 0.0312,
+  0.0315, 0.0314, 0.0301), better than the nominal scheme learned the same way on 5 of 5
+  (0.0323 … 0.0428), and without violations (the nominal scheme: 0, 17, 1, 18, 12). It
+  learns to be less conservative: the first entry of ``b`` rises by ≈ 0.016 and ``x̲₁`` falls
+  by ≈ 0.007 (the misweighted tree moves the other way, ≈ −0.016 and +0.016). For scale: the
+  tree with the *real* ``A, B`` reaches 0.029.
+* The scenario probabilities barely move at these step sizes (``W`` changes by < 1e-4:
+  ``∂Q/∂logits`` is small, the scenarios differ by ``b`` only); the misweighted tree
+  improves through ``b``, ``B``, ``f`` and the bounds, not by re-learning ``W``.
+
 Examples
 --------
 >>> from lqmpc.tree import paper_tree_mpc

@@ -14,6 +14,7 @@ from lqmpc import DifferentiationError, DimensionError, OptionError, ParameterEr
 from lqmpc.envs import PaperLinearSystem
 from lqmpc.examples import PAPER_LEARNABLE, paper_linear_mpc
 from lqmpc.learning import DPGActorCritic, QLearning, rules
+from lqmpc.learning.exploration import epsilon_greedy
 from lqmpc.tree import (
     TreeMPC,
     TreeStructured,
@@ -322,9 +323,9 @@ def test_learning_tree_vs_nominal():
     size at which neither scheme diverged on any seed of the sweep), seed and length; the
     frozen start and learned policies run on the same evaluation noise. What holds (and is
     asserted): the learned tree is far better than the learned nominal scheme, with fewer
-    ``x₁ ≥ 0`` violations. What does *not* hold: Q-learning does not improve the tree over
-    its start, which is already near its best; the threshold only bounds the drift (the
-    sweep measured −2 %…+8 % over 5000 steps).
+    ``x₁ ≥ 0`` violations. What does *not* hold *without exploration*: Q-learning does not
+    improve the tree over its start (measured: 0.0367 → 0.0388 over 2·10⁴ steps, 5 seeds);
+    the threshold only bounds the drift. With exploration it does (next test).
     """
     steps, eval_steps, alpha = 800, 300, 1e-5
     nominal, th_n = paper_linear_mpc(constrain_x0=False, constrain_terminal=True)
@@ -343,6 +344,26 @@ def test_learning_tree_vs_nominal():
     assert t1 < 0.7 * n1  # the learned tree beats the learned nominal scheme
     assert v1 < nv1  # with fewer x₁ ≥ 0 violations
     assert abs(t1 - t0) < 0.1 * t0  # the tree barely moves from its start
+
+
+def test_exploring_q_learning_improves_the_tree():
+    """With ε-greedy exploration, Q-learning improves the well-weighted tree over its start.
+
+    Without exploration ``a = πθ(s)`` always, so ``Qθ(s, a) = Vθ(s)`` and the TD error never
+    sees how ``Q`` depends on the action (test above: the tree drifts). With ``a = sat(πθ(s)
+    + e)`` in 20 % of the steps (``e ~ N(0, 0.3²)``), measured on seeds 1–3 after 800 steps at
+    α = 1e-4 (300 greedy evaluation steps): 0.0377 → 0.0319, 0.0312, 0.0303 with 0, 2, 0
+    violations. The nominal scheme diverges at this α (its start violates x₁ ≥ 0 on half the
+    steps); learned without exploration at α = 1e-5 it reaches 0.107 (23 violations) here.
+    """
+    tree, th = paper_tree_mpc(constrain_x0=False, constrain_terminal=True)
+    agent = QLearning(PaperLinearSystem(), tree, th,
+                      rules.chain(rules.sgd(1e-4), rules.skip_nonfinite()),
+                      exploration=epsilon_greedy(0.2, 0.3))
+    agent.reset(seed=3)
+    agent.run(800)
+    (c0, v0), (c1, v1) = _rollout(tree, th, 103, 300), _rollout(tree, agent.theta, 103, 300)
+    assert c1 < 0.9 * c0 and v1 <= v0  # measured 0.0377 → 0.0303, 0 → 0 violations
 
 
 def test_learning_improves_a_misweighted_tree():
