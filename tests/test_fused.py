@@ -119,6 +119,103 @@ def test_solver_failure_status():
     assert st == fk.AS_MAX_ITER and it == 1
 
 
+def _loop_qp(preset, theta_vec):
+    """The fused loop's per-θ inputs, and its condensed QP in work arrays."""
+    mpc, theta = preset()
+    env = PaperLinearSystem(cost="mpcrl") if preset is mpcrl_linear_mpc else PaperLinearSystem()
+    agent = QLearning(env, mpc, theta, rules.sgd(1e-4), backend="compiled")
+    st = _fused._static(agent)
+    full, src1, src2, offs, _ = st["theta"]
+    (gpow, disc_f, x_lb_nom, x_ub_nom, rows_x, row_state, _, w_lin, w_quad, lb_t, ub_t,
+     consts, *_) = st["mpc"]
+    full = full.copy()
+    sel = src1 >= 0
+    full[sel] = 0.5 * (theta_vec[src1[sel]] + theta_vec[src2[sel]])
+    nx, nu = mpc.nx, mpc.nu
+    nz = nx + nu
+    flds = [np.empty(sh) for sh in ((nx, nx), nx, (nz, nz), nz, nz, (nx, nx), nx, (nx, nx),
+                                    (nx, nu), nx, nx, nx)]
+    fk._fields_into(full, offs, nx, nu, *flds)
+    H_lam, h_lam, H_l, h_l, f, H_Vf, h_Vf, A, B, b, x_lb, x_ub = flds
+    consts = consts.copy()
+    consts[:4] = full[offs[0]], full[offs[3]], full[offs[6]], full[offs[10]]
+    args = (A, B, b, H_l, h_l, f, H_Vf, h_Vf, gpow, disc_f, x_lb_nom, x_lb, x_ub_nom, x_ub,
+            rows_x, row_state, w_lin, w_quad, lb_t, ub_t, h_lam, H_lam, consts)
+    return mpc, theta, args
+
+
+@pytest.mark.parametrize("preset", [mpcrl_linear_mpc, paper_linear_mpc])
+def test_workspace_condensing_is_the_kernel_bitwise(preset):
+    """``_condense_into`` (work arrays, zero terms skipped) gives the kernel's QP exactly."""
+    from lqmpc._kernels import _assemble_condensed_nb
+
+    mpc, theta = preset()
+    rng = np.random.default_rng(3)
+    b = mpc.builder
+    cws = None
+    for _ in range(20):
+        vec = theta.flatten() + 0.05 * rng.standard_normal(theta.n_learnable)
+        mpc, theta, args = _loop_qp(preset, vec)
+        ref = _assemble_condensed_nb(*args)
+        if cws is None:  # one workspace for every θ: nothing may leak from the last one
+            cws = fk._cond_workspace(mpc.nx, mpc.nu, mpc.horizon, b.n_sigma)
+        Lc = np.zeros((b.n_u, b.n_u))
+        c0, cond = fk._condense_into(*args, cws, Lc)
+        (_, _, M, Gam, Phi, cvec, *_r, P, Qs, q0, C, cend, LS_all, lo0, hi0, eqV, eqQ, cs,
+         Css_half) = cws
+        (rM, rGam, rPhi, rcvec, rPuu, rP, rC, rq0, rQs, *_r2, rc0, rcs, _Css, rLS, rlo0, rhi0,
+         reqV, reqQ, rCh, rcond) = ref
+        for got, want in ((M, rM), (Gam, rGam), (Phi, rPhi), (cvec, rcvec), (P, rP), (C, rC),
+                          (q0, rq0), (Qs, rQs), (LS_all, rLS), (lo0, rlo0), (hi0, rhi0),
+                          (eqV, reqV), (eqQ, reqQ), (cs, rcs), (Css_half, rCh)):
+            assert np.array_equal(got, want)
+        assert c0 == rc0 and cond == rcond
+        np.testing.assert_allclose(np.tril(Lc) @ np.tril(Lc).T, rPuu, rtol=1e-12, atol=1e-12)
+        ends = np.empty(b.n_sigma, np.int64)
+        fk._row_ends(C, b.n_u, b.n_sigma, ends)
+        np.testing.assert_array_equal(cend, ends)
+
+
+def test_structured_kkt_and_workspace_solves_are_bitwise():
+    """The fused KKT check equals the dense one; one reused solver workspace (its Cholesky
+    factors invalidated per θ) gives the same points as a fresh workspace per solve."""
+    mpc, theta = mpcrl_linear_mpc()
+    b = mpc.builder
+    rng = np.random.default_rng(4)
+    ws = fk._as_workspace(b.n_u, b.n_sigma)
+    fx = np.zeros(b.n_u, np.int64)
+    pos = None
+    for trial in range(40):
+        th = theta.unflatten(theta.flatten() + 0.05 * rng.standard_normal(theta.n_learnable))
+        data = mpc._data(th)
+        ws[18][0] = -1
+        for _ in range(2):
+            s = rng.uniform([-0.3, -1.2], [1.3, 1.2])
+            a = np.array([rng.uniform(-1, 1)]) if trial % 2 else None
+            vec = b.vectors(data, s, a)
+            pos = fk.default_pos(vec.lo_all, vec.hi_all, b.n_u, b.n_sigma) if pos is None \
+                else pos
+            P, C = np.ascontiguousarray(data.P), np.ascontiguousarray(data.C)
+            cend = np.empty(b.n_sigma, np.int64)
+            fk._row_ends(C, b.n_u, b.n_sigma, cend)
+            f1, p1 = fx.copy(), pos.copy()
+            st1, it1, z1, y1 = fk.solve_condensed_qp(P, C, vec.q, vec.lo_all, vec.hi_all,
+                                                     b.n_u, b.n_sigma, f1, p1)
+            z2, y2 = np.zeros_like(z1), np.zeros_like(y1)
+            f2, p2 = fx.copy(), pos.copy()
+            st2, it2 = fk._as_solve_ws(P, C, cend, vec.q, vec.lo_all, vec.hi_all, b.n_u,
+                                       b.n_sigma, f2, p2, 3 * b.n + 10, z2, y2, 4, ws)
+            assert (st1, it1) == (st2, it2) and st1 == fk.AS_OPTIMAL
+            assert np.array_equal(z1, z2) and np.array_equal(y1, y2)
+            assert np.array_equal(f1, f2) and np.array_equal(p1, p2)
+            ref = fk._kkt_dense_nb(P, C, vec.q, vec.lo_all, vec.hi_all, vec.eq_all, z1, y1,
+                                   b.n, mpc.tol)
+            got = fk._kkt_fused(P, C, cend, vec.q, vec.lo_all, vec.hi_all, vec.eq_all, z1, y1,
+                                b.n_u, b.n_sigma, mpc.tol, np.empty(b.n))
+            assert got == ref
+            fx, pos = f1, p1
+
+
 # ---------------------------------------------------------------------- the fused loop
 
 
