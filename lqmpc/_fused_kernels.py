@@ -30,7 +30,18 @@ take one iteration. The multipliers are mapped back to the QP's ``y`` (the dual 
 of :mod:`lqmpc.qp`), and the point is verified with the same KKT check as
 :class:`lqmpc.LinearMPC` (``_kkt_dense_nb``); a dependent working set or too many repairs is
 a failure status, never a wrong answer.
+
+Work arrays
+-----------
+The loop allocates its arrays once per block: the condensing writes into
+:func:`_cond_workspace` (:func:`_condense_into`, bitwise the QP of
+``_kernels._assemble_condensed_nb``: the same sums in the same order, less the terms the
+block-triangular structure makes exactly zero), each of the Qθ and Vθ solves has its own
+:func:`_as_workspace`, whose Cholesky factor of the free block of ``P_uu`` is reused while
+the free set stays the same (the Vθ one starts from the factor of the condition check), and
+:func:`_kkt_fused` is ``_kkt_dense_nb`` for this QP's sparsity (again the same numbers).
 """
+
 
 from __future__ import annotations
 
