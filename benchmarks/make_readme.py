@@ -278,8 +278,9 @@ calls, the plant and the rule with timers to show where its time goes.""", ""]
                 + (f", {_us(total)} µs per step in all" if total else "") + "):", "",
                 _table(["part", "µs / step"], rows), ""]
         if total:
-            mpc = sum(bd.get(k, 0.0) for k in ("mpc.value", "mpc.action_value",
-                                                "mpc.grad_theta"))
+            mpc = sum(v for k, v in bd.items()  # the timers' labels start with the call
+                      if k.startswith(("mpc.value", "mpc.action_value", "mpc gradient",
+                                       "mpc.grad_theta")))
             out += [f"The MPC layer (V, Q, ∇θ) takes {100 * mpc / total:.0f} % of a step, "
                     f"the plant {100 * bd.get('env.step', 0) / total:.0f} % and the learning "
                     f"loop (rule + overhead) the rest.", ""]
@@ -302,8 +303,9 @@ def section_learning_quality(d) -> str:
     out.append(_table(["mpcrl seed", *names], rows))
     for n, diff in d.get("lqmpc_minus", {}).items():
         lower = sum(1 for v in diff if v < 0)
-        out.append(f"\nlqmpc − {n}: mean {sum(diff) / len(diff):+.4f}; lqmpc lower on "
-                   f"{lower} of {len(diff)} seeds.")
+        lhs = "lqmpc compiled" if n.startswith("compiled vs ") else "lqmpc"
+        out.append(f"\n{lhs} − {n.removeprefix('compiled vs ')}: mean "
+                   f"{sum(diff) / len(diff):+.4f}; {lhs} lower on {lower} of {len(diff)} seeds.")
     out.append("")
     return "\n".join(out)
 
