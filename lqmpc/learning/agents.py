@@ -744,7 +744,7 @@ def lstd_q_learning(
     one sample per update).
 
     Pass ``backend="compiled"`` (see :class:`QLearning`) to take whole blocks of steps in
-    one numba loop: on mpcrl's linear example about twenty times faster than the default
+    one numba loop: on mpcrl's linear example about fifteen times faster than the default
     Python path and more than a hundred times faster than mpcrl (``benchmarks/README.md``),
     with the same results up to rounding (the run is chaotic, so long runs differ in detail,
     not in quality). Chained ``extra_rules`` and a learning-rate schedule need the Python
