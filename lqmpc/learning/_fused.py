@@ -18,7 +18,6 @@ own solver, fallbacks, counters and exceptions. The loop then continues compiled
 
 from __future__ import annotations
 
-import inspect
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -80,20 +79,21 @@ def rule_spec(rule: _rules.GradientTransformation) -> tuple[int, float, float, f
     """``(kind, learning_rate, beta, averaging, growth)`` of a plain ``newton``/``sgd`` rule.
 
     ``kind`` is 1 for :func:`~lqmpc.learning.rules.newton`, 0 for
-    :func:`~lqmpc.learning.rules.sgd`; the hyper-parameters are read from the rule's closure.
+    :func:`~lqmpc.learning.rules.sgd`; the hyper-parameters are the rule's ``spec``.
     """
+    spec = getattr(rule, "spec", None)
     upd = getattr(rule, "update", None)
-    name = getattr(upd, "__qualname__", "")
-    if getattr(upd, "__module__", None) != _rules.__name__ or name not in (
-            "newton.<locals>.update", "sgd.<locals>.update"):
+    name = spec.get("name") if isinstance(spec, dict) else None
+    if name not in ("newton", "sgd") or getattr(upd, "__module__", None) != _rules.__name__ \
+            or getattr(upd, "__qualname__", "") != f"{name}.<locals>.update":
         raise _unsupported("this rule", "only rules.newton(...) and rules.sgd(...), not "
                            "chained or custom rules")
-    cv = inspect.getclosurevars(upd).nonlocals
-    lr = cv["learning_rate"]
+    lr = spec["learning_rate"]
     if callable(lr):
         raise _unsupported("a learning-rate schedule", "pass a constant learning_rate")
-    if name.startswith("newton"):
-        return 1, float(lr), float(cv["beta"]), float(cv["averaging"]), float(cv["growth"])
+    if name == "newton":
+        return (1, float(lr), float(spec["beta"]), float(spec["averaging"]),
+                float(spec["growth"]))
     return 0, float(lr), 0.0, 0.0, 1.0
 
 

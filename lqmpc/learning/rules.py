@@ -80,10 +80,17 @@ class GradientTransformation(NamedTuple):
         ``update(updates, state, params=None, hessian=None) -> (updates, state)``. ``hessian``
         is the Hessian (or an approximation) of the loss whose gradient the chain received;
         rules that do not need it ignore it.
+    spec : dict or None
+        What the rule is, for backends that implement it natively (the compiled loop of
+        ``QLearning(backend="compiled")``): ``{"name": "sgd", "learning_rate": α}`` from
+        :func:`sgd`, ``{"name": "newton", "learning_rate", "beta", "averaging", "growth"}``
+        from :func:`newton`; None for composed or custom rules. It describes ``update``: a
+        rule whose ``update`` is replaced (``_replace(update=...)``) must drop it.
     """
 
     init: Callable[[Array], Any]
     update: Callable[..., tuple[Array, Any]]
+    spec: dict[str, Any] | None = None
 
 
 class EmptyState(NamedTuple):
@@ -213,7 +220,7 @@ def sgd(learning_rate: float | Schedule) -> GradientTransformation:
         del params, hessian
         return -_lr(learning_rate, state.count) * updates, ScaleState(state.count + 1)
 
-    return GradientTransformation(init, update)
+    return GradientTransformation(init, update, {"name": "sgd", "learning_rate": learning_rate})
 
 
 # ---------------------------------------------------------------------- second-order
@@ -329,7 +336,9 @@ def newton(
         step = -_lr(learning_rate, state.count) * d
         return step, NewtonState(state.count + 1, Hbar if averaging > 0 else None, tau)
 
-    return GradientTransformation(init, update)
+    spec = {"name": "newton", "learning_rate": learning_rate, "beta": beta,
+            "averaging": averaging, "growth": growth}
+    return GradientTransformation(init, update, spec)
 
 
 # ---------------------------------------------------------------------- safeguards
