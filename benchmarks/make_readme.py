@@ -159,15 +159,21 @@ def section_tree(d) -> str:
     return "\n".join(out)
 
 
-def section_tree_learning(d) -> str:
-    out = ["## Scenario-tree learning: `bench_tree.py --learning`", "", "```",
-           "python benchmarks/bench_tree.py --learning --steps 20000 --seeds 1,2,3,4,5 "
-           "--alphas 1e-5", "```", "",
-           "On-policy Q-learning (`eq:Qlearning:OnPolicy`, no exploration) of the nominal "
+def section_tree_learning(d, explore: bool = False) -> str:
+    cmd = ("python benchmarks/bench_tree.py --learning --steps 20000 --seeds 1,2,3,4,5 "
+           "--alphas 1e-5")
+    if explore:
+        cmd += (" --epsilon 0.2 --explore-scale 0.3 "
+                "--out benchmarks/results/bench_tree_learning_explore.json")
+    how = ("ε-greedy exploration while learning (`a = sat(πθ(s) + e)` in 20 % of the steps, "
+           "`e ~ N(0, 0.3²)`)" if explore else "no exploration")
+    out = ["## Scenario-tree learning" + (" with exploration" if explore else "")
+           + ": `bench_tree.py --learning`", "", "```", cmd, "```", "",
+           f"On-policy Q-learning (`eq:Qlearning:OnPolicy`, {how}) of the nominal "
            "scheme, of the tree with uniform W on e ∈ {−0.1, −0.05, 0} and of the same tree "
            "with W = (0.02, 0.08, 0.9) (overweights e = 0, underestimates the noise). Start and "
-           "learned θ run on the same evaluation noise (plant seed 1000 + seed): mean stage cost "
-           "and number of steps with x₁ < 0.", ""]
+           "learned θ run greedily on the same evaluation noise (plant seed 1000 + seed): mean "
+           "stage cost and number of steps with x₁ < 0.", ""]
     if d is None:
         return "\n".join(out) + "\n" + _missing("bench_tree.py --learning")
     rows = []
@@ -475,6 +481,7 @@ def render(results: Path) -> str:
         section_scaling(_load(results, "bench_scaling")),
         section_tree(_load(results, "bench_tree")),
         section_tree_learning(_load(results, "bench_tree_learning")),
+        section_tree_learning(_load(results, "bench_tree_learning_explore"), explore=True),
         section_memory(_load(results, "bench_memory")),
         section_nmpc(_load(results, "nmpc")),
         SWEEPS,
