@@ -305,6 +305,88 @@ def test_divergence_raises_like_python_path():
     assert np.abs(agent.theta_vector).max() <= 1.0
 
 
+def _chained(backend: str, preset: str) -> QLearning:
+    """:func:`_agent` with its rule chained with ``rules.skip_nonfinite()``."""
+    if preset == "mpcrl":
+        return _agent(backend, preset, extra_rules=(rules.skip_nonfinite(),))
+    mpc, theta = paper_linear_mpc()
+    agent = QLearning(PaperLinearSystem(), mpc, theta,
+                      rules.chain(rules.sgd(1e-4), rules.skip_nonfinite()), backend=backend)
+    agent.reset(seed=SEED)
+    return agent
+
+
+@pytest.mark.parametrize("preset", ["mpcrl", "paper"])
+def test_chain_with_skip_nonfinite_is_the_bare_rule(preset):
+    """chain(rule, skip_nonfinite()) runs compiled, bit for bit the bare rule; states synced."""
+    steps = 300
+    bare = _agent("compiled", preset)
+    chained = _chained("compiled", preset)
+    hb = bare.run(steps)
+    hc = chained.run(steps)
+    for name in ("states", "actions", "costs", "td_errors", "flags", "theta"):
+        assert np.array_equal(getattr(hb, name), getattr(hc, name)), name
+    assert chained.counters == bare.counters and chained.counters.steps == steps
+    assert getattr(chained, "_fused_python_steps", 0) == getattr(bare, "_fused_python_steps", 0)
+    base, skip = chained._rule_state
+    assert skip == rules.SkipState(0)
+    assert type(base) is type(bare._rule_state) and base.count == bare._rule_state.count
+    assert base.count == chained.counters.updates
+    if preset == "mpcrl":
+        assert base.shift == bare._rule_state.shift and base.hessian is None
+    # the Python path with the same chained rule: same state layout and counts
+    py, short = (_chained(b, preset) for b in ("python", "compiled"))
+    py.run(50)
+    short.run(50)
+    assert short._rule_state[1] == py._rule_state[1] == rules.SkipState(0)
+    assert short._rule_state[0].count == py._rule_state[0].count == 50
+    np.testing.assert_allclose(short.theta_vector, py.theta_vector, rtol=0, atol=1e-8)
+    # a checkpoint of the chained state resumes exactly
+    state = pickle.loads(pickle.dumps(chained.state_dict()))
+    cont = chained.run(60)
+    again = _chained("compiled", preset)
+    again.load_state_dict(state)
+    assert np.array_equal(again.run(60).theta, cont.theta)
+    assert again._rule_state[0].count == chained._rule_state[0].count
+
+
+def _huge_step_agent(backend: str) -> QLearning:
+    """First step's update overflows: α = 1.5e308 and a large TD error from x0 = (−5, 0)."""
+    mpc, theta = paper_linear_mpc()
+    agent = QLearning(PaperLinearSystem(), mpc, theta,
+                      rules.chain(rules.sgd(1.5e308), rules.skip_nonfinite()),
+                      backend=backend)
+    agent.reset(seed=1, options={"x0": [-5.0, 0.0]})
+    return agent
+
+
+def test_nonfinite_step_is_skipped_by_the_python_step():
+    """An overflowing step is handed to the Python step, skipped and counted as it counts it."""
+    hist = {}
+    agents = {}
+    for backend in ("python", "compiled"):
+        agent = agents[backend] = _huge_step_agent(backend)
+        theta0 = agent.theta_vector
+        with np.errstate(over="ignore"):
+            hist[backend] = agent.run(1)
+        assert np.array_equal(agent.theta_vector, theta0)  # skipped: θ unchanged
+        assert agent._rule_state == (rules.ScaleState(1), rules.SkipState(1))
+    ac, ap = agents["compiled"], agents["python"]
+    assert ac._fused_python_steps == 1 and ac._fused_stats["compiled_steps"] == 0
+    assert ac.counters == ap.counters
+    assert np.array_equal(hist["compiled"].flags, hist["python"].flags)
+    # with a sane rule of the same layout the loop continues compiled, the skip count kept
+    for agent in (ac, ap):
+        agent.rule = rules.chain(rules.sgd(1e-10), rules.skip_nonfinite())
+        agent.run(40)
+        assert agent._rule_state == (rules.ScaleState(41), rules.SkipState(1))
+    assert ac._fused_python_steps == 1 and ac._fused_stats["compiled_steps"] == 40
+    assert ac.counters == ap.counters
+    # far from the bounds the run is more chaotic than from the usual start (its TD errors are
+    # ~100): 40 steps from x0 = (−5, 0) already move two entries apart by ~1e-8
+    np.testing.assert_allclose(ac.theta_vector, ap.theta_vector, rtol=0, atol=1e-7)
+
+
 def test_unsupported_configurations_name_the_argument():
     mpc, theta = mpcrl_linear_mpc()
     env = PaperLinearSystem(cost="mpcrl")
@@ -317,6 +399,12 @@ def test_unsupported_configurations_name_the_argument():
     with pytest.raises(ParameterError, match="rule"):
         QLearning(env, mpc, theta, rules.chain(rules.sgd(1e-3), rules.clip(1.0)),
                   backend="compiled")
+    for chained in (rules.chain(rules.sgd(1e-3), rules.clip_by_norm(1.0), rules.skip_nonfinite()),
+                    rules.chain(rules.skip_nonfinite(), rules.sgd(1e-3)),
+                    rules.chain(rules.sgd(1e-3), rules.skip_nonfinite(), rules.skip_nonfinite()),
+                    rules.chain(rules.sgd(1e-3))):
+        with pytest.raises(ParameterError, match="rule"):
+            QLearning(env, mpc, theta, chained, backend="compiled")
     with pytest.raises(ParameterError, match="schedule"):
         QLearning(env, mpc, theta, rules.sgd(lambda k: 1e-3), backend="compiled")
     with pytest.raises(ParameterError, match="form"):

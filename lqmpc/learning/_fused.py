@@ -4,10 +4,11 @@ One numba loop (:func:`lqmpc._fused_kernels.fused_q_learning`) takes a whole blo
 learning steps: per-θ condensing (the kernel of :class:`lqmpc.qp.CondensedBuilder`), the
 Qθ and Vθ solves by a warm-started active-set solver verified with the KKT check of
 :class:`lqmpc.LinearMPC`, ∇θQ (the kernel of :meth:`LinearMPC.grad_theta`), the TD error,
-the rule (:func:`~lqmpc.learning.rules.newton` or :func:`~lqmpc.learning.rules.sgd`) and the
-plant step of :class:`lqmpc.envs.LinearSystemEnv`. The plant noise is drawn from the
-plant's own generator in blocks, one draw per step in the same order as the Python path,
-so the same seed gives the same noise.
+the rule (:func:`~lqmpc.learning.rules.newton` or :func:`~lqmpc.learning.rules.sgd`, bare or
+chained with :func:`~lqmpc.learning.rules.skip_nonfinite` alone) and the plant step of
+:class:`lqmpc.envs.LinearSystemEnv`. The plant noise is drawn from the plant's own generator
+in blocks, one draw per step in the same order as the Python path, so the same seed gives the
+same noise.
 
 A step the loop cannot take exactly as the Python path would — a solve the active-set
 solver cannot verify, an action outside the MPC's input bounds, a θ that would be rejected
@@ -32,7 +33,7 @@ from ..mpc import LinearMPC, MPCSolution
 from ..qp import CondensedBuilder
 from ..theta import _SYMMETRIC, THETA_FIELDS, theta_shapes
 from . import rules as _rules
-from .rules import NewtonState, ScaleState
+from .rules import NewtonState, ScaleState, SkipState
 
 if TYPE_CHECKING:  # pragma: no cover
     from .agents import QLearning
@@ -75,18 +76,63 @@ def _unsupported(argument: str, why: str) -> ParameterError:
                           "use backend='python'")
 
 
+def _rules_fn(fn: Any, name: str) -> bool:
+    """Whether ``fn`` is the ``update``/``init`` closure made by ``rules.<name>``."""
+    return getattr(fn, "__module__", None) == _rules.__name__ and \
+        getattr(fn, "__qualname__", "") == f"{name}.<locals>.{getattr(fn, '__name__', '')}"
+
+
+def _chain_members(rule: _rules.GradientTransformation) -> tuple[Any, ...] | None:
+    """Return the rules composed by ``rules.chain(...)`` (from its closure), else None.
+
+    :func:`~lqmpc.learning.rules.chain` has no ``spec``; its ``update`` closes over the
+    tuple of the chained rules (``transforms``), which is read here.
+    """
+    upd = getattr(rule, "update", None)
+    if getattr(rule, "spec", None) is not None or not _rules_fn(upd, "chain") \
+            or not _rules_fn(getattr(rule, "init", None), "chain"):
+        return None
+    cells = dict(zip(upd.__code__.co_freevars, upd.__closure__ or (), strict=True))
+    cell = cells.get("transforms")
+    members = None if cell is None else cell.cell_contents
+    return members if isinstance(members, tuple) else None
+
+
+def base_rule(rule: _rules.GradientTransformation) -> tuple[_rules.GradientTransformation, bool]:
+    """``(rule, False)`` for a bare rule; ``(first, True)`` for ``chain(first, skip_nonfinite())``.
+
+    ``chain(r, skip_nonfinite())`` takes the steps of ``r`` exactly: ``skip_nonfinite``
+    changes only a step with a NaN/inf entry, and such a step makes the new θ non-finite
+    (or beyond a finite ``max_abs_theta``), which the compiled loop never takes: it hands
+    that step to :meth:`QLearning.step`, which runs the real chain (and counts the skip in
+    its :class:`~lqmpc.learning.rules.SkipState`). Any other chain is returned unchanged
+    (and then rejected by :func:`rule_spec`).
+    """
+    members = _chain_members(rule)
+    if members is not None and len(members) == 2 and \
+            isinstance(members[1], _rules.GradientTransformation) and \
+            members[1].spec is None and _rules_fn(members[1].update, "skip_nonfinite") \
+            and _rules_fn(members[1].init, "skip_nonfinite") and \
+            isinstance(members[0], _rules.GradientTransformation):
+        return members[0], True
+    return rule, False
+
+
 def rule_spec(rule: _rules.GradientTransformation) -> tuple[int, float, float, float, float]:
-    """``(kind, learning_rate, beta, averaging, growth)`` of a plain ``newton``/``sgd`` rule.
+    """``(kind, learning_rate, beta, averaging, growth)`` of a ``newton``/``sgd`` rule.
 
     ``kind`` is 1 for :func:`~lqmpc.learning.rules.newton`, 0 for
-    :func:`~lqmpc.learning.rules.sgd`; the hyper-parameters are the rule's ``spec``.
+    :func:`~lqmpc.learning.rules.sgd`; the hyper-parameters are the rule's ``spec``. The
+    rule may be bare or chained with :func:`~lqmpc.learning.rules.skip_nonfinite` alone
+    (``rules.chain(rules.sgd(α), rules.skip_nonfinite())``, see :func:`base_rule`).
     """
+    rule = base_rule(rule)[0]
     spec = getattr(rule, "spec", None)
     upd = getattr(rule, "update", None)
     name = spec.get("name") if isinstance(spec, dict) else None
-    if name not in ("newton", "sgd") or getattr(upd, "__module__", None) != _rules.__name__ \
-            or getattr(upd, "__qualname__", "") != f"{name}.<locals>.update":
-        raise _unsupported("this rule", "only rules.newton(...) and rules.sgd(...), not "
+    if name not in ("newton", "sgd") or not _rules_fn(upd, name):
+        raise _unsupported("this rule", "only rules.newton(...) and rules.sgd(...), bare or "
+                           "as rules.chain(<that rule>, rules.skip_nonfinite()); not other "
                            "chained or custom rules")
     lr = spec["learning_rate"]
     if callable(lr):
@@ -186,6 +232,7 @@ def _static(agent: QLearning) -> _Static:
              mpc.u_ub, mpc.w, mpc.w2),
         theta=(full, src1, src2, offs, np.array(gidx, np.int64)),
         key=(id(agent.rule), id(agent.env), id(mpc), th.learnable),
+        chained=base_rule(agent.rule)[1],
     )
 
 
@@ -206,8 +253,19 @@ def _draw_noise(env: LinearSystemEnv, k: int) -> Array:
     return out
 
 
-def _rule_arrays(agent: QLearning, nl: int) -> tuple[NDArray[np.int64], Array, Array]:
+def _base_state(agent: QLearning) -> Any:
+    """Return the sgd/newton rule's state inside ``agent._rule_state`` (see :func:`base_rule`)."""
     st = agent._rule_state
+    if not base_rule(agent.rule)[1]:
+        return st
+    if not (isinstance(st, tuple) and len(st) == 2 and isinstance(st[1], SkipState)):
+        raise ParameterError("the state of rules.chain(rule, rules.skip_nonfinite()) must be "
+                             f"(rule state, SkipState); got {st!r}")
+    return st[0]
+
+
+def _rule_arrays(agent: QLearning, nl: int) -> tuple[NDArray[np.int64], Array, Array]:
+    st = _base_state(agent)
     count = np.array([int(st.count)], np.int64)
     shift = np.array([float(getattr(st, "shift", 0.0))])
     hb = getattr(st, "hessian", None)
@@ -296,13 +354,14 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
                 agent._theta = agent._theta.unflatten(vec)
                 agent._plan = plan.reshape(agent.mpc.horizon, nu)
                 agent._plan_index = 1
-                rs = agent._rule_state
+                rs = _base_state(agent)
                 if isinstance(rs, NewtonState):
-                    agent._rule_state = NewtonState(
-                        int(count[0]), Hbar.copy() if st["fconf"][4] > 0 else None,
-                        float(shift[0]))
+                    rs = NewtonState(int(count[0]), Hbar.copy() if st["fconf"][4] > 0 else None,
+                                     float(shift[0]))
                 elif isinstance(rs, ScaleState):
-                    agent._rule_state = ScaleState(int(count[0]))
+                    rs = ScaleState(int(count[0]))
+                # chain(rule, skip_nonfinite()): the loop never skips, its counter stays
+                agent._rule_state = (rs, agent._rule_state[1]) if st["chained"] else rs
                 agent._fused_warm = w
                 c = agent._counts
                 c["updates"] += int(counts[0])
