@@ -60,6 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _add_linear_arguments(parser: argparse.ArgumentParser) -> None:
     from .experiments import ALGORITHMS, PRESETS
+    from .experiments.config import BACKENDS
 
     parser.add_argument("--steps", type=int, default=DEFAULT_STEPS,
                         help=f"learning steps (default {DEFAULT_STEPS})")
@@ -88,6 +89,10 @@ def _add_linear_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--explore-scale", type=float, default=0.1)
     parser.add_argument("--clip-step", type=float, default=None,
                         help="clip the norm of every θ step")
+    parser.add_argument("--backend", choices=list(BACKENDS), default="python",
+                        help="how q-learning/lstd-q take their steps: python (default) or "
+                        "compiled (blocks of steps in one numba loop, same results to "
+                        "rounding; no exploration, clip-step or tree)")
     parser.add_argument("--variants", choices=["both", "full", "no-model"], default="both",
                         help="learn the full θ, θ without the model, or both (default)")
     parser.add_argument("--checkpoint-every", type=int, default=1000,
@@ -111,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
         learning_rate=args.learning_rate, policy_update_every=args.policy_update_every,
         exploration=args.exploration, epsilon=args.epsilon, explore_scale=args.explore_scale,
         clip_step=args.clip_step, scheme=args.scheme, tree_weights=args.tree_weights,
+        backend=args.backend,
     )
     variants = VARIANTS if args.variants == "both" else (args.variants,)
     if args.seeds:

@@ -279,7 +279,15 @@ def _read_done(folder: Path, config_dict: dict[str, Any]) -> dict[str, Any] | No
         done = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    return done if done.get("config") == config_dict else None
+    from .experiments import LinearConfig
+
+    saved = done.get("config")
+    try:  # a config written before a field existed reads as that field's default
+        same = saved == config_dict or (
+            isinstance(saved, dict) and LinearConfig.from_dict(saved).to_dict() == config_dict)
+    except (TypeError, ValueError):
+        same = False
+    return done if same else None
 
 
 def _run_cell(config_dict: dict[str, Any], folder: str, checkpoint_every: int,
@@ -510,7 +518,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="parallel jobs (joblib n_jobs; -1: all cores)")
     parser.add_argument("--backend", default="loky",
                         choices=["loky", "multiprocessing", "threading", "dask", "ray"],
-                        help="joblib backend (default loky processes)")
+                        help="joblib backend (default loky processes); the learning "
+                        "backend is a cell setting: --set backend=compiled")
     parser.add_argument("--address", default=None,
                         help="dask scheduler or ray cluster address (with --backend dask/ray)")
     parser.add_argument("--checkpoint-every", type=int, default=1000,

@@ -96,6 +96,58 @@ def test_resume_refuses_other_configuration(tmp_path):
         run_learning(LinearConfig(steps=20, seed=9), tmp_path, resume=True)
 
 
+@pytest.mark.parametrize("algorithm", ["q-learning", "lstd-q"])
+def test_compiled_backend_runs_the_main_job_agents(tmp_path, algorithm):
+    """backend='compiled' reaches the agent, its runs match the Python path's first steps."""
+    from lqmpc.experiments import build_agent
+
+    cfg = LinearConfig(algorithm=algorithm, steps=50, seed=2, backend="compiled")
+    agent = build_agent(cfg)
+    assert agent.backend == "compiled"
+    comp = run_learning(cfg, tmp_path / "c", figures=False)
+    py = run_learning(cfg.replace(backend="python"), tmp_path / "p", figures=False)
+    assert comp.metrics["config"]["backend"] == "compiled"
+    assert py.metrics["config"]["backend"] == "python"
+    # 1e-8 over the first 8 steps: at step 9 (seed 2) the Qθ solve is degenerate (a weakly
+    # active slack row, multipliers not unique) and DAQP's accepted point lies 3e-8 from the
+    # compiled solver's exact one, 1.4e-6 in Qθ through the slack price; the chaos of the
+    # run then grows the difference (see tests/test_fused.py)
+    np.testing.assert_allclose(comp.history.theta[:9], py.history.theta[:9], rtol=0,
+                               atol=1e-8)
+    assert comp.metrics["counters"]["steps"] == py.metrics["counters"]["steps"] == 50
+    assert build_agent(cfg.replace(backend="python")).backend == "python"
+
+
+def test_compiled_backend_refusals_name_backend(tmp_path):
+    from lqmpc.exceptions import ParameterError
+
+    for kw in ({"algorithm": "batch-q"}, {"algorithm": "dpg"}, {"clip_step": 0.1},
+               {"exploration": "epsilon-greedy"}, {"scheme": "tree"}):
+        with pytest.raises(ParameterError, match="backend='compiled'.*" + next(iter(kw))):
+            LinearConfig(backend="compiled", **kw)
+    with pytest.raises(ValueError, match="backend"):
+        LinearConfig(backend="fast")
+    # part of the configuration: to_dict/from_dict, old dicts read as python, resume checks it
+    cfg = LinearConfig(backend="compiled", steps=10)
+    assert LinearConfig.from_dict(cfg.to_dict()) == cfg
+    old = {k: v for k, v in cfg.to_dict().items() if k != "backend"}
+    assert LinearConfig.from_dict(old).backend == "python"
+    run_learning(cfg, tmp_path, checkpoint_every=5, figures=False)
+    with pytest.raises(ValueError, match="different configuration"):
+        run_learning(cfg.replace(steps=20, backend="python"), tmp_path, resume=True)
+
+
+def test_cli_backend_flag(tmp_path):
+    out = tmp_path / "c"
+    rc = main(["reproduce", "linear", "--backend", "compiled", "--steps", "40", "--variants",
+               "full", "--out", str(out), "--no-progress", "--no-figures"])
+    assert rc == 0
+    metrics = json.loads((out / "full" / "metrics.json").read_text())
+    assert metrics["config"]["backend"] == "compiled" and metrics["steps"] == 40
+    with pytest.raises(SystemExit):
+        main(["reproduce", "linear", "--backend", "fast", "--out", str(out)])
+
+
 def test_kill_and_resume_subprocess(tmp_path):
     """SIGKILL a real run after a checkpoint; --resume gives the uninterrupted θ trajectory."""
     args = [sys.executable, "-m", "lqmpc", "reproduce", "linear", "--steps", "800",
@@ -177,8 +229,14 @@ def test_reproduction_shows_paper_behaviour_short(tmp_path):
 
 
 @pytest.mark.slow
-def test_reproduction_shows_paper_behaviour_default_length(tmp_path, request):
-    """The README's main run (minutes on 2 cores): only with ``-m slow`` or LQMPC_SLOW=1."""
+@pytest.mark.parametrize("backend", ["python", "compiled"])
+def test_reproduction_shows_paper_behaviour_default_length(tmp_path, request, backend):
+    """The README's main run (minutes on 2 cores): only with ``-m slow`` or LQMPC_SLOW=1.
+
+    The documented numbers were measured with the Python path (``backend="python"``); the
+    compiled loop must show the same behaviour (select it with ``-k "default_length and
+    compiled"``).
+    """
     from lqmpc.reproduce import DEFAULT_STEPS
 
     if "slow" not in (request.config.getoption("markexpr") or "") and not os.environ.get(
@@ -186,8 +244,8 @@ def test_reproduction_shows_paper_behaviour_default_length(tmp_path, request):
     ):
         pytest.skip("long reproduction run: select it with -m slow (or LQMPC_SLOW=1)")
 
-    summary = reproduce_linear(LinearConfig(steps=DEFAULT_STEPS), tmp_path, progress=False,
-                               jobs=2)
+    summary = reproduce_linear(LinearConfig(steps=DEFAULT_STEPS, backend=backend), tmp_path,
+                               progress=False, jobs=2)
     _check_paper_behaviour(summary, steps=DEFAULT_STEPS)
     # at the default length the TD error averages to ≈ 0 and the violations die out
     # (seed 1 measured: TD 0.119 → 0.0046 per 50 000 steps, violations ≈ 3400 → 0)

@@ -83,6 +83,25 @@ def test_grid_forms_and_parsing():
     assert parse_setting("steps=5") == ("steps", [5])
     with pytest.raises(ValueError, match="number"):
         parse_setting("steps=many")
+    assert parse_setting("backend=python,compiled") == ("backend", ["python", "compiled"])
+
+
+def test_learning_backend_is_a_cell_setting_and_old_markers_still_skip(tmp_path):
+    """--set backend=compiled reaches the cells; a marker written before the field skips."""
+    rc = main(["sweep", "--grid", "learning_rate=1e-6", "--set", "steps=30", "--set",
+               "backend=compiled", "--seeds", "1", "--out", str(tmp_path), "--no-progress"])
+    assert rc == 0
+    (marker,) = (tmp_path / "cells").rglob(DONE)
+    done = json.loads(marker.read_text())
+    assert done["config"]["backend"] == "compiled"
+    base = {"steps": 30}
+    res = run_sweep(GRID, [1], tmp_path / "old", base=base)
+    assert res.status["ran"] == 2
+    for c in sweep_cells(GRID, [1], tmp_path / "old", base=base):  # as an older lqmpc wrote it
+        done = json.loads((c.folder / DONE).read_text())
+        del done["config"]["backend"]
+        (c.folder / DONE).write_text(json.dumps(done))
+    assert run_sweep(GRID, [1], tmp_path / "old", base=base).status["skipped"] == 2
 
 
 def test_cli(tmp_path, capsys):

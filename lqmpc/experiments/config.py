@@ -20,6 +20,7 @@ from ..exceptions import ParameterError
 from ..learning import (
     DPGActorCritic,
     QLearning,
+    _fused,
     epsilon_greedy,
     gaussian,
     lstd_q_learning,
@@ -32,6 +33,8 @@ __all__ = [
     "ALGORITHMS",
     "NO_MODEL_LEARNABLE",
     "DEFAULT_LEARNING_RATES",
+    "BACKENDS",
+    "COMPILED_ALGORITHMS",
     "LinearConfig",
     "build_agent",
     "env_seed",
@@ -48,6 +51,10 @@ NO_MODEL_LEARNABLE = ("V0", "x_lb", "x_ub", "f")
 #: Learning rate per algorithm when none is given (paper: α = 1e-6; mpcrl: 5e-2 Newton).
 DEFAULT_LEARNING_RATES = {"q-learning": 1e-6, "batch-q": 1e-6, "lstd-q": 5e-2, "dpg": 1e-3}
 _EXPLORATIONS = ("none", "epsilon-greedy", "gaussian")
+#: Values of ``LinearConfig.backend`` (those of ``QLearning(backend=...)``).
+BACKENDS = _fused.BACKENDS
+#: Algorithms that ``backend="compiled"`` runs (on-policy Q-learning: SGD or Newton rule).
+COMPILED_ALGORITHMS = ("q-learning", "lstd-q")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,6 +100,15 @@ class LinearConfig:
         scenarios e ∈ {−0.1, −0.05, 0} of b, learned probabilities).
     tree_weights : tuple of float, optional
         Initial scenario probabilities of the tree (default uniform).
+    backend : {"python", "compiled"}
+        How the Q-learning agent takes its steps (``QLearning(backend=...)``): ``"python"``
+        (default; the documented numbers of the main job were measured with it) or
+        ``"compiled"``, whole blocks of steps in one numba loop
+        (:mod:`lqmpc.learning._fused`), for ``algorithm`` ``"q-learning"`` or ``"lstd-q"``
+        on the nominal scheme without exploration or ``clip_step``. Results agree with the
+        Python path to rounding (the run is chaotic, so long runs differ in detail, not in
+        quality). Part of the configuration: a checkpoint resumes only with the backend it
+        was written with.
     """
 
     preset: str = "paper"
@@ -109,6 +125,7 @@ class LinearConfig:
     clip_step: float | None = None
     scheme: str = "nominal"
     tree_weights: tuple[float, ...] | None = None
+    backend: str = "python"
 
     def __post_init__(self) -> None:
         check_choice(self.preset, "preset", PRESETS)
@@ -126,9 +143,27 @@ class LinearConfig:
             np.isfinite(self.learning_rate) and self.learning_rate > 0
         ):
             raise ParameterError(f"learning_rate must be positive; got {self.learning_rate!r}")
+        check_choice(self.backend, "backend", BACKENDS)
+        if self.backend == "compiled":
+            self._check_compiled()
         object.__setattr__(self, "learnable", tuple(self.learnable))
         object.__setattr__(self, "steps", int(self.steps))
         object.__setattr__(self, "seed", int(self.seed))
+
+    def _check_compiled(self) -> None:
+        """Refuse the settings that ``backend="compiled"`` cannot run (named in the message)."""
+        why = None
+        if self.algorithm not in COMPILED_ALGORITHMS:
+            why = f"algorithm={self.algorithm!r} (only {', '.join(COMPILED_ALGORITHMS)})"
+        elif self.scheme != "nominal":
+            why = f"scheme={self.scheme!r} (only the nominal LinearMPC)"
+        elif self.exploration_name != "none":
+            why = f"exploration={self.exploration_name!r} (only greedy actions)"
+        elif self.clip_step is not None:
+            why = "clip_step (only the bare rule chained with skip_nonfinite)"
+        if why is not None:
+            raise ParameterError(f"backend='compiled' does not support {why}; "
+                                 "use backend='python'")
 
     @property
     def alpha(self) -> float:
@@ -197,6 +232,10 @@ def _scheme(config: LinearConfig):
 def build_agent(config: LinearConfig, *, reset: bool = True):
     """Build the plant, the MPC and the agent of ``config`` (reset with its seed).
 
+    Q-learning and LSTD-Q agents get ``backend=config.backend``; their rule is
+    ``rules.chain(<sgd or newton>, [clip_by_norm,] skip_nonfinite())``, which the compiled
+    backend runs when there is no ``clip_step``.
+
     Returns
     -------
     agent : QLearning or DPGActorCritic
@@ -215,7 +254,8 @@ def build_agent(config: LinearConfig, *, reset: bool = True):
     alpha = config.alpha
     if config.algorithm == "lstd-q":
         agent = lstd_q_learning(
-            env, mpc, theta, learning_rate=alpha, exploration=explore, extra_rules=tuple(extra)
+            env, mpc, theta, learning_rate=alpha, exploration=explore, extra_rules=tuple(extra),
+            backend=config.backend,
         )
     elif config.algorithm in ("q-learning", "batch-q"):
         rule = rules.chain(rules.sgd(alpha), *extra)
@@ -226,7 +266,8 @@ def build_agent(config: LinearConfig, *, reset: bool = True):
                 behaviour_mpc=_scheme(config)[0],
             )
         else:
-            agent = QLearning(env, mpc, theta, rule, exploration=explore)
+            agent = QLearning(env, mpc, theta, rule, exploration=explore,
+                              backend=config.backend)
     else:
         rule = rules.chain(rules.sgd(alpha), *extra)
         agent = DPGActorCritic(
