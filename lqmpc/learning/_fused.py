@@ -83,18 +83,12 @@ def _rules_fn(fn: Any, name: str) -> bool:
 
 
 def _chain_members(rule: _rules.GradientTransformation) -> tuple[Any, ...] | None:
-    """Return the rules composed by ``rules.chain(...)`` (from its closure), else None.
-
-    :func:`~lqmpc.learning.rules.chain` has no ``spec``; its ``update`` closes over the
-    tuple of the chained rules (``transforms``), which is read here.
-    """
-    upd = getattr(rule, "update", None)
-    if getattr(rule, "spec", None) is not None or not _rules_fn(upd, "chain") \
-            or not _rules_fn(getattr(rule, "init", None), "chain"):
+    """Return the rules composed by ``rules.chain(...)`` (its ``spec``), else None."""
+    spec = getattr(rule, "spec", None)
+    if not isinstance(spec, dict) or spec.get("name") != "chain" \
+            or not _rules_fn(getattr(rule, "update", None), "chain"):
         return None
-    cells = dict(zip(upd.__code__.co_freevars, upd.__closure__ or (), strict=True))
-    cell = cells.get("transforms")
-    members = None if cell is None else cell.cell_contents
+    members = spec.get("transforms")
     return members if isinstance(members, tuple) else None
 
 
@@ -111,7 +105,8 @@ def base_rule(rule: _rules.GradientTransformation) -> tuple[_rules.GradientTrans
     members = _chain_members(rule)
     if members is not None and len(members) == 2 and \
             isinstance(members[1], _rules.GradientTransformation) and \
-            members[1].spec is None and _rules_fn(members[1].update, "skip_nonfinite") \
+            (members[1].spec or {}).get("name") == "skip_nonfinite" and \
+            _rules_fn(members[1].update, "skip_nonfinite") \
             and _rules_fn(members[1].init, "skip_nonfinite") and \
             isinstance(members[0], _rules.GradientTransformation):
         return members[0], True

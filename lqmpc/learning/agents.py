@@ -525,11 +525,12 @@ class QLearning(_Agent):
     backend : {"python", "compiled"}
         How :meth:`run` takes its steps. ``"python"`` (default): :meth:`step` by step, any
         configuration. ``"compiled"``: whole blocks of steps in one numba loop
-        (:mod:`lqmpc.learning._fused`; about ten times faster on the paper example) for
+        (:mod:`lqmpc.learning._fused`; 14–18× faster on mpcrl's example) for
         on-policy Q-learning without exploration on a condensed :class:`LinearMPC` (no
         prestabilisation, ℓ1 slacks only) with the rule ``rules.newton(α)`` (with
         ``second_order=True``, as :func:`lstd_q_learning` builds it) or ``rules.sgd(α)``
-        (constant α, not chained), on an unwrapped :class:`lqmpc.envs.LinearSystemEnv` with a
+        (constant α; bare or as ``rules.chain(rule, rules.skip_nonfinite())``, nothing else
+        chained), on an unwrapped :class:`lqmpc.envs.LinearSystemEnv` with a
         quadratic stage cost (e.g. :class:`lqmpc.envs.PaperLinearSystem`). Its QPs are solved
         by its own warm-started active-set solver and verified with the same KKT check; a
         step it cannot take exactly as the Python path would (an unverified solve, a θ the

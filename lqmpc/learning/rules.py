@@ -84,8 +84,10 @@ class GradientTransformation(NamedTuple):
         What the rule is, for backends that implement it natively (the compiled loop of
         ``QLearning(backend="compiled")``): ``{"name": "sgd", "learning_rate": α}`` from
         :func:`sgd`, ``{"name": "newton", "learning_rate", "beta", "averaging", "growth"}``
-        from :func:`newton`; None for composed or custom rules. It describes ``update``: a
-        rule whose ``update`` is replaced (``_replace(update=...)``) must drop it.
+        from :func:`newton`, ``{"name": "chain", "transforms": (...)}`` from :func:`chain`,
+        ``{"name": "skip_nonfinite"}`` from :func:`skip_nonfinite`; None for other rules. It
+        describes ``update``: a rule whose ``update`` is replaced (``_replace(update=...)``)
+        must drop it.
     """
 
     init: Callable[[Array], Any]
@@ -161,7 +163,7 @@ def chain(*transforms: GradientTransformation) -> GradientTransformation:
             new_states.append(s)
         return updates, tuple(new_states)
 
-    return GradientTransformation(init, update)
+    return GradientTransformation(init, update, {"name": "chain", "transforms": transforms})
 
 
 def apply_updates(params: Array, updates: Array) -> Array:
@@ -476,4 +478,4 @@ def skip_nonfinite() -> GradientTransformation:
             return updates, state
         return np.zeros_like(updates), SkipState(state.skipped + 1)
 
-    return GradientTransformation(init, update)
+    return GradientTransformation(init, update, {"name": "skip_nonfinite"})
