@@ -103,8 +103,8 @@ is 0.48 % *worse* (``X2`` −0.08). The policy's gain lives almost entirely in `
 (nominal θ with only ``x_l = (25.28, 40)``: +1.55 %, ``X2`` +0.28), which the TD fixed point
 keeps at ≈ 25. Averaging the iterates does not rescue the constant-α run either: the
 Polyak average of θ over steps 5·10⁴–10⁵ gives ``L`` −0.10, +0.16, −0.11, −0.52, −0.28 %
-(seeds 1–5, 4 episodes), and ``c_f`` is still rising at 10⁵, so a longer run would not
-improve.
+(seeds 1–5, 4 episodes), and ``c_f`` is still rising at 10⁵, so a longer run is not
+expected to improve.
 
 Exploration scale (``explore_scale``, ``--explore-scale``)
 ----------------------------------------------------------
@@ -126,17 +126,25 @@ the step is α/11 at 10⁵) and everything else as above,
 ``lqmpc reproduce evaporator --steps 100000 --n-upd 2000 --seeds 1..5 --eval-episodes 4
 --step-decay 10000``:
 
-* seed 1: ``L`` +1.67 % (RL better), ``X2`` +0.32, economic part −0.36 %, violation 0.69 →
-  0.55; seed 2: +1.31 %, +0.26, −0.30 %, 0.65 → 0.54 (seeds 3–5 still running when this
-  was written; a first-order preview from the constant-α increments, ``θ_0 + Σ_k Δθ_k/(1 +
-  k/κ)``, predicted +1.44, +1.35, +1.34, +1.34, +1.49 % for seeds 1–5).
+* RL is better on 5 of 5 seeds: ``L`` +1.67, +1.31, +1.27, +1.16, +1.40 % (seeds 1–5;
+  +1.36 ± 0.19 %), ``X2`` +0.32, +0.26, +0.25, +0.22, +0.27 (+0.26 ± 0.03), economic part
+  −0.36, −0.30, −0.30, −0.26, −0.31 % (i.e. higher, the price of the back-off), mean
+  violation of ``X2 ≥ 25`` 0.66 → 0.55. 15–23 min per seed (≈ 9–13 ms per step, one
+  process on a shared 2-core machine), 90 min for the five.
+* A first-order preview from the constant-α increments, ``θ_0 + Σ_k Δθ_k/(1 + k/κ)``
+  (evaluated before the run), predicted +1.44, +1.35, +1.34, +1.34, +1.49 %: the decreasing
+  step is, to first order, a reweighting of the constant-α path towards its early part.
 
 Read this honestly: the decreasing step does not reach a better fixed point; it stops the
 drift of ``c_f`` towards the true model bias and keeps the ``x_l[X2]`` of the early
-transient (``c_f[X2]`` ends at −0.035, −0.030 and ``x_l[X2]`` at 25.28, 25.23 on seeds 1,
-2). It is not the paper's rule (the paper gives a constant α) and it is not the default;
-the gain is about a fifth of the paper's 7 % and a quarter of what a plain back-off of the
-bound is worth.
+transient (at 10⁵ steps ``c_f[X2]`` = −0.035, −0.030, −0.029, −0.031, −0.032 and
+``x_l[X2]`` = 25.28, 25.23, 25.22, 25.19, 25.23; constant α: +0.08 … +0.12 and 24.9 …
+25.1). Since ``Σ α_k`` diverges (slowly, as ``κ ln k``), a much longer Robbins–Monro run
+should drift back as well (not measured).
+It is not the paper's rule (the paper gives a constant α) and it is not the default. It
+meets the letter of the acceptance point (``L`` lower on ≥ 5 held-out seeds, ``X2``
+higher), but the gain is about a fifth of the paper's 7 % and a quarter of what a plain
+back-off of the bound (δ = 2) is worth, and the economic part alone is higher.
 """
 
 from __future__ import annotations
