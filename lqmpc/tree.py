@@ -64,10 +64,11 @@ tree, misweighted W        0.0862 (57)     0.0329 (10.8)       0.0317 (0.2)
 * **Exploration is what makes Q-learning improve the tree.** Without it ``a = πθ(s)`` at
   every step, so ``Qθ(s, a) = Vθ(s)`` and the TD error carries no information on how ``Q``
   depends on the action; Q-learning then fits ``Vθ`` along the closed loop, mostly through a
-  more pessimistic ``b`` (first entry → −0.004), and the well-weighted tree drifts 6 % *up*
-  (0.0367 → 0.0388, all seeds; also with the paper's α = 1e-6 over 5·10⁴ steps, with
-  ``H_l, H_Vf`` learnable too, and with the LSTD rule; learning only ``V0, x̲, x̄, f, W``
-  leaves it unchanged). With ε-greedy exploration (``a = sat(πθ(s) + e)`` in 20 % of the
+  more pessimistic ``b`` (first entry → −0.004), and the well-weighted tree drifts *up*:
+  0.0367 → 0.0388 (+6 %, all 5 seeds); +1.5 % with the paper's α = 1e-6 over 5·10⁴ steps,
+  +5 % with ``H_l, H_Vf`` learnable too, +43 % with the LSTD rule (α = 5e-3, 5000 steps),
+  worse with DPG as well; learning only ``V0, x̲, x̄, f, W`` leaves it unchanged (1–3 seeds
+  each). With ε-greedy exploration (``a = sat(πθ(s) + e)`` in 20 % of the
   steps, ``e ~ N(0, 0.3²)``; ``--epsilon 0.2 --explore-scale 0.3``) the learned tree is
   better than its start on 5 of 5 seeds (0.0367 → 0.0310, −15 %; per seed 0.0307, 0.0312,
   0.0315, 0.0314, 0.0301), better than the nominal scheme learned the same way on 5 of 5
