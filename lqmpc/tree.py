@@ -66,7 +66,7 @@ tree, misweighted W        0.0862 (57)     0.0329 (10.8)       0.0317 (0.2)
   depends on the action; Q-learning then fits ``Vθ`` along the closed loop, mostly through a
   more pessimistic ``b`` (first entry → −0.004), and the well-weighted tree drifts *up*:
   0.0367 → 0.0388 (+6 %, all 5 seeds); +1.5 % with the paper's α = 1e-6 over 5·10⁴ steps,
-  +5 % with ``H_l, H_Vf`` learnable too, +43 % with the LSTD rule (α = 5e-3, 5000 steps),
+  +6 % with ``H_l, H_Vf`` learnable too, +43 % with the LSTD rule (α = 5e-3, 5000 steps),
   worse with DPG as well; learning only ``V0, x̲, x̄, f, W`` leaves it unchanged (1–3 seeds
   each). With ε-greedy exploration (``a = sat(πθ(s) + e)`` in 20 % of the
   steps, ``e ~ N(0, 0.3²)``; ``--epsilon 0.2 --explore-scale 0.3``) the learned tree is
