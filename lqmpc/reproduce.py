@@ -101,6 +101,10 @@ def _add_linear_arguments(parser: argparse.ArgumentParser) -> None:
                         help="continue from the checkpoints in --out")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    parser.add_argument("--eval-steps", type=int, default=0,
+                        help="after learning, run the start and learned θ greedily for this "
+                        "many steps on the same held-out noise (plant seed 1000 + seed); "
+                        "0: none (default)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -130,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
     summary = reproduce_linear(
         config, args.out, variants=variants, checkpoint_every=args.checkpoint_every,
         resume=args.resume, progress=not args.no_progress, jobs=args.jobs,
-        figures=not args.no_figures,
+        figures=not args.no_figures, eval_steps=args.eval_steps,
     )
     print((args.out / "comparison.md").read_text())
     rc = 0

@@ -15,7 +15,9 @@ import pytest
 from lqmpc.cli import main
 from lqmpc.experiments import (
     LinearConfig,
+    build_agent,
     env_seed,
+    greedy_evaluation,
     load_checkpoint,
     reproduce_linear,
     reproduce_seeds,
@@ -266,3 +268,26 @@ def test_cli_tree_scheme(tmp_path):
     assert metrics["steps"] == 40
     assert metrics["config"]["scheme"] == "tree"
     assert {"logits[0]", "logits[1]", "logits[2]"} <= set(metrics["final_theta"])
+
+
+def test_held_out_greedy_evaluation(tmp_path):
+    """``--eval-steps``: start and learned θ run greedily on the same held-out noise."""
+    out = tmp_path / "tree"
+    rc = main(["reproduce", "linear", "--scheme", "tree", "--exploration", "epsilon-greedy",
+               "--epsilon", "0.2", "--explore-scale", "0.3", "--learning-rate", "1e-4",
+               "--steps", "300", "--seed", "3", "--variants", "full", "--out", str(out),
+               "--no-progress", "--no-figures", "--eval-steps", "100"])
+    assert rc == 0
+    ev = json.loads((out / "full" / "metrics.json").read_text())["evaluation"]
+    assert ev["start"]["steps"] == ev["learned"]["steps"] == 100
+    assert ev["start"]["plant_seed"] == ev["learned"]["plant_seed"] == 1003
+    # the start θ's evaluation is an independent greedy rollout of the initial θ
+    config = LinearConfig(scheme="tree", exploration="epsilon-greedy", epsilon=0.2,
+                          explore_scale=0.3, learning_rate=1e-4, steps=300, seed=3)
+    agent = build_agent(config)
+    again = greedy_evaluation(agent, agent.theta, 100, 1003)
+    assert again == ev["start"]
+    assert ev["learned"]["stage_cost"] != ev["start"]["stage_cost"]
+    assert "held-out greedy stage cost, learned θ" in (out / "comparison.md").read_text()
+    with pytest.raises(Exception, match="eval_steps"):
+        run_learning(config.replace(steps=5), eval_steps=-1)

@@ -23,6 +23,7 @@ from .metrics import comparison_table, run_metrics, window_stats
 from .runner import (
     VARIANTS,
     RunResult,
+    greedy_evaluation,
     load_checkpoint,
     reproduce_linear,
     reproduce_seeds,
@@ -48,6 +49,7 @@ __all__ = [
     "window_stats",
     "load_checkpoint",
     "save_checkpoint",
+    "greedy_evaluation",
     "run_learning",
     "reproduce_linear",
     "reproduce_seeds",

@@ -150,6 +150,15 @@ def comparison_table(results: dict[str, dict[str, Any]]) -> tuple[str, dict[str,
         ("x1 < 0, last 10 %", lambda m: m["windows"]["late"]["violations_x1_ge_0"]),
         ("stage cost, whole run", lambda m: m["stage_cost_total_mean"]),
     ]
+    if all("evaluation" in m for m in results.values()):
+        rows += [
+            (f"held-out greedy stage cost, {w} θ",
+             lambda m, w=w: m["evaluation"][w]["stage_cost"]) for w in ("start", "learned")
+        ] + [
+            (f"held-out greedy x1 < 0, {w} θ",
+             lambda m, w=w: m["evaluation"][w]["violations_x1_ge_0"])
+            for w in ("start", "learned")
+        ]
     names = list(results)
     table: dict[str, Any] = {}
     lines = ["| metric | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]

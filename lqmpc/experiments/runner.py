@@ -46,6 +46,7 @@ __all__ = [
     "RunResult",
     "save_checkpoint",
     "load_checkpoint",
+    "greedy_evaluation",
     "run_learning",
     "reproduce_linear",
     "reproduce_seeds",
@@ -207,6 +208,44 @@ def _resume(ckpt: Path, config: LinearConfig, agent, out: Path | None, chunk: in
     return history, float(data["wall_time"])
 
 
+
+#: Offset of the held-out evaluation plant seed from the run's seed (``1000 + seed``).
+EVAL_SEED_OFFSET = 1000
+
+
+def greedy_evaluation(agent, theta, steps: int, seed: int) -> dict[str, Any]:
+    """Run ``πθ`` greedily on a fresh copy of the agent's plant; mean stage cost, violations.
+
+    The plant is reset with ``seed`` (held out: :func:`run_learning` uses
+    ``EVAL_SEED_OFFSET + config.seed``), so two θ evaluated with the same seed see the same
+    noise (the plant draws its noise independently of the action). A failed solve keeps the
+    previous input (counted in ``failed_solves``).
+
+    Returns
+    -------
+    dict
+        ``stage_cost`` (mean of the plant's stage cost ``L``), ``violations_x1_ge_0`` (steps
+        with ``x₁ < 0`` after the step), ``failed_solves``, ``steps``, ``plant_seed``.
+    """
+    import copy
+
+    env = copy.deepcopy(agent.env)
+    s, _ = env.reset(seed=int(seed))
+    u = np.zeros(agent.mpc.nu)
+    cost, viol, failed = 0.0, 0, 0
+    for _ in range(int(steps)):
+        sol = agent.mpc.value(s, theta)
+        if sol.success:
+            u = sol.u0
+        else:
+            failed += 1
+        s, _, _, _, info = env.step(u)
+        cost += float(info["cost"])
+        viol += bool(s[0] < 0)
+    return {"stage_cost": cost / max(int(steps), 1), "violations_x1_ge_0": viol,
+            "failed_solves": failed, "steps": int(steps), "plant_seed": int(seed)}
+
+
 def run_learning(
     config: LinearConfig,
     out: Path | None = None,
@@ -218,6 +257,7 @@ def run_learning(
     desc: str = "",
     figures: bool = True,
     history_chunk: int = DEFAULT_CHUNK,
+    eval_steps: int = 0,
 ) -> RunResult:
     """Learn for ``config.steps`` steps; write metrics, history, figures into ``out``.
 
@@ -241,6 +281,10 @@ def run_learning(
         Write the three PNG figures (from at most :data:`FIGURE_POINTS` steps).
     history_chunk : int
         Steps per history chunk file in ``out/history/`` (the most steps held in memory).
+    eval_steps : int
+        After learning, run the start and the learned θ greedily for this many steps on the
+        same held-out noise (plant seed ``EVAL_SEED_OFFSET + seed``, no exploration):
+        ``metrics["evaluation"]`` (:func:`greedy_evaluation`). 0: none.
 
     Returns
     -------
@@ -248,6 +292,8 @@ def run_learning(
         ``diverged`` holds the divergence message if the run stopped early (the last good
         state is then in ``out/checkpoint-last-good.pkl``).
     """
+    if int(eval_steps) != eval_steps or eval_steps < 0:
+        raise ParameterError(f"eval_steps must be a non-negative integer; got {eval_steps!r}")
     out = None if out is None else Path(out)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -301,6 +347,13 @@ def run_learning(
     metrics = run_metrics(hist, config.to_dict(), counters=agent.counters, wall_time=elapsed)
     if diverged is not None:
         metrics["diverged"] = diverged
+    elif eval_steps:
+        seed = EVAL_SEED_OFFSET + config.seed
+        metrics["evaluation"] = {
+            "start": greedy_evaluation(agent, build_agent(config, reset=False).theta,
+                                       eval_steps, seed),
+            "learned": greedy_evaluation(agent, agent.theta, eval_steps, seed),
+        }
     if out is not None:
         if diverged is None:
             save_checkpoint(ckpt, config, agent, history, elapsed)
@@ -331,11 +384,12 @@ def _variant_config(config: LinearConfig, variant: str) -> LinearConfig:
     return config.replace(learnable=NO_MODEL_LEARNABLE)
 
 
-def _run_variant(config, variant, out, checkpoint_every, resume, progress, figures=True):
+def _run_variant(config, variant, out, checkpoint_every, resume, progress, figures=True,
+                 eval_steps=0):
     res = run_learning(
         _variant_config(config, variant), None if out is None else Path(out) / variant,
         checkpoint_every=checkpoint_every, resume=resume, progress=progress,
-        desc=f"{variant} (seed {config.seed})", figures=figures,
+        desc=f"{variant} (seed {config.seed})", figures=figures, eval_steps=eval_steps,
     )
     return res.metrics
 
@@ -350,11 +404,13 @@ def reproduce_linear(
     progress: bool = True,
     jobs: int = 1,
     figures: bool = True,
+    eval_steps: int = 0,
 ) -> dict[str, Any]:
     """Run the variants of the linear example for one seed and compare them.
 
     Returns the summary written to ``out/metrics.json``: each variant's metrics and the
-    comparison table (also in ``out/comparison.md``).
+    comparison table (also in ``out/comparison.md``). ``eval_steps``: see
+    :func:`run_learning` (the held-out greedy evaluation then joins the table).
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -362,12 +418,14 @@ def reproduce_linear(
         from joblib import Parallel, delayed
 
         ms = Parallel(n_jobs=min(jobs, len(variants)))(
-            delayed(_run_variant)(config, v, out, checkpoint_every, resume, False, figures)
+            delayed(_run_variant)(config, v, out, checkpoint_every, resume, False, figures,
+                                  eval_steps)
             for v in variants
         )
         results = dict(zip(variants, ms, strict=True))
     else:
-        results = {v: _run_variant(config, v, out, checkpoint_every, resume, progress, figures)
+        results = {v: _run_variant(config, v, out, checkpoint_every, resume, progress, figures,
+                                   eval_steps)
                    for v in variants}
     md, table = comparison_table(results)
     summary = {"variants": results, "comparison": table}
