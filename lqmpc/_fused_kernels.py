@@ -82,10 +82,13 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
     # ------------------------------------------------------------------ linear algebra
 
     @_nj
-    def _chol(A, idx, n, L):  # pragma: no cover - compiled
-        """Lower Cholesky factor of ``A[idx][:, idx]`` (first ``n`` of ``idx``) into ``L``."""
+    def _chol(A, idx, n, L, tau=0.0):  # pragma: no cover - compiled
+        """Lower Cholesky factor of ``A[idx][:, idx] + τI`` (first ``n`` of ``idx``) into ``L``.
+
+        ``τ = 0`` adds an exact zero to the diagonal (the same factor, bit for bit).
+        """
         for j in range(n):
-            acc = A[idx[j], idx[j]]
+            acc = A[idx[j], idx[j]] + tau
             for k in range(j):
                 acc -= L[j, k] * L[j, k]
             if not acc > 0.0:
@@ -996,36 +999,19 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
         return True, quad + const, nweak, it
 
     @_nj
-    def _chol_shift(H, tau, n, L):  # pragma: no cover - compiled
-        """Lower Cholesky factor of ``H + τI`` into ``L`` (as :func:`_chol` of the sum)."""
-        for j in range(n):
-            acc = H[j, j] + tau
-            for k in range(j):
-                acc -= L[j, k] * L[j, k]
-            if not acc > 0.0:
-                return False
-            d = np.sqrt(acc)
-            L[j, j] = d
-            for i in range(j + 1, n):
-                acc = H[i, j]
-                for k in range(j):
-                    acc -= L[i, k] * L[j, k]
-                L[i, j] = acc / d
-        return True
-
-    @_nj
     def _reg_chol(H, beta, growth, L):  # pragma: no cover - compiled
         """:func:`lqmpc.learning.rules.regularised_cholesky` (same shift sequence).
 
         Only the lower triangle of ``L`` is written (and read by :func:`_fwd`/:func:`_bwd`).
         """
         n = H.shape[0]
+        idx = np.arange(n)
         dmin = np.inf
         for i in range(n):
             dmin = min(dmin, H[i, i])
         tau = 0.0 if dmin > 0 else -dmin + beta
         for _ in range(1000):
-            if _chol_shift(H, tau, n, L):
+            if _chol(H, idx, n, L, tau):
                 return True, tau
             tau = max(growth * tau, beta)
         return False, tau
