@@ -187,7 +187,8 @@ def component_times(n: int = 20000) -> dict[str, float]:
         Nu, ns = fx0.size, pos0.size
         n = Nu + ns
         z, y = np.zeros(n), np.zeros(n + 2 * ns)
-        q, lo, hi, stat = np.empty(n), np.empty(n + 2 * ns), np.empty(n + 2 * ns), np.empty(n)
+        q, lo, hi, stat = (np.empty(n), np.empty(n + 2 * ns), np.empty(n + 2 * ns),
+                          np.empty(2 * n + 2 * ns))
         ws = fk._as_workspace(Nu, ns)
         fx, pos = fx0.copy(), pos0.copy()
         for _ in range(k):
@@ -201,7 +202,7 @@ def component_times(n: int = 20000) -> dict[str, float]:
     @numba.njit
     def loop_kkt(k, P, C, cend, q, lo, hi, eq, z, y, tol):  # pragma: no cover - compiled
         Nu, ns = C.shape[1] - cend.size, cend.size
-        stat = np.empty(Nu + ns)
+        stat = np.empty(2 * (Nu + ns) + 2 * ns)
         for _ in range(k):
             out = fk._kkt_fused(P, C, cend, q, lo, hi, eq, z, y, Nu, ns, tol, stat)
         return out

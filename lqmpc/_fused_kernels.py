@@ -73,6 +73,7 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
 
     from ._kernels import (
         _kkt_dense_nb,  # noqa: F401 - the reference check of the solver tests
+        _kkt_score_nb,
         _stage0_nb,
         grad_condensed,
     )
@@ -856,16 +857,20 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
         return c0, cond
 
     @_nj
-    def _kkt_fused(P, C, cend, q, lo, hi, eq, z, y, Nu, ns, tol, stat):  # pragma: no cover
+    def _kkt_fused(P, C, cend, q, lo, hi, eq, z, y, Nu, ns, tol, work):  # pragma: no cover
         """``_kernels._kkt_dense_nb`` for the condensed QP's structure: the same numbers.
 
         ``P`` is zero outside its input block and its slack diagonal, row ``r`` of ``C`` is
         zero outside its inputs ``:cend[r mod ns]`` and its slack column; the exact zeros
         are left out of the sums (which change no sum), the order of the others is kept.
+        The test itself is the shared ``_kernels._kkt_score_nb``. ``work``: a vector of
+        length ``2 (Nu + ns) + 2 ns`` (stationarity, then the row values).
         """
         n = Nu + ns
         m = 2 * ns
         nb = n
+        stat = work[:n]
+        rowv = work[n:n + nb + m]
         quad = 0.0
         for i in range(n):
             acc = 0.0
@@ -878,60 +883,22 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
             stat[i] = acc + q[i]
         for i in range(nb):
             stat[i] += y[i]
-        ymax = 0.0
-        for i in range(nb + m):
-            a = abs(y[i])
-            if a > ymax:
-                ymax = a
-        qmax = 0.0
-        zmax = 0.0
-        for i in range(n):
-            if abs(q[i]) > qmax:
-                qmax = abs(q[i])
-            if abs(z[i]) > zmax:
-                zmax = abs(z[i])
-        scale = 1.0 + max(qmax, ymax)
-        thr_y = 1e3 * tol * (1.0 + ymax)
-        rprim = 0.0
-        comp = 0.0
-        nweak = 0
-        for i in range(nb + m):
-            if i < nb:
-                v = z[i]
-            else:
-                r = i - nb
-                rr = r % ns
-                ce = cend[rr]
-                sc = Nu + rr
-                v = 0.0
+            rowv[i] = z[i]
+        for r in range(m):
+            rr = r % ns
+            ce = cend[rr]
+            sc = Nu + rr
+            v = 0.0
+            for j in range(ce):
+                v += C[r, j] * z[j]
+            v += C[r, sc] * z[sc]
+            rowv[nb + r] = v
+            yr = y[nb + r]
+            if yr != 0.0:
                 for j in range(ce):
-                    v += C[r, j] * z[j]
-                v += C[r, sc] * z[sc]
-                yr = y[i]
-                if yr != 0.0:
-                    for j in range(ce):
-                        stat[j] += C[r, j] * yr
-                    stat[sc] += C[r, sc] * yr
-            dl = min(v - lo[i], 1e6)
-            dh = min(hi[i] - v, 1e6)
-            if -dl > rprim:
-                rprim = -dl
-            if -dh > rprim:
-                rprim = -dh
-            yi = y[i]
-            if yi < 0.0:
-                c = -yi * dl
-            else:
-                c = yi * dh
-            if c > comp:
-                comp = c
-            if (not eq[i]) and abs(yi) <= thr_y and min(dl, dh) <= 1e3 * tol * (1.0 + abs(v)):
-                nweak += 1
-        smax = 0.0
-        for i in range(n):
-            if abs(stat[i]) > smax:
-                smax = abs(stat[i])
-        res = max(smax / scale, rprim / (1.0 + zmax), comp / scale)
+                    stat[j] += C[r, j] * yr
+                stat[sc] += C[r, sc] * yr
+        res, nweak = _kkt_score_nb(z, y, q, lo, hi, eq, rowv, stat, nb, tol)
         return res, nweak, quad
 
     @_nj
@@ -964,7 +931,8 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
                    nu, fx, pos, tol, z, y, q, lo, hi, stat, ws):  # pragma: no cover - compiled
         """Vθ(s) or Qθ(s, a) of the assembled QP: ``(ok, quad + const, n_weak, iterations)``.
 
-        ``q``, ``lo``, ``hi``, ``stat``: work vectors; ``ws``: :func:`_as_workspace`.
+        ``q``, ``lo``, ``hi``, ``stat``: work vectors (``stat`` of length ``2n + 2 ns``, see
+        :func:`_kkt_fused`); ``ws``: :func:`_as_workspace`.
         """
         n = Nu + ns
         ntot = n + 2 * ns
@@ -1045,7 +1013,7 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
         qw = np.empty(n)
         low = np.empty(ntot)
         hiw = np.empty(ntot)
-        statw = np.empty(n)
+        statw = np.empty(n + ntot)  # _kkt_fused's work vector
         H_lam = np.empty((nx, nx))
         h_lam = np.empty(nx)
         H_l = np.empty((nz, nz))

@@ -124,21 +124,15 @@ try:  # pragma: no cover - exercised when numba is installed (a runtime dependen
     import numba
 
     @numba.njit(cache=True, nogil=True)
-    def _kkt_dense_nb(P, C, q, lo, hi, eq, z, y, nb, tol):  # noqa: D103
+    def _kkt_score_nb(z, y, q, lo, hi, eq, rowv, stat, nb, tol):  # noqa: D103
+        # The acceptance test of kkt_dense_numpy from the row values rowv (z for the nb
+        # bounded variables, then C z) and the full stationarity stat = P z + q + yb + Cᵀyg:
+        # (residual, number of weakly active rows). Shared by _kkt_dense_nb and the
+        # structure-aware check of the compiled learning loop (lqmpc._fused_kernels).
         n = z.size
-        m = C.shape[0]
-        stat = np.empty(n)
-        quad = 0.0
-        for i in range(n):
-            acc = 0.0
-            for j in range(n):
-                acc += P[i, j] * z[j]
-            quad += z[i] * (0.5 * acc + q[i])
-            stat[i] = acc + q[i]
-        for i in range(nb):
-            stat[i] += y[i]
+        mt = rowv.size
         ymax = 0.0
-        for i in range(nb + m):
+        for i in range(mt):
             a = abs(y[i])
             if a > ymax:
                 ymax = a
@@ -154,18 +148,8 @@ try:  # pragma: no cover - exercised when numba is installed (a runtime dependen
         rprim = 0.0
         comp = 0.0
         nweak = 0
-        for i in range(nb + m):
-            if i < nb:
-                v = z[i]
-            else:
-                r = i - nb
-                v = 0.0
-                for j in range(n):
-                    v += C[r, j] * z[j]
-                yr = y[i]
-                if yr != 0.0:
-                    for j in range(n):
-                        stat[j] += C[r, j] * yr
+        for i in range(mt):
+            v = rowv[i]
             dl = min(v - lo[i], 1e6)
             dh = min(hi[i] - v, 1e6)
             if -dl > rprim:
@@ -185,7 +169,34 @@ try:  # pragma: no cover - exercised when numba is installed (a runtime dependen
         for i in range(n):
             if abs(stat[i]) > smax:
                 smax = abs(stat[i])
-        res = max(smax / scale, rprim / (1.0 + zmax), comp / scale)
+        return max(smax / scale, rprim / (1.0 + zmax), comp / scale), nweak
+
+    @numba.njit(cache=True, nogil=True)
+    def _kkt_dense_nb(P, C, q, lo, hi, eq, z, y, nb, tol):  # noqa: D103
+        n = z.size
+        m = C.shape[0]
+        stat = np.empty(n)
+        rowv = np.empty(nb + m)
+        quad = 0.0
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc += P[i, j] * z[j]
+            quad += z[i] * (0.5 * acc + q[i])
+            stat[i] = acc + q[i]
+        for i in range(nb):
+            stat[i] += y[i]
+            rowv[i] = z[i]
+        for r in range(m):
+            v = 0.0
+            for j in range(n):
+                v += C[r, j] * z[j]
+            rowv[nb + r] = v
+            yr = y[nb + r]
+            if yr != 0.0:
+                for j in range(n):
+                    stat[j] += C[r, j] * yr
+        res, nweak = _kkt_score_nb(z, y, q, lo, hi, eq, rowv, stat, nb, tol)
         return res, nweak, quad
 
     def kkt_dense(P, C, q, lo, hi, eq, z, y, nb, tol):

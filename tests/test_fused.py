@@ -211,7 +211,8 @@ def test_structured_kkt_and_workspace_solves_are_bitwise():
             ref = fk._kkt_dense_nb(P, C, vec.q, vec.lo_all, vec.hi_all, vec.eq_all, z1, y1,
                                    b.n, mpc.tol)
             got = fk._kkt_fused(P, C, cend, vec.q, vec.lo_all, vec.hi_all, vec.eq_all, z1, y1,
-                                b.n_u, b.n_sigma, mpc.tol, np.empty(b.n))
+                                b.n_u, b.n_sigma, mpc.tol,
+                                np.empty(2 * b.n + 2 * b.n_sigma))
             assert got == ref
             fx, pos = f1, p1
 
