@@ -72,6 +72,7 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
     import numba
 
     from ._kernels import (
+        _chol_cond_nb,
         _kkt_dense_nb,  # noqa: F401 - the reference check of the solver tests
         _kkt_score_nb,
         _stage0_nb,
@@ -833,27 +834,7 @@ if HAVE_NUMBA:  # pragma: no branch - numba is a runtime dependency
             cs[i] = (h_lam[i] + h_l[i] + df[0] * f[i]) + csx[i]
             for j in range(nx):
                 Css_half[i, j] = 0.5 * ((H_lam[i, j] + H_l[i, j]) + Cssx[i, j])
-        dmin = np.inf
-        dmax = 0.0
-        cond = 0.0
-        for j in range(Nu):
-            acc = Puu[j, j]
-            for k in range(j):
-                acc -= Lc[j, k] * Lc[j, k]
-            if not acc > 0.0:
-                cond = np.inf
-                break
-            d = np.sqrt(acc)
-            Lc[j, j] = d
-            dmin = min(dmin, d)
-            dmax = max(dmax, d)
-            for i in range(j + 1, Nu):
-                acc = Puu[i, j]
-                for k in range(j):
-                    acc -= Lc[i, k] * Lc[j, k]
-                Lc[i, j] = acc / d
-        if cond == 0.0:
-            cond = (dmax / dmin) ** 2
+        cond = _chol_cond_nb(Puu, Nu, Lc)
         return c0, cond
 
     @_nj

@@ -525,6 +525,29 @@ try:  # pragma: no cover - exercised when numba is installed (a runtime dependen
         return out
 
     @numba.njit(cache=True, nogil=True)
+    def _chol_cond_nb(Puu, Nu, Lc):  # noqa: D103
+        # Lower Cholesky factor of Puu[:Nu, :Nu] into Lc and the condition number
+        # (dmax/dmin)² from its diagonal; inf (factor left partial) if Puu is not PD.
+        dmin = np.inf
+        dmax = 0.0
+        for j in range(Nu):
+            acc = Puu[j, j]
+            for k in range(j):
+                acc -= Lc[j, k] * Lc[j, k]
+            if not acc > 0.0:
+                return np.inf
+            d = np.sqrt(acc)
+            Lc[j, j] = d
+            dmin = min(dmin, d)
+            dmax = max(dmax, d)
+            for i in range(j + 1, Nu):
+                acc = Puu[i, j]
+                for k in range(j):
+                    acc -= Lc[i, k] * Lc[j, k]
+                Lc[i, j] = acc / d
+        return (dmax / dmin) ** 2
+
+    @numba.njit(cache=True, nogil=True)
     def _assemble_condensed_nb(A, B, b, H_l, h_l, f, H_Vf, h_Vf, g, df, x_lb, dx_lb, x_ub,
                                dx_ub, rows_x, row_state, w_lin, w_quad, lb_t, ub_t, h_lam,
                                H_lam, consts):  # noqa: D103
@@ -609,27 +632,7 @@ try:  # pragma: no cover - exercised when numba is installed (a runtime dependen
                 Css_half[i, j] = 0.5 * Css[i, j]
         # condition of the reduced Hessian from its Cholesky factor (inf: not PD)
         Lc = np.zeros((Nu, Nu))
-        dmin = np.inf
-        dmax = 0.0
-        cond = 0.0
-        for j in range(Nu):
-            acc = Puu[j, j]
-            for k in range(j):
-                acc -= Lc[j, k] * Lc[j, k]
-            if not acc > 0.0:
-                cond = np.inf
-                break
-            d = np.sqrt(acc)
-            Lc[j, j] = d
-            dmin = min(dmin, d)
-            dmax = max(dmax, d)
-            for i in range(j + 1, Nu):
-                acc = Puu[i, j]
-                for k in range(j):
-                    acc -= Lc[i, k] * Lc[j, k]
-                Lc[i, j] = acc / d
-        if cond == 0.0:
-            cond = (dmax / dmin) ** 2
+        cond = _chol_cond_nb(Puu, Nu, Lc)
         return (M, Gam, Phi, cvec, Puu, P, C, q0, Qs, l0, u0, Ls, lb, ub, c0, cs, Css,
                 LS_all, lo0, hi0, eqV, eqQ, Css_half, cond)
 
