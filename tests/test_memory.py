@@ -117,6 +117,34 @@ def test_chunked_history_bounds_memory(tmp_path):
         ChunkedHistory(tmp_path / "x", 2, 1, agent.theta, chunk=0)
 
 
+def test_block_extend_writes_the_same_chunks_as_record(tmp_path, reference):
+    """``extend`` (the compiled backend's block copy) equals ``record`` step by step."""
+    from lqmpc.experiments import build_agent
+    from lqmpc.learning import StepRecord
+
+    cfg, ref = reference
+    h, theta0 = ref.history, build_agent(cfg).theta
+    arrays = {k: getattr(h, k) for k in FIELDS}
+    theta_after = arrays["theta"][1:]
+    one = ChunkedHistory(tmp_path / "one", h.states.shape[1], h.actions.shape[1],
+                         theta0, chunk=10)
+    for k in range(h.n):
+        one.record(StepRecord(arrays["states"][k], arrays["actions"][k], arrays["costs"][k],
+                              arrays["td_errors"][k], int(arrays["flags"][k])),
+                   theta_after[k])
+    blocks = ChunkedHistory(tmp_path / "blocks", h.states.shape[1], h.actions.shape[1],
+                            theta0, chunk=10)
+    for a, b in ((0, 3), (3, 27), (27, 30), (30, 101), (101, h.n)):  # across chunk ends
+        blocks.extend(arrays["states"][a:b], arrays["actions"][a:b], arrays["costs"][a:b],
+                      arrays["td_errors"][a:b], arrays["flags"][a:b], theta_after[a:b])
+    assert blocks.n == one.n == h.n and blocks.n_flushed == one.n_flushed
+    r1, r2 = one.close(), blocks.close()
+    for k in FIELDS:
+        np.testing.assert_array_equal(getattr(r2, k), getattr(r1, k))
+        np.testing.assert_array_equal(getattr(r2, k), arrays[k])
+    assert r2.read(0, 5, ("costs",)).keys() == {"costs"}
+
+
 def test_rss_flat_after_warmup(tmp_path):
     """The reduced memory benchmark (4000 steps) in a fresh process.
 

@@ -202,7 +202,7 @@ def _resume(ckpt: Path, config: LinearConfig, agent, out: Path | None, chunk: in
             history.theta0[:] = arr["theta"][0]
             history.__init__(history.folder, history.nx, history.nu,
                              agent.theta.unflatten(arr["theta"][0]), chunk=chunk)
-            history.extend({**arr, "theta": arr["theta"][1:]})
+            history.extend_arrays({**arr, "theta": arr["theta"][1:]})
         else:  # pragma: no cover - resume needs an output folder
             history = _history_from_arrays(arr, max(config.steps, arr["costs"].size))
     return history, float(data["wall_time"])

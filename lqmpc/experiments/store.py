@@ -59,6 +59,9 @@ FIELDS = ("states", "actions", "costs", "td_errors", "flags", "theta")
 DEFAULT_CHUNK = 1000
 _CHUNK_RE = re.compile(r"^chunk-(\d{10})\.npz$")
 META = "meta.json"
+#: zlib level of the chunk files and of ``history.npz``: float data compresses by ≈ 0.71 at
+#: level 1 and 0.707 at level 6, which takes 1.7× longer.
+_ZLIB_LEVEL = 1
 
 Array = NDArray[np.float64]
 
@@ -68,10 +71,15 @@ def _chunk_name(start: int) -> str:
 
 
 def _atomic_savez(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
-    # compressed: about a third smaller (a 1000-step chunk of the paper preset: 170 → 116 kB)
+    # a standard compressed .npz (np.load reads it), at zlib level 1: the ratio of level 6
+    # (a 1000-step chunk of the paper preset: 170 → 116 kB) at about half the time
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as fh:
-        np.savez_compressed(fh, **arrays)
+        with zipfile.ZipFile(fh, "w", compression=zipfile.ZIP_DEFLATED,
+                             compresslevel=_ZLIB_LEVEL) as zf:
+            for k, v in arrays.items():
+                with zf.open(k + ".npy", "w") as member:
+                    np.lib.format.write_array(member, np.asanyarray(v), allow_pickle=False)
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
@@ -186,14 +194,36 @@ class ChunkedHistory:
         self.n_flushed += self._fill
         self._fill = 0
 
-    def extend(self, arrays: Mapping[str, np.ndarray]) -> None:
-        """Append recorded steps given as arrays (``theta`` holds the θ after each step)."""
-        n = int(np.asarray(arrays["costs"]).size)
-        for k in range(n):
-            rec = StepRecord(arrays["states"][k], arrays["actions"][k],
-                             float(arrays["costs"][k]), float(arrays["td_errors"][k]),
-                             int(arrays["flags"][k]))
-            self.record(rec, arrays["theta"][k])
+    def extend(self, states: Array, actions: Array, costs: Array, td_errors: Array,
+               flags: NDArray[np.uint8], theta_after: Array) -> None:
+        """Store a block of steps at once (row ``i`` of each array is one step).
+
+        Same signature and result as :meth:`lqmpc.learning.History.extend` (and as
+        :meth:`record` called for every row): block copies into the buffer, a chunk file
+        whenever it fills. The compiled backend records its blocks this way.
+        """
+        m = int(np.asarray(costs).shape[0])
+        i = 0
+        while i < m:
+            k = self._fill
+            j = min(m, i + self.chunk - k)
+            self._states[k:k + j - i] = states[i:j]
+            self._actions[k:k + j - i] = actions[i:j]
+            self._costs[k:k + j - i] = costs[i:j]
+            self._td[k:k + j - i] = td_errors[i:j]
+            self._flags[k:k + j - i] = flags[i:j]
+            self._theta[k:k + j - i] = theta_after[i:j]
+            self._fill = k + j - i
+            i = j
+            if self._fill == self.chunk:
+                self.flush()
+
+    def extend_arrays(self, arrays: Mapping[str, np.ndarray]) -> None:
+        """:meth:`extend` from a mapping with the keys of :data:`FIELDS`.
+
+        ``theta`` holds the θ after each step (one row per step).
+        """
+        self.extend(*(np.asarray(arrays[k]) for k in FIELDS))
 
     @property
     def current_theta(self) -> Array:
@@ -226,7 +256,7 @@ class ChunkedHistory:
             )
         self.n_flushed = n_flushed
         self._last_theta = np.array(state["last_theta"], dtype=float)
-        self.extend(state["tail"])
+        self.extend_arrays(state["tail"])
         if self.n != int(state["n"]):  # pragma: no cover - defensive
             raise ParameterError("checkpoint tail does not match its step count")
         return self
@@ -302,17 +332,17 @@ class HistoryReader:
         """Number of chunk files read (the tail not counted)."""
         return len(self._chunks) - (self._tail is not None)
 
-    def _load(self, i: int) -> dict[str, np.ndarray]:
+    def _load(self, i: int, fields: tuple[str, ...] = FIELDS) -> dict[str, np.ndarray]:
         if self._tail is not None and i == len(self._chunks) - 1:
             return self._tail
         with np.load(self.folder / _chunk_name(self._chunks[i][0])) as z:
-            return {k: z[k] for k in FIELDS}
+            return {k: z[k] for k in fields}  # only these members are decompressed
 
     def iter_chunks(self, fields: tuple[str, ...] = FIELDS,
                     ) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
         """Yield ``(start, arrays)`` per chunk (``theta``: the θ after each step)."""
         for i, (start, _) in enumerate(self._chunks):
-            data = self._load(i)
+            data = self._load(i, fields)
             yield start, {k: data[k] for k in fields}
 
     def read(self, start: int = 0, stop: int | None = None,
@@ -334,7 +364,7 @@ class HistoryReader:
             lo = min(start, t_lo) if want_theta else start
             if max(a, lo) >= min(b, stop):
                 continue
-            data = self._load(i)
+            data = self._load(i, fields)
             for k in fields:
                 lo_k = t_lo if k == "theta" else start
                 i0, i1 = max(a, lo_k), min(b, stop)
@@ -425,7 +455,7 @@ class HistoryReader:
         rows = {k: self.n for k in FIELDS}
         rows["theta"] = self.n + 1
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED,
-                             allowZip64=True) as zf:
+                             compresslevel=_ZLIB_LEVEL, allowZip64=True) as zf:
             for k in FIELDS:
                 sample = self._empty(k)
                 shape = (rows[k], *sample.shape[1:])

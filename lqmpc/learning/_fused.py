@@ -294,7 +294,7 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
     ``callback(agent, record)`` is called once per step after each compiled block (with the
     agent at the block's end).
     """
-    from .agents import History, StepRecord
+    from .agents import StepRecord
 
     check_compiled(agent)
     st = getattr(agent, "_fused_static", None)
@@ -371,10 +371,11 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
                 fs["kernel_s"] += t_kernel
                 env._x = s.copy()
                 env._steps += n
-                if isinstance(history, History):  # one block copy; other stores (e.g.
-                    history.extend(out_s[:n], out_a[:n], out_L[:n], out_td[:n],
-                                   out_flags[:n], out_theta[:n])
-                else:  # the runner's ChunkedHistory) take the steps one by one
+                extend = getattr(history, "extend", None)  # History, ChunkedHistory
+                if callable(extend):  # one block copy
+                    extend(out_s[:n], out_a[:n], out_L[:n], out_td[:n], out_flags[:n],
+                           out_theta[:n])
+                else:  # a recorder with only record() takes the steps one by one
                     for i in range(n):
                         history.record(StepRecord(out_s[i], out_a[i], float(out_L[i]),
                                                   float(out_td[i]), int(out_flags[i])),

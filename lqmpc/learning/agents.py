@@ -397,7 +397,9 @@ class _Agent:
             Continue recording into this one (it grows if needed). Any recorder with
             ``n``, ``reserve(steps)`` and ``record(record, theta_after)`` works, e.g.
             :class:`lqmpc.experiments.ChunkedHistory`, which writes the steps to disk in
-            chunks and keeps memory constant.
+            chunks and keeps memory constant. The compiled backend records whole blocks
+            through ``extend(states, actions, costs, td_errors, flags, theta_after)`` when
+            the recorder has it.
         callback : callable, optional
             ``callback(agent, record)`` after every step (e.g. a progress bar). With
             ``backend="compiled"`` it is called for every step after each compiled block,
