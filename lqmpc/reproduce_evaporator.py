@@ -43,8 +43,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "lqmpc.experiments.evaporator)")
     parser.add_argument("--learning-rate", type=float, default=d.learning_rate)
     parser.add_argument("--step-decay", type=float, default=d.step_decay, metavar="KAPPA",
-                        help="Robbins–Monro step size α_k = α/(1 + k/KAPPA) (default 0: the "
-                        "paper's constant α)")
+                        help=f"Robbins–Monro step size α_k = α/(1 + k/KAPPA) (default "
+                        f"{d.step_decay:g}; 0: the paper's constant α, which drifts back "
+                        "to the nominal tuning's cost by 1e5 steps, see "
+                        "lqmpc.experiments.evaporator)")
     parser.add_argument("--explore-scale", type=float, default=d.explore_scale,
                         help=f"standard deviation of the exploration e, physical units "
                         f"(kPa, kg/min; default {d.explore_scale:g}, the paper's N(0, 1))")

@@ -37,7 +37,8 @@ def test_config_validation():
 
 
 def test_robbins_monro_factor():
-    assert step_factor(EvaporatorConfig(), 10**6) == 1.0  # κ = 0: the paper's constant α
+    assert step_factor(EvaporatorConfig(step_decay=0.0), 10**6) == 1.0  # the paper's α
+    assert step_factor(EvaporatorConfig(), 10**4) == pytest.approx(0.5)  # default κ = 10⁴
     cfg = EvaporatorConfig(step_decay=500.0)
     assert step_factor(cfg, 0) == 1.0
     assert step_factor(cfg, 1500) == pytest.approx(0.25)
@@ -126,7 +127,8 @@ def test_build_uses_the_same_weight_in_plant_and_scheme():
 
 def test_step_decay_shrinks_the_steps_and_is_reproducible():
     # same seed → same plant, same exploration; with κ small the later steps are smaller
-    base = EvaporatorConfig(**{**SHORT.to_dict(), "steps": 12, "eval_steps": 0})
+    base = EvaporatorConfig(**{**SHORT.to_dict(), "steps": 12, "eval_steps": 0,
+                               "step_decay": 0.0})
     const = run_learning(base)["hist"]["theta"]
     decayed = EvaporatorConfig(**{**base.to_dict(), "step_decay": 1.0})
     rm = run_learning(decayed)["hist"]["theta"]
