@@ -98,6 +98,27 @@ def test_reduced_learning_run_and_resume(tmp_path):
         run_learning(SHORT, checkpoint=tmp_path / "ck.pkl", resume=True)
 
 
+def test_checkpoint_holds_arrays_and_older_list_checkpoints_resume(tmp_path):
+    import pickle
+
+    cfg = EvaporatorConfig(**{**SHORT.to_dict(), "steps": 10, "eval_steps": 0})
+    ck = tmp_path / "ck.pkl"
+    run_learning(cfg, checkpoint=ck, checkpoint_every=5)
+    saved = pickle.loads(ck.read_bytes())
+    hist = saved["state"]["hist"]
+    assert hist["theta"].shape[0] == 11 and hist["x"].shape == (10, 2)  # the used rows only
+    longer = EvaporatorConfig(**{**cfg.to_dict(), "steps": 14})
+    saved["config"] = longer.to_dict()
+    ck.write_bytes(pickle.dumps(saved))
+    ref = run_learning(longer, checkpoint=ck, resume=True)["hist"]
+    saved["state"]["hist"] = {k: [np.array(r) for r in v] for k, v in hist.items()}  # lists
+    ck.write_bytes(pickle.dumps(saved))
+    got = run_learning(longer, checkpoint=ck, resume=True)["hist"]
+    for k in ref:
+        np.testing.assert_array_equal(got[k], ref[k])
+    assert got["theta"].shape[0] == 15
+
+
 def test_deterministic_plant_leaves_theta_essentially_unchanged():
     cfg = EvaporatorConfig(**{**SHORT.to_dict(), "noise_scale": 0.0, "steps": 8,
                               "eval_steps": 0})
