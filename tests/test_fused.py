@@ -386,6 +386,8 @@ def test_nonfinite_step_is_skipped_by_the_python_step():
     # far from the bounds the run is more chaotic than from the usual start (its TD errors are
     # ~100): 40 steps from x0 = (−5, 0) already move two entries apart by ~1e-8
     np.testing.assert_allclose(ac.theta_vector, ap.theta_vector, rtol=0, atol=1e-7)
+    ac.reset(seed=1)  # the loop's diagnostics are zeroed with the counters
+    assert ac._fused_python_steps == 0 and ac._fused_stats["compiled_steps"] == 0
 
 
 def test_unsupported_configurations_name_the_argument():

@@ -305,8 +305,6 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
     b = agent.mpc.builder
     if agent._fused_warm is None:
         agent._fused_warm = FusedWarmStart.cold(b.n_u, b.n_sigma)
-    if getattr(agent, "_fused_stats", None) is None:
-        agent._fused_stats = fused_stats()
     env = agent.env
     nx, nu = agent.mpc.nx, agent.mpc.nu
     nl = agent.theta.n_learnable
@@ -386,7 +384,7 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
                                                    float(out_td[i]), int(out_flags[i])))
             done += n
         if done < steps and (n < k or k <= 0):
-            agent._fused_python_steps = getattr(agent, "_fused_python_steps", 0) + 1
+            agent._fused_python_steps += 1
             rec = agent.step()  # the Python path takes this step (and raises if it must)
             history.record(rec, agent._vec)
             if callback is not None:

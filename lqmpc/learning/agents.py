@@ -585,6 +585,9 @@ class QLearning(_Agent):
             )
         self.backend = backend
         self._fused_warm: _fused.FusedWarmStart | None = None
+        # diagnostics of the compiled loop, zeroed with the counters by reset()
+        self._fused_stats = _fused.fused_stats()
+        self._fused_python_steps = 0
         if policy_update_every is not None and (
             int(policy_update_every) != policy_update_every or policy_update_every < 1
         ):
@@ -624,6 +627,8 @@ class QLearning(_Agent):
         self._plan = None
         self._last_solves = {}
         self._fused_warm = None
+        self._fused_stats = _fused.fused_stats()
+        self._fused_python_steps = 0
         sol = self._solve("behaviour", s, None, self.behaviour_theta)
         if not _solution_ok(sol):
             self._count(failed_solves=1)
