@@ -76,6 +76,7 @@ from collections.abc import Iterable, Mapping
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import ArrayLike, NDArray
@@ -157,6 +158,35 @@ def _check_field(name: str, value: ArrayLike, shape: tuple[int, ...], nx: int, n
     else:
         arr = as_matrix(value, f"θ field {name}", shape, context=ctx, symmetric=name in _SYMMETRIC)
     return _readonly(arr)
+
+
+def _inertia(K: Array, rtol: float = 1e-10) -> tuple[int, int, int]:
+    """Inertia (positive, negative, zero eigenvalue counts) of the symmetric ``K``.
+
+    By Sylvester's law of inertia it is that of the block-diagonal ``D`` of the
+    Bunch–Kaufman factorisation ``K = L D Lᵀ`` (LAPACK ``dsytrf``): one O(n³/3)
+    factorisation instead of a symmetric eigendecomposition (on the evaporator's 220 × 220
+    KKT matrix ≈ 1–2 ms against 60–160 ms). Eigenvalues of ``D``'s 1 × 1 and 2 × 2 blocks
+    below ``rtol · max|D|`` count as zero.
+    """
+    K = np.asarray(K, dtype=float)
+    lwork = int(sla.lapack.dsytrf_lwork(K.shape[0], lower=1)[0])  # the blocked algorithm
+    lu, ipiv, info = sla.lapack.dsytrf(K, lower=1, lwork=max(lwork, 1))
+    if info < 0:  # pragma: no cover - an argument error, not a property of K
+        raise ValueError(f"dsytrf: illegal argument {-info}")
+    n = lu.shape[0]
+    ev = np.diag(lu).copy()
+    i = 0
+    while i < n:
+        if ipiv[i] < 0 and i + 1 < n:  # IPIV(k) = IPIV(k+1) < 0: a 2 × 2 block of D
+            a, b, c = lu[i, i], lu[i + 1, i], lu[i + 1, i + 1]
+            ev[i : i + 2] = np.linalg.eigvalsh(np.array([[a, b], [b, c]]))
+            i += 2
+        else:
+            i += 1
+    tol = rtol * max(1.0, float(np.abs(ev).max(initial=0.0)))
+    n_pos, n_neg = int(np.sum(ev > tol)), int(np.sum(ev < -tol))
+    return n_pos, n_neg, n - n_pos - n_neg
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -1706,25 +1736,26 @@ class NonlinearMPC:
         Db = np.zeros((self.qp.m, len(labels)))
         Z = np.hstack([X[:N], U])
 
-        def put_stage(col, k, vec):  # vec: derivative of ∇_{z_k} (length nx + nu)
-            if k >= 1:
-                T[qp.ixk(k) : qp.ixk(k) + nx, col] += vec[:nx]
-            T[qp.iu(k) : qp.iu(k) + nu, col] += vec[nx:]
+        # zrow[k, c]: the QP variable of component c of z_k = (x_k, u_k); x_0 = s is no variable
+        ks = np.arange(N)
+        zrow = np.hstack([qp.ix0 + (ks[:, None] - 1) * nx + np.arange(nx),
+                          ks[:, None] * nu + np.arange(nu)])
+        zrow[0, :nx] = -1
+        free = zrow >= 0
+
+        def put_stages(col, comp, vals):  # vals[k]: derivative of ∇ of component comp of z_k
+            ok = free[:, comp]
+            T[zrow[ok, comp], col] += vals[ok]
 
         lo_rows = qp.r_lo + np.arange(N * nx).reshape(N, nx)
         up_rows = qp.r_up + np.arange(N * nx).reshape(N, nx)
         for col, (name, idx) in enumerate(labels):
-            if name in ("H_l", "h_l"):
-                for k in range(N):
-                    if name == "H_l":
-                        i, j = idx
-                        vec = np.zeros(nx + nu)
-                        vec[i] += 0.5 * Z[k, j]
-                        vec[j] += 0.5 * Z[k, i]
-                    else:
-                        vec = np.zeros(nx + nu)
-                        vec[idx[0]] = 1.0
-                    put_stage(col, k, g[k] * vec)
+            if name == "H_l":
+                i, j = idx
+                put_stages(col, i, 0.5 * g[:N] * Z[:, j])
+                put_stages(col, j, 0.5 * g[:N] * Z[:, i])
+            elif name == "h_l":
+                put_stages(col, idx[0], g[:N].copy())
             elif name in ("H_Vf", "h_Vf"):
                 vec = np.zeros(nx)
                 if name == "H_Vf":
@@ -1741,12 +1772,10 @@ class NonlinearMPC:
             elif name == "x_u":
                 Db[up_rows[:, idx[0]], col] = 1.0
         # second-order sufficient conditions and LICQ ⇔ inertia (n, n_active, 0) of K
-        ev = np.linalg.eigvalsh(K.toarray())
-        tol_ev = 1e-10 * max(1.0, float(np.abs(ev).max()))
-        n_pos, n_neg = int(np.sum(ev > tol_ev)), int(np.sum(ev < -tol_ev))
+        n_pos, n_neg, n_zero = _inertia(K.toarray())
         if (n_pos, n_neg) != (n, rows.size):
             raise DifferentiationError(
-                f"the KKT matrix has inertia ({n_pos}, {n_neg}, {ev.size - n_pos - n_neg}), not "
+                f"the KKT matrix has inertia ({n_pos}, {n_neg}, {n_zero}), not "
                 f"({n}, {rows.size}, 0): LICQ or the second-order sufficient conditions fail, "
                 "so ∇θπθ is not defined here"
             )

@@ -707,3 +707,28 @@ def test_qp_method_validation():
         NonlinearMPC(MODEL, 5, u_lb=U_LB, u_ub=U_UB, qp_method="daqp")
     with pytest.raises(ParameterError, match="active_set_iter"):
         NonlinearMPC(MODEL, 5, u_lb=U_LB, u_ub=U_UB, active_set_iter=0)
+
+
+def test_inertia_from_the_ldl_factorisation_matches_the_eigenvalues():
+    from lqmpc.nmpc import _inertia
+
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        n = int(rng.integers(1, 30))
+        q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+        ev = rng.choice([-1.0, 0.0, 1.0], size=n) * rng.uniform(0.1, 10.0, size=n)
+        k = q @ np.diag(ev) @ q.T
+        assert _inertia(0.5 * (k + k.T), rtol=1e-8) == (
+            int((ev > 0).sum()), int((ev < 0).sum()), int((ev == 0).sum()))
+    # KKT matrices [[H, Aᵀ], [A, 0]] (zero diagonal block: 2 × 2 pivots): inertia (n, m, 0)
+    for _ in range(100):
+        n, m = int(rng.integers(2, 20)), int(rng.integers(1, 10))
+        m = min(m, n)
+        h = rng.standard_normal((n, n))
+        a = rng.standard_normal((m, n))
+        kkt = np.block([[h @ h.T + 0.1 * np.eye(n), a.T], [a, np.zeros((m, m))]])
+        assert _inertia(kkt) == (n, m, 0)
+    # a rank-deficient constraint block: a zero eigenvalue
+    a = np.array([[1.0, 0.0], [1.0, 0.0]])
+    kkt = np.block([[np.eye(2), a.T], [a, np.zeros((2, 2))]])
+    assert _inertia(kkt)[2] == 1
