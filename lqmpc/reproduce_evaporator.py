@@ -24,7 +24,7 @@ HELP = "Reproduce the paper's evaporation-process example (batch Q-learning of a
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options."""
-    from .experiments.evaporator import RULES, EvaporatorConfig
+    from .experiments.evaporator import ALGORITHMS, RULES, EvaporatorConfig
     from .reproduce import parse_seeds
 
     d = EvaporatorConfig()
@@ -51,6 +51,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"standard deviation of the exploration e, physical units "
                         f"(kPa, kg/min; default {d.explore_scale:g}, the paper's N(0, 1))")
     parser.add_argument("--rule", choices=RULES, default=d.rule)
+    parser.add_argument("--algorithm", choices=ALGORITHMS, default=d.algorithm,
+                        help="batch-q (the paper's, default) or dpg (batch deterministic "
+                        "policy gradient, an experiment: lqmpc.experiments.evaporator_dpg)")
+    parser.add_argument("--epsilon", type=float, default=d.epsilon,
+                        help=f"fraction of explored steps (default {d.epsilon:g}; dpg needs 1)")
     parser.add_argument("--horizon", type=int, default=d.horizon)
     parser.add_argument("--eval-steps", type=int, default=d.eval_steps)
     parser.add_argument("--eval-episodes", type=int, default=d.eval_episodes)
@@ -69,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
         steps=args.steps, learning_rate=args.learning_rate, rule=args.rule, w=args.w,
         horizon=args.horizon, eval_steps=args.eval_steps, eval_episodes=args.eval_episodes,
         explore_scale=args.explore_scale, step_decay=args.step_decay,
+        algorithm=args.algorithm, epsilon=args.epsilon,
     )
     if args.experiment == "deterministic":
         cfg = dataclasses.replace(cfg, noise_scale=0.0)

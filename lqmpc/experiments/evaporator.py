@@ -203,6 +203,7 @@ __all__ = [
     "closed_loop",
     "INITS",
     "RULES",
+    "ALGORITHMS",
     "normalised_sgd",
     "step_factor",
     "theta_scales",
@@ -218,6 +219,7 @@ Array = NDArray[np.float64]
 
 INITS = ("economic", "naive")
 RULES = ("normalised", "sgd")
+ALGORITHMS = ("batch-q", "dpg")
 
 #: The paper's run: 1e5 samples, θ replaced every 2000 (naive guess: 20000).
 FULL_RUN = {"steps": 100_000, "policy_update_every": 2000, "naive_policy_update_every": 20_000}
@@ -251,6 +253,10 @@ class EvaporatorConfig:
         violating ``X2 ≥ 25`` cheaper than meeting it, see the module notes).
     init : {"economic", "naive"}
         Initial θ: economic tuning (Zanon et al. 2016) or the naive guess.
+    algorithm : {"batch-q", "dpg"}
+        The paper's batch Q-learning (default) or the batch deterministic policy gradient
+        of :mod:`lqmpc.experiments.evaporator_dpg` (an experiment; there ``learning_rate``
+        is the step length in normalised coordinates per batch).
     noise_scale : float
         Plant disturbance scale (0: plant = model, deterministic).
     seed : int
@@ -273,6 +279,7 @@ class EvaporatorConfig:
     gamma: float = 0.99
     w: float = 1000.0
     init: str = "economic"
+    algorithm: str = "batch-q"
     noise_scale: float = 1.0
     seed: int = 0
     eval_steps: int = 500
@@ -283,6 +290,9 @@ class EvaporatorConfig:
         """Validate the settings."""
         if self.init not in INITS:
             raise ParameterError(f"init must be one of {INITS}; got {self.init!r}")
+        if self.algorithm not in ALGORITHMS:
+            raise ParameterError(
+                f"algorithm must be one of {ALGORITHMS}; got {self.algorithm!r}")
         if self.rule not in RULES:
             raise ParameterError(f"rule must be one of {RULES}; got {self.rule!r}")
         for name in ("steps", "policy_update_every", "horizon", "eval_episodes"):
@@ -802,9 +812,13 @@ def run_seed(
             bar.n = k
             bar.refresh() if k % 50 == 0 or k == n else None
 
+    if config.algorithm == "dpg":
+        from .evaporator_dpg import run_dpg as learn
+    else:
+        learn = run_learning
     try:
-        res = run_learning(config, checkpoint=out / "checkpoint.pkl",
-                           checkpoint_every=checkpoint_every, resume=resume, progress=cb)
+        res = learn(config, checkpoint=out / "checkpoint.pkl",
+                    checkpoint_every=checkpoint_every, resume=resume, progress=cb)
     except DivergenceError as exc:
         m = {"config": config.to_dict(), "diverged": str(exc)}
         (out / "metrics.json").write_text(json.dumps(_json_ready(m), indent=2))

@@ -1,0 +1,238 @@
+r"""Batch deterministic policy gradient for the evaporator's ENMPC (``eq:PiGrad``).
+
+The paper closes its evaporator section by suggesting policy-gradient methods where
+Q-learning, a proxy for the policy, falls short (:mod:`lqmpc.experiments.evaporator`
+measures that: the Q-learning fixed point keeps the learned bound ``x_l[X2]`` at ≈ 25, where
+a back-off is worth several per cent). This module runs the deterministic policy gradient
+
+.. math::
+
+    ∇_θ J(π_θ) = \mathbb{E}\big[∇_θ π_θ(s)\, ∇_a Q_{π_θ}(s, a)|_{a = π_θ(s)}\big]
+
+in batches, like the paper's batch Q-learning (θ replaced every ``N_upd`` steps):
+
+1. The plant runs ``a = sat(π_θ(s) + e)``, ``e ~ N(0, σ² I)`` in a fraction ``ε`` of the steps
+   (``config.epsilon``, ``config.explore_scale``; the gradient needs ``e ≠ 0``, so use
+   ``ε = 1``). Every step solves ``V_θ(s)`` once and takes ``∇_θ π_θ(s)`` from its KKT system
+   (:meth:`lqmpc.nmpc.NonlinearMPC.policy_sensitivity`); no ``Q_θ`` or ``V_θ(s_{k+1})`` solve
+   is needed.
+2. After each batch, a critic ``Q_w(s, a) = vᵀφ(s) + (a − π_θ(s))ᵀ W φ₁(s)`` is fitted by
+   LSTD(0) with ``Q_w(s_{k+1}, π_θ(s_{k+1})) = vᵀφ(s_{k+1})``. ``φ`` holds the quadratic
+   monomials of ``d = (s − x_s)/(2, 5)`` (``x_s`` the economic steady state), and
+   ``φ₁ = (1, d)``. So ``∇_a Q_w(s) = W φ₁(s)`` is affine in the state. The paper leaves the
+   parametrisation of ``Q_w`` open; this is an advantage that is linear in the action.
+3. ``g = mean_k ∇_θ π_θ(s_k) W φ₁(s_k)`` estimates ``∇_θ J``. In the normalised coordinates
+   ``η = (θ − θ₀)/s`` of :func:`lqmpc.experiments.evaporator.theta_scales`, θ takes a step of
+   fixed length ``α_k`` (``α`` times the Robbins–Monro factor of ``config.step_decay``) down
+   the estimated gradient, ``Δη = −α_k g_η/‖g_η‖``. ``H_l, H_Vf ≻ 0`` is enforced by the same
+   projection as in Q-learning.
+
+This is an experiment next to the paper's method, not a replacement:
+``lqmpc reproduce evaporator --algorithm dpg --epsilon 1 --explore-scale 5 --learning-rate
+2e-3`` runs it, with the same held-out evaluation as the Q-learning runs.
+"""
+
+from __future__ import annotations
+
+import pickle
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..evaporator import U_LB, U_UB
+from ..exceptions import DifferentiationError, ParameterError
+from ..learning import rules as _rules
+from ..learning.exploration import epsilon_greedy
+
+__all__ = ["critic_features", "fit_critic", "run_dpg"]
+
+Array = NDArray[np.float64]
+
+#: Scale of the state deviations in the critic's features (X2 in %, P2 in kPa).
+FEATURE_SCALE = np.array([2.0, 5.0])
+
+
+def critic_features(s: Array, centre: Array) -> Array:
+    """``φ(s) = (1, d₁, d₂, d₁², d₁d₂, d₂²)`` with ``d = (s − centre)/(2, 5)``; ``φ₁ = φ[:3]``.
+
+    Examples
+    --------
+    >>> critic_features(np.array([27.0, 55.0]), np.array([25.0, 50.0])).tolist()
+    [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
+    """
+    d = (np.asarray(s, dtype=float) - centre) / FEATURE_SCALE
+    return np.array([1.0, d[0], d[1], d[0] * d[0], d[0] * d[1], d[1] * d[1]])
+
+
+def fit_critic(phi: Array, phi_next: Array, psi: Array, cost: Array, gamma: float,
+               ridge: float = 1e-9) -> tuple[Array, Array]:
+    """LSTD(0) fit of ``Q_w(s, a) = vᵀφ(s) + wᵀψ(s, a)`` with ``Q_w(s', π(s')) = vᵀφ(s')``.
+
+    Solves ``Σ ξ_k (ξ_k − γ ξ'_k)ᵀ [v; w] = Σ ξ_k L_k`` with ``ξ = [φ(s); ψ]`` and
+    ``ξ' = [φ(s'); 0]``, plus a ridge of ``ridge`` times the mean diagonal.
+
+    Returns
+    -------
+    v, w : ndarray
+        Baseline and advantage weights.
+    """
+    xi = np.hstack([phi, psi])
+    nxt = np.hstack([phi_next, np.zeros_like(psi)])
+    A = xi.T @ (xi - gamma * nxt)
+    A = A + ridge * float(np.abs(np.diag(A)).mean()) * np.eye(A.shape[0])
+    sol = np.linalg.solve(A, xi.T @ cost)
+    return sol[: phi.shape[1]], sol[phi.shape[1]:]
+
+
+def _fresh_buffers(n: int, n_theta: int) -> dict[str, Any]:
+    return {"fill": 0, "phi": np.zeros((n, 6)), "phi_next": np.zeros((n, 6)),
+            "psi": np.zeros((n, 6)), "cost": np.zeros(n), "G": np.zeros((n, n_theta, 2)),
+            "g_ok": np.zeros(n, dtype=bool), "v": None, "w": None, "grad_norms": []}
+
+
+def run_dpg(
+    config,
+    *,
+    checkpoint: Path | None = None,
+    checkpoint_every: int = 500,
+    resume: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Batch DPG for ``config.steps`` steps; same arguments and result as ``run_learning``.
+
+    ``hist["td"]`` holds the critic's TD error ``L + γ vᵀφ(s') − Q_w(s, a)`` with the critic
+    of the previous batch (NaN during the first); ``hist["flags"]`` is 1 at the steps that
+    ended a batch with a θ update.
+    """
+    from .evaporator import (
+        _fresh_state,
+        _history_arrays,
+        _pd_ok,
+        _retry,
+        _save,
+        build,
+        step_factor,
+        theta_scales,
+    )
+
+    if config.algorithm != "dpg":
+        raise ParameterError(f"run_dpg needs algorithm='dpg'; got {config.algorithm!r}")
+    parts = build(config)
+    theta0 = parts["theta0"]
+    state = None
+    if resume and checkpoint is not None and Path(checkpoint).exists():
+        saved = pickle.loads(Path(checkpoint).read_bytes())
+        if saved["config"] != config.to_dict():
+            raise ParameterError(f"checkpoint {checkpoint} was written for another config")
+        state = saved["state"]
+    if state is None:
+        state = _fresh_state(config, parts)
+        state["dpg"] = _fresh_buffers(config.policy_update_every, theta0.n_learnable)
+        state["counters"].update({"sensitivity_failures": 0, "batches": 0})
+    env = pickle.loads(state["env"])
+    beh = parts["behaviour"]
+    explore = epsilon_greedy(config.epsilon, config.explore_scale)
+    proj = _rules.project_spd(theta0, ("H_l", "H_Vf"), min_eigenvalue=config.min_eigenvalue)
+    scales = theta_scales(theta0)
+    centre = np.asarray(parts["tune"].x_s, dtype=float)
+    gamma = config.gamma
+    state["hist"] = h = _history_arrays(state["hist"], state["k"], max(config.steps, state["k"]),
+                                        *env.observation_space.shape, *U_LB.shape)
+    c, buf = state["counters"], state["dpg"]
+    theta = theta0.unflatten(state["vec"])
+    s = np.asarray(state["s"], dtype=float)
+    t0 = time.perf_counter()
+    while state["k"] < config.steps:
+        k = state["k"]
+        vb = _retry(beh.value, (s, theta), None)
+        G = None
+        if vb.success:
+            u0 = vb.u0.copy()
+            state["prev_u"] = u0
+            try:
+                G = beh.policy_sensitivity(vb, allow_subgradient=True)
+            except DifferentiationError:
+                c["sensitivity_failures"] += 1
+        else:
+            c["failed_solves"] += 1
+            c["fallback_actions"] += 1
+            u0 = state["prev_u"] if state["prev_u"] is not None else 0.5 * (U_LB + U_UB)
+        moves = state["explore_state"].moves
+        a, state["explore_state"] = explore.sample(u0, state["explore_state"], U_LB, U_UB)
+        c["explored"] += int(state["explore_state"].moves != moves)
+        s_next, _, _, _, info = env.step(a)
+        a_app = np.asarray(info["action"], dtype=float)
+        L = float(info["cost"])
+        f0, f1 = critic_features(s, centre), critic_features(s_next, centre)
+        psi = np.kron(a_app - u0, f0[:3])
+        tau = float("nan")
+        if buf["v"] is not None:
+            tau = L + gamma * buf["v"] @ f1 - buf["v"] @ f0 - buf["w"] @ psi
+        if vb.success:
+            i = buf["fill"]
+            buf["phi"][i], buf["phi_next"][i], buf["psi"][i], buf["cost"][i] = f0, f1, psi, L
+            buf["g_ok"][i] = G is not None and bool(np.all(np.isfinite(G)))
+            if buf["g_ok"][i]:
+                buf["G"][i] = G
+            buf["fill"] = i + 1
+        flag = 0
+        if (k + 1) % config.policy_update_every == 0 and buf["fill"] > 0:
+            m = buf["fill"]
+            v, w = fit_critic(buf["phi"][:m], buf["phi_next"][:m], buf["psi"][:m],
+                              buf["cost"][:m], gamma)
+            buf["v"], buf["w"] = v, w
+            ok = buf["g_ok"][:m]
+            if ok.any():
+                W = w.reshape(2, 3)  # ψ = e ⊗ φ₁, so ∇_a Q_w(s) = W φ₁(s)
+                dq = buf["phi"][:m][ok][:, :3] @ W.T  # (m_ok, nu)
+                grad = np.einsum("kij,kj->i", buf["G"][:m][ok], dq) / int(ok.sum())
+                g_eta = grad * scales
+                norm = float(np.linalg.norm(g_eta))
+                buf["grad_norms"].append(norm)
+                if np.isfinite(norm) and norm > 0:
+                    alpha = config.learning_rate * step_factor(config, k)
+                    new = state["vec"] - alpha * (g_eta / norm) * scales
+                    cand = theta0.unflatten(new)
+                    if not _pd_ok(cand, config.min_eigenvalue):
+                        new = new + proj.update(np.zeros_like(new), proj.init(new), new)[0]
+                        cand = theta0.unflatten(new)
+                        c["pd_projections"] += 1
+                    state["vec"], theta = new, cand
+                    state["bvec"] = new.copy()
+                    c["updates"] += 1
+                    c["replacements"] += 1
+                    flag = 1
+            c["batches"] += 1
+            buf["fill"] = 0
+        h["td"][k] = tau
+        h["cost"][k] = L
+        h["x"][k] = s
+        h["u"][k] = a_app
+        h["flags"][k] = flag
+        h["theta"][k + 1] = state["vec"]
+        state["k"] = k + 1
+        s = np.asarray(s_next, dtype=float)
+        state["s"] = s
+        if progress is not None:
+            progress(state["k"], config.steps)
+        if checkpoint is not None and checkpoint_every and state["k"] % checkpoint_every == 0:
+            state["env"] = pickle.dumps(env)
+            state["wall_s"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            _save(Path(checkpoint), state, config)
+    state["env"] = pickle.dumps(env)
+    state["wall_s"] += time.perf_counter() - t0
+    if checkpoint is not None:
+        _save(Path(checkpoint), state, config)
+    return {
+        "theta0": theta0.unflatten(state["vec0"]),
+        "theta": theta0.unflatten(state["vec"]),
+        "hist": {key: v[: state["k"] + (key == "theta")].copy() for key, v in h.items()},
+        "counters": dict(c),
+        "labels": theta0.labels(),
+        "wall_s": state["wall_s"],
+    }
