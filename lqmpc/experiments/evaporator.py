@@ -484,6 +484,90 @@ def _save(path: Path, state: dict[str, Any], config: EvaporatorConfig) -> None:
     os.replace(tmp, path)
 
 
+def _load_state(config: EvaporatorConfig, checkpoint: Path | None, resume: bool,
+                ) -> dict[str, Any] | None:
+    """Return the state saved in ``checkpoint`` when resuming (same config), else None."""
+    if resume and checkpoint is not None and Path(checkpoint).exists():
+        saved = pickle.loads(Path(checkpoint).read_bytes())
+        if saved["config"] != config.to_dict():
+            raise ParameterError(f"checkpoint {checkpoint} was written for another config")
+        return saved["state"]
+    return None
+
+
+def _open_history(state: dict[str, Any], config: EvaporatorConfig, env: EvaporatorEnv,
+                  ) -> dict[str, Array]:
+    state["hist"] = _history_arrays(state["hist"], state["k"], max(config.steps, state["k"]),
+                                    *env.observation_space.shape, *U_LB.shape)
+    return state["hist"]
+
+
+def _record_step(state: dict[str, Any], tau: float, L: float, s: Array, a: Array,
+                 flag: int) -> None:
+    """Store step ``k`` (and the θ after it) in the history; ``k ← k + 1``."""
+    h, k = state["hist"], state["k"]
+    h["td"][k] = tau
+    h["cost"][k] = L
+    h["x"][k] = s
+    h["u"][k] = a
+    h["flags"][k] = flag
+    h["theta"][k + 1] = state["vec"]
+    state["k"] = k + 1
+
+
+def _behave(state: dict[str, Any], beh: NonlinearMPC, explore, s: Array, theta: NMPCTheta,
+            ) -> tuple[Array, Array, Any]:
+    """Return the behaviour action ``(a, u0, solution)``, ``a = sat(u0 + e)``, ``u0 = πθ(s)``.
+
+    When the solve fails, ``u0`` is the last good input (counted as a fallback).
+    """
+    c = state["counters"]
+    vb = _retry(beh.value, (s, theta), None)
+    if vb.success:
+        u0 = vb.u0.copy()
+        state["prev_u"] = u0
+    else:
+        c["failed_solves"] += 1
+        c["fallback_actions"] += 1
+        u0 = state["prev_u"] if state["prev_u"] is not None else 0.5 * (U_LB + U_UB)
+    moves = state["explore_state"].moves
+    a, state["explore_state"] = explore.sample(u0, state["explore_state"], U_LB, U_UB)
+    c["explored"] += int(state["explore_state"].moves != moves)
+    return a, u0, vb
+
+
+def _after_step(state: dict[str, Any], env: EvaporatorEnv, config: EvaporatorConfig,
+                checkpoint: Path | None, checkpoint_every: int,
+                progress: Callable[[int, int], None] | None, t0: float) -> float:
+    """Report progress and write the checkpoint when due; returns the new timer start."""
+    if progress is not None:
+        progress(state["k"], config.steps)
+    if checkpoint is not None and checkpoint_every and state["k"] % checkpoint_every == 0:
+        state["env"] = pickle.dumps(env)
+        state["wall_s"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        _save(Path(checkpoint), state, config)
+    return t0
+
+
+def _finish(state: dict[str, Any], env: EvaporatorEnv, config: EvaporatorConfig,
+            checkpoint: Path | None, theta0: NMPCTheta, t0: float) -> dict[str, Any]:
+    """Write the final checkpoint and return the run's result (see :func:`run_learning`)."""
+    state["env"] = pickle.dumps(env)
+    state["wall_s"] += time.perf_counter() - t0
+    if checkpoint is not None:
+        _save(Path(checkpoint), state, config)
+    return {
+        "theta0": theta0.unflatten(state["vec0"]),
+        "theta": theta0.unflatten(state["vec"]),
+        "hist": {key: v[: state["k"] + (key == "theta")].copy()
+                 for key, v in state["hist"].items()},
+        "counters": dict(state["counters"]),
+        "labels": theta0.labels(),
+        "wall_s": state["wall_s"],
+    }
+
+
 def run_learning(
     config: EvaporatorConfig,
     *,
@@ -517,22 +601,14 @@ def run_learning(
     """
     parts = build(config)
     theta0: NMPCTheta = parts["theta0"]
-    state = None
-    if resume and checkpoint is not None and Path(checkpoint).exists():
-        saved = pickle.loads(Path(checkpoint).read_bytes())
-        if saved["config"] != config.to_dict():
-            raise ParameterError(f"checkpoint {checkpoint} was written for another config")
-        state = saved["state"]
-    if state is None:
-        state = _fresh_state(config, parts)
+    state = _load_state(config, checkpoint, resume) or _fresh_state(config, parts)
     env: EvaporatorEnv = pickle.loads(state["env"])
     rule = _rule(config, theta0)
     explore = epsilon_greedy(config.epsilon, config.explore_scale)
     proj = _rules.project_spd(theta0, ("H_l", "H_Vf"), min_eigenvalue=config.min_eigenvalue)
     mpc, mpc_q, beh = parts["mpc"], parts["mpc_q"], parts["behaviour"]
     gamma = config.gamma
-    state["hist"] = h = _history_arrays(state["hist"], state["k"], max(config.steps, state["k"]),
-                                        *env.observation_space.shape, *U_LB.shape)
+    _open_history(state, config, env)
     c = state["counters"]
     theta = theta0.unflatten(state["vec"])
     btheta = theta0.unflatten(state["bvec"])
@@ -540,18 +616,8 @@ def run_learning(
     t0 = time.perf_counter()
 
     def act(s_now, bth):
-        vb = _retry(beh.value, (s_now, bth), None)
+        a, _, vb = _behave(state, beh, explore, s_now, bth)
         state["vb"] = vb if vb.success else None
-        if vb.success:
-            u0 = vb.u0.copy()
-            state["prev_u"] = u0
-        else:
-            c["failed_solves"] += 1
-            c["fallback_actions"] += 1
-            u0 = state["prev_u"] if state["prev_u"] is not None else 0.5 * (U_LB + U_UB)
-        moves = state["explore_state"].moves
-        a, state["explore_state"] = explore.sample(u0, state["explore_state"], U_LB, U_UB)
-        c["explored"] += int(state["explore_state"].moves != moves)
         return a
 
     a = act(s, btheta)
@@ -592,14 +658,7 @@ def run_learning(
         else:
             c["failed_solves"] += int(not q.success) + int(not v.success)
             c["skipped"] += 1
-        k = state["k"]
-        h["td"][k] = tau
-        h["cost"][k] = L
-        h["x"][k] = s
-        h["u"][k] = a_app
-        h["flags"][k] = flag
-        h["theta"][k + 1] = state["vec"]
-        state["k"] = k + 1
+        _record_step(state, tau, L, s, a_app, flag)
         s = np.asarray(s_next, dtype=float)
         state["s"] = s
         if state["k"] % config.policy_update_every == 0:
@@ -607,25 +666,8 @@ def run_learning(
             btheta = theta
             c["replacements"] += 1
         a = act(s, btheta)
-        if progress is not None:
-            progress(state["k"], config.steps)
-        if checkpoint is not None and checkpoint_every and state["k"] % checkpoint_every == 0:
-            state["env"] = pickle.dumps(env)
-            state["wall_s"] += time.perf_counter() - t0
-            t0 = time.perf_counter()
-            _save(Path(checkpoint), state, config)
-    state["env"] = pickle.dumps(env)
-    state["wall_s"] += time.perf_counter() - t0
-    if checkpoint is not None:
-        _save(Path(checkpoint), state, config)
-    return {
-        "theta0": theta0.unflatten(state["vec0"]),
-        "theta": theta0.unflatten(state["vec"]),
-        "hist": {key: v[: state["k"] + (key == "theta")].copy() for key, v in h.items()},
-        "counters": dict(c),
-        "labels": theta0.labels(),
-        "wall_s": state["wall_s"],
-    }
+        t0 = _after_step(state, env, config, checkpoint, checkpoint_every, progress, t0)
+    return _finish(state, env, config, checkpoint, theta0, t0)
 
 
 # ---------------------------------------------------------------------- evaluation

@@ -43,7 +43,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..evaporator import U_LB, U_UB
 from ..exceptions import DifferentiationError, ParameterError
 from ..learning import rules as _rules
 from ..learning.exploration import epsilon_greedy
@@ -109,11 +108,14 @@ def run_dpg(
     ended a batch with a θ update.
     """
     from .evaporator import (
+        _after_step,
+        _behave,
+        _finish,
         _fresh_state,
-        _history_arrays,
+        _load_state,
+        _open_history,
         _pd_ok,
-        _retry,
-        _save,
+        _record_step,
         build,
         step_factor,
         theta_scales,
@@ -123,12 +125,7 @@ def run_dpg(
         raise ParameterError(f"run_dpg needs algorithm='dpg'; got {config.algorithm!r}")
     parts = build(config)
     theta0 = parts["theta0"]
-    state = None
-    if resume and checkpoint is not None and Path(checkpoint).exists():
-        saved = pickle.loads(Path(checkpoint).read_bytes())
-        if saved["config"] != config.to_dict():
-            raise ParameterError(f"checkpoint {checkpoint} was written for another config")
-        state = saved["state"]
+    state = _load_state(config, checkpoint, resume)
     if state is None:
         state = _fresh_state(config, parts)
         state["dpg"] = _fresh_buffers(config.policy_update_every, theta0.n_learnable)
@@ -140,30 +137,20 @@ def run_dpg(
     scales = theta_scales(theta0)
     centre = np.asarray(parts["tune"].x_s, dtype=float)
     gamma = config.gamma
-    state["hist"] = h = _history_arrays(state["hist"], state["k"], max(config.steps, state["k"]),
-                                        *env.observation_space.shape, *U_LB.shape)
+    _open_history(state, config, env)
     c, buf = state["counters"], state["dpg"]
     theta = theta0.unflatten(state["vec"])
     s = np.asarray(state["s"], dtype=float)
     t0 = time.perf_counter()
     while state["k"] < config.steps:
         k = state["k"]
-        vb = _retry(beh.value, (s, theta), None)
+        a, u0, vb = _behave(state, beh, explore, s, theta)
         G = None
         if vb.success:
-            u0 = vb.u0.copy()
-            state["prev_u"] = u0
             try:
                 G = beh.policy_sensitivity(vb, allow_subgradient=True)
             except DifferentiationError:
                 c["sensitivity_failures"] += 1
-        else:
-            c["failed_solves"] += 1
-            c["fallback_actions"] += 1
-            u0 = state["prev_u"] if state["prev_u"] is not None else 0.5 * (U_LB + U_UB)
-        moves = state["explore_state"].moves
-        a, state["explore_state"] = explore.sample(u0, state["explore_state"], U_LB, U_UB)
-        c["explored"] += int(state["explore_state"].moves != moves)
         s_next, _, _, _, info = env.step(a)
         a_app = np.asarray(info["action"], dtype=float)
         L = float(info["cost"])
@@ -208,31 +195,8 @@ def run_dpg(
                     flag = 1
             c["batches"] += 1
             buf["fill"] = 0
-        h["td"][k] = tau
-        h["cost"][k] = L
-        h["x"][k] = s
-        h["u"][k] = a_app
-        h["flags"][k] = flag
-        h["theta"][k + 1] = state["vec"]
-        state["k"] = k + 1
+        _record_step(state, tau, L, s, a_app, flag)
         s = np.asarray(s_next, dtype=float)
         state["s"] = s
-        if progress is not None:
-            progress(state["k"], config.steps)
-        if checkpoint is not None and checkpoint_every and state["k"] % checkpoint_every == 0:
-            state["env"] = pickle.dumps(env)
-            state["wall_s"] += time.perf_counter() - t0
-            t0 = time.perf_counter()
-            _save(Path(checkpoint), state, config)
-    state["env"] = pickle.dumps(env)
-    state["wall_s"] += time.perf_counter() - t0
-    if checkpoint is not None:
-        _save(Path(checkpoint), state, config)
-    return {
-        "theta0": theta0.unflatten(state["vec0"]),
-        "theta": theta0.unflatten(state["vec"]),
-        "hist": {key: v[: state["k"] + (key == "theta")].copy() for key, v in h.items()},
-        "counters": dict(c),
-        "labels": theta0.labels(),
-        "wall_s": state["wall_s"],
-    }
+        t0 = _after_step(state, env, config, checkpoint, checkpoint_every, progress, t0)
+    return _finish(state, env, config, checkpoint, theta0, t0)
