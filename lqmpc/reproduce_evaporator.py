@@ -16,7 +16,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-__all__ = ["COMMAND", "HELP", "add_arguments", "run"]
+__all__ = ["COMMAND", "HELP", "add_arguments", "config_from_args", "run"]
 
 COMMAND = "reproduce-evaporator"
 HELP = "Reproduce the paper's evaporation-process example (batch Q-learning of an ENMPC)."
@@ -25,6 +25,7 @@ HELP = "Reproduce the paper's evaporation-process example (batch Q-learning of a
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options."""
     from .experiments.evaporator import ALGORITHMS, RULES, EvaporatorConfig
+    from .experiments.evaporator_dpg import DPG_DEFAULTS
     from .reproduce import parse_seeds
 
     d = EvaporatorConfig()
@@ -41,21 +42,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"ℓ1 weight of the state bounds, plant and ENMPC (default {d.w:g}; "
                         "the paper's 1 makes violating X2 ≥ 25 cheaper than meeting it, see "
                         "lqmpc.experiments.evaporator)")
-    parser.add_argument("--learning-rate", type=float, default=d.learning_rate)
-    parser.add_argument("--step-decay", type=float, default=d.step_decay, metavar="KAPPA",
-                        help=f"Robbins–Monro step size α_k = α/(1 + k/KAPPA) (default "
-                        f"{d.step_decay:g}; 0: the paper's constant α, which drifts back "
-                        "to the nominal tuning's cost by 1e5 steps, see "
-                        "lqmpc.experiments.evaporator)")
-    parser.add_argument("--explore-scale", type=float, default=d.explore_scale,
+    q, g = (f"batch-q {d.learning_rate:g}", f"dpg {DPG_DEFAULTS['learning_rate']:g}")
+    parser.add_argument("--learning-rate", type=float, default=None,
+                        help=f"α (default: {q}; {g}, the step length per batch in "
+                        "normalised coordinates)")
+    parser.add_argument("--step-decay", type=float, default=None, metavar="KAPPA",
+                        help=f"Robbins–Monro step size α_k = α/(1 + k/KAPPA) (default: batch-q "
+                        f"{d.step_decay:g}; 0, the paper's constant α, drifts back to the "
+                        "nominal tuning's cost by 1e5 steps, see lqmpc.experiments.evaporator;"
+                        f" dpg {DPG_DEFAULTS['step_decay']:g})")
+    parser.add_argument("--explore-scale", type=float, default=None,
                         help=f"standard deviation of the exploration e, physical units "
-                        f"(kPa, kg/min; default {d.explore_scale:g}, the paper's N(0, 1))")
+                        f"(kPa, kg/min; default: batch-q {d.explore_scale:g}, the paper's "
+                        f"N(0, 1); dpg {DPG_DEFAULTS['explore_scale']:g})")
     parser.add_argument("--rule", choices=RULES, default=d.rule)
     parser.add_argument("--algorithm", choices=ALGORITHMS, default=d.algorithm,
                         help="batch-q (the paper's, default) or dpg (batch deterministic "
                         "policy gradient, an experiment: lqmpc.experiments.evaporator_dpg)")
-    parser.add_argument("--epsilon", type=float, default=d.epsilon,
-                        help=f"fraction of explored steps (default {d.epsilon:g}; dpg needs 1)")
+    parser.add_argument("--epsilon", type=float, default=None,
+                        help=f"fraction of explored steps (default: batch-q {d.epsilon:g}, "
+                        f"dpg {DPG_DEFAULTS['epsilon']:g})")
     parser.add_argument("--horizon", type=int, default=d.horizon)
     parser.add_argument("--eval-steps", type=int, default=d.eval_steps)
     parser.add_argument("--eval-episodes", type=int, default=d.eval_episodes)
@@ -66,15 +72,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-figures", action="store_true")
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run; print the summary. Returns 0, or 2 if a seed diverged."""
-    from .experiments.evaporator import EvaporatorConfig, reproduce_evaporator
+def config_from_args(args: argparse.Namespace):
+    """Build the :class:`~lqmpc.experiments.evaporator.EvaporatorConfig` of parsed options.
 
+    Options left unset take the algorithm's defaults (batch-q: the config's;
+    dpg: :data:`~lqmpc.experiments.evaporator_dpg.DPG_DEFAULTS`).
+    """
+    from .experiments.evaporator import EvaporatorConfig
+    from .experiments.evaporator_dpg import DPG_DEFAULTS
+
+    base = EvaporatorConfig()
+    given = {k: getattr(args, k) for k in DPG_DEFAULTS}
+    for k, v in given.items():
+        if v is None:
+            given[k] = DPG_DEFAULTS[k] if args.algorithm == "dpg" else getattr(base, k)
     cfg = EvaporatorConfig(
-        steps=args.steps, learning_rate=args.learning_rate, rule=args.rule, w=args.w,
-        horizon=args.horizon, eval_steps=args.eval_steps, eval_episodes=args.eval_episodes,
-        explore_scale=args.explore_scale, step_decay=args.step_decay,
-        algorithm=args.algorithm, epsilon=args.epsilon,
+        steps=args.steps, rule=args.rule, w=args.w, horizon=args.horizon,
+        eval_steps=args.eval_steps, eval_episodes=args.eval_episodes,
+        algorithm=args.algorithm, **given,
     )
     if args.experiment == "deterministic":
         cfg = dataclasses.replace(cfg, noise_scale=0.0)
@@ -82,6 +97,14 @@ def run(args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(cfg, init="naive")
     if args.n_upd is not None:
         cfg = dataclasses.replace(cfg, policy_update_every=args.n_upd)
+    return cfg
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run; print the summary. Returns 0, or 2 if a seed diverged."""
+    from .experiments.evaporator import reproduce_evaporator
+
+    cfg = config_from_args(args)
     summary = reproduce_evaporator(
         cfg, args.seeds, args.out, jobs=args.jobs, checkpoint_every=args.checkpoint_every,
         resume=args.resume, figures=not args.no_figures, progress=not args.no_progress,

@@ -65,5 +65,14 @@ def test_dpg_options_are_validated():
 
     p = argparse.ArgumentParser()
     cli.add_arguments(p)
-    a = p.parse_args(["--algorithm", "dpg", "--epsilon", "1"])
-    assert a.algorithm == "dpg" and a.epsilon == 1.0
+    a = p.parse_args(["--algorithm", "dpg", "--epsilon", "0.5"])
+    assert a.algorithm == "dpg" and a.epsilon == 0.5
+    # unset options take the algorithm's defaults
+    cfg = cli.config_from_args(a)
+    assert cfg.algorithm == "dpg" and cfg.epsilon == 0.5 and cfg.explore_scale == 5.0
+    assert cfg.learning_rate == 4e-3 and cfg.step_decay == 0.0
+    cfg = cli.config_from_args(p.parse_args([]))
+    assert cfg.algorithm == "batch-q" and cfg.epsilon == 0.1 and cfg.explore_scale == 1.0
+    assert cfg.learning_rate == 1e-4 and cfg.step_decay == 1e4
+    cfg = cli.config_from_args(p.parse_args(["--experiment", "naive", "--n-upd", "20000"]))
+    assert cfg.init == "naive" and cfg.policy_update_every == 20000

@@ -173,8 +173,10 @@ reason is the sign of the TD error. The naive scheme has no terminal cost and un
 the cost to go (mean ``τ`` = +1010 over the first 10⁴ steps), and every cost entry whose
 gradient has a fixed sign (``c_l``; ``h_l[u]``, since ``u > 0``; the diagonal of ``H_l``)
 moves up to raise the predicted level: ``h_l`` ends at (0.77, 1.07, 1.03, 1.03), ``c_l`` at
-1.03. Inputs become *more* expensive, the opposite of what would lift ``X2``. The paper's
-claim that the naive guess improves is not reproduced.
+1.03. Inputs become *more* expensive, the opposite of what would lift ``X2``. A policy
+gradient cannot help here either: with both inputs on their (strongly active) lower bounds
+``∇θπθ = 0`` exactly (measured after 30 closed-loop steps of the naive scheme), so
+``eq:PiGrad`` is zero. The paper's claim that the naive guess improves is not reproduced.
 """
 
 from __future__ import annotations

@@ -28,8 +28,9 @@ in batches, like the paper's batch Q-learning (θ replaced every ``N_upd`` steps
    projection as in Q-learning.
 
 This is an experiment next to the paper's method, not a replacement:
-``lqmpc reproduce evaporator --algorithm dpg --epsilon 1 --explore-scale 5 --learning-rate
-2e-3`` runs it, with the same held-out evaluation as the Q-learning runs.
+``lqmpc reproduce evaporator --algorithm dpg`` runs it with :data:`DPG_DEFAULTS`
+(``--epsilon 1 --explore-scale 5 --learning-rate 4e-3 --step-decay 0``) and the same
+held-out evaluation as the Q-learning runs.
 """
 
 from __future__ import annotations
@@ -47,9 +48,14 @@ from ..exceptions import DifferentiationError, ParameterError
 from ..learning import rules as _rules
 from ..learning.exploration import epsilon_greedy
 
-__all__ = ["critic_features", "fit_critic", "run_dpg"]
+__all__ = ["DPG_DEFAULTS", "critic_features", "fit_critic", "run_dpg"]
 
 Array = NDArray[np.float64]
+
+#: The settings of the measured runs (``lqmpc reproduce evaporator --algorithm dpg`` uses
+#: them for the options it is not given): exploration in every step with σ = 5 (kPa,
+#: kg/min), a step of 4e-3 per batch in normalised coordinates, constant.
+DPG_DEFAULTS = {"epsilon": 1.0, "explore_scale": 5.0, "learning_rate": 4e-3, "step_decay": 0.0}
 
 #: Scale of the state deviations in the critic's features (X2 in %, P2 in kPa).
 FEATURE_SCALE = np.array([2.0, 5.0])
