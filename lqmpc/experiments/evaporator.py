@@ -133,6 +133,10 @@ initial transient; the step is α/11 at 10⁵) and everything else as above,
   −0.36, −0.30, −0.30, −0.26, −0.31 % (i.e. higher, the price of the back-off), mean
   violation of ``X2 ≥ 25`` 0.66 → 0.55. 15–23 min per seed (≈ 9–13 ms per step, one
   process on a shared 2-core machine), 90 min for the five.
+* Confirmed on fresh seeds 6–10 (not used for any choice; same command with ``--seeds
+  6..10``): ``L`` +1.37, +1.18, +1.15, +1.20, +1.12 % (+1.20 ± 0.10 %), ``X2`` +0.23 ±
+  0.02, economic part −0.27 ± 0.02 %, mean violation 0.66 → 0.56; 60 min for the five
+  with ``--jobs 2``. Over all ten seeds RL is better on every one.
 * A first-order preview from the constant-α increments, ``θ_0 + Σ_k Δθ_k/(1 + k/κ)``
   (evaluated before the run), predicted +1.44, +1.35, +1.34, +1.34, +1.49 %: the decreasing
   step is, to first order, a reweighting of the constant-α path towards its early part.
@@ -149,6 +153,11 @@ RL-tuned scheme beats the nominal tuning at the paper's length, with ``X2`` high
 paper reports; with the constant α the same run ends worse than the nominal tuning. The gain
 is about a fifth of the paper's 7 % and a quarter of what a plain back-off of the bound
 (δ = 2) is worth, and the economic part alone is higher.
+
+The policy gradient of :mod:`lqmpc.experiments.evaporator_dpg` (``--algorithm dpg``, the
+remedy the paper itself suggests) differentiates the closed-loop cost directly and gets the
+paper's size: ``L`` 6.16 ± 0.41 % lower on 5 of 5 seeds after 10⁵ steps, ``X2`` +2.09, the
+learned ``x_l[X2]`` ≈ 27.
 
 The naive initial guess (``--experiment naive``): not improved
 --------------------------------------------------------------

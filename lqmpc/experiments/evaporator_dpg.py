@@ -31,6 +31,35 @@ This is an experiment next to the paper's method, not a replacement:
 ``lqmpc reproduce evaporator --algorithm dpg`` runs it with :data:`DPG_DEFAULTS`
 (``--epsilon 1 --explore-scale 5 --learning-rate 4e-3 --step-decay 0``) and the same
 held-out evaluation as the Q-learning runs.
+
+Measured (w = 1000, 10⁵ steps, ``N_upd = 2000``)
+-------------------------------------------------
+``lqmpc reproduce evaporator --algorithm dpg --steps 100000 --n-upd 2000 --seeds 1..5
+--eval-episodes 4 --jobs 2``, against the nominal (economic) tuning on the same held-out
+noise (4 × 500 steps per seed):
+
+========  ==============  ==============  ============  ====================
+seed      ``L`` lower by  economic part   ``X2``        learned ``x_l[X2]``
+========  ==============  ==============  ============  ====================
+1         6.69 %          +1.98 %         +2.22         27.22
+2         5.97 %          +2.02 %         +2.03         27.02
+3         6.03 %          +2.09 %         +2.16         27.15
+4         6.46 %          +1.94 %         +2.18         27.17
+5         5.68 %          +2.10 %         +1.87         26.86
+mean      6.16 ± 0.41 %   +2.03 ± 0.07 %  +2.09 ± 0.15
+========  ==============  ==============  ============  ====================
+
+The mean violation of ``X2 ≥ 25`` falls from 0.66 to 0.11. This is the size of the paper's
+"about 7 %", and of what a hand-made back-off of the bound is worth (``x_l = 27``: 6.3 %,
+see :mod:`lqmpc.experiments.evaporator`). The policy gradient finds it because it differentiates
+the closed-loop cost itself; Q-learning's fixed point keeps ``x_l[X2]`` at ≈ 25 (1.2–1.4 %
+with the decreasing step, worse than nominal with the paper's constant α). Almost all of the
+change is in ``x_l[X2]``: the normalised gradient points along it (the next entries, cross
+terms of ``H_l``, move 5–10× less), and ``c_f`` stays at ≈ −0.003. At 10⁵ steps ``x_l[X2]`` is
+still rising, more slowly: +0.6 from 5·10⁴ to 8·10⁴ steps, +0.3 from 8·10⁴ to 10⁵
+(seed means). Wall time: 630–700 s per seed (6.3 ms per step: one
+``V_θ`` solve and one ``∇θπθ``, against three solves per Q-learning step), 31 min for the
+five with ``--jobs 2``; no failed solve or sensitivity in 5 × 10⁵ steps.
 """
 
 from __future__ import annotations
