@@ -1789,6 +1789,15 @@ class NonlinearMPC:
             ) from exc
         if not np.all(np.isfinite(sol)):
             raise DifferentiationError("the KKT solve for ∇θπθ returned non-finite values")
+        # verify the solve (a sensitivity is never returned from an unchecked linear solve):
+        # the residual is ~1e-17 relative on the evaporator, a failed solve is far above
+        resid = float(np.abs(K @ sol - rhs).max(initial=0.0))
+        scale = float(abs(K).max()) * float(np.abs(sol).max(initial=0.0))
+        if resid > 1e-8 * (scale + float(np.abs(rhs).max(initial=0.0))):
+            raise DifferentiationError(
+                f"the KKT solve for ∇θπθ is inaccurate (residual {resid:.3g}); ∇θπθ is not "
+                "returned"
+            )
         return sol[:nu].T.copy()
 
 

@@ -732,3 +732,29 @@ def test_inertia_from_the_ldl_factorisation_matches_the_eigenvalues():
     a = np.array([[1.0, 0.0], [1.0, 0.0]])
     kkt = np.block([[np.eye(2), a.T], [a, np.zeros((2, 2))]])
     assert _inertia(kkt)[2] == 1
+
+
+def test_policy_sensitivity_rejects_an_inaccurate_kkt_solve(monkeypatch):
+    """A wrong linear solve is reported as a DifferentiationError, never returned."""
+    import lqmpc.nmpc as nm
+    from lqmpc.exceptions import DifferentiationError
+    from lqmpc.experiments.evaporator import EvaporatorConfig, build
+
+    parts = build(EvaporatorConfig(horizon=5))
+    mpc, th = parts["behaviour"], parts["theta0"]
+    sol = mpc.value(np.array([25.5, 50.0]), th)
+    good = mpc.policy_sensitivity(sol, allow_subgradient=True)
+    assert np.all(np.isfinite(good))
+    real_splu = nm.spla.splu
+
+    class Perturbed:
+        def __init__(self, K):
+            self.lu = real_splu(K)
+
+        def solve(self, b):
+            x = self.lu.solve(b)
+            return x + 1e-3 * np.abs(x).max()
+
+    monkeypatch.setattr(nm.spla, "splu", Perturbed)
+    with pytest.raises(DifferentiationError, match="inaccurate"):
+        mpc.policy_sensitivity(sol, allow_subgradient=True)

@@ -886,7 +886,9 @@ def run_seed(
     scales = theta_scales(res["theta0"])
     rel = np.abs(th[-1] - th[0]) / scales
     td = res["hist"]["td"]
+    td = td[np.isfinite(td)]  # DPG has no TD error in its first batch; skipped steps neither
     n_tail = max(1, min(1000, td.size // 4))
+    first, last = td[:n_tail], td[-n_tail:]
     m: dict[str, Any] = {
         "config": config.to_dict(),
         "counters": res["counters"],
@@ -895,12 +897,10 @@ def run_seed(
         "s_per_step": res["wall_s"] / max(1, config.steps),
         "theta_rel_change_max": float(rel.max()),
         "theta_rel_change": dict(zip(res["labels"], rel.tolist(), strict=True)),
-        "td_mean_first": float(np.nanmean(td[:n_tail])),
-        "td_mean_last": float(np.nanmean(td[-n_tail:]))
-        if np.isfinite(td[-n_tail:]).any() else float("nan"),
-        "td_abs_mean_first": float(np.nanmean(np.abs(td[:n_tail]))),
-        "td_abs_mean_last": float(np.nanmean(np.abs(td[-n_tail:])))
-        if np.isfinite(td[-n_tail:]).any() else float("nan"),
+        "td_mean_first": float(first.mean()) if td.size else float("nan"),
+        "td_mean_last": float(last.mean()) if td.size else float("nan"),
+        "td_abs_mean_first": float(np.abs(first).mean()) if td.size else float("nan"),
+        "td_abs_mean_last": float(np.abs(last).mean()) if td.size else float("nan"),
         "min_eigenvalues_final": res["theta"].min_eigenvalues(),
         "train_X2_mean": float(res["hist"]["x"][:, 0].mean()),
     }
