@@ -57,9 +57,13 @@ with the decreasing step, worse than nominal with the paper's constant α). Almo
 change is in ``x_l[X2]``: the normalised gradient points along it (the next entries, cross
 terms of ``H_l``, move 5–10× less), and ``c_f`` stays at ≈ −0.003. At 10⁵ steps ``x_l[X2]`` is
 still rising, more slowly: +0.6 from 5·10⁴ to 8·10⁴ steps, +0.3 from 8·10⁴ to 10⁵
-(seed means). Wall time: 630–700 s per seed (6.3 ms per step: one
-``V_θ`` solve and one ``∇θπθ``, against three solves per Q-learning step), 31 min for the
-five with ``--jobs 2``; no failed solve or sensitivity in 5 × 10⁵ steps.
+(seed means). Seed 1 continued to 2·10⁵ steps (resumed from its checkpoint) levels off:
+``x_l[X2]`` 27.22, 27.61, 27.73, 27.75, 27.65, 27.84 at 10⁵, 1.2·10⁵, …, 2·10⁵, and ``L``
+is then 6.88 % lower than nominal (``X2`` +2.84, mean violation 0.05).
+
+Wall time: 630–700 s per seed (6.3 ms per step: one ``V_θ`` solve and one ``∇θπθ``, against
+three solves per Q-learning step), 31 min for the five with ``--jobs 2``; no failed solve or
+sensitivity in 5 × 10⁵ steps.
 """
 
 from __future__ import annotations
