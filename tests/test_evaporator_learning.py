@@ -168,3 +168,17 @@ def test_cli_passes_the_learning_options():
     cli.add_arguments(p)
     a = p.parse_args(["--step-decay", "5000", "--explore-scale", "10"])
     assert a.step_decay == 5000.0 and a.explore_scale == 10.0
+
+
+def test_parallel_seeds_give_the_same_runs_as_serial(tmp_path):
+    cfg = EvaporatorConfig(**{**SHORT.to_dict(), "steps": 6, "eval_steps": 0})
+    serial = reproduce_evaporator(cfg, [0, 1], tmp_path / "serial", progress=False,
+                                  figures=False)
+    parallel = reproduce_evaporator(cfg, [0, 1], tmp_path / "parallel", jobs=2,
+                                    progress=False, figures=False)
+    assert serial["seeds"] == parallel["seeds"] == [0, 1]
+    for s in (0, 1):
+        a = np.load(tmp_path / "serial" / f"seed-{s}" / "history.npz")
+        b = np.load(tmp_path / "parallel" / f"seed-{s}" / "history.npz")
+        for k in a.files:
+            np.testing.assert_array_equal(a[k], b[k])

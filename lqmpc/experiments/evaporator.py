@@ -950,11 +950,11 @@ def reproduce_evaporator(
               {"checkpoint_every": checkpoint_every, "resume": resume, "figures": figures,
                "progress": progress and jobs == 1}) for s in seeds]
     t0 = time.perf_counter()
-    if jobs > 1:
-        from concurrent.futures import ProcessPoolExecutor
+    if jobs > 1:  # joblib's processes (loky) also cap each worker's BLAS threads (to
+        # cores // jobs), so parallel seeds do not oversubscribe the cores
+        from joblib import Parallel, delayed
 
-        with ProcessPoolExecutor(max_workers=jobs) as ex:
-            per = list(ex.map(_run_one, tasks))
+        per = Parallel(n_jobs=jobs)(delayed(_run_one)(t) for t in tasks)
     else:
         per = [_run_one(t) for t in tasks]
     wall = time.perf_counter() - t0
