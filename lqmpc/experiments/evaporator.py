@@ -951,7 +951,8 @@ def reproduce_evaporator(
                "progress": progress and jobs == 1}) for s in seeds]
     t0 = time.perf_counter()
     if jobs > 1:  # joblib's processes (loky) also cap each worker's BLAS threads (to
-        # cores // jobs), so parallel seeds do not oversubscribe the cores
+        # cores // jobs), so parallel seeds do not oversubscribe the cores: two DPG seeds
+        # on two cores ran at 4.5 ms per step, against 11 in a ProcessPoolExecutor
         from joblib import Parallel, delayed
 
         per = Parallel(n_jobs=jobs)(delayed(_run_one)(t) for t in tasks)
