@@ -72,7 +72,7 @@ import pickle
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -80,6 +80,9 @@ from numpy.typing import NDArray
 from ..exceptions import DifferentiationError, ParameterError
 from ..learning import rules as _rules
 from ..learning.exploration import epsilon_greedy
+
+if TYPE_CHECKING:  # the learning loop imports this module lazily
+    from .evaporator import EvaporatorConfig
 
 __all__ = ["DPG_DEFAULTS", "critic_features", "fit_critic", "run_dpg"]
 
@@ -113,6 +116,19 @@ def fit_critic(phi: Array, phi_next: Array, psi: Array, cost: Array, gamma: floa
     Solves ``Σ ξ_k (ξ_k − γ ξ'_k)ᵀ [v; w] = Σ ξ_k L_k`` with ``ξ = [φ(s); ψ]`` and
     ``ξ' = [φ(s'); 0]``, plus a ridge of ``ridge`` times the mean diagonal.
 
+    Parameters
+    ----------
+    phi, phi_next : ndarray, shape (m, p)
+        Baseline features of ``s_k`` and ``s_{k+1}``.
+    psi : ndarray, shape (m, q)
+        Advantage features ``ψ(s_k, a_k)``.
+    cost : ndarray, shape (m,)
+        Stage costs ``L(s_k, a_k)``.
+    gamma : float
+        Discount.
+    ridge : float
+        Relative Tikhonov term.
+
     Returns
     -------
     v, w : ndarray
@@ -133,15 +149,30 @@ def _fresh_buffers(n: int, n_theta: int) -> dict[str, Any]:
 
 
 def run_dpg(
-    config,
+    config: EvaporatorConfig,
     *,
     checkpoint: Path | None = None,
     checkpoint_every: int = 500,
     resume: bool = False,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
-    """Batch DPG for ``config.steps`` steps; same arguments and result as ``run_learning``.
+    """Batch DPG for ``config.steps`` steps (see the module notes).
 
+    Parameters
+    ----------
+    config : EvaporatorConfig
+        The run; ``algorithm`` must be ``"dpg"``. ``learning_rate`` is the step length per
+        batch in normalised coordinates, ``policy_update_every`` the batch length.
+    checkpoint, checkpoint_every, resume, progress
+        As for :func:`lqmpc.experiments.evaporator.run_learning`.
+
+    Returns
+    -------
+    dict
+        The keys of :func:`~lqmpc.experiments.evaporator.run_learning`'s result.
+
+    Notes
+    -----
     ``hist["td"]`` holds the critic's TD error ``L + γ vᵀφ(s') − Q_w(s, a)`` with the critic
     of the previous batch (NaN during the first); ``hist["flags"]`` is 1 at the steps that
     ended a batch with a θ update.
