@@ -156,8 +156,8 @@ is about a fifth of the paper's 7 % and a quarter of what a plain back-off of th
 
 The policy gradient of :mod:`lqmpc.experiments.evaporator_dpg` (``--algorithm dpg``, the
 remedy the paper itself suggests) differentiates the closed-loop cost directly and gets the
-paper's size: ``L`` 6.16 ± 0.41 % lower on 5 of 5 seeds after 10⁵ steps, ``X2`` +2.09, the
-learned ``x_l[X2]`` ≈ 27.
+paper's size: ``L`` 6.16 ± 0.41 % lower on 5 of 5 seeds after 10⁵ steps (fresh seeds 6–10:
+6.17 ± 0.12 %), ``X2`` +2.1, the learned ``x_l[X2]`` ≈ 27.
 
 The naive initial guess (``--experiment naive``): not improved
 --------------------------------------------------------------

@@ -49,11 +49,16 @@ seed      ``L`` lower by  economic part   ``X2``        learned ``x_l[X2]``
 mean      6.16 ± 0.41 %   +2.03 ± 0.07 %  +2.09 ± 0.15
 ========  ==============  ==============  ============  ====================
 
-The mean violation of ``X2 ≥ 25`` falls from 0.66 to 0.11. This is the size of the paper's
-"about 7 %", and of what a hand-made back-off of the bound is worth (``x_l = 27``: 6.3 %,
-see :mod:`lqmpc.experiments.evaporator`). The policy gradient finds it because it differentiates
-the closed-loop cost itself; Q-learning's fixed point keeps ``x_l[X2]`` at ≈ 25 (1.2–1.4 %
-with the decreasing step, worse than nominal with the paper's constant α). Almost all of the
+On fresh seeds 6–10, run with the final code and ``--algorithm dpg`` alone
+(:data:`DPG_DEFAULTS`): ``L`` 6.23, 5.98, 6.14, 6.31, 6.19 % lower (6.17 ± 0.12 %),
+economic part +1.95 ± 0.29 %, ``X2`` +2.05 ± 0.20, ``x_l[X2]`` 26.7–27.3. The mean
+violation of ``X2 ≥ 25`` falls from 0.66 to 0.11 (seeds 1–5) and 0.12 (seeds 6–10).
+
+This is the size of the paper's "about 7 %", and of what a hand-made back-off of the bound
+is worth (``x_l = 27``: 6.3 %, see :mod:`lqmpc.experiments.evaporator`). The policy
+gradient finds it because it differentiates the closed-loop cost itself; Q-learning's fixed
+point keeps ``x_l[X2]`` at ≈ 25 (1.2–1.4 % with the decreasing step, worse than nominal
+with the paper's constant α). Almost all of the
 change is in ``x_l[X2]``: the normalised gradient points along it (the next entries, cross
 terms of ``H_l``, move 5–10× less), and ``c_f`` stays at ≈ −0.003. At 10⁵ steps ``x_l[X2]`` is
 still rising, more slowly: +0.6 from 5·10⁴ to 8·10⁴ steps, +0.3 from 8·10⁴ to 10⁵
@@ -61,9 +66,10 @@ still rising, more slowly: +0.6 from 5·10⁴ to 8·10⁴ steps, +0.3 from 8·10
 ``x_l[X2]`` 27.22, 27.61, 27.73, 27.75, 27.65, 27.84 at 10⁵, 1.2·10⁵, …, 2·10⁵, and ``L``
 is then 6.88 % lower than nominal (``X2`` +2.84, mean violation 0.05).
 
-Wall time: 630–700 s per seed (6.3 ms per step: one ``V_θ`` solve and one ``∇θπθ``, against
-three solves per Q-learning step), 31 min for the five with ``--jobs 2``; no failed solve or
-sensitivity in 5 × 10⁵ steps.
+Wall time: one ``V_θ`` solve and one ``∇θπθ`` per step, against three solves per Q-learning
+step. Seeds 6–10 took 457–472 s each (4.7 ms per step), 24 min for the five with
+``--jobs 2``; seeds 1–5, run in a process pool that did not cap the BLAS threads, took
+630–700 s each. No failed solve or sensitivity in 10 × 10⁵ steps.
 """
 
 from __future__ import annotations
