@@ -26,6 +26,10 @@ the strategies may return different members). The JSON also has the mean times p
 Q solve and per learning step (the three solves) and, per strategy, how the SQP
 subproblems were solved (:attr:`lqmpc.nmpc.NonlinearMPC.qp_paths`: from the iterate's
 active set, from the loose OSQP solve's, by tight OSQP).
+It also times the two derivatives a learning step takes from the converged solutions:
+``∇θQ`` (:meth:`~lqmpc.nmpc.NonlinearMPC.gradient` of the Qθ solve, Q-learning) and ``∇θπθ``
+(:meth:`~lqmpc.nmpc.NonlinearMPC.policy_sensitivity` of the behaviour solve, the policy
+gradient), with the number of sensitivities that raised.
 Writes ``benchmarks/results/nmpc.json``. Timings are not asserted anywhere.
 """
 
@@ -41,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from lqmpc.evaporator import U_LB, U_UB, EvaporatorEnv
+from lqmpc.exceptions import DifferentiationError
 from lqmpc.experiments.evaporator import EvaporatorConfig, build
 from lqmpc.nmpc import NonlinearMPC
 
@@ -87,7 +92,9 @@ def run(setting: str, noise: float, steps: int, seed: int, w: float | None = Non
     env = EvaporatorEnv(model=parts["model"], noise_scale=noise, constraint_weight=cfg.w)
     s, _ = env.reset(seed=seed)
     rng = np.random.default_rng(seed)
-    rec = {k: [] for k in ("V_s", "Q_s", "step_s", "sqp", "qp", "values", "u0", "mult")}
+    rec = {k: [] for k in ("V_s", "Q_s", "step_s", "sqp", "qp", "values", "u0", "mult",
+                           "grad_s", "sens_s")}
+    sens_failed = 0
     fails = {"V_first": 0, "Q_first": 0, "V": 0, "Q": 0}
     prev_u = 0.5 * (U_LB + U_UB)
     # warm-up (numba compilation, first OSQP setup), not timed
@@ -113,6 +120,17 @@ def run(setting: str, noise: float, steps: int, seed: int, w: float | None = Non
         rec["V_s"].append(tv)
         fails["V_first"] += f1
         fails["V"] += not v.success
+        if q.success:
+            t0 = time.perf_counter()
+            mpc_q.gradient(q, allow_subgradient=True)
+            rec["grad_s"].append(time.perf_counter() - t0)
+        if vb.success:
+            t0 = time.perf_counter()
+            try:
+                beh.policy_sensitivity(vb, allow_subgradient=True)
+            except DifferentiationError:
+                sens_failed += 1
+            rec["sens_s"].append(time.perf_counter() - t0)
         for sol in (vb, q, v):
             rec["sqp"].append(sol.iterations)
             rec["qp"].append(sol.qp_iterations)
@@ -136,6 +154,10 @@ def run(setting: str, noise: float, steps: int, seed: int, w: float | None = Non
         "step_ms_median": 1e3 * float(np.median(rec["step_s"])),
         "step_ms_mean": 1e3 * float(np.mean(rec["step_s"])),
         "qp_paths": paths,
+        "grad_Q_ms_median": 1e3 * float(np.median(rec["grad_s"])) if rec["grad_s"] else None,
+        "sensitivity_ms_median": (1e3 * float(np.median(rec["sens_s"]))
+                                  if rec["sens_s"] else None),
+        "sensitivity_failures": sens_failed,
         "ms_mean": 1e3 * float(all_s.mean()),
         "sqp_iterations": float(np.mean(rec["sqp"])),
         "qp_iterations": float(np.mean(rec["qp"])),
@@ -203,6 +225,9 @@ def main() -> None:
                   f"{r['max_rel_dmult'] or 0.0:>10.1e}{r['step_ms_mean']:>9.2f}")
             print(f"{'':<26}paths {r['qp_paths']}; V/Q ms mean {r['V_ms_mean']:.2f}/"
                   f"{r['Q_ms_mean']:.2f}, step ms median {r['step_ms_median']:.2f}")
+            print(f"{'':<26}∇θQ ms median {r['grad_Q_ms_median'] or float('nan'):.2f}, "
+                  f"∇θπθ ms median {r['sensitivity_ms_median'] or float('nan'):.2f} "
+                  f"({r['sensitivity_failures']} raised)")
         out["results"][scen] = res
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))

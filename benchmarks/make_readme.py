@@ -442,6 +442,10 @@ from the command line.)
 """
 
 
+def _ms(x) -> str:
+    return "–" if x is None else f"{x:.2f}"
+
+
 def section_nmpc(d) -> str:
     out = ["## Economic NMPC of the evaporator: `bench_nmpc.py`", "",
            "The solves of one learning step of the evaporator example (behaviour Vθ(s), "
@@ -453,7 +457,10 @@ def section_nmpc(d) -> str:
            "call, the experiment's retries included), mean SQP and QP iterations per solve "
            "(QP iterations: OSQP iterations plus equality-constrained solves), failed solves "
            "after the retries (in brackets: first attempts) and the largest difference of "
-           "the values and first inputs to the first strategy on the same loop.", ""]
+           "the values and first inputs to the first strategy on the same loop; then the "
+           "median time of the two derivatives a learning step takes from the converged "
+           "solutions, ∇θQ (Q-learning) and ∇θπθ (the policy gradient; before the inertia "
+           "check used a Bunch–Kaufman factorisation it took ≈ 200 ms here).", ""]
     if d is None:
         return "\n".join(out) + "\n" + _missing("bench_nmpc.py")
     rows = []
@@ -463,10 +470,11 @@ def section_nmpc(d) -> str:
             rows.append((scen, name, f"{r['ms_median']:.2f}", f"{r['ms_p90']:.2f}",
                          f"{r['sqp_iterations']:.2f}", f"{r['qp_iterations']:.1f}",
                          f"{f['V']}/{f['Q']} ({f['V_first']}/{f['Q_first']})",
-                         f"{r['max_abs_dvalue'] or 0.0:.1e}", f"{r['max_abs_du0'] or 0.0:.1e}"))
+                         f"{r['max_abs_dvalue'] or 0.0:.1e}", f"{r['max_abs_du0'] or 0.0:.1e}",
+                         _ms(r.get("grad_Q_ms_median")), _ms(r.get("sensitivity_ms_median"))))
     out.append(_table(["plant", "QP strategy", "median ms", "p90 ms", "SQP it", "QP it",
-                       "failed V/Q (first)", "max abs dV", "max abs du0"], rows,
-                      ["---", "---"] + ["---:"] * 7))
+                       "failed V/Q (first)", "max abs dV", "max abs du0", "∇θQ ms",
+                       "∇θπθ ms"], rows, ["---", "---"] + ["---:"] * 9))
     out += ["", f"{d.get('steps', '?')} learning steps (3 solves each), seed "
             f"{d.get('seed', '?')}, slack weight w = {d.get('w', '?')}.", ""]
     return "\n".join(out)
