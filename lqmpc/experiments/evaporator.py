@@ -146,7 +146,9 @@ drift of ``c_f`` towards the true model bias and keeps the ``x_l[X2]`` of the ea
 transient (at 10⁵ steps ``c_f[X2]`` = −0.035, −0.030, −0.029, −0.031, −0.032 and
 ``x_l[X2]`` = 25.28, 25.23, 25.22, 25.19, 25.23; constant α: +0.08 … +0.12 and 24.9 …
 25.1). Since ``Σ α_k`` diverges (slowly, as ``κ ln k``), a much longer Robbins–Monro run
-should drift back as well (not measured).
+should drift back as well; measured, it barely does: seed 1 continued from its 10⁵-step
+checkpoint to 3·10⁵ steps is still 1.36 % better than nominal (1.67 % at 10⁵; ``X2``
++0.25, ``x_l[X2]`` 25.25, ``c_f[X2]`` −0.034).
 It is not the paper's rule (the paper gives a constant α, ``--step-decay 0``), but it is the
 **default** (``EvaporatorConfig.step_decay = 10⁴``): it is the setting under which the
 RL-tuned scheme beats the nominal tuning at the paper's length, with ``X2`` higher, as the
