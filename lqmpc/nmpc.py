@@ -1738,8 +1738,7 @@ class NonlinearMPC:
 
         # zrow[k, c]: the QP variable of component c of z_k = (x_k, u_k); x_0 = s is no variable
         ks = np.arange(N)
-        zrow = np.hstack([qp.ix0 + (ks[:, None] - 1) * nx + np.arange(nx),
-                          ks[:, None] * nu + np.arange(nu)])
+        zrow = np.hstack([qp.ixk(ks)[:, None] + np.arange(nx), qp.iu(ks)[:, None] + np.arange(nu)])
         zrow[0, :nx] = -1
         free = zrow >= 0
 

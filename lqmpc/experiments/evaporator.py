@@ -489,11 +489,16 @@ def _history_arrays(hist: dict[str, Any], k: int, steps: int, nx: int, nu: int,
     return out
 
 
+def _used_rows(state: dict[str, Any]) -> dict[str, Array]:
+    """Return views of the history rows of the steps taken (the arrays have room for more)."""
+    k = state["k"]
+    return {key: v[: k + (key == "theta")] for key, v in state["hist"].items()}
+
+
 def _save(path: Path, state: dict[str, Any], config: EvaporatorConfig) -> None:
-    k = state["k"]  # only the steps taken (the arrays have room for the whole run)
-    hist = {key: v[: k + (key == "theta")] for key, v in state["hist"].items()}
     tmp = path.with_suffix(".tmp")
-    tmp.write_bytes(pickle.dumps({"config": config.to_dict(), "state": {**state, "hist": hist}}))
+    tmp.write_bytes(pickle.dumps({"config": config.to_dict(),
+                                  "state": {**state, "hist": _used_rows(state)}}))
     os.replace(tmp, path)
 
 
@@ -573,8 +578,7 @@ def _finish(state: dict[str, Any], env: EvaporatorEnv, config: EvaporatorConfig,
     return {
         "theta0": theta0.unflatten(state["vec0"]),
         "theta": theta0.unflatten(state["vec"]),
-        "hist": {key: v[: state["k"] + (key == "theta")].copy()
-                 for key, v in state["hist"].items()},
+        "hist": {key: v.copy() for key, v in _used_rows(state).items()},
         "counters": dict(state["counters"]),
         "labels": theta0.labels(),
         "wall_s": state["wall_s"],

@@ -265,7 +265,6 @@ def run_dpg(
                         cand = theta0.unflatten(new)
                         c["pd_projections"] += 1
                     state["vec"], theta = new, cand
-                    state["bvec"] = new.copy()
                     c["updates"] += 1
                     c["replacements"] += 1
                     flag = 1

@@ -206,14 +206,15 @@ class ChunkedHistory:
         i = 0
         while i < m:
             k = self._fill
-            j = min(m, i + self.chunk - k)
-            self._states[k:k + j - i] = states[i:j]
-            self._actions[k:k + j - i] = actions[i:j]
-            self._costs[k:k + j - i] = costs[i:j]
-            self._td[k:k + j - i] = td_errors[i:j]
-            self._flags[k:k + j - i] = flags[i:j]
-            self._theta[k:k + j - i] = theta_after[i:j]
-            self._fill = k + j - i
+            j = min(m, i + self.chunk - k)  # rows i..j fill the buffer from row k
+            e = k + j - i
+            self._states[k:e] = states[i:j]
+            self._actions[k:e] = actions[i:j]
+            self._costs[k:e] = costs[i:j]
+            self._td[k:e] = td_errors[i:j]
+            self._flags[k:e] = flags[i:j]
+            self._theta[k:e] = theta_after[i:j]
+            self._fill = e
             i = j
             if self._fill == self.chunk:
                 self.flush()
