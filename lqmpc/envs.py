@@ -43,7 +43,7 @@ from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import (
+from .core.validation import (
     as_matrix,
     as_scalar,
     as_vector,

@@ -91,7 +91,7 @@ from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_scalar, as_vector
+from .core.validation import as_scalar, as_vector
 from .exceptions import OptionError, ParameterError, SolverError
 
 __all__ = [
@@ -765,7 +765,7 @@ def optimal_steady_state(
     """
     from scipy.optimize import minimize, root
 
-    from ._validation import check_gamma
+    from .core.validation import check_gamma
 
     m = Evaporator() if model is None else model
     g = check_gamma(gamma)

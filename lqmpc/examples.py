@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as sla
 
-from ._validation import check_choice
+from .core.validation import check_choice
 from .mpc import LinearMPC
 from .theta import Theta
 

@@ -34,7 +34,7 @@ import numpy as np
 import scipy.linalg as sla
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_matrix, as_scalar, check_gamma, check_psd
+from .core.validation import as_matrix, as_scalar, check_gamma, check_psd
 from .exceptions import (
     DimensionError,
     InfeasibleError,

@@ -36,7 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ._kernels import grad_condensed as _grad_condensed
 from ._kernels import kkt_dense, kkt_dense_numpy
-from ._validation import as_scalar, as_vector, check_choice, check_gamma, is_finite_vector
+from .core.validation import as_scalar, as_vector, check_choice, check_gamma, is_finite_vector
 from .exceptions import (
     DifferentiationError,
     DimensionError,
@@ -320,7 +320,7 @@ class LinearMPC:
         else:
             if form != "condensed":
                 raise OptionError("prestabilize needs form='condensed'")
-            from ._validation import as_matrix
+            from .core.validation import as_matrix
 
             self.prestabilize = as_matrix(prestabilize, "prestabilize", (self.nu, self.nx))
         if solver == "auto":

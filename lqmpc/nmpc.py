@@ -81,7 +81,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_matrix, as_scalar, as_vector, check_choice, check_gamma
+from .core.validation import as_matrix, as_scalar, as_vector, check_choice, check_gamma
 from .exceptions import (
     DifferentiationError,
     DimensionError,

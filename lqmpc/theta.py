@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_matrix, as_vector
+from .core.validation import as_matrix, as_vector
 from .exceptions import DimensionError, ParameterError
 
 __all__ = ["Theta", "THETA_FIELDS", "theta_shapes"]

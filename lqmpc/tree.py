@@ -103,7 +103,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_vector, check_choice
+from .core.validation import as_vector, check_choice
 from .exceptions import DifferentiationError, DimensionError, OptionError, ParameterError
 from .mpc import (
     LinearMPC,

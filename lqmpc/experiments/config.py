@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .._validation import check_choice
+from ..core.validation import check_choice
 from ..envs import PaperLinearSystem
 from ..examples import PAPER_LEARNABLE, mpcrl_linear_mpc, paper_linear_mpc
 from ..exceptions import ParameterError

@@ -11,9 +11,12 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .exceptions import DimensionError, ParameterError
+from ..exceptions import DimensionError, OptionError, ParameterError
 
 __all__ = [
+    "reject_complex",
+    "is_finite_vector",
+    "check_choice",
     "as_matrix",
     "as_vector",
     "as_scalar",
@@ -23,7 +26,21 @@ __all__ = [
 ]
 
 
+def reject_complex(value: object, name: str) -> None:
+    """Raise :class:`ParameterError` if ``value`` holds complex numbers.
+
+    ``numpy.asarray(z, dtype=float)`` would silently drop the imaginary part.
+    """
+    if isinstance(value, complex) or (
+        getattr(value, "dtype", None) is not None and np.iscomplexobj(value)
+    ):
+        raise ParameterError(f"{name} must be real; got complex values")
+    if isinstance(value, (list, tuple)) and value and np.iscomplexobj(np.asarray(value)):
+        raise ParameterError(f"{name} must be real; got complex values")
+
+
 def _as_float_array(value: ArrayLike, name: str) -> NDArray[np.float64]:
+    reject_complex(value, name)
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -190,8 +207,6 @@ def check_gamma(gamma: float, name: str = "gamma") -> float:
 
 def check_choice(value: str, name: str, choices: Sequence[str]) -> str:
     """Raise :class:`~lqmpc.exceptions.OptionError` unless ``value`` is one of ``choices``."""
-    from .exceptions import OptionError
-
     if value not in choices:
         options = ", ".join(map(repr, choices))
         raise OptionError(f"unknown {name} {value!r}; choose one of {options}")

@@ -1,0 +1,23 @@
+"""The base layer: the parameter-set base, the scheme protocols and the input checks."""
+
+from .params import ParamSet, parse_learnable, readonly
+from .scheme import (
+    Scheme,
+    SchemeMixin,
+    Solution,
+    SolutionBase,
+    check_differentiable,
+    is_usable,
+)
+
+__all__ = [
+    "ParamSet",
+    "parse_learnable",
+    "readonly",
+    "Scheme",
+    "SchemeMixin",
+    "Solution",
+    "SolutionBase",
+    "check_differentiable",
+    "is_usable",
+]
