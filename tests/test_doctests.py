@@ -8,7 +8,9 @@ import pytest
 MODULES = [
     "lqmpc.theta",
     "lqmpc.envs",
-    "lqmpc.lqr",
+    "lqmpc.lqr.riccati",
+    "lqmpc.lqr.qfunction",
+    "lqmpc.lqr.dissipativity",
     "lqmpc.lqr_report",
     "lqmpc.examples",
     "lqmpc.tree",

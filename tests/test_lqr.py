@@ -619,8 +619,23 @@ def test_bad_inputs_rotation_lmi_gain_and_solver():
 def test_docstring_examples():
     import doctest
 
-    import lqmpc.lqr
+    import lqmpc.lqr.dissipativity
+    import lqmpc.lqr.qfunction
+    import lqmpc.lqr.riccati
 
-    result = doctest.testmod(lqmpc.lqr, optionflags=doctest.NORMALIZE_WHITESPACE)
-    assert result.attempted >= 10
-    assert result.failed == 0
+    modules = (lqmpc.lqr.riccati, lqmpc.lqr.qfunction, lqmpc.lqr.dissipativity)
+    results = [doctest.testmod(m, optionflags=doctest.NORMALIZE_WHITESPACE) for m in modules]
+    assert sum(r.attempted for r in results) >= 10
+    assert all(r.attempted > 0 for r in results)
+    assert sum(r.failed for r in results) == 0
+
+
+def test_package_reexports_every_public_name():
+    import lqmpc.lqr
+    from lqmpc.lqr import dissipativity, qfunction, riccati
+
+    names = [n for m in (riccati, qfunction, dissipativity) for n in m.__all__]
+    assert sorted(names) == sorted(lqmpc.lqr.__all__)
+    for mod in (riccati, qfunction, dissipativity):
+        for name in mod.__all__:
+            assert getattr(lqmpc.lqr, name) is getattr(mod, name)
