@@ -11,6 +11,7 @@ MODULES = [
     "lqmpc.lqr.riccati",
     "lqmpc.lqr.qfunction",
     "lqmpc.lqr.dissipativity",
+    "lqmpc.lqr.case_study",
     "lqmpc.lqr_report",
     "lqmpc.examples",
     "lqmpc.tree",

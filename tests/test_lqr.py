@@ -632,10 +632,10 @@ def test_docstring_examples():
 
 def test_package_reexports_every_public_name():
     import lqmpc.lqr
-    from lqmpc.lqr import dissipativity, qfunction, riccati
+    from lqmpc.lqr import case_study, dissipativity, qfunction, riccati
 
-    names = [n for m in (riccati, qfunction, dissipativity) for n in m.__all__]
+    names = [n for m in (riccati, qfunction, dissipativity, case_study) for n in m.__all__]
     assert sorted(names) == sorted(lqmpc.lqr.__all__)
-    for mod in (riccati, qfunction, dissipativity):
+    for mod in (riccati, qfunction, dissipativity, case_study):
         for name in mod.__all__:
             assert getattr(lqmpc.lqr, name) is getattr(mod, name)

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from lqmpc.cli import SUBCOMMAND_MODULES, main
-from lqmpc.lqr_report import COMMAND, lqr_case_study, two_state_example
+from lqmpc.lqr import lqr_case_study, two_state_example
+from lqmpc.lqr_report import COMMAND
 
 
 def test_registered_in_cli():
@@ -60,8 +61,12 @@ def test_default_out_dir(tmp_path, monkeypatch):
 def test_docstring_examples():
     import doctest
 
+    import lqmpc.lqr.case_study
     import lqmpc.lqr_report
 
-    result = doctest.testmod(lqmpc.lqr_report)
+    result = doctest.testmod(lqmpc.lqr.case_study)
     assert result.attempted >= 3
+    assert result.failed == 0
+    result = doctest.testmod(lqmpc.lqr_report)
+    assert result.attempted >= 1
     assert result.failed == 0

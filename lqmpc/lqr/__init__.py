@@ -30,12 +30,22 @@ Modules
   (``L_hat`` of Theorem 1, eq:hatL:Detail).
 * :mod:`lqmpc.lqr.dissipativity`: :func:`cost_rotation`, :func:`rotation_lmi`,
   :func:`is_strictly_dissipative` (Theorem 2, eq:PiPreservation, eq:strict_diss).
+* :mod:`lqmpc.lqr.case_study`: the paper's scalar example and a 2-state wrong-model
+  example, paper values next to ours (:func:`lqr_case_study`, ``lqmpc lqr-report``).
 
 Every public name of these modules is importable from :mod:`lqmpc.lqr`.
 """
 
 from __future__ import annotations
 
+from .case_study import (
+    LMI_BOUND,
+    WrongModelExample,
+    format_table,
+    lqr_case_study,
+    scalar_example,
+    two_state_example,
+)
 from .dissipativity import (
     DissipativityResult,
     RotationResult,
@@ -71,4 +81,10 @@ __all__ = [
     "cost_rotation",
     "rotation_lmi",
     "is_strictly_dissipative",
+    "LMI_BOUND",
+    "WrongModelExample",
+    "scalar_example",
+    "two_state_example",
+    "lqr_case_study",
+    "format_table",
 ]
