@@ -144,9 +144,9 @@ def component_times(n: int = 20000) -> dict[str, float]:
     to the branch predictor than the loop is, so the pieces add up to less than a step.
     """
     import numba
+    from lqmpc._kernels import grad_condensed
 
     from lqmpc import _fused_kernels as fk
-    from lqmpc._kernels import grad_condensed
     from lqmpc.learning import _fused
 
     mpc, theta = mpcrl_linear_mpc()

@@ -19,7 +19,7 @@ Learning comparison::
 On-policy Q-learning (``eq:Qlearning:OnPolicy``; no exploration, or ε-greedy with
 ``--epsilon``: ``a = sat(πθ(s) + e)``, ``e ~ N(0, σ²)``, in a fraction ε of the steps) of
 the nominal preset (:func:`lqmpc.examples.paper_linear_mpc`) and of the tree preset
-(:func:`lqmpc.tree.paper_tree_mpc`) on :class:`lqmpc.envs.PaperLinearSystem`, for every step
+(:func:`lqmpc.examples.paper_tree_mpc`) on :class:`lqmpc.envs.PaperLinearSystem`, for every step
 size of ``--alphas``; the frozen start and learned policies are then run on the same
 evaluation noise (``--eval-steps`` greedy steps, plant seed ``1000 + seed``): mean stage cost
 and number of steps with ``x₁ < 0``. Writes ``benchmarks/results/bench_tree_learning.json``
@@ -38,11 +38,10 @@ from pathlib import Path
 import numpy as np
 
 from lqmpc.envs import PaperLinearSystem
-from lqmpc.examples import paper_linear_mpc
+from lqmpc.examples import paper_linear_mpc, paper_tree_mpc
 from lqmpc.exceptions import DivergenceError
 from lqmpc.learning import QLearning, rules
 from lqmpc.learning.exploration import epsilon_greedy, no_exploration
-from lqmpc.tree import paper_tree_mpc
 
 RESULTS = Path(__file__).parent / "results"
 N_SCENARIOS = (1, 2, 3, 5, 8)

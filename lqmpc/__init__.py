@@ -18,8 +18,7 @@ from .exceptions import (
     RiccatiError,
     SolverError,
 )
-from .mpc import LinearMPC, MPCSolution
-from .theta import THETA_FIELDS, Theta
+from .mpc import THETA_FIELDS, LinearMPC, MPCSolution, Theta
 from .tree import TreeMPC, TreeTheta
 
 __version__ = "0.1.0"

@@ -1,20 +1,27 @@
-"""Ready-made schemes: the paper's linear example (``eq:MPC:Example1``).
+"""Ready-made schemes: the paper's linear example (``eq:MPC:Example1``) and its scenario tree.
 
 The real process of the example is :class:`lqmpc.envs.PaperLinearSystem`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+from typing import Any
+
 import numpy as np
 import scipy.linalg as sla
+from numpy.typing import ArrayLike
 
-from .core.validation import check_choice
-from .mpc import LinearMPC
-from .theta import Theta
+from .core.validation import as_vector, check_choice
+from .exceptions import ParameterError
+from .mpc import THETA_FIELDS, LinearMPC, Theta
+from .tree import TREE_FIELDS, TreeMPC, TreeTheta
 
 __all__ = [
     "paper_linear_mpc",
     "mpcrl_linear_mpc",
+    "paper_tree_mpc",
+    "PAPER_TREE_NOISE",
     "PAPER_A0",
     "PAPER_B0",
     "PAPER_LEARNABLE",
@@ -31,6 +38,9 @@ PAPER_LEARNABLE = ("V0", "x_lb", "x_ub", "b", "f", "A", "B")
 PAPER_W = np.array([1e2, 1e2])
 #: Initial upper-bound offset x̄ of mpcrl's example (the paper starts from zero).
 MPCRL_X_UB0 = np.array([1.0, 0.0])
+#: Noise levels e of the tree preset's scenarios ``b_i = b + [e_i, 0]`` (the plant's
+#: e ∈ [−0.1, 0]).
+PAPER_TREE_NOISE = (-0.1, -0.05, 0.0)
 
 
 def _discounted_riccati(A, B, Q, R, gamma):
@@ -169,3 +179,63 @@ def mpcrl_linear_mpc(
         learnable=learnable,
     )
     return mpc, theta
+
+
+def paper_tree_mpc(
+    *,
+    noise: ArrayLike = PAPER_TREE_NOISE,
+    W: ArrayLike | None = None,
+    robust_horizon: int = 1,
+    slacks: str = "per_scenario",
+    learnable: Iterable[str] | None = None,
+    form: str = "auto",
+    solver: str = "auto",
+    solver_options: dict | None = None,
+    **paper_options: Any,
+) -> tuple[TreeMPC, TreeTheta]:
+    """Build the paper's linear example (``eq:MPC:Example1``) with noise scenarios of ``b``.
+
+    Scenario ``i`` has the model of :func:`lqmpc.examples.paper_linear_mpc` with
+    ``b_i = b + [e_i, 0]`` (``db[i] = [e_i, 0]``), ``e = noise`` (default ``{−0.1, −0.05, 0}``,
+    the support and mean of the plant's ``e ~ U[−0.1, 0]``), with uniform ``W`` by default.
+
+    Parameters
+    ----------
+    noise : array_like
+        The levels ``e_i`` (one scenario each).
+    W : array_like, optional
+        Initial probabilities (default uniform).
+    robust_horizon, slacks
+        See :class:`lqmpc.TreeMPC`.
+    learnable : iterable of str, optional
+        Default: the paper's θ (``V0, x̲, x̄, b, f, A, B``) and ``logits``.
+    form, solver, solver_options
+        Options of the tree scheme.
+    **paper_options
+        Passed to :func:`lqmpc.examples.paper_linear_mpc` (``horizon``, ``gamma``,
+        ``variant`` and :class:`~lqmpc.LinearMPC` options such as ``constrain_x0``).
+
+    Returns
+    -------
+    mpc : TreeMPC
+        The scheme.
+    theta : TreeTheta
+        Its initial θ.
+    """
+    e = as_vector(noise, "noise")
+    learn = (*PAPER_LEARNABLE, "logits") if learnable is None else tuple(learnable)
+    unknown = [k for k in learn if k not in THETA_FIELDS and k not in TREE_FIELDS]
+    if unknown:
+        raise ParameterError(
+            f"learnable names unknown θ field(s) {unknown}; known: "
+            f"{[*THETA_FIELDS, *TREE_FIELDS]}"
+        )
+    base_learn = tuple(k for k in learn if k in THETA_FIELDS)
+    nominal, theta = paper_linear_mpc(learnable=base_learn, **paper_options)
+    mpc = TreeMPC.from_mpc(nominal, n_scenarios=e.size, robust_horizon=robust_horizon,
+                           slacks=slacks, form=form, solver=solver,
+                           solver_options=solver_options or {})
+    db = np.zeros((e.size, nominal.nx))
+    db[:, 0] = e
+    ttheta = TreeTheta.from_theta(theta, W=W, n_scenarios=e.size, db=db, learnable=learn)
+    return mpc, ttheta

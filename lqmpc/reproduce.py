@@ -75,7 +75,7 @@ def _add_linear_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", choices=PRESETS, default="paper",
                         help="MPC formulation (default paper; mpcrl = mpcrl's example)")
     parser.add_argument("--scheme", choices=["nominal", "tree"], default="nominal",
-                        help="nominal MPC or the scenario tree (lqmpc.tree.paper_tree_mpc)")
+                        help="nominal MPC or the scenario tree (lqmpc.examples.paper_tree_mpc)")
     parser.add_argument("--tree-weights", type=lambda t: tuple(float(x) for x in t.split(",")),
                         default=None, metavar="W1,W2,W3",
                         help="initial scenario probabilities of the tree (default uniform)")

@@ -1,31 +1,46 @@
-"""The ``>>>`` examples in the public docstrings run (docstrings carry runnable examples)."""
+"""The ``>>>`` examples in the docstrings run (docstrings carry runnable examples).
+
+Every module of the package is collected; the modules listed in :data:`MUST_HAVE_EXAMPLES`
+must carry at least one example.
+"""
 
 import doctest
 import importlib
+import pkgutil
 
 import pytest
 
-MODULES = [
-    "lqmpc.theta",
+import lqmpc
+
+ALL_MODULES = sorted(
+    m.name for m in pkgutil.walk_packages(lqmpc.__path__, "lqmpc.")
+    if not m.name.endswith("__main__")
+)
+
+MUST_HAVE_EXAMPLES = [
+    "lqmpc.mpc.theta",
     "lqmpc.envs",
     "lqmpc.lqr.riccati",
     "lqmpc.lqr.qfunction",
     "lqmpc.lqr.dissipativity",
     "lqmpc.lqr.case_study",
-    "lqmpc.lqr_report",
     "lqmpc.examples",
     "lqmpc.tree",
-    "lqmpc.evaporator",
-    "lqmpc.nmpc",
+    "lqmpc.tree.theta",
     "lqmpc.learning.rules",
     "lqmpc.learning.exploration",
-    "lqmpc.learning.agents",
     "lqmpc.experiments.store",
-    "lqmpc.sweep",
 ]
 
 
-@pytest.mark.parametrize("name", MODULES)
+@pytest.mark.parametrize("name", ALL_MODULES)
 def test_docstring_examples(name):
     result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
-    assert result.attempted > 0 and result.failed == 0
+    assert result.failed == 0
+    if name in MUST_HAVE_EXAMPLES:
+        assert result.attempted > 0, f"{name} lost its examples"
+
+
+def test_listed_modules_exist():
+    missing = [m for m in MUST_HAVE_EXAMPLES if m not in ALL_MODULES]
+    assert not missing

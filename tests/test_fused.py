@@ -14,10 +14,13 @@ import pickle
 import numpy as np
 import pytest
 
-from lqmpc import _fused_kernels as fk
 from lqmpc.envs import PaperLinearSystem, paper_noise
 from lqmpc.examples import mpcrl_linear_mpc, paper_linear_mpc
 from lqmpc.exceptions import MissingDependencyError, ParameterError
+from lqmpc.kernels import activeset as fas
+from lqmpc.kernels import condense as fcd
+from lqmpc.kernels import fused as fk
+from lqmpc.kernels import kkt as fkkt
 from lqmpc.learning import QLearning, _fused, exploration, lstd_q_learning, rules
 
 pytestmark = pytest.mark.skipif(not fk.HAVE_NUMBA, reason="the compiled backend needs numba")
@@ -57,19 +60,19 @@ def test_solver_matches_daqp(preset):
         data = mpc._data(th)
         vec = b.vectors(data, s, a)
         warm = trial % 3 == 0 and fx is not None
-        st, it, z, y = fk.solve_condensed_qp(
+        st, it, z, y = fas.solve_condensed_qp(
             data.P, data.C, vec.q, vec.lo_all, vec.hi_all, b.n_u, b.n_sigma,
             fx if warm else None, pos if warm else None)
-        assert st == fk.AS_OPTIMAL and it >= 1
+        assert st == fas.AS_OPTIMAL and it >= 1
         np.testing.assert_allclose(z, ref._z, atol=1e-10)  # the QP has a unique solution
         np.testing.assert_allclose(y, ref._y, atol=1e-9)  # unique unless degenerate
-        res, _, quad = fk._kkt_dense_nb(data.P, data.C, vec.q, vec.lo_all, vec.hi_all,
+        res, _, quad = fkkt.kkt_dense(data.P, data.C, vec.q, vec.lo_all, vec.hi_all,
                                         vec.eq_all, z, y, b.n, mpc.tol)
         assert res < 1e-12
         st0 = b.stage0(th, s)
         assert quad + vec.const + st0[3] == pytest.approx(ref.value, rel=1e-12, abs=1e-12)
         fx = np.zeros(b.n_u, np.int64)
-        pos = fk.default_pos(vec.lo_all, vec.hi_all, b.n_u, b.n_sigma)
+        pos = fas.default_pos(vec.lo_all, vec.hi_all, b.n_u, b.n_sigma)
 
 
 def test_solver_degenerate_and_crossed_bounds():
@@ -85,10 +88,10 @@ def test_solver_degenerate_and_crossed_bounds():
         ref = mpc.value(s, th) if a is None else mpc.action_value(s, a, th)
         data = mpc._data(th)
         vec = b.vectors(data, s, a)
-        st, _, z, y = fk.solve_condensed_qp(data.P, data.C, vec.q, vec.lo_all, vec.hi_all,
+        st, _, z, y = fas.solve_condensed_qp(data.P, data.C, vec.q, vec.lo_all, vec.hi_all,
                                             b.n_u, b.n_sigma)
-        assert st == fk.AS_OPTIMAL
-        res, _, quad = fk._kkt_dense_nb(data.P, data.C, vec.q, vec.lo_all, vec.hi_all,
+        assert st == fas.AS_OPTIMAL
+        res, _, quad = fkkt.kkt_dense(data.P, data.C, vec.q, vec.lo_all, vec.hi_all,
                                         vec.eq_all, z, y, b.n, mpc.tol)
         assert res < 1e-12
         np.testing.assert_allclose(z, ref._z, atol=1e-10)
@@ -104,19 +107,19 @@ def test_solver_failure_status():
     th = theta.replace(x_lb=[0.5, 0.0], x_ub=[-0.5, 0.0])
     data = mpc._data(th)
     vec = b.vectors(data, np.array([0.5, 0.0]), None)
-    st, _, z, y = fk.solve_condensed_qp(data.P, data.C, vec.q, vec.lo_all, vec.hi_all,
+    st, _, z, y = fas.solve_condensed_qp(data.P, data.C, vec.q, vec.lo_all, vec.hi_all,
                                         b.n_u, b.n_sigma)
-    if st == fk.AS_OPTIMAL:  # pragma: no cover - would be an improvement of the solver
-        res = fk._kkt_dense_nb(data.P, data.C, vec.q, vec.lo_all, vec.hi_all, vec.eq_all,
+    if st == fas.AS_OPTIMAL:  # pragma: no cover - would be an improvement of the solver
+        res = fkkt.kkt_dense(data.P, data.C, vec.q, vec.lo_all, vec.hi_all, vec.eq_all,
                                z, y, b.n, mpc.tol)[0]
         assert res < 1e-12
     else:
-        assert st == fk.AS_SINGULAR
+        assert st == fas.AS_SINGULAR
     data = mpc._data(theta)
     vec = b.vectors(data, np.array([-0.5, 1.1]), None)  # far from the cold guess
-    st, it, _, _ = fk.solve_condensed_qp(data.P, data.C, vec.q, vec.lo_all, vec.hi_all,
+    st, it, _, _ = fas.solve_condensed_qp(data.P, data.C, vec.q, vec.lo_all, vec.hi_all,
                                          b.n_u, b.n_sigma, max_iter=1, n_repair=1)
-    assert st == fk.AS_MAX_ITER and it == 1
+    assert st == fas.AS_MAX_ITER and it == 1
 
 
 def _loop_qp(preset, theta_vec):
@@ -146,8 +149,8 @@ def _loop_qp(preset, theta_vec):
 
 @pytest.mark.parametrize("preset", [mpcrl_linear_mpc, paper_linear_mpc])
 def test_workspace_condensing_is_the_kernel_bitwise(preset):
-    """``_condense_into`` (work arrays, zero terms skipped) gives the kernel's QP exactly."""
-    from lqmpc._kernels import _assemble_condensed_nb
+    """One workspace reused for every θ gives the QP of a fresh workspace exactly (nothing
+    leaks from the last θ), and the assembly the scheme uses is that kernel's."""
 
     mpc, theta = preset()
     rng = np.random.default_rng(3)
@@ -156,11 +159,11 @@ def test_workspace_condensing_is_the_kernel_bitwise(preset):
     for _ in range(20):
         vec = theta.flatten() + 0.05 * rng.standard_normal(theta.n_learnable)
         mpc, theta, args = _loop_qp(preset, vec)
-        ref = _assemble_condensed_nb(*args)
+        ref = fcd.assemble_condensed(*args)
         if cws is None:  # one workspace for every θ: nothing may leak from the last one
-            cws = fk._cond_workspace(mpc.nx, mpc.nu, mpc.horizon, b.n_sigma)
+            cws = fcd.cond_workspace(mpc.nx, mpc.nu, mpc.horizon, b.n_sigma)
         Lc = np.zeros((b.n_u, b.n_u))
-        c0, cond = fk._condense_into(*args, cws, Lc)
+        c0, cond = fcd.condense_into(*args, cws, Lc)
         (_, _, M, Gam, Phi, cvec, *_r, P, Qs, q0, C, cend, LS_all, lo0, hi0, eqV, eqQ, cs,
          Css_half) = cws
         (rM, rGam, rPhi, rcvec, rPuu, rP, rC, rq0, rQs, *_r2, rc0, rcs, _Css, rLS, rlo0, rhi0,
@@ -172,7 +175,7 @@ def test_workspace_condensing_is_the_kernel_bitwise(preset):
         assert c0 == rc0 and cond == rcond
         np.testing.assert_allclose(np.tril(Lc) @ np.tril(Lc).T, rPuu, rtol=1e-12, atol=1e-12)
         ends = np.empty(b.n_sigma, np.int64)
-        fk._row_ends(C, b.n_u, b.n_sigma, ends)
+        fas.row_ends(C, b.n_u, b.n_sigma, ends)
         np.testing.assert_array_equal(cend, ends)
 
 
@@ -182,7 +185,7 @@ def test_structured_kkt_and_workspace_solves_are_bitwise():
     mpc, theta = mpcrl_linear_mpc()
     b = mpc.builder
     rng = np.random.default_rng(4)
-    ws = fk._as_workspace(b.n_u, b.n_sigma)
+    ws = fas.as_workspace(b.n_u, b.n_sigma)
     fx = np.zeros(b.n_u, np.int64)
     pos = None
     for trial in range(40):
@@ -193,26 +196,28 @@ def test_structured_kkt_and_workspace_solves_are_bitwise():
             s = rng.uniform([-0.3, -1.2], [1.3, 1.2])
             a = np.array([rng.uniform(-1, 1)]) if trial % 2 else None
             vec = b.vectors(data, s, a)
-            pos = fk.default_pos(vec.lo_all, vec.hi_all, b.n_u, b.n_sigma) if pos is None \
+            pos = fas.default_pos(vec.lo_all, vec.hi_all, b.n_u, b.n_sigma) if pos is None \
                 else pos
             P, C = np.ascontiguousarray(data.P), np.ascontiguousarray(data.C)
             cend = np.empty(b.n_sigma, np.int64)
-            fk._row_ends(C, b.n_u, b.n_sigma, cend)
+            fas.row_ends(C, b.n_u, b.n_sigma, cend)
             f1, p1 = fx.copy(), pos.copy()
-            st1, it1, z1, y1 = fk.solve_condensed_qp(P, C, vec.q, vec.lo_all, vec.hi_all,
+            st1, it1, z1, y1 = fas.solve_condensed_qp(P, C, vec.q, vec.lo_all, vec.hi_all,
                                                      b.n_u, b.n_sigma, f1, p1)
             z2, y2 = np.zeros_like(z1), np.zeros_like(y1)
             f2, p2 = fx.copy(), pos.copy()
-            st2, it2 = fk._as_solve_ws(P, C, cend, vec.q, vec.lo_all, vec.hi_all, b.n_u,
+            st2, it2 = fas.as_solve_ws(P, C, cend, vec.q, vec.lo_all, vec.hi_all, b.n_u,
                                        b.n_sigma, f2, p2, 3 * b.n + 10, z2, y2, 4, ws)
-            assert (st1, it1) == (st2, it2) and st1 == fk.AS_OPTIMAL
+            assert (st1, it1) == (st2, it2) and st1 == fas.AS_OPTIMAL
             assert np.array_equal(z1, z2) and np.array_equal(y1, y2)
             assert np.array_equal(f1, f2) and np.array_equal(p1, p2)
-            ref = fk._kkt_dense_nb(P, C, vec.q, vec.lo_all, vec.hi_all, vec.eq_all, z1, y1,
+            ref = fkkt.kkt_dense(P, C, vec.q, vec.lo_all, vec.hi_all, vec.eq_all, z1, y1,
                                    b.n, mpc.tol)
-            got = fk._kkt_fused(P, C, cend, vec.q, vec.lo_all, vec.hi_all, vec.eq_all, z1, y1,
-                                b.n_u, b.n_sigma, mpc.tol,
-                                np.empty(2 * b.n + 2 * b.n_sigma))
+            rg = fk.structure_ranges(b.n_u, b.n_sigma)
+            for r in range(2 * b.n_sigma):
+                rg[3][r] = cend[r % b.n_sigma]
+            got = fkkt.kkt_ranges(P, C, vec.q, vec.lo_all, vec.hi_all, vec.eq_all, z1, y1,
+                                  b.n, mpc.tol, *rg, np.empty(2 * b.n + 2 * b.n_sigma))
             assert got == ref
             fx, pos = f1, p1
 

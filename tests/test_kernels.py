@@ -3,10 +3,12 @@
 import numpy as np
 import pytest
 
-from lqmpc import _kernels as K
+from lqmpc.kernels import condense as KC
+from lqmpc.kernels import kkt as KK
+from lqmpc.kernels._numba import HAVE_NUMBA
 
 
-@pytest.mark.skipif(not K.HAVE_NUMBA, reason="numba not importable; numpy path in use")
+@pytest.mark.skipif(not HAVE_NUMBA, reason="numba not importable; numpy path in use")
 @pytest.mark.parametrize("seed", range(20))
 def test_kkt_kernel_matches_numpy(seed):
     rng = np.random.default_rng(seed)
@@ -23,14 +25,14 @@ def test_kkt_kernel_matches_numpy(seed):
     hi[rng.random(nb + m) < 0.2] = np.inf
     eq = lo == hi
     y = rng.standard_normal(nb + m) * (rng.random(nb + m) < 0.5)
-    a = K.kkt_dense(P, C, q, lo, hi, eq, z, y, nb, 1e-8)
-    b = K.kkt_dense_numpy(P, C, q, lo, hi, eq, z, y, nb, 1e-8)
+    a = KK.kkt_dense(P, C, q, lo, hi, eq, z, y, nb, 1e-8)
+    b = KK.kkt_dense_numpy(P, C, q, lo, hi, eq, z, y, nb, 1e-8)
     assert a[1] == b[1]
     assert a[0] == pytest.approx(b[0], rel=1e-12, abs=1e-15)
     assert a[2] == pytest.approx(b[2], rel=1e-12, abs=1e-15)
 
 
-@pytest.mark.skipif(not K.HAVE_NUMBA, reason="numba not importable; numpy path in use")
+@pytest.mark.skipif(not HAVE_NUMBA, reason="numba not importable; numpy path in use")
 def test_stage0_kernel_matches_numpy():
     rng = np.random.default_rng(0)
     for _ in range(50):
@@ -40,15 +42,15 @@ def test_stage0_kernel_matches_numpy():
         s[rng.random(3) < 0.2] = 0.0  # exactly on a bound sometimes
         w = rng.uniform(1, 5, 3)
         w2 = rng.uniform(0, 1, 3) * (rng.random() < 0.5)
-        a = K.stage0(lo, hi, w, w2, s)
-        b = K.stage0_numpy(lo, hi, w, w2, s)
+        a = KC.stage0(lo, hi, w, w2, s)
+        b = KC.stage0_numpy(lo, hi, w, w2, s)
         for x, y in zip(a[:3], b[:3], strict=True):
             assert np.allclose(x, y, rtol=1e-14, atol=0)
         assert a[3] == pytest.approx(b[3], rel=1e-14)
         assert a[4] == b[4]
 
 
-@pytest.mark.skipif(not K.HAVE_NUMBA, reason="numba not importable; numpy path in use")
+@pytest.mark.skipif(not HAVE_NUMBA, reason="numba not importable; numpy path in use")
 @pytest.mark.parametrize("seed", range(12))
 def test_condense_kernel_matches_numpy(seed):
     rng = np.random.default_rng(seed)
@@ -60,16 +62,16 @@ def test_condense_kernel_matches_numpy(seed):
     args = (A, B, rng.standard_normal(nx), H + H.T, rng.standard_normal(nx + nu),
             rng.standard_normal(nx + nu), HV + HV.T, rng.standard_normal(nx),
             0.9 ** np.arange(N + 1), rng.uniform(0.5, 1, N))
-    for x, y in zip(K.condense(*args), K.condense_numpy(*args), strict=True):
+    for x, y in zip(KC.condense(*args), KC.condense_numpy(*args), strict=True):
         np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.skipif(not K.HAVE_NUMBA, reason="numba not importable; numpy path in use")
+@pytest.mark.skipif(not HAVE_NUMBA, reason="numba not importable; numpy path in use")
 @pytest.mark.parametrize("prestabilize", [False, True])
 def test_compiled_gradient_matches_structured_gradient(prestabilize, monkeypatch):
-    import lqmpc.mpc as mpc_module
+    import lqmpc.mpc.linear as mpc_module
     from lqmpc.examples import paper_linear_mpc
-    from lqmpc.theta import THETA_FIELDS
+    from lqmpc.mpc import THETA_FIELDS
 
     rng = np.random.default_rng(7)
     for trial in range(20):
@@ -86,14 +88,14 @@ def test_compiled_gradient_matches_structured_gradient(prestabilize, monkeypatch
             np.testing.assert_allclose(fast, ref, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.skipif(not K.HAVE_NUMBA, reason="numba not importable; numpy path in use")
+@pytest.mark.skipif(not HAVE_NUMBA, reason="numba not importable; numpy path in use")
 @pytest.mark.parametrize("seed", range(8))
 def test_compiled_assembly_is_bitwise_the_numpy_assembly(seed, monkeypatch):
     """The one-kernel condensed QP equals the numpy assembly entry for entry (not just close:
     the learning runs are chaotic, so the numbers must not change by one rounding)."""
-    import lqmpc.qp as qp_module
+    import lqmpc.mpc.condensed as qp_module
     from lqmpc.examples import paper_linear_mpc
-    from lqmpc.theta import THETA_FIELDS
+    from lqmpc.mpc import THETA_FIELDS
 
     rng = np.random.default_rng(seed)
     mpc, th0 = paper_linear_mpc(horizon=1 + seed, discount_f=seed % 2 == 0)
@@ -120,7 +122,7 @@ def test_compiled_assembly_is_bitwise_the_numpy_assembly(seed, monkeypatch):
         assert vf.const == vr.const
 
 
-@pytest.mark.skipif(not K.HAVE_NUMBA, reason="numba not importable; numpy path in use")
+@pytest.mark.skipif(not HAVE_NUMBA, reason="numba not importable; numpy path in use")
 def test_compiled_assembly_flags_a_non_convex_reduced_hessian():
     from lqmpc import ParameterError
     from lqmpc.examples import paper_linear_mpc
@@ -130,3 +132,23 @@ def test_compiled_assembly_flags_a_non_convex_reduced_hessian():
     assert mpc.builder.assemble(bad).extra["cond"] == np.inf
     with pytest.raises(ParameterError, match="not positive definite"):
         mpc.value(np.zeros(2), bad)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_kkt_kernels_refuse_non_finite_points(seed):
+    """A NaN anywhere in the point (or an overflow in the data) is never a verified point."""
+    rng = np.random.default_rng(seed)
+    n, m, nb = 4, 3, 2
+    M = rng.standard_normal((n, n))
+    P, C, q = M @ M.T, rng.standard_normal((m, n)), rng.standard_normal(n)
+    z, y = rng.standard_normal(n), np.zeros(nb + m)
+    lo, hi = np.full(nb + m, -np.inf), np.full(nb + m, np.inf)
+    eq = lo == hi
+    bad_z = z.copy()
+    bad_z[seed % n] = np.nan
+    bad_q = q.copy()
+    bad_q[seed % n] = np.inf
+    for args in ((P, C, q, lo, hi, eq, bad_z, y), (P, C, bad_q, lo, hi, eq, z, y)):
+        for fn in (KK.kkt_dense, KK.kkt_dense_numpy):
+            res = fn(*args, nb, 1e-8)[0]
+            assert res == np.inf, fn

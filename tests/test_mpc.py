@@ -22,7 +22,7 @@ from lqmpc import (
 from lqmpc.envs import PaperLinearSystem
 from lqmpc.examples import paper_linear_mpc
 from lqmpc.lqr import cost_rotation, dlqr, modified_stage_cost, rotation_lmi
-from lqmpc.theta import THETA_FIELDS
+from lqmpc.mpc import THETA_FIELDS
 
 CONFIGS = [
     ("condensed", "daqp"),
@@ -320,7 +320,7 @@ def test_infeasible_action_is_a_status_and_grad_refuses():
     with pytest.raises(DifferentiationError, match="failed solve"):
         mpc.grad_theta(sol)
     with pytest.raises(DifferentiationError, match="failed solve"):
-        mpc._grad_vector(sol)  # the agents' fast path refuses too
+        mpc.grad_vector(sol)  # the agents' fast path refuses too
     with pytest.raises(ParameterError, match="a must be finite"):
         mpc.action_value([0.1, 0.1], np.array([np.nan]), th)
 
@@ -335,7 +335,7 @@ def test_flat_gradient_is_grad_theta_flattened(prestabilize):
         s = rng.uniform([-0.3, -0.8], [1.2, 0.8])
         for sol in (mpc.value(s, th), mpc.action_value(s, rng.uniform(-1, 1, 1), th)):
             ref = mpc.grad_theta(sol, allow_subgradient=True).flatten()
-            np.testing.assert_array_equal(mpc._grad_vector(sol, allow_subgradient=True), ref)
+            np.testing.assert_array_equal(mpc.grad_vector(sol, allow_subgradient=True), ref)
 
 
 def test_bad_state_and_theta_shapes():
@@ -455,8 +455,8 @@ def test_no_constraints_and_long_horizon_sparse_default():
 @pytest.mark.parametrize("dependent", [False, True])
 def test_licq_sparse_and_dense_tests_agree(dependent, monkeypatch):
     """The sparse LICQ test (large problems) agrees with the dense rank test."""
-    import lqmpc.mpc as mpc_module
-    from lqmpc.mpc import _licq
+    import lqmpc.mpc.kkt as mpc_module
+    from lqmpc.mpc.kkt import licq as _licq
 
     mpc, th = paper_linear_mpc(form="sparse", solver="osqp")
     s = np.array([0.5, 0.0])

@@ -12,14 +12,13 @@ import pytest
 
 from lqmpc import DifferentiationError, DimensionError, OptionError, ParameterError, Theta
 from lqmpc.envs import PaperLinearSystem
-from lqmpc.examples import PAPER_LEARNABLE, paper_linear_mpc
+from lqmpc.examples import PAPER_LEARNABLE, paper_linear_mpc, paper_tree_mpc
 from lqmpc.learning import DPGActorCritic, QLearning, rules
 from lqmpc.learning.exploration import epsilon_greedy
 from lqmpc.tree import (
     TreeMPC,
     TreeStructured,
     TreeTheta,
-    paper_tree_mpc,
     softmax,
 )
 

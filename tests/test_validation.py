@@ -2,7 +2,14 @@ import numpy as np
 import pytest
 
 from lqmpc import DimensionError, LqmpcError, OptionError, ParameterError
-from lqmpc.core.validation import as_matrix, as_scalar, as_vector, check_choice, check_gamma, check_psd
+from lqmpc.core.validation import (
+    as_matrix,
+    as_scalar,
+    as_vector,
+    check_choice,
+    check_gamma,
+    check_psd,
+)
 
 
 def test_matrix_shape_message_names_argument():

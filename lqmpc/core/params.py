@@ -285,7 +285,7 @@ class ParamSet:
         return readonly(arr)
 
     def check_consistency(self) -> None:
-        """Checks across fields (none by default); raise :class:`ParameterError`."""
+        """Check across fields (none by default); raise :class:`ParameterError`."""
 
     # ------------------------------------------------------------------ construction
     def __post_init__(self) -> None:
@@ -360,8 +360,11 @@ class ParamSet:
     @classmethod
     def _trusted(cls: type[P], nx: int, nu: int, values: dict[str, Array], learnable: Any,
                  masks: Mapping[str, Any] | None = None, *, check: bool = True) -> P:
-        """Build from fields already validated; ``learnable`` is parsed unless ``check``
-        is False (then it must be a stored ``(names, masks)`` pair of an existing θ)."""
+        """Build from fields already validated (the package's fast constructor).
+
+        ``learnable`` is parsed unless ``check`` is False; then it must be the stored
+        ``(names, masks)`` pair of an existing θ.
+        """
         th = object.__new__(cls)
         object.__setattr__(th, "nx", nx)
         object.__setattr__(th, "nu", nu)
@@ -489,12 +492,12 @@ class ParamSet:
             vec = as_vector(vec, "vector", n, context=f"({type(self).__name__}.n_learnable)",
                             finite=False).copy()
             if np.isnan(vec).any():
-                raise ParameterError("vector must not contain NaN")
+                raise ParameterError("vector must be finite; it contains NaN")
             inf_ok = type(self).MAY_BE_INFINITE
             for k, i, j, _, _, _ in layout:
                 if k not in inf_ok and not np.isfinite(vec[i:j]).all():
                     raise ParameterError(
-                        f"vector sets {type(self).KIND} field {k} to inf; it must be finite"
+                        f"vector must be finite in {type(self).KIND} field {k}; it contains inf"
                     )
         vec.setflags(write=False)
         values = dict(self.values)

@@ -106,7 +106,7 @@ class Scheme(Protocol):
         ...
 
     def clone(self) -> Scheme:
-        """An independent scheme with the same options and fresh warm starts."""
+        """Return an independent scheme with the same options and fresh warm starts."""
         ...
 
 

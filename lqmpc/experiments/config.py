@@ -96,7 +96,7 @@ class LinearConfig:
     clip_step : float, optional
         Clip the norm of every θ step.
     scheme : {"nominal", "tree"}
-        The nominal MPC or the scenario tree of :func:`lqmpc.tree.paper_tree_mpc` (noise
+        The nominal MPC or the scenario tree of :func:`lqmpc.examples.paper_tree_mpc` (noise
         scenarios e ∈ {−0.1, −0.05, 0} of b, learned probabilities).
     tree_weights : tuple of float, optional
         Initial scenario probabilities of the tree (default uniform).
@@ -214,7 +214,7 @@ def env_seed(config: LinearConfig) -> int:
 
 def _scheme(config: LinearConfig):
     if config.scheme == "tree":
-        from ..tree import paper_tree_mpc
+        from ..examples import paper_tree_mpc
 
         opts = dict(constrain_x0=False, constrain_terminal=True) if config.preset == "paper" else {}
         return paper_tree_mpc(

@@ -47,9 +47,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ..core.params import ParamSet as Theta
 from ..exceptions import ParameterError
 from ..learning import History, StepRecord
-from ..theta import Theta
 
 __all__ = ["ChunkedHistory", "HistoryReader", "FIELDS", "DEFAULT_CHUNK"]
 

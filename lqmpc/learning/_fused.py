@@ -1,7 +1,7 @@
 """The compiled backend of :class:`~lqmpc.learning.QLearning` (``backend="compiled"``).
 
-One numba loop (:func:`lqmpc._fused_kernels.fused_q_learning`) takes a whole block of
-learning steps: per-θ condensing (the kernel of :class:`lqmpc.qp.CondensedBuilder`), the
+One numba loop (:func:`lqmpc.kernels.fused.fused_q_learning`) takes a whole block of
+learning steps: per-θ condensing (the kernel of :class:`lqmpc.mpc.CondensedBuilder`), the
 Qθ and Vθ solves by a warm-started active-set solver verified with the KKT check of
 :class:`lqmpc.LinearMPC`, ∇θQ (the kernel of :meth:`LinearMPC.grad_theta`), the TD error,
 the rule (:func:`~lqmpc.learning.rules.newton` or :func:`~lqmpc.learning.rules.sgd`, bare or
@@ -26,12 +26,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .. import _fused_kernels as _fk
 from ..envs import LinearSystemEnv, paper_noise
 from ..exceptions import MissingDependencyError, ParameterError
-from ..mpc import LinearMPC, MPCSolution
-from ..qp import CondensedBuilder
-from ..theta import _SYMMETRIC, THETA_FIELDS, theta_shapes
+from ..kernels import fused as _fk
+from ..mpc import THETA_FIELDS, CondensedBuilder, LinearMPC, MPCSolution, theta_shapes
+from ..mpc.theta import SYMMETRIC_FIELDS
 from . import rules as _rules
 from .rules import NewtonState, ScaleState, SkipState
 
@@ -159,7 +158,7 @@ def check_compiled(agent: QLearning) -> None:
     if mpc.prestabilize is not None:
         raise _unsupported("prestabilize", "only the plain condensed form")
     b = mpc.builder
-    if b._has_w_quad:
+    if b.has_w_quad:
         raise _unsupported("w2/w2_f > 0", "only ℓ1 slack penalties")
     if b.n_sigma == 0:
         raise _unsupported("a scheme without state bounds", "the solver assumes slack rows")
@@ -209,7 +208,8 @@ def _static(agent: QLearning) -> _Static:
         size = sizes[i]
         loc = np.arange(size).reshape(shapes[k] or (1,))
         src1[offs[i]:offs[i + 1]] = start + loc.ravel()
-        src2[offs[i]:offs[i + 1]] = start + (loc.T.ravel() if k in _SYMMETRIC else loc.ravel())
+        sym = k in SYMMETRIC_FIELDS
+        src2[offs[i]:offs[i + 1]] = start + (loc.T.ravel() if sym else loc.ravel())
         gidx.extend(range(offs[i], offs[i + 1]))
         start += size
     kind, lr, beta, averaging, growth = rule_spec(agent.rule)
@@ -222,8 +222,8 @@ def _static(agent: QLearning) -> _Static:
         iconf=iconf, fconf=fconf,
         env=(c(env._A), c(env._B), c(env._Q), c(env._R), c(env._lb), c(env._ub),
              c(env._w), c(env._u_lb), c(env._u_ub)),
-        mpc=(b.gpow, b.disc_f, mpc.x_lb, mpc.x_ub, b._rows_x, b._row_state, b._row_stage,
-             b.w_lin, b.w_quad, b._lb_template, b._ub_template, b._consts.copy(), mpc.u_lb,
+        mpc=(b.gpow, b.disc_f, mpc.x_lb, mpc.x_ub, b.rows_x, b.row_state, b.row_stage,
+             b.w_lin, b.w_quad, b.lb_template, b.ub_template, b.consts_template.copy(), mpc.u_lb,
              mpc.u_ub, mpc.w, mpc.w2),
         theta=(full, src1, src2, offs, np.array(gidx, np.int64)),
         key=(id(agent.rule), id(agent.env), id(mpc), th.learnable),

@@ -42,8 +42,7 @@ from ..exceptions import (
     DivergenceError,
     ParameterError,
 )
-from ..mpc import LinearMPC, MPCSolution
-from ..theta import Theta
+from ..mpc import LinearMPC, MPCSolution, Theta
 from . import _fused
 from . import rules as _rules
 from .exploration import Exploration, ExplorationState, gaussian, no_exploration
@@ -358,7 +357,7 @@ class _Agent:
 
     def _grad(self, sol: MPCSolution) -> tuple[Array | None, int]:
         try:  # grad_theta(...).flatten(), without building the Theta
-            g = self.mpc._grad_vector(sol, allow_subgradient=self.allow_subgradient)
+            g = self.mpc.grad_vector(sol, allow_subgradient=self.allow_subgradient)
         except DifferentiationError:
             return None, FLAG_SKIPPED
         flags = FLAG_SUBGRADIENT if (sol.n_weakly_active or not sol.licq) else 0

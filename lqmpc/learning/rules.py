@@ -40,8 +40,8 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ..core.params import ParamSet as Theta
 from ..exceptions import DimensionError, ParameterError
-from ..theta import Theta
 
 __all__ = [
     "GradientTransformation",

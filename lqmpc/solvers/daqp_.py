@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from ..exceptions import MissingDependencyError
-from . import RawResult
+from .base import RawResult
 
 _INF = 1e30
 _EQUALITY = 5

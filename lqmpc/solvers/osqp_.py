@@ -15,7 +15,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..exceptions import MissingDependencyError
-from . import RawResult
+from .base import RawResult
 
 #: OSQP only has to identify the active set: polishing (or lqmpc's own active-set
 #: refinement when polishing fails) then makes the point exact, so moderate tolerances

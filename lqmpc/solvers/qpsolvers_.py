@@ -14,7 +14,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..exceptions import MissingDependencyError, OptionError
-from . import RawResult
+from .base import RawResult
 
 #: qpsolvers solvers that want sparse matrices
 _SPARSE_SOLVERS = ("clarabel", "osqp", "scs", "highs", "piqp", "proxqp", "qpalm", "ecos", "mosek")

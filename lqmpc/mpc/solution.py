@@ -1,0 +1,82 @@
+"""The solution of Vθ(s) or Qθ(s, a) of a linear (or tree) MPC scheme."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..core.scheme import SolutionBase
+from .qp import Structured
+
+__all__ = ["MPCSolution"]
+
+Array = NDArray[np.float64]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class MPCSolution(SolutionBase):
+    """The solution of Vθ(s) or Qθ(s, a) (the fields of :class:`~lqmpc.core.scheme.SolutionBase`).
+
+    Attributes
+    ----------
+    kind : {"V", "Q"}
+        Which problem was solved.
+    s, a : ndarray
+        State (and, for Qθ, the imposed first input).
+    value : float
+        Optimal value (NaN unless ``success``).
+    u0 : ndarray
+        First input of the optimal sequence, πθ(s) for ``kind="V"``.
+    primal_dual : Structured
+        States, inputs, slacks and every multiplier (see :class:`lqmpc.mpc.qp.Structured`
+        for the sign conventions).
+    status : str
+        ``"optimal"``, ``"infeasible"``, ``"inaccurate"``, ``"max_iter"``, ``"failed"``.
+    success : bool
+        True only for a verified optimal solution (KKT residuals below tolerance).
+    iterations : int
+        Iterations of the backend.
+    solve_time : float
+        Seconds spent in the backend.
+    kkt_residual : float
+        Max of primal infeasibility, stationarity and dual-sign violation.
+    n_weakly_active : int
+        Constraints at their bound with a (numerically) zero multiplier; the gradient is
+        then only a subgradient.
+    licq : bool
+        Whether the constraints at their bounds are linearly independent.
+    backend, form : str
+        Solver and QP form used.
+    """
+
+    _pd: Any = dataclasses.field(default=None, repr=False)
+    backend: str = ""
+    form: str = ""
+    _z: Array | None = dataclasses.field(default=None, repr=False)
+    _y: Array | None = dataclasses.field(default=None, repr=False)
+    _aux: Any = dataclasses.field(default=None, repr=False)
+
+    @functools.cached_property
+    def primal_dual(self) -> Structured:
+        """States, inputs, slacks and multipliers (recovered from the QP on first access)."""
+        pd = self._pd
+        return pd() if callable(pd) else pd
+
+    @property
+    def x(self) -> Array:
+        """Predicted states, shape (N+1, nx)."""
+        return self.primal_dual.x
+
+    @property
+    def u(self) -> Array:
+        """Predicted inputs, shape (N, nu)."""
+        return self.primal_dual.u
+
+    @property
+    def sigma(self) -> Array:
+        """Slacks, shape (N+1, nx)."""
+        return self.primal_dual.sigma

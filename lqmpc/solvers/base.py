@@ -1,0 +1,43 @@
+"""The backend protocol and its result type.
+
+Every adapter returns a :class:`RawResult` whose duals follow the convention of
+:mod:`lqmpc.mpc.qp`: ``P z + q + [I 0]ᵀ y_b + Cᵀ y_g = 0``, negative at an active lower
+bound, positive at an active upper bound.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["RawResult", "Backend"]
+
+
+@dataclasses.dataclass
+class RawResult:
+    """What a backend returns: primal ``z``, duals ``y = (y_b, y_g)`` and a status."""
+
+    z: NDArray[np.float64]
+    y: NDArray[np.float64]
+    status: str  # "optimal" | "infeasible" | "max_iter" | "failed"
+    iterations: int
+    solve_time: float
+    message: str = ""
+    #: the point solves the KKT system of its active set exactly (active-set solve or a
+    #: successful polish); otherwise lqmpc refines it
+    exact: bool = False
+
+
+class Backend(Protocol):
+    """A persistent QP adapter for one problem kind (Vθ or Qθ) of one builder.
+
+    Created by :func:`lqmpc.solvers.make_backend` with ``(builder, options, is_q)``; keeps
+    the solver's workspace between calls.
+    """
+
+    def solve(self, data: Any, vec: Any, warm: bool = True) -> RawResult:
+        """Solve the QP of ``data``/``vec`` (warm-started from the previous solve if ``warm``)."""
+        ...

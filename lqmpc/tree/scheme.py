@@ -1,0 +1,376 @@
+"""The scenario-tree scheme :class:`TreeMPC` (section "Robust NMPC Using Scenario Trees")."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..core.scheme import check_differentiable
+from ..core.validation import check_choice
+from ..exceptions import DifferentiationError, DimensionError, OptionError, ParameterError
+from ..mpc.linear import LinearMPC
+from ..mpc.qp import Structured
+from ..mpc.sensitivity import flat_qp_data, kkt_sensitivity, to_sparse_pd
+from ..mpc.solution import MPCSolution
+from ..mpc.theta import SYMMETRIC_FIELDS, Theta, theta_shapes
+from .qp import (
+    SLACK_MODES,
+    TreeCondensedBuilder,
+    TreeSparseBuilder,
+    TreeSpec,
+    TreeStructured,
+)
+from .theta import _ALL_FIELDS, TreeTheta, tree_shapes
+
+__all__ = ["TreeMPC"]
+
+Array = NDArray[np.float64]
+
+
+class TreeMPC(LinearMPC):
+    """Scenario-tree linear MPC (``sec:Tree``), a drop-in :class:`~lqmpc.LinearMPC`.
+
+    Solves ``min Σ_i W_i J_i`` over ``N_s`` scenario models with non-anticipative inputs (see
+    the module docstring). ``value``, ``action_value``, ``policy``, ``grad_theta`` and
+    ``policy_sensitivity`` behave as :class:`~lqmpc.LinearMPC`'s and return
+    :class:`~lqmpc.MPCSolution` objects whose ``primal_dual`` is a :class:`TreeStructured`
+    (``sol.x``/``sol.u`` are the expected trajectory and plan); θ must be a
+    :class:`TreeTheta` with ``n_scenarios`` scenarios. With one scenario the QP is the
+    nominal one, number for number.
+
+    Parameters
+    ----------
+    nx, nu, horizon : int
+        As for :class:`~lqmpc.LinearMPC`.
+    n_scenarios : int
+        Number of scenarios ``N_s ≥ 1`` (fixes the QP's structure).
+    robust_horizon : int
+        ``N_r`` in ``[1, horizon]``: the inputs ``u_0..u_{N_r−1}`` are shared by all scenarios
+        (non-anticipativity); later inputs are per scenario. Default 1.
+    slacks : {"per_scenario", "shared"}
+        Per-scenario slacks (expected ℓ1 penalty) or one slack per stage for all scenarios
+        (worst-case penalty).
+    **options
+        Every keyword option of :class:`~lqmpc.LinearMPC` except ``prestabilize``.
+        ``form="auto"`` picks condensed when the tree has ``≤ 250`` input variables and
+        ``≤ 400`` predicted states (from the timings of ``benchmarks/bench_tree.py``).
+    """
+
+    _theta_fields = tuple(_ALL_FIELDS)
+    theta_type = TreeTheta
+
+    def __init__(
+        self,
+        nx: int,
+        nu: int,
+        horizon: int,
+        *,
+        n_scenarios: int,
+        robust_horizon: int = 1,
+        slacks: str = "per_scenario",
+        **options: Any,
+    ) -> None:
+        if options.get("prestabilize") not in (None, False):
+            raise OptionError("TreeMPC does not support prestabilize (one gain per scenario "
+                              "would break the shared inputs); use form='sparse' instead")
+        if int(n_scenarios) != n_scenarios or n_scenarios < 1:
+            raise ParameterError(f"n_scenarios must be a positive integer; got {n_scenarios!r}")
+        if int(horizon) != horizon or horizon < 1:
+            raise ParameterError(f"horizon must be a positive integer; got {horizon!r}")
+        if (int(robust_horizon) != robust_horizon or not 1 <= robust_horizon <= horizon):
+            raise ParameterError(
+                f"robust_horizon must be an integer in [1, horizon={horizon}]; "
+                f"got {robust_horizon!r}"
+            )
+        check_choice(slacks, "slacks", SLACK_MODES)
+        self.n_scenarios = int(n_scenarios)
+        self.robust_horizon = int(robust_horizon)
+        self.slacks = slacks
+        form = options.pop("form", "auto")
+        if form == "auto":
+            n_u = (self.robust_horizon + self.n_scenarios * (horizon - self.robust_horizon)) * nu
+            # measured (benchmarks/bench_tree.py, N = 10): condensed/DAQP is 4-7x faster
+            # than sparse/OSQP up to N_s = 8 (233 variables); the nominal rule (60) is too low
+            small = n_u <= 250 and self.n_scenarios * horizon * nx <= 400
+            form = "condensed" if small else "sparse"
+        super().__init__(nx, nu, horizon, form=form, **options)
+        base = self.spec
+        self.spec = TreeSpec(**{f.name: getattr(base, f.name) for f in dataclasses.fields(base)},
+                             n_scenarios=self.n_scenarios,
+                             robust_horizon=self.robust_horizon, slacks=self.slacks)
+        self.nominal_builder = self.builder
+        self.builder = (TreeCondensedBuilder(self.spec) if self.form == "condensed"
+                        else TreeSparseBuilder(self.spec))
+        self._sparse_tree: TreeSparseBuilder | None = None
+
+    @classmethod
+    def from_mpc(
+        cls, mpc: LinearMPC, *, n_scenarios: int, robust_horizon: int = 1,
+        slacks: str = "per_scenario", **overrides: Any,
+    ) -> TreeMPC:
+        """Build the tree version of a nominal scheme (same bounds, weights, flags, tolerances).
+
+        ``form`` and ``solver`` default to ``"auto"`` (re-chosen for the tree's size);
+        ``overrides`` replace any option.
+        """
+        if not isinstance(mpc, LinearMPC):
+            raise ParameterError(f"mpc must be a LinearMPC; got {type(mpc).__name__}")
+        if mpc.prestabilize is not None:
+            raise OptionError("the nominal scheme is prestabilised; TreeMPC does not support it")
+        opts: dict[str, Any] = dict(
+            gamma=mpc.gamma, u_lb=mpc.u_lb, u_ub=mpc.u_ub, x_lb=mpc.x_lb, x_ub=mpc.x_ub,
+            w=mpc.w, w_f=mpc.w_f, w2=mpc.w2, w2_f=mpc.w2_f, constrain_x0=mpc.constrain_x0,
+            constrain_stages=mpc.constrain_stages, constrain_terminal=mpc.constrain_terminal,
+            discount_f=mpc.discount_f, discount_slack=mpc.discount_slack, form="auto",
+            solver="auto", solver_options=mpc.solver_options, tol=mpc.tol, refine=mpc.refine,
+        )
+        opts.update(overrides)
+        return cls(mpc.nx, mpc.nu, mpc.horizon, n_scenarios=n_scenarios,
+                   robust_horizon=robust_horizon, slacks=slacks, **opts)
+
+    # ------------------------------------------------------------------ θ helpers
+    def default_theta(  # type: ignore[override]
+        self, *, learnable: tuple[str, ...] = (), **fields: ArrayLike
+    ) -> TreeTheta:
+        """Return a :class:`TreeTheta` for this scheme (zeros, uniform W, unless given)."""
+        return TreeTheta.create(self.nx, self.nu, n_scenarios=self.n_scenarios,
+                                learnable=learnable, **fields)
+
+    def _check_theta(self, theta: Theta) -> TreeTheta:
+        if not isinstance(theta, TreeTheta):
+            raise ParameterError(
+                f"theta must be a lqmpc.tree.TreeTheta; got {type(theta).__name__} "
+                "(extend a nominal θ with TreeTheta.from_theta(theta, W=...))"
+            )
+        super()._check_theta(theta)
+        if theta.n_scenarios != self.n_scenarios:
+            raise DimensionError(
+                f"theta has {theta.n_scenarios} scenario(s); this scheme has "
+                f"n_scenarios={self.n_scenarios}"
+            )
+        return theta
+
+    # ------------------------------------------------------------------ solving
+    def _solve_once(self, kind: str, s: ArrayLike, a: Array | None, theta: TreeTheta,
+                    warm: bool) -> MPCSolution:
+        core = self._solve_core(kind, s, a, theta, warm)
+        if isinstance(core, MPCSolution):
+            return core
+        s_arr, theta, data, vec, raw, z, y = (core.s, core.theta, core.data, core.vec,
+                                              core.raw, core.z, core.y)
+        res, n_weak, quad, licq, success = core.res, core.n_weak, core.quad, core.licq, \
+            core.success
+        sigma0, mu_lb0, mu_ub0, cost0, _ = core.stage0
+        builder = self.builder
+        W = data.extra["W"]
+        value = quad + vec.const + float(W.sum()) * cost0
+        is_q = kind == "Q"
+
+        def recover(z=z, y=y):
+            pd = builder.recover(data, theta, s_arr, z, y, is_q)
+            for i, sc in enumerate(pd.scenarios):
+                sc.sigma[0] = sigma0
+                sc.mu_lb[0] = W[i] * mu_lb0
+                sc.mu_ub[0] = W[i] * mu_ub0
+            return pd
+
+        if success:
+            u0 = z[: self.nu].copy()
+        else:
+            u0 = np.full(self.nu, np.nan)
+            value = float("nan")
+        return MPCSolution(
+            kind=kind, s=s_arr, a=a, theta=theta, value=float(value), u0=u0,
+            status="optimal" if success else "inaccurate", success=bool(success),
+            iterations=raw.iterations, solve_time=raw.solve_time, kkt_residual=float(res),
+            n_weakly_active=n_weak, licq=bool(licq), message=raw.message, _pd=recover,
+            backend=self._backend_name(), form=self.form, _z=z, _y=y,
+        )
+
+    def _failed(self, kind, s, a, theta, status, message, raw=None):
+        N, nx, nu = self.horizon, self.nx, self.nu
+
+        def nan(shape):
+            return np.full(shape, np.nan)
+
+        scen = tuple(
+            Structured(nan((N + 1, nx)), nan((N, nu)), nan((N + 1, nx)), nan((N, nx)),
+                       nan((N + 1, nx)), nan((N + 1, nx)), nan((N, nu)), nan((N, nu)),
+                       nan(nu), nan((N + 1, nx)))
+            for _ in range(self.n_scenarios)
+        )
+        pd = TreeStructured(scen, theta.W, self.robust_horizon)
+        return MPCSolution(
+            kind=kind, s=s, a=a, theta=theta, value=float("nan"), u0=np.full(nu, np.nan),
+            status=status, success=False, iterations=raw.iterations if raw else 0,
+            solve_time=raw.solve_time if raw else 0.0, kkt_residual=float("inf"),
+            n_weakly_active=0, licq=False, message=message, _pd=pd, backend=self.solver,
+            form=self.form,
+        )
+
+    # ------------------------------------------------------------------ gradients
+    def scenario_costs(self, solution: MPCSolution) -> Array:
+        """Cost ``J_i`` of every scenario at the solution: ``∂Vθ/∂W_i`` (``W`` unconstrained).
+
+        ``Σ_i W_i J_i`` is the optimal value. ``J_i`` holds ``V0``, ``λθ(s)``, the stage,
+        terminal and slack costs along scenario ``i`` (a shared slack counts in every
+        scenario).
+        """
+        if not solution.success:
+            raise DifferentiationError(
+                f"cannot evaluate a failed solve (status {solution.status!r})"
+            )
+        th = solution.theta
+        v = th.values
+        pd = solution.primal_dual
+        N, nx = self.horizon, self.nx
+        g = self.builder.gpow
+        df = self.builder.disc_f
+        s = solution.s
+        b = self.builder
+        cost0 = b.stage0(th, s)[3]
+        const = float(v["V0"] + 0.5 * s @ v["H_lam"] @ s + v["h_lam"] @ s + v["c_lam"])
+        out = np.empty(self.n_scenarios)
+        for i, sc in enumerate(pd.scenarios):
+            z = np.hstack([sc.x[:N], sc.u])
+            stage = 0.5 * np.einsum("ki,ij,kj->k", z, v["H_l"], z) + z @ v["h_l"] + v["c_l"]
+            xN = sc.x[N]
+            term = 0.5 * xN @ v["H_Vf"] @ xN + v["h_Vf"] @ xN + v["c_Vf"]
+            sig = sc.sigma[b.ix_c].ravel()
+            slack = b.nominal.w_lin @ sig + 0.5 * (b.nominal.w_quad * sig) @ sig
+            out[i] = (const + g[:N] @ stage + df @ (z @ v["f"]) + g[N] * term + slack
+                      + cost0)
+        del nx
+        return out
+
+    def grad_theta(self, solution: MPCSolution, *, allow_subgradient: bool = False
+                   ) -> TreeTheta:
+        """∇θ Vθ(s) or ∇θ Qθ(s, a) = ∇θ ℒθ(s, y⋆) (``eq:NMPCVgradient``/``eq:NMPCQgradient``).
+
+        The cost fields collect ``Σ_i W_i`` times the nominal terms along each scenario, the
+        model fields ``Σ_i`` of the scenario's own multipliers (``∇_A = Σ_i Σ_k χ^i_{k+1}
+        x^{iᵀ}_k``, ``∇_{dA_i} = Σ_k χ^i_{k+1} x^{iᵀ}_k``), the bound offsets ``Σ_i Σ_k μ^i_k``,
+        and the logits ``W_j (J_j − Σ_i W_i J_i)`` with ``J`` from :meth:`scenario_costs`.
+
+        Returns
+        -------
+        TreeTheta
+            Same ``learnable`` as the solution's θ; ``.flatten()`` gives the learning vector.
+
+        Raises
+        ------
+        DifferentiationError
+            As :meth:`lqmpc.LinearMPC.grad_theta`.
+        """
+        check_differentiable(solution, allow_subgradient, expected=MPCSolution)
+        th = solution.theta
+        pd = solution.primal_dual
+        N, nx, nu, ns = self.horizon, self.nx, self.nu, self.n_scenarios
+        g = self.builder.gpow
+        df = self.builder.disc_f
+        s = solution.s
+        W = pd.W
+        Wsum = float(W.sum())
+        shapes = theta_shapes(nx, nu)
+        grads: dict[str, Array] = {k: np.zeros(sh) for k, sh in shapes.items()}
+        grads.update({
+            "V0": np.asarray(Wsum), "H_lam": Wsum * 0.5 * np.outer(s, s),
+            "h_lam": Wsum * s, "c_lam": np.asarray(Wsum),
+            "c_l": np.asarray(Wsum * g[:N].sum()), "c_Vf": np.asarray(Wsum * g[N]),
+        })
+        tshapes = tree_shapes(nx, nu, ns)
+        for k in ("dA", "dB", "db"):
+            grads[k] = np.zeros(tshapes[k])
+        for i, sc in enumerate(pd.scenarios):
+            x, u, chi = sc.x, sc.u, sc.chi
+            z = np.hstack([x[:N], u])
+            gz = g[:N, None] * z
+            grads["H_l"] += W[i] * 0.5 * (gz.T @ z)
+            grads["h_l"] += W[i] * gz.sum(axis=0)
+            grads["f"] += W[i] * (df @ z)
+            grads["H_Vf"] += W[i] * 0.5 * g[N] * np.outer(x[N], x[N])
+            grads["h_Vf"] += W[i] * g[N] * x[N]
+            gA, gB, gb = chi.T @ x[:N], chi.T @ u, chi.sum(axis=0)
+            grads["A"] += gA
+            grads["B"] += gB
+            grads["b"] += gb
+            grads["dA"][i], grads["dB"][i], grads["db"][i] = gA, gB, gb
+            grads["x_lb"] += sc.mu_lb.sum(axis=0)
+            grads["x_ub"] -= sc.mu_ub.sum(axis=0)
+        J = self.scenario_costs(solution)
+        grads["logits"] = W * (J - W @ J)
+        return TreeTheta._trusted(th.nx, th.nu, grads, th.learnable, th.masks, check=False)
+
+    def _sparse_tree_builder(self) -> TreeSparseBuilder:
+        if self.form == "sparse":
+            return self.builder  # type: ignore[return-value]
+        if self._sparse_tree is None:
+            self._sparse_tree = TreeSparseBuilder(self.spec)
+        return self._sparse_tree
+
+    def _sensitivity(self, sol: MPCSolution) -> Array:
+        """d(z_sparse)/dθ_learnable, shape (n_learnable, n_sparse), on the sparse tree QP.
+
+        Used by :meth:`lqmpc.LinearMPC.policy_sensitivity` (``eq:dpolicy_dtheta``). The tree's
+        data are affine along every θ coordinate and along ``W`` (not jointly: costs are
+        ``W_i`` times cost fields), so the data Jacobian at θ is exact from unit steps; the
+        logits enter through ``∂W_i/∂logit_j = W_i (δ_ij − W_j)``.
+        """
+        sb = self._sparse_tree_builder()
+        th: TreeTheta = sol.theta
+        data = self._data(th) if self.form == "sparse" else sb.assemble(th)
+        vec = sb.vectors(data, sol.s, sol.a)
+        is_q = sol.kind == "Q"
+        if self.form == "sparse":
+            z, y = np.asarray(sol._z), np.asarray(sol._y)
+        else:
+            z, y = self._to_sparse_tree_pd(sb, sol.primal_dual, is_q)
+        # data Jacobian along the learnable coordinates (exact: affine along each)
+        base = flat_qp_data(data)
+        cols = []
+        for name in th.learnable:
+            if name == "logits":
+                W = data.extra["W"]
+                dW = []
+                for i in range(self.n_scenarios):
+                    Wp = W.copy()
+                    Wp[i] += 1.0
+                    dW.append(flat_qp_data(sb.assemble(th, W=Wp)) - base)
+                jac = np.diag(W) - np.outer(W, W)  # ∂W_i/∂logit_j
+                cols.append(np.column_stack(dW) @ jac)
+                continue
+            arr = th.values[name]
+            mask = th.masks.get(name)
+            for idx in np.ndindex(arr.shape):
+                if mask is not None and not mask[idx]:
+                    continue
+                e = np.zeros(arr.shape)
+                e[idx] = 1.0
+                if name in SYMMETRIC_FIELDS:
+                    e = 0.5 * (e + e.T)
+                vals = dict(th.values)
+                vals[name] = arr + e
+                th_e = TreeTheta._trusted(th.nx, th.nu, vals, (), {}, check=False)
+                cols.append((flat_qp_data(sb.assemble(th_e)) - base)[:, None])
+        Dl = np.hstack(cols) if cols else np.zeros((base.size, 0))
+        nP, nC, n, m, nx = data.P.nnz, data.C.nnz, sb.n, sb.m, self.nx
+        offs = np.cumsum([0, nP, nC, n, n * nx, m, m, m * nx])
+        return kkt_sensitivity(sb, data, vec, z, y, sol.s, Dl, offs, self.tol)
+
+    @staticmethod
+    def _to_sparse_tree_pd(sb: TreeSparseBuilder, pd: TreeStructured, is_q: bool
+                           ) -> tuple[Array, Array]:
+        """Primal-dual vectors of the sparse tree QP from a structured tree solution."""
+        nb1 = sb.nominal.n_bounded
+        z = np.zeros(sb.n)
+        y = np.zeros(sb.n_bounded + sb.m)
+        for i, sc in enumerate(pd.scenarios):
+            zi, yi = to_sparse_pd(sb.nominal, sc, is_q)
+            vm = sb.vmap[i]
+            z[vm] = zi
+            y[vm[:nb1]] = yi[:nb1]
+            y[sb.n_bounded + sb.rmap[i]] = yi[nb1:]
+        return z, y
