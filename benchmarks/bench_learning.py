@@ -147,7 +147,7 @@ def component_times(n: int = 20000) -> dict[str, float]:
     from lqmpc._kernels import grad_condensed
 
     from lqmpc import _fused_kernels as fk
-    from lqmpc.learning import _fused
+    from lqmpc.learning import compiled as _fused
 
     mpc, theta = mpcrl_linear_mpc()
     agent = lstd_q_learning(PaperLinearSystem(cost="mpcrl"), mpc, theta, learning_rate=5e-2,

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -57,6 +57,7 @@ __all__ = [
     "CostWeights",
     "COST_PRESETS",
     "LinearSystemEnv",
+    "LinearPlantData",
     "PaperLinearSystem",
     "paper_noise",
 ]
@@ -79,6 +80,20 @@ def _as_bound(value: ArrayLike | None, name: str, n: int, fill: float) -> FloatA
     if np.any(np.isnan(arr)):
         raise ParameterError(f"{name} must not contain NaN")
     return arr.copy()
+
+
+class LinearPlantData(NamedTuple):
+    """A :class:`LinearSystemEnv` as arrays (see :meth:`LinearSystemEnv.compiled_plant`)."""
+
+    A: FloatArray
+    B: FloatArray
+    Q: FloatArray
+    R: FloatArray
+    lb: FloatArray
+    ub: FloatArray
+    w: FloatArray
+    u_lb: FloatArray
+    u_ub: FloatArray
 
 
 class LinearSystemEnv(gym.Env[FloatArray, FloatArray]):
@@ -309,6 +324,47 @@ class LinearSystemEnv(gym.Env[FloatArray, FloatArray]):
     def elapsed_steps(self) -> int:
         """Number of steps taken since the last ``reset``."""
         return self._steps
+
+    # ------------------------------------------------------------------ compiled plants
+    def compiled_plant(self) -> LinearPlantData | None:
+        """Return the plant as arrays for a compiled learning loop (None if it cannot be one).
+
+        A compiled loop (``QLearning(backend="compiled")``) steps the plant itself; it can
+        only do so for an unwrapped :class:`LinearSystemEnv` whose ``step`` and costs are this
+        class's own, with the quadratic ``(Q, R)`` stage cost. Its noise is drawn from the
+        plant's generator by :meth:`draw_noise`, the same stream as :meth:`step`'s.
+        """
+        cls = type(self)
+        if any(getattr(cls, m) is not getattr(LinearSystemEnv, m)
+               for m in ("step", "stage_cost", "constraint_violation", "_l_value",
+                         "_violation")):
+            return None
+        if self._l is not None:
+            return None
+        c = np.ascontiguousarray
+        return LinearPlantData(c(self._A), c(self._B), c(self._Q), c(self._R), c(self._lb),
+                               c(self._ub), c(self._w), c(self._u_lb), c(self._u_ub))
+
+    def draw_noise(self, k: int) -> FloatArray:
+        """Draw the next ``k`` noise vectors from the plant's generator, as ``step`` does."""
+        if self._noise is None:
+            return np.zeros((k, self.nx))
+        rng = self.np_random
+        if self._noise is paper_noise:  # one uniform(-0.1, 0) per step: one block draw
+            out = np.zeros((k, 2))
+            out[:, 0] = rng.uniform(-0.1, 0.0, size=k)
+            return out
+        out = np.empty((k, self.nx))
+        for i in range(k):
+            out[i] = self._noise(rng)
+        if not np.isfinite(out).all():
+            raise ParameterError("noise(rng) returned a non-finite value")
+        return out
+
+    def advance(self, x: ArrayLike, steps: int) -> None:
+        """Set the state to ``x`` after ``steps`` steps taken elsewhere (a compiled loop)."""
+        self._x = np.array(as_vector(x, "x", self.nx), dtype=np.float64)
+        self._steps += int(steps)
 
     # ------------------------------------------------------------------ cost
     def constraint_violation(self, x: ArrayLike) -> FloatArray:

@@ -21,7 +21,7 @@ from lqmpc.kernels import activeset as fas
 from lqmpc.kernels import condense as fcd
 from lqmpc.kernels import fused as fk
 from lqmpc.kernels import kkt as fkkt
-from lqmpc.learning import QLearning, _fused, exploration, lstd_q_learning, rules
+from lqmpc.learning import QLearning, compiled, exploration, lstd_q_learning, rules
 
 pytestmark = pytest.mark.skipif(not fk.HAVE_NUMBA, reason="the compiled backend needs numba")
 
@@ -127,7 +127,7 @@ def _loop_qp(preset, theta_vec):
     mpc, theta = preset()
     env = PaperLinearSystem(cost="mpcrl") if preset is mpcrl_linear_mpc else PaperLinearSystem()
     agent = QLearning(env, mpc, theta, rules.sgd(1e-4), backend="compiled")
-    st = _fused._static(agent)
+    st = compiled._static(agent)
     full, src1, src2, offs, _ = st["theta"]
     (gpow, disc_f, x_lb_nom, x_ub_nom, rows_x, row_state, _, w_lin, w_quad, lb_t, ub_t,
      consts, *_) = st["mpc"]
@@ -230,7 +230,7 @@ def test_block_noise_equals_scalar_draws():
     env_a, env_b = PaperLinearSystem(), PaperLinearSystem()
     env_a.reset(seed=7)
     env_b.reset(seed=7)
-    block = _fused._draw_noise(env_a, 50)
+    block = env_a.draw_noise(50)
     scalar = np.array([paper_noise(env_b.np_random) for _ in range(50)])
     assert np.array_equal(block, scalar)
     assert env_a.np_random.bit_generator.state == env_b.np_random.bit_generator.state

@@ -22,7 +22,7 @@ from lqmpc.learning import (
     no_exploration,
     rules,
 )
-from lqmpc.learning.agents import fd_q_hessian
+from lqmpc.learning import fd_q_hessian
 from lqmpc.lqr import dlqr
 
 # ---------------------------------------------------------------------- rules

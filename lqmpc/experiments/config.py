@@ -20,7 +20,7 @@ from ..exceptions import ParameterError
 from ..learning import (
     DPGActorCritic,
     QLearning,
-    _fused,
+    compiled,
     epsilon_greedy,
     gaussian,
     lstd_q_learning,
@@ -52,7 +52,7 @@ NO_MODEL_LEARNABLE = ("V0", "x_lb", "x_ub", "f")
 DEFAULT_LEARNING_RATES = {"q-learning": 1e-6, "batch-q": 1e-6, "lstd-q": 5e-2, "dpg": 1e-3}
 _EXPLORATIONS = ("none", "epsilon-greedy", "gaussian")
 #: Values of ``LinearConfig.backend`` (those of ``QLearning(backend=...)``).
-BACKENDS = _fused.BACKENDS
+BACKENDS = compiled.BACKENDS
 #: Algorithms that ``backend="compiled"`` runs (on-policy Q-learning: SGD or Newton rule).
 COMPILED_ALGORITHMS = ("q-learning", "lstd-q")
 
@@ -104,7 +104,7 @@ class LinearConfig:
         How the Q-learning agent takes its steps (``QLearning(backend=...)``): ``"python"``
         (default; the documented numbers of the main job were measured with it) or
         ``"compiled"``, whole blocks of steps in one numba loop
-        (:mod:`lqmpc.learning._fused`), for ``algorithm`` ``"q-learning"`` or ``"lstd-q"``
+        (:mod:`lqmpc.learning.compiled`), for ``algorithm`` ``"q-learning"`` or ``"lstd-q"``
         on the nominal scheme without exploration or ``clip_step``. Results agree with the
         Python path to rounding (the run is chaotic, so long runs differ in detail, not in
         quality). Part of the configuration: a checkpoint resumes only with the backend it

@@ -60,8 +60,15 @@ __all__ = [
     "clip_by_norm",
     "project_box",
     "project_spd",
+    "ProjectionState",
     "skip_nonfinite",
     "regularised_cholesky",
+    "scale_by_schedule",
+    "inverse_time",
+    "InverseTime",
+    "rms_normalised",
+    "RmsState",
+    "normalised_step",
 ]
 
 Array = NDArray[np.float64]
@@ -127,6 +134,19 @@ class SkipState(NamedTuple):
     """Number of updates :func:`skip_nonfinite` discarded."""
 
     skipped: int
+
+
+class ProjectionState(NamedTuple):
+    """Number of steps :func:`project_spd` had to project."""
+
+    projections: int
+
+
+class RmsState(NamedTuple):
+    """State of :func:`rms_normalised`: samples seen and the running sum of ``∇Q²``."""
+
+    count: int
+    sum_sq: Array
 
 
 def _lr(learning_rate: float | Schedule, count: int) -> float:
@@ -415,10 +435,12 @@ def project_spd(
 ) -> GradientTransformation:
     """Keep designated symmetric θ fields positive definite by eigenvalue projection.
 
-    After the step, every learnable field of ``fields`` (a square block of the flat θ) is
-    symmetrised and its eigenvalues are raised to at least ``min_eigenvalue`` (the nearest
-    matrix in Frobenius norm with that spectrum bound); the step is changed accordingly.
-    The paper checks ``H_l, H_Vf ≻ 0`` at every step of its evaporation example.
+    After the step, every learnable field of ``fields`` (a square block of the flat θ) whose
+    symmetric part has an eigenvalue below ``min_eigenvalue`` is replaced by the nearest
+    matrix in Frobenius norm with that spectrum bound, and the step is changed accordingly; a
+    step that keeps every block positive definite passes unchanged. The state counts the
+    projected steps (:class:`ProjectionState`). The paper checks ``H_l, H_Vf ≻ 0`` at every
+    step of its evaporation example.
 
     Parameters
     ----------
@@ -443,7 +465,7 @@ def project_spd(
     def init(params):
         if np.asarray(params).shape != (n_total,):
             raise DimensionError(f"params must have shape ({n_total},) to match theta")
-        return EmptyState()
+        return ProjectionState(0)
 
     def update(updates, state, params=None, hessian=None):
         del hessian
@@ -452,17 +474,21 @@ def project_spd(
         if not blocks:
             return updates, state
         new = params + updates
+        projected = False
         for start, m in blocks:
             M = new[start : start + m * m].reshape(m, m)
             M = 0.5 * (M + M.T)
             lam, V = np.linalg.eigh(M)
             if lam.min() < min_eigenvalue:
                 M = (V * np.maximum(lam, min_eigenvalue)) @ V.T
-                M = 0.5 * (M + M.T)
-            new[start : start + m * m] = M.ravel()
-        return new - params, state
+                new[start : start + m * m] = (0.5 * (M + M.T)).ravel()
+                projected = True
+        if not projected:
+            return updates, state
+        count = getattr(state, "projections", 0)
+        return new - params, ProjectionState(count + 1)
 
-    return GradientTransformation(init, update)
+    return GradientTransformation(init, update, {"name": "project_spd"})
 
 
 def skip_nonfinite() -> GradientTransformation:
@@ -479,3 +505,145 @@ def skip_nonfinite() -> GradientTransformation:
         return np.zeros_like(updates), SkipState(state.skipped + 1)
 
     return GradientTransformation(init, update, {"name": "skip_nonfinite"})
+
+
+# ---------------------------------------------------------------------- schedules
+
+
+class InverseTime(NamedTuple):
+    """The Robbins–Monro schedule ``count -> scale / (1 + count/κ)`` (a callable).
+
+    ``Σ_k 1/(1 + k/κ)`` diverges and ``Σ_k 1/(1 + k/κ)²`` converges, the conditions of a
+    stochastic-approximation step size; κ is the length of the initial phase at full step.
+    """
+
+    kappa: float
+    scale: float = 1.0
+
+    def __call__(self, count: int) -> float:
+        """Return the factor at update ``count`` (0-based)."""
+        return self.scale / (1.0 + count / self.kappa)
+
+
+def inverse_time(kappa: float, scale: float = 1.0) -> InverseTime:
+    """Return the schedule ``count -> scale / (1 + count/κ)`` (see :class:`InverseTime`).
+
+    Examples
+    --------
+    >>> inverse_time(1000.0)(3000)
+    0.25
+    """
+    if not (np.isfinite(kappa) and kappa > 0):
+        raise ParameterError(f"kappa must be finite and > 0; got {kappa!r}")
+    if not (np.isfinite(scale) and scale > 0):
+        raise ParameterError(f"scale must be finite and > 0; got {scale!r}")
+    return InverseTime(float(kappa), float(scale))
+
+
+def scale_by_schedule(schedule: Schedule) -> GradientTransformation:
+    """Multiply the step by ``schedule(count)``, ``count`` the updates taken before.
+
+    Chained after a rule it turns a constant step into a schedule, e.g.
+    ``chain(sgd(α), scale_by_schedule(inverse_time(1e4)))`` steps ``α/(1 + k/10⁴)``.
+    """
+    if not callable(schedule):
+        raise ParameterError(f"schedule must be callable (count -> factor); got {schedule!r}")
+
+    def init(params):
+        del params
+        return ScaleState(0)
+
+    def update(updates, state, params=None, hessian=None):
+        del params, hessian
+        return updates * float(schedule(state.count)), ScaleState(state.count + 1)
+
+    return GradientTransformation(init, update, {"name": "scale_by_schedule",
+                                                 "schedule": schedule})
+
+
+# ---------------------------------------------------------------------- scaled rules
+
+
+def rms_normalised(learning_rate: float | Schedule, scales: ArrayLike,
+                   td_scale: float = 1.0) -> GradientTransformation:
+    r"""Step by a fixed relative size per entry: ``Δθ_i = α (τ/τ_s) (g_i / rms_i) s_i``.
+
+    For the TD loss: ``updates = −τ g`` (:func:`td_gradient`, ``g = ∇θQ``) and the TD Hessian
+    ``H = ∇Q∇Qᵀ`` (``second_order=True``), whose diagonal ``g_i²`` gives the running
+    root-mean-square ``rms_i = √(mean g_i²)`` (a diagonal Gauss–Newton preconditioner, like
+    RMSprop's). ``s_i`` is the magnitude of entry ``i``, ``τ_s`` a fixed cost scale, so a
+    step moves an entry by at most about ``α |τ|/τ_s`` of its own size. The evaporator's
+    batch Q-learning (:mod:`lqmpc.experiments.evaporator`) uses it with the paper's
+    ``α = 10⁻⁴``.
+
+    Parameters
+    ----------
+    learning_rate : float or callable
+        ``α`` or a schedule ``count -> α``.
+    scales : array_like
+        ``s_i`` (positive), one per learnable entry.
+    td_scale : float
+        ``τ_s > 0``.
+    """
+    _check_lr(learning_rate)
+    sc = np.asarray(scales, dtype=float)
+    if sc.ndim != 1 or not np.all(np.isfinite(sc)) or np.any(sc <= 0):
+        raise ParameterError("scales must be a vector of positive finite numbers")
+    if not (np.isfinite(td_scale) and td_scale > 0):
+        raise ParameterError(f"td_scale must be finite and > 0; got {td_scale!r}")
+
+    def init(params):
+        if np.asarray(params).shape != sc.shape:
+            raise DimensionError(f"params must have shape {sc.shape} to match scales")
+        return RmsState(0, np.zeros_like(sc))
+
+    def update(updates, state, params=None, hessian=None):
+        del params
+        if hessian is None:
+            raise ParameterError("rms_normalised needs the TD Hessian: use second_order=True")
+        H = np.asarray(hessian, dtype=float)
+        sq = state.sum_sq + (np.diag(H) if H.ndim == 2 else H)
+        count = state.count + 1
+        rms = np.sqrt(sq / count)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            direction = np.where(rms > 0, -np.asarray(updates) / rms, 0.0)
+        lr = _lr(learning_rate, state.count)
+        return lr * direction * sc / td_scale, RmsState(count, sq)
+
+    return GradientTransformation(init, update, {"name": "rms_normalised"})
+
+
+def normalised_step(learning_rate: float | Schedule, scales: ArrayLike
+                    ) -> GradientTransformation:
+    r"""Step by a fixed length in normalised coordinates: ``Δθ = −α (ĝ/‖ĝ‖) ∘ s``, ``ĝ = g ∘ s``.
+
+    ``η = θ / s`` moves by exactly ``α`` (Euclidean) along ``−∂J/∂η``: the step of the
+    evaporator's batch deterministic policy gradient. A zero or non-finite gradient gives a
+    zero step.
+
+    Parameters
+    ----------
+    learning_rate : float or callable
+        ``α`` or a schedule.
+    scales : array_like
+        ``s_i > 0``.
+    """
+    _check_lr(learning_rate)
+    sc = np.asarray(scales, dtype=float)
+    if sc.ndim != 1 or not np.all(np.isfinite(sc)) or np.any(sc <= 0):
+        raise ParameterError("scales must be a vector of positive finite numbers")
+
+    def init(params):
+        del params
+        return ScaleState(0)
+
+    def update(updates, state, params=None, hessian=None):
+        del params, hessian
+        g_eta = np.asarray(updates, dtype=float) * sc
+        norm = float(np.linalg.norm(g_eta))
+        if not (np.isfinite(norm) and norm > 0):
+            return np.zeros_like(g_eta), ScaleState(state.count + 1)
+        alpha = _lr(learning_rate, state.count)
+        return -(alpha * (g_eta / norm) * sc), ScaleState(state.count + 1)
+
+    return GradientTransformation(init, update, {"name": "normalised_step"})

@@ -21,21 +21,22 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from ..envs import LinearSystemEnv, paper_noise
+from ..envs import LinearSystemEnv
 from ..exceptions import MissingDependencyError, ParameterError
 from ..kernels import fused as _fk
-from ..mpc import THETA_FIELDS, CondensedBuilder, LinearMPC, MPCSolution, theta_shapes
+from ..mpc import THETA_FIELDS, CondensedBuilder, LinearMPC, theta_shapes
 from ..mpc.theta import SYMMETRIC_FIELDS
 from . import rules as _rules
+from .history import StepRecord
 from .rules import NewtonState, ScaleState, SkipState
 
-if TYPE_CHECKING:  # pragma: no cover
-    from .agents import QLearning
+#: an agent of :class:`lqmpc.learning.QLearning` (not imported: it imports this module)
+QLearning = Any
 
 __all__ = ["BACKENDS", "check_compiled", "run_compiled", "FusedWarmStart"]
 
@@ -175,13 +176,10 @@ def check_compiled(agent: QLearning) -> None:
                            "the Newton rule needs the TD Hessian")
     env = agent.env
     cls = type(env)
-    if not isinstance(env, LinearSystemEnv) or any(
-            getattr(cls, m) is not getattr(LinearSystemEnv, m)
-            for m in ("step", "stage_cost", "constraint_violation", "_l_value", "_violation")):
-        raise _unsupported(f"env={cls.__name__}", "only an unwrapped LinearSystemEnv (e.g. "
-                           "PaperLinearSystem) with its own step")
-    if env._l is not None:
-        raise _unsupported("a callable stage_cost", "only the quadratic (Q, R) stage cost")
+    if not isinstance(env, LinearSystemEnv) or env.compiled_plant() is None:
+        why = ("only an unwrapped LinearSystemEnv (e.g. PaperLinearSystem) with its own step "
+               "and the quadratic (Q, R) stage cost")
+        raise _unsupported(f"env={cls.__name__}", why)
 
 
 class _Static(dict):
@@ -217,11 +215,9 @@ def _static(agent: QLearning) -> _Static:
                       kind, int(agent.allow_subgradient)], np.int64)
     fconf = np.array([agent.gamma, mpc.tol, lr, beta, averaging, growth,
                       agent.max_abs_theta])
-    c = np.ascontiguousarray
     return _Static(
         iconf=iconf, fconf=fconf,
-        env=(c(env._A), c(env._B), c(env._Q), c(env._R), c(env._lb), c(env._ub),
-             c(env._w), c(env._u_lb), c(env._u_ub)),
+        env=tuple(env.compiled_plant()),
         mpc=(b.gpow, b.disc_f, mpc.x_lb, mpc.x_ub, b.rows_x, b.row_state, b.row_stage,
              b.w_lin, b.w_quad, b.lb_template, b.ub_template, b.consts_template.copy(), mpc.u_lb,
              mpc.u_ub, mpc.w, mpc.w2),
@@ -229,23 +225,6 @@ def _static(agent: QLearning) -> _Static:
         key=(id(agent.rule), id(agent.env), id(mpc), th.learnable),
         chained=base_rule(agent.rule)[1],
     )
-
-
-def _draw_noise(env: LinearSystemEnv, k: int) -> Array:
-    """Draw the next ``k`` noise vectors from the plant's generator, as ``step`` does."""
-    if env._noise is None:
-        return np.zeros((k, env.nx))
-    rng = env.np_random
-    if env._noise is paper_noise:  # one uniform(-0.1, 0) per step: one block draw
-        out = np.zeros((k, 2))
-        out[:, 0] = rng.uniform(-0.1, 0.0, size=k)
-        return out
-    out = np.empty((k, env.nx))
-    for i in range(k):
-        out[i] = env._noise(rng)
-    if not np.isfinite(out).all():
-        raise ParameterError("noise(rng) returned a non-finite value")
-    return out
 
 
 def _base_state(agent: QLearning) -> Any:
@@ -270,7 +249,7 @@ def _rule_arrays(agent: QLearning, nl: int) -> tuple[NDArray[np.int64], Array, A
 
 def _plan_array(agent: QLearning) -> Array:
     plan = agent._plan
-    if isinstance(plan, MPCSolution):
+    if plan is not None and not isinstance(plan, np.ndarray):
         plan = plan.u
     if plan is None:
         return np.zeros(agent.mpc.horizon * agent.mpc.nu)
@@ -294,8 +273,6 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
     ``callback(agent, record)`` is called once per step after each compiled block (with the
     agent at the block's end).
     """
-    from .agents import StepRecord
-
     check_compiled(agent)
     st = getattr(agent, "_fused_static", None)
     key = (id(agent.rule), id(agent.env), id(agent.mpc), agent.theta.learnable)
@@ -312,11 +289,11 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
     while done < steps:
         k = min(steps - done, _BLOCK)
         if env.max_episode_steps is not None:  # the truncating step is the Python path's
-            k = min(k, env.max_episode_steps - env._steps - 1)
+            k = min(k, env.max_episode_steps - env.elapsed_steps - 1)
         n = 0
         if k > 0:
             rng_state = env.np_random.bit_generator.state
-            noise = _draw_noise(env, k)
+            noise = env.draw_noise(k)
             s = np.array(agent._s, dtype=float)
             act = np.array(agent._action, dtype=float)
             vec = agent._vec.copy()
@@ -339,7 +316,7 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
             n = int(n)
             if n < k:  # the noise of the untaken steps goes back to the generator
                 env.np_random.bit_generator.state = rng_state
-                _draw_noise(env, n)
+                env.draw_noise(n)
             if n:
                 agent._s = s
                 agent._action = act
@@ -367,8 +344,7 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
                 fs["v_iterations"] += int(counts[5])
                 fs["condensings"] += int(counts[6])
                 fs["kernel_s"] += t_kernel
-                env._x = s.copy()
-                env._steps += n
+                env.advance(s, n)
                 extend = getattr(history, "extend", None)  # History, ChunkedHistory
                 if callable(extend):  # one block copy
                     extend(out_s[:n], out_a[:n], out_L[:n], out_td[:n], out_flags[:n],

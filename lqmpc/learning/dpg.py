@@ -1,0 +1,450 @@
+r"""Deterministic policy gradient actor–critic on an MPC scheme (``eq:PiGrad``).
+
+The actor is the scheme's policy ``πθ``; its sensitivity ``J = ∇θπθ(s)`` (shape
+``(n_θ, nu)``, ``eq:dpolicy_dtheta``) comes from the scheme's
+:meth:`~lqmpc.core.scheme.Scheme.policy_sensitivity`. The critic estimates ``∇aQ(s, πθ(s))``;
+the actor steps along ``−∇θJ ≈ −E[J ∇aQ_w]`` (``L`` is a *cost*; the paper's "+" is the
+reward convention of Silver et al.). Two critics:
+
+* :class:`CompatibleCritic` — the online TD actor–critic after ``eq:PiGrad``: compatible
+  features ``ψ = J (a − πθ(s))``, ``Q_w(s, a) = ψᵀw + vᵀφ(s)``, TD(0) steps on ``w, v`` every
+  step, and the actor step ``J Jᵀ w``.
+* :class:`LSTDCritic` — the batch form (the remedy the paper's last paragraph suggests for
+  its evaporator): ``Q_w(s, a) = vᵀφ(s) + (a − πθ(s))ᵀ W φ₁(s)`` fitted by LSTD(0) on a batch
+  of samples, an advantage linear in the action so that ``∇aQ_w(s) = W φ₁(s)``; the actor
+  takes one step per batch along the batch mean of ``J_k W φ₁(s_k)``.
+
+When the actor steps is the agent's :class:`~lqmpc.learning.update.UpdateStrategy` (every step
+after ``actor_delay`` for the compatible critic; every batch for the LSTD critic). The next
+action is planned with the θ in force after the step's update.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from numpy.typing import NDArray
+
+from ..core.params import ParamSet
+from ..core.scheme import Scheme, is_usable
+from ..exceptions import DifferentiationError, DivergenceError, ParameterError
+from . import rules as _rules
+from .base import Agent
+from .exploration import Exploration, gaussian
+from .history import FLAG_FAILED_SOLVE, FLAG_SKIPPED, FLAG_UPDATED, Counters, StepRecord
+from .update import UpdateStrategy, as_strategy
+
+__all__ = [
+    "DPGActorCritic",
+    "CompatibleCritic",
+    "LSTDCritic",
+    "quadratic_features",
+    "affine_features",
+    "fit_lstd_critic",
+]
+
+Array = NDArray[np.float64]
+Features = Callable[[Array], Array]
+
+
+def quadratic_features(s: Array) -> Array:
+    """``φ(s) = [1, s, s_i s_j (i ≤ j)]``: features of the critic's baseline ``V_v(s) = vᵀφ(s)``."""
+    s = np.asarray(s, dtype=float)
+    iu = np.triu_indices(s.size)
+    return np.concatenate([[1.0], s, np.outer(s, s)[iu]])
+
+
+def affine_features(s: Array) -> Array:
+    """``φ₁(s) = [1, s]``: the advantage features of :class:`LSTDCritic` by default."""
+    return np.concatenate([[1.0], np.asarray(s, dtype=float)])
+
+
+def fit_lstd_critic(phi: Array, phi_next: Array, psi: Array, cost: Array, gamma: float,
+                    ridge: float = 1e-9) -> tuple[Array, Array]:
+    """LSTD(0) fit of ``Q_w(s, a) = vᵀφ(s) + wᵀψ(s, a)`` with ``Q_w(s', π(s')) = vᵀφ(s')``.
+
+    Solves ``Σ ξ_k (ξ_k − γ ξ'_k)ᵀ [v; w] = Σ ξ_k L_k`` with ``ξ = [φ(s); ψ]`` and
+    ``ξ' = [φ(s'); 0]`` (``φ(s') = 0`` after a terminal step), plus a ridge of ``ridge``
+    times the mean diagonal.
+
+    Parameters
+    ----------
+    phi, phi_next : ndarray, shape (m, p)
+        Baseline features of ``s_k`` and ``s_{k+1}``.
+    psi : ndarray, shape (m, q)
+        Advantage features ``ψ(s_k, a_k)``.
+    cost : ndarray, shape (m,)
+        Stage costs ``L(s_k, a_k)``.
+    gamma : float
+        Discount.
+    ridge : float
+        Relative Tikhonov term.
+
+    Returns
+    -------
+    v, w : ndarray
+        Baseline and advantage weights.
+    """
+    xi = np.hstack([phi, psi])
+    nxt = np.hstack([phi_next, np.zeros_like(psi)])
+    A = xi.T @ (xi - gamma * nxt)
+    A = A + ridge * float(np.abs(np.diag(A)).mean()) * np.eye(A.shape[0])
+    sol = np.linalg.solve(A, xi.T @ cost)
+    return sol[: phi.shape[1]], sol[phi.shape[1]:]
+
+
+class CompatibleCritic:
+    """Online compatible critic ``Q_w(s, a) = (a − πθ(s))ᵀJᵀw + vᵀφ(s)`` (TD(0) steps).
+
+    Parameters
+    ----------
+    learning_rate : float
+        ``α_w``.
+    baseline_learning_rate : float, optional
+        ``α_v`` (default ``α_w``).
+    features : callable
+        ``φ(s)``; default :func:`quadratic_features`.
+    """
+
+    batch = False
+
+    def __init__(self, learning_rate: float = 1e-2, baseline_learning_rate: float | None = None,
+                 features: Features = quadratic_features) -> None:
+        for name, lr in (("critic_learning_rate", learning_rate),
+                         ("baseline_learning_rate", baseline_learning_rate)):
+            if lr is not None and not (np.isfinite(lr) and lr > 0):
+                raise ParameterError(f"{name} must be positive; got {lr!r}")
+        self.alpha_w = float(learning_rate)
+        self.alpha_v = float(learning_rate if baseline_learning_rate is None
+                             else baseline_learning_rate)
+        self.features = features
+        self.w = np.zeros(0)
+        self.v = np.zeros(0)
+        self._ready = False
+
+    def reset(self, n_theta: int, nx: int, nu: int) -> None:
+        """Zero the weights for ``n_theta`` learnable entries and ``nx`` states."""
+        del nu
+        self.w = np.zeros(n_theta)
+        self.v = np.zeros(np.asarray(self.features(np.zeros(nx))).size)
+        self._ready = False
+
+    def observe(self, s: Array, a: Array, pi: Array | None, J: Array | None, L: float,
+                s_next: Array, terminal: bool, gamma: float) -> float:
+        """TD error of the step and the critic's TD(0) update (NaN: nothing to learn from)."""
+        self._ready = False
+        if J is None or pi is None:
+            return float("nan")
+        psi = J @ (a - pi)
+        phi = np.asarray(self.features(s), dtype=float)
+        phi_next = np.asarray(self.features(s_next), dtype=float)
+        target = 0.0 if terminal else gamma * (self.v @ phi_next)
+        tau = L + target - (psi @ self.w + self.v @ phi)
+        if np.isfinite(tau):
+            self.w = self.w + self.alpha_w * tau * psi
+            self.v = self.v + self.alpha_v * tau * phi
+            self._ready = True
+        if not (np.all(np.isfinite(self.w)) and np.all(np.isfinite(self.v))):
+            raise DivergenceError("the critic diverged (non-finite weights)")
+        return float(tau)
+
+    def actor_gradient(self, J: Array | None) -> Array | None:
+        """``J Jᵀ w = ∇θπθ ∇aQ_w`` at the last observed step (None if it had no TD error)."""
+        if not self._ready or J is None:
+            return None
+        return J @ (J.T @ self.w)
+
+    def state(self) -> dict[str, Any]:
+        """Return the critic's weights (for checkpoints)."""
+        return {"w": self.w.copy(), "v": self.v.copy(), "ready": self._ready}
+
+    def load(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state`."""
+        self.w = np.array(state["w"])
+        self.v = np.array(state["v"])
+        self._ready = bool(state.get("ready", False))
+
+
+class LSTDCritic:
+    r"""Batch LSTD critic with an advantage linear in the action.
+
+    ``Q_w(s, a) = vᵀφ(s) + (a − πθ(s))ᵀ W φ₁(s)``, i.e. ``ψ = (a − πθ(s)) ⊗ φ₁(s)``, fitted by
+    :func:`fit_lstd_critic` on the samples since the last actor step; ``∇aQ_w(s) = W φ₁(s)``
+    is affine in ``φ₁``. The TD error of a step is that of the critic fitted on the previous
+    batch (NaN during the first).
+
+    Parameters
+    ----------
+    features : callable
+        ``φ(s)`` of the baseline; default :func:`quadratic_features`.
+    advantage_features : callable, optional
+        ``φ₁(s)``; default :func:`affine_features`.
+    ridge : float
+        Relative ridge of the fit.
+    """
+
+    batch = True
+
+    def __init__(self, features: Features = quadratic_features,
+                 advantage_features: Features | None = None, *, ridge: float = 1e-9) -> None:
+        if not (np.isfinite(ridge) and ridge >= 0):
+            raise ParameterError(f"ridge must be finite and ≥ 0; got {ridge!r}")
+        self.features = features
+        self.advantage_features = affine_features if advantage_features is None \
+            else advantage_features
+        self.ridge = float(ridge)
+        self.v: Array | None = None
+        self.w: Array | None = None
+        self._rows: list[tuple] = []
+        self._nu = 0
+        self._gamma = 1.0
+
+    def reset(self, n_theta: int, nx: int, nu: int) -> None:
+        """Forget the fit and the batch."""
+        del n_theta, nx
+        self.v = self.w = None
+        self._rows = []
+        self._nu = nu
+
+    def observe(self, s: Array, a: Array, pi: Array | None, J: Array | None, L: float,
+                s_next: Array, terminal: bool, gamma: float) -> float:
+        """Store the step (when ``πθ(s)`` is known) and return the last fit's TD error."""
+        self._gamma = gamma
+        if pi is None:
+            return float("nan")
+        phi = np.asarray(self.features(s), dtype=float)
+        phi_next = (np.zeros_like(phi) if terminal
+                    else np.asarray(self.features(s_next), dtype=float))
+        phi1 = np.asarray(self.advantage_features(s), dtype=float)
+        psi = np.kron(a - pi, phi1)
+        tau = float("nan")
+        if self.v is not None:
+            tau = float(L + gamma * self.v @ phi_next - self.v @ phi - self.w @ psi)
+        ok = J is not None and bool(np.all(np.isfinite(J)))
+        self._rows.append((phi, phi_next, psi, float(L), J if ok else None, phi1))
+        return tau
+
+    def actor_gradient(self, J: Array | None) -> Array | None:
+        """Fit on the batch, return the batch mean of ``J_k W φ₁(s_k)`` and start a new batch.
+
+        ``J`` (the last step's) is not used: every sample carries its own. None when the
+        batch is empty or no sample has a sensitivity.
+        """
+        del J
+        rows, self._rows = self._rows, []
+        if not rows:
+            return None
+        phi, phi_next, psi, cost, Js, phi1 = zip(*rows, strict=True)
+        v, w = fit_lstd_critic(np.array(phi), np.array(phi_next), np.array(psi),
+                               np.array(cost), self._gamma, self.ridge)
+        self.v, self.w = v, w
+        ok = [i for i, Jk in enumerate(Js) if Jk is not None]
+        if not ok:
+            return None
+        W = w.reshape(self._nu, -1)  # ψ = e ⊗ φ₁, so ∇_a Q_w(s) = W φ₁(s)
+        dq = np.array(phi1)[ok] @ W.T  # (m_ok, nu)
+        G = np.array([Js[i] for i in ok])
+        return np.einsum("kij,kj->i", G, dq) / len(ok)
+
+    def state(self) -> dict[str, Any]:
+        """Return the fit and the pending batch (for checkpoints)."""
+        return {"v": None if self.v is None else self.v.copy(),
+                "w": None if self.w is None else self.w.copy(), "rows": list(self._rows),
+                "nu": self._nu, "gamma": self._gamma}
+
+    def load(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state`."""
+        self.v = None if state["v"] is None else np.array(state["v"])
+        self.w = None if state["w"] is None else np.array(state["w"])
+        self._rows = list(state["rows"])
+        self._nu = int(state["nu"])
+        self._gamma = float(state.get("gamma", 1.0))
+
+
+class DPGActorCritic(Agent):
+    r"""Deterministic policy gradient actor–critic (``eq:PiGrad``; see the module docstring).
+
+    Each step: the plant applies ``a_k = πθ(s_k) + e_k``; the critic observes
+    ``(s_k, a_k, πθ(s_k), J_k, L_k, s_{k+1})``; when the update strategy says so the actor
+    steps, ``θ ← θ + rule(g)`` with ``g`` the critic's estimate of ``∇θ J(πθ)`` (``sgd``:
+    ``θ ← θ − α g``); then ``Vθ(s_{k+1})`` and ``J_{k+1}`` are solved with the θ now in force
+    and the next action is planned.
+
+    Parameters
+    ----------
+    env, mpc, theta
+        As for :class:`~lqmpc.learning.QLearning` (any :class:`~lqmpc.core.scheme.Scheme`).
+    rule : GradientTransformation
+        Actor rule, fed the critic's ``g``.
+    critic : CompatibleCritic or LSTDCritic, optional
+        Default: ``CompatibleCritic(critic_learning_rate, baseline_learning_rate, features)``.
+    critic_learning_rate, baseline_learning_rate, features
+        Options of the default compatible critic (``α_w``, ``α_v``, ``φ``).
+    update_strategy : UpdateStrategy or int, optional
+        When the actor steps. Default ``UpdateStrategy(1, skip_first=actor_delay)`` for the
+        compatible critic; an LSTD critic needs the batch length (e.g. ``UpdateStrategy(2000)``
+        or ``2000``).
+    exploration : Exploration, optional
+        Default :func:`~.exploration.gaussian` with σ = 0.1 (the critic needs ``a ≠ πθ(s)``).
+    actor_delay : int
+        Steps before the first actor update (with the default strategy).
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        mpc: Scheme,
+        theta: ParamSet,
+        rule: _rules.GradientTransformation,
+        *,
+        critic: CompatibleCritic | LSTDCritic | None = None,
+        critic_learning_rate: float = 1e-2,
+        baseline_learning_rate: float | None = None,
+        features: Features = quadratic_features,
+        update_strategy: UpdateStrategy | int | None = None,
+        gamma: float | None = None,
+        exploration: Exploration | None = None,
+        actor_delay: int = 0,
+        allow_subgradient: bool = True,
+        max_abs_theta: float = 1e6,
+    ) -> None:
+        super().__init__(
+            env, mpc, theta, gamma=gamma,
+            exploration=gaussian(0.1) if exploration is None else exploration,
+            allow_subgradient=allow_subgradient, max_abs_theta=max_abs_theta,
+        )
+        if critic is None:
+            critic = CompatibleCritic(critic_learning_rate, baseline_learning_rate, features)
+        if not isinstance(critic, (CompatibleCritic, LSTDCritic)):
+            raise ParameterError(
+                f"critic must be a CompatibleCritic or an LSTDCritic; got {type(critic).__name__}")
+        if isinstance(actor_delay, bool) or int(actor_delay) != actor_delay or actor_delay < 0:
+            raise ParameterError(f"actor_delay must be an integer ≥ 0; got {actor_delay!r}")
+        if update_strategy is None:
+            if critic.batch:
+                raise ParameterError(
+                    "an LSTDCritic learns from batches: give update_strategy=N (the batch "
+                    "length), e.g. UpdateStrategy(2000)")
+            update_strategy = UpdateStrategy(1, skip_first=int(actor_delay))
+        if not isinstance(rule, _rules.GradientTransformation):
+            raise ParameterError(
+                f"rule must be an lqmpc.learning.rules.GradientTransformation; got "
+                f"{type(rule).__name__}")
+        self.rule = rule
+        self.critic = critic
+        self.update_strategy = as_strategy(update_strategy, "update_strategy")
+        self.actor_delay = int(actor_delay)
+        self._rule_state: Any = None
+        self._episodes = 0
+        critic.reset(theta.n_learnable, mpc.nx, mpc.nu)
+        self._pi: Array | None = None
+        self._J: Array | None = None
+
+    @property
+    def w(self) -> Array | None:
+        """The critic's advantage weights."""
+        return self.critic.w
+
+    @property
+    def v(self) -> Array | None:
+        """The critic's baseline weights."""
+        return self.critic.v
+
+    def _policy(self, s: Array) -> tuple[Any, Array | None]:
+        sol = self._solve("mpc", s, None, self._theta)
+        if not is_usable(sol):
+            self._count(failed_solves=1)
+            return sol, None
+        try:
+            J = self.mpc.policy_sensitivity(
+                s, self._theta, solution=sol, allow_subgradient=self.allow_subgradient
+            )
+        except DifferentiationError:
+            self._count(sensitivity_failures=1)
+            return sol, None
+        return sol, J
+
+    def _start(self, s: Array) -> None:
+        sol, self._J = self._policy(s)
+        self._pi = sol.u0.copy() if is_usable(sol) else None
+        self._action, _ = self._plan_action(sol)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> Array:
+        """Reset plant, critic, rule and exploration; plan ``a_0``."""
+        s = self._env_reset(seed, options)
+        self._s = s
+        ss = np.random.SeedSequence(seed)
+        self._explore_state = self.exploration.init(ss.spawn(1)[0])
+        self._rule_state = self.rule.init(self._vec)
+        self.counters = Counters()
+        self._episodes = 0
+        self.critic.reset(self._theta.n_learnable, self.mpc.nx, self.mpc.nu)
+        self._plan = None
+        self._last_solves = {}
+        self._start(s)
+        return s
+
+    def step(self) -> StepRecord:
+        """One plant step, the critic's observation, the actor's step when due, the next plan."""
+        if self._action is None:
+            raise ParameterError("call reset(seed=...) before step()")
+        s = self._s
+        s_next, a, L, terminated, truncated = self._env_step(self._action)
+        self._s = s_next
+        flags = 0
+        try:
+            tau = self.critic.observe(s, a, self._pi, self._J, L, s_next, terminated,
+                                      self.gamma)
+        except DivergenceError as exc:
+            raise DivergenceError(f"step {self.counters.steps}: {exc}") from exc
+        counts = self._counts
+        ended = terminated or truncated
+        episodes = self._episodes + int(ended)
+        if self.update_strategy.due(steps=counts["steps"] + 1, episode_ended=ended,
+                                    episodes=episodes):
+            grad = self.critic.actor_gradient(self._J)
+            if grad is not None and np.all(np.isfinite(grad)):
+                step, rule_state = self.rule.update(grad, self._rule_state, self._vec)
+                new_vec = _rules.apply_updates(self._vec, step)
+                new_theta = self._check_new_theta(new_vec)
+                self._vec, self._theta, self._rule_state = new_vec, new_theta, rule_state
+                flags |= FLAG_UPDATED
+                counts["updates"] += 1
+                if self.critic.batch:
+                    counts["replacements"] += 1
+        if not flags & FLAG_UPDATED:
+            flags |= FLAG_SKIPPED
+            counts["skipped_updates"] += 1
+        counts["steps"] += 1
+        self._episodes = episodes
+        failed = counts["failed_solves"]
+        sol, self._J = self._policy(s_next)
+        if counts["failed_solves"] > failed:
+            flags |= FLAG_FAILED_SOLVE
+        self._pi = sol.u0.copy() if is_usable(sol) else None
+        self._action, aflags = self._plan_action(sol)
+        flags |= aflags
+        if ended:
+            self._s = self._env_reset()
+            self._start(self._s)
+        return StepRecord(s, a, L, tau, flags)
+
+    def _extra_state(self) -> dict[str, Any]:
+        return {
+            "rule_state": self._rule_state, "critic": self.critic.state(),
+            "pi": None if self._pi is None else self._pi.copy(),
+            "J": None if self._J is None else self._J.copy(), "episodes": self._episodes,
+        }
+
+    def _load_extra_state(self, extra: dict[str, Any]) -> None:
+        self._rule_state = extra["rule_state"]
+        if "critic" in extra:
+            self.critic.load(extra["critic"])
+        else:  # a checkpoint of the online agent before the critic objects
+            self.critic.load({"w": extra["w"], "v": extra["v"], "ready": False})
+        self._pi = None if extra["pi"] is None else np.array(extra["pi"])
+        self._J = None if extra["J"] is None else np.array(extra["J"])
+        self._episodes = int(extra.get("episodes", 0))
