@@ -8,7 +8,7 @@ from gymnasium.error import ResetNeeded
 from gymnasium.utils.env_checker import check_env
 from scipy.integrate import solve_ivp
 
-from lqmpc import OptionError, ParameterError, evaporator
+from lqmpc import OptionError, ParameterError
 from lqmpc.evaporator import (
     DISTURBANCE_STD,
     NOMINAL_DISTURBANCE,
@@ -22,6 +22,7 @@ from lqmpc.evaporator import (
     EvaporatorParameters,
     optimal_steady_state,
 )
+from lqmpc.kernels import evaporator as KE
 
 MODEL = Evaporator()
 RNG = np.random.default_rng(1234)
@@ -283,26 +284,29 @@ def test_env_errors():
     assert trunc
 
 
-@pytest.mark.skipif(not evaporator.HAVE_NUMBA, reason="numba not importable; numpy path in use")
+@pytest.mark.skipif(not KE.HAVE_NUMBA, reason="numba not importable; numpy path in use")
 def test_compiled_model_kernels_agree_with_numpy_twins():
     """The compiled RK4 map, Jacobians and complex-step Hessian equal the numpy twins to
     rounding, for one disturbance and for a disturbance per row, and for any batch shape."""
     lam = RNG.normal(size=(X_PTS.shape[0], 2)) * [600.0, 300.0]
     d_rows = NOMINAL_DISTURBANCE + RNG.normal(size=(X_PTS.shape[0], 4)) * DISTURBANCE_STD
+    p, h, ns = MODEL.pvec, MODEL.rk4_step, MODEL.substeps
     for d in (None, d_rows):
-        dd = MODEL._d(d)
+        dd = MODEL.disturbance if d is None else d
         np.testing.assert_allclose(MODEL.step(X_PTS, U_PTS, d),
-                                   MODEL._step_numpy(X_PTS, U_PTS, dd), rtol=1e-14, atol=1e-12)
-        for p, q in zip(MODEL.linearize(X_PTS, U_PTS, d),
-                        MODEL._linearize_numpy(X_PTS, U_PTS, dd), strict=True):
-            np.testing.assert_allclose(p, q, rtol=1e-13, atol=1e-14)
-        for p, q in zip(MODEL.linearize_hessian(X_PTS, U_PTS, lam, d),
-                        MODEL._linearize_hessian_numpy(X_PTS, U_PTS, lam, d), strict=True):
-            np.testing.assert_allclose(p, q, rtol=1e-12, atol=1e-12 * np.abs(q).max())
+                                   KE.step_numpy(p, h, ns, X_PTS, U_PTS, dd), rtol=1e-14,
+                                   atol=1e-12)
+        for a, b in zip(MODEL.linearize(X_PTS, U_PTS, d),
+                        KE.linearize_numpy(p, h, ns, X_PTS, U_PTS, dd), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-14)
+        for a, b in zip(MODEL.linearize_hessian(X_PTS, U_PTS, lam, d),
+                        KE.linearize_hessian_numpy(p, h, ns, X_PTS, U_PTS, lam, dd),
+                        strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
     # broadcasting: one state against a (3, 4) batch of inputs
     u = U_PTS.reshape(3, 4, 2)
     F, A, B = MODEL.linearize(X_PTS[0], u)
     assert F.shape == (3, 4, 2) and A.shape == (3, 4, 2, 2)
-    F0, A0, _ = MODEL._linearize_numpy(X_PTS[0], u, MODEL._d(None))
+    F0, A0, _ = KE.linearize_numpy(p, h, ns, X_PTS[0], u, MODEL.disturbance)
     np.testing.assert_allclose(F, F0, rtol=1e-14)
     np.testing.assert_allclose(A, A0, rtol=1e-13, atol=1e-14)
