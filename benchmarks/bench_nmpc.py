@@ -27,7 +27,7 @@ Q solve and per learning step (the three solves) and, per strategy, how the SQP
 subproblems were solved (:attr:`lqmpc.nmpc.NonlinearMPC.qp_paths`: from the iterate's
 active set, from the loose OSQP solve's, by tight OSQP).
 It also times the two derivatives a learning step takes from the converged solutions:
-``∇θQ`` (:meth:`~lqmpc.nmpc.NonlinearMPC.gradient` of the Qθ solve, Q-learning) and ``∇θπθ``
+``∇θQ`` (:meth:`~lqmpc.nmpc.NonlinearMPC.grad_theta` of the Qθ solve, Q-learning) and ``∇θπθ``
 (:meth:`~lqmpc.nmpc.NonlinearMPC.policy_sensitivity` of the behaviour solve, the policy
 gradient), with the number of sensitivities that raised.
 Writes ``benchmarks/results/nmpc.json``. Timings are not asserted anywhere.
@@ -88,6 +88,8 @@ def run(setting: str, noise: float, steps: int, seed: int, w: float | None = Non
     if schemes is None:
         return None
     beh, mpc_q, mpc = schemes
+    # ∇θQ: grad_theta (``gradient`` in versions of lqmpc before the Scheme protocol)
+    grad_fn = getattr(mpc_q, "grad_theta", None) or mpc_q.gradient
     theta = parts["theta0"]
     env = EvaporatorEnv(model=parts["model"], noise_scale=noise, constraint_weight=cfg.w)
     s, _ = env.reset(seed=seed)
@@ -122,7 +124,7 @@ def run(setting: str, noise: float, steps: int, seed: int, w: float | None = Non
         fails["V"] += not v.success
         if q.success:
             t0 = time.perf_counter()
-            mpc_q.gradient(q, allow_subgradient=True)
+            grad_fn(q, allow_subgradient=True)
             rec["grad_s"].append(time.perf_counter() - t0)
         if vb.success:
             t0 = time.perf_counter()

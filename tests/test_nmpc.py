@@ -386,13 +386,13 @@ def test_gradient_matches_central_differences(tune, case):
     a = np.array([200.0, 230.0]) if case == "Q" else None
     sol = mpc.value(s, th) if a is None else mpc.action_value(s, a, th)
     assert sol.success and sol.n_weakly_active == 0
-    g = mpc.gradient(sol).flatten()
+    g = mpc.grad_theta(sol).flatten()
     fd = _fd_gradient(mpc, th, s, a, sol)
     # truncation O(h²) and value noise (~1e-10 relative) bound the FD error at ~1e-6 relative
     err = np.abs(fd - g) / np.maximum(1.0, np.abs(g))
     assert err.max() < 1e-5, dict(zip(th.labels(), err, strict=True))
     if case == "V-violating-x0":
-        assert mpc.gradient(sol).x_l[0] >= 1.0  # the stage-0 slack weight w = 1 counts
+        assert mpc.grad_theta(sol).x_l[0] >= 1.0  # the stage-0 slack weight w = 1 counts
 
 
 def test_policy_sensitivity_matches_central_differences(tune):
@@ -431,7 +431,7 @@ def test_q_at_policy_equals_v(mpc, tune):
     v = mpc.value(s, tune.theta)
     q = mpc.action_value(s, v.u0, tune.theta, guess=v)
     assert q.value == pytest.approx(v.value, rel=1e-12)
-    gv, gq = mpc.gradient(v).flatten(), mpc.gradient(q).flatten()
+    gv, gq = mpc.grad_theta(v).flatten(), mpc.grad_theta(q).flatten()
     np.testing.assert_allclose(gq, gv, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(q.zeta, 0.0, atol=1e-6 * np.abs(q.chi).max())
     for a in ([120.0, 390.0], [390.0, 120.0]):
@@ -463,7 +463,7 @@ def test_failure_is_reported_not_used(tune):
     assert not sol.success and sol.status == "max_iter"
     assert np.isnan(sol.value) and np.all(np.isnan(sol.u0))
     with pytest.raises(DifferentiationError, match="failed"):
-        short.gradient(sol)
+        short.grad_theta(sol)
     with pytest.raises(SolverError):
         short.policy(np.array([35.0, 70.0]), tune.theta)
     q = short.action_value([30.0, 50.0], [500.0, 200.0], tune.theta)
@@ -475,8 +475,8 @@ def test_weakly_active_bound_refuses_gradient(mpc, tune):
     sol = mpc.value(s, tune.theta)
     assert sol.success and sol.n_weakly_active >= 1
     with pytest.raises(DifferentiationError, match="weakly active"):
-        mpc.gradient(sol)
-    assert mpc.gradient(sol, allow_subgradient=True).x_l[0] >= 0.0
+        mpc.grad_theta(sol)
+    assert mpc.grad_theta(sol, allow_subgradient=True).x_l[0] >= 0.0
 
 
 def test_closed_loop_warm_start_and_gauss_newton(tune):
@@ -545,8 +545,8 @@ def test_active_set_qp_method_matches_osqp_in_closed_loop(tune):
         qa, qb = fast.action_value(s, act, tune.theta), ref.action_value(s, act, tune.theta)
         assert qa.success and qb.success
         np.testing.assert_allclose(qa.value, qb.value, rtol=1e-12, atol=1e-8)
-        np.testing.assert_allclose(fast.gradient(qa, allow_subgradient=True).flatten(),
-                                   ref.gradient(qb, allow_subgradient=True).flatten(),
+        np.testing.assert_allclose(fast.grad_theta(qa, allow_subgradient=True).flatten(),
+                                   ref.grad_theta(qb, allow_subgradient=True).flatten(),
                                    rtol=1e-6, atol=1e-6)
         s, *_ = env.step(a.u0)
 
@@ -594,7 +594,7 @@ def test_q_with_its_first_state_on_the_bound_is_solved_on_the_active_set_path(tu
     assert q.mu_lb[1, 0] == 0.0
     assert q.mu_sigma[1, 0] == pytest.approx(GAMMA * 1000.0, rel=1e-12)
     assert q.n_weakly_active >= 1  # x_1 on x_l with μ_lb = 0: Qθ has a kink in x_l here
-    g = mq.gradient(q, allow_subgradient=True).x_l[0]
+    g = mq.grad_theta(q, allow_subgradient=True).x_l[0]
     h = 1e-4
     lower = mq.action_value(s, v.u0, th.replace(x_l=th.x_l - [h, 0.0]), guess=q)
     upper = mq.action_value(s, v.u0, th.replace(x_l=th.x_l + [h, 0.0]), guess=q)
@@ -613,7 +613,7 @@ def test_determined_slack_rows_are_resolved_by_the_known_state(tune):
     s = tune.x_s + [0.3, 1.0]
     v = mpc.value(s, tune.theta)
     qp = mpc.qp
-    sr, lr_, ur = mpc._slack_rows
+    sr, lr_, ur = qp.slack_rows
     for shift, keep_sigma in ((-1.0, True), (1.0, False)):
         th = tune.theta.replace(x_l=tune.theta.x_l + [shift, 0.0])
         d = mpc._qp_data(s, th, v.x, v.u, v._y, v.u0)  # Qθ data: u_0 = a
@@ -663,7 +663,7 @@ def test_closed_loop_at_w1000_needs_no_osqp(tune, noise):
 
 
 def test_compiled_kernels_agree_with_numpy_twins(mpc, tune):
-    from lqmpc import nmpc as M
+    from lqmpc.kernels import nmpc as M
 
     if not M.HAVE_NUMBA:
         pytest.skip("numba not importable; numpy path in use")
@@ -678,27 +678,29 @@ def test_compiled_kernels_agree_with_numpy_twins(mpc, tune):
         y = sol._y + scale * rng.normal(size=sol._y.shape)
         z = qp.pack(X, U, sol.sigma)
         d = mpc._qp_data(sol.s, tune.theta, X, U, y, None)
-        r1, r2 = mpc._kkt(X, z, y, d), mpc._kkt_numpy(X, z, y, d)
+        args = mpc._kkt_inputs(X, z, y, d)
+        r1, r2 = M.kkt_residual_nb(*args), M.kkt_residual_numpy(*args)
         np.testing.assert_allclose(r1[:3], r2[:3], rtol=1e-12, atol=1e-300)
         assert r1[3] == r2[3]
         Az = mpc._matrices(d)[1] @ z
         lo, hi = d["lo"], d["hi"]
-        ida, idb = M._identify_nb(Az, y, lo, hi), M._identify_numpy(Az, y, lo, hi)
+        ida = M.identify_active_set_nb(Az, y, lo, hi)
+        idb = M.identify_active_set_numpy(Az, y, lo, hi)
         for p, q in zip(ida, idb, strict=True):
             np.testing.assert_array_equal(p, q)
         low_a, up_a, ymax = ida
         low_b, up_b = low_a.copy(), up_a.copy()
         yr = y * (rng.random(y.size) < 0.5)
-        ok_a = M._as_update_nb(Az, yr, lo, hi, low_a, up_a, ymax)
-        ok_b = M._as_update_numpy(Az, yr, lo, hi, low_b, up_b, ymax)
+        ok_a = M.active_set_update_nb(Az, yr, lo, hi, low_a, up_a, ymax)
+        ok_b = M.active_set_update_numpy(Az, yr, lo, hi, low_b, up_b, ymax)
         assert ok_a == ok_b
         np.testing.assert_array_equal(low_a, low_b)
         np.testing.assert_array_equal(up_a, up_b)
         keep = np.ones(qp.n + qp.m, dtype=bool)
         keep[qp.n:] = rng.random(qp.m) < 0.5
         vals = rng.normal(size=d["P"].size + d["Ax"].size)
-        args = (mpc._K_rows, mpc._K_cols, mpc._K_src, vals, keep)
-        for p, q in zip(M._kkt_select_nb(*args), M._kkt_select_numpy(*args), strict=True):
+        args = (qp.K_rows, qp.K_cols, qp.K_src, vals, keep)
+        for p, q in zip(M.kkt_select_nb(*args), M.kkt_select_numpy(*args), strict=True):
             np.testing.assert_array_equal(p, q)
 
 
@@ -710,7 +712,7 @@ def test_qp_method_validation():
 
 
 def test_inertia_from_the_ldl_factorisation_matches_the_eigenvalues():
-    from lqmpc.nmpc import _inertia
+    from lqmpc.nmpc.sensitivity import inertia as _inertia
 
     rng = np.random.default_rng(0)
     for _ in range(200):
@@ -736,7 +738,7 @@ def test_inertia_from_the_ldl_factorisation_matches_the_eigenvalues():
 
 def test_policy_sensitivity_rejects_an_inaccurate_kkt_solve(monkeypatch):
     """A wrong linear solve is reported as a DifferentiationError, never returned."""
-    import lqmpc.nmpc as nm
+    import lqmpc.nmpc.sensitivity as nm
     from lqmpc.exceptions import DifferentiationError
     from lqmpc.experiments.evaporator import EvaporatorConfig, build
 
@@ -758,3 +760,166 @@ def test_policy_sensitivity_rejects_an_inaccurate_kkt_solve(monkeypatch):
     monkeypatch.setattr(nm.spla, "splu", Perturbed)
     with pytest.raises(DifferentiationError, match="inaccurate"):
         mpc.policy_sensitivity(sol, allow_subgradient=True)
+
+
+# ---------------------------------------------------------------------- the Scheme protocol
+
+
+def _fields(sol):
+    return (sol.value, sol.u0, sol.x, sol.u, sol.sigma, sol.chi, sol.mu_lb, sol.mu_ub,
+            sol.nu_lb, sol.nu_ub, sol.zeta, sol.mu_sigma, sol._y, sol.iterations,
+            sol.qp_iterations, sol.kkt_residual, sol.n_weakly_active, sol.licq, sol.status)
+
+
+def _assert_bitwise(a, b):
+    for p, q in zip(_fields(a), _fields(b), strict=True):
+        p, q = np.asarray(p), np.asarray(q)
+        assert p.shape == q.shape and p.tobytes() == q.tobytes()
+
+
+def test_one_scheme_for_both_kinds_equals_one_scheme_per_kind(tune):
+    """Vθ and Qθ keep separate warm starts (and OSQP workspaces): alternating V and Q solves
+    on one scheme give, bit for bit, the solutions of one scheme per kind (w = 1000, where
+    the loose OSQP path is visited too)."""
+    both, v_only, q_only = _w1000(tune), _w1000(tune), _w1000(tune)
+    env = EvaporatorEnv(constraint_weight=1000.0)
+    s, _ = env.reset(seed=4)
+    rng = np.random.default_rng(2)
+    for _ in range(10):
+        v1, v2 = both.value(s, tune.theta), v_only.value(s, tune.theta)
+        _assert_bitwise(v1, v2)
+        a = np.clip(v1.u0 + rng.normal(size=2) * 5.0, U_LB, U_UB)
+        q1, q2 = both.action_value(s, a, tune.theta), q_only.action_value(s, a, tune.theta)
+        _assert_bitwise(q1, q2)
+        assert v1.success and q1.success
+        s, *_ = env.step(a)
+    total = {k: v_only.qp_paths[k] + q_only.qp_paths[k] for k in both.qp_paths}
+    assert both.qp_paths == total
+
+
+def test_failed_warm_solve_is_retried_cold(tune):
+    """A warm-started (or guessed) solve that fails is retried once from the cold guess
+    inside the scheme: the caller gets the cold solution, bit for bit."""
+
+    class FailsFirst(NonlinearMPC):
+        calls = 0
+
+        def _sqp(self, kind, s, a, theta, init, t0, ws):
+            FailsFirst.calls += 1
+            sol = super()._sqp(kind, s, a, theta, init, t0, ws)
+            if FailsFirst.calls == 1:
+                return self._failed(kind, s, a, theta, "max_iter", t0, "forced")
+            return sol
+
+    kw = dict(gamma=GAMMA, u_lb=U_LB, u_ub=U_UB, u_guess=tune.u_s)
+    s = tune.x_s + [1.0, 2.0]
+    ref = NonlinearMPC(MODEL, N, **kw)
+    prev = ref.value(s, tune.theta)
+    for solve in ("value", "guess"):
+        FailsFirst.calls = 0
+        mpc = FailsFirst(MODEL, N, **kw)
+        cold = NonlinearMPC(MODEL, N, **kw).value(s, tune.theta, warm=False)
+        if solve == "value":
+            mpc._warm["V"].last = ref._warm["V"].last  # a warm start to fail from
+            sol = mpc.value(s, tune.theta)
+        else:
+            sol = mpc.value(s, tune.theta, guess=prev)
+        assert FailsFirst.calls == 2 and sol.success
+        _assert_bitwise(sol, cold)
+    FailsFirst.calls = 0
+    mpc = FailsFirst(MODEL, N, **kw)
+    sol = mpc.value(s, tune.theta, warm=False)  # a cold solve is not retried
+    assert FailsFirst.calls == 1 and sol.status == "max_iter" and not sol.success
+
+
+def test_scheme_protocol_clone_and_deprecated_gradient(mpc, tune):
+    from lqmpc.core.scheme import Scheme, Solution, SolutionBase
+    from lqmpc.nmpc import NMPCSolution
+
+    assert isinstance(mpc, Scheme) and mpc.theta_type is NMPCTheta
+    assert (mpc.nx, mpc.nu, mpc.gamma) == (2, 2, GAMMA)
+    s = tune.x_s + [1.0, -2.0]
+    sol = mpc.value(s, tune.theta)
+    assert isinstance(sol, Solution) and isinstance(sol, SolutionBase)
+    assert isinstance(sol, NMPCSolution) and sol.licq and sol.n_weakly_active == 0
+    g = mpc.grad_theta(sol)
+    np.testing.assert_array_equal(mpc.grad_vector(sol), g.flatten())
+    with pytest.warns(DeprecationWarning, match="grad_theta"):
+        old = mpc.gradient(sol)
+    np.testing.assert_array_equal(old.flatten(), g.flatten())
+    np.testing.assert_array_equal(mpc.policy(s, tune.theta), mpc.value(s, tune.theta).u0)
+    # clone: same options, fresh warm starts and counters, independent afterwards
+    twin = mpc.clone()
+    assert twin is not mpc and twin._warm["V"].last is None and twin._warm["Q"].last is None
+    assert twin.qp_paths == dict.fromkeys(mpc.qp_paths, 0)
+    fresh = NonlinearMPC(MODEL, N, gamma=GAMMA, u_lb=U_LB, u_ub=U_UB, w=1.0, u_guess=tune.u_s)
+    _assert_bitwise(twin.value(s, tune.theta), fresh.value(s, tune.theta))
+    assert mpc._warm["V"].last is not None
+
+
+def test_policy_sensitivity_signatures(mpc, tune):
+    """The protocol's ``policy_sensitivity(s, theta, *, solution=None)`` and the call with a
+    solution as first argument give the same matrix; inconsistent arguments are refused."""
+    s = np.array([24.0, 55.0])
+    th = tune.theta
+    sol = mpc.value(s, th)
+    ref = mpc.policy_sensitivity(sol)
+    np.testing.assert_array_equal(mpc.policy_sensitivity(s, th, solution=sol), ref)
+    np.testing.assert_allclose(mpc.policy_sensitivity(s, th), ref, rtol=1e-9, atol=1e-12)
+    assert ref.shape == (th.n_learnable, 2)
+    with pytest.raises(ParameterError, match="once"):
+        mpc.policy_sensitivity(sol, solution=sol)
+    with pytest.raises(ParameterError, match="this s and theta"):
+        mpc.policy_sensitivity(s + 1.0, th, solution=sol)
+    with pytest.raises(ParameterError, match="needs theta"):
+        mpc.policy_sensitivity(s)
+
+
+def test_partly_learnable_theta_restricts_gradients_and_sensitivities(mpc, tune):
+    """A θ with masked learnable entries gives the matching entries of the full ∇θ and rows
+    of the full ∇θπθ (one row per entry of ``flatten``, in its order)."""
+    s = np.array([24.0, 55.0])
+    full = tune.theta
+    part = full.replace(learnable=["H_l[0,1]", "c_f", "x_l[0]"])
+    assert part.labels() == ["H_l[0,1]", "H_l[1,0]", "c_f[0]", "c_f[1]", "x_l[0]"]
+    sf, sp = mpc.value(s, full, warm=False), mpc.value(s, part, warm=False)
+    _assert_bitwise(sf, sp)
+    idx = part.flat_index()
+    np.testing.assert_array_equal(mpc.grad_vector(sp), mpc.grad_vector(sf)[idx])
+    np.testing.assert_array_equal(mpc.policy_sensitivity(sp), mpc.policy_sensitivity(sf)[idx])
+
+
+def test_licq_flag_agrees_with_the_rank_of_the_active_jacobian(tune):
+    """``licq`` of every converged solve equals a dense rank test of the active rows of the
+    QP's constraint matrix at the solution (dynamics, inputs at bounds or fixed by u_0 = a,
+    slack rows at a bound), with the stage-0 slack (``s`` on a bound: dependent) apart.
+    At w = 1000 the states ride on X2 = 25 (pairs of active slack rows: the reduced test
+    runs); Qθ(s, πθ(s)) then has its x_1 fixed on the bound, where LICQ fails."""
+    mpc = _w1000(tune)
+    qp = mpc.qp
+    env = EvaporatorEnv(constraint_weight=1000.0)
+    s, _ = env.reset(seed=6)
+    seen = set()
+    sols = []
+    for k in range(8):
+        v = mpc.value(s, tune.theta)
+        sols.append(v)
+        sols.append(mpc.action_value(s, v.u0, tune.theta, guess=v))
+        s, *_ = env.step(v.u0 + (k % 3 - 1) * 3.0)
+    sols.append(mpc.value(np.array([25.0, 52.0]), tune.theta))  # s on x_l at stage 0
+    for sol in sols:
+        assert sol.success
+        d = mpc._qp_data(sol.s, tune.theta, sol.x, sol.u, sol._y,
+                         sol.a if sol.kind == "Q" else None)
+        Am = mpc._matrices(d)[1].toarray()
+        z = qp.pack(sol.x, sol.u, sol.sigma)
+        Az = Am @ z
+        sc = 1.0 + np.abs(Az)
+        act = (np.abs(Az - d["lo"]) <= 1e-7 * sc) | (np.abs(Az - d["hi"]) <= 1e-7 * sc)
+        act |= d["lo"] == d["hi"]
+        J = Am[act]
+        stage0 = not np.any((sol.s == tune.theta.x_l) | (sol.s == tune.theta.x_u))
+        ref = stage0 and np.linalg.matrix_rank(J) == J.shape[0]
+        assert sol.licq == ref
+        seen.add((sol.kind, sol.licq))
+    assert {("V", True), ("V", False), ("Q", False)} <= seen

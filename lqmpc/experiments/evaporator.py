@@ -649,7 +649,7 @@ def run_learning(
         if q.success and v.success:
             tau = L + gamma * v.value - q.value
             try:
-                g = mpc_q.gradient(q, allow_subgradient=True).flatten()
+                g = mpc_q.grad_theta(q, allow_subgradient=True).flatten()
             except DifferentiationError:
                 g = None
             if g is not None and np.isfinite(tau) and np.all(np.isfinite(g)):
