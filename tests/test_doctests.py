@@ -30,6 +30,11 @@ MUST_HAVE_EXAMPLES = [
     "lqmpc.learning.rules",
     "lqmpc.learning.exploration",
     "lqmpc.experiments.store",
+    "lqmpc.nmpc.theta",
+    "lqmpc.nmpc.scheme",
+    "lqmpc.evaporator.model",
+    "lqmpc.evaporator.steady",
+    "lqmpc.learning.update",
 ]
 
 
