@@ -17,12 +17,12 @@ from lqmpc.learning import (
     DPGActorCritic,
     QLearning,
     epsilon_greedy,
+    fd_q_hessian,
     gaussian,
     lstd_q_learning,
     no_exploration,
     rules,
 )
-from lqmpc.learning import fd_q_hessian
 from lqmpc.lqr import dlqr
 
 # ---------------------------------------------------------------------- rules
