@@ -1,14 +1,19 @@
-"""The evaporator's batch deterministic policy gradient (lqmpc.experiments.evaporator_dpg)."""
+"""The evaporator's batch deterministic policy gradient (DPGActorCritic with an LSTDCritic)."""
 
 import argparse
-import pickle
 
 import numpy as np
 import pytest
 
 from lqmpc.exceptions import ParameterError
-from lqmpc.experiments.evaporator import EvaporatorConfig, theta_scales
-from lqmpc.experiments.evaporator_dpg import critic_features, fit_critic, run_dpg
+from lqmpc.experiments.evaporator import (
+    EvaporatorConfig,
+    critic_features,
+    run_learning,
+    theta_scales,
+)
+from lqmpc.learning import FLAG_UPDATED
+from lqmpc.learning import fit_lstd_critic as fit_critic
 
 SHORT = EvaporatorConfig(steps=24, policy_update_every=8, horizon=10, eval_steps=0,
                          algorithm="dpg", epsilon=1.0, explore_scale=5.0,
@@ -32,14 +37,14 @@ def test_features_are_centred_and_scaled():
 
 
 def test_dpg_run_steps_along_the_normalised_gradient_and_resumes(tmp_path):
-    res = run_dpg(SHORT, checkpoint=tmp_path / "ck.pkl", checkpoint_every=8)
+    res = run_learning(SHORT, tmp_path, checkpoint_every=8)
     h, c = res["hist"], res["counters"]
     assert h["theta"].shape == (25, res["theta0"].n_learnable)
-    assert c["batches"] == 3 and c["updates"] == 3 and c["explored"] == 24
+    assert c["replacements"] == 3 and c["updates"] == 3 and c["explored"] == 24
     assert c["failed_solves"] == 0 and c["sensitivity_failures"] == 0
     # each update is a step of length α in the normalised coordinates η = (θ − θ₀)/s
     eta = (h["theta"] - h["theta"][0]) / theta_scales(res["theta0"])
-    jumps = np.flatnonzero(h["flags"]) + 1
+    jumps = np.flatnonzero(h["flags"] & FLAG_UPDATED) + 1
     assert jumps.tolist() == [8, 16, 24]
     for j in jumps:
         assert np.linalg.norm(eta[j] - eta[j - 1]) == pytest.approx(2e-3, rel=1e-9)
@@ -48,20 +53,15 @@ def test_dpg_run_steps_along_the_normalised_gradient_and_resumes(tmp_path):
     assert ev["H_l"] > 0 and ev["H_Vf"] > 0
     # a longer run resumed from the checkpoint continues the same trajectory
     longer = EvaporatorConfig(**{**SHORT.to_dict(), "steps": 32})
-    saved = pickle.loads((tmp_path / "ck.pkl").read_bytes())
-    saved["config"] = longer.to_dict()
-    (tmp_path / "ck.pkl").write_bytes(pickle.dumps(saved))
-    res2 = run_dpg(longer, checkpoint=tmp_path / "ck.pkl", resume=True)
-    assert res2["counters"]["batches"] == 4
+    res2 = run_learning(longer, tmp_path, resume=True)
+    assert res2["counters"]["replacements"] == 4
     assert np.array_equal(res2["hist"]["theta"][:25], h["theta"])
 
 
 def test_dpg_options_are_validated():
     with pytest.raises(ParameterError, match="algorithm"):
         EvaporatorConfig(algorithm="ppo")
-    with pytest.raises(ParameterError, match="dpg"):
-        run_dpg(EvaporatorConfig(steps=1, horizon=5))
-    from lqmpc import reproduce_evaporator as cli
+    from lqmpc.cli import reproduce_evaporator as cli
 
     p = argparse.ArgumentParser()
     cli.add_arguments(p)

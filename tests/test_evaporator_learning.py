@@ -6,16 +6,19 @@ import numpy as np
 import pytest
 
 from lqmpc.exceptions import DivergenceError, ParameterError
+from lqmpc.experiments import load_checkpoint
 from lqmpc.experiments.evaporator import (
     EvaporatorConfig,
     build,
+    build_agent,
     naive_theta,
-    normalised_sgd,
     reproduce_evaporator,
     run_learning,
     step_factor,
     theta_scales,
 )
+from lqmpc.learning import DPGActorCritic, QLearning
+from lqmpc.learning.rules import rms_normalised
 
 SHORT = EvaporatorConfig(steps=40, policy_update_every=20, horizon=10, eval_steps=15,
                          eval_episodes=1, w=100.0, learning_rate=1e-3)
@@ -52,12 +55,13 @@ def test_scales_and_naive_guess():
 
 
 def test_normalised_rule_zero_td_gives_zero_step():
-    rule = normalised_sgd(1e-4, np.ones(3), 1000.0)
+    rule = rms_normalised(1e-4, np.ones(3), 1000.0)
     st = rule.init(np.zeros(3))
     g = np.array([1e5, 1.0, 0.0])
-    step, st = rule.update(-0.0 * g, st, np.zeros(3), g)
+    H = np.outer(g, g)  # the TD Hessian ∇Q∇Qᵀ (second_order=True): its diagonal is g²
+    step, st = rule.update(-0.0 * g, st, np.zeros(3), H)
     assert np.all(step == 0)
-    step, st = rule.update(-500.0 * g, st, np.zeros(3), g)
+    step, st = rule.update(-500.0 * g, st, np.zeros(3), H)
     # relative step α τ/τ_s · g/rms: ±α/2 on the non-zero entries, 0 where g = 0
     assert np.allclose(step, [5e-5, 5e-5, 0.0])
 
@@ -74,8 +78,18 @@ def test_literal_sgd_with_paper_alpha_is_unusable():
     assert (np.abs(th[-1] - th[0]) / theta_scales(res["theta0"])).max() > 10.0
 
 
+def test_batch_q_learning_is_a_configuration_of_the_q_learning_agent():
+    agent = build_agent(EvaporatorConfig(steps=4, policy_update_every=2, horizon=5))
+    assert type(agent) is QLearning and not agent.on_policy
+    assert agent.update_strategy.frequency == 2 and agent.second_order is True
+    assert agent.behaviour_mpc is not agent.mpc
+    dpg = build_agent(EvaporatorConfig(steps=4, policy_update_every=2, horizon=5,
+                                       algorithm="dpg"))
+    assert type(dpg) is DPGActorCritic and dpg.critic.batch
+
+
 def test_reduced_learning_run_and_resume(tmp_path):
-    res = run_learning(SHORT, checkpoint=tmp_path / "ck.pkl", checkpoint_every=20)
+    res = run_learning(SHORT, tmp_path, checkpoint_every=20)
     h = res["hist"]
     assert h["theta"].shape == (SHORT.steps + 1, res["theta0"].n_learnable)
     c = res["counters"]
@@ -84,39 +98,17 @@ def test_reduced_learning_run_and_resume(tmp_path):
     ev = res["theta"].min_eigenvalues()
     assert ev["H_l"] > 0 and ev["H_Vf"] > 0
     assert not res["theta"].allclose(res["theta0"])  # learning moved θ
+    # the checkpoint holds the steps taken (layout and tail; the chunks hold the rest)
+    data = load_checkpoint(tmp_path / "checkpoint.pkl")
+    assert data["format"] == 2 and data["history"]["theta"].shape[0] == SHORT.steps + 1
     # resume: extending the run from its final checkpoint continues where it stopped
     longer = EvaporatorConfig(**{**SHORT.to_dict(), "steps": 50})
-    import pickle
-
-    saved = pickle.loads((tmp_path / "ck.pkl").read_bytes())
-    saved["config"] = longer.to_dict()
-    (tmp_path / "ck.pkl").write_bytes(pickle.dumps(saved))
-    res2 = run_learning(longer, checkpoint=tmp_path / "ck.pkl", resume=True)
+    res2 = run_learning(longer, tmp_path, resume=True)
     assert res2["hist"]["theta"].shape[0] == 51
     assert np.array_equal(res2["hist"]["theta"][:41], h["theta"])
-    with pytest.raises(ParameterError, match="another config"):
-        run_learning(SHORT, checkpoint=tmp_path / "ck.pkl", resume=True)
-
-
-def test_checkpoint_holds_arrays_and_older_list_checkpoints_resume(tmp_path):
-    import pickle
-
-    cfg = EvaporatorConfig(**{**SHORT.to_dict(), "steps": 10, "eval_steps": 0})
-    ck = tmp_path / "ck.pkl"
-    run_learning(cfg, checkpoint=ck, checkpoint_every=5)
-    saved = pickle.loads(ck.read_bytes())
-    hist = saved["state"]["hist"]
-    assert hist["theta"].shape[0] == 11 and hist["x"].shape == (10, 2)  # the used rows only
-    longer = EvaporatorConfig(**{**cfg.to_dict(), "steps": 14})
-    saved["config"] = longer.to_dict()
-    ck.write_bytes(pickle.dumps(saved))
-    ref = run_learning(longer, checkpoint=ck, resume=True)["hist"]
-    saved["state"]["hist"] = {k: [np.array(r) for r in v] for k, v in hist.items()}  # lists
-    ck.write_bytes(pickle.dumps(saved))
-    got = run_learning(longer, checkpoint=ck, resume=True)["hist"]
-    for k in ref:
-        np.testing.assert_array_equal(got[k], ref[k])
-    assert got["theta"].shape[0] == 15
+    other = EvaporatorConfig(**{**SHORT.to_dict(), "w": 10.0})
+    with pytest.raises(ParameterError, match="different configuration"):
+        run_learning(other, tmp_path, resume=True)
 
 
 def test_deterministic_plant_leaves_theta_essentially_unchanged():
@@ -162,7 +154,7 @@ def test_step_decay_shrinks_the_steps_and_is_reproducible():
 def test_cli_passes_the_learning_options():
     import argparse
 
-    from lqmpc import reproduce_evaporator as cli
+    from lqmpc.cli import reproduce_evaporator as cli
 
     p = argparse.ArgumentParser()
     cli.add_arguments(p)

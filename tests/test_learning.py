@@ -12,6 +12,7 @@ from lqmpc.envs import LinearSystemEnv, PaperLinearSystem
 from lqmpc.examples import mpcrl_linear_mpc, paper_linear_mpc
 from lqmpc.learning import (
     FLAG_FAILED_SOLVE,
+    FLAG_FALLBACK,
     FLAG_REPLACED,
     FLAG_UPDATED,
     DPGActorCritic,
@@ -396,4 +397,9 @@ def test_policy_fallback_when_v_solve_fails(monkeypatch):
     monkeypatch.setattr(mpc, "value", broken)
     agent.run(1)
     np.testing.assert_allclose(agent._action, np.clip(plan[1], -1, 1))
+    assert agent.counters.fallback_actions == 0  # planned, not applied yet
+    hist = agent.run(1)  # applies it (and plans the next fallback from the same plan)
     assert agent.counters.fallback_actions == 1
+    assert hist.flags[0] & FLAG_FALLBACK
+    np.testing.assert_allclose(hist.actions[0], np.clip(plan[1], -1, 1))
+    np.testing.assert_allclose(agent._action, np.clip(plan[2], -1, 1))

@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 
 from lqmpc.cli import SUBCOMMAND_MODULES, main
+from lqmpc.cli.lqr_report import COMMAND
 from lqmpc.lqr import lqr_case_study, two_state_example
-from lqmpc.lqr_report import COMMAND
 
 
 def test_registered_in_cli():
-    assert "lqmpc.lqr_report" in SUBCOMMAND_MODULES
+    assert "lqmpc.cli.lqr_report" in SUBCOMMAND_MODULES
     assert COMMAND == "lqr-report"
 
 
@@ -61,12 +61,12 @@ def test_default_out_dir(tmp_path, monkeypatch):
 def test_docstring_examples():
     import doctest
 
+    import lqmpc.cli.lqr_report
     import lqmpc.lqr.case_study
-    import lqmpc.lqr_report
 
     result = doctest.testmod(lqmpc.lqr.case_study)
     assert result.attempted >= 3
     assert result.failed == 0
-    result = doctest.testmod(lqmpc.lqr_report)
+    result = doctest.testmod(lqmpc.cli.lqr_report)
     assert result.attempted >= 1
     assert result.failed == 0

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from lqmpc.cli import main
+from lqmpc.cli.args import parse_seeds
 from lqmpc.experiments import (
     LinearConfig,
     build_agent,
@@ -23,7 +24,6 @@ from lqmpc.experiments import (
     reproduce_seeds,
     run_learning,
 )
-from lqmpc.reproduce import parse_seeds
 
 
 def _strip_timing(m):
@@ -239,7 +239,7 @@ def test_reproduction_shows_paper_behaviour_default_length(tmp_path, request, ba
     compiled loop must show the same behaviour (select it with ``-k "default_length and
     compiled"``).
     """
-    from lqmpc.reproduce import DEFAULT_STEPS
+    from lqmpc.cli.reproduce import DEFAULT_STEPS
 
     if "slow" not in (request.config.getoption("markexpr") or "") and not os.environ.get(
         "LQMPC_SLOW"

@@ -10,7 +10,7 @@ import pytest
 
 from lqmpc.cli import main
 from lqmpc.experiments import LinearConfig, run_learning
-from lqmpc.sweep import DONE, expand_grid, parse_setting, run_sweep, sweep_cells
+from lqmpc.experiments.sweep import DONE, expand_grid, parse_setting, run_sweep, sweep_cells
 
 GRID = {"learning_rate": [1e-6, 1e-5]}
 

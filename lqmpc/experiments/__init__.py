@@ -1,15 +1,22 @@
-"""Experiments: the reproduction of the paper's linear example (section "Linear MPC").
+"""Experiments: one runner for any agent and plant, and the paper's examples as presets.
 
-* :mod:`.config` — :class:`LinearConfig` and :func:`build_agent` (presets, algorithms);
-* :mod:`.runner` — learning with atomic checkpoints and exact resume, the two variants
+* :mod:`.runner` — :func:`run_agent` (chunked history, atomic checkpoints and exact resume,
+  progress, divergence handling) and :func:`greedy_rollout` (held-out closed loops);
+* :mod:`.checkpoint` — what a checkpoint holds; :mod:`.store` — the history on disk in chunks
+  (constant memory), read back exactly; :mod:`.io` — atomic files and JSON;
+* :mod:`.metrics` — window statistics of any run; :mod:`.figures` — the three figures of any
+  run (every state and input with its bounds, θ by field) and mean ± band across seeds;
+* :mod:`.config` and :mod:`.linear` — the linear example (section "Linear MPC"):
+  :class:`LinearConfig`, :func:`build_agent`, :func:`run_learning`, the two variants
   (full θ / no model adaptation), several seeds in parallel with joblib;
-* :mod:`.store` — the history on disk in chunks (constant memory), read back exactly;
-* :mod:`.metrics` — the statistics the paper reports, comparison tables;
-* :mod:`.figures` — the paper's three figures (and mean ± band across seeds).
+* :mod:`.evaporator` — the evaporation process (section "Evaporation Process"), batch
+  Q-learning and batch DPG as configurations of the agents of :mod:`lqmpc.learning`;
+* :mod:`.sweep` — grids of settings × seeds (joblib; Dask or Ray clusters).
 """
 
 from __future__ import annotations
 
+from .checkpoint import load_checkpoint, save_checkpoint
 from .config import (
     ALGORITHMS,
     DEFAULT_LEARNING_RATES,
@@ -19,17 +26,18 @@ from .config import (
     build_agent,
     env_seed,
 )
-from .metrics import comparison_table, run_metrics, window_stats
-from .runner import (
+from .figures import Bounds, plot_run, plot_seeds
+from .linear import (
     VARIANTS,
     RunResult,
+    comparison_table,
     greedy_evaluation,
-    load_checkpoint,
     reproduce_linear,
     reproduce_seeds,
     run_learning,
-    save_checkpoint,
 )
+from .metrics import run_metrics, window_stats
+from .runner import AgentRun, Rollout, greedy_rollout, run_agent
 from .store import ChunkedHistory, HistoryReader
 
 __all__ = [
@@ -40,6 +48,9 @@ __all__ = [
     "VARIANTS",
     "LinearConfig",
     "RunResult",
+    "AgentRun",
+    "Rollout",
+    "Bounds",
     "ChunkedHistory",
     "HistoryReader",
     "build_agent",
@@ -50,7 +61,11 @@ __all__ = [
     "load_checkpoint",
     "save_checkpoint",
     "greedy_evaluation",
+    "greedy_rollout",
+    "run_agent",
     "run_learning",
+    "plot_run",
+    "plot_seeds",
     "reproduce_linear",
     "reproduce_seeds",
 ]

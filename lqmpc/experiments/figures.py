@@ -1,21 +1,64 @@
-"""The paper's three figures of the linear example (matplotlib, Agg backend).
+"""The three figures of a learning run, for any scheme and plant (matplotlib, Agg backend).
 
-* ``trajectories.png`` — state and input trajectories (``fig:Altogether_Traj``);
-* ``parameters.png`` — θ trajectories, the real A, B entries dashed (``fig:Altogether_Param``);
-* ``cost_td.png`` — stage cost with its ℓ1 penalties and TD error (``fig:Altogether_CostDelta``).
+* ``trajectories.png`` — every state and input with its bounds (the paper's
+  ``fig:Altogether_Traj``);
+* ``parameters.png`` — θ trajectories by field, reference values dashed (for the linear
+  example the real A, B: ``fig:Altogether_Param``);
+* ``cost_td.png`` — stage cost and TD error (``fig:Altogether_CostDelta``).
 
-The ``*_band`` variants draw the mean ± one standard deviation across seeds.
+The ``*_band`` variants draw the mean ± one standard deviation across seeds. Bounds and
+reference values are arguments (:class:`Bounds`); the paper's preset passes its own.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
-from ..envs import PaperLinearSystem
+__all__ = ["plot_run", "plot_seeds", "running_mean", "Bounds"]
 
-__all__ = ["plot_run", "plot_seeds", "running_mean"]
+
+class Bounds(NamedTuple):
+    """What the figures draw besides the recorded data.
+
+    Attributes
+    ----------
+    x_lb, x_ub, u_lb, u_ub : array_like or None
+        State and input bounds (``±inf`` or None: not drawn).
+    reference : mapping of str to float
+        Reference values of θ entries by label (e.g. ``{"A[0,1]": 0.25}``), drawn dashed.
+    state_names, input_names : sequence of str, optional
+        Axis labels (default ``x_1, …`` and ``u_1, …``).
+    """
+
+    x_lb: Sequence[float] | None = None
+    x_ub: Sequence[float] | None = None
+    u_lb: Sequence[float] | None = None
+    u_ub: Sequence[float] | None = None
+    reference: Mapping[str, float] = {}
+    state_names: Sequence[str] | None = None
+    input_names: Sequence[str] | None = None
+
+
+def _bound(b, i):
+    if b is None:
+        return None
+    v = float(np.asarray(b, dtype=float).ravel()[i])
+    return v if np.isfinite(v) else None
+
+
+def _names(given, prefix, n):
+    if given is not None and len(given) == n:
+        return list(given)
+    return [f"${prefix}_{{{i + 1}}}$" for i in range(n)]
+
+
+def _traj_axes(plt, nx: int, nu: int):
+    fig, ax = plt.subplots(nx + nu, 1, figsize=(7, 1.6 * (nx + nu) + 1.2), sharex=True)
+    return fig, np.atleast_1d(ax)
 
 
 def _plt():
@@ -46,23 +89,22 @@ def _groups(labels):
     return groups
 
 
-def _real_value(label: str) -> float | None:
-    name = label.split("[")[0]
-    if name not in ("A", "B"):
-        return None
-    idx = tuple(int(i) for i in label[label.index("[") + 1 : -1].split(","))
-    true = PaperLinearSystem.A_TRUE if name == "A" else PaperLinearSystem.B_TRUE
-    return float(true[idx])
+def _draw_bounds(ax, lo, hi):
+    for v in (lo, hi):
+        if v is not None:
+            ax.axhline(v, color="k", ls="--", lw=0.8)
 
 
-def plot_run(arrays: dict[str, np.ndarray], out: Path, *, title: str = "") -> list[Path]:
+def plot_run(arrays: dict[str, np.ndarray], out: Path, *, title: str = "",
+             bounds: Bounds | None = None) -> list[Path]:
     """Write the three figures of one run into ``out``; return their paths.
 
     ``arrays`` holds the keys of :meth:`lqmpc.learning.History.to_arrays`; a subsample
     (:meth:`lqmpc.experiments.HistoryReader.to_arrays` with ``max_points``) adds ``steps``
     and ``theta_steps``, the time steps of its rows (the running means are then over
-    subsampled points).
+    subsampled points). Every state and input is drawn, whatever ``nx`` and ``nu``.
     """
+    bounds = Bounds() if bounds is None else bounds
     plt = _plt()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -72,16 +114,19 @@ def plot_run(arrays: dict[str, np.ndarray], out: Path, *, title: str = "") -> li
     k = np.asarray(arrays["steps"]) if "steps" in arrays else np.arange(costs.size)
     paths = []
 
-    fig, ax = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
-    for i, (lo, hi) in enumerate(zip(PaperLinearSystem.X_LB, PaperLinearSystem.X_UB,
-                                     strict=True)):
+    nx, nu = states.shape[1], actions.shape[1]
+    fig, ax = _traj_axes(plt, nx, nu)
+    xn = _names(bounds.state_names, "x", nx)
+    un = _names(bounds.input_names, "u", nu)
+    for i in range(nx):
         ax[i].plot(k, states[:, i], lw=0.5)
-        ax[i].axhline(lo, color="k", ls="--", lw=0.8)
-        ax[i].axhline(hi, color="k", ls="--", lw=0.8)
-        ax[i].set_ylabel(f"$x_{i + 1}$")
-    ax[2].plot(k, actions[:, 0], lw=0.5, color="C2")
-    ax[2].set_ylabel("$u$")
-    ax[2].set_xlabel("time step")
+        _draw_bounds(ax[i], _bound(bounds.x_lb, i), _bound(bounds.x_ub, i))
+        ax[i].set_ylabel(xn[i])
+    for j in range(nu):
+        ax[nx + j].plot(k, actions[:, j], lw=0.5, color="C2")
+        _draw_bounds(ax[nx + j], _bound(bounds.u_lb, j), _bound(bounds.u_ub, j))
+        ax[nx + j].set_ylabel(un[j])
+    ax[-1].set_xlabel("time step")
     ax[0].set_title(title or "State and input trajectories")
     fig.tight_layout()
     paths.append(out / "trajectories.png")
@@ -95,14 +140,15 @@ def plot_run(arrays: dict[str, np.ndarray], out: Path, *, title: str = "") -> li
           else np.arange(theta.shape[0]))
     for ax, (name, idx) in zip(axes, groups.items(), strict=True):
         for j, i in enumerate(idx):
-            ax.plot(kt, theta[:, i], lw=1.0, color=f"C{j}", label=labels[i])
-            real = _real_value(labels[i])
+            ax.plot(kt, theta[:, i], lw=1.0, color=f"C{j % 10}", label=labels[i])
+            real = bounds.reference.get(labels[i])
             if real is not None:
-                ax.axhline(real, color=f"C{j}", ls="--", lw=0.8)
+                ax.axhline(real, color=f"C{j % 10}", ls="--", lw=0.8)
         ax.set_ylabel(name)
         ax.legend(fontsize=6, loc="upper left", ncol=4)
     axes[-1].set_xlabel("time step")
-    axes[0].set_title((title + ": " if title else "") + "parameters θ (real A, B dashed)")
+    note = " (reference values dashed)" if bounds.reference else ""
+    axes[0].set_title((title + ": " if title else "") + "parameters θ" + note)
     fig.tight_layout()
     paths.append(out / "parameters.png")
     fig.savefig(paths[-1], dpi=120)
@@ -134,8 +180,10 @@ def _band(ax, k, data, color, label):
     ax.fill_between(k, m - s, m + s, color=color, alpha=0.25, lw=0)
 
 
-def plot_seeds(per_seed: list[dict[str, np.ndarray]], out: Path, *, title: str = "") -> list[Path]:
+def plot_seeds(per_seed: list[dict[str, np.ndarray]], out: Path, *, title: str = "",
+               bounds: Bounds | None = None) -> list[Path]:
     """Mean ± std across seeds of the three figures' quantities; return the paths."""
+    bounds = Bounds() if bounds is None else bounds
     plt = _plt()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -145,14 +193,20 @@ def plot_seeds(per_seed: list[dict[str, np.ndarray]], out: Path, *, title: str =
     labels = [str(s) for s in per_seed[0]["labels"]]
     paths = []
 
-    fig, ax = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
-    for i in range(2):
+    nx, nu = per_seed[0]["states"].shape[1], per_seed[0]["actions"].shape[1]
+    fig, ax = _traj_axes(plt, nx, nu)
+    xn = _names(bounds.state_names, "x", nx)
+    un = _names(bounds.input_names, "u", nu)
+    for i in range(nx):
         _band(ax[i], k, np.array([a["states"][:n, i] for a in per_seed]), "C0", "mean ± std")
-        ax[i].axhline(PaperLinearSystem.X_LB[i], color="k", ls="--", lw=0.8)
-        ax[i].set_ylabel(f"$x_{i + 1}$")
-    _band(ax[2], k, np.array([a["actions"][:n, 0] for a in per_seed]), "C2", "mean ± std")
-    ax[2].set_ylabel("$u$")
-    ax[2].set_xlabel("time step")
+        _draw_bounds(ax[i], _bound(bounds.x_lb, i), _bound(bounds.x_ub, i))
+        ax[i].set_ylabel(xn[i])
+    for j in range(nu):
+        _band(ax[nx + j], k, np.array([a["actions"][:n, j] for a in per_seed]), "C2",
+              "mean ± std")
+        _draw_bounds(ax[nx + j], _bound(bounds.u_lb, j), _bound(bounds.u_ub, j))
+        ax[nx + j].set_ylabel(un[j])
+    ax[-1].set_xlabel("time step")
     ax[0].set_title(title or f"State and input ({len(per_seed)} seeds)")
     fig.tight_layout()
     paths.append(out / "trajectories_band.png")
@@ -165,15 +219,15 @@ def plot_seeds(per_seed: list[dict[str, np.ndarray]], out: Path, *, title: str =
     kt = np.arange(n + 1)
     for ax, (name, idx) in zip(axes, groups.items(), strict=True):
         for j, i in enumerate(idx):
-            _band(ax, kt, np.array([a["theta"][: n + 1, i] for a in per_seed]), f"C{j}",
+            _band(ax, kt, np.array([a["theta"][: n + 1, i] for a in per_seed]), f"C{j % 10}",
                   labels[i])
-            real = _real_value(labels[i])
+            real = bounds.reference.get(labels[i])
             if real is not None:
-                ax.axhline(real, color=f"C{j}", ls="--", lw=0.8)
+                ax.axhline(real, color=f"C{j % 10}", ls="--", lw=0.8)
         ax.set_ylabel(name)
         ax.legend(fontsize=6, loc="upper left", ncol=4)
     axes[-1].set_xlabel("time step")
-    axes[0].set_title(title or f"Parameters θ ({len(per_seed)} seeds, real A, B dashed)")
+    axes[0].set_title(title or f"Parameters θ ({len(per_seed)} seeds)")
     fig.tight_layout()
     paths.append(out / "parameters_band.png")
     fig.savefig(paths[-1], dpi=120)

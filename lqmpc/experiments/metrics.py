@@ -1,23 +1,29 @@
-"""Metrics of a learning run of the linear example (what section "Linear MPC" reports).
+"""Metrics of a learning run, for any scheme and plant (windows, θ, counters, timing).
 
 Everything in :func:`run_metrics` except the ``"timing"`` entry is a deterministic function of
-the recorded history, so the same seed gives identical metrics.
+the recorded history, so the same seed gives identical metrics. Plant-specific quantities
+enter as arguments: ``violations`` (named tests on the states, e.g. the linear example's
+``x₁ < 0``) and ``reference`` (the real model's fields, e.g. ``A`` and ``B``).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
 
-from ..envs import PaperLinearSystem
 from ..learning import History
 
-__all__ = ["window_stats", "run_metrics", "comparison_table", "aggregate_metrics"]
+__all__ = ["window_stats", "run_metrics", "stats"]
+
+#: A named test on a window's states (rows: steps): which steps violate it.
+Violations = Mapping[str, Callable[[np.ndarray], np.ndarray]]
 
 
-def _stats(x: np.ndarray) -> dict[str, float]:
+def stats(x: np.ndarray) -> dict[str, float]:
+    """``mean``, ``median``, ``std``, ``mean_abs`` and ``n`` of the finite entries of ``x``."""
     x = x[np.isfinite(x)]
     if x.size == 0:
         return {"mean": float("nan"), "median": float("nan"), "std": float("nan"),
@@ -29,12 +35,12 @@ def _stats(x: np.ndarray) -> dict[str, float]:
 
 
 def _window(history, start: int, stop: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``x₁``, stage costs and TD errors of steps ``[start, stop)`` (in memory or on disk)."""
+    """States, stage costs and TD errors of steps ``[start, stop)`` (in memory or on disk)."""
     if hasattr(history, "read"):  # HistoryReader: read only the window
         d = history.read(start, stop, ("states", "costs", "td_errors"))
-        return d["states"][:, 0], d["costs"], d["td_errors"]
+        return d["states"], d["costs"], d["td_errors"]
     sl = slice(start, stop)
-    return history.states[sl, 0], history.costs[sl], history.td_errors[sl]
+    return history.states[sl], history.costs[sl], history.td_errors[sl]
 
 
 def _theta_at(history, k: int) -> np.ndarray:
@@ -53,23 +59,27 @@ def _cost_mean(history) -> float:
     return math.fsum(history.costs[:n].tolist()) / n
 
 
-def window_stats(history: History, frac: float = 0.1) -> dict[str, Any]:
-    """Stage cost, TD error and x₁ ≥ 0 violations over the first and last ``frac`` of steps.
+def window_stats(history: History, frac: float = 0.1, *,
+                 violations: Violations | None = None) -> dict[str, Any]:
+    """Stage cost, TD error and violations over the first and last ``frac`` of steps.
 
     ``history`` is a :class:`~lqmpc.learning.History` or a chunked
     :class:`~lqmpc.experiments.HistoryReader` (only the two windows are read from disk).
+    ``violations`` maps a name to a test ``states -> bool per step``: each gets its count
+    per window; the first also gets ``violation_rate``.
     """
     n = history.n
     w = max(1, int(round(frac * n)))
     out: dict[str, Any] = {"window_steps": w}
     for name, (a, b) in (("early", (0, w)), ("late", (n - w, n))):
-        x1, costs, td = _window(history, a, b)
-        out[name] = {
-            "stage_cost": _stats(costs),
-            "td_error": _stats(td),
-            "violations_x1_ge_0": int(np.count_nonzero(x1 < 0)),
-            "violation_rate": float(np.mean(x1 < 0)),
-        }
+        states, costs, td = _window(history, a, b)
+        entry: dict[str, Any] = {"stage_cost": stats(costs), "td_error": stats(td)}
+        for i, (vname, test) in enumerate((violations or {}).items()):
+            bad = np.asarray(test(states), dtype=bool)
+            entry[vname] = int(np.count_nonzero(bad))
+            if i == 0:
+                entry["violation_rate"] = float(np.mean(bad))
+        out[name] = entry
     return out
 
 
@@ -79,7 +89,8 @@ def _named(labels, vec) -> dict[str, float]:
 
 def run_metrics(
     history: History, config: dict[str, Any], *, counters: Any = None,
-    wall_time: float | None = None, frac: float = 0.1,
+    wall_time: float | None = None, frac: float = 0.1, violations: Violations | None = None,
+    reference: Mapping[str, np.ndarray] | None = None,
 ) -> dict[str, Any]:
     """All metrics of one run (JSON-ready).
 
@@ -95,13 +106,18 @@ def run_metrics(
         Seconds of learning (stored under ``"timing"`` with steps per second).
     frac : float
         Fraction of steps of the early and late windows (default 10 %).
+    violations : mapping, optional
+        Named tests on the states (see :func:`window_stats`).
+    reference : mapping, optional
+        The real values of model fields (e.g. ``{"A": A_true, "B": B_true}``): their
+        initial and final distance to the learned ones goes to ``model_vs_real``.
     """
     labels = list(history.labels)
     th0, th1 = _theta_at(history, 0), _theta_at(history, history.n)
     m: dict[str, Any] = {
         "config": config,
         "steps": int(history.n),
-        "windows": window_stats(history, frac),
+        "windows": window_stats(history, frac, violations=violations),
         "stage_cost_total_mean": _cost_mean(history),
         "initial_theta": _named(labels, th0),
         "final_theta": _named(labels, th1),
@@ -114,9 +130,8 @@ def run_metrics(
         m["b_change_ratio_first_over_second"] = (
             float(abs(db["b[0]"]) / abs(db["b[1]"])) if db.get("b[1]") else float("inf")
         )
-    real = {"A": PaperLinearSystem.A_TRUE, "B": PaperLinearSystem.B_TRUE}
     model: dict[str, Any] = {}
-    for name, true in real.items():
+    for name, true in (reference or {}).items():
         idx = [i for i, lab in enumerate(labels) if lab.startswith(name + "[")]
         if not idx:
             continue
@@ -136,51 +151,3 @@ def run_metrics(
             "steps_per_second": float(history.n / wall_time) if wall_time > 0 else None,
         }
     return m
-
-
-def comparison_table(results: dict[str, dict[str, Any]]) -> tuple[str, dict[str, Any]]:
-    """Side-by-side table of several runs' key metrics (markdown and a dict)."""
-    rows = [
-        ("stage cost, first 10 %", lambda m: m["windows"]["early"]["stage_cost"]["mean"]),
-        ("stage cost, last 10 %", lambda m: m["windows"]["late"]["stage_cost"]["mean"]),
-        ("TD error mean, first 10 %", lambda m: m["windows"]["early"]["td_error"]["mean"]),
-        ("TD error mean, last 10 %", lambda m: m["windows"]["late"]["td_error"]["mean"]),
-        ("mean abs TD error, last 10 %", lambda m: m["windows"]["late"]["td_error"]["mean_abs"]),
-        ("x1 < 0, first 10 %", lambda m: m["windows"]["early"]["violations_x1_ge_0"]),
-        ("x1 < 0, last 10 %", lambda m: m["windows"]["late"]["violations_x1_ge_0"]),
-        ("stage cost, whole run", lambda m: m["stage_cost_total_mean"]),
-    ]
-    if all("evaluation" in m for m in results.values()):
-        rows += [
-            (f"held-out greedy stage cost, {w} θ",
-             lambda m, w=w: m["evaluation"][w]["stage_cost"]) for w in ("start", "learned")
-        ] + [
-            (f"held-out greedy x1 < 0, {w} θ",
-             lambda m, w=w: m["evaluation"][w]["violations_x1_ge_0"])
-            for w in ("start", "learned")
-        ]
-    names = list(results)
-    table: dict[str, Any] = {}
-    lines = ["| metric | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
-    for label, fn in rows:
-        vals = [fn(results[n]) for n in names]
-        table[label] = dict(zip(names, vals, strict=True))
-        cells = [f"{v:.4g}" if isinstance(v, float) else str(v) for v in vals]
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n", table
-
-
-def aggregate_metrics(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
-    """Mean and standard deviation across seeds of the window statistics."""
-    def collect(fn):
-        v = np.array([fn(m) for m in per_seed], dtype=float)
-        return {"mean": float(v.mean()), "std": float(v.std()), "values": v.tolist()}
-
-    out: dict[str, Any] = {"seeds": [m["config"]["seed"] for m in per_seed]}
-    for w in ("early", "late"):
-        out[w] = {
-            "stage_cost": collect(lambda m, w=w: m["windows"][w]["stage_cost"]["mean"]),
-            "td_error": collect(lambda m, w=w: m["windows"][w]["td_error"]["mean"]),
-            "violations_x1_ge_0": collect(lambda m, w=w: m["windows"][w]["violations_x1_ge_0"]),
-        }
-    return out

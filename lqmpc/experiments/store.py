@@ -50,6 +50,7 @@ from numpy.typing import NDArray
 from ..core.params import ParamSet as Theta
 from ..exceptions import ParameterError
 from ..learning import History, StepRecord
+from .io import ZLIB_LEVEL, atomic_savez, atomic_write_text
 
 __all__ = ["ChunkedHistory", "HistoryReader", "FIELDS", "DEFAULT_CHUNK"]
 
@@ -59,39 +60,12 @@ FIELDS = ("states", "actions", "costs", "td_errors", "flags", "theta")
 DEFAULT_CHUNK = 1000
 _CHUNK_RE = re.compile(r"^chunk-(\d{10})\.npz$")
 META = "meta.json"
-#: zlib level of the chunk files and of ``history.npz``: float data compresses by ≈ 0.71 at
-#: level 1 and 0.707 at level 6, which takes 1.7× longer.
-_ZLIB_LEVEL = 1
 
 Array = NDArray[np.float64]
 
 
 def _chunk_name(start: int) -> str:
     return f"chunk-{start:010d}.npz"
-
-
-def _atomic_savez(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
-    # a standard compressed .npz (np.load reads it), at zlib level 1: the ratio of level 6
-    # (a 1000-step chunk of the paper preset: 170 → 116 kB) at about half the time
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        with zipfile.ZipFile(fh, "w", compression=zipfile.ZIP_DEFLATED,
-                             compresslevel=_ZLIB_LEVEL) as zf:
-            for k, v in arrays.items():
-                with zf.open(k + ".npy", "w") as member:
-                    np.lib.format.write_array(member, np.asanyarray(v), allow_pickle=False)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
 
 
 def _list_chunks(folder: Path) -> list[int]:
@@ -131,7 +105,7 @@ class ChunkedHistory:
         self.folder.mkdir(parents=True, exist_ok=True)
         for start in _list_chunks(self.folder):
             (self.folder / _chunk_name(start)).unlink()
-        _atomic_text(self.folder / META, json.dumps(self._meta(), indent=1) + "\n")
+        atomic_write_text(self.folder / META, json.dumps(self._meta(), indent=1) + "\n")
 
     def _setup(self, folder: Path, nx: int, nu: int, labels: tuple[str, ...],
                theta0: Array, chunk: int) -> None:
@@ -189,7 +163,7 @@ class ChunkedHistory:
         """Write the buffered steps (if any) as one chunk file."""
         if self._fill == 0:
             return
-        _atomic_savez(self.folder / _chunk_name(self.n_flushed), self._tail())
+        atomic_savez(self.folder / _chunk_name(self.n_flushed), self._tail())
         self._last_theta = self._theta[self._fill - 1].copy()
         self.n_flushed += self._fill
         self._fill = 0
@@ -456,7 +430,7 @@ class HistoryReader:
         rows = {k: self.n for k in FIELDS}
         rows["theta"] = self.n + 1
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED,
-                             compresslevel=_ZLIB_LEVEL, allowZip64=True) as zf:
+                             compresslevel=ZLIB_LEVEL, allowZip64=True) as zf:
             for k in FIELDS:
                 sample = self._empty(k)
                 shape = (rows[k], *sample.shape[1:])

@@ -137,6 +137,7 @@ class Agent:
         self._action: Array | None = None
         self._plan: Any = None
         self._plan_index = 0
+        self._action_flags = 0
         self._s: Array | None = None
         self.behaviour_mpc = mpc
         self._last_solves: dict[tuple[str, str], tuple] = {}
@@ -183,7 +184,11 @@ class Agent:
 
     # -------------------------------------------------------------- helpers
     def _plan_action(self, sol: Any) -> tuple[Array, int]:
-        """Greedy action from a V solution (or the previous plan) plus exploration."""
+        """Greedy action from a V solution (or the previous plan) plus exploration.
+
+        Returns the action and its flags (:data:`FLAG_FALLBACK`, :data:`FLAG_EXPLORED`),
+        which are kept for the step that applies it (see :meth:`_applied_flags`).
+        """
         flags = 0
         if sol is not None and is_usable(sol):
             u0 = sol.u0
@@ -191,7 +196,6 @@ class Agent:
             self._plan_index = 1
         else:
             flags |= FLAG_FALLBACK
-            self._count(fallback_actions=1)
             if self._plan is not None and not isinstance(self._plan, np.ndarray):
                 self._plan = np.array(getattr(self._plan, "u", np.zeros((0, self.mpc.nu))))
             if self._plan is not None and self._plan_index < self._plan.shape[0]:
@@ -205,8 +209,17 @@ class Agent:
         )
         if self._explore_state.moves != moves:
             flags |= FLAG_EXPLORED
-            self._count(explored=1)
+        self._action_flags = flags
         return np.clip(a, self._u_lb, self._u_ub), flags
+
+    def _applied_flags(self) -> int:
+        """Return the flags of the action this step applies (and count fallback, exploration)."""
+        flags = self._action_flags
+        if flags & FLAG_FALLBACK:
+            self._count(fallback_actions=1)
+        if flags & FLAG_EXPLORED:
+            self._count(explored=1)
+        return flags
 
     def _check_new_theta(self, vec: Array) -> ParamSet:
         """Validate a candidate θ; raise DivergenceError (agent unchanged) if unusable."""
@@ -365,6 +378,7 @@ class Agent:
             "plan": None if plan is None else np.array(
                 plan if isinstance(plan, np.ndarray) else plan.u),
             "plan_index": self._plan_index,
+            "action_flags": self._action_flags,
             "obs": None if self._s is None else self._s.copy(),
             "env": env_bytes,
             "last_solves": list(self._last_solves.items()),
@@ -394,6 +408,7 @@ class Agent:
         self._action = None if state["action"] is None else np.array(state["action"])
         self._plan = None if state["plan"] is None else np.array(state["plan"])
         self._plan_index = int(state["plan_index"])
+        self._action_flags = int(state.get("action_flags", 0))
         self._s = None if state["obs"] is None else np.array(state["obs"])
         self.env = pickle.loads(state["env"])
         self._load_extra_state(state["extra"])

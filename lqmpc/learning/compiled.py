@@ -324,6 +324,7 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
                 agent._theta = agent._theta.unflatten(vec)
                 agent._plan = plan.reshape(agent.mpc.horizon, nu)
                 agent._plan_index = 1
+                agent._action_flags = 0  # the loop's actions are greedy, from verified solves
                 rs = _base_state(agent)
                 if isinstance(rs, NewtonState):
                     rs = NewtonState(int(count[0]), Hbar.copy() if st["fconf"][4] > 0 else None,

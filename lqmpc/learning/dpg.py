@@ -392,9 +392,9 @@ class DPGActorCritic(Agent):
         if self._action is None:
             raise ParameterError("call reset(seed=...) before step()")
         s = self._s
+        flags = self._applied_flags()
         s_next, a, L, terminated, truncated = self._env_step(self._action)
         self._s = s_next
-        flags = 0
         try:
             tau = self.critic.observe(s, a, self._pi, self._J, L, s_next, terminated,
                                       self.gamma)
@@ -425,8 +425,7 @@ class DPGActorCritic(Agent):
         if counts["failed_solves"] > failed:
             flags |= FLAG_FAILED_SOLVE
         self._pi = sol.u0.copy() if is_usable(sol) else None
-        self._action, aflags = self._plan_action(sol)
-        flags |= aflags
+        self._action, _ = self._plan_action(sol)
         if ended:
             self._s = self._env_reset()
             self._start(self._s)

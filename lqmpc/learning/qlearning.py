@@ -240,12 +240,12 @@ class QLearning(Agent):
         if self._action is None:
             raise ParameterError("call reset(seed=...) before step()")
         s = self._s
+        flags = self._applied_flags()
         s_next, a, L, terminated, truncated = self._env_step(self._action)
         self._s = s_next
         theta = self._theta
         q = self._solve("mpc", s, a, theta)
         v = self._solve("mpc", s_next, None, theta)
-        flags = 0
         q_ok = is_usable(q)
         v_ok = is_usable(v)
         counts = self._counts
@@ -291,8 +291,7 @@ class QLearning(Agent):
         if failed:
             counts["failed_solves"] += failed
             flags |= FLAG_FAILED_SOLVE
-        self._action, aflags = self._plan_action(vb)
-        flags |= aflags
+        self._action, _ = self._plan_action(vb)
         if ended:
             self._episode_end(s_next)
         return StepRecord(s, a, L, tau, flags)

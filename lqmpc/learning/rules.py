@@ -602,7 +602,9 @@ def rms_normalised(learning_rate: float | Schedule, scales: ArrayLike,
         if hessian is None:
             raise ParameterError("rms_normalised needs the TD Hessian: use second_order=True")
         H = np.asarray(hessian, dtype=float)
-        sq = state.sum_sq + (np.diag(H) if H.ndim == 2 else H)
+        if H.shape != (sc.size, sc.size):
+            raise DimensionError(f"hessian must have shape ({sc.size}, {sc.size}); got {H.shape}")
+        sq = state.sum_sq + np.diag(H)
         count = state.count + 1
         rms = np.sqrt(sq / count)
         with np.errstate(invalid="ignore", divide="ignore"):

@@ -1,4 +1,4 @@
-r"""``lqmpc sweep``: a grid of settings × seeds of the linear example, in parallel, resumable.
+r"""Grids of settings × seeds of the linear example, in parallel, resumable (``lqmpc sweep``).
 
 Every cell (one setting, one seed) is a :func:`lqmpc.experiments.run_learning` run in its
 own folder; cells run in parallel with joblib (processes, ``loky``, by default). A cell is
@@ -18,7 +18,7 @@ continues finished cells from their last checkpoint too. Layout::
 
 Python API
 ----------
->>> from lqmpc.sweep import run_sweep
+>>> from lqmpc.experiments.sweep import run_sweep
 >>> res = run_sweep({"learning_rate": [1e-6, 1e-5], "algorithm": ["q-learning", "batch-q"]},
 ...                 seeds=[1, 2, 3], out="sweep-out", base={"steps": 20_000},
 ...                 jobs=4)                                      # doctest: +SKIP
@@ -43,7 +43,7 @@ Dask (``pip install "dask[distributed]"``)::
 
     import joblib
     from dask.distributed import Client
-    from lqmpc.sweep import run_sweep
+    from lqmpc.experiments.sweep import run_sweep
 
     client = Client("tcp://scheduler:8786")   # or Client() for a local cluster
     with joblib.parallel_config(backend="dask"):
@@ -65,7 +65,6 @@ Ray (``pip install ray``)::
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import difflib
@@ -81,13 +80,10 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from .exceptions import MissingDependencyError, ParameterError
+from ..exceptions import MissingDependencyError, ParameterError
+from .io import write_json
 
 __all__ = [
-    "COMMAND",
-    "HELP",
-    "add_arguments",
-    "run",
     "SWEEPABLE",
     "DONE",
     "Cell",
@@ -96,10 +92,8 @@ __all__ = [
     "sweep_cells",
     "run_sweep",
     "parse_setting",
+    "cluster_context",
 ]
-
-COMMAND = "sweep"
-HELP = "Run a grid of settings × seeds of the linear example in parallel (resumable)."
 
 #: Completion marker of a cell (written atomically when the cell is finished).
 DONE = "DONE.json"
@@ -118,7 +112,7 @@ _METRICS = (
 
 
 def _config_fields() -> dict[str, dataclasses.Field]:
-    from .experiments import LinearConfig
+    from .config import LinearConfig
 
     return {f.name: f for f in dataclasses.fields(LinearConfig)}
 
@@ -241,7 +235,7 @@ def _cell_dirname(setting: Mapping[str, Any]) -> str:
 def sweep_cells(grid, seeds: Sequence[int], out: Path | str, *,
                 base: Mapping[str, Any] | Any = None) -> list[Cell]:
     """Return the cells of a sweep (validated configs and folders), without running them."""
-    from .experiments import LinearConfig
+    from .config import LinearConfig
 
     if isinstance(base, LinearConfig):
         base_cfg = base
@@ -279,7 +273,7 @@ def _read_done(folder: Path, config_dict: dict[str, Any]) -> dict[str, Any] | No
         done = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    from .experiments import LinearConfig
+    from .config import LinearConfig
 
     saved = done.get("config")
     try:  # a config written before a field existed reads as that field's default
@@ -293,8 +287,9 @@ def _read_done(folder: Path, config_dict: dict[str, Any]) -> dict[str, Any] | No
 def _run_cell(config_dict: dict[str, Any], folder: str, checkpoint_every: int,
               figures: bool) -> dict[str, Any]:
     """Run (or resume, or skip) one cell; return its outcome (metrics and status)."""
-    from .experiments import LinearConfig, run_learning
-    from .experiments.runner import CHECKPOINT, _write_json
+    from .config import LinearConfig
+    from .linear import run_learning
+    from .runner import CHECKPOINT
 
     config = LinearConfig.from_dict(config_dict)
     folder_p = Path(folder)
@@ -306,7 +301,7 @@ def _run_cell(config_dict: dict[str, Any], folder: str, checkpoint_every: int,
     status = "resumed" if (folder_p / CHECKPOINT).exists() else "ran"
     res = run_learning(config, folder_p, checkpoint_every=checkpoint_every, resume=True,
                        figures=figures)
-    _write_json(folder_p / DONE, {
+    write_json(folder_p / DONE, {
         "config": config.to_dict(), "steps": res.metrics["steps"], "diverged": res.diverged,
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
     })
@@ -407,13 +402,11 @@ def run_sweep(
     """
     from joblib import Parallel, delayed
 
-    from .experiments.runner import _write_json
-
     cells = sweep_cells(grid, seeds, out, base=base)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     keys = list(dict.fromkeys(k for c in cells for k in c.setting))
-    _write_json(out / "sweep.json", {
+    write_json(out / "sweep.json", {
         "grid": grid if isinstance(grid, Mapping) else list(grid),
         "seeds": [int(s) for s in seeds],
         "base": {k: v for k, v in cells[0].config.to_dict().items()
@@ -464,7 +457,7 @@ def run_sweep(
     return SweepResult(rows, out, csv_path, md, status)
 
 
-# ---------------------------------------------------------------------- command line
+# ---------------------------------------------------------------------- settings as text
 
 
 def _coerce(key: str, text: str) -> Any:
@@ -502,33 +495,8 @@ def parse_setting(text: str) -> tuple[str, list[Any]]:
     return key, vals
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Register the options of ``lqmpc sweep``."""
-    from .reproduce import parse_seeds
-
-    parser.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2",
-                        help="a swept LinearConfig field and its values (repeat for a product)")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="a field shared by every cell, e.g. steps=20000 (repeatable)")
-    parser.add_argument("--seeds", type=parse_seeds, default=[1], metavar="A..B",
-                        help="seeds of every setting (default 1)")
-    parser.add_argument("--out", type=Path, default=Path("sweep"),
-                        help="output folder (default ./sweep)")
-    parser.add_argument("--jobs", type=int, default=1,
-                        help="parallel jobs (joblib n_jobs; -1: all cores)")
-    parser.add_argument("--backend", default="loky",
-                        choices=["loky", "multiprocessing", "threading", "dask", "ray"],
-                        help="joblib backend (default loky processes); the learning "
-                        "backend is a cell setting: --set backend=compiled")
-    parser.add_argument("--address", default=None,
-                        help="dask scheduler or ray cluster address (with --backend dask/ray)")
-    parser.add_argument("--checkpoint-every", type=int, default=1000,
-                        help="steps between a cell's checkpoints")
-    parser.add_argument("--figures", action="store_true", help="write each cell's figures")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def _cluster_context(backend: str, address: str | None):
+def cluster_context(backend: str, address: str | None):
+    """Return a context in which joblib runs on ``backend`` (dask/ray connect to ``address``)."""
     import contextlib
 
     import joblib
@@ -555,28 +523,3 @@ def _cluster_context(backend: str, address: str | None):
         register_ray()
         return joblib.parallel_config(backend="ray")
     return joblib.parallel_config(backend=backend)
-
-
-def run(args: argparse.Namespace) -> int:
-    """Run the sweep; print the summary table. Returns 0, or 2 if a cell diverged."""
-    grid: dict[str, list[Any]] = {}
-    for text in args.grid:
-        k, v = parse_setting(text)
-        if k in grid:
-            raise ParameterError(f"--grid {k} given twice")
-        grid[k] = v
-    base: dict[str, Any] = {}
-    for text in args.set:
-        k, v = parse_setting(text)
-        if len(v) != 1:
-            raise ParameterError(f"--set {k} takes one value; got {v} (use --grid)")
-        base[k] = v[0]
-    with _cluster_context(args.backend, args.address):
-        res = run_sweep(grid, args.seeds, args.out, base=base, jobs=args.jobs,
-                        checkpoint_every=args.checkpoint_every, figures=args.figures,
-                        progress=not args.no_progress)
-    print(res.markdown)
-    print(f"cells: {res.status['ran']} ran, {res.status['resumed']} resumed, "
-          f"{res.status['skipped']} skipped; summary in {res.csv} and "
-          f"{res.out / 'summary.md'}")
-    return 2 if any(r["diverged"] for r in res.rows) else 0

@@ -12,7 +12,7 @@ import argparse
 import json
 from pathlib import Path
 
-from .lqr.case_study import format_table, lqr_case_study
+from ..lqr.case_study import format_table, lqr_case_study
 
 __all__ = ["COMMAND", "HELP", "add_arguments", "run"]
 
@@ -26,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     Examples
     --------
     >>> import argparse
-    >>> from lqmpc.lqr_report import add_arguments
+    >>> from lqmpc.cli.lqr_report import add_arguments
     >>> parser = argparse.ArgumentParser()
     >>> add_arguments(parser)
     >>> parser.parse_args([]).out.as_posix()

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
-__all__ = ["COMMAND", "HELP", "add_arguments", "run", "parse_seeds"]
+from .args import add_run_arguments, non_negative_int, positive_float, positive_int
+
+__all__ = ["COMMAND", "HELP", "add_arguments", "run", "DEFAULT_STEPS"]
 
 COMMAND = "reproduce"
 HELP = "Reproduce the paper's examples: 'linear' (the main job) or 'evaporator'."
@@ -23,23 +24,6 @@ HELP = "Reproduce the paper's examples: 'linear' (the main job) or 'evaporator'.
 #: 10⁵ steps the late mean is still 0.039: it is carried by the violations' penalty spikes
 #: (median τ 0.008), which die out only slowly at α = 1e-6.
 DEFAULT_STEPS = 500_000
-
-
-def parse_seeds(text: str) -> list[int]:
-    """Parse ``"A..B"`` (inclusive), ``"A,B,C"`` or ``"A"`` into a list of seeds."""
-    text = text.strip()
-    try:
-        if ".." in text:
-            a, b = text.split("..", 1)
-            lo, hi = int(a), int(b)
-            if hi < lo:
-                raise ValueError
-            return list(range(lo, hi + 1))
-        return [int(s) for s in text.split(",") if s.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"seeds must look like 'A..B' or 'A,B,C'; got {text!r}"
-        ) from None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -59,17 +43,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _add_linear_arguments(parser: argparse.ArgumentParser) -> None:
-    from .experiments import ALGORITHMS, PRESETS
-    from .experiments.config import BACKENDS
+    from ..experiments import ALGORITHMS, PRESETS
+    from ..experiments.config import BACKENDS
 
-    parser.add_argument("--steps", type=int, default=DEFAULT_STEPS,
-                        help=f"learning steps (default {DEFAULT_STEPS})")
-    parser.add_argument("--seed", type=int, default=1, help="seed (default 1)")
-    parser.add_argument("--seeds", type=parse_seeds, default=None, metavar="A..B",
-                        help="run several seeds (in parallel with --jobs); overrides --seed")
-    parser.add_argument("--jobs", type=int, default=1, help="parallel processes (joblib)")
-    parser.add_argument("--out", type=Path, default=Path("reproduce-linear"),
-                        help="output folder (default ./reproduce-linear)")
+    add_run_arguments(parser, out="reproduce-linear", steps=DEFAULT_STEPS,
+                      checkpoint_every=1000)
+    parser.add_argument("--seed", type=non_negative_int, default=1,
+                        help="seed (default 1); --seeds runs several and overrides it")
     parser.add_argument("--algorithm", choices=ALGORITHMS, default="q-learning",
                         help="learning algorithm (default q-learning, the paper's)")
     parser.add_argument("--preset", choices=PRESETS, default="paper",
@@ -79,15 +59,15 @@ def _add_linear_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tree-weights", type=lambda t: tuple(float(x) for x in t.split(",")),
                         default=None, metavar="W1,W2,W3",
                         help="initial scenario probabilities of the tree (default uniform)")
-    parser.add_argument("--learning-rate", type=float, default=None,
+    parser.add_argument("--learning-rate", type=positive_float, default=None,
                         help="step size (default 1e-6; lstd-q 5e-2; dpg 1e-3)")
-    parser.add_argument("--policy-update-every", type=int, default=1000,
+    parser.add_argument("--policy-update-every", type=positive_int, default=1000,
                         help="N_upd of batch-q (default 1000)")
     parser.add_argument("--exploration", choices=["none", "epsilon-greedy", "gaussian"],
                         default=None, help="default none (dpg: gaussian)")
     parser.add_argument("--epsilon", type=float, default=0.1)
     parser.add_argument("--explore-scale", type=float, default=0.1)
-    parser.add_argument("--clip-step", type=float, default=None,
+    parser.add_argument("--clip-step", type=positive_float, default=None,
                         help="clip the norm of every θ step")
     parser.add_argument("--backend", choices=list(BACKENDS), default="python",
                         help="how q-learning/lstd-q take their steps: python (default) or "
@@ -95,13 +75,7 @@ def _add_linear_arguments(parser: argparse.ArgumentParser) -> None:
                         "rounding; no exploration, clip-step or tree)")
     parser.add_argument("--variants", choices=["both", "full", "no-model"], default="both",
                         help="learn the full θ, θ without the model, or both (default)")
-    parser.add_argument("--checkpoint-every", type=int, default=1000,
-                        help="steps between checkpoints (0: only at the end)")
-    parser.add_argument("--resume", action="store_true",
-                        help="continue from the checkpoints in --out")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    parser.add_argument("--eval-steps", type=int, default=0,
+    parser.add_argument("--eval-steps", type=non_negative_int, default=0,
                         help="after learning, run the start and learned θ greedily for this "
                         "many steps on the same held-out noise (plant seed 1000 + seed); "
                         "0: none (default)")
@@ -113,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
         from . import reproduce_evaporator
 
         return reproduce_evaporator.run(args)
-    from .experiments import VARIANTS, LinearConfig, reproduce_linear, reproduce_seeds
+    from ..experiments import VARIANTS, LinearConfig, reproduce_linear, reproduce_seeds
 
     config = LinearConfig(
         preset=args.preset, algorithm=args.algorithm, steps=args.steps, seed=args.seed,

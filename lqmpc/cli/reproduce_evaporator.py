@@ -14,7 +14,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-from pathlib import Path
+
+from .args import add_run_arguments, non_negative_int, positive_float, positive_int
 
 __all__ = ["COMMAND", "HELP", "add_arguments", "config_from_args", "run"]
 
@@ -24,26 +25,21 @@ HELP = "Reproduce the paper's evaporation-process example (batch Q-learning of a
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options."""
-    from .experiments.evaporator import ALGORITHMS, RULES, EvaporatorConfig
-    from .experiments.evaporator_dpg import DPG_DEFAULTS
-    from .reproduce import parse_seeds
+    from ..experiments.evaporator import ALGORITHMS, DPG_DEFAULTS, RULES, EvaporatorConfig
 
     d = EvaporatorConfig()
+    add_run_arguments(parser, out="reproduce-evaporator", steps=d.steps, checkpoint_every=500,
+                      seeds=[0])
     parser.add_argument("--experiment", choices=["main", "deterministic", "naive"],
                         default="main", help="main (default), plant = model, naive guess")
-    parser.add_argument("--steps", type=int, default=d.steps,
-                        help=f"learning steps (default {d.steps}, reduced; paper 1e5)")
-    parser.add_argument("--n-upd", type=int, default=None,
+    parser.add_argument("--n-upd", type=positive_int, default=None,
                         help=f"N_upd (default {d.policy_update_every}; paper 2000, naive 20000)")
-    parser.add_argument("--seeds", type=parse_seeds, default=[0], metavar="A..B",
-                        help="seeds (default 0)")
-    parser.add_argument("--jobs", type=int, default=1, help="parallel processes")
-    parser.add_argument("--w", type=float, default=d.w,
+    parser.add_argument("--w", type=positive_float, default=d.w,
                         help=f"ℓ1 weight of the state bounds, plant and ENMPC (default {d.w:g}; "
                         "the paper's 1 makes violating X2 ≥ 25 cheaper than meeting it, see "
                         "lqmpc.experiments.evaporator)")
     q, g = (f"batch-q {d.learning_rate:g}", f"dpg {DPG_DEFAULTS['learning_rate']:g}")
-    parser.add_argument("--learning-rate", type=float, default=None,
+    parser.add_argument("--learning-rate", type=positive_float, default=None,
                         help=f"α (default: {q}; {g}, the step length per batch in "
                         "normalised coordinates)")
     parser.add_argument("--step-decay", type=float, default=None, metavar="KAPPA",
@@ -58,28 +54,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rule", choices=RULES, default=d.rule)
     parser.add_argument("--algorithm", choices=ALGORITHMS, default=d.algorithm,
                         help="batch-q (the paper's, default) or dpg (batch deterministic "
-                        "policy gradient, an experiment: lqmpc.experiments.evaporator_dpg)")
+                        "policy gradient, an experiment: lqmpc.experiments.evaporator.agents)")
     parser.add_argument("--epsilon", type=float, default=None,
                         help=f"fraction of explored steps (default: batch-q {d.epsilon:g}, "
                         f"dpg {DPG_DEFAULTS['epsilon']:g})")
-    parser.add_argument("--horizon", type=int, default=d.horizon)
-    parser.add_argument("--eval-steps", type=int, default=d.eval_steps)
-    parser.add_argument("--eval-episodes", type=int, default=d.eval_episodes)
-    parser.add_argument("--out", type=Path, default=Path("reproduce-evaporator"))
-    parser.add_argument("--checkpoint-every", type=int, default=500)
-    parser.add_argument("--resume", action="store_true", help="continue from --out")
-    parser.add_argument("--no-progress", action="store_true")
-    parser.add_argument("--no-figures", action="store_true")
+    parser.add_argument("--horizon", type=positive_int, default=d.horizon)
+    parser.add_argument("--eval-steps", type=non_negative_int, default=d.eval_steps)
+    parser.add_argument("--eval-episodes", type=positive_int, default=d.eval_episodes)
 
 
 def config_from_args(args: argparse.Namespace):
     """Build the :class:`~lqmpc.experiments.evaporator.EvaporatorConfig` of parsed options.
 
     Options left unset take the algorithm's defaults (batch-q: the config's;
-    dpg: :data:`~lqmpc.experiments.evaporator_dpg.DPG_DEFAULTS`).
+    dpg: :data:`~lqmpc.experiments.evaporator.DPG_DEFAULTS`).
     """
-    from .experiments.evaporator import EvaporatorConfig
-    from .experiments.evaporator_dpg import DPG_DEFAULTS
+    from ..experiments.evaporator import DPG_DEFAULTS, EvaporatorConfig
 
     base = EvaporatorConfig()
     given = {k: getattr(args, k) for k in DPG_DEFAULTS}
@@ -102,7 +92,7 @@ def config_from_args(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     """Run; print the summary. Returns 0, or 2 if a seed diverged."""
-    from .experiments.evaporator import reproduce_evaporator
+    from ..experiments.evaporator import reproduce_evaporator
 
     cfg = config_from_args(args)
     summary = reproduce_evaporator(
