@@ -293,6 +293,24 @@ class Agent:
             c[k] += v
 
     # -------------------------------------------------------------- running
+    def _reset_run(self, seed: int | None, options: dict | None) -> Array:
+        """Reset the plant (seeded), the exploration stream, the rule and the counters.
+
+        The exploration stream is a child of the seed sequence of ``seed``, so one integer
+        fixes the whole run. Returns the first observation.
+        """
+        s = self._env_reset(seed, options)
+        self._s = s
+        ss = np.random.SeedSequence(seed)
+        self._explore_state = self.exploration.init(ss.spawn(1)[0])
+        self._rule_state = self.rule.init(self._vec)  # type: ignore[attr-defined]
+        self.counters = Counters()
+        self._episodes = 0
+        self._plan = None
+        self._action_flags = 0
+        self._last_solves = {}
+        return s
+
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> Array:
         """Reset the plant (seeded), the rule and exploration states; plan ``a_0``."""
         raise NotImplementedError  # pragma: no cover - abstract

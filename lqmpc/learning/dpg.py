@@ -34,7 +34,7 @@ from ..exceptions import DifferentiationError, DivergenceError, ParameterError
 from . import rules as _rules
 from .base import Agent
 from .exploration import Exploration, gaussian
-from .history import FLAG_FAILED_SOLVE, FLAG_SKIPPED, FLAG_UPDATED, Counters, StepRecord
+from .history import FLAG_FAILED_SOLVE, FLAG_SKIPPED, FLAG_UPDATED, StepRecord
 from .update import UpdateStrategy, as_strategy
 
 __all__ = [
@@ -374,16 +374,8 @@ class DPGActorCritic(Agent):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> Array:
         """Reset plant, critic, rule and exploration; plan ``a_0``."""
-        s = self._env_reset(seed, options)
-        self._s = s
-        ss = np.random.SeedSequence(seed)
-        self._explore_state = self.exploration.init(ss.spawn(1)[0])
-        self._rule_state = self.rule.init(self._vec)
-        self.counters = Counters()
-        self._episodes = 0
+        s = self._reset_run(seed, options)
         self.critic.reset(self._theta.n_learnable, self.mpc.nx, self.mpc.nu)
-        self._plan = None
-        self._last_solves = {}
         self._start(s)
         return s
 

@@ -37,7 +37,6 @@ from .history import (
     FLAG_SKIPPED,
     FLAG_SUBGRADIENT,
     FLAG_UPDATED,
-    Counters,
     StepRecord,
 )
 from .update import UpdateStrategy, as_strategy
@@ -207,15 +206,7 @@ class QLearning(Agent):
         The exploration stream is seeded from ``seed`` too (a child of the same seed
         sequence), so one integer fixes the whole run.
         """
-        s = self._env_reset(seed, options)
-        self._s = s
-        ss = np.random.SeedSequence(seed)
-        self._explore_state = self.exploration.init(ss.spawn(1)[0])
-        self._rule_state = self.rule.init(self._vec)
-        self.counters = Counters()
-        self._episodes = 0
-        self._plan = None
-        self._last_solves = {}
+        s = self._reset_run(seed, options)
         self._fused_warm = None
         self._fused_stats = compiled.fused_stats()
         self._fused_python_steps = 0

@@ -345,13 +345,29 @@ class LinearMPC(SchemeMixin):
         core = self._solve_core(kind, s, a, theta, warm)
         if isinstance(core, MPCSolution):
             return core
-        s_arr, theta, data, vec, raw, z, y = (core.s, core.theta, core.data, core.vec,
-                                              core.raw, core.z, core.y)
-        res, n_weak, quad, licq, success = core.res, core.n_weak, core.quad, core.licq, \
-            core.success
+        value, recover, u0, aux = self._solution_parts(kind, core)
+        if not core.success:
+            u0 = np.full(self.nu, np.nan)
+            value = float("nan")
+        raw = core.raw
+        return MPCSolution(
+            kind=kind, s=core.s, a=a, theta=core.theta, value=value, u0=u0,
+            status="optimal" if core.success else "inaccurate", success=bool(core.success),
+            iterations=raw.iterations, solve_time=raw.solve_time,
+            kkt_residual=float(core.res), n_weakly_active=core.n_weak, licq=bool(core.licq),
+            message=raw.message, _pd=recover, backend=self._backend_name(), form=self.form,
+            _z=core.z, _y=core.y, _aux=aux,
+        )
+
+    def _solution_parts(self, kind: str, core: _Core) -> tuple[float, Any, Array, Any]:
+        """``(value, recover, u0, aux)`` of a verified solve (the tree overrides it).
+
+        ``recover()`` builds the structured primal-dual solution on first access; ``aux`` is
+        what the compiled gradient needs (None: use the structured solution).
+        """
+        s_arr, theta, data, z, y = core.s, core.theta, core.data, core.z, core.y
         sigma0, mu_lb0, mu_ub0, cost0, _ = core.stage0
         builder = self.builder
-        value = quad + vec.const + cost0
         is_q = kind == "Q"
 
         def recover(z=z, y=y):
@@ -361,22 +377,11 @@ class LinearMPC(SchemeMixin):
             pd.mu_ub[0] = mu_ub0
             return pd
 
-        if success:
-            u0 = z[: self.nu].copy()
-            K = data.extra.get("K")
-            if K is not None:
-                u0 -= K @ s_arr
-        else:
-            u0 = np.full(self.nu, np.nan)
-            value = float("nan")
-        return MPCSolution(
-            kind=kind, s=s_arr, a=a, theta=theta, value=value, u0=u0,
-            status="optimal" if success else "inaccurate", success=bool(success),
-            iterations=raw.iterations, solve_time=raw.solve_time, kkt_residual=float(res),
-            n_weakly_active=n_weak, licq=bool(licq), message=raw.message, _pd=recover,
-            backend=self._backend_name(), form=self.form, _z=z, _y=y,
-            _aux=(data, mu_lb0, mu_ub0),
-        )
+        u0 = z[: self.nu].copy()
+        K = data.extra.get("K")
+        if K is not None:
+            u0 -= K @ s_arr
+        return core.quad + core.vec.const + cost0, recover, u0, (data, mu_lb0, mu_ub0)
 
     def _verified_point(self, data, vec, backend, raw, warm: bool):
         """Make the backend's point an exact KKT point: ``(raw, z, y, (residual, n_weak, quad))``.

@@ -154,19 +154,12 @@ class TreeMPC(LinearMPC):
         return theta
 
     # ------------------------------------------------------------------ solving
-    def _solve_once(self, kind: str, s: ArrayLike, a: Array | None, theta: TreeTheta,
-                    warm: bool) -> MPCSolution:
-        core = self._solve_core(kind, s, a, theta, warm)
-        if isinstance(core, MPCSolution):
-            return core
-        s_arr, theta, data, vec, raw, z, y = (core.s, core.theta, core.data, core.vec,
-                                              core.raw, core.z, core.y)
-        res, n_weak, quad, licq, success = core.res, core.n_weak, core.quad, core.licq, \
-            core.success
+    def _solution_parts(self, kind: str, core: Any) -> tuple[float, Any, Array, Any]:
+        """``(value, recover, u0, None)``: ``V = Σ_i W_i J_i`` and the per-scenario recovery."""
+        s_arr, theta, data, z, y = core.s, core.theta, core.data, core.z, core.y
         sigma0, mu_lb0, mu_ub0, cost0, _ = core.stage0
         builder = self.builder
         W = data.extra["W"]
-        value = quad + vec.const + float(W.sum()) * cost0
         is_q = kind == "Q"
 
         def recover(z=z, y=y):
@@ -177,18 +170,8 @@ class TreeMPC(LinearMPC):
                 sc.mu_ub[0] = W[i] * mu_ub0
             return pd
 
-        if success:
-            u0 = z[: self.nu].copy()
-        else:
-            u0 = np.full(self.nu, np.nan)
-            value = float("nan")
-        return MPCSolution(
-            kind=kind, s=s_arr, a=a, theta=theta, value=float(value), u0=u0,
-            status="optimal" if success else "inaccurate", success=bool(success),
-            iterations=raw.iterations, solve_time=raw.solve_time, kkt_residual=float(res),
-            n_weakly_active=n_weak, licq=bool(licq), message=raw.message, _pd=recover,
-            backend=self._backend_name(), form=self.form, _z=z, _y=y,
-        )
+        value = float(core.quad + core.vec.const + float(W.sum()) * cost0)
+        return value, recover, z[: self.nu].copy(), None
 
     def _failed(self, kind, s, a, theta, status, message, raw=None):
         N, nx, nu = self.horizon, self.nx, self.nu
