@@ -82,8 +82,8 @@ def run_lqmpc(steps: int, *, profile: bool, seed: int = ENV_SEED,
     agent = lstd_q_learning(env, mpc, theta, learning_rate=5e-2, backend=backend)
     timers = {}
     if profile:
-        # the agent's gradient is mpc._grad_vector (grad_theta(...).flatten() without the Theta)
-        for name in ("value", "action_value", "_grad_vector", "_data"):
+        # the agent's gradient is mpc.grad_vector (grad_theta(...).flatten() without the Theta)
+        for name in ("value", "action_value", "grad_vector", "_data"):
             timers[name] = _Timed(getattr(mpc, name))
             setattr(mpc, name, timers[name])
         timers["env.step"] = _Timed(env.step)
@@ -114,7 +114,7 @@ def run_lqmpc(steps: int, *, profile: bool, seed: int = ENV_SEED,
         }
     if profile:
         names = {"value": "mpc.value (Vθ solve)", "action_value": "mpc.action_value (Qθ solve)",
-                 "_grad_vector": "mpc gradient ∇θQ (flat)"}
+                 "grad_vector": "mpc gradient ∇θQ (flat)"}
         parts = {names.get(k, k): 1e6 * v.t / steps for k, v in timers.items() if k != "_data"}
         backend = 1e6 * (timers["value"].backend + timers["action_value"].backend) / steps
         parts["  of which QP backend (DAQP update + solve) in the solves"] = backend
@@ -144,9 +144,10 @@ def component_times(n: int = 20000) -> dict[str, float]:
     to the branch predictor than the loop is, so the pieces add up to less than a step.
     """
     import numba
-    from lqmpc._kernels import grad_condensed
 
-    from lqmpc import _fused_kernels as fk
+    from lqmpc.kernels import activeset, condense, fused
+    from lqmpc.kernels.grad import grad_condensed
+    from lqmpc.kernels.kkt import kkt_ranges
     from lqmpc.learning import compiled as _fused
 
     mpc, theta = mpcrl_linear_mpc()
@@ -167,9 +168,9 @@ def component_times(n: int = 20000) -> dict[str, float]:
     nz = nx + nu
     fields = [np.empty(sh) for sh in ((nx, nx), nx, (nz, nz), nz, nz, (nx, nx), nx, (nx, nx),
                                       (nx, nu), nx, nx, nx)]
-    fk._fields_into(full, offs, nx, nu, *fields)
+    fused._fields_into(full, offs, nx, nu, *fields)
     H_lam, h_lam, H_l, h_l, f, H_Vf, h_Vf, A, B, b, x_lb, x_ub = fields
-    cws = fk._cond_workspace(nx, nu, N, ns)
+    cws = condense.cond_workspace(nx, nu, N, ns)
     cargs = (A, B, b, H_l, h_l, f, H_Vf, h_Vf, gpow, disc_f, x_lb_nom, x_lb, x_ub_nom, x_ub,
              rows_x, row_state, w_lin, w_quad, lb_t, ub_t, h_lam, H_lam, consts.copy(), cws,
              np.zeros((Nu, Nu)))
@@ -178,7 +179,7 @@ def component_times(n: int = 20000) -> dict[str, float]:
     @numba.njit
     def loop_condense(k, cargs):  # pragma: no cover - compiled
         for _ in range(k):
-            out = fk._condense_into(*cargs)
+            out = condense.condense_into(*cargs)
         return out
 
     @numba.njit
@@ -189,22 +190,30 @@ def component_times(n: int = 20000) -> dict[str, float]:
         z, y = np.zeros(n), np.zeros(n + 2 * ns)
         q, lo, hi, stat = (np.empty(n), np.empty(n + 2 * ns), np.empty(n + 2 * ns),
                           np.empty(2 * n + 2 * ns))
-        ws = fk._as_workspace(Nu, ns)
+        ws = activeset.as_workspace(Nu, ns)
+        rg = fused.structure_ranges(Nu, ns)
+        for r in range(2 * ns):
+            rg[3][r] = cend[r % ns]
         fx, pos = fx0.copy(), pos0.copy()
         for _ in range(k):
             fx[:] = fx0
             pos[:] = pos0
             ws[18][0] = -1
-            out = fk._solve_mpc(P, C, cend, q0, Qs, LS_all, lo0, hi0, eq, c0, cs, Css_half, s,
-                                a, is_q, Nu, ns, a.size, fx, pos, tol, z, y, q, lo, hi, stat, ws)
+            out = fused._solve_mpc(P, C, cend, q0, Qs, LS_all, lo0, hi0, eq, c0, cs, Css_half,
+                                   s, a, is_q, Nu, ns, a.size, fx, pos, tol, z, y, q, lo, hi,
+                                   stat, ws, rg)
         return out, z, y, q, lo, hi
 
     @numba.njit
     def loop_kkt(k, P, C, cend, q, lo, hi, eq, z, y, tol):  # pragma: no cover - compiled
         Nu, ns = C.shape[1] - cend.size, cend.size
         stat = np.empty(2 * (Nu + ns) + 2 * ns)
+        rg = fused.structure_ranges(Nu, ns)
+        for r in range(2 * ns):
+            rg[3][r] = cend[r % ns]
         for _ in range(k):
-            out = fk._kkt_fused(P, C, cend, q, lo, hi, eq, z, y, Nu, ns, tol, stat)
+            out = kkt_ranges(P, C, q, lo, hi, eq, z, y, Nu + ns, tol, rg[0], rg[1], rg[2],
+                             rg[3], rg[4], rg[5], stat)
         return out
 
     @numba.njit
@@ -228,7 +237,7 @@ def component_times(n: int = 20000) -> dict[str, float]:
     parts["condensing (new θ: QP, condition check)"], _ = timed(loop_condense, cargs)
     (_, _, M, Gam, Phi, cvec, *_r, P, Qs, q0, C, cend, LS_all, lo0, hi0, eqV, eqQ, cs,
      Css_half) = cws
-    c0 = float(fk._condense_into(*cargs)[0])
+    c0 = float(condense.condense_into(*cargs)[0])
     s = np.array(agent._s, float)
     a = np.array(agent._action, float)
     w = agent._fused_warm

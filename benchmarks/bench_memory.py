@@ -10,7 +10,7 @@ Attribution: a second, shorter run of the same configuration is traced with
 ``tracemalloc`` and the Python allocations still alive at its end are summed per source
 file. scipy 1.17's ``scipy.linalg.solve`` keeps a few dozen bytes per call that raises
 ``LinAlgError`` (a singular matrix: lqmpc solves the KKT system of a guessed active set in
-``lqmpc.mpc._refine``, which may be singular); ``growth_excess_mb`` is the growth after
+``lqmpc.mpc.kkt.refine``, which may be singular); ``growth_excess_mb`` is the growth after
 warm-up that those allocations do not explain, i.e. lqmpc's own share.
 
 Usage::

@@ -357,7 +357,7 @@ def section_memory(d) -> str:
             "replaced by `numpy.linalg.solve` for the run 1.2 B/step. tracemalloc puts the "
             "kept Python allocations in `scipy.linalg.solve` (scipy "
             f"{d.get('scipy', '?')}), which leaks on calls that raise `LinAlgError`; lqmpc "
-            "calls it on the KKT system of a guessed active set in `lqmpc.mpc._refine`, which "
+            "calls it on the KKT system of a guessed active set in `lqmpc.mpc.kkt.refine`, which "
             "may be singular. The rest is outside Python's tracing (C heap) in the same "
             "path. Fixing that call in `lqmpc/mpc.py` makes the run flat.", ""]
     load = d.get("load_average_at_end")
@@ -419,7 +419,7 @@ lqmpc sweep --grid learning_rate=1e-6,1e-5 --grid algorithm=q-learning,batch-q \
     --set steps=20000 --seeds 1..4 --jobs 2 --out sweep-out
 ```
 
-From Python, `lqmpc.sweep.run_sweep(grid, seeds, out, base=..., jobs=..., backend=...)`.
+From Python, `lqmpc.experiments.sweep.run_sweep(grid, seeds, out, base=..., jobs=..., backend=...)`.
 To use a cluster, select a joblib backend around the call (Dask and Ray are not lqmpc
 dependencies; the output folder must be shared by the workers):
 
