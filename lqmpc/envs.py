@@ -58,6 +58,7 @@ __all__ = [
     "COST_PRESETS",
     "LinearSystemEnv",
     "LinearPlantData",
+    "PlantState",
     "PaperLinearSystem",
     "paper_noise",
 ]
@@ -82,6 +83,48 @@ def _as_bound(value: ArrayLike | None, name: str, n: int, fill: float) -> FloatA
     return arr.copy()
 
 
+class PlantState:
+    """``state_dict``/``load_state_dict`` of a plant: its state, step count and generator.
+
+    Plain data (arrays, ints and the generator's state as a dict), so that a checkpoint
+    stores the plant without pickling it and a resumed run continues with the same noise.
+    A subclass lists further attributes to keep in ``_STATE_ATTRS``.
+    """
+
+    _STATE_ATTRS: ClassVar[tuple[str, ...]] = ()
+
+    def state_dict(self) -> dict[str, Any]:
+        """Return the plant's state: ``x``, ``steps``, the generator's state, extras."""
+        x = getattr(self, "_x", None)
+        rng = getattr(self, "_np_random", None)
+        out: dict[str, Any] = {
+            "x": None if x is None else np.array(x, dtype=np.float64),
+            "steps": int(getattr(self, "_steps", 0)),
+            "rng": None if rng is None else rng.bit_generator.state,
+        }
+        for name in self._STATE_ATTRS:
+            v = getattr(self, name)
+            out[name] = None if v is None else np.array(v)
+        return out
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` (the generator gets the stored state)."""
+        self._x = None if state["x"] is None else np.array(state["x"], dtype=np.float64)
+        self._steps = int(state["steps"])
+        if state["rng"] is not None:
+            bg_name = state["rng"].get("bit_generator", "PCG64")
+            bg = getattr(np.random, bg_name, None)
+            if bg is None or not isinstance(bg, type) or \
+                    not issubclass(bg, np.random.BitGenerator):
+                raise ParameterError(f"unknown bit generator {bg_name!r} in the plant state")
+            gen = np.random.Generator(bg())
+            gen.bit_generator.state = state["rng"]
+            self._np_random = gen
+        for name in self._STATE_ATTRS:
+            v = state.get(name)
+            setattr(self, name, None if v is None else np.array(v))
+
+
 class LinearPlantData(NamedTuple):
     """A :class:`LinearSystemEnv` as arrays (see :meth:`LinearSystemEnv.compiled_plant`)."""
 
@@ -96,7 +139,7 @@ class LinearPlantData(NamedTuple):
     u_ub: FloatArray
 
 
-class LinearSystemEnv(gym.Env[FloatArray, FloatArray]):
+class LinearSystemEnv(PlantState, gym.Env[FloatArray, FloatArray]):
     r"""Noisy linear plant ``x+ = A x + B u + noise`` as a Gymnasium environment.
 
     The stage cost is

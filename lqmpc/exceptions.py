@@ -18,6 +18,8 @@ __all__ = [
     "DifferentiationError",
     "MissingDependencyError",
     "DivergenceError",
+    "CheckpointError",
+    "LockError",
 ]
 
 
@@ -59,3 +61,11 @@ class MissingDependencyError(LqmpcError, ImportError):
 
 class DivergenceError(LqmpcError, RuntimeError):
     """A learning run diverged (non-finite parameters or TD errors)."""
+
+
+class CheckpointError(LqmpcError, ValueError):
+    """A checkpoint is corrupted, edited, of another run, or cannot hold the state."""
+
+
+class LockError(LqmpcError, RuntimeError):
+    """An output folder is in use by another run (the message names the process)."""

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from lqmpc.exceptions import DivergenceError, ParameterError
+from lqmpc.exceptions import CheckpointError, DivergenceError, ParameterError
 from lqmpc.experiments import load_checkpoint
 from lqmpc.experiments.evaporator import (
     EvaporatorConfig,
@@ -99,15 +99,15 @@ def test_reduced_learning_run_and_resume(tmp_path):
     assert ev["H_l"] > 0 and ev["H_Vf"] > 0
     assert not res["theta"].allclose(res["theta0"])  # learning moved θ
     # the checkpoint holds the steps taken (layout and tail; the chunks hold the rest)
-    data = load_checkpoint(tmp_path / "checkpoint.pkl")
-    assert data["format"] == 2 and data["history"]["theta"].shape[0] == SHORT.steps + 1
+    data = load_checkpoint(tmp_path / "checkpoint.json")
+    assert data["format"] == 3 and data["history"]["theta"].shape[0] == SHORT.steps + 1
     # resume: extending the run from its final checkpoint continues where it stopped
     longer = EvaporatorConfig(**{**SHORT.to_dict(), "steps": 50})
     res2 = run_learning(longer, tmp_path, resume=True)
     assert res2["hist"]["theta"].shape[0] == 51
     assert np.array_equal(res2["hist"]["theta"][:41], h["theta"])
     other = EvaporatorConfig(**{**SHORT.to_dict(), "w": 10.0})
-    with pytest.raises(ParameterError, match="different configuration"):
+    with pytest.raises(CheckpointError, match="different configuration"):
         run_learning(other, tmp_path, resume=True)
 
 

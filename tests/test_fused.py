@@ -9,14 +9,13 @@ meets too.
 
 from __future__ import annotations
 
-import pickle
-
 import numpy as np
 import pytest
 
 from lqmpc.envs import PaperLinearSystem, paper_noise
 from lqmpc.examples import mpcrl_linear_mpc, paper_linear_mpc
 from lqmpc.exceptions import MissingDependencyError, ParameterError
+from lqmpc.experiments.serialize import from_data, to_data
 from lqmpc.kernels import activeset as fas
 from lqmpc.kernels import condense as fcd
 from lqmpc.kernels import fused as fk
@@ -26,6 +25,11 @@ from lqmpc.learning import QLearning, compiled, exploration, lstd_q_learning, ru
 pytestmark = pytest.mark.skipif(not fk.HAVE_NUMBA, reason="the compiled backend needs numba")
 
 SEED = 228341314
+
+
+def _as_data(state):
+    """The state as a checkpoint stores it: plain data and arrays, rebuilt (no pickle)."""
+    return from_data(*to_data(state))
 
 
 def _agent(backend: str, preset: str = "mpcrl", **kw) -> QLearning:
@@ -266,7 +270,7 @@ def test_checkpoint_resume_exact():
     """state_dict after a compiled block, restored in a fresh agent, continues bit for bit."""
     a1 = _agent("compiled")
     a1.run(120)
-    state = pickle.loads(pickle.dumps(a1.state_dict()))
+    state = _as_data(a1.state_dict())
     cont = a1.run(80)
     a2 = _agent("compiled")
     a2.load_state_dict(state)
@@ -348,7 +352,7 @@ def test_chain_with_skip_nonfinite_is_the_bare_rule(preset):
     assert short._rule_state[0].count == py._rule_state[0].count == 50
     np.testing.assert_allclose(short.theta_vector, py.theta_vector, rtol=0, atol=1e-8)
     # a checkpoint of the chained state resumes exactly
-    state = pickle.loads(pickle.dumps(chained.state_dict()))
+    state = _as_data(chained.state_dict())
     cont = chained.run(60)
     again = _chained("compiled", preset)
     again.load_state_dict(state)

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import pickle
-
 import numpy as np
 import pytest
 
 from lqmpc import DivergenceError, LinearMPC, ParameterError, Theta
 from lqmpc.envs import LinearSystemEnv, PaperLinearSystem
 from lqmpc.examples import mpcrl_linear_mpc, paper_linear_mpc
+from lqmpc.experiments.serialize import from_data, to_data
 from lqmpc.learning import (
     FLAG_FAILED_SOLVE,
     FLAG_FALLBACK,
@@ -339,9 +338,9 @@ def test_checkpoint_resume_reproduces_the_theta_trajectory(algorithm):
     first = make()
     first.reset(seed=3)
     h = first.run(17)
-    blob = pickle.dumps(first.state_dict())
+    blob = to_data(first.state_dict())
     resumed = make()  # a fresh process would build the same objects
-    resumed.load_state_dict(pickle.loads(blob))
+    resumed.load_state_dict(from_data(*blob))
     h = resumed.run(23, history=h)
     np.testing.assert_array_equal(h.theta, h_full.theta)
     np.testing.assert_array_equal(h.costs, h_full.costs)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import pickle
 import shutil
 import subprocess
 import sys
@@ -13,6 +12,7 @@ import numpy as np
 import pytest
 
 from lqmpc.experiments import LinearConfig, load_checkpoint, run_learning, save_checkpoint
+from lqmpc.experiments.checkpoint import read_checkpoint
 from lqmpc.experiments.store import ChunkedHistory, HistoryReader
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,8 +46,9 @@ def test_chunked_run_matches_in_memory_run(tmp_path, reference):
     # metrics (first/last 10 % windows, whole-run mean) are exactly those of the in-memory run
     assert _strip_timing(res.metrics) == _strip_timing(ref.metrics)
     # the checkpoint holds the tail only, not the history
-    data = pickle.loads((tmp_path / "checkpoint.pkl").read_bytes())
-    assert data["format"] == 2 and data["history"]["tail"]["costs"].size == 0
+    data = read_checkpoint(tmp_path / "checkpoint.json")
+    assert data["format"] == 3 and data["history"]["kind"] == "chunked"
+    assert data["history"]["tail"]["costs"].size == 0
 
 
 def test_reader_windows_and_subsample(tmp_path, reference):
@@ -72,12 +73,16 @@ def test_resume_discards_chunks_written_after_the_checkpoint(tmp_path, reference
     out = tmp_path / "run"
     run_learning(cfg.replace(steps=45), out, history_chunk=10, checkpoint_every=15,
                  figures=False)
-    shutil.copy(out / "checkpoint.pkl", tmp_path / "at45.pkl")
+    saved = tmp_path / "at45"
+    saved.mkdir()
+    for p in out.glob("checkpoint.*"):  # the manifest and its array file
+        shutil.copy(p, saved / p.name)
     run_learning(cfg.replace(steps=90), out, history_chunk=10, checkpoint_every=15,
                  resume=True, figures=False)
     later = [p for p in (out / "history").glob("chunk-*.npz") if int(p.stem[6:]) >= 45]
     assert later  # chunks written after the checkpoint at step 45
-    shutil.copy(tmp_path / "at45.pkl", out / "checkpoint.pkl")  # as if killed after step 45
+    for p in saved.iterdir():  # as if killed after step 45
+        shutil.copy(p, out / p.name)
     res = run_learning(cfg, out, history_chunk=10, checkpoint_every=15, resume=True,
                        figures=False)
     for k in FIELDS:
@@ -90,9 +95,9 @@ def test_checkpoint_with_tail_and_old_format(tmp_path, reference):
     out = tmp_path / "tail"
     run_learning(cfg.replace(steps=25), out, history_chunk=10, checkpoint_every=25,
                  figures=False)
-    data = load_checkpoint(out / "checkpoint.pkl")
+    data = load_checkpoint(out / "checkpoint.json")
     np.testing.assert_array_equal(data["history"]["theta"], ref.history.theta[:26])
-    # a format-1 checkpoint (whole history inside) still resumes, into chunks
+    # a checkpoint of an in-memory history (whole history inside) resumes, into chunks
     old = tmp_path / "old"
     part = run_learning(cfg.replace(steps=30), None)
     from lqmpc.experiments import build_agent
@@ -100,8 +105,8 @@ def test_checkpoint_with_tail_and_old_format(tmp_path, reference):
     agent = build_agent(cfg)
     agent.run(30)
     old.mkdir()
-    save_checkpoint(old / "checkpoint.pkl", cfg.replace(steps=30), agent, part.history, 1.0)
-    assert load_checkpoint(old / "checkpoint.pkl")["format"] == 1
+    save_checkpoint(old / "checkpoint.json", cfg.replace(steps=30), agent, part.history, 1.0)
+    assert read_checkpoint(old / "checkpoint.json")["history"]["kind"] == "memory"
     res = run_learning(cfg, old, resume=True, history_chunk=16, figures=False)
     np.testing.assert_array_equal(res.history.theta, ref.history.theta)
 
@@ -170,7 +175,8 @@ def test_rss_flat_after_warmup(tmp_path):
     assert r["history_chunks"] == steps // 500
     assert len(list((run_dir / "history").glob("chunk-*.npz"))) == steps // 500
     assert (run_dir / "history.npz").stat().st_size > 0
-    assert (run_dir / "checkpoint.pkl").stat().st_size < 64 * 1024
+    ckpt = list(run_dir.glob("checkpoint.*"))
+    assert len(ckpt) == 2 and sum(p.stat().st_size for p in ckpt) < 64 * 1024
     budget = 3.0 * (steps - warmup) / 1e5 + 0.5
     assert r["growth_loop_mb"] <= budget, r
     assert r["growth_excess_mb"] <= budget, r

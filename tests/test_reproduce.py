@@ -52,7 +52,7 @@ def test_cli_writes_figures_metrics_and_comparison(tmp_path):
     assert rc == 0
     for v in ("full", "no-model"):
         for f in ("trajectories.png", "parameters.png", "cost_td.png", "metrics.json",
-                  "history.npz", "checkpoint.pkl"):
+                  "history.npz", "checkpoint.json"):
             assert (out / v / f).stat().st_size > 0, f
     summary = json.loads((out / "metrics.json").read_text())
     full = summary["variants"]["full"]
@@ -85,7 +85,7 @@ def test_resume_from_checkpoint_reproduces_uninterrupted_run(tmp_path, algorithm
     # "interrupted" after 20 steps: a shorter run leaves its checkpoint behind
     part = tmp_path / "part"
     run_learning(cfg.replace(steps=20), part, checkpoint_every=10, figures=False)
-    assert load_checkpoint(part / "checkpoint.pkl")["history"]["costs"].size == 20
+    assert load_checkpoint(part / "checkpoint.json")["history"]["costs"].size == 20
     resumed = run_learning(cfg, part, checkpoint_every=10, resume=True, figures=False)
     np.testing.assert_array_equal(resumed.history.theta, full.history.theta)
     np.testing.assert_array_equal(resumed.history.states, full.history.states)
@@ -159,7 +159,7 @@ def test_kill_and_resume_subprocess(tmp_path):
     out = tmp_path / "killed"
     proc = subprocess.Popen([*args, "--out", str(out)], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
-    ckpt = out / "full" / "checkpoint.pkl"
+    ckpt = out / "full" / "checkpoint.json"
     t0 = time.time()
     while not ckpt.exists() and time.time() - t0 < 60 and proc.poll() is None:
         time.sleep(0.02)
@@ -182,8 +182,8 @@ def test_divergence_stops_with_last_good_checkpoint(tmp_path, capsys):
                "--variants", "full", "--out", str(tmp_path), "--no-progress", "--no-figures"])
     assert rc == 2
     err = capsys.readouterr().err
-    assert "diverged" in err and "checkpoint-last-good.pkl" in err
-    data = load_checkpoint(tmp_path / "full" / "checkpoint-last-good.pkl")
+    assert "diverged" in err and "checkpoint-last-good.json" in err
+    data = load_checkpoint(tmp_path / "full" / "checkpoint-last-good.json")
     assert np.all(np.isfinite(data["agent"]["vec"]))
     m = json.loads((tmp_path / "full" / "metrics.json").read_text())
     assert m["steps"] < 200 and "diverged" in m

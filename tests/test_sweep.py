@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from lqmpc.cli import main
+from lqmpc.exceptions import ParameterError
 from lqmpc.experiments import LinearConfig, run_learning
 from lqmpc.experiments.sweep import DONE, expand_grid, parse_setting, run_sweep, sweep_cells
 
@@ -17,7 +18,7 @@ GRID = {"learning_rate": [1e-6, 1e-5]}
 
 def test_tiny_sweep_two_jobs_then_rerun_skips(tmp_path):
     res = run_sweep(GRID, [1, 2], tmp_path, base={"steps": 120}, jobs=2, backend="loky")
-    assert res.status == {"ran": 4, "resumed": 0, "skipped": 0}
+    assert res.status == {"ran": 4, "resumed": 0, "skipped": 0, "failed": 0}
     cells = sweep_cells(GRID, [1, 2], tmp_path, base={"steps": 120})
     stamps = {}
     for c in cells:
@@ -35,7 +36,7 @@ def test_tiny_sweep_two_jobs_then_rerun_skips(tmp_path):
     assert not np.array_equal(a["theta"], b["theta"])
 
     again = run_sweep(GRID, [1, 2], tmp_path, base={"steps": 120}, jobs=2, backend="loky")
-    assert again.status == {"ran": 0, "resumed": 0, "skipped": 4}
+    assert again.status == {"ran": 0, "resumed": 0, "skipped": 4, "failed": 0}
     for c in cells:  # nothing was rewritten
         assert stamps[c.folder] == ((c.folder / DONE).stat().st_mtime_ns,
                                     (c.folder / "metrics.json").stat().st_mtime_ns)
@@ -115,3 +116,37 @@ def test_cli(tmp_path, capsys):
     assert cfg["base"]["steps"] == 40 and cfg["seeds"] == [1]
     assert LinearConfig.from_dict(json.loads(
         next((tmp_path / "cells").rglob(DONE)).read_text())["config"]).steps == 40
+
+
+def test_a_failing_cell_is_recorded_and_the_others_finish(tmp_path, monkeypatch):
+    import lqmpc.experiments.linear as linear
+
+    real = linear.run_learning
+
+    def flaky(config, out, **kw):
+        if config.seed == 2:
+            raise RuntimeError("injected failure")
+        return real(config, out, **kw)
+
+    monkeypatch.setattr(linear, "run_learning", flaky)
+    res = run_sweep({"learning_rate": [1e-6]}, [1, 2, 3], tmp_path, base={"steps": 40},
+                    jobs=1)
+    assert res.status == {"ran": 2, "resumed": 0, "skipped": 0, "failed": 1}
+    failed = [r for r in res.rows if r["status"] == "failed"]
+    assert len(failed) == 1 and failed[0]["seed"] == 2
+    assert "RuntimeError: injected failure" in failed[0]["error"]
+    md = (tmp_path / "summary.md").read_text()
+    assert "## Failed cells" in md and "injected failure" in md
+    # the rerun retries the failed cell only
+    monkeypatch.setattr(linear, "run_learning", real)
+    again = run_sweep({"learning_rate": [1e-6]}, [1, 2, 3], tmp_path, base={"steps": 40},
+                      jobs=1)
+    assert again.status == {"ran": 1, "resumed": 0, "skipped": 2, "failed": 0}
+
+
+def test_bad_configs_are_refused_before_anything_runs(tmp_path):
+    for base in ({"epsilon": 2.0}, {"explore_scale": -1.0}, {"clip_step": 0.0},
+                 {"learnable": ("V0", "bogus")}, {"tree_weights": (0.5, 0.5)}):
+        with pytest.raises(ParameterError):
+            run_sweep({"learning_rate": [1e-6]}, [1], tmp_path, base=base, jobs=1)
+    assert not (tmp_path / "cells").exists()

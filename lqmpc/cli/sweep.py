@@ -60,6 +60,6 @@ def run(args: argparse.Namespace) -> int:
                         progress=not args.no_progress)
     print(res.markdown)
     print(f"cells: {res.status['ran']} ran, {res.status['resumed']} resumed, "
-          f"{res.status['skipped']} skipped; summary in {res.csv} and "
-          f"{res.out / 'summary.md'}")
-    return 2 if any(r["diverged"] for r in res.rows) else 0
+          f"{res.status['skipped']} skipped, {res.status['failed']} failed; summary in "
+          f"{res.csv} and {res.out / 'summary.md'}")
+    return 2 if any(r["diverged"] or r["status"] == "failed" for r in res.rows) else 0

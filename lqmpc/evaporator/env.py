@@ -23,6 +23,7 @@ from gymnasium.error import ResetNeeded
 from numpy.typing import ArrayLike, NDArray
 
 from ..core.validation import as_scalar, as_vector
+from ..envs import PlantState
 from ..exceptions import OptionError, ParameterError
 from .model import DISTURBANCE_STD, U_LB, U_UB, X_LB, X_UB, Evaporator
 from .steady import optimal_steady_state
@@ -32,7 +33,7 @@ __all__ = ["EvaporatorEnv"]
 Array = NDArray[Any]
 
 
-class EvaporatorEnv(gym.Env[Array, Array]):
+class EvaporatorEnv(PlantState, gym.Env[Array, Array]):
     r"""The "real" evaporation process as a Gymnasium environment.
 
     At every step the disturbance ``d = (X1, F1, T1, T200)`` is drawn from
@@ -74,6 +75,8 @@ class EvaporatorEnv(gym.Env[Array, Array]):
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    #: kept by :meth:`state_dict` besides the state (the cached optimal steady state)
+    _STATE_ATTRS: ClassVar[tuple[str, ...]] = ("_x0_default",)
 
     def __init__(
         self,

@@ -27,6 +27,7 @@ from ..learning import (
     no_exploration,
     rules,
 )
+from ..mpc import THETA_FIELDS
 
 __all__ = [
     "PRESETS",
@@ -144,11 +145,44 @@ class LinearConfig:
         ):
             raise ParameterError(f"learning_rate must be positive; got {self.learning_rate!r}")
         check_choice(self.backend, "backend", BACKENDS)
+        self._check_numbers()
         if self.backend == "compiled":
             self._check_compiled()
         object.__setattr__(self, "learnable", tuple(self.learnable))
         object.__setattr__(self, "steps", int(self.steps))
         object.__setattr__(self, "seed", int(self.seed))
+
+    def _check_numbers(self) -> None:
+        """Refuse values no run can use (each named in the message)."""
+        if isinstance(self.seed, bool) or int(self.seed) != self.seed or self.seed < 0:
+            raise ParameterError(f"seed must be an integer ≥ 0; got {self.seed!r}")
+        if not (isinstance(self.epsilon, (int, float)) and 0.0 <= self.epsilon <= 1.0):
+            raise ParameterError(f"epsilon must be in [0, 1]; got {self.epsilon!r}")
+        for name in ("explore_scale", "critic_learning_rate"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ParameterError(f"{name} must be finite and > 0; got {v!r}")
+        if self.clip_step is not None and not (
+                isinstance(self.clip_step, (int, float)) and np.isfinite(self.clip_step)
+                and self.clip_step > 0):
+            raise ParameterError(f"clip_step must be finite and > 0 (or None); got "
+                                 f"{self.clip_step!r}")
+        pue = self.policy_update_every
+        if isinstance(pue, bool) or int(pue) != pue or pue < 1:
+            raise ParameterError(f"policy_update_every must be an integer ≥ 1; got {pue!r}")
+        learn = (self.learnable,) if isinstance(self.learnable, str) else tuple(self.learnable)
+        unknown = [k for k in learn if k not in THETA_FIELDS]
+        if not learn or unknown:
+            raise ParameterError(
+                f"learnable must name θ fields of {list(THETA_FIELDS)}; got "
+                f"{list(learn)}" + (f" (unknown: {unknown})" if unknown else ""))
+        if self.tree_weights is not None:
+            w = np.asarray(self.tree_weights, dtype=float)
+            if (w.ndim != 1 or w.size != 3 or not np.all(np.isfinite(w)) or np.any(w <= 0)
+                    or abs(w.sum() - 1.0) > 1e-9):
+                raise ParameterError(
+                    "tree_weights must be three positive probabilities summing to 1 (one "
+                    f"per noise scenario); got {self.tree_weights!r}")
 
     def _check_compiled(self) -> None:
         """Refuse the settings that ``backend="compiled"`` cannot run (named in the message)."""

@@ -6,6 +6,7 @@ so a killed run leaves either the old or the new file, never half of one.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import zipfile
@@ -16,7 +17,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_savez", "write_json",
-           "json_default", "json_ready"]
+           "json_default", "json_ready", "sha256_file"]
 
 #: zlib level of the chunk files and of ``history.npz``: float data compresses by ≈ 0.71 at
 #: level 1 and 0.707 at level 6, which takes 1.7× longer.
@@ -60,6 +61,15 @@ def atomic_savez(path: Path | str, arrays: Mapping[str, np.ndarray]) -> None:
         fh.flush()
         os.fsync(fh.fileno())
     _commit(tmp, path)
+
+
+def sha256_file(path: Path | str) -> str:
+    """Return the SHA-256 (hex) of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def json_default(o: Any) -> Any:

@@ -6,7 +6,7 @@ Layout of an output folder (one seed)::
       metrics.json          both variants' metrics and the comparison
       comparison.md         side-by-side table: full θ vs no model adaptation
       full/                 θ = (V0, x̲, x̄, b, f, A, B)
-        metrics.json  history.npz  checkpoint.pkl  trajectories.png  parameters.png  cost_td.png
+        metrics.json  history.npz  checkpoint.json  trajectories.png  parameters.png  cost_td.png
         history/            the steps in chunk files (written during the run)
       no-model/             θ = (V0, x̲, x̄, f)
         ...
@@ -32,6 +32,7 @@ from ..learning import History
 from .config import NO_MODEL_LEARNABLE, LinearConfig, build_agent
 from .figures import Bounds
 from .io import write_json
+from .lock import FolderLock
 from .metrics import run_metrics
 from .runner import greedy_rollout, run_agent
 from .store import DEFAULT_CHUNK, HistoryReader
@@ -129,9 +130,9 @@ def run_learning(
     out : Path, optional
         Output folder (nothing is written if None; the history is then kept in memory).
     checkpoint_every : int
-        Write ``out/checkpoint.pkl`` every this many steps (0: only at the end).
+        Write ``out/checkpoint.json`` every this many steps (0: only at the end).
     resume : bool
-        Continue from ``out/checkpoint.pkl`` when it exists (its config must match).
+        Continue from ``out/checkpoint.json`` when it exists (its config must match).
     progress : bool or callable
         A tqdm progress bar, or ``progress(done, total)`` called after every chunk.
     chunk : int
@@ -220,7 +221,13 @@ def reproduce_linear(
     :func:`run_learning` (the held-out greedy evaluation then joins the table).
     """
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    with FolderLock(out):
+        return _reproduce_linear(config, out, variants, checkpoint_every, resume, progress,
+                                 jobs, figures, eval_steps)
+
+
+def _reproduce_linear(config, out, variants, checkpoint_every, resume, progress, jobs,
+                      figures, eval_steps) -> dict[str, Any]:
     if jobs > 1 and len(variants) > 1:
         from joblib import Parallel, delayed
 
@@ -262,7 +269,16 @@ def reproduce_seeds(
     from joblib import Parallel, delayed
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    seeds = list(seeds)
+    if len(set(seeds)) != len(seeds) or not seeds:
+        raise ParameterError(f"seeds must be distinct and at least one; got {seeds}")
+    with FolderLock(out):
+        return _reproduce_seeds(config, seeds, out, variants, checkpoint_every, resume, jobs,
+                                progress, seed_figures, Parallel, delayed)
+
+
+def _reproduce_seeds(config, seeds, out, variants, checkpoint_every, resume, jobs, progress,
+                     seed_figures, Parallel, delayed) -> dict[str, Any]:
     tasks = [(s, v) for s in seeds for v in variants]
     bar = None
     if progress:

@@ -5,11 +5,13 @@ learns for a number of steps with
 
 * a chunked history on disk (``out/history/``, :class:`~.store.ChunkedHistory`), so memory
   stays constant however long the run;
-* checkpoints every ``checkpoint_every`` steps (``out/checkpoint.pkl``, atomic) and an exact
-  resume (the agent's state includes the plant and the random streams);
+* checkpoints every ``checkpoint_every`` steps (``out/checkpoint.json`` and its array file,
+  atomic, data only, verified when read: :mod:`.checkpoint`) and an exact resume (the
+  agent's state includes the plant and the random streams);
+* an exclusive lock on ``out`` for the run (:class:`~.lock.FolderLock`);
 * a progress bar (tqdm) or a progress callback;
 * divergence handled: the run stops, the last good state goes to
-  ``out/checkpoint-last-good.pkl`` and nothing recorded is lost.
+  ``out/checkpoint-last-good.json`` and nothing recorded is lost.
 
 :func:`greedy_rollout` runs a θ greedily on a copy of a plant (held-out evaluations). The
 paper's examples are presets on these two: :mod:`.linear` and :mod:`.evaporator`.
@@ -18,6 +20,7 @@ paper's examples are presets on these two: :mod:`.linear` and :mod:`.evaporator`
 from __future__ import annotations
 
 import copy
+import json
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -25,10 +28,12 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ..exceptions import DivergenceError, ParameterError
+from ..exceptions import CheckpointError, DivergenceError, ParameterError
 from ..learning import History
 from ..learning.base import stage_cost
 from .checkpoint import read_checkpoint, restore_history, save_checkpoint
+from .io import json_default
+from .lock import FolderLock
 from .store import DEFAULT_CHUNK, ChunkedHistory, HistoryReader
 
 __all__ = [
@@ -41,8 +46,8 @@ __all__ = [
     "greedy_rollout",
 ]
 
-CHECKPOINT = "checkpoint.pkl"
-LAST_GOOD = "checkpoint-last-good.pkl"
+CHECKPOINT = "checkpoint.json"
+LAST_GOOD = "checkpoint-last-good.json"
 HISTORY_DIR = "history"
 
 
@@ -66,6 +71,11 @@ class AgentRun(NamedTuple):
     wall_time: float
     diverged: str | None
     resumed_from: int
+
+
+def _as_json(obj: Any) -> Any:
+    """``obj`` as it reads back from JSON (tuples become lists), for comparisons."""
+    return json.loads(json.dumps(obj, default=json_default))
 
 
 def _positive(value: Any, name: str, *, zero: bool = False) -> int:
@@ -108,7 +118,8 @@ def run_agent(
     checkpoint_every : int
         Steps between checkpoints (0: only at the end).
     resume : bool
-        Continue from ``out/checkpoint.pkl`` when it exists.
+        Continue from ``out/checkpoint.json`` when it exists (its configuration must be this
+        run's except for ``"steps"``, and it must not hold more than ``steps`` steps).
     progress : bool or callable
         A tqdm progress bar, or ``progress(done, total)`` after every chunk of steps.
     chunk : int
@@ -122,26 +133,56 @@ def run_agent(
     -------
     AgentRun
         The history, the learning time, the divergence message (None if none).
+
+    Raises
+    ------
+    LockError
+        Another run holds ``out``.
+    CheckpointError
+        The checkpoint to resume from is corrupted, edited, of another configuration, or
+        holds more steps than ``steps``.
     """
     steps = _positive(steps, "steps", zero=True)
     checkpoint_every = _positive(checkpoint_every, "checkpoint_every", zero=True)
     chunk = _positive(chunk, "chunk")
     cfg = dict(config or {})
     out = None if out is None else Path(out)
+    if out is None:
+        return _run(agent, steps, None, cfg, checkpoint_every, resume, progress, chunk, desc,
+                    history_chunk)
+    with FolderLock(out):
+        return _run(agent, steps, out, cfg, checkpoint_every, resume, progress, chunk, desc,
+                    history_chunk)
+
+
+def _run(agent: Any, steps: int, out: Path | None, cfg: dict[str, Any],
+         checkpoint_every: int, resume: bool, progress: Any, chunk: int, desc: str,
+         history_chunk: int) -> AgentRun:
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     ckpt = None if out is None else out / CHECKPOINT
     folder = None if out is None else out / HISTORY_DIR
     elapsed = 0.0
+    if resume and ckpt is not None and not ckpt.exists() and (out / "checkpoint.pkl").exists():
+        raise CheckpointError(
+            f"{out / 'checkpoint.pkl'} is a checkpoint of an earlier lqmpc (a pickle, which "
+            "this version does not read because unpickling can run code); start afresh "
+            "without --resume")
     if resume and ckpt is not None and ckpt.exists():
         data = read_checkpoint(ckpt)
         saved = {k: v for k, v in data["config"].items() if k != "steps"}
-        if saved != {k: v for k, v in cfg.items() if k != "steps"}:
-            raise ParameterError(
+        if saved != {k: v for k, v in _as_json(cfg).items() if k != "steps"}:
+            raise CheckpointError(
                 f"{ckpt} was written for a different configuration: {data['config']}"
             )
-        agent.load_state_dict(data["agent"])
+        hist = data["history"]
+        n_saved = int(hist["n"]) if hist["kind"] == "chunked" else hist["arrays"]["costs"].size
+        if n_saved > steps:
+            raise CheckpointError(
+                f"{ckpt} holds {n_saved} steps, more than the {steps} asked for; give "
+                f"--steps {n_saved} or more to continue it")
         history = restore_history(ckpt, data, agent, folder, history_chunk, steps)
+        agent.load_state_dict(data["agent"])
         elapsed = float(data["wall_time"])
     elif folder is None:
         history = History.allocate(steps, agent.mpc.nx, agent.mpc.nu, agent.theta)

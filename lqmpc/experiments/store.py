@@ -48,9 +48,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..core.params import ParamSet as Theta
-from ..exceptions import ParameterError
+from ..exceptions import CheckpointError, ParameterError
 from ..learning import History, StepRecord
-from .io import ZLIB_LEVEL, atomic_savez, atomic_write_text
+from .io import ZLIB_LEVEL, atomic_savez, atomic_write_text, sha256_file
 
 __all__ = ["ChunkedHistory", "HistoryReader", "FIELDS", "DEFAULT_CHUNK"]
 
@@ -125,6 +125,8 @@ class ChunkedHistory:
         self._fill = 0
         self.n_flushed = 0
         self._last_theta = self.theta0.copy()
+        #: SHA-256 of every chunk file written, by its first step
+        self.chunk_sha256: dict[int, str] = {}
 
     def _meta(self) -> dict[str, Any]:
         return {"format": 1, "labels": list(self.labels), "nx": self.nx, "nu": self.nu,
@@ -163,7 +165,9 @@ class ChunkedHistory:
         """Write the buffered steps (if any) as one chunk file."""
         if self._fill == 0:
             return
-        atomic_savez(self.folder / _chunk_name(self.n_flushed), self._tail())
+        path = self.folder / _chunk_name(self.n_flushed)
+        atomic_savez(path, self._tail())
+        self.chunk_sha256[self.n_flushed] = sha256_file(path)
         self._last_theta = self._theta[self._fill - 1].copy()
         self.n_flushed += self._fill
         self._fill = 0
@@ -210,19 +214,37 @@ class ChunkedHistory:
         """Return what a checkpoint needs: steps on disk, the unwritten tail, the layout."""
         return {"kind": "chunked", "n": self.n, "n_flushed": self.n_flushed,
                 "tail": self._tail(), "last_theta": self._last_theta.copy(),
+                "chunk_sha256": {str(k): v for k, v in sorted(self.chunk_sha256.items())},
                 **self._meta()}
 
     @classmethod
     def restore(cls, folder: Path | str, state: Mapping[str, Any]) -> ChunkedHistory:
-        """Continue a history from :meth:`state`; chunks written after it are removed."""
+        """Continue a history from :meth:`state`; chunks written after it are removed.
+
+        Every chunk the state counts is checked against its SHA-256 first; a missing,
+        extra or altered chunk raises :class:`~lqmpc.exceptions.CheckpointError` before any
+        file is removed.
+        """
         self = cls.__new__(cls)
         self._setup(Path(folder), state["nx"], state["nu"], tuple(state["labels"]),
                     np.asarray(state["theta0"], dtype=float), state["chunk"])
         n_flushed = int(state["n_flushed"])
+        hashes = {int(k): str(v) for k, v in dict(state.get("chunk_sha256", {})).items()}
         starts = _list_chunks(self.folder)
+        kept = [s for s in starts if s < n_flushed]
+        if sorted(hashes) != kept:
+            raise CheckpointError(
+                f"{self.folder} holds the chunks {kept} before step {n_flushed}; the "
+                f"checkpoint recorded {sorted(hashes)} (the history folder was changed)")
+        for start in kept:
+            if sha256_file(self.folder / _chunk_name(start)) != hashes[start]:
+                raise CheckpointError(
+                    f"{self.folder / _chunk_name(start)} was corrupted (its SHA-256 does "
+                    "not match the checkpoint)")
         for start in starts:
             if start >= n_flushed:
                 (self.folder / _chunk_name(start)).unlink()
+        self.chunk_sha256 = hashes
         reader = HistoryReader(self.folder, n=n_flushed)
         if reader.n != n_flushed:
             raise ParameterError(

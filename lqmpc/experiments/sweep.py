@@ -12,7 +12,7 @@ continues finished cells from their last checkpoint too. Layout::
       summary.csv           one row per cell: setting, seed, status, metrics, timing
       summary.md            the same as a table, and mean ± std across seeds per setting
       cells/
-        learning_rate-1e-06/seed-1/   metrics.json  history.npz  history/  checkpoint.pkl
+        learning_rate-1e-06/seed-1/   metrics.json  history.npz  history/  checkpoint.json
                                       DONE.json (config, outcome)
         ...
 
@@ -82,6 +82,7 @@ import numpy as np
 
 from ..exceptions import MissingDependencyError, ParameterError
 from .io import write_json
+from .lock import FolderLock
 
 __all__ = [
     "SWEEPABLE",
@@ -299,8 +300,12 @@ def _run_cell(config_dict: dict[str, Any], folder: str, checkpoint_every: int,
         return {"status": "skipped", "metrics": metrics, "diverged": done.get("diverged")}
     (folder_p / DONE).unlink(missing_ok=True)
     status = "resumed" if (folder_p / CHECKPOINT).exists() else "ran"
-    res = run_learning(config, folder_p, checkpoint_every=checkpoint_every, resume=True,
-                       figures=figures)
+    try:
+        res = run_learning(config, folder_p, checkpoint_every=checkpoint_every, resume=True,
+                           figures=figures)
+    except Exception as exc:  # noqa: BLE001 - a failing cell must not abort the sweep
+        return {"status": "failed", "metrics": None, "diverged": None,
+                "error": f"{type(exc).__name__}: {exc}"}
     write_json(folder_p / DONE, {
         "config": config.to_dict(), "steps": res.metrics["steps"], "diverged": res.diverged,
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
@@ -309,16 +314,17 @@ def _run_cell(config_dict: dict[str, Any], folder: str, checkpoint_every: int,
 
 
 def _row(cell: Cell, outcome: dict[str, Any], keys: Sequence[str]) -> dict[str, Any]:
-    m = outcome["metrics"]
+    m = outcome["metrics"] or {}
     row: dict[str, Any] = {k: _slug_value(cell.setting[k]) if k == "learnable"
                            else cell.setting.get(k) for k in keys}
-    row.update(seed=cell.seed, status=outcome["status"], steps=m["steps"])
+    row.update(seed=cell.seed, status=outcome["status"], steps=m.get("steps"))
     for name, get in _METRICS:
         try:
             row[name] = get(m)
         except (KeyError, TypeError):
             row[name] = None
     row["diverged"] = bool(outcome.get("diverged"))
+    row["error"] = outcome.get("error") or ""
     row["folder"] = str(cell.folder)
     return row
 
@@ -334,6 +340,10 @@ def _markdown(rows: list[dict[str, Any]], keys: Sequence[str], title: str) -> st
     lines = [f"# {title}", "", "## Cells", "",
              "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(_fmt(r[c]) for c in cols) + " |" for r in rows]
+    failed = [r for r in rows if r["status"] == "failed"]
+    if failed:
+        lines += ["", "## Failed cells", ""]
+        lines += [f"- `{r['folder']}` (seed {r['seed']}): {r['error']}" for r in failed]
     agg_cols = ("stage_cost_late", "violations_late", "td_error_late", "steps_per_s")
     lines += ["", "## Per setting (mean ± std across seeds)", "",
               "| " + " | ".join([*keys, "seeds", *agg_cols]) + " |",
@@ -400,11 +410,18 @@ def run_sweep(
     ParameterError
         A bad grid or base key (named in the message) or value, before anything runs.
     """
+    cells = sweep_cells(grid, seeds, out, base=base)  # validates every config first
+    out = Path(out)
+    with FolderLock(out):
+        return _run_cells(cells, grid, seeds, out, jobs, backend, checkpoint_every, figures,
+                          progress)
+
+
+def _run_cells(cells: list[Cell], grid: Any, seeds: Sequence[int], out: Path,
+               jobs: int | None, backend: str | None, checkpoint_every: int, figures: bool,
+               progress: bool) -> SweepResult:
     from joblib import Parallel, delayed
 
-    cells = sweep_cells(grid, seeds, out, base=base)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     keys = list(dict.fromkeys(k for c in cells for k in c.setting))
     write_json(out / "sweep.json", {
         "grid": grid if isinstance(grid, Mapping) else list(grid),
@@ -453,7 +470,8 @@ def run_sweep(
              f"{b.steps if 'steps' not in keys else 'various'} steps")
     md = _markdown(rows, keys, title)
     (out / "summary.md").write_text(md)
-    status = {s: sum(r["status"] == s for r in rows) for s in ("ran", "resumed", "skipped")}
+    status = {s: sum(r["status"] == s for r in rows)
+              for s in ("ran", "resumed", "skipped", "failed")}
     return SweepResult(rows, out, csv_path, md, status)
 
 

@@ -16,8 +16,8 @@ left at its last good state. Projections, clipping and schedules are rules (:mod
 
 from __future__ import annotations
 
+import copy
 import math
-import pickle
 from typing import Any
 
 import gymnasium as gym
@@ -377,16 +377,19 @@ class Agent:
 
     # -------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue the run exactly (plant included), picklable."""
-        try:
-            env_bytes = pickle.dumps(self.env)
-        except Exception as exc:  # noqa: BLE001 - any pickling failure
-            raise ParameterError(
-                f"the environment ({type(self.env).__name__}) cannot be pickled ({exc}); a "
-                "checkpoint stores the plant's state so that a resumed run continues exactly "
-                "— make the env picklable (no open files, lambdas or generators in it)"
-            ) from exc
+        """Everything needed to continue the run exactly (plant included).
+
+        The plant's state is its own ``state_dict()`` (plain data: the plants of
+        :mod:`lqmpc.envs` and :mod:`lqmpc.evaporator` have one), stored under ``"env"``;
+        a plant without one is copied whole under ``"env_object"`` — enough to restore the
+        agent in memory, but a checkpoint file refuses it (it stores data only).
+        """
         plan = self._plan
+        env_state = getattr(self.env, "state_dict", None)
+        if callable(env_state):
+            env_entry: dict[str, Any] = {"env": env_state()}
+        else:
+            env_entry = {"env_object": copy.deepcopy(self.env)}
         return {
             "class": type(self).__name__,
             "vec": self._vec.copy(),
@@ -398,7 +401,7 @@ class Agent:
             "plan_index": self._plan_index,
             "action_flags": self._action_flags,
             "obs": None if self._s is None else self._s.copy(),
-            "env": env_bytes,
+            **env_entry,
             "last_solves": list(self._last_solves.items()),
             "extra": self._extra_state(),
         }
@@ -428,7 +431,10 @@ class Agent:
         self._plan_index = int(state["plan_index"])
         self._action_flags = int(state.get("action_flags", 0))
         self._s = None if state["obs"] is None else np.array(state["obs"])
-        self.env = pickle.loads(state["env"])
+        if "env_object" in state:
+            self.env = copy.deepcopy(state["env_object"])
+        else:
+            self.env.load_state_dict(state["env"])
         self._load_extra_state(state["extra"])
         self._last_solves = dict(state["last_solves"])
         self._replay_solves()

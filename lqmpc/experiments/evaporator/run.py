@@ -12,9 +12,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ...evaporator import X_LB
+from ...exceptions import ParameterError
 from ...learning.rules import ProjectionState
 from ...nmpc import NMPCTheta
 from ..io import json_ready, write_json
+from ..lock import FolderLock
 from ..runner import greedy_rollout, run_agent
 from .agents import build, build_agent
 from .config import FULL_RUN, EvaporatorConfig, theta_scales
@@ -59,12 +61,12 @@ def run_learning(
     config : EvaporatorConfig
         The run.
     out : Path, optional
-        Output folder of the checkpoints (``checkpoint.pkl``) and the chunked history
+        Output folder of the checkpoints (``checkpoint.json``) and the chunked history
         (``history/``); None: in memory only.
     checkpoint_every : int
         Steps between checkpoints (0: only at the end).
     resume : bool
-        Continue from ``out/checkpoint.pkl`` if it exists (same config required). The NMPC's
+        Continue from ``out/checkpoint.json`` if it exists (same config required). The NMPC's
         warm starts are rebuilt by replaying the last solves: a resumed run agrees with an
         uninterrupted one to the SQP tolerance, not bit for bit.
     progress : bool or callable
@@ -231,7 +233,17 @@ def reproduce_evaporator(
     difference, and their mean/std/min/max across seeds.
     """
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    seeds = [int(s) for s in seeds]
+    if len(set(seeds)) != len(seeds) or not seeds:
+        raise ParameterError(f"seeds must be distinct and at least one; got {seeds}")
+    with FolderLock(out):
+        return _reproduce(config, seeds, out, jobs, checkpoint_every, resume, figures,
+                          progress)
+
+
+def _reproduce(config: EvaporatorConfig, seeds: list[int], out: Path, jobs: int,
+               checkpoint_every: int, resume: bool, figures: bool, progress: bool
+               ) -> dict[str, Any]:
     tasks = [(dataclasses.replace(config, seed=s), out / f"seed-{s}",
               {"checkpoint_every": checkpoint_every, "resume": resume, "figures": figures,
                "progress": progress and jobs == 1}) for s in seeds]
