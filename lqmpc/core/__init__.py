@@ -3,10 +3,12 @@
 from .params import ParamSet, parse_learnable, readonly
 from .scheme import (
     Scheme,
+    SchemeKey,
     SchemeMixin,
     Solution,
     SolutionBase,
     check_differentiable,
+    check_point,
     is_usable,
 )
 
@@ -15,9 +17,11 @@ __all__ = [
     "parse_learnable",
     "readonly",
     "Scheme",
+    "SchemeKey",
     "SchemeMixin",
     "Solution",
     "SolutionBase",
     "check_differentiable",
+    "check_point",
     "is_usable",
 ]

@@ -31,8 +31,10 @@ __all__ = [
     "Scheme",
     "Solution",
     "SolutionBase",
+    "SchemeKey",
     "SchemeMixin",
     "check_differentiable",
+    "check_point",
     "is_usable",
 ]
 
@@ -110,6 +112,69 @@ class Scheme(Protocol):
         ...
 
 
+def _frozen(value: Any) -> Any:
+    """Return a hashable, exactly comparable form of a structure entry (arrays as tuples)."""
+    if isinstance(value, np.ndarray):
+        return ("array", value.shape, tuple(value.ravel().tolist()))
+    if isinstance(value, (list, tuple)):
+        return tuple(_frozen(v) for v in value)
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+@dataclasses.dataclass(frozen=True)
+class SchemeKey:
+    """The identity of a scheme's structure, carried by every solution it produces.
+
+    Two schemes have equal keys exactly when they are of the same class and have the same
+    structure (dimensions, horizon, bounds, weights, form, …): a solution of one is then a
+    solution of the other's problem, and its layout (the QP's variables and rows, which the
+    gradients read) is the same. A clone or an unpickled copy of a scheme keeps its key.
+    Build one with :meth:`of`.
+
+    Attributes
+    ----------
+    scheme : str
+        The scheme's class name.
+    items : tuple of (str, object)
+        The structure, entry by entry (arrays as hashable tuples).
+    """
+
+    scheme: str
+    items: tuple[tuple[str, Any], ...]
+
+    @classmethod
+    def of(cls, scheme: object, structure: Any) -> SchemeKey:
+        """Key of ``scheme`` from its structure (a dataclass, e.g. an ``MPCSpec``, or a dict)."""
+        if dataclasses.is_dataclass(structure):
+            pairs = [(f.name, getattr(structure, f.name)) for f in dataclasses.fields(structure)]
+        else:
+            pairs = list(dict(structure).items())
+        return cls(type(scheme).__name__, tuple((k, _frozen(v)) for k, v in pairs))
+
+    def difference(self, other: Any) -> str:
+        """Describe the first entry in which ``other`` differs from this key ("" if none)."""
+        if not isinstance(other, SchemeKey):
+            return "it carries no scheme identity"
+        if other.scheme != self.scheme:
+            return f"it was produced by a {other.scheme}, not a {self.scheme}"
+        mine = dict(self.items)
+        theirs = dict(other.items)
+        for name in dict.fromkeys([*mine, *theirs]):
+            if mine.get(name, "<absent>") != theirs.get(name, "<absent>"):
+                return (f"it was produced by a {other.scheme} with {name}="
+                        f"{_show(theirs.get(name))}; this scheme has "
+                        f"{name}={_show(mine.get(name))}")
+        return ""
+
+
+def _show(value: Any) -> str:
+    if isinstance(value, tuple) and len(value) == 3 and value[0] == "array":
+        return repr(np.array(value[2]).reshape(value[1]).tolist())
+    return repr(value)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class SolutionBase:
     """The fields every scheme's solution shares.
@@ -144,6 +209,9 @@ class SolutionBase:
         Whether the constraints at their bounds are linearly independent.
     message : str
         Details on failure.
+    origin : SchemeKey or None
+        The identity of the scheme that produced the solution (None: unknown); a scheme
+        refuses to differentiate a solution of another (:func:`check_differentiable`).
     """
 
     kind: str
@@ -160,6 +228,7 @@ class SolutionBase:
     n_weakly_active: int
     licq: bool
     message: str = ""
+    origin: Any = dataclasses.field(default=None, repr=False, compare=False)
 
     def is_optimal(self) -> bool:
         """Whether the solve succeeded and was verified."""
@@ -172,7 +241,8 @@ def is_usable(solution: Any) -> bool:
 
 
 def check_differentiable(solution: Any, allow_subgradient: bool, *,
-                         expected: type | tuple[type, ...] = SolutionBase) -> None:
+                         expected: type | tuple[type, ...] = SolutionBase,
+                         origin: SchemeKey | None = None) -> None:
     """Refuse to differentiate ``solution`` unless it is a verified, differentiable point.
 
     Parameters
@@ -183,18 +253,27 @@ def check_differentiable(solution: Any, allow_subgradient: bool, *,
         Accept weakly active constraints and LICQ failures (a subgradient, not a gradient).
     expected : type or tuple of type
         The solution class(es) the calling scheme produces.
+    origin : SchemeKey, optional
+        The calling scheme's key: the solution must carry an equal one (it was produced by
+        this scheme, a clone, or a scheme of the same structure). None skips the test.
 
     Raises
     ------
     DifferentiationError
-        ``solution`` is not of the expected type, the solve failed or was not verified, or
-        (unless ``allow_subgradient``) a constraint is weakly active or LICQ fails.
+        ``solution`` is not of the expected type, was produced by another scheme, the solve
+        failed or was not verified, or (unless ``allow_subgradient``) a constraint is weakly
+        active or LICQ fails.
     """
     if not isinstance(solution, expected):
         names = (expected,) if isinstance(expected, type) else expected
         raise DifferentiationError(
             f"expected a solution of type {' or '.join(t.__name__ for t in names)}; got "
             f"{type(solution).__name__}"
+        )
+    if origin is not None and solution.origin != origin:
+        raise DifferentiationError(
+            "cannot differentiate a solution of another scheme: "
+            f"{origin.difference(solution.origin)}"
         )
     if not solution.success:
         raise DifferentiationError(
@@ -206,6 +285,41 @@ def check_differentiable(solution: Any, allow_subgradient: bool, *,
             f"{solution.n_weakly_active} weakly active constraint(s) / LICQ "
             f"{'holds' if solution.licq else 'fails'}: the value function is not "
             "differentiable here; pass allow_subgradient=True to accept a subgradient"
+        )
+
+
+def check_point(solution: Any, s: Array, theta: ParamSet) -> None:
+    """Refuse a ``solution`` that was not solved at this state ``s`` and parameters ``theta``.
+
+    Raises
+    ------
+    DifferentiationError
+        The solution's ``s`` differs from ``s``, or its θ from ``theta`` (the message names
+        the first differing field, or the learnable entries).
+    """
+    if solution.s.shape != s.shape or not np.array_equal(solution.s, s):
+        raise DifferentiationError(
+            f"the solution was solved at s={np.array2string(solution.s, precision=6)}, not at "
+            f"the given s={np.array2string(s, precision=6)}"
+        )
+    th = solution.theta
+    if th is theta:
+        return
+    if type(th) is not type(theta) or th.shapes() != theta.shapes():
+        raise DifferentiationError(
+            f"the solution was solved with a {type(th).__name__} of shapes {th.shapes()}, not "
+            f"with the given {type(theta).__name__}"
+        )
+    for name in type(theta).FIELDS:
+        if not np.array_equal(th.values[name], theta.values[name]):
+            raise DifferentiationError(
+                f"the solution was solved with another θ: field {name} differs from the "
+                "given theta"
+            )
+    if th.learnable != theta.learnable or th.flat_index().tolist() != theta.flat_index().tolist():
+        raise DifferentiationError(
+            "the solution's θ has other learnable entries than the given theta "
+            f"({list(th.labels())} vs {list(theta.labels())})"
         )
 
 

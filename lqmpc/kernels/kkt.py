@@ -6,7 +6,8 @@ For ``min ½zᵀPz + qᵀz`` s.t. ``lo ≤ [z_b; C z] ≤ hi`` (the canonical QP
 complementarity and dual sign), the number of weakly active rows and the objective.
 :func:`kkt_ranges` skips the entries outside given per-row column ranges (the zeros of the
 condensed QP's structure; the sums are the same, since adding ``±0`` changes nothing);
-:func:`kkt_dense` is the same test over whole rows.
+:func:`kkt_dense` is the same test over whole rows. :func:`stationarity_relative` is the
+row-by-row relative stationarity residual of the acceptance test (:mod:`lqmpc.mpc.verify`).
 """
 
 from __future__ import annotations
@@ -15,7 +16,8 @@ import numpy as np
 
 from ._numba import HAVE_NUMBA, njit
 
-__all__ = ["kkt_dense_numpy", "kkt_score_nb", "kkt_ranges", "kkt_dense", "full_ranges"]
+__all__ = ["kkt_dense_numpy", "kkt_score_nb", "kkt_ranges", "kkt_dense", "full_ranges",
+           "stationarity_relative_numpy", "stationarity_relative_nb", "stationarity_relative"]
 
 
 def kkt_dense_numpy(P, C, q, lo, hi, eq, z, y, nb, tol):
@@ -180,3 +182,80 @@ def _kkt_dense_numpy_ranges(P, C, q, lo, hi, eq, z, y, nb, tol, ranges=None):
 
 
 kkt_dense = _kkt_dense_compiled if HAVE_NUMBA else _kkt_dense_numpy_ranges
+
+
+def stationarity_relative_numpy(P, C, q, z, y, nb):
+    """Largest row-relative stationarity residual of a dense QP point.
+
+    Row ``i`` of ``Pz + q + [I 0]ᵀy_b + Cᵀy_g`` divided by the sum of the absolute values of
+    its terms (``0/0 = 0``; a nonzero residual of all-zero terms is ``inf``). ``inf`` when
+    ``z`` or ``y`` is not finite.
+    """
+    if not (np.isfinite(z).all() and np.isfinite(y).all()):
+        return float("inf")
+    stat = P @ z + q
+    den = np.abs(P) @ np.abs(z) + np.abs(q)
+    stat[:nb] += y[:nb]
+    den[:nb] += np.abs(y[:nb])
+    stat += C.T @ y[nb:]
+    den += np.abs(C).T @ np.abs(y[nb:])
+    r = np.abs(stat)
+    rel = np.where(den > 1e-300, r / np.maximum(den, 1e-300), np.where(r > 0, np.inf, 0.0))
+    if np.isnan(rel).any():
+        return float("inf")
+    return float(rel.max(initial=0.0))
+
+
+@njit
+def stationarity_relative_nb(P, C, q, z, y, nb):  # pragma: no cover - compiled
+    """Compiled :func:`stationarity_relative_numpy`."""
+    n = z.size
+    m = C.shape[0]
+    for i in range(n):
+        if not np.isfinite(z[i]):
+            return np.inf
+    for i in range(y.size):
+        if not np.isfinite(y[i]):
+            return np.inf
+    stat = np.empty(n)
+    den = np.empty(n)
+    for i in range(n):
+        acc = q[i]
+        acca = abs(q[i])
+        for j in range(n):
+            acc += P[i, j] * z[j]
+            acca += abs(P[i, j]) * abs(z[j])
+        if i < nb:
+            acc += y[i]
+            acca += abs(y[i])
+        stat[i] = acc
+        den[i] = acca
+    for r in range(m):
+        yr = y[nb + r]
+        if yr != 0.0:
+            for j in range(n):
+                stat[j] += C[r, j] * yr
+                den[j] += abs(C[r, j]) * abs(yr)
+    out = 0.0
+    for i in range(n):
+        a = abs(stat[i])
+        if den[i] > 1e-300:
+            rel = a / den[i]
+        elif a > 0.0:
+            rel = np.inf
+        else:
+            rel = 0.0
+        if rel != rel:  # NaN
+            return np.inf
+        if rel > out:
+            out = rel
+    return out
+
+
+def _stationarity_compiled(P, C, q, z, y, nb):
+    c = np.ascontiguousarray
+    return float(stationarity_relative_nb(c(P), c(C), c(q), c(z), c(y), int(nb)))
+
+
+#: The implementation the package uses (compiled when numba is installed).
+stationarity_relative = _stationarity_compiled if HAVE_NUMBA else stationarity_relative_numpy

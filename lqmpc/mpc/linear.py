@@ -26,19 +26,18 @@ from __future__ import annotations
 import dataclasses
 import functools
 import warnings
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..core.scheme import SchemeMixin, check_differentiable
+from ..core.scheme import SchemeKey, SchemeMixin, check_differentiable, check_point
 from ..core.validation import as_scalar, as_vector, is_finite_vector
 from ..exceptions import DifferentiationError, DimensionError, OptionError, ParameterError
 from ..kernels.grad import grad_condensed as _grad_condensed
 from ..solvers import make_backend, resolve_solver
 from .condensed import CondensedBuilder
-from .kkt import kkt_check, refine
-from .kkt import licq as licq_holds
+from .pipeline import Attempt, SolvePipeline
 from .qp import Structured
 from .sensitivity import kkt_sensitivity, sensitivity_map, to_sparse_pd
 from .solution import MPCSolution
@@ -51,31 +50,13 @@ __all__ = ["LinearMPC"]
 Array = NDArray[np.float64]
 
 
-class _Core(NamedTuple):
-    """A verified solve before it becomes an :class:`MPCSolution` (see ``_solve_core``)."""
-
-    s: Array
-    theta: Theta
-    data: Any
-    vec: Any
-    raw: Any
-    z: Array
-    y: Array
-    res: float
-    n_weak: int
-    quad: float
-    licq: bool
-    success: bool
-    stage0: tuple
-
-
 @dataclasses.dataclass
 class _Cache:
     theta: Theta | None = None
     data: Any = None
 
 
-class LinearMPC(SchemeMixin):
+class LinearMPC(SolvePipeline, SchemeMixin):
     """Parametric linear MPC scheme, solved as a QP built once and updated in place.
 
     Parameters
@@ -119,7 +100,11 @@ class LinearMPC(SchemeMixin):
     solver_options : dict, optional
         Passed to the backend.
     tol : float
-        Tolerance of the KKT verification (scaled by the data magnitude).
+        Tolerance of the verification: a solve is accepted (``success=True``) when its KKT
+        residual and every relative test of :mod:`lqmpc.mpc.verify` (row-wise stationarity,
+        the model and input bounds along the returned trajectory, the reported value against
+        the trajectory's cost recomputed from θ) are below ``100·tol``. A point that fails is
+        re-solved in better conditioned forms (:mod:`lqmpc.mpc.pipeline`) or reported failed.
     refine : bool
         Re-solve the KKT system on the active set identified by the backend, repairing it
         if needed, so that primal and dual values are exact (default True).
@@ -189,10 +174,13 @@ class LinearMPC(SchemeMixin):
         self.builder = (CondensedBuilder(spec) if spec.form == "condensed"
                         else SparseBuilder(spec))
         self._sparse_ref: SparseBuilder | None = None
-        self._backends: dict[str, Any] = {}
+        self._backends: dict[Any, Any] = {}
         self._cache = _Cache()
+        self._alt_cache: dict[str, Any] = {}
+        self._alt_builders: dict[str, Any] = {}
         self._sens_map: dict | None = None
         self._warned_cond = False
+        self._key: SchemeKey | None = None
         self._no_gain = np.zeros((0, self.nx))
 
     def _set_spec(self, spec: MPCSpec) -> None:
@@ -207,6 +195,7 @@ class LinearMPC(SchemeMixin):
         state = dict(self.__dict__)
         state["_backends"] = {}
         state["_cache"] = _Cache()
+        state["_alt_cache"] = {}
         state["_sens_map"] = None
         return state
 
@@ -251,32 +240,49 @@ class LinearMPC(SchemeMixin):
                     )
         data = self.builder.assemble(theta)
         if self.form == "condensed":
-            Puu = data.extra["Puu"]
+            self._check_condition(data)
+        c.theta, c.data = theta, data
+        return data
+
+    def _check_condition(self, data) -> None:
+        """Store the condensed Hessian's condition number in ``data.extra["cond"]``.
+
+        ``inf`` when the Cholesky factorisation fails on a matrix that is positive definite
+        to rounding (an unstable model over a long horizon: the pipeline then solves better
+        conditioned forms).
+
+        Raises
+        ------
+        ParameterError
+            The reduced Hessian is indefinite (the problem is not convex for this θ).
+        """
+        Puu = data.extra["Puu"]
+        cond = data.extra.get("cond")  # computed by the compiled assembly
+        if cond is None:
             try:
-                cond = data.extra.get("cond")  # computed by the compiled assembly
-                if cond is None:
-                    Lc = np.linalg.cholesky(Puu)
-                    d = np.abs(np.diag(Lc))
-                    cond = float((d.max() / d.min()) ** 2)
-                if not cond < 1e15:  # beyond 1/ε: not positive definite in floating point
-                    raise np.linalg.LinAlgError
-                if cond > 1e12 and not self._warned_cond:
-                    warnings.warn(
-                        f"the condensed Hessian is ill-conditioned (≈{cond:.1e}), typically an "
-                        "unstable model over a long horizon; use prestabilize=True or "
-                        "form='sparse'",
-                        RuntimeWarning,
-                        stacklevel=4,
-                    )
-                    self._warned_cond = True
+                Lc = np.linalg.cholesky(Puu)
+                d = np.abs(np.diag(Lc))
+                cond = float((d.max() / d.min()) ** 2)
             except np.linalg.LinAlgError:
-                lam = float(np.linalg.eigvalsh(Puu).min())
+                cond = float("inf")
+        if not cond < 1e15:  # beyond 1/ε: positive definite in floating point or not at all?
+            lam = float(np.linalg.eigvalsh(Puu).min()) if Puu.size else 0.0
+            if not (np.isfinite(Puu).all() and lam >= -1e-10 * max(1.0, float(np.abs(Puu).max()))):
                 raise ParameterError(
                     "the reduced (condensed) Hessian is not positive definite "
                     f"(smallest eigenvalue {lam:.3g}); the MPC problem is not convex for this θ"
-                ) from None
-        c.theta, c.data = theta, data
-        return data
+                )
+            cond = float("inf")
+        data.extra["cond"] = float(cond)
+        if cond > 1e12 and not self._warned_cond:
+            warnings.warn(
+                f"the condensed Hessian is ill-conditioned (≈{cond:.1e}), typically an "
+                "unstable model over a long horizon; use prestabilize=True or form='sparse' "
+                "(each solve now tries those forms first)",
+                RuntimeWarning,
+                stacklevel=5,
+            )
+            self._warned_cond = True
 
     def _backend(self, kind: str):
         b = self._backends.get(kind)
@@ -302,56 +308,60 @@ class LinearMPC(SchemeMixin):
             a = as_vector(a, "a", self.nu, context=f"(nu={self.nu})")
         return self._solve("Q", s, a, theta, warm)
 
-    def _solve(self, kind: str, s: ArrayLike, a: Array | None, theta: Theta, warm: bool):
-        sol = self._solve_once(kind, s, a, theta, warm)
-        if warm and not sol.success and sol.status not in ("infeasible",):
-            # a warm start can mislead a solver; retry once from scratch before failing
-            retry = self._solve_once(kind, s, a, theta, False)
-            if retry.success or retry.status == "infeasible":
-                return retry
-        return sol
+    # ------------------------------------------------------------------ pipeline hooks
+    def _origin(self) -> SchemeKey:
+        """Return the identity every solution of this scheme carries (class and structure)."""
+        if self._key is None:
+            self._key = SchemeKey.of(self, self.spec)
+        return self._key
 
-    def _solve_core(self, kind: str, s: ArrayLike, a: Array | None, theta: Theta, warm: bool):
-        """Validate, solve and verify; a failed :class:`MPCSolution` or a :class:`_Core`.
+    def _layout(self):
+        """Return the nominal layout the acceptance test reads (discounts, stages, bounds)."""
+        return self.builder
 
-        Shared by every scheme (nominal, tree): only the value and the structured recovery
-        differ between them.
-        """
-        if (isinstance(s, np.ndarray) and s.dtype == np.float64 and s.shape == (self.nx,)
-                and np.isfinite(s).all()):
-            s_arr = s.copy()  # fast path: already a finite float vector
-        else:
-            s_arr = as_vector(s, "s", self.nx, context=f"(nx={self.nx})")
-        theta = self._check_theta(theta)
-        data = self._data(theta)
-        builder = self.builder
-        if a is not None and ((a < self.u_lb).any() or (a > self.u_ub).any()):
-            return self._failed(kind, s_arr, a, theta, "infeasible",
-                                "a lies outside the hard input bounds [u_lb, u_ub]")
-        vec = builder.vectors(data, s_arr, a)
-        backend = self._backend(kind)
-        raw = backend.solve(data, vec, warm)
-        if raw.status not in ("optimal", "inaccurate", "max_iter"):
-            return self._failed(kind, s_arr, a, theta, raw.status, raw.message, raw)
-        raw, z, y, (res, n_weak, quad) = self._verified_point(data, vec, backend, raw, warm)
-        licq = True
-        if n_weak:
-            licq = licq_holds(data, vec, builder, z, self.tol)
-        st0 = builder.stage0(theta, s_arr)
-        return _Core(s_arr, theta, data, vec, raw, z, y, res, n_weak + st0[4], quad, licq,
-                     res <= self.tol * 100, st0)
+    def _models(self, theta: Theta, data) -> tuple[Array, Array, Array, Array]:
+        """Return ``(A, B, b, W)`` of the scenarios, stacked (one scenario, ``W = [1]``)."""
+        del data
+        v = theta.values
+        return v["A"][None], v["B"][None], v["b"][None], np.ones(1)
 
-    def _solve_once(self, kind: str, s: ArrayLike, a: Array | None, theta: Theta, warm: bool):
-        core = self._solve_core(kind, s, a, theta, warm)
-        if isinstance(core, MPCSolution):
-            return core
-        s_arr, theta, data, vec, raw, z, y = (core.s, core.theta, core.data, core.vec,
-                                              core.raw, core.z, core.y)
-        res, n_weak, quad, licq, success = core.res, core.n_weak, core.quad, core.licq, \
-            core.success
-        sigma0, mu_lb0, mu_ub0, cost0, _ = core.stage0
-        builder = self.builder
-        value = quad + vec.const + cost0
+    def _shared_slacks(self) -> bool:
+        return False
+
+    def _qp_value(self, data, vec, quad: float, cost0: float) -> float:
+        """Return the reported value: the QP objective, its constant, the stage-0 slack cost."""
+        del data
+        return quad + vec.const + cost0
+
+    def _fallback_labels(self, ill: bool) -> tuple[str, ...]:
+        """Return the forms tried after the scheme's own QP (see :mod:`lqmpc.mpc.pipeline`)."""
+        if self.form == "sparse":
+            return ("ruiz",)
+        labels = ("prestabilized", "sparse", "sparse+ruiz")
+        if self.prestabilize is not None:
+            labels = ("sparse", "sparse+ruiz")
+        return labels if ill else ("ruiz", *labels)
+
+    def _fallback_builder(self, base: str):
+        """Return the builder of fallback form ``base`` (built once)."""
+        b = self._alt_builders.get(base)
+        if b is None:
+            if base == "sparse":
+                b = self._sparse_reference()
+            elif base == "prestabilized":
+                b = CondensedBuilder(self.spec.replace(prestabilize="lqr"))
+            else:  # pragma: no cover - the labels are the scheme's own
+                raise OptionError(f"unknown fallback form {base!r}")
+            self._alt_builders[base] = b
+        return b
+
+    def _make_solution(self, kind: str, a: Array | None, att: Attempt) -> MPCSolution:
+        """Build the :class:`MPCSolution` of an accepted or failed attempt."""
+        s_arr, theta = att.s, att.theta
+        if att.z is None:
+            return self._failed(kind, s_arr, a, theta, att.status, att.reason, att.raw)
+        data, z, y, builder = att.data, att.z, att.y, att.builder
+        sigma0, mu_lb0, mu_ub0, _, _ = att.stage0
         is_q = kind == "Q"
 
         def recover(z=z, y=y):
@@ -361,7 +371,8 @@ class LinearMPC(SchemeMixin):
             pd.mu_ub[0] = mu_ub0
             return pd
 
-        if success:
+        value = att.value
+        if att.success:
             u0 = z[: self.nu].copy()
             K = data.extra.get("K")
             if K is not None:
@@ -369,60 +380,22 @@ class LinearMPC(SchemeMixin):
         else:
             u0 = np.full(self.nu, np.nan)
             value = float("nan")
+        primary = builder is self.builder and not att.label
+        message = att.raw.message
+        if att.reason:
+            message = f"{message}; {att.reason}" if message else att.reason
+        elif not primary:
+            message = f"{message}; solved in the {att.label} form" if message else \
+                f"solved in the {att.label} form"
         return MPCSolution(
             kind=kind, s=s_arr, a=a, theta=theta, value=value, u0=u0,
-            status="optimal" if success else "inaccurate", success=bool(success),
-            iterations=raw.iterations, solve_time=raw.solve_time, kkt_residual=float(res),
-            n_weakly_active=n_weak, licq=bool(licq), message=raw.message, _pd=recover,
-            backend=self._backend_name(), form=self.form, _z=z, _y=y,
-            _aux=(data, mu_lb0, mu_ub0),
+            status=att.status, success=bool(att.success),
+            iterations=att.raw.iterations, solve_time=att.raw.solve_time,
+            kkt_residual=float(att.res), n_weakly_active=att.n_weak, licq=bool(att.licq),
+            message=message, origin=self._origin(), _pd=recover, backend=self._backend_name(),
+            form=builder.form, _z=z, _y=y,
+            _aux=(data, mu_lb0, mu_ub0) if primary else None,
         )
-
-    def _verified_point(self, data, vec, backend, raw, warm: bool):
-        """Make the backend's point an exact KKT point: ``(raw, z, y, (residual, n_weak, quad))``.
-
-        Exact active-set points are checked; others (or a failed check) are re-solved on
-        their repaired active set; OSQP then falls back to a tight re-solve and finally to
-        an exact active-set solve of the same QP. Shared by every scheme (nominal, tree).
-        """
-        builder = self.builder
-        z, y = raw.z, raw.y
-        chk = kkt_check(data, vec, builder, z, y, self.tol)
-        # an active-set backend's point is exact unless its check says otherwise; other
-        # backends' iterates are only close to the active-set point, so always refine
-        exact = raw.exact
-        if exact and chk[0] > 1e-11 and warm:
-            # an active-set solve that is not exact was misled by its warm start (DAQP's
-            # proximal iterations after a θ update): a cold solve is cheaper than a repair
-            cold = backend.solve(data, vec, False)
-            if cold.status == "optimal":
-                chk_cold = kkt_check(data, vec, builder, cold.z, cold.y, self.tol)
-                if chk_cold[0] < chk[0]:
-                    raw, z, y, chk = cold, cold.z, cold.y, chk_cold
-        if self.refine and (chk[0] > 1e-11 or not exact):
-            # not exact: re-solve the KKT system on the identified (repaired) active set
-            refined = refine(data, vec, builder, z, y, self.tol)
-            if refined is not None:
-                z, y = refined
-                chk = kkt_check(data, vec, builder, z, y, self.tol)
-            if chk[0] > self.tol and hasattr(backend, "solve_tight"):
-                # the active set was not identified: solve to tight tolerances, refine again
-                raw = backend.solve_tight(data, vec)
-                z, y = raw.z, raw.y
-                refined = refine(data, vec, builder, z, y, self.tol)
-                if refined is not None:
-                    z, y = refined
-                chk = kkt_check(data, vec, builder, z, y, self.tol)
-                if chk[0] > self.tol and builder.n <= 2000:
-                    # last resort: an exact active-set solve of the same QP
-                    raw = backend.solve_exact(data, vec)
-                    if raw.status == "optimal":
-                        z, y = raw.z, raw.y
-                        refined = refine(data, vec, builder, z, y, self.tol)
-                        if refined is not None:
-                            z, y = refined
-                        chk = kkt_check(data, vec, builder, z, y, self.tol)
-        return raw, z, y, chk
 
     def _failed(self, kind, s, a, theta, status, message, raw=None):
         N, nx, nu = self.horizon, self.nx, self.nu
@@ -437,8 +410,8 @@ class LinearMPC(SchemeMixin):
             kind=kind, s=s, a=a, theta=theta, value=float("nan"), u0=np.full(nu, np.nan),
             status=status, success=False, iterations=raw.iterations if raw else 0,
             solve_time=raw.solve_time if raw else 0.0, kkt_residual=float("inf"),
-            n_weakly_active=0, licq=False, message=message, _pd=pd, backend=self.solver,
-            form=self.form,
+            n_weakly_active=0, licq=False, message=message, origin=self._origin(), _pd=pd,
+            backend=self.solver, form=self.form,
         )
 
     def _backend_name(self) -> str:
@@ -460,10 +433,12 @@ class LinearMPC(SchemeMixin):
         Raises
         ------
         DifferentiationError
-            The solve failed or was not verified, or (unless ``allow_subgradient``) a
-            constraint is weakly active or LICQ fails, so that Vθ/Qθ is not differentiable.
+            The solution was produced by another scheme (another structure), the solve
+            failed or was not verified, or (unless ``allow_subgradient``) a constraint is
+            weakly active or LICQ fails, so that Vθ/Qθ is not differentiable.
         """
-        check_differentiable(solution, allow_subgradient, expected=MPCSolution)
+        check_differentiable(solution, allow_subgradient, expected=MPCSolution,
+                             origin=self._origin())
         th = solution.theta
         if (_grad_condensed is not None and type(self.builder) is CondensedBuilder
                 and solution._aux is not None):
@@ -543,7 +518,8 @@ class LinearMPC(SchemeMixin):
         if (_grad_condensed is None or type(self).grad_theta is not LinearMPC.grad_theta
                 or type(self.builder) is not CondensedBuilder or solution._aux is None):
             return self.grad_theta(solution, allow_subgradient=allow_subgradient).flatten()
-        check_differentiable(solution, allow_subgradient, expected=MPCSolution)
+        check_differentiable(solution, allow_subgradient, expected=MPCSolution,
+                             origin=self._origin())
         return self._grad_all(solution)[solution.theta.flat_index()]
 
     def policy_sensitivity(
@@ -563,15 +539,26 @@ class LinearMPC(SchemeMixin):
         theta : Theta
             Parameters.
         solution : MPCSolution, optional
-            A Vθ(s) solution to reuse (must be for the same ``s`` and ``theta``).
+            A Vθ(s) solution of this scheme to reuse, solved at this ``s`` and ``theta``.
         allow_subgradient : bool
             Accept weakly active constraints (the result is then one-sided).
+
+        Raises
+        ------
+        DifferentiationError
+            ``solution`` is not a Vθ solution of this scheme at ``s`` and ``theta`` (the
+            message names the mismatch), or is not differentiable (see :meth:`grad_theta`).
         """
         if solution is None:
             solution = self.value(s, theta)
+        else:
+            check_differentiable(solution, True, expected=MPCSolution, origin=self._origin())
+            s_arr = as_vector(s, "s", self.nx, context=f"(nx={self.nx})")
+            check_point(solution, s_arr, self._check_theta(theta))
         if solution.kind != "V":
             raise DifferentiationError("policy_sensitivity needs a Vθ(s) solution (kind 'V')")
-        check_differentiable(solution, allow_subgradient, expected=MPCSolution)
+        check_differentiable(solution, allow_subgradient, expected=MPCSolution,
+                             origin=self._origin())
         return self._sensitivity(solution)[:, : self.nu]
 
     def _sparse_reference(self) -> SparseBuilder:

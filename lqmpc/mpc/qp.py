@@ -174,6 +174,8 @@ class QPLayout:
             wq.append(d * w2[self.bi])
         self._zeros_nx = np.zeros(nx)
         self._zeros_nx.setflags(write=False)
+        self.zero_gain = np.zeros((nu, nx))
+        self.zero_gain.setflags(write=False)
         self._false_nx = np.zeros(nx, dtype=bool)
         self.w_lin = np.concatenate(wl) if wl else np.zeros(0)
         self.w_quad = np.concatenate(wq) if wq else np.zeros(0)
@@ -265,6 +267,18 @@ class QPLayout:
         cs = v["h_lam"] + h_l[:nx] + self.disc_f[0] * f[:nx]
         Css = v["H_lam"] + H_l[:nx, :nx]
         return c0, cs, Css
+
+    def verify_layout(self) -> tuple:
+        """Where the primal lies in the QP's ``z``, for :func:`lqmpc.kernels.verify.check_point`.
+
+        ``(vmap, n_u, sig_k, sig_j, x_off)``: the variables (one scenario: all of ``z``), the
+        number of inputs that open them, the stage and state of every slack variable, and
+        the first state variable (``-1`` in the condensed form, whose states are eliminated).
+        """
+        return (np.arange(self.n, dtype=np.int64)[None], int(self.n_u),
+                np.repeat(self.cstages, self.nbs).astype(np.int64),
+                np.tile(self.bi, self.ncs).astype(np.int64),
+                int(self.ix0) if getattr(self, "form", "") == "sparse" else -1)
 
     def input_bounds(self) -> tuple[Array, Array]:
         """Return the simple bounds of the inputs, stacked over the horizon."""

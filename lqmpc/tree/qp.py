@@ -148,6 +148,12 @@ class _TreeBuilder(QPLayout):
         """Return the nominal QP data of every scenario (``θ`` with the scenario's model)."""
         return [self.nominal.assemble(theta.scenario_theta(i)) for i in range(self.ns)]
 
+    def verify_layout(self) -> tuple:
+        """Return where every scenario's variables lie in ``z`` (``QPLayout.verify_layout``)."""
+        _, n_u, sig_k, sig_j, x_off = self.nominal.verify_layout()
+        vmap = np.ascontiguousarray(np.stack(self.vmap), dtype=np.int64)
+        return vmap, n_u, sig_k, sig_j, x_off
+
     def recover(self, data: QPData, theta: TreeTheta, s: Array, z: Array, y: Array,
                 is_q: bool) -> TreeStructured:
         """Per-scenario primal-dual solutions from the tree QP's ``z`` and ``y``.

@@ -12,6 +12,7 @@ from ..core.scheme import check_differentiable
 from ..core.validation import check_choice
 from ..exceptions import DifferentiationError, DimensionError, OptionError, ParameterError
 from ..mpc.linear import LinearMPC
+from ..mpc.pipeline import Attempt
 from ..mpc.qp import Structured
 from ..mpc.sensitivity import flat_qp_data, kkt_sensitivity, to_sparse_pd
 from ..mpc.solution import MPCSolution
@@ -153,20 +154,42 @@ class TreeMPC(LinearMPC):
             )
         return theta
 
-    # ------------------------------------------------------------------ solving
-    def _solve_once(self, kind: str, s: ArrayLike, a: Array | None, theta: TreeTheta,
-                    warm: bool) -> MPCSolution:
-        core = self._solve_core(kind, s, a, theta, warm)
-        if isinstance(core, MPCSolution):
-            return core
-        s_arr, theta, data, vec, raw, z, y = (core.s, core.theta, core.data, core.vec,
-                                              core.raw, core.z, core.y)
-        res, n_weak, quad, licq, success = core.res, core.n_weak, core.quad, core.licq, \
-            core.success
-        sigma0, mu_lb0, mu_ub0, cost0, _ = core.stage0
-        builder = self.builder
+    # ------------------------------------------------------------------ pipeline hooks
+    def _layout(self):
+        """Return the nominal layout of one scenario (discounts, stages, bounds)."""
+        return self.builder.nominal
+
+    def _models(self, theta: TreeTheta, data) -> tuple[Array, Array, Array, Array]:
+        """``(A_i, B_i, b_i)`` of every scenario, stacked, and the weights ``W``."""
+        models = [theta.scenario_model(i) for i in range(self.n_scenarios)]
+        return (np.stack([m[0] for m in models]), np.stack([m[1] for m in models]),
+                np.stack([m[2] for m in models]), data.extra["W"])
+
+    def _shared_slacks(self) -> bool:
+        return self.slacks == "shared"
+
+    def _qp_value(self, data, vec, quad: float, cost0: float) -> float:
+        """Return the QP objective and constant, plus every scenario's stage-0 slack cost."""
+        return float(quad + vec.const + float(data.extra["W"].sum()) * cost0)
+
+    def _fallback_labels(self, ill: bool) -> tuple[str, ...]:
+        """Return the forms tried after the tree's own QP (no prestabilisation for trees)."""
+        if self.form == "sparse":
+            return ("ruiz",)
+        return ("sparse", "sparse+ruiz") if ill else ("ruiz", "sparse", "sparse+ruiz")
+
+    def _fallback_builder(self, base: str):
+        """Return the sparse tree builder (the only fallback form of a tree)."""
+        return self._sparse_tree_builder() if base == "sparse" else None
+
+    def _make_solution(self, kind: str, a: Array | None, att: Attempt) -> MPCSolution:
+        """Build the :class:`MPCSolution` of an accepted or failed attempt (tree multipliers)."""
+        s_arr, theta = att.s, att.theta
+        if att.z is None:
+            return self._failed(kind, s_arr, a, theta, att.status, att.reason, att.raw)
+        data, z, y, builder = att.data, att.z, att.y, att.builder
+        sigma0, mu_lb0, mu_ub0, _, _ = att.stage0
         W = data.extra["W"]
-        value = quad + vec.const + float(W.sum()) * cost0
         is_q = kind == "Q"
 
         def recover(z=z, y=y):
@@ -177,17 +200,25 @@ class TreeMPC(LinearMPC):
                 sc.mu_ub[0] = W[i] * mu_ub0
             return pd
 
-        if success:
+        value = att.value
+        if att.success:
             u0 = z[: self.nu].copy()
         else:
             u0 = np.full(self.nu, np.nan)
             value = float("nan")
+        message = att.raw.message
+        if att.reason:
+            message = f"{message}; {att.reason}" if message else att.reason
+        elif att.label:
+            message = f"{message}; solved in the {att.label} form" if message else \
+                f"solved in the {att.label} form"
         return MPCSolution(
             kind=kind, s=s_arr, a=a, theta=theta, value=float(value), u0=u0,
-            status="optimal" if success else "inaccurate", success=bool(success),
-            iterations=raw.iterations, solve_time=raw.solve_time, kkt_residual=float(res),
-            n_weakly_active=n_weak, licq=bool(licq), message=raw.message, _pd=recover,
-            backend=self._backend_name(), form=self.form, _z=z, _y=y,
+            status=att.status, success=bool(att.success),
+            iterations=att.raw.iterations, solve_time=att.raw.solve_time,
+            kkt_residual=float(att.res), n_weakly_active=att.n_weak, licq=bool(att.licq),
+            message=message, origin=self._origin(), _pd=recover, backend=self._backend_name(),
+            form=builder.form, _z=z, _y=y,
         )
 
     def _failed(self, kind, s, a, theta, status, message, raw=None):
@@ -207,8 +238,8 @@ class TreeMPC(LinearMPC):
             kind=kind, s=s, a=a, theta=theta, value=float("nan"), u0=np.full(nu, np.nan),
             status=status, success=False, iterations=raw.iterations if raw else 0,
             solve_time=raw.solve_time if raw else 0.0, kkt_residual=float("inf"),
-            n_weakly_active=0, licq=False, message=message, _pd=pd, backend=self.solver,
-            form=self.form,
+            n_weakly_active=0, licq=False, message=message, origin=self._origin(), _pd=pd,
+            backend=self.solver, form=self.form,
         )
 
     # ------------------------------------------------------------------ gradients
@@ -265,7 +296,8 @@ class TreeMPC(LinearMPC):
         DifferentiationError
             As :meth:`lqmpc.LinearMPC.grad_theta`.
         """
-        check_differentiable(solution, allow_subgradient, expected=MPCSolution)
+        check_differentiable(solution, allow_subgradient, expected=MPCSolution,
+                             origin=self._origin())
         th = solution.theta
         pd = solution.primal_dual
         N, nx, nu, ns = self.horizon, self.nx, self.nu, self.n_scenarios
@@ -324,7 +356,7 @@ class TreeMPC(LinearMPC):
         data = self._data(th) if self.form == "sparse" else sb.assemble(th)
         vec = sb.vectors(data, sol.s, sol.a)
         is_q = sol.kind == "Q"
-        if self.form == "sparse":
+        if self.form == "sparse" and sol.form == "sparse":
             z, y = np.asarray(sol._z), np.asarray(sol._y)
         else:
             z, y = self._to_sparse_tree_pd(sb, sol.primal_dual, is_q)

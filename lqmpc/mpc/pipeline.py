@@ -1,0 +1,365 @@
+r"""How a scheme turns a solve into a verified solution: attempts, acceptance, fallbacks.
+
+:class:`SolvePipeline` is the solve loop shared by :class:`lqmpc.LinearMPC` and
+:class:`lqmpc.TreeMPC` (both inherit it). A call to ``value``/``action_value``
+
+1. solves the scheme's own QP with its persistent, warm-started backend (once more from
+   scratch if the warm solve is not accepted), makes the point exact
+   (:meth:`SolvePipeline._verified_point`) and runs the acceptance test of
+   :mod:`lqmpc.mpc.verify` on it;
+2. if that point is not accepted — or before it, when the condensed Hessian is
+   ill-conditioned (condition number above :data:`COND_SWITCH`, typically an unstable
+   model over a long horizon) — solves the same problem in other forms, each from scratch
+   and verified by the same test: the Ruiz-equilibrated QP (:mod:`lqmpc.mpc.scaling`,
+   scaled before the backend and unscaled after), the prestabilised condensed form (nominal
+   scheme, when θ's model is stabilisable), the sparse form (when the stage and terminal
+   costs are convex) and its equilibrated version;
+3. reports the first accepted point, or a failed solution (``success=False``, NaN value and
+   input) that names every attempt's reason, and drops the warm starts of that problem kind
+   (every backend's workspace), so that a failed or non-finite solve cannot mislead the next.
+
+A problem whose default QP is well conditioned and accepted (the paper's example at every
+step of its learning runs) takes step 1 only, with the same numbers as before the
+acceptance test existed.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from ..exceptions import OptionError, ParameterError
+from ..solvers import RawResult, make_backend, resolve_solver
+from .kkt import kkt_check, refine
+from .kkt import licq as licq_holds
+from .scaling import ruiz, scale_data, scale_vectors, unscale
+from .verify import ACCEPT_FACTOR, accept, stage_data, theta_data
+
+__all__ = ["SolvePipeline", "COND_SWITCH", "Attempt"]
+
+Array = NDArray[np.float64]
+
+#: Condition number of the condensed Hessian above which the condensed QP is solved last,
+#: after the better-conditioned forms (prestabilised, sparse). The paper's example stays
+#: below 20 over its learning runs; at 1e8 the condensing has lost half of the digits.
+COND_SWITCH = 1e8
+
+#: Backend statuses whose point is worth verifying (the others are failed attempts).
+_VERIFIABLE = ("optimal", "inaccurate", "max_iter")
+
+
+class Attempt(NamedTuple):
+    """One solve of the problem in one form, verified (see the module docstring).
+
+    ``z`` is None when the backend returned no point worth verifying (``status`` says why).
+    """
+
+    s: Array
+    theta: Any
+    data: Any
+    vec: Any
+    raw: Any
+    z: Array | None
+    y: Array | None
+    res: float
+    n_weak: int
+    quad: float
+    licq: bool
+    success: bool
+    stage0: tuple
+    builder: Any
+    value: float
+    label: str
+    status: str
+    reason: str
+
+
+def same_fields(a: Any, b: Any, fields: tuple[str, ...]) -> bool:
+    """Whether θ ``a`` and ``b`` hold the same numbers in ``fields`` (identity first)."""
+    return a is b or (a is not None and all(
+        x is y or np.array_equal(x, y)
+        for x, y in ((a.values[k], b.values[k]) for k in fields)))
+
+
+class SolvePipeline:
+    """The solve loop of the linear schemes (see the module docstring).
+
+    The host class provides ``builder``, ``form``, ``solver``, ``solver_options``, ``tol``,
+    ``refine``, ``spec``, ``nu``, ``u_lb``, ``u_ub``, ``_data``, ``_backend``, ``_backends``,
+    ``_failed`` and the hooks ``_layout``, ``_models``, ``_shared_slacks``, ``_qp_value``,
+    ``_fallback_labels``, ``_fallback_builder`` and ``_make_solution``.
+    """
+
+    # ------------------------------------------------------------------ the loop
+    def _solve(self, kind: str, s: Array, a: Array | None, theta: Any, warm: bool):
+        core = self._solve_core(kind, s, a, theta, warm)
+        if not isinstance(core, Attempt):
+            return core  # refused before any solve (a outside the input bounds)
+        return self._make_solution(kind, a, core)
+
+    def _solve_core(self, kind: str, s: Any, a: Array | None, theta: Any, warm: bool):
+        """Validate, solve, verify and fall back; an accepted or failed :class:`Attempt`.
+
+        Returns a failed solution instead when ``a`` lies outside the hard input bounds.
+        """
+        from ..core.validation import as_vector
+
+        if (isinstance(s, np.ndarray) and s.dtype == np.float64 and s.shape == (self.nx,)
+                and np.isfinite(s).all()):
+            s_arr = s.copy()  # fast path: already a finite float vector
+        else:
+            s_arr = as_vector(s, "s", self.nx, context=f"(nx={self.nx})")
+        theta = self._check_theta(theta)
+        data = self._data(theta)
+        if a is not None and ((a < self.u_lb).any() or (a > self.u_ub).any()):
+            return self._failed(kind, s_arr, a, theta, "infeasible",
+                                "a lies outside the hard input bounds [u_lb, u_ub]")
+        ill = self._ill_conditioned(data)
+        tried: list[Attempt] = []
+        if not ill:
+            att = self._attempt(kind, "", self.builder, data, self._backend(kind), s_arr, a,
+                                theta, warm)
+            if att.success:
+                return att
+            tried.append(att)
+            if warm:  # a warm start can mislead a solver; retry once from scratch
+                att = self._attempt(kind, "", self.builder, data, self._backend(kind), s_arr,
+                                    a, theta, False)
+                if att.success:
+                    return att
+            self._drop_warm(kind)
+        for label in self._fallback_labels(ill):
+            alt = self._fallback(label, theta)
+            if alt is None:
+                continue
+            builder, adata, scaling, backend = alt(kind)
+            att = self._attempt(kind, label, builder, adata, backend, s_arr, a, theta, False,
+                                scaling)
+            if att.success:
+                return att
+            tried.append(att)
+        if ill:  # the ill-conditioned condensed QP itself, last
+            att = self._attempt(kind, "", self.builder, data, self._backend(kind), s_arr, a,
+                                theta, False)
+            if att.success:
+                return att
+            tried.insert(0, att)
+        self._drop_warm(kind)
+        first = tried[0]
+        reasons = "; ".join(f"{t.label or self.form}: {t.reason}" for t in tried if t.reason)
+        if ill:
+            reasons = (f"the condensed Hessian is ill-conditioned "
+                       f"(≈{data.extra['cond']:.1e}); {reasons}")
+        return first._replace(success=False, reason=reasons)
+
+    def _attempt(self, kind: str, label: str, builder: Any, data: Any, backend: Any,
+                 s: Array, a: Array | None, theta: Any, warm: bool,
+                 scaling: tuple | None = None) -> Attempt:
+        """Solve the QP ``data`` of ``builder`` with ``backend``, make it exact and verify it.
+
+        ``scaling``: ``(Scaling, scaled data)``; the backend and the repair then work on the
+        scaled QP, and the point is unscaled before the verification on ``data``.
+        """
+        vec = builder.vectors(data, s, a)
+        st0 = builder.stage0(theta, s)
+        sdata, svec = data, vec
+        if scaling is not None:
+            S, sdata = scaling
+            svec = scale_vectors(vec, S)
+        if not (_finite_data(sdata) and (not label or (
+                np.isfinite(svec.q).all() and _in_range(svec.lo_all)
+                and _in_range(svec.hi_all)))):
+            raw = RawResult(np.zeros(0), np.zeros(0), "failed", 0, 0.0,
+                            "the QP data are not finite or out of range (θ or s too large)")
+        else:
+            try:
+                raw = backend.solve(sdata, svec, warm)
+            except Exception as exc:  # noqa: BLE001 - a solver that raises has failed
+                raw = RawResult(np.zeros(0), np.zeros(0), "failed", 0, 0.0,
+                                f"the backend raised {type(exc).__name__}: {exc}")
+        if raw.status not in _VERIFIABLE:
+            return Attempt(s, theta, data, vec, raw, None, None, float("inf"), 0, float("nan"),
+                           False, False, st0, builder, float("nan"), label, raw.status,
+                           f"the backend returned {raw.status!r} ({raw.message})")
+        raw, z, y, chk = self._verified_point(sdata, svec, backend, raw, warm, builder)
+        if scaling is not None:
+            z, y = unscale(z, y, S, svec.nb)
+            chk = kkt_check(data, vec, builder, z, y, self.tol)
+        res, n_weak, quad = chk
+        licq = True
+        if n_weak:
+            licq = licq_holds(data, vec, builder, z, self.tol)
+        value = self._qp_value(data, vec, quad, st0[3])
+        success = res <= self.tol * ACCEPT_FACTOR
+        reason = "" if success else f"KKT residual {res:.2g} above {self.tol * ACCEPT_FACTOR:.2g}"
+        if success:
+            verdict = self._accept(builder, data, vec, z, y, value, theta, s, a, st0[0])
+            success = verdict.ok
+            reason = verdict.reason
+        return Attempt(s, theta, data, vec, raw, z, y, res, n_weak + st0[4], quad, licq,
+                       success, st0, builder, value, label,
+                       "optimal" if success else "inaccurate", reason)
+
+    def _accept(self, builder, data, vec, z, y, value, theta, s, a, sigma0):
+        """Run the acceptance test of :mod:`lqmpc.mpc.verify` on the point ``z, y``."""
+        layout = builder.__dict__.get("_verify_layout")
+        if layout is None:
+            layout = builder.__dict__["_verify_layout"] = builder.verify_layout()
+        stages = self.__dict__.get("_stage_data")
+        if stages is None:
+            stages = self.__dict__["_stage_data"] = stage_data(self._layout())
+        per_theta = data.extra.get("verify")
+        if per_theta is None:
+            per_theta = data.extra["verify"] = theta_data(self._layout(), theta,
+                                                          self._models(theta, data))
+        K = data.extra.get("K")
+        return accept(data, vec, z, y, value, layout, builder.zero_gain if K is None else K,
+                      sigma0, per_theta, stages, s, a, self.tol, self._shared_slacks())
+
+    def _ill_conditioned(self, data: Any) -> bool:
+        """Whether the condensed Hessian's condition number is above :data:`COND_SWITCH`."""
+        return self.builder.form == "condensed" and not data.extra.get("cond", 0.0) <= COND_SWITCH
+
+    def _drop_warm(self, kind: str) -> None:
+        """Forget every workspace (warm start) of problem ``kind`` after a failed solve."""
+        for key in [k for k in self._backends if k == kind or (isinstance(k, tuple)
+                                                               and k[1] == kind)]:
+            del self._backends[key]
+
+    # ------------------------------------------------------------------ fallbacks
+    def _fallback(self, label: str, theta: Any):
+        """``kind -> (builder, data, scaling, backend)`` for fallback ``label``, or None.
+
+        None when the form does not apply to θ (the sparse form needs convex costs, the
+        prestabilised one a stabilisable model and a positive definite reduced Hessian).
+        """
+        base, _, scaled = label.partition("+")
+        if base == "ruiz":
+            builder, data = self.builder, self._data(theta)
+        else:
+            got = self._fallback_data(base, theta)
+            if got is None:
+                return None
+            builder, data = got
+        scaling = None
+        if scaled or base == "ruiz":
+            scaling = data.extra.get("ruiz")
+            if scaling is None:
+                S = ruiz(data, builder.n_bounded)
+                scaling = data.extra["ruiz"] = (S, scale_data(data, S))
+        try:
+            solver = resolve_solver(self.solver, builder.form)
+            options = self.solver_options
+        except OptionError:  # the user's solver cannot solve this form: its default
+            solver = resolve_solver("auto", builder.form)
+            options = {}
+
+        def make(kind: str):
+            key = (label, kind)
+            backend = self._backends.get(key)
+            if backend is None:
+                backend = make_backend(solver, builder, options, kind == "Q")
+                self._backends[key] = backend
+            return builder, data, scaling, backend
+
+        return make
+
+    def _fallback_data(self, base: str, theta: Any):
+        """``(builder, data)`` of fallback form ``base`` for θ (cached per θ), or None."""
+        cache = self.__dict__.setdefault("_alt_cache", {})
+        hit = cache.get(base)
+        if hit is not None and same_fields(hit[0], theta, self._theta_fields):
+            return hit[1]
+        builder = self._fallback_builder(base)
+        out = None
+        if builder is not None:
+            try:
+                if base == "sparse" and not _convex(theta):
+                    raise ParameterError("indefinite costs")
+                data = builder.assemble(theta)
+                if builder.form == "condensed":
+                    L = np.linalg.cholesky(data.extra["Puu"])
+                    d = np.abs(np.diag(L))
+                    data.extra["cond"] = float((d.max() / d.min()) ** 2)
+                out = (builder, data)
+            except (ParameterError, np.linalg.LinAlgError, ValueError):
+                out = None
+        cache[base] = (theta, out)
+        return out
+
+    def _verified_point(self, data, vec, backend, raw, warm: bool, builder=None):
+        """Make the backend's point an exact KKT point: ``(raw, z, y, (residual, n_weak, quad))``.
+
+        Exact active-set points are checked; others (or a failed check) are re-solved on
+        their repaired active set; OSQP then falls back to a tight re-solve and finally to
+        an exact active-set solve of the same QP. ``builder``: the QP's (default the
+        scheme's).
+        """
+        builder = self.builder if builder is None else builder
+        z, y = raw.z, raw.y
+        chk = kkt_check(data, vec, builder, z, y, self.tol)
+        # an active-set backend's point is exact unless its check says otherwise; other
+        # backends' iterates are only close to the active-set point, so always refine
+        exact = raw.exact
+        if exact and chk[0] > 1e-11 and warm:
+            # an active-set solve that is not exact was misled by its warm start (DAQP's
+            # proximal iterations after a θ update): a cold solve is cheaper than a repair
+            cold = backend.solve(data, vec, False)
+            if cold.status == "optimal":
+                chk_cold = kkt_check(data, vec, builder, cold.z, cold.y, self.tol)
+                if chk_cold[0] < chk[0]:
+                    raw, z, y, chk = cold, cold.z, cold.y, chk_cold
+        if self.refine and (chk[0] > 1e-11 or not exact):
+            # not exact: re-solve the KKT system on the identified (repaired) active set
+            refined = refine(data, vec, builder, z, y, self.tol)
+            if refined is not None:
+                z, y = refined
+                chk = kkt_check(data, vec, builder, z, y, self.tol)
+            if chk[0] > self.tol and hasattr(backend, "solve_tight"):
+                # the active set was not identified: solve to tight tolerances, refine again
+                raw = backend.solve_tight(data, vec)
+                z, y = raw.z, raw.y
+                refined = refine(data, vec, builder, z, y, self.tol)
+                if refined is not None:
+                    z, y = refined
+                chk = kkt_check(data, vec, builder, z, y, self.tol)
+                if chk[0] > self.tol and builder.n <= 2000:
+                    # last resort: an exact active-set solve of the same QP
+                    raw = backend.solve_exact(data, vec)
+                    if raw.status == "optimal":
+                        z, y = raw.z, raw.y
+                        refined = refine(data, vec, builder, z, y, self.tol)
+                        if refined is not None:
+                            z, y = refined
+                        chk = kkt_check(data, vec, builder, z, y, self.tol)
+        return raw, z, y, chk
+
+
+def _finite_data(data: Any) -> bool:
+    """Whether the QP matrices are finite (checked once per data object)."""
+    ok = data.extra.get("finite")
+    if ok is None:
+        P, C = data.P, data.C
+        Pv = P.data if sp.issparse(P) else P
+        Cv = C.data if sp.issparse(C) else C
+        ok = data.extra["finite"] = bool(np.isfinite(Pv).all() and np.isfinite(Cv).all())
+    return ok
+
+
+def _in_range(bounds: Array) -> bool:
+    """No NaN, and every finite bound below 1e30 in magnitude (what solvers take as ±inf)."""
+    fin = np.isfinite(bounds)
+    return not np.isnan(bounds).any() and bool((np.abs(bounds[fin]) < 1e30).all())
+
+
+def _convex(theta: Any) -> bool:
+    """Whether θ's stage and terminal Hessians are positive semidefinite (sparse form's need)."""
+    for name in ("H_l", "H_Vf"):
+        M = theta.values[name]
+        lam = float(np.linalg.eigvalsh(M).min())
+        if lam < -1e-10 * max(1.0, float(np.abs(M).max())):
+            return False
+    return True
