@@ -6,8 +6,9 @@ For ``min ½zᵀPz + qᵀz`` s.t. ``lo ≤ [z_b; C z] ≤ hi`` (the canonical QP
 complementarity and dual sign), the number of weakly active rows and the objective.
 :func:`kkt_ranges` skips the entries outside given per-row column ranges (the zeros of the
 condensed QP's structure; the sums are the same, since adding ``±0`` changes nothing);
-:func:`kkt_dense` is the same test over whole rows. :func:`stationarity_relative` is the
-row-by-row relative stationarity residual of the acceptance test (:mod:`lqmpc.mpc.verify`).
+:func:`kkt_dense` is the same test over whole rows. :func:`kkt_relative` is the scale-invariant
+half of the acceptance test (:mod:`lqmpc.mpc.verify`): row-by-row relative stationarity and
+the duality gap.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 from ._numba import HAVE_NUMBA, njit
 
 __all__ = ["kkt_dense_numpy", "kkt_score_nb", "kkt_ranges", "kkt_dense", "full_ranges",
-           "stationarity_relative_numpy", "stationarity_relative_nb", "stationarity_relative"]
+           "kkt_relative_numpy", "kkt_relative_nb", "kkt_relative"]
 
 
 def kkt_dense_numpy(P, C, q, lo, hi, eq, z, y, nb, tol):
@@ -184,39 +185,58 @@ def _kkt_dense_numpy_ranges(P, C, q, lo, hi, eq, z, y, nb, tol, ranges=None):
 kkt_dense = _kkt_dense_compiled if HAVE_NUMBA else _kkt_dense_numpy_ranges
 
 
-def stationarity_relative_numpy(P, C, q, z, y, nb):
-    """Largest row-relative stationarity residual of a dense QP point.
 
-    Row ``i`` of ``Pz + q + [I 0]ᵀy_b + Cᵀy_g`` divided by the sum of the absolute values of
-    its terms (``0/0 = 0``; a nonzero residual of all-zero terms is ``inf``). ``inf`` when
-    ``z`` or ``y`` is not finite.
+def kkt_relative_numpy(P, C, q, lo, hi, z, y, nb):
+    """Scale-invariant optimality of a dense QP point: ``(stationarity, gap)``.
+
+    The multipliers are first made dual feasible: a multiplier of a bound that is infinite
+    (``y_i > 0`` with ``hi_i = inf``, ``y_i < 0`` with ``lo_i = −inf``) is dropped. Then
+
+    * ``stationarity`` is the largest row of ``|Pz + q + [I 0]ᵀy_b + Cᵀy_g|`` divided by the
+      sum of the absolute values of that row's terms (``0/0 = 0``; a nonzero residual of
+      all-zero terms is ``inf``);
+    * ``gap`` is the duality gap ``Σ max(0, y_i⁺ (hi_i − v_i)) + max(0, y_i⁻ (v_i − lo_i))``
+      of the rows ``v = [z_b; Cz]``: the most the point's value can exceed the optimum, in
+      the units of the cost (a multiplier on a bound that is not active).
+
+    ``inf, inf`` when ``z`` or ``y`` is not finite.
     """
     if not (np.isfinite(z).all() and np.isfinite(y).all()):
-        return float("inf")
+        return float("inf"), float("inf")
+    yp = np.where(((y > 0) & ~(hi < np.inf)) | ((y < 0) & ~(lo > -np.inf)), 0.0, y)
     stat = P @ z + q
     den = np.abs(P) @ np.abs(z) + np.abs(q)
-    stat[:nb] += y[:nb]
-    den[:nb] += np.abs(y[:nb])
-    stat += C.T @ y[nb:]
-    den += np.abs(C).T @ np.abs(y[nb:])
+    stat[:nb] += yp[:nb]
+    den[:nb] += np.abs(yp[:nb])
+    stat += C.T @ yp[nb:]
+    den += np.abs(C).T @ np.abs(yp[nb:])
     r = np.abs(stat)
     rel = np.where(den > 1e-300, r / np.maximum(den, 1e-300), np.where(r > 0, np.inf, 0.0))
     if np.isnan(rel).any():
-        return float("inf")
-    return float(rel.max(initial=0.0))
+        return float("inf"), float("inf")
+    v = np.concatenate((z[:nb], C @ z))
+    with np.errstate(invalid="ignore"):
+        up = np.where(yp > 0, yp * (hi - v), 0.0)
+        dn = np.where(yp < 0, -yp * (v - lo), 0.0)
+    gap = float(np.maximum(up, 0.0).sum() + np.maximum(dn, 0.0).sum())
+    return float(rel.max(initial=0.0)), gap
 
 
 @njit
-def stationarity_relative_nb(P, C, q, z, y, nb):  # pragma: no cover - compiled
-    """Compiled :func:`stationarity_relative_numpy`."""
+def kkt_relative_nb(P, C, q, lo, hi, z, y, nb):  # pragma: no cover - compiled
+    """Compiled :func:`kkt_relative_numpy`."""
     n = z.size
     m = C.shape[0]
     for i in range(n):
         if not np.isfinite(z[i]):
-            return np.inf
+            return np.inf, np.inf
     for i in range(y.size):
         if not np.isfinite(y[i]):
-            return np.inf
+            return np.inf, np.inf
+    yp = y.copy()
+    for i in range(y.size):
+        if (y[i] > 0.0 and not hi[i] < np.inf) or (y[i] < 0.0 and not lo[i] > -np.inf):
+            yp[i] = 0.0
     stat = np.empty(n)
     den = np.empty(n)
     for i in range(n):
@@ -226,16 +246,28 @@ def stationarity_relative_nb(P, C, q, z, y, nb):  # pragma: no cover - compiled
             acc += P[i, j] * z[j]
             acca += abs(P[i, j]) * abs(z[j])
         if i < nb:
-            acc += y[i]
-            acca += abs(y[i])
+            acc += yp[i]
+            acca += abs(yp[i])
         stat[i] = acc
         den[i] = acca
+    gap = 0.0
+    for i in range(nb):
+        if yp[i] > 0.0:
+            gap += max(0.0, yp[i] * (hi[i] - z[i]))
+        elif yp[i] < 0.0:
+            gap += max(0.0, -yp[i] * (z[i] - lo[i]))
     for r in range(m):
-        yr = y[nb + r]
+        yr = yp[nb + r]
         if yr != 0.0:
+            v = 0.0
             for j in range(n):
                 stat[j] += C[r, j] * yr
                 den[j] += abs(C[r, j]) * abs(yr)
+                v += C[r, j] * z[j]
+            if yr > 0.0:
+                gap += max(0.0, yr * (hi[nb + r] - v))
+            else:
+                gap += max(0.0, -yr * (v - lo[nb + r]))
     out = 0.0
     for i in range(n):
         a = abs(stat[i])
@@ -246,16 +278,17 @@ def stationarity_relative_nb(P, C, q, z, y, nb):  # pragma: no cover - compiled
         else:
             rel = 0.0
         if rel != rel:  # NaN
-            return np.inf
+            return np.inf, np.inf
         if rel > out:
             out = rel
-    return out
+    return out, gap
 
 
-def _stationarity_compiled(P, C, q, z, y, nb):
+def _relative_compiled(P, C, q, lo, hi, z, y, nb):
     c = np.ascontiguousarray
-    return float(stationarity_relative_nb(c(P), c(C), c(q), c(z), c(y), int(nb)))
+    r, g = kkt_relative_nb(c(P), c(C), c(q), c(lo), c(hi), c(z), c(y), int(nb))
+    return float(r), float(g)
 
 
 #: The implementation the package uses (compiled when numba is installed).
-stationarity_relative = _stationarity_compiled if HAVE_NUMBA else stationarity_relative_numpy
+kkt_relative = _relative_compiled if HAVE_NUMBA else kkt_relative_numpy

@@ -35,7 +35,7 @@ from ..core.scheme import SchemeKey, SchemeMixin, check_differentiable, check_po
 from ..core.validation import as_scalar, as_vector, is_finite_vector
 from ..exceptions import DifferentiationError, DimensionError, OptionError, ParameterError
 from ..kernels.grad import grad_condensed as _grad_condensed
-from ..solvers import make_backend, resolve_solver
+from ..solvers import check_options, make_backend, resolve_solver
 from .condensed import CondensedBuilder
 from .pipeline import Attempt, SolvePipeline
 from .qp import Structured
@@ -46,6 +46,10 @@ from .spec import MPCSpec, make_spec
 from .theta import THETA_FIELDS, Theta, theta_shapes
 
 __all__ = ["LinearMPC"]
+
+#: A sparse scheme falls back to the condensed forms while they have at most this many
+#: variables (dense QPs for DAQP).
+_CONDENSED_MAX = 2000
 
 Array = NDArray[np.float64]
 
@@ -98,7 +102,9 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         ``"auto"`` (DAQP for condensed, OSQP for sparse), ``"daqp"``, ``"osqp"``,
         ``"qpsolvers"`` (Clarabel) or ``"qpsolvers:<name>"``.
     solver_options : dict, optional
-        Passed to the backend.
+        Settings of the backend: DAQP's or OSQP's (checked: an unknown name raises
+        :class:`~lqmpc.exceptions.OptionError` listing the known ones), or passed through
+        to the qpsolvers solver unchecked.
     tol : float
         Tolerance of the verification: a solve is accepted (``success=True``) when its KKT
         residual and every relative test of :mod:`lqmpc.mpc.verify` (row-wise stationarity,
@@ -167,10 +173,7 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         self.refine = bool(refine)
         solver = resolve_solver(solver, spec.form)
         self.solver = solver
-        if solver_options is not None and not isinstance(solver_options, dict):
-            raise OptionError(
-                f"solver_options must be a dict; got {type(solver_options).__name__}")
-        self.solver_options = dict(solver_options or {})
+        self.solver_options = check_options(solver, solver_options)
         self.builder = (CondensedBuilder(spec) if spec.form == "condensed"
                         else SparseBuilder(spec))
         self._sparse_ref: SparseBuilder | None = None
@@ -272,6 +275,13 @@ class LinearMPC(SolvePipeline, SchemeMixin):
                     "the reduced (condensed) Hessian is not positive definite "
                     f"(smallest eigenvalue {lam:.3g}); the MPC problem is not convex for this θ"
                 )
+            # positive semidefinite to rounding: the other forms may still solve it (else
+            # the pipeline raises this error after them)
+            data.extra["not_pd"] = (
+                "the reduced (condensed) Hessian is not positive definite in floating point "
+                f"(condition number ≥ 1e15, smallest eigenvalue {lam:.3g}) and no other form "
+                "solved the problem; θ's model is too unstable for this horizon"
+            )
             cond = float("inf")
         data.extra["cond"] = float(cond)
         if cond > 1e12 and not self._warned_cond:
@@ -335,8 +345,9 @@ class LinearMPC(SolvePipeline, SchemeMixin):
 
     def _fallback_labels(self, ill: bool) -> tuple[str, ...]:
         """Return the forms tried after the scheme's own QP (see :mod:`lqmpc.mpc.pipeline`)."""
-        if self.form == "sparse":
-            return ("ruiz",)
+        if self.form == "sparse":  # the condensed forms are invariant to the states' scaling
+            small = self.horizon * self.nu + self.builder.n_sigma <= _CONDENSED_MAX
+            return ("ruiz", "condensed", "prestabilized") if small else ("ruiz",)
         labels = ("prestabilized", "sparse", "sparse+ruiz")
         if self.prestabilize is not None:
             labels = ("sparse", "sparse+ruiz")
@@ -348,8 +359,10 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         if b is None:
             if base == "sparse":
                 b = self._sparse_reference()
+            elif base == "condensed":
+                b = CondensedBuilder(self.spec.replace(form="condensed"))
             elif base == "prestabilized":
-                b = CondensedBuilder(self.spec.replace(prestabilize="lqr"))
+                b = CondensedBuilder(self.spec.replace(form="condensed", prestabilize="lqr"))
             else:  # pragma: no cover - the labels are the scheme's own
                 raise OptionError(f"unknown fallback form {base!r}")
             self._alt_builders[base] = b
@@ -516,7 +529,8 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         :meth:`grad_theta` (e.g. the tree) go through it.
         """
         if (_grad_condensed is None or type(self).grad_theta is not LinearMPC.grad_theta
-                or type(self.builder) is not CondensedBuilder or solution._aux is None):
+                or type(self.builder) is not CondensedBuilder
+                or getattr(solution, "_aux", None) is None):
             return self.grad_theta(solution, allow_subgradient=allow_subgradient).flatten()
         check_differentiable(solution, allow_subgradient, expected=MPCSolution,
                              origin=self._origin())

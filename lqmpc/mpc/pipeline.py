@@ -10,13 +10,18 @@ r"""How a scheme turns a solve into a verified solution: attempts, acceptance, f
 2. if that point is not accepted — or before it, when the condensed Hessian is
    ill-conditioned (condition number above :data:`COND_SWITCH`, typically an unstable
    model over a long horizon) — solves the same problem in other forms, each from scratch
-   and verified by the same test: the Ruiz-equilibrated QP (:mod:`lqmpc.mpc.scaling`,
-   scaled before the backend and unscaled after), the prestabilised condensed form (nominal
-   scheme, when θ's model is stabilisable), the sparse form (when the stage and terminal
-   costs are convex) and its equilibrated version;
+   with the registry's default backend for the form and verified by the same test: the
+   Ruiz-equilibrated QP (:mod:`lqmpc.mpc.scaling`, scaled before the backend and unscaled
+   after, with the scheme's own backend), the prestabilised condensed form (nominal scheme,
+   when θ's model is stabilisable), the sparse form (when the stage and terminal costs are
+   convex) and its equilibrated version; a sparse scheme tries the condensed forms, whose
+   variables (the inputs) do not see a scaling of the states;
 3. reports the first accepted point, or a failed solution (``success=False``, NaN value and
    input) that names every attempt's reason, and drops the warm starts of that problem kind
    (every backend's workspace), so that a failed or non-finite solve cannot mislead the next.
+   When the condensed Hessian is not even positive definite in floating point (condition
+   number ≥ 1e15) and no other form solves the problem, it raises
+   :class:`~lqmpc.exceptions.ParameterError` instead, as for an indefinite one.
 
 A problem whose default QP is well conditioned and accepted (the paper's example at every
 step of its learning runs) takes step 1 only, with the same numbers as before the
@@ -31,7 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from ..exceptions import OptionError, ParameterError
+from ..exceptions import ParameterError
 from ..solvers import RawResult, make_backend, resolve_solver
 from .kkt import kkt_check, refine
 from .kkt import licq as licq_holds
@@ -140,6 +145,7 @@ class SolvePipeline:
                                 scaling)
             if att.success:
                 return att
+            self._backends.pop((label, kind), None)  # no workspace survives a failure
             tried.append(att)
         if ill:  # the ill-conditioned condensed QP itself, last
             att = self._attempt(kind, "", self.builder, data, self._backend(kind), s_arr, a,
@@ -148,6 +154,9 @@ class SolvePipeline:
                 return att
             tried.insert(0, att)
         self._drop_warm(kind)
+        not_pd = data.extra.get("not_pd")
+        if not_pd:  # as before the fallbacks existed: a θ the condensed form cannot take
+            raise ParameterError(not_pd)
         first = tried[0]
         reasons = "; ".join(f"{t.label or self.form}: {t.reason}" for t in tried if t.reason)
         if ill:
@@ -184,7 +193,14 @@ class SolvePipeline:
             return Attempt(s, theta, data, vec, raw, None, None, float("inf"), 0, float("nan"),
                            False, False, st0, builder, float("nan"), label, raw.status,
                            f"the backend returned {raw.status!r} ({raw.message})")
-        raw, z, y, chk = self._verified_point(sdata, svec, backend, raw, warm, builder)
+        try:
+            raw, z, y, chk = self._verified_point(sdata, svec, backend, raw, warm, builder)
+        except Exception as exc:  # noqa: BLE001 - a solver that raises has failed
+            raw = RawResult(np.zeros(0), np.zeros(0), "failed", raw.iterations, raw.solve_time,
+                            f"the backend raised {type(exc).__name__}: {exc}")
+            return Attempt(s, theta, data, vec, raw, None, None, float("inf"), 0, float("nan"),
+                           False, False, st0, builder, float("nan"), label, "failed",
+                           raw.message)
         if scaling is not None:
             z, y = unscale(z, y, S, svec.nb)
             chk = kkt_check(data, vec, builder, z, y, self.tol)
@@ -250,12 +266,11 @@ class SolvePipeline:
             if scaling is None:
                 S = ruiz(data, builder.n_bounded)
                 scaling = data.extra["ruiz"] = (S, scale_data(data, S))
-        try:
-            solver = resolve_solver(self.solver, builder.form)
-            options = self.solver_options
-        except OptionError:  # the user's solver cannot solve this form: its default
+        if builder is self.builder:  # the scheme's own QP, equilibrated: its own solver
+            solver, options = self.solver, self.solver_options
+        else:  # another form: the registry's default for it (the options only if the same)
             solver = resolve_solver("auto", builder.form)
-            options = {}
+            options = self.solver_options if solver == self.solver else {}
 
         def make(kind: str):
             key = (label, kind)

@@ -7,7 +7,10 @@ scaling of the states, the inputs or the cost:
 * every number is finite (the value, the primal ``z`` and the duals ``y``);
 * the stationarity of the QP holds *row by row*: ``|(Pz + q + [I 0]ᵀy_b + Cᵀy_g)_i|`` relative
   to the sum of the absolute values of the terms of row ``i`` (a scaled-down cost or a
-  badly scaled variable cannot hide behind the largest entry of the QP);
+  badly scaled variable cannot hide behind the largest entry of the QP), with the
+  multipliers of infinite bounds dropped (dual feasibility);
+* the duality gap ``Σ y⁺(hi − v) + y⁻(v − lo)`` — what a multiplier on a bound that is not
+  active lets the value exceed the optimum — is below ``100·tol`` of the cost's scale;
 * the returned trajectory satisfies the model: the dynamics of every step, relative to the
   magnitudes of their own terms, and the input bounds (``u_0 = a`` for Qθ);
 * the reported value equals the cost of the returned trajectory, recomputed from θ and the
@@ -28,7 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from ..kernels.kkt import stationarity_relative
+from ..kernels.kkt import kkt_relative, kkt_relative_numpy
 from ..kernels.verify import check_point
 
 __all__ = ["Verdict", "stage_data", "theta_data", "accept", "ACCEPT_FACTOR", "SOFT_FACTOR"]
@@ -57,6 +60,8 @@ class Verdict(NamedTuple):
         Sum of the absolute values of that cost's terms.
     stationarity, dynamics, inputs : float
         Largest relative residuals (see the module docstring).
+    gap : float
+        The duality gap, in the units of the cost.
     bounds : float
         What the violations of the relaxed state bounds are worth in the cost.
     reason : str
@@ -67,6 +72,7 @@ class Verdict(NamedTuple):
     value: float
     scale: float
     stationarity: float
+    gap: float
     dynamics: float
     inputs: float
     bounds: float
@@ -116,30 +122,40 @@ def theta_data(layout: Any, theta: Any, models: tuple[Array, Array, Array, Array
     return model, cost
 
 
-def _stationarity(data: Any, vec: Any, nb: int, z: Array, y: Array) -> float:
+def _relative_kkt(data: Any, vec: Any, z: Array, y: Array) -> tuple[float, float]:
+    """:func:`lqmpc.kernels.kkt.kkt_relative` for dense or sparse (upper-triangle ``P``) data."""
+    nb = vec.nb
+    if not sp.issparse(data.P):
+        return kkt_relative(np.asarray(data.P), np.asarray(data.C), vec.q, vec.lo_all,
+                            vec.hi_all, z, y, nb)
     ex = data.extra
-    if sp.issparse(data.P):
-        if "P_csr" not in ex:
-            ex["P_csr"] = sp.csr_matrix(data.P + sp.triu(data.P, 1).T)
-            ex["C_csr"] = sp.csr_matrix(data.C)
-            ex["CT_csr"] = sp.csr_matrix(data.C.T)
-        if "absP_csr" not in ex:
-            ex["absP_csr"] = abs(ex["P_csr"])
-            ex["absCT_csr"] = abs(ex["CT_csr"])
-        if not (np.isfinite(z).all() and np.isfinite(y).all()):
-            return float("inf")
-        P, absP = ex["P_csr"], ex["absP_csr"]
-        CT, absCT = ex["CT_csr"], ex["absCT_csr"]
-        stat = P @ z + vec.q
-        den = absP @ np.abs(z) + np.abs(vec.q)
-        stat[:nb] += y[:nb]
-        den[:nb] += np.abs(y[:nb])
-        stat += CT @ y[nb:]
-        den += absCT @ np.abs(y[nb:])
-        r = np.abs(stat)
-        rel = np.where(den > 1e-300, r / np.maximum(den, 1e-300), np.where(r > 0, np.inf, 0.0))
-        return float(rel.max(initial=0.0))
-    return stationarity_relative(np.asarray(data.P), np.asarray(data.C), vec.q, z, y, nb)
+    if "P_csr" not in ex:
+        ex["P_csr"] = sp.csr_matrix(data.P + sp.triu(data.P, 1).T)
+        ex["C_csr"] = sp.csr_matrix(data.C)
+        ex["CT_csr"] = sp.csr_matrix(data.C.T)
+    if "absP_csr" not in ex:
+        ex["absP_csr"] = abs(ex["P_csr"])
+        ex["absCT_csr"] = abs(ex["CT_csr"])
+    return kkt_relative_numpy(_Sparse(ex["P_csr"], ex["absP_csr"]),
+                              _Sparse(ex["C_csr"], None, ex["CT_csr"], ex["absCT_csr"]),
+                              vec.q, vec.lo_all, vec.hi_all, z, y, nb)
+
+
+class _Sparse:
+    """A CSR matrix with its absolute value and transpose, for :func:`kkt_relative_numpy`."""
+
+    def __init__(self, M, absM=None, T=None, absT=None):
+        self.M, self.absM, self._T, self.absT = M, absM, T, absT
+
+    def __matmul__(self, x):
+        return self.M @ x
+
+    def __abs__(self):
+        return _Sparse(self.absM, None, self.absT, None)
+
+    @property
+    def T(self):  # noqa: N802 - numpy's name
+        return _Sparse(self._T, self.absT)
 
 
 def accept(
@@ -187,10 +203,10 @@ def accept(
         The tree's shared slacks.
     """
     thr = ACCEPT_FACTOR * tol
-    stat = _stationarity(data, vec, vec.nb, z, y)  # inf unless z, y and the row sums are finite
+    stat, gap = _relative_kkt(data, vec, z, y)  # inf unless z, y and the row sums are finite
     if not (math.isfinite(value) and math.isfinite(stat)):
         return Verdict(False, float("nan"), float("nan"), np.inf, np.inf, np.inf, np.inf,
-                       "the point or its value is not finite")
+                       np.inf, "the point or its value is not finite")
     aa = _NO_A[K.shape[0]] if a is None else np.ascontiguousarray(a, dtype=float)
     J, scale, dyn, inp, soft = check_point(s, z, layout, K, np.ascontiguousarray(sigma0),
                                            per_theta[0], per_theta[1], stages, bool(shared), aa)
@@ -201,13 +217,16 @@ def accept(
         reason = f"the returned states violate the model (relative residual {dyn:.2g})"
     elif not inp <= thr:
         reason = f"the returned inputs violate their bounds (relative {inp:.2g})"
+    elif not gap <= thr * (scale + 1e-300):
+        reason = (f"duality gap {gap:.2g} (a multiplier on a bound that is not active), "
+                  f"relative {gap / max(scale, 1e-300):.2g} of the cost")
     elif not soft <= SOFT_FACTOR * tol * (scale + 1e-300):
         reason = (f"the returned states violate their (relaxed) bounds by what is worth "
                   f"{soft:.2g} in the cost (relative {soft / max(scale, 1e-300):.2g})")
     elif not abs(value - J) <= thr * (scale + 1e-300):
         reason = (f"the value {value:.10g} differs from the cost {J:.10g} of the returned "
                   f"trajectory (relative {abs(value - J) / max(scale, 1e-300):.2g})")
-    return Verdict(not reason, J, scale, stat, dyn, inp, soft, reason)
+    return Verdict(not reason, J, scale, stat, gap, dyn, inp, soft, reason)
 
 
 class _NoAction(dict):

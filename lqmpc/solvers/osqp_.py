@@ -46,8 +46,25 @@ def _fixed_pattern(M) -> sp.csc_matrix:
     return sp.csc_matrix((M[r, c], (r, c)), shape=M.shape)
 
 
+#: OSQP's names that are not fields of its settings structure (aliases and enumerations)
+_EXTRA_OPTIONS = ("solver_type", "cg_preconditioner", "polish", "warm_start")
+
+
+def known_options() -> tuple[str, ...]:
+    """Return the settings OSQP knows (its settings structure's fields, aliases), sorted."""
+    import osqp
+
+    fields = [k for k in vars(osqp.OSQP().ext.OSQPSettings) if not k.startswith("_")]
+    return tuple(sorted({*fields, *_EXTRA_OPTIONS}))
+
+
 class OsqpBackend:
-    """Persistent OSQP workspace for one problem kind (Vθ or Qθ)."""
+    """Persistent OSQP workspace for one problem kind (Vθ or Qθ).
+
+    ``options`` are OSQP settings (``eps_abs``, ``max_iter``, ``polishing``, …), merged over
+    :data:`DEFAULTS`; an unknown key raises :class:`~lqmpc.exceptions.OptionError` naming the
+    known ones.
+    """
 
     name = "osqp"
 
@@ -56,10 +73,12 @@ class OsqpBackend:
             import osqp
         except ImportError as exc:  # pragma: no cover
             raise MissingDependencyError("the osqp backend needs `pip install osqp`") from exc
+        from . import check_options
+
         self._osqp = osqp
         self.builder = builder
         self.settings = dict(DEFAULTS)
-        self.settings.update(options)
+        self.settings.update(check_options("osqp", options))
         self.is_q = is_q
         self.solver = None
         self._data_id = None
@@ -115,6 +134,8 @@ class OsqpBackend:
 
     def solve_tight(self, data, vec) -> RawResult:
         """Re-solve to tight tolerances (the fallback when the active set was not found)."""
+        if self.solver is None:  # no workspace yet (or dropped): set one up first
+            self.solve(data, vec, False)
         self.solver.update_settings(eps_abs=1e-10, eps_rel=1e-10, max_iter=50000)
         try:
             return self.solve(data, vec, True)

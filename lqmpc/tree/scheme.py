@@ -16,6 +16,7 @@ from ..mpc.pipeline import Attempt
 from ..mpc.qp import Structured
 from ..mpc.sensitivity import flat_qp_data, kkt_sensitivity, to_sparse_pd
 from ..mpc.solution import MPCSolution
+from ..mpc.spec import positive_int
 from ..mpc.theta import SYMMETRIC_FIELDS, Theta, theta_shapes
 from .qp import (
     SLACK_MODES,
@@ -77,15 +78,19 @@ class TreeMPC(LinearMPC):
         if options.get("prestabilize") not in (None, False):
             raise OptionError("TreeMPC does not support prestabilize (one gain per scenario "
                               "would break the shared inputs); use form='sparse' instead")
-        if int(n_scenarios) != n_scenarios or n_scenarios < 1:
-            raise ParameterError(f"n_scenarios must be a positive integer; got {n_scenarios!r}")
-        if int(horizon) != horizon or horizon < 1:
-            raise ParameterError(f"horizon must be a positive integer; got {horizon!r}")
-        if (int(robust_horizon) != robust_horizon or not 1 <= robust_horizon <= horizon):
+        n_scenarios = positive_int(n_scenarios, "n_scenarios")
+        horizon = positive_int(horizon, "horizon")
+        given = robust_horizon
+        try:
+            robust_horizon = positive_int(robust_horizon, "robust_horizon")
+        except ParameterError:
+            robust_horizon = 0
+        if not 1 <= robust_horizon <= horizon:
             raise ParameterError(
-                f"robust_horizon must be an integer in [1, horizon={horizon}]; "
-                f"got {robust_horizon!r}"
+                f"robust_horizon must be an integer in [1, horizon={horizon}]; got {given!r}"
             )
+        if not isinstance(slacks, str):
+            raise OptionError(f"slacks must be one of {SLACK_MODES}; got {slacks!r}")
         check_choice(slacks, "slacks", SLACK_MODES)
         self.n_scenarios = int(n_scenarios)
         self.robust_horizon = int(robust_horizon)
@@ -116,6 +121,14 @@ class TreeMPC(LinearMPC):
 
         ``form`` and ``solver`` default to ``"auto"`` (re-chosen for the tree's size);
         ``overrides`` replace any option.
+
+        Raises
+        ------
+        ParameterError
+            ``mpc`` is not a :class:`~lqmpc.LinearMPC`, or an option is invalid (e.g.
+            ``tol ≤ 0``).
+        OptionError
+            ``mpc`` is prestabilised, or its ``solver_options`` do not fit the tree's solver.
         """
         if not isinstance(mpc, LinearMPC):
             raise ParameterError(f"mpc must be a LinearMPC; got {type(mpc).__name__}")
@@ -129,8 +142,17 @@ class TreeMPC(LinearMPC):
             solver="auto", solver_options=mpc.solver_options, tol=mpc.tol, refine=mpc.refine,
         )
         opts.update(overrides)
-        return cls(mpc.nx, mpc.nu, mpc.horizon, n_scenarios=n_scenarios,
-                   robust_horizon=robust_horizon, slacks=slacks, **opts)
+        try:
+            return cls(mpc.nx, mpc.nu, mpc.horizon, n_scenarios=n_scenarios,
+                       robust_horizon=robust_horizon, slacks=slacks, **opts)
+        except OptionError as exc:
+            if "solver_options" in overrides or not mpc.solver_options:
+                raise
+            raise OptionError(
+                f"the nominal scheme's solver_options {mpc.solver_options} are settings of "
+                f"{mpc.solver!r}, which the tree cannot use ({exc}); pass solver= or "
+                "solver_options= to from_mpc"
+            ) from exc
 
     # ------------------------------------------------------------------ θ helpers
     def default_theta(  # type: ignore[override]
@@ -174,13 +196,23 @@ class TreeMPC(LinearMPC):
 
     def _fallback_labels(self, ill: bool) -> tuple[str, ...]:
         """Return the forms tried after the tree's own QP (no prestabilisation for trees)."""
-        if self.form == "sparse":
-            return ("ruiz",)
+        if self.form == "sparse":  # the condensed form is invariant to the states' scaling
+            nominal = self.nominal_builder
+            small = (self.builder.n_u + self.n_scenarios * nominal.n_sigma) <= 2000
+            return ("ruiz", "condensed") if small else ("ruiz",)
         return ("sparse", "sparse+ruiz") if ill else ("ruiz", "sparse", "sparse+ruiz")
 
     def _fallback_builder(self, base: str):
-        """Return the sparse tree builder (the only fallback form of a tree)."""
-        return self._sparse_tree_builder() if base == "sparse" else None
+        """Return the builder of fallback form ``base`` (sparse or condensed tree)."""
+        if base == "sparse":
+            return self._sparse_tree_builder()
+        if base == "condensed":
+            b = self._alt_builders.get(base)
+            if b is None:
+                b = self._alt_builders[base] = TreeCondensedBuilder(
+                    self.spec.replace(form="condensed"))
+            return b
+        return None
 
     def _make_solution(self, kind: str, a: Array | None, att: Attempt) -> MPCSolution:
         """Build the :class:`MPCSolution` of an accepted or failed attempt (tree multipliers)."""
@@ -254,6 +286,7 @@ class TreeMPC(LinearMPC):
             raise DifferentiationError(
                 f"cannot evaluate a failed solve (status {solution.status!r})"
             )
+        check_differentiable(solution, True, expected=MPCSolution, origin=self._origin())
         th = solution.theta
         v = th.values
         pd = solution.primal_dual
