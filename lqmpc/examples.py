@@ -5,6 +5,7 @@ The real process of the example is :class:`lqmpc.envs.PaperLinearSystem`.
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Iterable
 from typing import Any
 
@@ -12,9 +13,10 @@ import numpy as np
 import scipy.linalg as sla
 from numpy.typing import ArrayLike
 
-from .core.validation import as_vector, check_choice
-from .exceptions import ParameterError
+from .core.validation import as_vector, check_choice, check_gamma
+from .exceptions import OptionError, ParameterError
 from .mpc import THETA_FIELDS, LinearMPC, Theta
+from .mpc.spec import positive_int
 from .tree import TREE_FIELDS, TreeMPC, TreeTheta
 
 __all__ = [
@@ -41,6 +43,27 @@ MPCRL_X_UB0 = np.array([1.0, 0.0])
 #: Noise levels e of the tree preset's scenarios ``b_i = b + [e_i, 0]`` (the plant's
 #: e ∈ [−0.1, 0]).
 PAPER_TREE_NOISE = (-0.1, -0.05, 0.0)
+
+
+def _check_preset(horizon: Any, gamma: Any, mpc_options: dict) -> tuple[int, float]:
+    """Check a preset's ``horizon``, ``gamma`` and :class:`LinearMPC` options before any use.
+
+    Raises
+    ------
+    ParameterError
+        ``horizon`` not a positive integer, ``gamma`` outside (0, 1] (NaN included).
+    OptionError
+        An option :class:`LinearMPC` does not take.
+    """
+    horizon = positive_int(horizon, "horizon")
+    gamma = check_gamma(gamma)
+    known = [p for p in inspect.signature(LinearMPC.__init__).parameters
+             if p not in ("self", "nx", "nu", "horizon")]
+    unknown = sorted(set(mpc_options) - set(known))
+    if unknown:
+        raise OptionError(
+            f"mpc_options: unknown LinearMPC option(s) {unknown}; known: {', '.join(known)}")
+    return horizon, gamma
 
 
 def _discounted_riccati(A, B, Q, R, gamma):
@@ -96,7 +119,10 @@ def paper_linear_mpc(
         Initial parameters: the model of the paper, ``H_l = diag(1, 1, ½)``,
         ``H_Vf = S_N``, everything else zero.
     """
+    if not isinstance(variant, str):
+        raise OptionError(f"variant must be 'paper' or 'mpcrl'; got {variant!r}")
     check_choice(variant, "variant", ("paper", "mpcrl"))
+    horizon, gamma = _check_preset(horizon, gamma, mpc_options)
     if variant == "mpcrl":
         return mpcrl_linear_mpc(
             horizon=horizon, gamma=gamma, learnable=learnable, **mpc_options
@@ -161,6 +187,7 @@ def mpcrl_linear_mpc(
     >>> theta.x_ub
     array([1., 0.])
     """
+    horizon, gamma = _check_preset(horizon, gamma, mpc_options)
     S = sla.solve_discrete_are(PAPER_A0, PAPER_B0, 0.5 * np.eye(2), 0.25 * np.eye(1))
     w_shift = 0.5 * PAPER_W / gamma
     opts = dict(
@@ -223,6 +250,10 @@ def paper_tree_mpc(
         Its initial θ.
     """
     e = as_vector(noise, "noise")
+    if e.size == 0:
+        raise ParameterError("noise must hold at least one level (one scenario each); got none")
+    if isinstance(learnable, str):
+        learnable = (learnable,)
     learn = (*PAPER_LEARNABLE, "logits") if learnable is None else tuple(learnable)
     unknown = [k for k in learn if k not in THETA_FIELDS and k not in TREE_FIELDS]
     if unknown:

@@ -486,7 +486,14 @@ class ParamSet:
             NaN, or an infinite entry in a field that must be finite.
         """
         n, layout = self.layout()
-        vec = np.array(vector, dtype=float)  # one copy; the fields are read-only views of it
+        if type(vector) is not np.ndarray or vector.dtype != np.float64:
+            reject_complex(vector, "vector")
+            try:
+                vec = np.array(vector, dtype=float)
+            except (TypeError, ValueError) as exc:
+                raise ParameterError(f"vector must be numeric; got {vector!r}") from exc
+        else:
+            vec = np.array(vector, dtype=float)  # one copy; the fields are read-only views
         if vec.shape != (n,) or not np.isfinite(vec).all():
             reject_complex(vector, "vector")
             vec = as_vector(vec, "vector", n, context=f"({type(self).__name__}.n_learnable)",

@@ -80,9 +80,13 @@ class MPCSpec:
 
 
 def positive_int(value: Any, name: str) -> int:
-    """Return ``value`` as an int ≥ 1, or raise :class:`ParameterError` naming ``name``."""
+    """Return ``value`` as an int ≥ 1, or raise :class:`ParameterError` naming ``name``.
+
+    Integers and integral floats are accepted; booleans, strings, NaN, ``inf`` and anything
+    that is not a real number are not.
+    """
     ok = False
-    if not isinstance(value, bool):
+    if not isinstance(value, (bool, str, bytes, complex)):
         try:
             ok = float(value) == int(value) and int(value) >= 1 and math.isfinite(float(value))
         except (TypeError, ValueError, OverflowError):
@@ -106,7 +110,10 @@ def _vec(v: ArrayLike | None, name: str, n: int, default: float, context: str) -
     if v is None:
         return np.full(n, default)
     reject_complex(v, name)
-    arr = np.asarray(v, dtype=float)
+    try:
+        arr = np.asarray(v, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ParameterError(f"{name} must be numeric; got {v!r}") from exc
     if arr.ndim == 0:
         arr = np.full(n, float(arr))
     arr = as_vector(arr, name, n, finite=False, context=context)

@@ -28,6 +28,7 @@ __all__ = [
     "available_backends",
     "resolve_solver",
     "make_backend",
+    "check_options",
 ]
 
 
@@ -132,3 +133,33 @@ def make_backend(name: str, builder: Any, options: dict, is_q: bool) -> Backend:
     if base == "qpsolvers":
         return cls(builder, options, is_q, sub or "clarabel")
     return cls(builder, options, is_q)
+
+
+def check_options(name: str, options: Any) -> dict:
+    """Return ``options`` as a dict after checking them against backend ``name``'s settings.
+
+    The daqp and osqp backends know their solver's settings and refuse any other key; the
+    qpsolvers backend passes its options through to the chosen solver unchecked.
+
+    Raises
+    ------
+    OptionError
+        ``options`` is not a mapping with string keys, or names a setting the backend does
+        not know (the message lists the known ones).
+    """
+    if options is None:
+        return {}
+    if not isinstance(options, dict) or not all(isinstance(k, str) for k in options):
+        raise OptionError(
+            f"solver_options must be a dict of setting names; got {options!r}")
+    base = name.partition(":")[0]
+    if base in ("daqp", "osqp"):
+        module = importlib.import_module(f"{__name__}.{REGISTRY[base].module}")
+        known = module.known_options()
+        unknown = sorted(set(options) - set(known))
+        if unknown:
+            raise OptionError(
+                f"solver_options: unknown {base} setting(s) {unknown}; known: "
+                f"{', '.join(known)}"
+            )
+    return dict(options)

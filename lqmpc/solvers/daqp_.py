@@ -21,8 +21,20 @@ _INF = 1e30
 _EQUALITY = 5
 
 
+def known_options() -> tuple[str, ...]:
+    """Return the settings DAQP knows (the keys of ``daqp.Model().settings``), sorted."""
+    import daqp
+
+    return tuple(sorted(daqp.Model().settings))
+
+
 class DaqpBackend:
-    """Persistent :class:`daqp.Model` for one problem kind (Vθ or Qθ)."""
+    """Persistent :class:`daqp.Model` for one problem kind (Vθ or Qθ).
+
+    ``options`` are DAQP settings (``primal_tol``, ``iter_limit``, ``eps_prox``, …: the keys of
+    ``daqp.Model().settings``); an unknown key raises :class:`~lqmpc.exceptions.OptionError`
+    naming the known ones.
+    """
 
     name = "daqp"
     #: DAQP's point solves its final working set exactly (LDLᵀ), up to rounding
@@ -37,9 +49,11 @@ class DaqpBackend:
             from ..exceptions import OptionError
 
             raise OptionError("the daqp backend needs form='condensed' (a dense QP)")
+        from . import check_options
+
         self._daqp = daqp
         self.builder = builder
-        self.options = dict(options)
+        self.options = check_options("daqp", options)
         self.is_q = is_q
         self.model = None
         self._data_id = None
@@ -74,7 +88,8 @@ class DaqpBackend:
             self.model.update(f=vec.q, bupper=bu, blower=bl)
         x, _fval, flag, info = self.model.solve()
         elapsed = time.perf_counter() - t0
-        if flag < 0:
+        if flag < 0 or not np.isfinite(x).all():
+            self.model = None  # a failed or non-finite solve leaves no warm start behind
             return RawResult(
                 np.asarray(x, float), np.asarray(info["lam"], float), _status(flag),
                 int(info["iterations"]), elapsed, f"DAQP exitflag {flag}",

@@ -21,7 +21,13 @@ _SPARSE_SOLVERS = ("clarabel", "osqp", "scs", "highs", "piqp", "proxqp", "qpalm"
 
 
 class QpsolversBackend:
-    """Stateless adapter calling :func:`qpsolvers.solve_problem`."""
+    """Stateless adapter calling :func:`qpsolvers.solve_problem`.
+
+    ``options`` are passed through to the chosen solver unchecked (qpsolvers forwards them as
+    keyword arguments; what a solver does with a name it does not know is the solver's
+    business — Clarabel, for example, raises). Use the daqp or osqp backends for checked
+    options.
+    """
 
     def __init__(self, builder, options: dict, is_q: bool, solver: str) -> None:
         try:

@@ -16,6 +16,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..core.params import readonly
 from ..core.validation import reject_complex
 from ..exceptions import DimensionError, ParameterError
+from ..mpc.spec import positive_int
 from ..mpc.theta import THETA_FIELDS, Theta, theta_shapes
 
 __all__ = ["TREE_FIELDS", "softmax", "tree_shapes", "TreeTheta"]
@@ -45,9 +46,18 @@ def tree_shapes(nx: int, nu: int, n_scenarios: int) -> dict[str, tuple[int, ...]
     return {"logits": (ns,), "dA": (ns, nx, nx), "dB": (ns, nx, nu), "db": (ns, nx)}
 
 
+def _as_float(value: ArrayLike, name: str) -> Array:
+    """``value`` as a float array; complex or non-numeric input raises naming ``name``."""
+    reject_complex(value, name)
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ParameterError(f"{name} must be numeric; got {value!r}") from exc
+
+
 def _check_W(W: ArrayLike, ns: int | None) -> Array:
     """Validate probabilities (shape, sign, sum, strict positivity) and return them."""
-    arr = np.asarray(W, dtype=float) if not np.isscalar(W) else np.array([float(W)])
+    arr = np.atleast_1d(_as_float(W, "W"))
     if arr.ndim != 1:
         raise DimensionError(f"W must be a vector of probabilities; got shape {arr.shape}")
     if ns is not None and arr.shape[0] != ns:
@@ -72,8 +82,7 @@ def _check_W(W: ArrayLike, ns: int | None) -> Array:
 
 
 def _check_tree_field(name: str, value: ArrayLike, shape: tuple[int, ...]) -> Array:
-    reject_complex(value, f"θ field {name}")
-    arr = np.asarray(value, dtype=float)
+    arr = _as_float(value, f"θ field {name}")
     if arr.shape != shape:
         meaning = {"logits": "(n_scenarios,)", "dA": "(n_scenarios, nx, nx)",
                    "dB": "(n_scenarios, nx, nu)", "db": "(n_scenarios, nx)"}[name]
@@ -89,14 +98,12 @@ def _infer_ns(n_scenarios: int | None, given: Mapping[str, Any]) -> int:
     for name, val in given.items():
         if val is None:
             continue
-        arr = np.asarray(val, dtype=float)
+        arr = _as_float(val, name)
         if arr.ndim == 0:
             raise DimensionError(f"{name} must have a leading scenario axis; got a scalar")
         found[name] = int(arr.shape[0])
     if n_scenarios is not None:
-        if int(n_scenarios) != n_scenarios or n_scenarios < 1:
-            raise ParameterError(f"n_scenarios must be a positive integer; got {n_scenarios!r}")
-        ns = int(n_scenarios)
+        ns = positive_int(n_scenarios, "n_scenarios")
     elif found:
         ns = next(iter(found.values()))
     else:
@@ -221,7 +228,7 @@ class TreeTheta(Theta):
         ns = _infer_ns(n_scenarios, {"W": W, "logits": logits, "dA": dA, "dB": dB, "db": db})
         shapes = tree_shapes(nx, nu, ns)
         if logits is not None:
-            lg = _check_tree_field("logits", np.atleast_1d(np.asarray(logits, float)),
+            lg = _check_tree_field("logits", np.atleast_1d(_as_float(logits, "logits")),
                                    shapes["logits"])
         else:
             Wv = np.full(ns, 1.0 / ns) if W is None else _check_W(W, ns)
