@@ -2,7 +2,9 @@
 
 Modules: :mod:`.theta` (θ), :mod:`.spec` (the structure the builders read), :mod:`.qp`
 (canonical QP, dual convention, shared layout), :mod:`.condensed` and :mod:`.sparse` (the two
-builders), :mod:`.kkt` (verification and active-set refinement), :mod:`.sensitivity`
+builders), :mod:`.kkt` (KKT residual and active-set refinement), :mod:`.verify` (the
+acceptance test behind ``success=True``), :mod:`.scaling` (Ruiz equilibration),
+:mod:`.pipeline` (solve, verify, fall back to better conditioned forms), :mod:`.sensitivity`
 (``∂z/∂θ`` from the KKT system), :mod:`.solution` and :mod:`.linear` (the scheme).
 """
 

@@ -147,19 +147,8 @@ def check_options(name: str, options: Any) -> dict:
         ``options`` is not a mapping with string keys, or names a setting the backend does
         not know (the message lists the known ones).
     """
-    if options is None:
-        return {}
-    if not isinstance(options, dict) or not all(isinstance(k, str) for k in options):
-        raise OptionError(
-            f"solver_options must be a dict of setting names; got {options!r}")
     base = name.partition(":")[0]
-    if base in ("daqp", "osqp"):
-        module = importlib.import_module(f"{__name__}.{REGISTRY[base].module}")
-        known = module.known_options()
-        unknown = sorted(set(options) - set(known))
-        if unknown:
-            raise OptionError(
-                f"solver_options: unknown {base} setting(s) {unknown}; known: "
-                f"{', '.join(known)}"
-            )
-    return dict(options)
+    info = REGISTRY.get(base)
+    if info is None:
+        raise OptionError(f"unknown solver {name!r}; choose one of {', '.join(_HINT)}")
+    return importlib.import_module(f"{__name__}.{info.module}").check_options(options)

@@ -13,7 +13,9 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["RawResult", "Backend"]
+from ..exceptions import OptionError
+
+__all__ = ["RawResult", "Backend", "check_known"]
 
 
 @dataclasses.dataclass
@@ -41,3 +43,26 @@ class Backend(Protocol):
     def solve(self, data: Any, vec: Any, warm: bool = True) -> RawResult:
         """Solve the QP of ``data``/``vec`` (warm-started from the previous solve if ``warm``)."""
         ...
+
+
+def check_known(backend: str, options: Any, known: tuple[str, ...] | None) -> dict:
+    """Return ``options`` as a dict, refusing keys outside ``known`` (None: any key).
+
+    Raises
+    ------
+    OptionError
+        ``options`` is not a mapping with string keys, or names an unknown setting (the
+        message lists the known ones).
+    """
+    if options is None:
+        return {}
+    if not isinstance(options, dict) or not all(isinstance(k, str) for k in options):
+        raise OptionError(f"solver_options must be a dict of setting names; got {options!r}")
+    if known is not None:
+        unknown = sorted(set(options) - set(known))
+        if unknown:
+            raise OptionError(
+                f"solver_options: unknown {backend} setting(s) {unknown}; known: "
+                f"{', '.join(known)}"
+            )
+    return dict(options)

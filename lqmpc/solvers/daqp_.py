@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from ..exceptions import MissingDependencyError
-from .base import RawResult
+from .base import RawResult, check_known
 
 _INF = 1e30
 _EQUALITY = 5
@@ -27,6 +27,11 @@ def known_options() -> tuple[str, ...]:
 
     return tuple(sorted(daqp.Model().settings))
 
+
+
+def check_options(options: object) -> dict:
+    """Return ``options`` as a dict: DAQP's settings (the keys of ``daqp.Model().settings``)."""
+    return check_known("daqp", options, known_options())
 
 class DaqpBackend:
     """Persistent :class:`daqp.Model` for one problem kind (Vθ or Qθ).
@@ -49,11 +54,9 @@ class DaqpBackend:
             from ..exceptions import OptionError
 
             raise OptionError("the daqp backend needs form='condensed' (a dense QP)")
-        from . import check_options
-
         self._daqp = daqp
         self.builder = builder
-        self.options = check_options("daqp", options)
+        self.options = check_options(options)
         self.is_q = is_q
         self.model = None
         self._data_id = None

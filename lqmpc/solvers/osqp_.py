@@ -15,7 +15,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..exceptions import MissingDependencyError
-from .base import RawResult
+from .base import RawResult, check_known
 
 #: OSQP only has to identify the active set: polishing (or lqmpc's own active-set
 #: refinement when polishing fails) then makes the point exact, so moderate tolerances
@@ -58,6 +58,11 @@ def known_options() -> tuple[str, ...]:
     return tuple(sorted({*fields, *_EXTRA_OPTIONS}))
 
 
+
+def check_options(options: object) -> dict:
+    """Return ``options`` as a dict: OSQP's settings (the settings structure's fields, aliases)."""
+    return check_known("osqp", options, known_options())
+
 class OsqpBackend:
     """Persistent OSQP workspace for one problem kind (Vθ or Qθ).
 
@@ -73,12 +78,10 @@ class OsqpBackend:
             import osqp
         except ImportError as exc:  # pragma: no cover
             raise MissingDependencyError("the osqp backend needs `pip install osqp`") from exc
-        from . import check_options
-
         self._osqp = osqp
         self.builder = builder
         self.settings = dict(DEFAULTS)
-        self.settings.update(check_options("osqp", options))
+        self.settings.update(check_options(options))
         self.is_q = is_q
         self.solver = None
         self._data_id = None

@@ -14,11 +14,16 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..exceptions import MissingDependencyError, OptionError
-from .base import RawResult
+from .base import RawResult, check_known
 
 #: qpsolvers solvers that want sparse matrices
 _SPARSE_SOLVERS = ("clarabel", "osqp", "scs", "highs", "piqp", "proxqp", "qpalm", "ecos", "mosek")
 
+
+
+def check_options(options: object) -> dict:
+    """Return ``options`` as a dict: anything (passed through to the qpsolvers solver unchecked)."""
+    return check_known("qpsolvers", options, None)
 
 class QpsolversBackend:
     """Stateless adapter calling :func:`qpsolvers.solve_problem`.
@@ -45,7 +50,7 @@ class QpsolversBackend:
         self.name = f"qpsolvers:{solver}"
         self.solver = solver
         self.builder = builder
-        self.options = dict(options)
+        self.options = check_options(options)
         self.is_q = is_q
 
     def solve(self, data, vec, warm: bool = True) -> RawResult:
