@@ -50,16 +50,21 @@ RTOL_U0 = 1e-3
 
 # ---------------------------------------------------------------------- random problems
 def base_problem(rng, nx, nu, N, rho):
-    """A well-scaled random scheme (the definition's data) with spectral radius ``rho``."""
+    """A well-scaled random scheme (the definition's data) with spectral radius ``rho``.
+
+    The stage and terminal costs are positive definite (eigenvalues ≥ 0.1), so that the
+    optimum is bounded and the interior-point reference is reliable (with a singular state
+    cost, free inputs and linear terms, values of −5e5 with 1e-3 reference errors occur).
+    """
     nz = nx + nu
     M = rng.normal(size=(nx, nx))
     A = rho * M / max(np.abs(np.linalg.eigvals(M)).max(), 1e-9)
     G = rng.normal(size=(nz, nz))
-    H_l = 0.3 * G @ G.T / nz
-    H_l[:nx, :nx] += rng.uniform(0.0, 1.0) * np.eye(nx)
+    H_l = 0.3 * G @ G.T / nz  # positive definite costs: a bounded, well-posed optimum
+    H_l[:nx, :nx] += rng.uniform(0.1, 1.0) * np.eye(nx)
     H_l[nx:, nx:] += rng.uniform(0.1, 1.0) * np.eye(nu)
     F = rng.normal(size=(nx, nx))
-    H_Vf = 0.3 * F @ F.T + rng.uniform(0.0, 2.0) * np.eye(nx)
+    H_Vf = 0.3 * F @ F.T + rng.uniform(0.1, 2.0) * np.eye(nx)
     L = rng.normal(size=(nx, nx))
     fin_x = rng.random(nx) < 0.6
     x_lb = np.where(fin_x & (rng.random(nx) < 0.8), -rng.uniform(0.2, 2.0, nx), -np.inf)
@@ -68,6 +73,10 @@ def base_problem(rng, nx, nu, N, rho):
     umax = rng.uniform(0.3, 3.0, nu)
     w = 10 ** rng.uniform(0.0, 2.5, nx)
     w2 = np.where(rng.random(nx) < 0.3, rng.uniform(0.1, 10.0, nx), 0.0)
+    discount_f = bool(rng.random() < 0.5)
+    # an undiscounted f against costs discounted by γ^k over a long horizon makes the
+    # optimum huge (x ~ f / γ^k): ill-posed for the reference, so f is then zero
+    use_f = rng.random() < 0.5 and (discount_f or N <= 12)
     return {
         "nx": nx, "nu": nu, "N": N, "gamma": float(rng.uniform(0.7, 1.0)),
         "A": A, "B": rng.normal(size=(nx, nu)),
@@ -77,17 +86,17 @@ def base_problem(rng, nx, nu, N, rho):
         "dx_lb": 0.05 * rng.normal(size=nx), "dx_ub": 0.05 * rng.normal(size=nx),
         "w": w, "w_f": w * rng.uniform(0.5, 2.0), "w2": w2, "w2_f": w2.copy(),
         "constrain_x0": bool(rng.random() < 0.5), "constrain_stages": bool(rng.random() < 0.8),
-        "constrain_terminal": bool(rng.random() < 0.5), "discount_f": bool(rng.random() < 0.5),
+        "constrain_terminal": bool(rng.random() < 0.5), "discount_f": discount_f,
         "discount_slack": bool(rng.random() < 0.7),
         "V0": float(rng.normal()), "H_lam": 0.1 * L @ L.T, "h_lam": 0.1 * rng.normal(size=nx),
         "c_lam": float(0.1 * rng.normal()), "H_l": H_l, "h_l": 0.1 * rng.normal(size=nz),
         "c_l": float(0.1 * rng.normal()),
-        "f": 0.1 * rng.normal(size=nz) if rng.random() < 0.5 else np.zeros(nz),
+        "f": 0.1 * rng.normal(size=nz) if use_f else np.zeros(nz),
         "H_Vf": H_Vf, "h_Vf": 0.1 * rng.normal(size=nx), "c_Vf": float(0.1 * rng.normal()),
     }
 
 
-def scaled_scheme(P, d, form):
+def scaled_scheme(P, d, form, solver="auto"):
     """lqmpc's scheme and θ for the base problem ``P`` in the states ``x' = diag(d) x``."""
     nx, nu = P["nx"], P["nu"]
     D, Di = np.diag(d), np.diag(1.0 / d)
@@ -99,6 +108,7 @@ def scaled_scheme(P, d, form):
         w2=P["w2"] / d**2, w2_f=P["w2_f"] / d**2, constrain_x0=P["constrain_x0"],
         constrain_stages=P["constrain_stages"], constrain_terminal=P["constrain_terminal"],
         discount_f=P["discount_f"], discount_slack=P["discount_slack"], form=form,
+        solver=solver,
     )
     theta = Theta.create(
         nx, nu, A=D @ P["A"] @ Di, B=D @ P["B"], b=d * P["b"], H_l=sym(T.T @ P["H_l"] @ T),
@@ -111,15 +121,16 @@ def scaled_scheme(P, d, form):
 
 @st.composite
 def cases(draw):
-    """A random base problem, its state scaling, the form, a state and an action."""
+    """A random base problem's sizes, its state scaling, the form, the solver and a seed."""
     nx = draw(st.integers(1, 3))
     nu = draw(st.integers(1, 2))
     N = draw(st.one_of(st.integers(1, 12), st.integers(13, 100)))
     rho = draw(st.floats(0.3, 1.35))
     logd = draw(st.lists(st.floats(-6.0, 6.0), min_size=nx, max_size=nx))
     form = draw(st.sampled_from(["auto", "condensed", "sparse"]))
+    solver = draw(st.sampled_from(["auto", "auto", "auto", "osqp", "qpsolvers"]))
     seed = draw(st.integers(0, 2**32 - 1))
-    return nx, nu, N, rho, np.array(logd), form, seed
+    return nx, nu, N, rho, np.array(logd), form, solver, seed
 
 
 def _record(P, mpc, theta, s, a, d):
@@ -153,11 +164,11 @@ def _record(P, mpc, theta, s, a, d):
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(cases())
 def test_every_success_matches_an_independent_clarabel_solve(case):
-    nx, nu, N, rho, logd, form, seed = case
+    nx, nu, N, rho, logd, form, solver, seed = case
     rng = np.random.default_rng(seed)
     P = base_problem(rng, nx, nu, N, rho)
     d = 10.0**logd
-    mpc, theta = scaled_scheme(P, d, form)
+    mpc, theta = scaled_scheme(P, d, form, solver)
     s = 0.7 * rng.normal(size=nx)
     lo = np.where(np.isfinite(P["u_lb"]), P["u_lb"], -2.0)
     hi = np.where(np.isfinite(P["u_ub"]), P["u_ub"], 2.0)
@@ -165,7 +176,7 @@ def test_every_success_matches_an_independent_clarabel_solve(case):
     STATS["examples"] += 1
     try:
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # ill-conditioned Hessians
+            warnings.simplefilter("ignore")  # ill-conditioned Hessians, solver notices
             _record(P, mpc, theta, s, None, d)
             _record(P, mpc, theta, s, a, d)
     finally:
