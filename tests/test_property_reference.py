@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 import warnings
 
 import numpy as np
@@ -43,7 +44,8 @@ from lqmpc.exceptions import LqmpcError
 EXAMPLES = int(os.environ.get("LQMPC_HYPOTHESIS_EXAMPLES", "200"))
 STATS_PATH = os.environ.get("LQMPC_HYPOTHESIS_STATS")
 STATS = {"examples": 0, "solves": 0, "successes": 0, "failures": 0, "raised": 0,
-         "reference_failed": 0, "wrong_successes": 0, "fallback_successes": 0}
+         "reference_failed": 0, "wrong_successes": 0, "fallback_successes": 0, "slowest_s": 0.0,
+         "slowest_case": ""}
 RTOL_VALUE = 1e-3
 RTOL_U0 = 1e-3
 
@@ -174,12 +176,17 @@ def test_every_success_matches_an_independent_clarabel_solve(case):
     hi = np.where(np.isfinite(P["u_ub"]), P["u_ub"], 2.0)
     a = rng.uniform(lo, hi)
     STATS["examples"] += 1
+    t0 = time.perf_counter()
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # ill-conditioned Hessians, solver notices
             _record(P, mpc, theta, s, None, d)
             _record(P, mpc, theta, s, a, d)
     finally:
+        elapsed = time.perf_counter() - t0
+        if elapsed > STATS["slowest_s"]:
+            STATS["slowest_s"] = elapsed
+            STATS["slowest_case"] = repr(case)
         if STATS_PATH:
             with open(STATS_PATH, "w") as fh:
                 json.dump(STATS, fh)

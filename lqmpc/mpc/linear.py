@@ -347,11 +347,16 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         """Return the forms tried after the scheme's own QP (see :mod:`lqmpc.mpc.pipeline`)."""
         if self.form == "sparse":  # the condensed forms are invariant to the states' scaling
             small = self.horizon * self.nu + self.builder.n_sigma <= _CONDENSED_MAX
-            return ("ruiz", "condensed", "prestabilized") if small else ("ruiz",)
+            own = ("sparse",) if self.solver != resolve_solver("auto", "sparse") else ()
+            return ("ruiz", *own, "condensed", "prestabilized") if small else ("ruiz", *own)
         labels = ("prestabilized", "sparse", "sparse+ruiz")
         if self.prestabilize is not None:
-            labels = ("sparse", "sparse+ruiz")
-        return labels if ill else ("ruiz", *labels)
+            labels = ("condensed", "sparse", "sparse+ruiz")
+        elif self.solver != resolve_solver("auto", "condensed"):
+            labels = ("condensed", *labels)  # the same QP with DAQP
+        if ill:  # the same ill-conditioned QP with another backend would not help
+            return tuple(lb for lb in labels if lb != "condensed")
+        return ("ruiz", *labels)
 
     def _fallback_builder(self, base: str):
         """Return the builder of fallback form ``base`` (built once)."""

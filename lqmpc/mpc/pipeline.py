@@ -130,7 +130,8 @@ class SolvePipeline:
             if att.success:
                 return att
             tried.append(att)
-            if warm:  # a warm start can mislead a solver; retry once from scratch
+            if warm and not getattr(self._backend(kind), "stateless", False):
+                # a warm start can mislead a solver; retry once from scratch
                 att = self._attempt(kind, "", self.builder, data, self._backend(kind), s_arr,
                                     a, theta, False)
                 if att.success:
@@ -266,7 +267,7 @@ class SolvePipeline:
             if scaling is None:
                 S = ruiz(data, builder.n_bounded)
                 scaling = data.extra["ruiz"] = (S, scale_data(data, S))
-        if builder is self.builder:  # the scheme's own QP, equilibrated: its own solver
+        if base == "ruiz":  # the scheme's own QP, equilibrated: its own solver
             solver, options = self.solver, self.solver_options
         else:  # another form: the registry's default for it (the options only if the same)
             solver = resolve_solver("auto", builder.form)

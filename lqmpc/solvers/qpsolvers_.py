@@ -34,6 +34,9 @@ class QpsolversBackend:
     options.
     """
 
+    #: every call solves from scratch (a cold retry would repeat the same solve)
+    stateless = True
+
     def __init__(self, builder, options: dict, is_q: bool, solver: str) -> None:
         try:
             import qpsolvers

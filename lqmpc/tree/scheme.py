@@ -18,6 +18,7 @@ from ..mpc.sensitivity import flat_qp_data, kkt_sensitivity, to_sparse_pd
 from ..mpc.solution import MPCSolution
 from ..mpc.spec import positive_int
 from ..mpc.theta import SYMMETRIC_FIELDS, Theta, theta_shapes
+from ..solvers import resolve_solver
 from .qp import (
     SLACK_MODES,
     TreeCondensedBuilder,
@@ -199,8 +200,13 @@ class TreeMPC(LinearMPC):
         if self.form == "sparse":  # the condensed form is invariant to the states' scaling
             nominal = self.nominal_builder
             small = (self.builder.n_u + self.n_scenarios * nominal.n_sigma) <= 2000
-            return ("ruiz", "condensed") if small else ("ruiz",)
-        return ("sparse", "sparse+ruiz") if ill else ("ruiz", "sparse", "sparse+ruiz")
+            own = ("sparse",) if self.solver != resolve_solver("auto", "sparse") else ()
+            return ("ruiz", *own, "condensed") if small else ("ruiz", *own)
+        own = ("condensed",) if self.solver != resolve_solver("auto", "condensed") else ()
+        labels = (*own, "sparse", "sparse+ruiz")
+        if ill:  # the same ill-conditioned QP with another backend would not help
+            return tuple(lb for lb in labels if lb != "condensed")
+        return ("ruiz", *labels)
 
     def _fallback_builder(self, base: str):
         """Return the builder of fallback form ``base`` (sparse or condensed tree)."""
