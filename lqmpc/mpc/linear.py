@@ -108,9 +108,11 @@ class LinearMPC(SolvePipeline, SchemeMixin):
     tol : float
         Tolerance of the verification: a solve is accepted (``success=True``) when its KKT
         residual and every relative test of :mod:`lqmpc.mpc.verify` (row-wise stationarity,
-        the model and input bounds along the returned trajectory, the reported value against
-        the trajectory's cost recomputed from θ) are below ``100·tol``. A point that fails is
-        re-solved in better conditioned forms (:mod:`lqmpc.mpc.pipeline`) or reported failed.
+        the duality gap, the model and input bounds along the returned trajectory, the
+        reported value against the trajectory's cost recomputed from θ) are below
+        ``100·tol``, and the violations of the relaxed state bounds are worth less than
+        ``5e4·tol`` of the cost. A point that fails is re-solved in better conditioned forms
+        (:mod:`lqmpc.mpc.pipeline`) or reported failed.
     refine : bool
         Re-solve the KKT system on the active set identified by the backend, repairing it
         if needed, so that primal and dual values are exact (default True).
