@@ -15,14 +15,31 @@ import time
 import numpy as np
 
 from ..exceptions import MissingDependencyError
-from .base import RawResult
+from .base import RawResult, check_known
 
 _INF = 1e30
 _EQUALITY = 5
 
 
+def known_options() -> tuple[str, ...]:
+    """Return the settings DAQP knows (the keys of ``daqp.Model().settings``), sorted."""
+    import daqp
+
+    return tuple(sorted(daqp.Model().settings))
+
+
+
+def check_options(options: object) -> dict:
+    """Return ``options`` as a dict: DAQP's settings (the keys of ``daqp.Model().settings``)."""
+    return check_known("daqp", options, known_options())
+
 class DaqpBackend:
-    """Persistent :class:`daqp.Model` for one problem kind (Vθ or Qθ)."""
+    """Persistent :class:`daqp.Model` for one problem kind (Vθ or Qθ).
+
+    ``options`` are DAQP settings (``primal_tol``, ``iter_limit``, ``eps_prox``, …: the keys of
+    ``daqp.Model().settings``); an unknown key raises :class:`~lqmpc.exceptions.OptionError`
+    naming the known ones.
+    """
 
     name = "daqp"
     #: DAQP's point solves its final working set exactly (LDLᵀ), up to rounding
@@ -39,7 +56,7 @@ class DaqpBackend:
             raise OptionError("the daqp backend needs form='condensed' (a dense QP)")
         self._daqp = daqp
         self.builder = builder
-        self.options = dict(options)
+        self.options = check_options(options)
         self.is_q = is_q
         self.model = None
         self._data_id = None
@@ -74,7 +91,8 @@ class DaqpBackend:
             self.model.update(f=vec.q, bupper=bu, blower=bl)
         x, _fval, flag, info = self.model.solve()
         elapsed = time.perf_counter() - t0
-        if flag < 0:
+        if flag < 0 or not np.isfinite(x).all():
+            self.model = None  # a failed or non-finite solve leaves no warm start behind
             return RawResult(
                 np.asarray(x, float), np.asarray(info["lam"], float), _status(flag),
                 int(info["iterations"]), elapsed, f"DAQP exitflag {flag}",

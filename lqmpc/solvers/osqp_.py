@@ -15,7 +15,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..exceptions import MissingDependencyError
-from .base import RawResult
+from .base import RawResult, check_known
 
 #: OSQP only has to identify the active set: polishing (or lqmpc's own active-set
 #: refinement when polishing fails) then makes the point exact, so moderate tolerances
@@ -46,8 +46,30 @@ def _fixed_pattern(M) -> sp.csc_matrix:
     return sp.csc_matrix((M[r, c], (r, c)), shape=M.shape)
 
 
+#: OSQP's names that are not fields of its settings structure (aliases and enumerations)
+_EXTRA_OPTIONS = ("solver_type", "cg_preconditioner", "polish", "warm_start")
+
+
+def known_options() -> tuple[str, ...]:
+    """Return the settings OSQP knows (its settings structure's fields, aliases), sorted."""
+    import osqp
+
+    fields = [k for k in vars(osqp.OSQP().ext.OSQPSettings) if not k.startswith("_")]
+    return tuple(sorted({*fields, *_EXTRA_OPTIONS}))
+
+
+
+def check_options(options: object) -> dict:
+    """Return ``options`` as a dict: OSQP's settings (the settings structure's fields, aliases)."""
+    return check_known("osqp", options, known_options())
+
 class OsqpBackend:
-    """Persistent OSQP workspace for one problem kind (Vθ or Qθ)."""
+    """Persistent OSQP workspace for one problem kind (Vθ or Qθ).
+
+    ``options`` are OSQP settings (``eps_abs``, ``max_iter``, ``polishing``, …), merged over
+    :data:`DEFAULTS`; an unknown key raises :class:`~lqmpc.exceptions.OptionError` naming the
+    known ones.
+    """
 
     name = "osqp"
 
@@ -59,7 +81,7 @@ class OsqpBackend:
         self._osqp = osqp
         self.builder = builder
         self.settings = dict(DEFAULTS)
-        self.settings.update(options)
+        self.settings.update(check_options(options))
         self.is_q = is_q
         self.solver = None
         self._data_id = None
@@ -115,6 +137,8 @@ class OsqpBackend:
 
     def solve_tight(self, data, vec) -> RawResult:
         """Re-solve to tight tolerances (the fallback when the active set was not found)."""
+        if self.solver is None:  # no workspace yet (or dropped): set one up first
+            self.solve(data, vec, False)
         self.solver.update_settings(eps_abs=1e-10, eps_rel=1e-10, max_iter=50000)
         try:
             return self.solve(data, vec, True)

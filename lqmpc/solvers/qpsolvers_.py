@@ -14,14 +14,28 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..exceptions import MissingDependencyError, OptionError
-from .base import RawResult
+from .base import RawResult, check_known
 
 #: qpsolvers solvers that want sparse matrices
 _SPARSE_SOLVERS = ("clarabel", "osqp", "scs", "highs", "piqp", "proxqp", "qpalm", "ecos", "mosek")
 
 
+
+def check_options(options: object) -> dict:
+    """Return ``options`` as a dict: anything (passed through to the qpsolvers solver unchecked)."""
+    return check_known("qpsolvers", options, None)
+
 class QpsolversBackend:
-    """Stateless adapter calling :func:`qpsolvers.solve_problem`."""
+    """Stateless adapter calling :func:`qpsolvers.solve_problem`.
+
+    ``options`` are passed through to the chosen solver unchecked (qpsolvers forwards them as
+    keyword arguments; what a solver does with a name it does not know is the solver's
+    business — Clarabel, for example, raises). Use the daqp or osqp backends for checked
+    options.
+    """
+
+    #: every call solves from scratch (a cold retry would repeat the same solve)
+    stateless = True
 
     def __init__(self, builder, options: dict, is_q: bool, solver: str) -> None:
         try:
@@ -39,7 +53,7 @@ class QpsolversBackend:
         self.name = f"qpsolvers:{solver}"
         self.solver = solver
         self.builder = builder
-        self.options = dict(options)
+        self.options = check_options(options)
         self.is_q = is_q
 
     def solve(self, data, vec, warm: bool = True) -> RawResult:

@@ -12,10 +12,13 @@ from ..core.scheme import check_differentiable
 from ..core.validation import check_choice
 from ..exceptions import DifferentiationError, DimensionError, OptionError, ParameterError
 from ..mpc.linear import LinearMPC
+from ..mpc.pipeline import Attempt
 from ..mpc.qp import Structured
 from ..mpc.sensitivity import flat_qp_data, kkt_sensitivity, to_sparse_pd
 from ..mpc.solution import MPCSolution
+from ..mpc.spec import positive_int
 from ..mpc.theta import SYMMETRIC_FIELDS, Theta, theta_shapes
+from ..solvers import resolve_solver
 from .qp import (
     SLACK_MODES,
     TreeCondensedBuilder,
@@ -76,15 +79,19 @@ class TreeMPC(LinearMPC):
         if options.get("prestabilize") not in (None, False):
             raise OptionError("TreeMPC does not support prestabilize (one gain per scenario "
                               "would break the shared inputs); use form='sparse' instead")
-        if int(n_scenarios) != n_scenarios or n_scenarios < 1:
-            raise ParameterError(f"n_scenarios must be a positive integer; got {n_scenarios!r}")
-        if int(horizon) != horizon or horizon < 1:
-            raise ParameterError(f"horizon must be a positive integer; got {horizon!r}")
-        if (int(robust_horizon) != robust_horizon or not 1 <= robust_horizon <= horizon):
+        n_scenarios = positive_int(n_scenarios, "n_scenarios")
+        horizon = positive_int(horizon, "horizon")
+        given = robust_horizon
+        try:
+            robust_horizon = positive_int(robust_horizon, "robust_horizon")
+        except ParameterError:
+            robust_horizon = 0
+        if not 1 <= robust_horizon <= horizon:
             raise ParameterError(
-                f"robust_horizon must be an integer in [1, horizon={horizon}]; "
-                f"got {robust_horizon!r}"
+                f"robust_horizon must be an integer in [1, horizon={horizon}]; got {given!r}"
             )
+        if not isinstance(slacks, str):
+            raise OptionError(f"slacks must be one of {SLACK_MODES}; got {slacks!r}")
         check_choice(slacks, "slacks", SLACK_MODES)
         self.n_scenarios = int(n_scenarios)
         self.robust_horizon = int(robust_horizon)
@@ -115,6 +122,14 @@ class TreeMPC(LinearMPC):
 
         ``form`` and ``solver`` default to ``"auto"`` (re-chosen for the tree's size);
         ``overrides`` replace any option.
+
+        Raises
+        ------
+        ParameterError
+            ``mpc`` is not a :class:`~lqmpc.LinearMPC`, or an option is invalid (e.g.
+            ``tol ≤ 0``).
+        OptionError
+            ``mpc`` is prestabilised, or its ``solver_options`` do not fit the tree's solver.
         """
         if not isinstance(mpc, LinearMPC):
             raise ParameterError(f"mpc must be a LinearMPC; got {type(mpc).__name__}")
@@ -128,8 +143,17 @@ class TreeMPC(LinearMPC):
             solver="auto", solver_options=mpc.solver_options, tol=mpc.tol, refine=mpc.refine,
         )
         opts.update(overrides)
-        return cls(mpc.nx, mpc.nu, mpc.horizon, n_scenarios=n_scenarios,
-                   robust_horizon=robust_horizon, slacks=slacks, **opts)
+        try:
+            return cls(mpc.nx, mpc.nu, mpc.horizon, n_scenarios=n_scenarios,
+                       robust_horizon=robust_horizon, slacks=slacks, **opts)
+        except OptionError as exc:
+            if "solver_options" in overrides or not mpc.solver_options:
+                raise
+            raise OptionError(
+                f"the nominal scheme's solver_options {mpc.solver_options} are settings of "
+                f"{mpc.solver!r}, which the tree cannot use ({exc}); pass solver= or "
+                "solver_options= to from_mpc"
+            ) from exc
 
     # ------------------------------------------------------------------ θ helpers
     def default_theta(  # type: ignore[override]
@@ -153,12 +177,56 @@ class TreeMPC(LinearMPC):
             )
         return theta
 
-    # ------------------------------------------------------------------ solving
-    def _solution_parts(self, kind: str, core: Any) -> tuple[float, Any, Array, Any]:
-        """``(value, recover, u0, None)``: ``V = Σ_i W_i J_i`` and the per-scenario recovery."""
-        s_arr, theta, data, z, y = core.s, core.theta, core.data, core.z, core.y
-        sigma0, mu_lb0, mu_ub0, cost0, _ = core.stage0
-        builder = self.builder
+    # ------------------------------------------------------------------ pipeline hooks
+    def _layout(self):
+        """Return the nominal layout of one scenario (discounts, stages, bounds)."""
+        return self.builder.nominal
+
+    def _models(self, theta: TreeTheta, data) -> tuple[Array, Array, Array, Array]:
+        """``(A_i, B_i, b_i)`` of every scenario, stacked, and the weights ``W``."""
+        models = [theta.scenario_model(i) for i in range(self.n_scenarios)]
+        return (np.stack([m[0] for m in models]), np.stack([m[1] for m in models]),
+                np.stack([m[2] for m in models]), data.extra["W"])
+
+    def _shared_slacks(self) -> bool:
+        return self.slacks == "shared"
+
+    def _qp_value(self, data, vec, quad: float, cost0: float) -> float:
+        """Return the QP objective and constant, plus every scenario's stage-0 slack cost."""
+        return float(quad + vec.const + float(data.extra["W"].sum()) * cost0)
+
+    def _fallback_labels(self, ill: bool) -> tuple[str, ...]:
+        """Return the forms tried after the tree's own QP (no prestabilisation for trees)."""
+        if self.form == "sparse":  # the condensed form is invariant to the states' scaling
+            nominal = self.nominal_builder
+            small = (self.builder.n_u + self.n_scenarios * nominal.n_sigma) <= 2000
+            own = ("sparse",) if self.solver != resolve_solver("auto", "sparse") else ()
+            return ("ruiz", *own, "condensed") if small else ("ruiz", *own)
+        own = ("condensed",) if self.solver != resolve_solver("auto", "condensed") else ()
+        labels = (*own, "sparse", "sparse+ruiz")
+        if ill:  # the same ill-conditioned QP with another backend would not help
+            return tuple(lb for lb in labels if lb != "condensed")
+        return ("ruiz", *labels)
+
+    def _fallback_builder(self, base: str):
+        """Return the builder of fallback form ``base`` (sparse or condensed tree)."""
+        if base == "sparse":
+            return self._sparse_tree_builder()
+        if base == "condensed":
+            b = self._alt_builders.get(base)
+            if b is None:
+                b = self._alt_builders[base] = TreeCondensedBuilder(
+                    self.spec.replace(form="condensed"))
+            return b
+        return None
+
+    def _make_solution(self, kind: str, a: Array | None, att: Attempt) -> MPCSolution:
+        """Build the :class:`MPCSolution` of an accepted or failed attempt (tree multipliers)."""
+        s_arr, theta = att.s, att.theta
+        if att.z is None:
+            return self._failed(kind, s_arr, a, theta, att.status, att.reason, att.raw)
+        data, z, y, builder = att.data, att.z, att.y, att.builder
+        sigma0, mu_lb0, mu_ub0, _, _ = att.stage0
         W = data.extra["W"]
         is_q = kind == "Q"
 
@@ -170,8 +238,26 @@ class TreeMPC(LinearMPC):
                 sc.mu_ub[0] = W[i] * mu_ub0
             return pd
 
-        value = float(core.quad + core.vec.const + float(W.sum()) * cost0)
-        return value, recover, z[: self.nu].copy(), None
+        value = att.value
+        if att.success:
+            u0 = z[: self.nu].copy()
+        else:
+            u0 = np.full(self.nu, np.nan)
+            value = float("nan")
+        message = att.raw.message
+        if att.reason:
+            message = f"{message}; {att.reason}" if message else att.reason
+        elif att.label:
+            message = f"{message}; solved in the {att.label} form" if message else \
+                f"solved in the {att.label} form"
+        return MPCSolution(
+            kind=kind, s=s_arr, a=a, theta=theta, value=float(value), u0=u0,
+            status=att.status, success=bool(att.success),
+            iterations=att.raw.iterations, solve_time=att.raw.solve_time,
+            kkt_residual=float(att.res), n_weakly_active=att.n_weak, licq=bool(att.licq),
+            message=message, origin=self._origin(), _pd=recover, backend=self._backend_name(),
+            form=builder.form, _z=z, _y=y,
+        )
 
     def _failed(self, kind, s, a, theta, status, message, raw=None):
         N, nx, nu = self.horizon, self.nx, self.nu
@@ -190,8 +276,8 @@ class TreeMPC(LinearMPC):
             kind=kind, s=s, a=a, theta=theta, value=float("nan"), u0=np.full(nu, np.nan),
             status=status, success=False, iterations=raw.iterations if raw else 0,
             solve_time=raw.solve_time if raw else 0.0, kkt_residual=float("inf"),
-            n_weakly_active=0, licq=False, message=message, _pd=pd, backend=self.solver,
-            form=self.form,
+            n_weakly_active=0, licq=False, message=message, origin=self._origin(), _pd=pd,
+            backend=self.solver, form=self.form,
         )
 
     # ------------------------------------------------------------------ gradients
@@ -206,6 +292,7 @@ class TreeMPC(LinearMPC):
             raise DifferentiationError(
                 f"cannot evaluate a failed solve (status {solution.status!r})"
             )
+        check_differentiable(solution, True, expected=MPCSolution, origin=self._origin())
         th = solution.theta
         v = th.values
         pd = solution.primal_dual
@@ -248,7 +335,8 @@ class TreeMPC(LinearMPC):
         DifferentiationError
             As :meth:`lqmpc.LinearMPC.grad_theta`.
         """
-        check_differentiable(solution, allow_subgradient, expected=MPCSolution)
+        check_differentiable(solution, allow_subgradient, expected=MPCSolution,
+                             origin=self._origin())
         th = solution.theta
         pd = solution.primal_dual
         N, nx, nu, ns = self.horizon, self.nx, self.nu, self.n_scenarios
@@ -307,7 +395,7 @@ class TreeMPC(LinearMPC):
         data = self._data(th) if self.form == "sparse" else sb.assemble(th)
         vec = sb.vectors(data, sol.s, sol.a)
         is_q = sol.kind == "Q"
-        if self.form == "sparse":
+        if self.form == "sparse" and sol.form == "sparse":
             z, y = np.asarray(sol._z), np.asarray(sol._y)
         else:
             z, y = self._to_sparse_tree_pd(sb, sol.primal_dual, is_q)
