@@ -16,6 +16,7 @@ __all__ = [
     "non_negative_int",
     "positive_float",
     "add_run_arguments",
+    "progress_mode",
 ]
 
 
@@ -90,6 +91,20 @@ def jobs(text: str) -> int:
     return v
 
 
+#: Help of ``--no-progress``, shared by the subcommands that have it.
+NO_PROGRESS_HELP = ("no live bar: one line per finished run (also what a non-terminal "
+                    "output gets)")
+
+
+def progress_mode(args: argparse.Namespace) -> str:
+    """Return the progress mode of parsed options: ``"lines"`` with ``--no-progress``.
+
+    Otherwise ``"auto"``: one live bar over every run's steps on a terminal, one line per
+    finished run when the output is not a terminal (:mod:`lqmpc.experiments.progress`).
+    """
+    return "lines" if getattr(args, "no_progress", False) else "auto"
+
+
 def add_run_arguments(parser: argparse.ArgumentParser, *, out: str, steps: int,
                       checkpoint_every: int, seeds: list[int] | None = None) -> None:
     """Add the options of a learning run: steps, seeds, jobs, output, checkpoints, progress.
@@ -122,5 +137,5 @@ def add_run_arguments(parser: argparse.ArgumentParser, *, out: str, steps: int,
                         f"{checkpoint_every})")
     parser.add_argument("--resume", action="store_true",
                         help="continue from the checkpoints in --out")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--no-progress", action="store_true", help=NO_PROGRESS_HELP)
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .args import add_run_arguments, non_negative_int, positive_float, positive_int
+from .args import add_run_arguments, non_negative_int, positive_float, positive_int, progress_mode
 
 __all__ = ["COMMAND", "HELP", "add_arguments", "run", "DEFAULT_STEPS"]
 
@@ -101,13 +101,13 @@ def run(args: argparse.Namespace) -> int:
         summary = reproduce_seeds(
             config, args.seeds, args.out, variants=variants,
             checkpoint_every=args.checkpoint_every, resume=args.resume, jobs=args.jobs,
-            progress=not args.no_progress, seed_figures=not args.no_figures,
+            progress=progress_mode(args), seed_figures=not args.no_figures,
         )
         print((args.out / "comparison.md").read_text())
         return 0
     summary = reproduce_linear(
         config, args.out, variants=variants, checkpoint_every=args.checkpoint_every,
-        resume=args.resume, progress=not args.no_progress, jobs=args.jobs,
+        resume=args.resume, progress=progress_mode(args), jobs=args.jobs,
         figures=not args.no_figures, eval_steps=args.eval_steps,
     )
     print((args.out / "comparison.md").read_text())

@@ -15,7 +15,7 @@ import argparse
 import dataclasses
 import json
 
-from .args import add_run_arguments, non_negative_int, positive_float, positive_int
+from .args import add_run_arguments, non_negative_int, positive_float, positive_int, progress_mode
 
 __all__ = ["COMMAND", "HELP", "add_arguments", "config_from_args", "run"]
 
@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     summary = reproduce_evaporator(
         cfg, args.seeds, args.out, jobs=args.jobs, checkpoint_every=args.checkpoint_every,
-        resume=args.resume, figures=not args.no_figures, progress=not args.no_progress,
+        resume=args.resume, figures=not args.no_figures, progress=progress_mode(args),
     )
     brief = {k: v for k, v in summary.items() if k != "per_seed"}
     print(json.dumps(brief, indent=2, default=float))

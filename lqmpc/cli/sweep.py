@@ -8,7 +8,7 @@ from typing import Any
 
 from ..exceptions import ParameterError
 from ..experiments.sweep import cluster_context, parse_setting, run_sweep
-from .args import non_negative_int, parse_seeds
+from .args import NO_PROGRESS_HELP, non_negative_int, parse_seeds, progress_mode
 
 __all__ = ["COMMAND", "HELP", "add_arguments", "run"]
 
@@ -37,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint-every", type=non_negative_int, default=1000,
                         help="steps between a cell's checkpoints")
     parser.add_argument("--figures", action="store_true", help="write each cell's figures")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--no-progress", action="store_true", help=NO_PROGRESS_HELP)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     with cluster_context(args.backend, args.address):
         res = run_sweep(grid, args.seeds, args.out, base=base, jobs=args.jobs,
                         checkpoint_every=args.checkpoint_every, figures=args.figures,
-                        progress=not args.no_progress)
+                        progress=progress_mode(args))
     print(res.markdown)
     print(f"cells: {res.status['ran']} ran, {res.status['resumed']} resumed, "
           f"{res.status['skipped']} skipped; summary in {res.csv} and "

@@ -33,6 +33,7 @@ from .config import NO_MODEL_LEARNABLE, LinearConfig, build_agent
 from .figures import Bounds
 from .io import write_json
 from .metrics import run_metrics
+from .progress import Progress, StepReporter, progress_scope
 from .runner import greedy_rollout, run_agent
 from .store import DEFAULT_CHUNK, HistoryReader
 
@@ -44,6 +45,7 @@ __all__ = [
     "reproduce_seeds",
     "comparison_table",
     "aggregate_metrics",
+    "summary_line",
     "VARIANTS",
     "VIOLATIONS",
     "PAPER_BOUNDS",
@@ -185,6 +187,21 @@ def run_learning(
     return RunResult(metrics, hist, out, res.diverged)
 
 
+def summary_line(label: str, metrics: dict[str, Any]) -> str:
+    """One line on a finished run: steps, time, stage cost and TD error first → last 10 %."""
+    w = metrics["windows"]
+    wall = metrics.get("timing", {}).get("wall_time_s")
+    took = f" in {wall:.1f} s" if wall is not None else ""
+    line = (f"{label}: {metrics['steps']} steps{took}; stage cost "
+            f"{w['early']['stage_cost']['mean']:.4g} → {w['late']['stage_cost']['mean']:.4g}, "
+            f"TD error {w['early']['td_error']['mean']:.3g} → "
+            f"{w['late']['td_error']['mean']:.3g}, x1 < 0 {w['early']['violations_x1_ge_0']} → "
+            f"{w['late']['violations_x1_ge_0']} (first → last 10 %)")
+    if metrics.get("diverged"):
+        line += f"; diverged: {metrics['diverged']}"
+    return line
+
+
 def _variant_config(config: LinearConfig, variant: str) -> LinearConfig:
     if variant == "full":
         return config
@@ -193,11 +210,14 @@ def _variant_config(config: LinearConfig, variant: str) -> LinearConfig:
 
 def _run_variant(config, variant, out, checkpoint_every, resume, progress, figures=True,
                  eval_steps=0):
+    desc = f"{variant} (seed {config.seed})"
     res = run_learning(
         _variant_config(config, variant), None if out is None else Path(out) / variant,
         checkpoint_every=checkpoint_every, resume=resume, progress=progress,
-        desc=f"{variant} (seed {config.seed})", figures=figures, eval_steps=eval_steps,
+        desc=desc, figures=figures, eval_steps=eval_steps,
     )
+    if isinstance(progress, StepReporter):
+        progress.finish(summary_line(desc, res.metrics))
     return res.metrics
 
 
@@ -208,7 +228,7 @@ def reproduce_linear(
     variants: Sequence[str] = VARIANTS,
     checkpoint_every: int = 0,
     resume: bool = False,
-    progress: bool = True,
+    progress: bool | str | Progress = True,
     jobs: int = 1,
     figures: bool = True,
     eval_steps: int = 0,
@@ -218,22 +238,29 @@ def reproduce_linear(
     Returns the summary written to ``out/metrics.json``: each variant's metrics and the
     comparison table (also in ``out/comparison.md``). ``eval_steps``: see
     :func:`run_learning` (the held-out greedy evaluation then joins the table).
+    ``progress``: one bar over the steps of every variant, fed by the workers when
+    ``jobs > 1`` (a mode of :func:`~.progress.resolve_mode`: True is ``"auto"``, a bar on a
+    terminal and one line per finished run otherwise; ``"lines"``; False: nothing), or a
+    :class:`~.progress.Progress` to report to.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    if jobs > 1 and len(variants) > 1:
-        from joblib import Parallel, delayed
+    prog, scope = progress_scope(progress, desc=f"linear example, seed {config.seed}")
+    with scope:
+        reps = [prog.add(f"{v} (seed {config.seed})", config.steps) for v in variants]
+        if jobs > 1 and len(variants) > 1:
+            from joblib import Parallel, delayed
 
-        ms = Parallel(n_jobs=min(jobs, len(variants)))(
-            delayed(_run_variant)(config, v, out, checkpoint_every, resume, False, figures,
-                                  eval_steps)
-            for v in variants
-        )
-        results = dict(zip(variants, ms, strict=True))
-    else:
-        results = {v: _run_variant(config, v, out, checkpoint_every, resume, progress, figures,
-                                   eval_steps)
-                   for v in variants}
+            ms = Parallel(n_jobs=min(jobs, len(variants)))(
+                delayed(_run_variant)(config, v, out, checkpoint_every, resume, rep, figures,
+                                      eval_steps)
+                for v, rep in zip(variants, reps, strict=True)
+            )
+            results = dict(zip(variants, ms, strict=True))
+        else:
+            results = {v: _run_variant(config, v, out, checkpoint_every, resume, rep, figures,
+                                       eval_steps)
+                       for v, rep in zip(variants, reps, strict=True)}
     md, table = comparison_table(results)
     summary = {"variants": results, "comparison": table}
     write_json(out / "metrics.json", summary)
@@ -252,36 +279,31 @@ def reproduce_seeds(
     checkpoint_every: int = 0,
     resume: bool = False,
     jobs: int = 1,
-    progress: bool = True,
+    progress: bool | str | Progress = True,
     seed_figures: bool = False,
 ) -> dict[str, Any]:
     """Run several seeds in parallel (joblib) and aggregate them (mean ± band figures).
 
     Per-seed figures are written only with ``seed_figures``; the band figures always.
+    ``progress``: one bar over the steps of every run, as in :func:`reproduce_linear`.
     """
     from joblib import Parallel, delayed
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tasks = [(s, v) for s in seeds for v in variants]
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=len(tasks), desc="runs", unit="run")
     results: dict[tuple[int, str], dict] = {}
-    par = Parallel(n_jobs=jobs, return_as="generator")
-    gen = par(
-        delayed(_run_variant)(config.replace(seed=s), v, out / f"seed-{s}", checkpoint_every,
-                              resume, False, seed_figures)
-        for s, v in tasks
-    )
-    for (s, v), m in zip(tasks, gen, strict=True):
-        results[(s, v)] = m
-        if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
+    prog, scope = progress_scope(progress, desc=f"linear example, {len(seeds)} seeds")
+    with scope:
+        reps = [prog.add(f"{v} (seed {s})", config.steps) for s, v in tasks]
+        par = Parallel(n_jobs=jobs, return_as="generator")
+        gen = par(
+            delayed(_run_variant)(config.replace(seed=s), v, out / f"seed-{s}",
+                                  checkpoint_every, resume, rep, seed_figures)
+            for (s, v), rep in zip(tasks, reps, strict=True)
+        )
+        for (s, v), m in zip(tasks, gen, strict=True):
+            results[(s, v)] = m
     from .figures import plot_seeds
 
     summary: dict[str, Any] = {"config": config.to_dict(), "seeds": list(seeds), "variants": {}}

@@ -7,7 +7,9 @@ learns for a number of steps with
   stays constant however long the run;
 * checkpoints every ``checkpoint_every`` steps (``out/checkpoint.pkl``, atomic) and an exact
   resume (the agent's state includes the plant and the random streams);
-* a progress bar (tqdm) or a progress callback;
+* a progress bar (tqdm) or a progress callback — a
+  :class:`~.progress.StepReporter` also gets the chunk's mean stage cost and TD error, which
+  is how the workers of a parallel run feed one :class:`~.progress.Progress` bar;
 * divergence handled: the run stops, the last good state goes to
   ``out/checkpoint-last-good.pkl`` and nothing recorded is lost.
 
@@ -29,6 +31,7 @@ from ..exceptions import DivergenceError, ParameterError
 from ..learning import History
 from ..learning.base import stage_cost
 from .checkpoint import read_checkpoint, restore_history, save_checkpoint
+from .progress import StepReporter
 from .store import DEFAULT_CHUNK, ChunkedHistory, HistoryReader
 
 __all__ = [
@@ -66,6 +69,45 @@ class AgentRun(NamedTuple):
     wall_time: float
     diverged: str | None
     resumed_from: int
+
+
+class _StatsTap:
+    """A recorder that forwards to ``inner`` and sums the stage costs and TD errors it sees."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self._sums = [0.0, 0, 0.0, 0]  # cost sum, count; finite TD sum, count
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+    def reserve(self, steps: int) -> None:
+        self.inner.reserve(steps)
+
+    def record(self, rec: Any, theta_after: Any) -> None:
+        self.inner.record(rec, theta_after)
+        sums = self._sums
+        sums[0] += rec.cost
+        sums[1] += 1
+        if np.isfinite(rec.td_error):
+            sums[2] += rec.td_error
+            sums[3] += 1
+
+    def extend(self, states, actions, costs, td_errors, flags, theta_after) -> None:
+        self.inner.extend(states, actions, costs, td_errors, flags, theta_after)
+        td = np.asarray(td_errors, dtype=float)
+        fin = np.isfinite(td)
+        sums = self._sums
+        sums[0] += float(np.sum(costs))
+        sums[1] += int(np.size(costs))
+        sums[2] += float(td[fin].sum())
+        sums[3] += int(fin.sum())
+
+    def pop_stats(self) -> dict[str, float]:
+        """Mean stage cost ``cost`` and mean TD error ``td`` since the last call (NaN: none)."""
+        c, nc, t, nt = self._sums
+        self._sums = [0.0, 0, 0.0, 0]
+        return {"cost": c / nc if nc else float("nan"), "td": t / nt if nt else float("nan")}
 
 
 def _positive(value: Any, name: str, *, zero: bool = False) -> int:
@@ -110,7 +152,10 @@ def run_agent(
     resume : bool
         Continue from ``out/checkpoint.pkl`` when it exists.
     progress : bool or callable
-        A tqdm progress bar, or ``progress(done, total)`` after every chunk of steps.
+        A tqdm progress bar (its postfix: the chunk's mean stage cost ``L`` and TD error
+        ``τ``), or ``progress(done, total)`` after every chunk of steps. A
+        :class:`~.progress.StepReporter` is also called before the first step and gets
+        ``cost=`` and ``td=``, the chunk's means.
     chunk : int
         Steps between progress updates.
     desc : str
@@ -156,6 +201,10 @@ def run_agent(
 
         bar = tqdm(total=steps, initial=history.n, desc=desc or type(agent).__name__,
                    unit="step", smoothing=0.1, mininterval=0.5)
+    reporter = progress if isinstance(progress, StepReporter) else None
+    recorder = _StatsTap(history) if bar is not None or reporter is not None else history
+    if reporter is not None:
+        reporter(history.n, steps)
     diverged = None
     next_ckpt = (history.n // checkpoint_every + 1) * checkpoint_every if checkpoint_every else 0
     try:
@@ -165,13 +214,17 @@ def run_agent(
                 n = min(n, next_ckpt - history.n)
             t0 = time.perf_counter()
             try:
-                agent.run(n, history=history)
+                agent.run(n, history=recorder)
             except DivergenceError as exc:
                 diverged = str(exc)
             elapsed += time.perf_counter() - t0
             if bar is not None:
+                st = recorder.pop_stats()
+                bar.set_postfix_str(f"L={st['cost']:.4g} τ={st['td']:.4g}", refresh=False)
                 bar.n = history.n
                 bar.refresh()
+            elif reporter is not None:
+                reporter(history.n, steps, **recorder.pop_stats())
             elif callable(progress):
                 progress(history.n, steps)
             if diverged is not None:

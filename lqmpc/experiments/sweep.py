@@ -82,6 +82,7 @@ import numpy as np
 
 from ..exceptions import MissingDependencyError, ParameterError
 from .io import write_json
+from .progress import Progress, StepReporter, progress_scope
 
 __all__ = [
     "SWEEPABLE",
@@ -285,10 +286,11 @@ def _read_done(folder: Path, config_dict: dict[str, Any]) -> dict[str, Any] | No
 
 
 def _run_cell(config_dict: dict[str, Any], folder: str, checkpoint_every: int,
-              figures: bool) -> dict[str, Any]:
+              figures: bool, progress: StepReporter | None = None,
+              label: str = "") -> dict[str, Any]:
     """Run (or resume, or skip) one cell; return its outcome (metrics and status)."""
     from .config import LinearConfig
-    from .linear import run_learning
+    from .linear import run_learning, summary_line
     from .runner import CHECKPOINT
 
     config = LinearConfig.from_dict(config_dict)
@@ -296,15 +298,20 @@ def _run_cell(config_dict: dict[str, Any], folder: str, checkpoint_every: int,
     done = _read_done(folder_p, config.to_dict())
     if done is not None:
         metrics = json.loads((folder_p / "metrics.json").read_text())
+        if progress is not None:
+            progress(config.steps, config.steps)
+            progress.finish(f"{label or folder}: skipped (finished before)")
         return {"status": "skipped", "metrics": metrics, "diverged": done.get("diverged")}
     (folder_p / DONE).unlink(missing_ok=True)
     status = "resumed" if (folder_p / CHECKPOINT).exists() else "ran"
     res = run_learning(config, folder_p, checkpoint_every=checkpoint_every, resume=True,
-                       figures=figures)
+                       figures=figures, progress=False if progress is None else progress)
     write_json(folder_p / DONE, {
         "config": config.to_dict(), "steps": res.metrics["steps"], "diverged": res.diverged,
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
     })
+    if progress is not None:
+        progress.finish(f"{summary_line(label or folder, res.metrics)} [{status}]")
     return {"status": status, "metrics": res.metrics, "diverged": res.diverged}
 
 
@@ -361,7 +368,7 @@ def run_sweep(
     backend: str | None = None,
     checkpoint_every: int = 1000,
     figures: bool = False,
-    progress: bool = False,
+    progress: bool | str | Progress = False,
 ) -> SweepResult:
     """Run every setting of ``grid`` for every seed, in parallel; write the summary.
 
@@ -386,8 +393,12 @@ def run_sweep(
         Steps between a cell's checkpoints (what a killed cell loses at most).
     figures : bool
         Write each cell's three figures.
-    progress : bool
-        Show a progress bar over the cells.
+    progress : bool, str or Progress
+        One bar over the steps of every cell, fed by the workers (whatever the joblib
+        backend, when they run on this machine), with one line per finished cell; a mode of
+        :func:`~lqmpc.experiments.progress.resolve_mode` (True: ``"auto"``, a bar on a
+        terminal and only the lines otherwise; ``"lines"``; False: nothing) or a
+        :class:`~lqmpc.experiments.progress.Progress` to report to.
 
     Returns
     -------
@@ -423,24 +434,22 @@ def run_sweep(
                            "diverged": done.get("diverged")}
         else:
             todo.append(i)
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=len(cells), initial=len(cells) - len(todo), desc="cells", unit="cell")
-    if todo:
-        par = Parallel(n_jobs=jobs, backend=backend, return_as="generator")
-        gen = par(
-            delayed(_run_cell)(cells[i].config.to_dict(), str(cells[i].folder),
-                               checkpoint_every, figures)
-            for i in todo
-        )
-        for i, outcome in zip(todo, gen, strict=True):
-            outcomes[i] = outcome
-            if bar is not None:
-                bar.update(1)
-    if bar is not None:
-        bar.close()
+    prog, scope = progress_scope(progress, desc=f"sweep, {len(cells)} cells")
+    with scope:
+        labels = [str(c.folder.relative_to(out / "cells")) for c in cells]
+        reps = {}
+        for i, c in enumerate(cells):
+            done_steps = c.config.steps if i in outcomes else 0
+            reps[i] = prog.add(labels[i], c.config.steps, done=done_steps)
+        if todo:
+            par = Parallel(n_jobs=jobs, backend=backend, return_as="generator")
+            gen = par(
+                delayed(_run_cell)(cells[i].config.to_dict(), str(cells[i].folder),
+                                   checkpoint_every, figures, reps[i], labels[i])
+                for i in todo
+            )
+            for i, outcome in zip(todo, gen, strict=True):
+                outcomes[i] = outcome
     rows = [_row(c, outcomes[i], keys) for i, c in enumerate(cells)]
     csv_path = out / "summary.csv"
     buf = io.StringIO()

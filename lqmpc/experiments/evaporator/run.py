@@ -15,13 +15,14 @@ from ...evaporator import X_LB
 from ...learning.rules import ProjectionState
 from ...nmpc import NMPCTheta
 from ..io import json_ready, write_json
+from ..progress import Progress, StepReporter, progress_scope
 from ..runner import greedy_rollout, run_agent
 from .agents import build, build_agent
 from .config import FULL_RUN, EvaporatorConfig, theta_scales
 from .figures import plot_closed_loop, plot_learning
 
 __all__ = ["run_learning", "closed_loop", "evaluate", "run_seed", "reproduce_evaporator",
-           "HISTORY_KEYS"]
+           "summary_line", "HISTORY_KEYS"]
 
 Array = NDArray[np.float64]
 
@@ -154,9 +155,13 @@ def run_seed(
     checkpoint_every: int = 500,
     resume: bool = False,
     figures: bool = True,
-    progress: bool = False,
+    progress: bool | Callable[[int, int], None] = False,
 ) -> dict[str, Any]:
-    """Learn, evaluate and write ``metrics.json`` (+ figures, θ) for one seed to ``out``."""
+    """Learn, evaluate and write ``metrics.json`` (+ figures, θ) for one seed to ``out``.
+
+    ``progress`` is passed to :func:`run_learning`; a :class:`~lqmpc.experiments.progress.
+    StepReporter` also gets the seed's one-line summary when it is done.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     res = run_learning(config, out, checkpoint_every=checkpoint_every, resume=resume,
@@ -164,6 +169,8 @@ def run_seed(
     if res["diverged"] is not None:
         m = {"config": config.to_dict(), "diverged": res["diverged"]}
         write_json(out / "metrics.json", m)
+        if isinstance(progress, StepReporter):
+            progress.finish(f"seed {config.seed}: diverged: {res['diverged']}")
         return m
     t1 = time.perf_counter()
     ev = evaluate(config, res["theta0"], res["theta"]) if config.eval_steps else None
@@ -200,7 +207,21 @@ def run_seed(
         plot_learning(res, out, scales)
         if ev is not None:
             plot_closed_loop(ev, out)
+    if isinstance(progress, StepReporter):
+        progress.finish(summary_line(m))
     return m
+
+
+def summary_line(metrics: dict[str, Any]) -> str:
+    """One line on a finished seed: steps, time, TD error first → last, held-out result."""
+    cfg = metrics["config"]
+    line = (f"seed {cfg['seed']}: {cfg['steps']} steps in {metrics['learning_wall_s']:.1f} s; "
+            f"TD error {metrics['td_mean_first']:.3g} → {metrics['td_mean_last']:.3g}")
+    ev = metrics.get("evaluation")
+    if ev is not None:
+        line += (f"; held-out cost {ev['improvement_pct']['cost']:+.2f} % lower than nominal, "
+                 f"X2 {ev['X2_difference']:+.3g}")
+    return line
 
 
 def _run_one(args):
@@ -223,27 +244,31 @@ def reproduce_evaporator(
     checkpoint_every: int = 500,
     resume: bool = False,
     figures: bool = True,
-    progress: bool = True,
+    progress: bool | str | Progress = True,
 ) -> dict[str, Any]:
     """Run ``seeds`` (in ``jobs`` processes), write ``out/seed-K/`` and ``out/metrics.json``.
 
     Returns the summary: per-seed improvement (economic cost and total cost, %), X2
-    difference, and their mean/std/min/max across seeds.
+    difference, and their mean/std/min/max across seeds. ``progress``: one bar over the
+    steps of every seed, fed by the workers (see
+    :func:`lqmpc.experiments.linear.reproduce_linear`).
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    tasks = [(dataclasses.replace(config, seed=s), out / f"seed-{s}",
-              {"checkpoint_every": checkpoint_every, "resume": resume, "figures": figures,
-               "progress": progress and jobs == 1}) for s in seeds]
     t0 = time.perf_counter()
-    if jobs > 1:  # joblib's processes (loky) also cap each worker's BLAS threads (to
-        # cores // jobs), so parallel seeds do not oversubscribe the cores: two DPG seeds
-        # on two cores ran at 4.5 ms per step, against 11 in a ProcessPoolExecutor
-        from joblib import Parallel, delayed
+    prog, scope = progress_scope(progress, desc=f"evaporator, {len(seeds)} seed(s)")
+    with scope:
+        tasks = [(dataclasses.replace(config, seed=s), out / f"seed-{s}",
+                  {"checkpoint_every": checkpoint_every, "resume": resume, "figures": figures,
+                   "progress": prog.add(f"seed {s}", config.steps)}) for s in seeds]
+        if jobs > 1:  # joblib's processes (loky) also cap each worker's BLAS threads (to
+            # cores // jobs), so parallel seeds do not oversubscribe the cores: two DPG seeds
+            # on two cores ran at 4.5 ms per step, against 11 in a ProcessPoolExecutor
+            from joblib import Parallel, delayed
 
-        per = Parallel(n_jobs=jobs)(delayed(_run_one)(t) for t in tasks)
-    else:
-        per = [_run_one(t) for t in tasks]
+            per = Parallel(n_jobs=jobs)(delayed(_run_one)(t) for t in tasks)
+        else:
+            per = [_run_one(t) for t in tasks]
     wall = time.perf_counter() - t0
     ok = [m for m in per if "evaluation" in m]
     summary: dict[str, Any] = {
