@@ -442,7 +442,10 @@ def run_sweep(
             done_steps = c.config.steps if i in outcomes else 0
             reps[i] = prog.add(labels[i], c.config.steps, done=done_steps)
         if todo:
-            par = Parallel(n_jobs=jobs, backend=backend, return_as="generator")
+            try:
+                par = Parallel(n_jobs=jobs, backend=backend, return_as="generator")
+            except ValueError:  # Ray's and multiprocessing's backends return a list only
+                par = Parallel(n_jobs=jobs, backend=backend)
             gen = par(
                 delayed(_run_cell)(cells[i].config.to_dict(), str(cells[i].folder),
                                    checkpoint_every, figures, reps[i], labels[i])
