@@ -210,7 +210,10 @@ def check_differentiable(solution: Any, allow_subgradient: bool, *,
 
 
 class SchemeMixin:
-    """Shared parts of the schemes: :meth:`policy`, :meth:`grad_vector`, :meth:`clone`."""
+    """Shared parts of the schemes.
+
+    :meth:`policy`, :meth:`grad_vector` and :meth:`clone`, written once for every scheme.
+    """
 
     def policy(self, s: ArrayLike, theta: ParamSet) -> Array:
         """πθ(s) = u0⋆ (``eq:ENMPC:Policy``).

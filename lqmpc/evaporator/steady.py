@@ -84,7 +84,7 @@ def optimal_steady_state(
     guess: ArrayLike | None = None,
     active_tol: float = 1e-6,
 ) -> SteadyState:
-    r"""Economic optimal steady state ``min L(x, u) s.t. F(x, u) = x``, hard bounds.
+    r"""Economic optimal steady state: ``min L(x, u)`` subject to ``F(x, u) = x``, hard bounds.
 
     Solved in two stages: SLSQP (scipy) with exact gradients identifies the point and the
     active bounds; Newton's method (``scipy.optimize.root``) on the KKT equations restricted

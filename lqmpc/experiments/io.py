@@ -46,7 +46,7 @@ def atomic_write_text(path: Path | str, text: str) -> None:
 def atomic_savez(path: Path | str, arrays: Mapping[str, np.ndarray]) -> None:
     """Write a compressed ``.npz`` (``np.load`` reads it; no pickles) atomically.
 
-    At zlib level :data:`ZLIB_LEVEL`: the ratio of level 6 (a 1000-step chunk of the paper
+    At zlib level ``ZLIB_LEVEL``: the ratio of level 6 (a 1000-step chunk of the paper
     preset: 170 → 116 kB) at about half the time.
     """
     path = Path(path)

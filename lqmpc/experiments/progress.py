@@ -98,7 +98,7 @@ class StepReporter:
 
 
 class ProgressEvent(NamedTuple):
-    """One message received by a :class:`Progress` (kept in :attr:`Progress.events`).
+    """One message received by a :class:`Progress` (kept in ``Progress.events``).
 
     Attributes
     ----------

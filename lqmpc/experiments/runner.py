@@ -14,7 +14,8 @@ learns for a number of steps with
   ``out/checkpoint-last-good.pkl`` and nothing recorded is lost.
 
 :func:`greedy_rollout` runs a θ greedily on a copy of a plant (held-out evaluations). The
-paper's examples are presets on these two: :mod:`.linear` and :mod:`.evaporator`.
+paper's examples are presets on these two: :mod:`lqmpc.experiments.linear` and
+:mod:`lqmpc.experiments.evaporator`.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@ r"""A warm-started active-set solver of the condensed linear MPC QP (compiled).
 
 The active-set solver
 ---------------------
-The condensed QP of :class:`lqmpc.qp.CondensedBuilder` (no prestabilisation, no quadratic
+The condensed QP of :class:`lqmpc.mpc.condensed.CondensedBuilder` (no prestabilisation, no quadratic
 slack weight) has the variables ``z = [U, σ]`` and, for every constrained state ``r``, the rows
 ``G_r U + σ_r ≥ l_r`` and ``G_r U − σ_r ≤ u_r`` with ``σ_r ≥ 0`` and the slack cost
 ``w_r σ_r``. At the optimum ``σ_r = max(0, l_r − t_r, t_r − u_r)`` with ``t_r = G_r U``, so the
@@ -536,7 +536,7 @@ def solve_condensed_qp(P, C, q, lo, hi, n_u, n_sigma, fx=None, pos=None, max_ite
     Parameters
     ----------
     P, C, q, lo, hi : ndarray
-        The QP of :class:`lqmpc.qp.CondensedBuilder` in the form of ``QPData``/
+        The QP of :class:`lqmpc.mpc.condensed.CondensedBuilder` in the form of ``QPData``/
         ``QPVectors`` (``lo``/``hi``: simple bounds first, then the general rows).
     n_u, n_sigma : int
         Numbers of inputs ``N·nu`` and slacks.

@@ -105,7 +105,7 @@ class QPSubproblemMixin:
 
     Uses the scheme's ``qp`` (the layout), ``model``, ``horizon``, ``nx``, ``nu``, ``gpow``,
     ``hessian``, ``qp_method``, ``active_set_iter``, ``osqp_settings``, ``qp_paths`` and the
-    workspace it sets up in :meth:`_init_workspace`.
+    workspace it sets up in ``_init_workspace()``.
     """
 
     def _init_workspace(self) -> None:

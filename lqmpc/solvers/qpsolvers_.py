@@ -3,7 +3,7 @@
 qpsolvers gives breadth, not speed: every call rebuilds the problem. Rows with
 ``l == u`` become equalities ``A z = b``, the other rows ``G z ≤ h`` (both sides where
 finite), the simple bounds ``lb ≤ z ≤ ub``. The duals are mapped back to the
-convention of :mod:`lqmpc.qp`.
+convention of :mod:`lqmpc.mpc.qp`.
 """
 
 from __future__ import annotations

@@ -57,7 +57,7 @@ class TreeStructured:
     ----------
     scenarios : tuple of Structured
         Scenario ``i``'s states, inputs (shared stages repeated), slacks and multipliers,
-        in the conventions of :class:`~lqmpc.qp.Structured` (multipliers of the weighted
+        in the conventions of :class:`~lqmpc.mpc.qp.Structured` (multipliers of the weighted
         tree Lagrangian, see the module docstring).
     W : ndarray, shape (N_s,)
         The probabilities the problem was solved with.

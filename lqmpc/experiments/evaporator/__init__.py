@@ -55,7 +55,7 @@ magnitude of the initial entry (``√|H_ii H_jj|`` for a Hessian entry ``H_ij``,
 1)`` otherwise). Each step then moves an entry by at most ``≈ α |τ|/τ_s`` of its own size.
 
 The constraint weight w (default 1000, not the paper's 1)
---------------------------------------------------------
+---------------------------------------------------------
 The paper fixes ``w = 1`` for the ℓ1 relaxation of the state bounds, in the plant cost and in
 the ENMPC. At the optimal steady state the multiplier of ``X2 ≥ 25`` is ``μ ≈ 60.3``, and the
 plant's disturbances make ``X2`` fluctuate with a standard deviation of ≈ 1.7 around what
@@ -125,7 +125,7 @@ Exploration scale (``explore_scale``, ``--explore-scale``)
 The paper's ``e ~ N(0, 1)``, read in physical units, is ≈ 0.3 % of the input range. Reading
 it in scaled units does not help. Near the steady state (``s = (25.5, 49.74)``, nominal θ),
 ``Q_θ(s, u0⋆ + σ e_1) − V_θ(s)`` is 2.7, 30 and 100 for σ = 1, 10, 30 (the ``F200``
-direction is 40–170× flatter), against a TD error of mean magnitude |τ| ≈ 1500 from the
+direction is 40–170× flatter), against a TD error of mean magnitude ``|τ| ≈ 1500`` from the
 plant noise, so the action direction is barely seen. Measured on seed 3 (2 held-out
 episodes): the ``L`` improvement of θ_k at k = 10⁴, 2·10⁴, 3·10⁴ is +2.42, +0.61, +0.70 %
 (σ = 1), +2.39, +0.72, +0.78 % (σ = 10), +2.39, +0.58, +0.58 % (σ = 30); at 5·10⁴ steps

@@ -100,7 +100,7 @@ from .config import (
 __all__ = ["build", "build_agent", "learning_rule", "initial_vector", "MAX_ABS_THETA",
            "PD_FIELDS"]
 
-#: |θ| beyond which a run has diverged (the raw θ of the paper holds entries ≈ 10⁴).
+#: ``|θ|`` beyond which a run has diverged (the raw θ of the paper holds entries ≈ 10⁴).
 MAX_ABS_THETA = 1e12
 #: The fields kept positive definite (the paper checks ``H_l, H_Vf ≻ 0`` every step).
 PD_FIELDS = ("H_l", "H_Vf")

@@ -159,8 +159,9 @@ def run_seed(
 ) -> dict[str, Any]:
     """Learn, evaluate and write ``metrics.json`` (+ figures, θ) for one seed to ``out``.
 
-    ``progress`` is passed to :func:`run_learning`; a :class:`~lqmpc.experiments.progress.
-    StepReporter` also gets the seed's one-line summary when it is done.
+    ``progress`` is passed to :func:`run_learning`; a
+    :class:`~lqmpc.experiments.progress.StepReporter` also gets the seed's one-line summary
+    when it is done.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
