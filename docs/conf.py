@@ -38,7 +38,6 @@ extensions = [
     "sphinx.ext.autodoc",
     "sphinx.ext.autosummary",
     "sphinx.ext.mathjax",
-    "sphinx.ext.viewcode",
     "numpydoc",
     "myst_nb",
 ]
@@ -174,8 +173,10 @@ def _resolve(app, env, node, contnode):
 
 
 def setup(app):
-    """Hook the fallback resolver in."""
+    """Hook the fallback resolver in; numpydoc's renderer with the template compiled once
+    (numpydoc's own ``setup``, which runs before this one, binds its default)."""
     app.connect("missing-reference", _resolve)
+    _nn.get_doc_object = _get_doc_object
 templates_path = ["_templates"]
 
 # ---------------------------------------------------------------- notebooks (myst-nb)
@@ -217,6 +218,37 @@ nitpick_ignore_regex = [
               r"NamedTuple|Enum|Protocol|TypeVar|Generator|Iterator|Iterable|Figure|Axes|"
               r"Tensor|Module|Function|Env|Space|Box|Generic|P)"),
 ]
+
+# numpydoc compiles its Jinja template anew for every docstring (a third of this build's time
+# with ~1900 docstrings): compile it once per builder and hand it to numpydoc's own renderer.
+import numpydoc.docscrape_sphinx as _nds  # noqa: E402
+import numpydoc.numpydoc as _nn  # noqa: E402
+
+_TEMPLATES: dict[int, object] = {}
+
+
+def _get_doc_object(obj, what=None, doc=None, config=None, builder=None):
+    config = {} if config is None else config
+    key = id(builder)
+    if key not in _TEMPLATES:
+        from jinja2 import FileSystemLoader
+        from jinja2.sandbox import SandboxedEnvironment
+        from sphinx.jinja2glue import BuiltinTemplateLoader
+
+        dirs = [os.path.join(os.path.dirname(_nds.__file__), "templates")]
+        if builder is None:  # numpydoc's signature hook renders without a builder
+            loader = FileSystemLoader(dirs)
+        else:
+            loader = BuiltinTemplateLoader()
+            loader.init(builder, dirs=dirs)
+        env = SandboxedEnvironment(loader=loader)
+        _TEMPLATES[key] = env.get_template("numpydoc_docstring.rst")
+    config["template"] = _TEMPLATES[key]
+    return _nds.get_doc_object_orig(obj, what=what, doc=doc, config=config,
+                                    class_doc=_nds.SphinxClassDoc,
+                                    func_doc=_nds.SphinxFunctionDoc,
+                                    obj_doc=_nds.SphinxObjDoc)
+
 
 # ---------------------------------------------------------------- HTML
 html_theme = "pydata_sphinx_theme"

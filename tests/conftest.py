@@ -20,3 +20,37 @@ def _single_threaded_blas():
 
     with threadpool_limits(limits=1, user_api="blas"):
         yield
+
+
+@pytest.fixture(scope="session")
+def executed_notebook(tmp_path_factory):
+    """Return ``run(path)``: the path of ``path`` executed once in this test session.
+
+    The executed copies live in a folder that every pytest-xdist worker of the session sees,
+    behind one file lock per notebook, so that the notebook tests and the documentation build
+    (which renders these copies) execute each notebook once between them.
+    """
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    from filelock import FileLock
+
+    base = tmp_path_factory.getbasetemp()
+    root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    cache = root / "executed-notebooks"
+    cache.mkdir(exist_ok=True)
+
+    def run(path):
+        out = cache / path.name
+        with FileLock(str(out) + ".lock"):
+            if not out.exists():
+                nb = nbformat.read(path, as_version=4)
+                client = nbclient.NotebookClient(
+                    nb, timeout=600, kernel_name="python3",
+                    resources={"metadata": {"path": str(path.parent)}})
+                client.execute()
+                tmp = out.with_suffix(".partial")
+                nbformat.write(nb, tmp)
+                os.replace(tmp, out)
+        return out
+
+    return run
