@@ -1,6 +1,6 @@
 """Write ``benchmarks/README.md`` from the benchmarks' JSON results.
 
-Reads ``benchmarks/results/`` (``bench_qp.json``, ``bench_scaling.json``,
+Reads ``benchmarks/results/`` (``bench_qp.json``, ``bench_scaling.json``, ``bench_torch.json``,
 ``bench_learning.json``, ``bench_tree.json``, ``bench_memory.json``, ``nmpc.json``; a
 missing file leaves its section saying how to produce it) and writes the tables with the
 explanations.
@@ -480,6 +480,42 @@ def section_nmpc(d) -> str:
     return "\n".join(out)
 
 
+def section_torch(d) -> str:
+    out = ["## PyTorch layer: `bench_torch.py`", "",
+           "`lqmpc.torch.MPCLayer` on the paper's linear example (default form, condensed "
+           "with DAQP): the forward pass of a batch of states with a shared θ against the "
+           "plain loop over `LinearMPC.value` on the same scheme (the layer's overhead), the "
+           "backward pass (exact ∂u0/∂(s, θ), one KKT solve per sample), and cvxpylayers on "
+           "the same QP written in cvxpy (θ = f, A, B, b, x̲, x̄ and s as parameters): "
+           "values and gradients on random (s, θ), with central differences of lqmpc's "
+           "exact solves as the referee, and the time of its batched passes. Medians; "
+           "one thread.", ""]
+    if d is None:
+        return "\n".join(out) + "\n" + _missing("bench_torch.py")
+    o, c = d["overhead"], d["cvxpylayers"]
+    rows = [("loop over `LinearMPC.value`", f"{1e3 * o['loop_value_s']:.1f}"),
+            ("`MPCLayer` forward", f"{1e3 * o['layer_forward_s']:.1f}"),
+            ("`MPCLayer` forward + backward", f"{1e3 * o['layer_forward_backward_s']:.0f}")]
+    if "skipped" not in c:
+        rows += [("cvxpylayers forward", f"{1e3 * c['cvxpylayers_forward_s']:.0f}"),
+                 ("cvxpylayers forward + backward",
+                  f"{1e3 * c['cvxpylayers_forward_backward_s']:.0f}")]
+    out.append(_table([f"batch of {o['batch']} states", "ms"], rows, ["---", "---:"]))
+    out += ["", f"Forward of the layer / loop over `value`: **{o['ratio_forward_over_loop']:.2f}"
+            f"×**; backward ≈ {o['backward_per_sample_us'] / 1e3:.1f} ms per sample (the "
+            "sparse KKT system of `lqmpc.mpc.sensitivity.kkt_sensitivity`).", ""]
+    if "skipped" in c:
+        out.append(c["skipped"])
+    else:
+        err = c["max_abs_du0_dtheta_error_vs_fd"]
+        out.append(f"On {c['points']} random (s, θ): max |Δu0| = {c['max_abs_u0_difference']:.1e}"
+                   f" between the two; max |∂u0/∂θ − central differences| = "
+                   f"{err['lqmpc']:.1e} (lqmpc) and {err['cvxpylayers']:.1e} (cvxpylayers, "
+                   f"whose derivative of the cone program is approximate); max |Δ∂u0/∂s| = "
+                   f"{c['max_abs_du0_ds_difference']:.1e}.")
+    return "\n".join(out) + "\n"
+
+
 def render(results: Path) -> str:
     parts = [
         INTRO,
@@ -492,6 +528,7 @@ def render(results: Path) -> str:
         section_tree_learning(_load(results, "bench_tree_learning_explore"), explore=True),
         section_memory(_load(results, "bench_memory")),
         section_nmpc(_load(results, "nmpc")),
+        section_torch(_load(results, "bench_torch")),
         SWEEPS,
         REPRODUCTION,
     ]

@@ -80,7 +80,7 @@ write_api(HERE / "api")
 
 
 def _obj(fullname: str):
-    """The Python object of a dotted name (None if it does not import)."""
+    """Return the Python object of a dotted name (None if it does not import)."""
     parts = fullname.split(".")
     for i in range(len(parts), 0, -1):
         try:
@@ -97,7 +97,7 @@ def _obj(fullname: str):
 
 
 def _path(obj) -> str | None:
-    """The documented (defining) path of a class, function or module."""
+    """Return the documented (defining) path of a class, function or module."""
     if inspect.ismodule(obj):
         return obj.__name__
     mod, qual = getattr(obj, "__module__", None), getattr(obj, "__qualname__", None)
@@ -105,8 +105,11 @@ def _path(obj) -> str | None:
 
 
 def _candidates(target: str, here: str, objects) -> list[str]:
-    """Full names ``target`` may mean: through an alias, the referring module's namespace
-    (as Python reads a name there), or one lqmpc object whose name ends with it."""
+    """Return the full names ``target`` may mean.
+
+    Through an alias, through the referring module's namespace (as Python reads the name
+    there), or the one lqmpc object whose name ends with it.
+    """
     out = []
     for alias, canon in ALIASES.items():
         if target == alias or target.startswith(alias + "."):
@@ -135,9 +138,11 @@ def _candidates(target: str, here: str, objects) -> list[str]:
 
 
 def _resolve(app, env, node, contnode):
-    """Resolve what the Python domain does not find (see :func:`_candidates`); a member
-    inherited from a base class resolves to the base's entry. Anything else stays a
-    warning (``nitpicky``)."""
+    """Resolve what the Python domain does not find (see :func:`_candidates`).
+
+    A member inherited from a base class resolves to the base's entry, a field to its class.
+    Anything else stays a warning (``nitpicky``).
+    """
     if node.get("refdomain") != "py":
         return None
     domain = env.get_domain("py")
@@ -173,8 +178,10 @@ def _resolve(app, env, node, contnode):
 
 
 def setup(app):
-    """Hook the fallback resolver in; numpydoc's renderer with the template compiled once
-    (numpydoc's own ``setup``, which runs before this one, binds its default)."""
+    """Connect the fallback resolver; install numpydoc's renderer with a cached template.
+
+    numpydoc's own ``setup``, which runs before this one, binds its default renderer.
+    """
     app.connect("missing-reference", _resolve)
     _nn.get_doc_object = _get_doc_object
 templates_path = ["_templates"]
