@@ -70,6 +70,8 @@ def test_sweep_on_a_dask_local_cluster_equals_loky(tmp_path):
 def test_sweep_on_ray_equals_loky(tmp_path):
     ray = pytest.importorskip("ray")
     pytest.importorskip("ray.util.joblib")
+    # a light local instance (cluster_context uses a ray.init made before it)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         with cluster_context("ray", None):
             res = run_sweep(*GRID_API, tmp_path / "ray", base=BASE, jobs=2,

@@ -296,7 +296,10 @@ def reproduce_seeds(
     prog, scope = progress_scope(progress, desc=f"linear example, {len(seeds)} seeds")
     with scope:
         reps = [prog.add(f"{v} (seed {s})", config.steps) for s, v in tasks]
-        par = Parallel(n_jobs=jobs, return_as="generator")
+        try:
+            par = Parallel(n_jobs=jobs, return_as="generator")
+        except ValueError:  # a parallel_config backend without generators (Ray)
+            par = Parallel(n_jobs=jobs)
         gen = par(
             delayed(_run_variant)(config.replace(seed=s), v, out / f"seed-{s}",
                                   checkpoint_every, resume, rep, seed_figures)

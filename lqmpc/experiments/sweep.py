@@ -508,7 +508,12 @@ def parse_setting(text: str) -> tuple[str, list[Any]]:
 
 
 def cluster_context(backend: str, address: str | None):
-    """Return a context in which joblib runs on ``backend`` (dask/ray connect to ``address``)."""
+    """Return a context in which joblib runs on ``backend`` (dask/ray connect to ``address``).
+
+    Dask: a :class:`dask.distributed.Client` of ``address`` (None: a new local cluster),
+    closed on exit. Ray: ``ray.init(address=address)`` unless Ray is initialised already
+    (then the caller's instance is used, and left running), shut down on exit.
+    """
     import contextlib
 
     import joblib
@@ -531,7 +536,11 @@ def cluster_context(backend: str, address: str | None):
             from ray.util.joblib import register_ray
         except ImportError as exc:
             raise MissingDependencyError("the ray backend needs ray: pip install ray") from exc
-        ray.init(address=address)
+        stack = contextlib.ExitStack()
+        if not ray.is_initialized():  # else: the caller's ray.init(...) is used
+            ray.init(address=address)
+            stack.callback(ray.shutdown)
         register_ray()
-        return joblib.parallel_config(backend="ray")
+        stack.enter_context(joblib.parallel_config(backend="ray"))
+        return stack
     return joblib.parallel_config(backend=backend)
