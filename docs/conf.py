@@ -43,7 +43,10 @@ extensions = [
 ]
 
 # ---------------------------------------------------------------- sources copied in
-HAVE_TORCH = importlib.util.find_spec("torch") is not None
+try:
+    HAVE_TORCH = importlib.util.find_spec("torch") is not None
+except (ImportError, ValueError):  # a blocked or broken installation
+    HAVE_TORCH = False
 
 
 def _copy_sources() -> list[str]:
@@ -76,7 +79,13 @@ exclude_patterns = ["_build", "**.ipynb_checkpoints", "apigen.py", *_copy_source
 sys.path.insert(0, str(HERE))
 from apigen import ALIAS_NAMES, ALIASES, write_api  # noqa: E402
 
-write_api(HERE / "api")
+if HAVE_TORCH:
+    write_api(HERE / "api")
+else:  # lqmpc.torch is documented with torch mocked, as autodoc will import it
+    from sphinx.ext.autodoc.mock import mock
+
+    with mock(["torch"]):
+        write_api(HERE / "api")
 
 
 def _obj(fullname: str):
