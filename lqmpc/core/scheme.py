@@ -324,7 +324,10 @@ def check_point(solution: Any, s: Array, theta: ParamSet) -> None:
 
 
 class SchemeMixin:
-    """Shared parts of the schemes: :meth:`policy`, :meth:`grad_vector`, :meth:`clone`."""
+    """Shared parts of the schemes.
+
+    :meth:`policy`, :meth:`grad_vector` and :meth:`clone`, written once for every scheme.
+    """
 
     def policy(self, s: ArrayLike, theta: ParamSet) -> Array:
         """πθ(s) = u0⋆ (``eq:ENMPC:Policy``).

@@ -9,12 +9,15 @@ learns for a number of steps with
   atomic, data only, verified when read: :mod:`.checkpoint`) and an exact resume (the
   agent's state includes the plant and the random streams);
 * an exclusive lock on ``out`` for the run (:class:`~.lock.FolderLock`);
-* a progress bar (tqdm) or a progress callback;
+* a progress bar (tqdm) or a progress callback — a
+  :class:`~.progress.StepReporter` also gets the chunk's mean stage cost and TD error, which
+  is how the workers of a parallel run feed one :class:`~.progress.Progress` bar;
 * divergence handled: the run stops, the last good state goes to
   ``out/checkpoint-last-good.json`` and nothing recorded is lost.
 
 :func:`greedy_rollout` runs a θ greedily on a copy of a plant (held-out evaluations). The
-paper's examples are presets on these two: :mod:`.linear` and :mod:`.evaporator`.
+paper's examples are presets on these two: :mod:`lqmpc.experiments.linear` and
+:mod:`lqmpc.experiments.evaporator`.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from ..learning.base import stage_cost
 from .checkpoint import read_checkpoint, restore_history, save_checkpoint
 from .io import json_default
 from .lock import FolderLock
+from .progress import StepReporter
 from .store import DEFAULT_CHUNK, ChunkedHistory, HistoryReader
 
 __all__ = [
@@ -76,6 +80,45 @@ class AgentRun(NamedTuple):
 def _as_json(obj: Any) -> Any:
     """``obj`` as it reads back from JSON (tuples become lists), for comparisons."""
     return json.loads(json.dumps(obj, default=json_default))
+
+
+class _StatsTap:
+    """A recorder that forwards to ``inner`` and sums the stage costs and TD errors it sees."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self._sums = [0.0, 0, 0.0, 0]  # cost sum, count; finite TD sum, count
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+    def reserve(self, steps: int) -> None:
+        self.inner.reserve(steps)
+
+    def record(self, rec: Any, theta_after: Any) -> None:
+        self.inner.record(rec, theta_after)
+        sums = self._sums
+        sums[0] += rec.cost
+        sums[1] += 1
+        if np.isfinite(rec.td_error):
+            sums[2] += rec.td_error
+            sums[3] += 1
+
+    def extend(self, states, actions, costs, td_errors, flags, theta_after) -> None:
+        self.inner.extend(states, actions, costs, td_errors, flags, theta_after)
+        td = np.asarray(td_errors, dtype=float)
+        fin = np.isfinite(td)
+        sums = self._sums
+        sums[0] += float(np.sum(costs))
+        sums[1] += int(np.size(costs))
+        sums[2] += float(td[fin].sum())
+        sums[3] += int(fin.sum())
+
+    def pop_stats(self) -> dict[str, float]:
+        """Mean stage cost ``cost`` and mean TD error ``td`` since the last call (NaN: none)."""
+        c, nc, t, nt = self._sums
+        self._sums = [0.0, 0, 0.0, 0]
+        return {"cost": c / nc if nc else float("nan"), "td": t / nt if nt else float("nan")}
 
 
 def _positive(value: Any, name: str, *, zero: bool = False) -> int:
@@ -121,7 +164,10 @@ def run_agent(
         Continue from ``out/checkpoint.json`` when it exists (its configuration must be this
         run's except for ``"steps"``, and it must not hold more than ``steps`` steps).
     progress : bool or callable
-        A tqdm progress bar, or ``progress(done, total)`` after every chunk of steps.
+        A tqdm progress bar (its postfix: the chunk's mean stage cost ``L`` and TD error
+        ``τ``), or ``progress(done, total)`` after every chunk of steps. A
+        :class:`~.progress.StepReporter` is also called before the first step and gets
+        ``cost=`` and ``td=``, the chunk's means.
     chunk : int
         Steps between progress updates.
     desc : str
@@ -197,6 +243,10 @@ def _run(agent: Any, steps: int, out: Path | None, cfg: dict[str, Any],
 
         bar = tqdm(total=steps, initial=history.n, desc=desc or type(agent).__name__,
                    unit="step", smoothing=0.1, mininterval=0.5)
+    reporter = progress if isinstance(progress, StepReporter) else None
+    recorder = _StatsTap(history) if bar is not None or reporter is not None else history
+    if reporter is not None:
+        reporter(history.n, steps)
     diverged = None
     next_ckpt = (history.n // checkpoint_every + 1) * checkpoint_every if checkpoint_every else 0
     try:
@@ -206,13 +256,17 @@ def _run(agent: Any, steps: int, out: Path | None, cfg: dict[str, Any],
                 n = min(n, next_ckpt - history.n)
             t0 = time.perf_counter()
             try:
-                agent.run(n, history=history)
+                agent.run(n, history=recorder)
             except DivergenceError as exc:
                 diverged = str(exc)
             elapsed += time.perf_counter() - t0
             if bar is not None:
+                st = recorder.pop_stats()
+                bar.set_postfix_str(f"L={st['cost']:.4g} τ={st['td']:.4g}", refresh=False)
                 bar.n = history.n
                 bar.refresh()
+            elif reporter is not None:
+                reporter(history.n, steps, **recorder.pop_stats())
             elif callable(progress):
                 progress(history.n, steps)
             if diverged is not None:

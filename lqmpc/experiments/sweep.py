@@ -83,6 +83,7 @@ import numpy as np
 from ..exceptions import MissingDependencyError, ParameterError
 from .io import write_json
 from .lock import FolderLock
+from .progress import Progress, StepReporter, progress_scope
 
 __all__ = [
     "SWEEPABLE",
@@ -286,10 +287,11 @@ def _read_done(folder: Path, config_dict: dict[str, Any]) -> dict[str, Any] | No
 
 
 def _run_cell(config_dict: dict[str, Any], folder: str, checkpoint_every: int,
-              figures: bool) -> dict[str, Any]:
+              figures: bool, progress: StepReporter | None = None,
+              label: str = "") -> dict[str, Any]:
     """Run (or resume, or skip) one cell; return its outcome (metrics and status)."""
     from .config import LinearConfig
-    from .linear import run_learning
+    from .linear import run_learning, summary_line
     from .runner import CHECKPOINT
 
     config = LinearConfig.from_dict(config_dict)
@@ -297,12 +299,15 @@ def _run_cell(config_dict: dict[str, Any], folder: str, checkpoint_every: int,
     done = _read_done(folder_p, config.to_dict())
     if done is not None:
         metrics = json.loads((folder_p / "metrics.json").read_text())
+        if progress is not None:
+            progress(config.steps, config.steps)
+            progress.finish(f"{label or folder}: skipped (finished before)")
         return {"status": "skipped", "metrics": metrics, "diverged": done.get("diverged")}
     (folder_p / DONE).unlink(missing_ok=True)
     status = "resumed" if (folder_p / CHECKPOINT).exists() else "ran"
     try:
         res = run_learning(config, folder_p, checkpoint_every=checkpoint_every, resume=True,
-                           figures=figures)
+                           figures=figures, progress=False if progress is None else progress)
     except Exception as exc:  # noqa: BLE001 - a failing cell must not abort the sweep
         return {"status": "failed", "metrics": None, "diverged": None,
                 "error": f"{type(exc).__name__}: {exc}"}
@@ -310,6 +315,8 @@ def _run_cell(config_dict: dict[str, Any], folder: str, checkpoint_every: int,
         "config": config.to_dict(), "steps": res.metrics["steps"], "diverged": res.diverged,
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
     })
+    if progress is not None:
+        progress.finish(f"{summary_line(label or folder, res.metrics)} [{status}]")
     return {"status": status, "metrics": res.metrics, "diverged": res.diverged}
 
 
@@ -371,7 +378,7 @@ def run_sweep(
     backend: str | None = None,
     checkpoint_every: int = 1000,
     figures: bool = False,
-    progress: bool = False,
+    progress: bool | str | Progress = False,
 ) -> SweepResult:
     """Run every setting of ``grid`` for every seed, in parallel; write the summary.
 
@@ -396,8 +403,12 @@ def run_sweep(
         Steps between a cell's checkpoints (what a killed cell loses at most).
     figures : bool
         Write each cell's three figures.
-    progress : bool
-        Show a progress bar over the cells.
+    progress : bool, str or Progress
+        One bar over the steps of every cell, fed by the workers (whatever the joblib
+        backend, when they run on this machine), with one line per finished cell; a mode of
+        :func:`~lqmpc.experiments.progress.resolve_mode` (True: ``"auto"``, a bar on a
+        terminal and only the lines otherwise; ``"lines"``; False: nothing) or a
+        :class:`~lqmpc.experiments.progress.Progress` to report to.
 
     Returns
     -------
@@ -440,24 +451,25 @@ def _run_cells(cells: list[Cell], grid: Any, seeds: Sequence[int], out: Path,
                            "diverged": done.get("diverged")}
         else:
             todo.append(i)
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=len(cells), initial=len(cells) - len(todo), desc="cells", unit="cell")
-    if todo:
-        par = Parallel(n_jobs=jobs, backend=backend, return_as="generator")
-        gen = par(
-            delayed(_run_cell)(cells[i].config.to_dict(), str(cells[i].folder),
-                               checkpoint_every, figures)
-            for i in todo
-        )
-        for i, outcome in zip(todo, gen, strict=True):
-            outcomes[i] = outcome
-            if bar is not None:
-                bar.update(1)
-    if bar is not None:
-        bar.close()
+    prog, scope = progress_scope(progress, desc=f"sweep, {len(cells)} cells")
+    with scope:
+        labels = [str(c.folder.relative_to(out / "cells")) for c in cells]
+        reps = {}
+        for i, c in enumerate(cells):
+            done_steps = c.config.steps if i in outcomes else 0
+            reps[i] = prog.add(labels[i], c.config.steps, done=done_steps)
+        if todo:
+            try:
+                par = Parallel(n_jobs=jobs, backend=backend, return_as="generator")
+            except ValueError:  # Ray's and multiprocessing's backends return a list only
+                par = Parallel(n_jobs=jobs, backend=backend)
+            gen = par(
+                delayed(_run_cell)(cells[i].config.to_dict(), str(cells[i].folder),
+                                   checkpoint_every, figures, reps[i], labels[i])
+                for i in todo
+            )
+            for i, outcome in zip(todo, gen, strict=True):
+                outcomes[i] = outcome
     rows = [_row(c, outcomes[i], keys) for i, c in enumerate(cells)]
     csv_path = out / "summary.csv"
     buf = io.StringIO()
@@ -514,7 +526,12 @@ def parse_setting(text: str) -> tuple[str, list[Any]]:
 
 
 def cluster_context(backend: str, address: str | None):
-    """Return a context in which joblib runs on ``backend`` (dask/ray connect to ``address``)."""
+    """Return a context in which joblib runs on ``backend`` (dask/ray connect to ``address``).
+
+    Dask: a :class:`dask.distributed.Client` of ``address`` (None: a new local cluster),
+    closed on exit. Ray: ``ray.init(address=address)`` unless Ray is initialised already
+    (then the caller's instance is used, and left running), shut down on exit.
+    """
     import contextlib
 
     import joblib
@@ -537,7 +554,11 @@ def cluster_context(backend: str, address: str | None):
             from ray.util.joblib import register_ray
         except ImportError as exc:
             raise MissingDependencyError("the ray backend needs ray: pip install ray") from exc
-        ray.init(address=address)
+        stack = contextlib.ExitStack()
+        if not ray.is_initialized():  # else: the caller's ray.init(...) is used
+            ray.init(address=address)
+            stack.callback(ray.shutdown)
         register_ray()
-        return joblib.parallel_config(backend="ray")
+        stack.enter_context(joblib.parallel_config(backend="ray"))
+        return stack
     return joblib.parallel_config(backend=backend)

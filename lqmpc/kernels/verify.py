@@ -3,7 +3,7 @@ r"""The cost of a returned trajectory, recomputed from θ: the acceptance test's
 A QP backend reports ``½zᵀPz + qᵀz`` plus a constant; that number is only as good as the
 condensed or sparse QP data it was computed from (for an unstable model over a long horizon
 the condensing loses digits that no KKT residual of the condensed QP can see).
-:func:`trajectory_check` recomputes, from the scheme's definition
+:func:`trajectory_check_numpy` (and its numba twin) recomputes, from the scheme's definition
 (``eq:param_nmpc:valuefunction``, the module docstring of :mod:`lqmpc.mpc.linear`) and the
 returned primal only — states ``x``, inputs ``u`` and slacks ``σ`` of every scenario — the
 quantities the acceptance test of :mod:`lqmpc.mpc.verify` compares:

@@ -5,7 +5,7 @@ r"""How a scheme turns a solve into a verified solution: attempts, acceptance, f
 
 1. solves the scheme's own QP with its persistent, warm-started backend (once more from
    scratch if the warm solve is not accepted), makes the point exact
-   (:meth:`SolvePipeline._verified_point`) and runs the acceptance test of
+   (``SolvePipeline._verified_point``) and runs the acceptance test of
    :mod:`lqmpc.mpc.verify` on it;
 2. if that point is not accepted — or before it, when the condensed Hessian is
    ill-conditioned (condition number above :data:`COND_SWITCH`, typically an unstable

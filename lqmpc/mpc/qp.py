@@ -9,15 +9,18 @@ imposed, ``eq:param_nmpc``) for a linear model into the canonical QP
     \quad\text{s.t.}\quad lb \le z_{[:n_b]} \le ub,\quad l \le C z \le u,
 
 whose *structure* (dimensions, sparsity pattern) depends only on the scheme and whose
-*numbers* are filled from θ (:meth:`assemble`, once per θ) and from the state ``s``
+*numbers* are filled from θ (the builders' ``assemble``, e.g.
+:meth:`lqmpc.mpc.condensed.CondensedBuilder.assemble`, once per θ) and from the state ``s``
 (:meth:`vectors`, once per solve). Simple bounds act on the first ``n_bounded``
 variables (inputs and slacks), the general rows hold the state-bound rows (and, in the
 sparse form, the dynamics as equalities).
 
 Dual convention (shared by every backend, the one of OSQP and DAQP): the multipliers
 ``y = (y_b, y_g)`` satisfy ``P z + q + [I 0]ᵀ y_b + Cᵀ y_g = 0`` with ``y_i < 0`` when the
-lower bound of row ``i`` is active and ``y_i > 0`` when the upper bound is. :meth:`recover`
-maps them to the paper's multipliers (section "Sensitivities of the ENMPC scheme"):
+lower bound of row ``i`` is active and ``y_i > 0`` when the upper bound is.
+:meth:`lqmpc.mpc.condensed.CondensedBuilder.recover` (and
+:meth:`lqmpc.mpc.sparse.SparseBuilder.recover`) maps them to the paper's multipliers
+(section "Sensitivities of the ENMPC scheme"):
 ``χ_{k+1}`` for the dynamics (Lagrangian term ``χᵀ(f(x,u) − x₊)``), ``μ ≥ 0`` for the state
 bounds ``h ≤ 0``, ``ν ≥ 0`` for the input bounds and ``ζ`` for ``u0 = a``.
 
