@@ -60,6 +60,9 @@ __all__ = [
     "LinearPlantData",
     "PaperLinearSystem",
     "paper_noise",
+    "GaussianNoise",
+    "UniformState",
+    "QuadraticCost",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -610,3 +613,89 @@ class PaperLinearSystem(LinearSystemEnv):
             x0=self.X0 if x0 is None else x0,
             max_episode_steps=max_episode_steps,
         )
+
+
+# ---------------------------------------------------------------------- picklable pieces
+
+
+class GaussianNoise:
+    """Process noise ``e ~ N(mean, diag(std²))``, one ``standard_normal(nx)`` draw per step.
+
+    A class rather than a closure so that a plant using it pickles (checkpoints) and
+    deep-copies (held-out evaluations).
+
+    Parameters
+    ----------
+    std : array_like
+        Standard deviation per state (non-negative).
+    mean : array_like, optional
+        Mean per state (default zero), e.g. a constant disturbance.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> noise = GaussianNoise([0.1, 0.0])
+    >>> noise(np.random.default_rng(0)).shape
+    (2,)
+    """
+
+    def __init__(self, std: ArrayLike, mean: ArrayLike | None = None) -> None:
+        self.std = as_vector(std, "std").copy()
+        if np.any(self.std < 0):
+            raise ParameterError("std must be non-negative")
+        self.mean = (np.zeros_like(self.std) if mean is None
+                     else as_vector(mean, "mean", self.std.size).copy())
+
+    def __call__(self, rng: np.random.Generator) -> FloatArray:
+        """Draw one noise vector."""
+        return self.mean + self.std * rng.standard_normal(self.std.size)
+
+
+class UniformState:
+    """Initial-state sampler ``x0 ~ U[low, high]`` (picklable; for ``LinearSystemEnv(x0=...)``).
+
+    Parameters
+    ----------
+    low, high : array_like
+        Bounds of the box, ``low ≤ high``.
+    """
+
+    def __init__(self, low: ArrayLike, high: ArrayLike) -> None:
+        self.low = as_vector(low, "low").copy()
+        self.high = as_vector(high, "high", self.low.size).copy()
+        if np.any(self.low > self.high):
+            raise ParameterError("low must not exceed high")
+
+    def __call__(self, rng: np.random.Generator) -> FloatArray:
+        """Draw one initial state."""
+        return rng.uniform(self.low, self.high)
+
+
+class QuadraticCost:
+    r"""Stage cost ``l(x, u) = ½ zᵀ H z + hᵀ z + c`` with ``z = [x; u]`` (``H`` may be indefinite).
+
+    The form of the MPC's own stage cost ``lθ`` (:class:`lqmpc.Theta` fields ``H_l``,
+    ``h_l``, ``c_l``), so a plant and a scheme can share one cost exactly. A linear term and an
+    indefinite ``H`` model economic costs (a revenue ``price · production`` is a bilinear term).
+    Pass it as ``LinearSystemEnv(stage_cost=QuadraticCost(...))``.
+
+    Parameters
+    ----------
+    H : array_like, shape (nz, nz)
+        Symmetric Hessian.
+    h : array_like, shape (nz,), optional
+        Linear term (default zero).
+    c : float
+        Constant.
+    """
+
+    def __init__(self, H: ArrayLike, h: ArrayLike | None = None, c: float = 0.0) -> None:
+        self.H = as_matrix(H, "H", square=True, symmetric=True).copy()
+        nz = self.H.shape[0]
+        self.h = np.zeros(nz) if h is None else as_vector(h, "h", nz).copy()
+        self.c = as_scalar(c, "c")
+
+    def __call__(self, x: FloatArray, u: FloatArray) -> float:
+        """Return ``l(x, u)``."""
+        z = np.concatenate([x, u])
+        return float(0.5 * z @ self.H @ z + self.h @ z + self.c)

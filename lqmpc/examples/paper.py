@@ -12,10 +12,10 @@ import numpy as np
 import scipy.linalg as sla
 from numpy.typing import ArrayLike
 
-from .core.validation import as_vector, check_choice
-from .exceptions import ParameterError
-from .mpc import THETA_FIELDS, LinearMPC, Theta
-from .tree import TREE_FIELDS, TreeMPC, TreeTheta
+from ..core.validation import as_vector, check_choice
+from ..exceptions import ParameterError
+from ..mpc import THETA_FIELDS, LinearMPC, Theta
+from ..tree import TREE_FIELDS, TreeMPC, TreeTheta
 
 __all__ = [
     "paper_linear_mpc",
