@@ -9,15 +9,21 @@ action is ``info["action"]`` when reported (a plant that clips), else the planne
 
 Safeguards: a failed solve or a non-differentiable solution (unless ``allow_subgradient``)
 skips the update and is counted; a failed behaviour solve applies the previous plan's next
-input; non-finite TD data skip the update; a θ that is non-finite, exceeds ``max_abs_theta``
-or that the scheme rejects raises :class:`~lqmpc.exceptions.DivergenceError` with the agent
-left at its last good state. Projections, clipping and schedules are rules (:mod:`.rules`).
+input; non-finite TD data skip the update. Every update then passes the agent's
+:class:`~lqmpc.learning.safeguards.Safeguards` (trust region, bounds, the learned model's
+stabilizability and conditioning; a refused step is backtracked or skipped and recorded in
+:attr:`Agent.safeguard_events`); a θ that is non-finite or exceeds ``max_abs_theta`` raises
+:class:`~lqmpc.exceptions.DivergenceError` with the agent left at its last good state, and a θ
+the scheme rejects is reverted to the θ before the update (or raises, with the diagnosed
+cause, when there is nothing to revert to). Projections, clipping and schedules are also
+available as rules (:mod:`.rules`).
 """
 
 from __future__ import annotations
 
 import math
 import pickle
+from collections import deque
 from typing import Any
 
 import gymnasium as gym
@@ -36,12 +42,18 @@ from .exploration import Exploration, ExplorationState
 from .history import (
     FLAG_EXPLORED,
     FLAG_FALLBACK,
+    FLAG_SAFEGUARD,
     FLAG_SKIPPED,
     FLAG_SUBGRADIENT,
     Counters,
     History,
     StepRecord,
 )
+from .rules import apply_updates
+from .safeguards import SafeguardError, SafeguardEvent, Safeguards, diagnose
+
+#: Safeguard events an agent keeps (the oldest are dropped; the counters count them all).
+MAX_EVENTS = 200
 
 __all__ = ["Agent", "stage_cost"]
 
@@ -91,6 +103,10 @@ class Agent:
         Update from solutions with weakly active constraints.
     max_abs_theta : float
         Divergence threshold on ``|θ|``.
+    safeguards : Safeguards, optional
+        What each update is checked against (default ``Safeguards()``: the learned model's
+        stabilizability and conditioning, no trust region, no bounds; see
+        :mod:`lqmpc.learning.safeguards`).
     """
 
     def __init__(
@@ -103,6 +119,7 @@ class Agent:
         exploration: Exploration,
         allow_subgradient: bool,
         max_abs_theta: float,
+        safeguards: Safeguards | None = None,
     ) -> None:
         if not isinstance(mpc, Scheme):
             raise ParameterError(
@@ -132,6 +149,23 @@ class Agent:
             raise ParameterError(f"max_abs_theta must be > 0; got {max_abs_theta!r}")
         self._theta = theta
         self._vec = theta.flatten()
+        self._theta0 = theta
+        if safeguards is None:
+            safeguards = Safeguards()
+        if not isinstance(safeguards, Safeguards):
+            raise ParameterError(
+                f"safeguards must be an lqmpc.learning.Safeguards; got "
+                f"{type(safeguards).__name__}")
+        self.safeguards = safeguards
+        self._guard = safeguards.bind(theta, mpc)
+        start = self._guard.check(theta)
+        if not start.ok:
+            raise ParameterError(
+                f"the initial θ fails its own safeguard: {start.message}; loosen "
+                f"Safeguards({start.check}=...) or use prestabilize=True / form='sparse'")
+        #: the last safeguard events (:class:`~lqmpc.learning.safeguards.SafeguardEvent`)
+        self.safeguard_events: deque[SafeguardEvent] = deque(maxlen=MAX_EVENTS)
+        self._prev: tuple[Array, ParamSet] | None = None
         self.counters = Counters()
         self._explore_state: ExplorationState | None = None
         self._action: Array | None = None
@@ -226,22 +260,112 @@ class Agent:
         if not np.isfinite(vec).all():
             bad = np.flatnonzero(~np.isfinite(vec))
             labels = self._theta.labels()
-            raise DivergenceError(
+            raise SafeguardError(
                 f"step {self.counters.steps}: the update made θ non-finite (entry "
-                f"{labels[bad[0]]}); it was rejected and the agent keeps its last good θ"
-            )
+                f"{labels[bad[0]]}); it was rejected and the agent keeps its last good θ",
+                step=self.counters.steps, check="finite", label=labels[bad[0]],
+                value=float(vec[bad[0]]), limit=float("inf"))
         big = float(np.abs(vec).max(initial=0.0))
         if big > self.max_abs_theta:
             i = int(np.argmax(np.abs(vec)))
-            raise DivergenceError(
+            label = self._theta.labels()[i]
+            raise SafeguardError(
                 f"step {self.counters.steps}: |θ| reached {big:.3g} > max_abs_theta="
-                f"{self.max_abs_theta:.3g} (entry {self._theta.labels()[i]}); the run diverged "
-                "(try a smaller learning rate, step clipping or parameter bounds)"
-            )
+                f"{self.max_abs_theta:.3g} (entry {label}); the run diverged "
+                "(try a smaller learning rate, a trust region or parameter bounds)",
+                step=self.counters.steps, check="max_abs_theta", label=label, value=big,
+                limit=self.max_abs_theta)
         try:
             return self._theta.unflatten(vec)
         except ParameterError as exc:  # pragma: no cover - finiteness checked above
             raise DivergenceError(f"step {self.counters.steps}: invalid θ: {exc}") from exc
+
+    def _event(self, check: str, label: str, value: float, limit: float, action: str,
+               message: str) -> None:
+        self.safeguard_events.append(SafeguardEvent(
+            self._counts["steps"], check, label, float(value), float(limit), action, message))
+
+    def _accept_step(self, step: Array) -> tuple[Array, ParamSet, int] | None:
+        """Pass an update through the safeguards: ``(θ vector, θ, flags)`` or None (skipped).
+
+        The trust region and the bounds change the step (counted in ``clipped_updates``);
+        finiteness and ``max_abs_theta`` raise; a model check that fails backtracks the step
+        (``on_reject="shrink"``) or skips it (counted in ``rejected_updates``), or raises
+        :class:`~lqmpc.learning.safeguards.SafeguardError` (``"raise"``). The agent is
+        unchanged until it adopts the result.
+        """
+        guard = self._guard
+        old = self._vec
+        flags = 0
+        if guard.shapes_step:
+            step, acted = guard.shape(old, step)
+            for check, i, value, limit in acted:
+                self._event(check, guard.labels[i], value, limit, "clipped",
+                            f"{check} changed the step of {guard.labels[i]} ({value:.4g} "
+                            f"→ limit {limit:.4g})")
+            if acted:
+                self._count(clipped_updates=1)
+                flags |= FLAG_SAFEGUARD
+        vec = apply_updates(old, step)
+        theta = self._check_new_theta(vec)
+        res = guard.check(theta)
+        if res.ok:
+            return vec, theta, flags
+        spec = guard.spec
+        where = f"step {self._counts['steps']}: {res.message}"
+        label = "(A, B)" if res.check == "stabilizable" else "A"
+        if spec.on_reject == "raise":
+            self._event(res.check, label, res.value, res.limit, "raised", res.message)
+            raise SafeguardError(
+                f"{where}; the update was refused and the agent keeps its last good θ "
+                f"({diagnose(theta, self._theta0, self.mpc)})",
+                step=self._counts["steps"], check=res.check, label=label, value=res.value,
+                limit=res.limit)
+        self._count(rejected_updates=1)
+        if spec.on_reject == "shrink":
+            t = 1.0
+            for _ in range(spec.backtracks):
+                t *= 0.5
+                vec = apply_updates(old, t * step)
+                theta = self._check_new_theta(vec)
+                if guard.check(theta).ok:
+                    self._event(res.check, label, res.value, res.limit, f"shrunk x{t:g}",
+                                f"{res.message}; the step was shrunk to {t:g} of its size")
+                    return vec, theta, flags | FLAG_SAFEGUARD
+        self._event(res.check, label, res.value, res.limit, "skipped",
+                    f"{res.message}; the update was skipped")
+        return None
+
+    def _adopt(self, vec: Array, theta: ParamSet) -> None:
+        """Make ``theta`` the learned θ, keeping the previous one to revert to."""
+        self._prev = (self._vec, self._theta)
+        self._vec, self._theta = vec, theta
+
+    def _scheme_rejected(self, role: str, s: Array, a: Array | None, theta: ParamSet,
+                         exc: ParameterError) -> Any:
+        """Handle a θ the scheme refused: revert to the θ before the last update, solve again."""
+        why = diagnose(theta, self._theta0, self.mpc)
+        step = self._counts["steps"]
+        prev = self._revert_target(role, theta)
+        if prev is None or self._guard.spec.on_reject == "raise":
+            raise SafeguardError(
+                f"step {step}: the MPC rejected θ ({exc}); the run diverged. Diagnosis: {why}",
+                step=step, check="scheme", label="", value=float("nan"),
+                limit=float("nan")) from exc
+        self._count(rejected_updates=1)
+        self._event("scheme", "", float("nan"), float("nan"), "reverted",
+                    f"the MPC rejected θ ({exc}); reverted to the θ before the update. "
+                    f"Diagnosis: {why}")
+        return self._solve(role, s, a, prev)
+
+    def _revert_target(self, role: str, theta: ParamSet) -> ParamSet | None:
+        """Undo the update that produced ``theta`` (the learned θ); return the θ to solve."""
+        del role
+        if self._prev is None or theta is not self._theta:
+            return None
+        self._vec, self._theta = self._prev
+        self._prev = None
+        return self._theta
 
     def _solve(self, role: str, s: Array, a: Array | None, theta: ParamSet) -> Any:
         """Solve Vθ(s) (``a`` None) or Qθ(s, a) on the ``role`` scheme, recording the call.
@@ -258,9 +382,7 @@ class Agent:
                 return mpc.value(s, theta)
             return mpc.action_value(s, a, theta)
         except ParameterError as exc:
-            raise DivergenceError(
-                f"step {self.counters.steps}: the MPC rejected θ ({exc}); the run diverged"
-            ) from exc
+            return self._scheme_rejected(role, s, a, theta, exc)
 
     def _replay_solves(self) -> None:
         for (role, _), (s, a, theta) in list(self._last_solves.items()):
@@ -309,6 +431,8 @@ class Agent:
         self._plan = None
         self._action_flags = 0
         self._last_solves = {}
+        self._prev = None
+        self.safeguard_events.clear()
         return s
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> Array:

@@ -267,6 +267,30 @@ def fused_stats() -> dict[str, float]:
             "kernel_s": 0.0}
 
 
+def _block(agent: QLearning, st: _Static, k: int, nx: int, nu: int, nl: int) -> dict[str, Any]:
+    """Run the compiled loop for at most ``k`` steps from the agent's state (not changed).
+
+    Draws the block's noise from the plant's generator (the caller restores it).
+    """
+    noise = agent.env.draw_noise(k)
+    s = np.array(agent._s, dtype=float)
+    act = np.array(agent._action, dtype=float)
+    vec = agent._vec.copy()
+    plan = _plan_array(agent)
+    count, shift, Hbar = _rule_arrays(agent, nl)
+    w = agent._fused_warm.copy()
+    counts = np.zeros(8, np.int64)
+    rows = (np.empty((k, nx)), np.empty((k, nu)), np.empty(k), np.empty(k),
+            np.empty(k, np.uint8), np.empty((k, nl)))
+    t0 = time.perf_counter()
+    n, _code = _fk.fused_q_learning(
+        k, st["iconf"], st["fconf"], s, act, vec, plan, count, shift, Hbar, w.fx_v,
+        w.pos_v, w.fx_q, w.pos_q, counts, *st["env"], noise, *st["mpc"],
+        *st["theta"], *rows)
+    return {"n": int(n), "t": time.perf_counter() - t0, "theta": rows[5],
+            "state": (s, act, vec, plan, count, shift, Hbar, w, counts), "rows": rows}
+
+
 def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> None:
     """Take ``steps`` steps of ``agent`` with the compiled loop, recording into ``history``.
 
@@ -285,6 +309,7 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
     env = agent.env
     nx, nu = agent.mpc.nx, agent.mpc.nu
     nl = agent.theta.n_learnable
+    guard = agent._guard
     done = 0
     while done < steps:
         k = min(steps - done, _BLOCK)
@@ -293,33 +318,27 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
         n = 0
         if k > 0:
             rng_state = env.np_random.bit_generator.state
-            noise = env.draw_noise(k)
-            s = np.array(agent._s, dtype=float)
-            act = np.array(agent._action, dtype=float)
-            vec = agent._vec.copy()
-            plan = _plan_array(agent)
-            count, shift, Hbar = _rule_arrays(agent, nl)
-            w = agent._fused_warm.copy()
-            counts = np.zeros(8, np.int64)
-            out_s = np.empty((k, nx))
-            out_a = np.empty((k, nu))
-            out_L = np.empty(k)
-            out_td = np.empty(k)
-            out_flags = np.empty(k, np.uint8)
-            out_theta = np.empty((k, nl))
-            t0 = time.perf_counter()
-            n, _code = _fk.fused_q_learning(
-                k, st["iconf"], st["fconf"], s, act, vec, plan, count, shift, Hbar, w.fx_v,
-                w.pos_v, w.fx_q, w.pos_q, counts, *st["env"], noise, *st["mpc"],
-                *st["theta"], out_s, out_a, out_L, out_td, out_flags, out_theta)
-            t_kernel = time.perf_counter() - t0
-            n = int(n)
+            out = _block(agent, st, k, nx, nu, nl)
+            n, t_kernel = out["n"], out["t"]
+            if n and guard.active:
+                # a step a safeguard would change or refuse is the Python path's: take the
+                # block again up to that step (the loop is deterministic given its inputs)
+                i = guard.first_refused(agent._vec, out["theta"][:n])
+                if i is not None:
+                    env.np_random.bit_generator.state = rng_state
+                    out = _block(agent, st, i, nx, nu, nl) if i else {"n": 0, "t": 0.0}
+                    n, t_kernel = out["n"], t_kernel + out["t"]
+                    k = i + 1  # n < k: the Python path takes step i
             if n < k:  # the noise of the untaken steps goes back to the generator
                 env.np_random.bit_generator.state = rng_state
                 env.draw_noise(n)
             if n:
+                s, act, vec, plan, count, shift, Hbar, w, counts = out["state"]
+                out_s, out_a, out_L, out_td, out_flags, out_theta = out["rows"]
                 agent._s = s
                 agent._action = act
+                before = out_theta[n - 2] if n >= 2 else agent._vec
+                agent._prev = (before, agent._theta.unflatten(before))  # to revert to
                 agent._vec = vec
                 agent._theta = agent._theta.unflatten(vec)
                 agent._plan = plan.reshape(agent.mpc.horizon, nu)

@@ -34,7 +34,8 @@ from ..exceptions import DifferentiationError, DivergenceError, ParameterError
 from . import rules as _rules
 from .base import Agent
 from .exploration import Exploration, gaussian
-from .history import FLAG_FAILED_SOLVE, FLAG_SKIPPED, FLAG_UPDATED, StepRecord
+from .history import FLAG_FAILED_SOLVE, FLAG_SAFEGUARD, FLAG_SKIPPED, FLAG_UPDATED, StepRecord
+from .safeguards import Safeguards
 from .update import UpdateStrategy, as_strategy
 
 __all__ = [
@@ -310,11 +311,13 @@ class DPGActorCritic(Agent):
         actor_delay: int = 0,
         allow_subgradient: bool = True,
         max_abs_theta: float = 1e6,
+        safeguards: Safeguards | None = None,
     ) -> None:
         super().__init__(
             env, mpc, theta, gamma=gamma,
             exploration=gaussian(0.1) if exploration is None else exploration,
             allow_subgradient=allow_subgradient, max_abs_theta=max_abs_theta,
+            safeguards=safeguards,
         )
         if critic is None:
             critic = CompatibleCritic(critic_learning_rate, baseline_learning_rate, features)
@@ -400,13 +403,16 @@ class DPGActorCritic(Agent):
             grad = self.critic.actor_gradient(self._J)
             if grad is not None and np.all(np.isfinite(grad)):
                 step, rule_state = self.rule.update(grad, self._rule_state, self._vec)
-                new_vec = _rules.apply_updates(self._vec, step)
-                new_theta = self._check_new_theta(new_vec)
-                self._vec, self._theta, self._rule_state = new_vec, new_theta, rule_state
-                flags |= FLAG_UPDATED
-                counts["updates"] += 1
-                if self.critic.batch:
-                    counts["replacements"] += 1
+                self._rule_state = rule_state
+                accepted = self._accept_step(step)
+                if accepted is None:
+                    flags |= FLAG_SAFEGUARD
+                else:
+                    self._adopt(accepted[0], accepted[1])
+                    flags |= FLAG_UPDATED | accepted[2]
+                    counts["updates"] += 1
+                    if self.critic.batch:
+                        counts["replacements"] += 1
         if not flags & FLAG_UPDATED:
             flags |= FLAG_SKIPPED
             counts["skipped_updates"] += 1

@@ -22,6 +22,7 @@ __all__ = [
     "FLAG_FALLBACK",
     "FLAG_EXPLORED",
     "FLAG_REPLACED",
+    "FLAG_SAFEGUARD",
 ]
 
 Array = NDArray[np.float64]
@@ -34,6 +35,8 @@ FLAG_SKIPPED = 8
 FLAG_FALLBACK = 16
 FLAG_EXPLORED = 32
 FLAG_REPLACED = 64
+#: A safeguard changed, shrank or refused this step's update (see ``agent.safeguard_events``).
+FLAG_SAFEGUARD = 128
 
 
 class Counters(NamedTuple):
@@ -60,6 +63,10 @@ class Counters(NamedTuple):
         Steps whose applied action was perturbed by the exploration.
     sensitivity_failures : int
         Policy sensitivities ``∇θπθ`` that could not be computed (DPG).
+    clipped_updates : int
+        Updates whose step the trust region or the bounds changed.
+    rejected_updates : int
+        Updates a model check or the scheme refused (then shrunk, skipped or reverted).
     """
 
     steps: int = 0
@@ -71,6 +78,8 @@ class Counters(NamedTuple):
     replacements: int = 0
     explored: int = 0
     sensitivity_failures: int = 0
+    clipped_updates: int = 0
+    rejected_updates: int = 0
 
 
 class StepRecord(NamedTuple):

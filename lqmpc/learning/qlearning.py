@@ -34,11 +34,13 @@ from .exploration import Exploration, no_exploration
 from .history import (
     FLAG_FAILED_SOLVE,
     FLAG_REPLACED,
+    FLAG_SAFEGUARD,
     FLAG_SKIPPED,
     FLAG_SUBGRADIENT,
     FLAG_UPDATED,
     StepRecord,
 )
+from .safeguards import Safeguards
 from .update import UpdateStrategy, as_strategy
 
 __all__ = ["QLearning", "lstd_q_learning", "fd_q_hessian"]
@@ -150,11 +152,13 @@ class QLearning(Agent):
         allow_subgradient: bool = True,
         max_abs_theta: float = 1e6,
         backend: str = "python",
+        safeguards: Safeguards | None = None,
     ) -> None:
         super().__init__(
             env, mpc, theta, gamma=gamma,
             exploration=no_exploration() if exploration is None else exploration,
             allow_subgradient=allow_subgradient, max_abs_theta=max_abs_theta,
+            safeguards=safeguards,
         )
         if backend not in compiled.BACKENDS:
             raise ParameterError(
@@ -218,9 +222,23 @@ class QLearning(Agent):
 
     def replace_policy(self) -> None:
         """θ ← θ̃ now (batch mode; ``eq:Qlearning:OffPolicy``)."""
+        self._bprev = (self._bvec, self._btheta)
         self._bvec = self._vec.copy()
         self._btheta = self._theta
         self._count(replacements=1)
+
+    def _revert_target(self, role: str, theta: ParamSet) -> ParamSet | None:
+        """Undo the update (or, for the behaviour θ, the replacement) that produced ``theta``."""
+        if role == "behaviour" and not self.on_policy:
+            prev = getattr(self, "_bprev", None)
+            if prev is None or theta is not self._btheta:
+                return None
+            self._bvec, self._btheta = prev
+            self._bprev = None
+            if theta is self._theta:  # θ̃ is the rejected θ too: undo its last update
+                super()._revert_target("mpc", theta)
+            return self._btheta
+        return super()._revert_target(role, theta)
 
     def step(self) -> StepRecord:
         """One plant step, the Q and V solves and one TD update (see the class docstring).
@@ -234,9 +252,8 @@ class QLearning(Agent):
         flags = self._applied_flags()
         s_next, a, L, terminated, truncated = self._env_step(self._action)
         self._s = s_next
-        theta = self._theta
-        q = self._solve("mpc", s, a, theta)
-        v = self._solve("mpc", s_next, None, theta)
+        q = self._solve("mpc", s, a, self._theta)
+        v = self._solve("mpc", s_next, None, self._theta)
         q_ok = is_usable(q)
         v_ok = is_usable(v)
         counts = self._counts
@@ -255,13 +272,16 @@ class QLearning(Agent):
                 step, rule_state = self.rule.update(
                     _rules.td_gradient(tau, g), self._rule_state, self._vec, hess
                 )
-                new_vec = _rules.apply_updates(self._vec, step)
-                new_theta = self._check_new_theta(new_vec)
-                self._vec, self._theta, self._rule_state = new_vec, new_theta, rule_state
-                flags |= FLAG_UPDATED
-                counts["updates"] += 1
-                if gflags & FLAG_SUBGRADIENT:
-                    counts["subgradients"] += 1
+                self._rule_state = rule_state
+                accepted = self._accept_step(step)
+                if accepted is None:
+                    flags |= FLAG_SAFEGUARD
+                else:
+                    self._adopt(accepted[0], accepted[1])
+                    flags |= FLAG_UPDATED | accepted[2]
+                    counts["updates"] += 1
+                    if gflags & FLAG_SUBGRADIENT:
+                        counts["subgradients"] += 1
             else:
                 flags |= FLAG_SKIPPED
         if not flags & FLAG_UPDATED:
