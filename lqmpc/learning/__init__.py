@@ -4,9 +4,17 @@ One stack for every :class:`~lqmpc.core.scheme.Scheme` (linear, tree, nonlinear)
 Gymnasium environment:
 
 * :mod:`.rules` — optax-style ``init``/``update`` learning rules on the flat θ (``sgd``,
-  ``newton``, RMS-normalised and normalised steps, schedules, clipping, projections, NaN
-  guard, ``chain``);
-* :mod:`.exploration` — none, ε-greedy with saturated Gaussian, Gaussian;
+  ``newton``, ``adam``, ``rmsprop``, RMS-normalised and normalised steps, schedules, trust
+  region, bounds, clipping, projections, NaN guard, ``chain``); :mod:`.schedules` — learning
+  rate schedules as objects; :mod:`.defaults` — the rule of an agent given none;
+* :mod:`.safeguards` — :class:`Safeguards`, the checks on every update (trust region, bounds,
+  the learned model's stabilizability and conditioning), with backtracking and explanations;
+* :mod:`.exploration` — none, ε-greedy with saturated Gaussian, Gaussian, Ornstein–Uhlenbeck,
+  step-wise;
+* :mod:`.replay` — :class:`ReplayBuffer`, uniform or prioritized by ``|τ|``;
+* :mod:`.evaluate` — :class:`Monitor` and :class:`Evaluate` (held-out evaluations on a
+  schedule, early stopping, rollback to the best θ), :func:`evaluate_policy`;
+* :mod:`.bo` — :func:`bayesian_optimisation`, the gradient-free baseline (Optuna, optional);
 * :mod:`.update` — :class:`UpdateStrategy`, the cadence of the policy updates;
 * :mod:`.history` — :class:`StepRecord`, :class:`Counters`, :class:`History`;
 * :mod:`.base` — :class:`Agent`, what every agent shares;
@@ -19,8 +27,10 @@ Gymnasium environment:
 
 from __future__ import annotations
 
-from . import exploration, rules
+from . import exploration, rules, schedules
 from .base import Agent, stage_cost
+from .bo import BOResult, bayesian_optimisation
+from .defaults import default_rule
 from .dpg import (
     CompatibleCritic,
     DPGActorCritic,
@@ -29,12 +39,21 @@ from .dpg import (
     fit_lstd_critic,
     quadratic_features,
 )
-from .exploration import Exploration, epsilon_greedy, gaussian, no_exploration
+from .evaluate import EvalRecord, EvalResult, Evaluate, Monitor, evaluate_policy
+from .exploration import (
+    Exploration,
+    epsilon_greedy,
+    gaussian,
+    no_exploration,
+    ornstein_uhlenbeck,
+    stepwise,
+)
 from .history import (
     FLAG_EXPLORED,
     FLAG_FAILED_SOLVE,
     FLAG_FALLBACK,
     FLAG_REPLACED,
+    FLAG_SAFEGUARD,
     FLAG_SKIPPED,
     FLAG_SUBGRADIENT,
     FLAG_UPDATED,
@@ -43,12 +62,30 @@ from .history import (
     StepRecord,
 )
 from .qlearning import QLearning, fd_q_hessian, lstd_q_learning
+from .replay import ReplayBuffer
 from .rules import GradientTransformation
+from .safeguards import SafeguardError, SafeguardEvent, Safeguards
 from .update import UpdateStrategy
 
 __all__ = [
     "rules",
+    "schedules",
     "exploration",
+    "default_rule",
+    "Safeguards",
+    "SafeguardEvent",
+    "SafeguardError",
+    "ReplayBuffer",
+    "Monitor",
+    "Evaluate",
+    "EvalRecord",
+    "EvalResult",
+    "evaluate_policy",
+    "BOResult",
+    "bayesian_optimisation",
+    "ornstein_uhlenbeck",
+    "stepwise",
+    "FLAG_SAFEGUARD",
     "GradientTransformation",
     "Exploration",
     "no_exploration",

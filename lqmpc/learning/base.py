@@ -194,6 +194,19 @@ class Agent:
         """The learned θ, flattened (a copy)."""
         return self._vec.copy()
 
+    def set_theta(self, theta: ParamSet | Array) -> None:
+        """Make ``theta`` (a θ of this layout or its flat vector) the learned θ, e.g. a rollback.
+
+        Batch agents take it as their behaviour θ too. The rule's state is kept.
+        """
+        vec = theta.flatten() if isinstance(theta, ParamSet) else np.asarray(theta, float)
+        if vec.shape != self._vec.shape:
+            raise DimensionError(f"theta has {vec.size} entries; this agent learns "
+                                 f"{self._vec.size}")
+        self._theta = self._check_new_theta(vec.copy())
+        self._vec = vec.copy()
+        self._prev = None
+
     @property
     def state(self) -> Array | None:
         """The plant's current observation (None before :meth:`reset`)."""

@@ -33,6 +33,7 @@ from ..core.scheme import Scheme, is_usable
 from ..exceptions import DifferentiationError, DivergenceError, ParameterError
 from . import rules as _rules
 from .base import Agent
+from .defaults import default_rule
 from .exploration import Exploration, gaussian
 from .history import FLAG_FAILED_SOLVE, FLAG_SAFEGUARD, FLAG_SKIPPED, FLAG_UPDATED, StepRecord
 from .safeguards import Safeguards
@@ -278,8 +279,9 @@ class DPGActorCritic(Agent):
     ----------
     env, mpc, theta
         As for :class:`~lqmpc.learning.QLearning` (any :class:`~lqmpc.core.scheme.Scheme`).
-    rule : GradientTransformation
-        Actor rule, fed the critic's ``g``.
+    rule : GradientTransformation, optional
+        Actor rule, fed the critic's ``g`` (default
+        :func:`~lqmpc.learning.defaults.default_rule`).
     critic : CompatibleCritic or LSTDCritic, optional
         Default: ``CompatibleCritic(critic_learning_rate, baseline_learning_rate, features)``.
     critic_learning_rate, baseline_learning_rate, features
@@ -292,6 +294,8 @@ class DPGActorCritic(Agent):
         Default :func:`~.exploration.gaussian` with σ = 0.1 (the critic needs ``a ≠ πθ(s)``).
     actor_delay : int
         Steps before the first actor update (with the default strategy).
+    allow_subgradient, max_abs_theta, safeguards
+        As for :class:`~lqmpc.learning.QLearning`.
     """
 
     def __init__(
@@ -299,7 +303,7 @@ class DPGActorCritic(Agent):
         env: gym.Env,
         mpc: Scheme,
         theta: ParamSet,
-        rule: _rules.GradientTransformation,
+        rule: _rules.GradientTransformation | None = None,
         *,
         critic: CompatibleCritic | LSTDCritic | None = None,
         critic_learning_rate: float = 1e-2,
@@ -332,6 +336,8 @@ class DPGActorCritic(Agent):
                     "an LSTDCritic learns from batches: give update_strategy=N (the batch "
                     "length), e.g. UpdateStrategy(2000)")
             update_strategy = UpdateStrategy(1, skip_first=int(actor_delay))
+        if rule is None:
+            rule = default_rule(theta)
         if not isinstance(rule, _rules.GradientTransformation):
             raise ParameterError(
                 f"rule must be an lqmpc.learning.rules.GradientTransformation; got "

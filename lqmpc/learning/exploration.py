@@ -1,5 +1,10 @@
 r"""Exploration strategies: ``init(seed) -> state`` and ``sample(u0, state, lb, ub) -> (a, state)``.
 
+Strategies: none (greedy), ε-greedy with a saturated Gaussian (the paper's evaporator),
+Gaussian at every step, Ornstein–Uhlenbeck (temporally correlated noise) and step-wise
+(a perturbation held for several steps, which excites the slow modes a white perturbation
+averages out).
+
 The state is a NamedTuple holding a :class:`numpy.random.Generator` (advanced in place, as
 Gymnasium does with ``np_random``) and a counter of exploratory moves; it pickles exactly, so a
 checkpointed run resumes with the same random stream.
@@ -29,7 +34,16 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..exceptions import ParameterError
 
-__all__ = ["Exploration", "ExplorationState", "no_exploration", "epsilon_greedy", "gaussian"]
+__all__ = [
+    "Exploration",
+    "ExplorationState",
+    "NoiseState",
+    "no_exploration",
+    "epsilon_greedy",
+    "gaussian",
+    "ornstein_uhlenbeck",
+    "stepwise",
+]
 
 Array = NDArray[np.float64]
 
@@ -107,3 +121,85 @@ def gaussian(scale: ArrayLike = 0.1) -> Exploration:
         return a, ExplorationState(state.rng, state.moves + 1)
 
     return Exploration(_init, sample, "gaussian")
+
+
+class NoiseState(NamedTuple):
+    """State of the correlated strategies: stream, moves, the current perturbation, its age."""
+
+    rng: np.random.Generator
+    moves: int
+    noise: Array | None
+    age: int
+
+
+def _init_noise(seed: int | np.random.SeedSequence | None) -> NoiseState:
+    return NoiseState(np.random.default_rng(seed), 0, None, 0)
+
+
+def ornstein_uhlenbeck(scale: ArrayLike = 0.1, *, theta: float = 0.15) -> Exploration:
+    r"""Ornstein–Uhlenbeck perturbation: ``e₊ = (1 − θ) e + σ ξ``, ``a = sat(u0⋆ + e)``.
+
+    ``ξ ~ N(0, I)``; the stationary standard deviation is ``σ/√(1 − (1 − θ)²)`` (≈ 1.9 σ for
+    the default θ = 0.15) and the correlation time ``1/θ`` steps. ``e₀ = 0``.
+
+    Parameters
+    ----------
+    scale : float or array_like
+        ``σ`` per input.
+    theta : float
+        Mean reversion in ``(0, 1]`` (1: white Gaussian noise).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> ex = ornstein_uhlenbeck(0.1)
+    >>> state = ex.init(0)
+    >>> a, state = ex.sample(np.array([0.0]), state, np.array([-1.0]), np.array([1.0]))
+    >>> state.moves, state.noise.shape
+    (1, (1,))
+    """
+    sc = _scale(scale)
+    if not 0.0 < theta <= 1.0:
+        raise ParameterError(f"theta must lie in (0, 1]; got {theta!r}")
+
+    def sample(u0, state, lb, ub):
+        e = np.zeros(u0.shape) if state.noise is None else state.noise
+        e = (1.0 - theta) * e + sc * state.rng.standard_normal(u0.shape)
+        return np.clip(u0 + e, lb, ub), NoiseState(state.rng, state.moves + 1, e, 0)
+
+    return Exploration(_init_noise, sample, "ornstein-uhlenbeck")
+
+
+def stepwise(scale: ArrayLike = 0.1, *, hold: int = 10, probability: float = 1.0
+             ) -> Exploration:
+    """Step-wise perturbation ``a = sat(u0⋆ + e)`` with ``e`` redrawn every ``hold`` steps.
+
+    Each draw is ``e ~ N(0, σ²I)`` with probability ``probability``, else ``e = 0``.
+
+    Parameters
+    ----------
+    scale : float or array_like
+        ``σ`` per input.
+    hold : int
+        Steps a perturbation is held.
+    probability : float
+        Chance that a draw perturbs at all.
+    """
+    sc = _scale(scale)
+    if isinstance(hold, bool) or int(hold) != hold or hold < 1:
+        raise ParameterError(f"hold must be an integer ≥ 1; got {hold!r}")
+    if not 0.0 <= probability <= 1.0:
+        raise ParameterError(f"probability must lie in [0, 1]; got {probability!r}")
+
+    def sample(u0, state, lb, ub):
+        e, age = state.noise, state.age
+        if e is None or age >= hold:
+            rng = state.rng
+            e = (sc * rng.standard_normal(u0.shape) if rng.random() < probability
+                 else np.zeros(u0.shape))
+            age = 0
+        moved = bool(np.any(e != 0))
+        return (np.clip(u0 + e, lb, ub),
+                NoiseState(state.rng, state.moves + int(moved), e, age + 1))
+
+    return Exploration(_init_noise, sample, "stepwise")

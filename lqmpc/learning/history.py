@@ -67,6 +67,8 @@ class Counters(NamedTuple):
         Updates whose step the trust region or the bounds changed.
     rejected_updates : int
         Updates a model check or the scheme refused (then shrunk, skipped or reverted).
+    replayed : int
+        TD updates taken on replayed transitions (``QLearning(replay=...)``).
     """
 
     steps: int = 0
@@ -80,6 +82,7 @@ class Counters(NamedTuple):
     sensitivity_failures: int = 0
     clipped_updates: int = 0
     rejected_updates: int = 0
+    replayed: int = 0
 
 
 class StepRecord(NamedTuple):

@@ -30,6 +30,7 @@ from ..exceptions import ParameterError
 from . import compiled
 from . import rules as _rules
 from .base import Agent
+from .defaults import default_rule
 from .exploration import Exploration, no_exploration
 from .history import (
     FLAG_FAILED_SOLVE,
@@ -40,6 +41,7 @@ from .history import (
     FLAG_UPDATED,
     StepRecord,
 )
+from .replay import ReplayBuffer
 from .safeguards import Safeguards
 from .update import UpdateStrategy, as_strategy
 
@@ -75,8 +77,10 @@ class QLearning(Agent):
         The scheme Qθ, Vθ, πθ.
     theta : ParamSet
         Initial θ of the scheme's kind; its learnable entries are learned.
-    rule : GradientTransformation
-        Learning rule on the flat θ (e.g. ``rules.sgd(1e-6)``), fed the TD loss gradient.
+    rule : GradientTransformation, optional
+        Learning rule on the flat θ (e.g. ``rules.sgd(1e-6)``, the paper's), fed the TD loss
+        gradient. Default :func:`~lqmpc.learning.defaults.default_rule`: scale-free Adam steps
+        with a decaying step size and a trust region.
     gamma : float, optional
         Discount of the TD error (default ``mpc.gamma``).
     exploration : Exploration, optional
@@ -103,6 +107,16 @@ class QLearning(Agent):
         ``counters.subgradients``). False skips those updates.
     max_abs_theta : float
         Divergence threshold on ``|θ|``.
+    safeguards : Safeguards, optional
+        The checks on every update (default ``Safeguards()``, see
+        :mod:`lqmpc.learning.safeguards`).
+    replay : ReplayBuffer, optional
+        Experience replay (:mod:`lqmpc.learning.replay`): every transition is stored and each
+        step takes ``replay_samples`` more TD updates of θ̃ on replayed transitions (uniform
+        or prioritized by ``|τ|``), once ``replay_start`` transitions are stored. Meant for
+        batch mode (θ̃ is learned off-policy); each replayed update costs two solves.
+    replay_samples, replay_start : int
+        Replayed updates per step; transitions stored before replay starts.
     backend : {"python", "compiled"}
         How :meth:`run` takes its steps. ``"python"`` (default): :meth:`step` by step, any
         configuration. ``"compiled"``: whole blocks of steps in one numba loop
@@ -141,7 +155,7 @@ class QLearning(Agent):
         env: gym.Env,
         mpc: Scheme,
         theta: ParamSet,
-        rule: _rules.GradientTransformation,
+        rule: _rules.GradientTransformation | None = None,
         *,
         gamma: float | None = None,
         exploration: Exploration | None = None,
@@ -153,6 +167,9 @@ class QLearning(Agent):
         max_abs_theta: float = 1e6,
         backend: str = "python",
         safeguards: Safeguards | None = None,
+        replay: ReplayBuffer | None = None,
+        replay_samples: int = 4,
+        replay_start: int = 100,
     ) -> None:
         super().__init__(
             env, mpc, theta, gamma=gamma,
@@ -178,11 +195,21 @@ class QLearning(Agent):
             strategy = as_strategy(update_strategy, "update_strategy")
         else:
             strategy = UpdateStrategy(1)
+        if rule is None:
+            rule = default_rule(theta)
         if not isinstance(rule, _rules.GradientTransformation):
             raise ParameterError(
                 f"rule must be an lqmpc.learning.rules.GradientTransformation; got "
                 f"{type(rule).__name__}")
         self.rule = rule
+        if replay is not None and not isinstance(replay, ReplayBuffer):
+            raise ParameterError(
+                f"replay must be an lqmpc.learning.ReplayBuffer; got {type(replay).__name__}")
+        for name, val in (("replay_samples", replay_samples), ("replay_start", replay_start)):
+            if isinstance(val, bool) or int(val) != val or val < 0:
+                raise ParameterError(f"{name} must be an integer ≥ 0; got {val!r}")
+        self.replay = replay
+        self.replay_samples, self.replay_start = int(replay_samples), max(1, int(replay_start))
         self.update_strategy = strategy
         self.on_policy = strategy.every_step
         #: the integer form of the strategy (None: on demand, or an episode cadence)
@@ -227,6 +254,13 @@ class QLearning(Agent):
         self._btheta = self._theta
         self._count(replacements=1)
 
+    def set_theta(self, theta: ParamSet | Array) -> None:
+        """Make ``theta`` the learned and (batch mode) the behaviour θ (:meth:`Agent.set_theta`)."""
+        super().set_theta(theta)
+        self._bvec = self._vec.copy()
+        self._btheta = self._theta
+        self._bprev = None
+
     def _revert_target(self, role: str, theta: ParamSet) -> ParamSet | None:
         """Undo the update (or, for the behaviour θ, the replacement) that produced ``theta``."""
         if role == "behaviour" and not self.on_policy:
@@ -239,6 +273,53 @@ class QLearning(Agent):
                 super()._revert_target("mpc", theta)
             return self._btheta
         return super()._revert_target(role, theta)
+
+    def _td_update(self, q: Any, v: Any, L: float, terminated: bool,
+                   weight: float = 1.0) -> tuple[float, int]:
+        """One TD update of θ̃ from the solves ``q``, ``v`` of a transition: ``(τ, flags)``."""
+        counts = self._counts
+        flags = 0
+        tau = L + (0.0 if terminated else self.gamma * v.value) - q.value
+        g, gflags = self._grad(q)
+        flags |= gflags
+        if g is None or not math.isfinite(tau) or not np.isfinite(g).all():
+            return tau, flags | FLAG_SKIPPED
+        hess = None
+        if callable(self.second_order):
+            hess = _rules.td_hessian(tau, g, self.second_order(self.mpc, q))
+        elif self.second_order:
+            hess = _rules.td_hessian(tau, g)
+        grad = _rules.td_gradient(tau, g)
+        if weight != 1.0:  # an importance weight of prioritized replay
+            grad = weight * grad
+            hess = None if hess is None else weight * hess
+        step, self._rule_state = self.rule.update(grad, self._rule_state, self._vec, hess)
+        accepted = self._accept_step(step)
+        if accepted is None:
+            return tau, flags | FLAG_SAFEGUARD
+        self._adopt(accepted[0], accepted[1])
+        counts["updates"] += 1
+        if gflags & FLAG_SUBGRADIENT:
+            counts["subgradients"] += 1
+        return tau, flags | FLAG_UPDATED | accepted[2]
+
+    def _replay(self, s: Array, a: Array, L: float, s_next: Array, terminated: bool,
+                tau: float) -> None:
+        """Store the transition, then take ``replay_samples`` TD updates on replayed ones."""
+        buf = self.replay
+        buf.add(s, a, L, s_next, terminated, tau)
+        if len(buf) < self.replay_start:
+            return
+        idx, weights = buf.sample(self.replay_samples)
+        taus = np.full(idx.size, np.nan)
+        for j, (i, w) in enumerate(zip(idx, weights, strict=True)):
+            rs, ra, rL, rs1, rterm = buf.transition(int(i))
+            q = self._solve("mpc", rs, ra, self._theta)
+            v = self._solve("mpc", rs1, None, self._theta)
+            if is_usable(q) and is_usable(v):
+                taus[j] = self._td_update(q, v, rL, rterm, float(w))[0]
+                self._count(replayed=1)
+        buf.update_priorities(idx, taus)
 
     def step(self) -> StepRecord:
         """One plant step, the Q and V solves and one TD update (see the class docstring).
@@ -260,30 +341,10 @@ class QLearning(Agent):
         failed = (not q_ok) + (not v_ok)
         tau = float("nan")
         if q_ok and v_ok:
-            tau = L + (0.0 if terminated else self.gamma * v.value) - q.value
-            g, gflags = self._grad(q)
-            flags |= gflags
-            if g is not None and math.isfinite(tau) and np.isfinite(g).all():
-                hess = None
-                if callable(self.second_order):
-                    hess = _rules.td_hessian(tau, g, self.second_order(self.mpc, q))
-                elif self.second_order:
-                    hess = _rules.td_hessian(tau, g)
-                step, rule_state = self.rule.update(
-                    _rules.td_gradient(tau, g), self._rule_state, self._vec, hess
-                )
-                self._rule_state = rule_state
-                accepted = self._accept_step(step)
-                if accepted is None:
-                    flags |= FLAG_SAFEGUARD
-                else:
-                    self._adopt(accepted[0], accepted[1])
-                    flags |= FLAG_UPDATED | accepted[2]
-                    counts["updates"] += 1
-                    if gflags & FLAG_SUBGRADIENT:
-                        counts["subgradients"] += 1
-            else:
-                flags |= FLAG_SKIPPED
+            tau, uflags = self._td_update(q, v, L, terminated)
+            flags |= uflags
+        if self.replay is not None:
+            self._replay(s, a, L, s_next, terminated, tau)
         if not flags & FLAG_UPDATED:
             flags |= FLAG_SKIPPED
             counts["skipped_updates"] += 1
@@ -318,7 +379,8 @@ class QLearning(Agent):
         warm = self._fused_warm
         return {"rule_state": self._rule_state, "bvec": self._bvec.copy(),
                 "fused_warm": None if warm is None else warm.copy(),
-                "episodes": self._episodes}
+                "episodes": self._episodes,
+                "replay": None if self.replay is None else self.replay.state()}
 
     def _load_extra_state(self, extra: dict[str, Any]) -> None:
         self._rule_state = extra["rule_state"]
@@ -327,6 +389,8 @@ class QLearning(Agent):
         warm = extra.get("fused_warm")
         self._fused_warm = None if warm is None else warm.copy()
         self._episodes = int(extra.get("episodes", 0))
+        if self.replay is not None and extra.get("replay") is not None:
+            self.replay.load(extra["replay"])
 
     def _run_block(self, steps: int, history: Any, callback: Any) -> bool:
         if self.backend != "compiled":
