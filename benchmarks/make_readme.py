@@ -480,6 +480,65 @@ def section_nmpc(d) -> str:
     return "\n".join(out)
 
 
+SUITE_AGENTS = {
+    "q-learning": "`QLearning(env, mpc, θ₀)`",
+    "lstd-q": "`lstd_q_learning(env, mpc, θ₀)`",
+    "batch-q": "`QLearning(..., update_strategy=UpdateStrategy(1, \"episode\"))`",
+    "dpg": "`DPGActorCritic(env, mpc, θ₀)`",
+    "bo": "Bayesian optimisation (Optuna TPE), same plant steps",
+}
+
+
+def section_suite(d) -> str:
+    out = ["## Learning beyond the paper's examples: `bench_suite.py`", "",
+           "Every agent with the library's **default** settings (no rule, step size or "
+           "exploration chosen per problem) on the problems of `lqmpc.examples.SUITE`, each "
+           "with a mismatched model, process noise, an unmodelled constant disturbance and an "
+           "oracle θ (the same MPC with the true model): a double integrator whose model has "
+           "twice the mass, a two-mass spring chain (4 states, 2 inputs) with the coupling "
+           "constraint |p₂ − p₁| ≤ 0.15 written as a soft box on the transformed state "
+           "z₃ = p₂ − p₁ (the linear MPC has no general polytopic rows yet), the cart-pole "
+           "linearised upright (unstable) with a wrong pole length and cart mass, and an "
+           "economic storage problem with an indefinite stage cost (the revenue "
+           "price × production). The agent learns inside `Evaluate` (held-out validation "
+           "episodes every `eval_every` steps, rollback to the best θ at the end); start, "
+           "final and oracle θ are then run on test episodes that neither the learning nor "
+           "the validation saw. Gap = J(θ) − J(θ_oracle) of the discounted closed-loop cost; "
+           "closed = 1 − gap_end/gap_start (100 %: the oracle's cost; more: better than the "
+           "oracle, which is not the optimal policy). Mean ± std over the seeds; \"improved\" "
+           "counts the seeds whose test cost after the run is below the start's. The defaults "
+           "were chosen on seeds 100–101 only; the seeds below chose nothing.", ""]
+    if d is None:
+        return "\n".join(out) + "\n" + _missing("bench_suite.py")
+    cfg = d["config"]
+    rows = []
+    for s in d["summary"]:
+        rows.append((s["problem"], SUITE_AGENTS.get(s["agent"], s["agent"]),
+                     f"{s['gap_start_mean']:.4g} ± {s['gap_start_std']:.2g}",
+                     f"{s['gap_end_mean']:.4g} ± {s['gap_end_std']:.2g}",
+                     f"{100 * s['closed_mean']:.0f} ± {100 * s['closed_std']:.0f} %",
+                     f"{s['improved']}/{s['runs']}", str(s["diverged"]),
+                     f"{s['plant_steps_mean']:.0f}"))
+    out.append(_table(["problem", "agent", "gap start", "gap end", "closed", "improved",
+                       "diverged", "plant steps"], rows,
+                      ["---", "---", "---:", "---:", "---:", "---:", "---:", "---:"]))
+    seeds = cfg.get("seeds")
+    out += ["", f"Seeds {seeds}; {cfg['steps']} learning steps per run, validation every "
+            f"{cfg['eval_every']} steps on {cfg['eval_episodes']} episodes, "
+            f"{cfg['test_episodes']} test episodes; wall time {d['wall_s']:.0f} s on a "
+            "shared 2-core machine. Command: `python benchmarks/bench_suite.py "
+            f"--seeds {seeds[0]}..{seeds[-1]} --steps {cfg['steps']} --eval-every "
+            f"{cfg['eval_every']} --eval-episodes {cfg['eval_episodes']} --test-episodes "
+            f"{cfg['test_episodes']}`.", ""]
+    bad = [s for s in d["summary"] if s["agent"] != "bo" and (s["improved"] < s["runs"]
+                                                             or s["diverged"])]
+    if bad:
+        out += ["Pairs that miss the acceptance (improvement on every seed, no divergence): "
+                + ", ".join(f"{s['problem']}/{s['agent']} ({s['improved']}/{s['runs']} "
+                            f"improved, {s['diverged']} diverged)" for s in bad) + ".", ""]
+    return "\n".join(out)
+
+
 def render(results: Path) -> str:
     parts = [
         INTRO,
@@ -492,17 +551,41 @@ def render(results: Path) -> str:
         section_tree_learning(_load(results, "bench_tree_learning_explore"), explore=True),
         section_memory(_load(results, "bench_memory")),
         section_nmpc(_load(results, "nmpc")),
+        section_suite(_load(results, "bench_suite")),
         SWEEPS,
         REPRODUCTION,
     ]
     return "\n".join(p.rstrip("\n") + "\n" for p in parts)
 
 
+def splice(readme: str, section: str) -> str:
+    """Put ``section`` in place of the section with the same heading (before Sweeps if new)."""
+    head = section.splitlines()[0]
+    lines = readme.splitlines()
+    if head in lines:
+        i = lines.index(head)
+        j = next((k for k in range(i + 1, len(lines)) if lines[k].startswith("## ")),
+                 len(lines))
+        lines[i:j] = section.rstrip("\n").splitlines() + [""]
+    else:
+        j = next((k for k, ln in enumerate(lines) if ln.startswith("## Sweeps")), len(lines))
+        lines[j:j] = section.rstrip("\n").splitlines() + [""]
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--results", type=Path, default=HERE / "results")
     p.add_argument("--out", type=Path, default=HERE / "README.md")
+    p.add_argument("--only", choices=["suite"],
+                   help="replace only this section of the existing README (the other "
+                        "sections' results need not be present)")
     args = p.parse_args(argv)
+    if args.only:
+        text = splice(args.out.read_text(), section_suite(_load(args.results, "bench_suite")))
+        args.out.write_text(text)
+        print(f"updated the suite section of {args.out}")
+        return
     text = render(args.results)
     args.out.write_text(text)
     print(f"wrote {args.out} ({len(text.splitlines())} lines)")
