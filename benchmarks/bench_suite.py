@@ -13,8 +13,8 @@ with the true model) and each agent built with the library's **default** setting
 * ``lstd-q``: ``lstd_q_learning(env, mpc, θ₀)`` (Newton step α = 0.05),
 * ``batch-q``: ``QLearning(env, mpc, θ₀, update_strategy=UpdateStrategy(1, "episode"))``
   (θ̃ replaces the behaviour θ at the end of every episode; the default rule),
-* ``dpg``: ``DPGActorCritic(env, mpc, θ₀)`` (compatible critic, Gaussian exploration σ = 0.1,
-  the default rule) —
+* ``dpg``: ``DPGActorCritic(env, mpc, θ₀)`` (the normalised compatible critic, Gaussian
+  exploration σ = 0.1, the default rule with the actor's α = 3·10⁻⁵) —
 
 and each seed, the agent learns for ``--steps`` plant steps (episodes of the problem's length
 from random initial states, plant seeded with the seed) inside

@@ -243,3 +243,37 @@ def test_compiled_loop_hands_a_clipped_step_to_the_python_path():
     assert ac._fused_stats["compiled_steps"] > 0 and ac._fused_python_steps > 0
     np.testing.assert_allclose(hc.theta, hp.theta, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(hc.flags & FLAG_SAFEGUARD, hp.flags & FLAG_SAFEGUARD)
+
+
+def test_line_search_on_batch_q_learning_refuses_a_worse_replacement():
+    from lqmpc.learning import LineSearch
+
+    env, mpc, theta = _system(learnable=("V0", "b"))
+    i = theta.labels().index("V0")
+    for size, replaced in ((+1.0, 0), (-1.0, 2)):
+        agent = QLearning(env, mpc, theta, _fixed(_unit(theta, "V0", size)), update_strategy=3,
+                          line_search=LineSearch(objective=lambda th: float(th.V0)))
+        agent.reset(seed=0)
+        agent.run(6)
+        assert agent.counters.replacements == replaced
+        if not replaced:  # V0 would rise: the behaviour θ is kept, the refusal recorded
+            assert agent.behaviour_theta.flatten()[i] == 0.0
+            assert agent.safeguard_events[-1].check == "line_search"
+            assert agent.counters.rejected_updates == 2
+        else:
+            assert agent.behaviour_theta.flatten()[i] == -6.0
+
+
+def test_line_search_on_the_closed_loop_shrinks_a_harmful_step():
+    from lqmpc.learning import LineSearch
+
+    env, mpc, theta = _system(learnable=("b",))
+    env = LinearSystemEnv(env.A, env.B, u_lb=-1.0, u_ub=1.0, x0=np.array([0.5, -0.3]),
+                          max_episode_steps=20)
+    agent = QLearning(env, mpc, theta, _fixed(lambda p: np.full_like(p, 0.5)), update_strategy=2,
+                      line_search=LineSearch(episodes=1, max_tries=4))
+    agent.reset(seed=0)
+    agent.run(2)
+    # b = (1, 1) is a wrong model; the line search keeps the behaviour θ or a small step
+    assert np.all(agent.behaviour_theta.b <= 1.0)
+    assert agent.line_search_steps > 0

@@ -284,3 +284,22 @@ def test_env_pieces_validate():
     with pytest.raises(ValueError):
         QuadraticCost([[1.0, 2.0], [0.0, 1.0]])
     assert QuadraticCost(np.eye(2), [1.0, 0.0], 2.0)(np.array([1.0]), np.array([2.0])) == 5.5
+
+
+def test_normalised_compatible_critic_is_scale_free():
+    """Costs ×100 and features ×10: the normalised critic's prediction moves by the same α·τ."""
+    from lqmpc.learning import CompatibleCritic
+
+    preds = []
+    for c, f in ((1.0, 1.0), (100.0, 10.0)):
+        critic = CompatibleCritic(0.1, features=lambda s, f=f: f * np.array([1.0, *s]),
+                                  normalise=True)
+        critic.reset(2, 2, 1)
+        J = f * np.array([[1.0], [0.5]])
+        s = np.array([0.3, -0.2])
+        tau = critic.observe(s, np.array([0.2]), np.array([0.0]), J, c * 1.5, s, True, 0.9)
+        psi = J @ np.array([0.2])
+        phi = f * np.array([1.0, *s])
+        preds.append((critic.w @ psi + critic.v @ phi) / c)
+        assert tau == pytest.approx(c * 1.5)
+    assert preds[0] == pytest.approx(0.15) and preds[1] == pytest.approx(0.15)

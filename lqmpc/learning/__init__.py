@@ -39,7 +39,7 @@ from .dpg import (
     fit_lstd_critic,
     quadratic_features,
 )
-from .evaluate import EvalRecord, EvalResult, Evaluate, Monitor, evaluate_policy
+from .evaluate import EvalRecord, EvalResult, Evaluate, LineSearch, Monitor, evaluate_policy
 from .exploration import (
     Exploration,
     epsilon_greedy,
@@ -78,6 +78,7 @@ __all__ = [
     "ReplayBuffer",
     "Monitor",
     "Evaluate",
+    "LineSearch",
     "EvalRecord",
     "EvalResult",
     "evaluate_policy",

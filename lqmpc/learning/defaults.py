@@ -17,7 +17,8 @@ Robbins–Monro decay (:class:`~lqmpc.learning.schedules.InverseTime`), a trust 
 NaN guard. An entry thus moves by about ``α s_i`` per update at first, whatever the costs'
 and the gradients' units, and the decay lets the noisy TD steps average out.
 
-The defaults ``α = 3·10⁻⁴``, ``κ = 1000``, ``ρ = 0.05`` were chosen on the learning suite
+The defaults ``α = 3·10⁻⁴`` (``3·10⁻⁵`` for the DPG actor, whose gradient estimate is
+noisier), ``κ = 1000``, ``ρ = 0.05`` were chosen on the learning suite
 (:mod:`lqmpc.examples.suite`) with seeds 100–101 only; ``benchmarks/bench_suite.py`` reports
 them on seeds 1–5 (``benchmarks/README.md``).
 """
@@ -29,10 +30,15 @@ from . import rules
 from .safeguards import field_scales
 from .schedules import InverseTime
 
-__all__ = ["default_rule", "DEFAULT_LEARNING_RATE", "DEFAULT_KAPPA", "DEFAULT_TRUST_REGION"]
+__all__ = ["default_rule", "DEFAULT_LEARNING_RATE", "DEFAULT_ACTOR_LEARNING_RATE",
+           "DEFAULT_KAPPA", "DEFAULT_TRUST_REGION"]
 
 #: ``α`` of :func:`default_rule`: the first steps move an entry by about 0.03 % of its scale.
 DEFAULT_LEARNING_RATE = 3e-4
+#: ``α`` of the default actor rule of :class:`~lqmpc.learning.DPGActorCritic` (ten times
+#: smaller: the critic's estimate of the policy gradient is noisier than the TD semi-gradient,
+#: and Adam turns noise into full-size steps).
+DEFAULT_ACTOR_LEARNING_RATE = 3e-5
 #: ``κ`` of the decay ``α/(1 + k/κ)`` (updates at full step).
 DEFAULT_KAPPA = 1000.0
 #: Relative trust region of :func:`default_rule`.

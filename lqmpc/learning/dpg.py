@@ -33,7 +33,8 @@ from ..core.scheme import Scheme, is_usable
 from ..exceptions import DifferentiationError, DivergenceError, ParameterError
 from . import rules as _rules
 from .base import Agent
-from .defaults import default_rule
+from .defaults import DEFAULT_ACTOR_LEARNING_RATE, default_rule
+from .evaluate import LineSearch
 from .exploration import Exploration, gaussian
 from .history import FLAG_FAILED_SOLVE, FLAG_SAFEGUARD, FLAG_SKIPPED, FLAG_UPDATED, StepRecord
 from .safeguards import Safeguards
@@ -109,12 +110,15 @@ class CompatibleCritic:
         ``α_v`` (default ``α_w``).
     features : callable
         ``φ(s)``; default :func:`quadratic_features`.
+    normalise : bool
+        Normalised TD(0): divide the steps by ``‖ψ‖² + ‖φ‖²`` (scale-free in the features and
+        the costs; the default critic of an agent built without a rule).
     """
 
     batch = False
 
     def __init__(self, learning_rate: float = 1e-2, baseline_learning_rate: float | None = None,
-                 features: Features = quadratic_features) -> None:
+                 features: Features = quadratic_features, *, normalise: bool = False) -> None:
         for name, lr in (("critic_learning_rate", learning_rate),
                          ("baseline_learning_rate", baseline_learning_rate)):
             if lr is not None and not (np.isfinite(lr) and lr > 0):
@@ -123,6 +127,7 @@ class CompatibleCritic:
         self.alpha_v = float(learning_rate if baseline_learning_rate is None
                              else baseline_learning_rate)
         self.features = features
+        self.normalise = bool(normalise)
         self.w = np.zeros(0)
         self.v = np.zeros(0)
         self._ready = False
@@ -146,8 +151,11 @@ class CompatibleCritic:
         target = 0.0 if terminal else gamma * (self.v @ phi_next)
         tau = L + target - (psi @ self.w + self.v @ phi)
         if np.isfinite(tau):
-            self.w = self.w + self.alpha_w * tau * psi
-            self.v = self.v + self.alpha_v * tau * phi
+            # normalised TD(0): the step moves the prediction Q_w(s, a) by α·τ whatever the
+            # features' scale (‖φ‖ ≥ 1: φ holds the constant 1)
+            n = float(psi @ psi + phi @ phi) if self.normalise else 1.0
+            self.w = self.w + (self.alpha_w / n) * tau * psi
+            self.v = self.v + (self.alpha_v / n) * tau * phi
             self._ready = True
         if not (np.all(np.isfinite(self.w)) and np.all(np.isfinite(self.v))):
             raise DivergenceError("the critic diverged (non-finite weights)")
@@ -281,9 +289,12 @@ class DPGActorCritic(Agent):
         As for :class:`~lqmpc.learning.QLearning` (any :class:`~lqmpc.core.scheme.Scheme`).
     rule : GradientTransformation, optional
         Actor rule, fed the critic's ``g`` (default
-        :func:`~lqmpc.learning.defaults.default_rule`).
+        :func:`~lqmpc.learning.defaults.default_rule` with
+        ``learning_rate=DEFAULT_ACTOR_LEARNING_RATE`` = 3·10⁻⁵).
     critic : CompatibleCritic or LSTDCritic, optional
-        Default: ``CompatibleCritic(critic_learning_rate, baseline_learning_rate, features)``.
+        Default: ``CompatibleCritic(critic_learning_rate, baseline_learning_rate, features)``,
+        normalised (``normalise=True``) when no ``rule`` is given either: the fully default
+        agent is scale-free.
     critic_learning_rate, baseline_learning_rate, features
         Options of the default compatible critic (``α_w``, ``α_v``, ``φ``).
     update_strategy : UpdateStrategy or int, optional
@@ -296,6 +307,9 @@ class DPGActorCritic(Agent):
         Steps before the first actor update (with the default strategy).
     allow_subgradient, max_abs_theta, safeguards
         As for :class:`~lqmpc.learning.QLearning`.
+    line_search : LineSearch, optional
+        Backtracking line search on each batch actor step (an :class:`LSTDCritic`; off by
+        default, see :class:`~lqmpc.learning.evaluate.LineSearch`).
     """
 
     def __init__(
@@ -316,6 +330,7 @@ class DPGActorCritic(Agent):
         allow_subgradient: bool = True,
         max_abs_theta: float = 1e6,
         safeguards: Safeguards | None = None,
+        line_search: LineSearch | None = None,
     ) -> None:
         super().__init__(
             env, mpc, theta, gamma=gamma,
@@ -323,8 +338,9 @@ class DPGActorCritic(Agent):
             allow_subgradient=allow_subgradient, max_abs_theta=max_abs_theta,
             safeguards=safeguards,
         )
-        if critic is None:
-            critic = CompatibleCritic(critic_learning_rate, baseline_learning_rate, features)
+        if critic is None:  # an agent given no rule gets the scale-free (normalised) critic
+            critic = CompatibleCritic(critic_learning_rate, baseline_learning_rate, features,
+                                      normalise=rule is None)
         if not isinstance(critic, (CompatibleCritic, LSTDCritic)):
             raise ParameterError(
                 f"critic must be a CompatibleCritic or an LSTDCritic; got {type(critic).__name__}")
@@ -337,12 +353,15 @@ class DPGActorCritic(Agent):
                     "length), e.g. UpdateStrategy(2000)")
             update_strategy = UpdateStrategy(1, skip_first=int(actor_delay))
         if rule is None:
-            rule = default_rule(theta)
+            rule = default_rule(theta, learning_rate=DEFAULT_ACTOR_LEARNING_RATE)
         if not isinstance(rule, _rules.GradientTransformation):
             raise ParameterError(
                 f"rule must be an lqmpc.learning.rules.GradientTransformation; got "
                 f"{type(rule).__name__}")
         self.rule = rule
+        self.line_search = line_search
+        #: plant steps spent by the line search's evaluations (copies of the plant)
+        self.line_search_steps = 0
         self.critic = critic
         self.update_strategy = as_strategy(update_strategy, "update_strategy")
         self.actor_delay = int(actor_delay)
@@ -411,6 +430,8 @@ class DPGActorCritic(Agent):
                 step, rule_state = self.rule.update(grad, self._rule_state, self._vec)
                 self._rule_state = rule_state
                 accepted = self._accept_step(step)
+                if accepted is not None and self.line_search is not None and self.critic.batch:
+                    accepted = self._searched(accepted)
                 if accepted is None:
                     flags |= FLAG_SAFEGUARD
                 else:
@@ -434,6 +455,20 @@ class DPGActorCritic(Agent):
             self._s = self._env_reset()
             self._start(self._s)
         return StepRecord(s, a, L, tau, flags)
+
+    def _searched(self, accepted: tuple[Array, ParamSet, int]) -> tuple | None:
+        """Pass a batch actor step through the line search (None: refused)."""
+        vec, t, used = self.line_search.search(self, self._vec, accepted[0])
+        self.line_search_steps += used
+        if vec is None:
+            self._count(rejected_updates=1)
+            self._event("line_search", "", float("nan"), float("nan"), "skipped",
+                        "the line search refused the actor step (no fraction of it lowered "
+                        "the objective)")
+            return None
+        if t == 1.0:
+            return accepted
+        return vec, self._theta.unflatten(vec), accepted[2] | FLAG_SAFEGUARD
 
     def _extra_state(self) -> dict[str, Any]:
         return {

@@ -9,6 +9,7 @@ r"""Held-out evaluations: :class:`Monitor`, :func:`evaluate_policy`, :class:`Eva
 * :class:`Evaluate` — runs an agent in chunks and evaluates its θ on held-out episodes on a
   schedule; keeps the best θ seen, stops early when the evaluations stop improving
   (``patience``) and, at the end (or when the run diverges), **rolls back** to the best θ.
+* :class:`LineSearch` — the backtracking line search of the batch agents' policy updates.
 
 Evaluations work on a copy of the plant and a clone of the scheme (:meth:`Scheme.clone`), so
 the learning run itself — its plant's random stream and its solvers' warm starts — is exactly
@@ -31,7 +32,7 @@ from .base import stage_cost
 from .history import History
 
 __all__ = ["Monitor", "EpisodeRecord", "EvalResult", "EvalRecord", "evaluate_policy",
-           "Evaluate"]
+           "Evaluate", "LineSearch"]
 
 Array = NDArray[np.float64]
 
@@ -335,3 +336,67 @@ class Evaluate:
         if (self.rollback or self.diverged) and self.best is not None:
             agent.set_theta(self.best.theta)
         return history
+
+
+class LineSearch(NamedTuple):
+    r"""Backtracking line search on a batch agent's policy update (opt-in).
+
+    At a batch update — batch Q-learning replacing the behaviour θ by θ̃
+    (``eq:Qlearning:OffPolicy``), batch DPG's actor step — the candidates
+    ``θ_t = θ + t (θ_new − θ)``, ``t = 1, shrink, shrink², …`` (``max_tries`` of them) are
+    compared with θ on ``objective`` (default: the greedy discounted cost on ``episodes``
+    seeded episodes of a copy of the plant, :func:`evaluate_policy`, the same episodes for
+    every candidate); the first with ``f(θ_t) ≤ f(θ) + tolerance·|f(θ)|`` is taken, and if
+    none is the update is refused (counted in ``rejected_updates``, recorded as a safeguard
+    event). The plant steps it spends are counted in the agent's ``line_search_steps``.
+
+    Parameters
+    ----------
+    objective : callable, optional
+        ``objective(theta) -> float`` to minimise instead of the closed-loop cost.
+    episodes, seed, steps
+        Episodes of the default objective (see :func:`evaluate_policy`).
+    shrink : float
+        Factor between candidates, in ``(0, 1)``.
+    max_tries : int
+        Candidates tried.
+    tolerance : float
+        Relative increase of ``f`` still accepted.
+    """
+
+    objective: Any = None
+    episodes: int = 2
+    seed: int = 30_000
+    steps: int | None = None
+    shrink: float = 0.5
+    max_tries: int = 3
+    tolerance: float = 0.0
+
+    def search(self, agent: Any, base: Array, new: Array) -> tuple[Array | None, float, int]:
+        """Return ``(accepted θ vector or None, t, plant steps spent)`` for ``base → new``."""
+        if not 0.0 < self.shrink < 1.0 or self.max_tries < 1:
+            raise ParameterError("LineSearch needs 0 < shrink < 1 and max_tries ≥ 1")
+        template = agent.theta
+        used = 0
+        scheme = getattr(agent, "_line_search_scheme", None)
+        if scheme is None:
+            scheme = agent._line_search_scheme = agent.mpc.clone()
+
+        def f(vec: Array) -> float:
+            nonlocal used
+            th = template.unflatten(vec)
+            if self.objective is not None:
+                return float(self.objective(th))
+            r = evaluate_policy(scheme, th, agent.env, episodes=self.episodes, seed=self.seed,
+                                steps=self.steps, gamma=agent.gamma)
+            used += r.steps
+            return r.cost
+
+        f0 = f(base)
+        t = 1.0
+        for _ in range(self.max_tries):
+            cand = base + t * (new - base)
+            if f(cand) <= f0 + self.tolerance * abs(f0):
+                return cand, t, used
+            t *= self.shrink
+        return None, t, used

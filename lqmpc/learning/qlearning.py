@@ -31,6 +31,7 @@ from . import compiled
 from . import rules as _rules
 from .base import Agent
 from .defaults import default_rule
+from .evaluate import LineSearch
 from .exploration import Exploration, no_exploration
 from .history import (
     FLAG_FAILED_SOLVE,
@@ -117,6 +118,9 @@ class QLearning(Agent):
         batch mode (θ̃ is learned off-policy); each replayed update costs two solves.
     replay_samples, replay_start : int
         Replayed updates per step; transitions stored before replay starts.
+    line_search : LineSearch, optional
+        Backtracking line search on each replacement of the behaviour θ (batch mode; off by
+        default, see :class:`~lqmpc.learning.evaluate.LineSearch`).
     backend : {"python", "compiled"}
         How :meth:`run` takes its steps. ``"python"`` (default): :meth:`step` by step, any
         configuration. ``"compiled"``: whole blocks of steps in one numba loop
@@ -170,6 +174,7 @@ class QLearning(Agent):
         replay: ReplayBuffer | None = None,
         replay_samples: int = 4,
         replay_start: int = 100,
+        line_search: LineSearch | None = None,
     ) -> None:
         super().__init__(
             env, mpc, theta, gamma=gamma,
@@ -209,6 +214,9 @@ class QLearning(Agent):
             if isinstance(val, bool) or int(val) != val or val < 0:
                 raise ParameterError(f"{name} must be an integer ≥ 0; got {val!r}")
         self.replay = replay
+        self.line_search = line_search
+        #: plant steps spent by the line search's evaluations (copies of the plant)
+        self.line_search_steps = 0
         self.replay_samples, self.replay_start = int(replay_samples), max(1, int(replay_start))
         self.update_strategy = strategy
         self.on_policy = strategy.every_step
@@ -247,12 +255,31 @@ class QLearning(Agent):
         self._action, _ = self._plan_action(sol)
         return s
 
-    def replace_policy(self) -> None:
-        """θ ← θ̃ now (batch mode; ``eq:Qlearning:OffPolicy``)."""
+    def replace_policy(self) -> bool:
+        """θ ← θ̃ now (batch mode; ``eq:Qlearning:OffPolicy``); False if the line search refused.
+
+        With a :class:`~lqmpc.learning.evaluate.LineSearch` the behaviour θ moves to the first
+        candidate ``θ + t(θ̃ − θ)`` that does not worsen its objective (θ̃ is pulled back to it).
+        """
+        ls = self.line_search
+        if ls is not None and not self.on_policy:
+            vec, t, used = ls.search(self, self._bvec, self._vec)
+            self.line_search_steps += used
+            if vec is None:
+                self._count(rejected_updates=1)
+                self._event("line_search", "", float("nan"), float("nan"), "skipped",
+                            "the line search found no candidate θ + t(θ̃ − θ) that does not "
+                            "worsen the objective; the behaviour θ is kept")
+                return False
+            if t != 1.0:
+                self._event("line_search", "", t, 1.0, f"shrunk x{t:g}",
+                            f"the line search took {t:g} of the step to θ̃")
+                self._vec, self._theta = vec, self._theta.unflatten(vec)
         self._bprev = (self._bvec, self._btheta)
         self._bvec = self._vec.copy()
         self._btheta = self._theta
         self._count(replacements=1)
+        return True
 
     def set_theta(self, theta: ParamSet | Array) -> None:
         """Make ``theta`` the learned and (batch mode) the behaviour θ (:meth:`Agent.set_theta`)."""
@@ -356,8 +383,10 @@ class QLearning(Agent):
         else:
             if self.update_strategy.due(steps=counts["steps"], episode_ended=ended,
                                         episodes=self._episodes):
-                self.replace_policy()
-                flags |= FLAG_REPLACED
+                if self.replace_policy():
+                    flags |= FLAG_REPLACED
+                else:
+                    flags |= FLAG_SAFEGUARD
             vb = self._solve("behaviour", s_next, None, self._btheta)
             failed += not is_usable(vb)
         if failed:

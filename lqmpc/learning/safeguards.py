@@ -37,6 +37,18 @@ check ever fires, so their numbers are bitwise those of the code before the safe
 that used to stop with a ``DivergenceError`` for an unstable or ill-conditioned learned model
 now backtracks its step instead. ``Safeguards.none()`` turns every check off except
 finiteness and ``max_abs_theta``.
+
+The rest of safe learning, and whether it is on by default:
+
+* **the default rule** (:func:`lqmpc.learning.default_rule`: scale-free Adam steps, a
+  decaying step size, a trust region) — used when an agent is built *without* a rule; a rule
+  you pass is used as given (so the paper's ``sgd(1e-6)`` runs are unchanged);
+* **trust region, bounds** — opt-in here (``Safeguards(trust_region=..., bounds=...)``) or as
+  rules (:func:`~lqmpc.learning.rules.trust_region`, :func:`~lqmpc.learning.rules.bounds`);
+* **line search** on the batch agents' updates (:class:`lqmpc.learning.LineSearch`) — opt-in
+  (it spends plant steps on evaluations);
+* **early stopping and rollback** to the best θ on held-out evaluations
+  (:class:`lqmpc.learning.Evaluate`) — opt-in (a wrapper around ``run``).
 """
 
 from __future__ import annotations
