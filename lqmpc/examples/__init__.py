@@ -32,21 +32,9 @@ from .suite import (
     spring_chain,
 )
 
-__all__ = [
-    "paper_linear_mpc",
-    "mpcrl_linear_mpc",
-    "paper_tree_mpc",
-    "PAPER_TREE_NOISE",
-    "PAPER_A0",
-    "PAPER_B0",
-    "PAPER_LEARNABLE",
-    "PAPER_W",
-    "MPCRL_X_UB0",
-    "SuiteProblem",
-    "SUITE",
-    "SUITE_LEARNABLE",
-    "double_integrator",
-    "spring_chain",
-    "cartpole",
+__all__ = [  # lqmpc.examples.paper, then lqmpc.examples.suite
+    "paper_linear_mpc", "mpcrl_linear_mpc", "paper_tree_mpc", "PAPER_TREE_NOISE", "PAPER_A0",
+    "PAPER_B0", "PAPER_LEARNABLE", "PAPER_W", "MPCRL_X_UB0",
+    "SuiteProblem", "SUITE", "SUITE_LEARNABLE", "double_integrator", "spring_chain", "cartpole",
     "economic_storage",
 ]
