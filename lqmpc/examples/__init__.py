@@ -6,6 +6,13 @@
   wrong mass, a two-mass spring chain with a coupling constraint, a linearised cart-pole, an
   economic storage problem with an indefinite cost), each with a mismatched model, noise and
   an oracle θ (the true model) for the optimality gap.
+
+Examples
+--------
+>>> from lqmpc.examples import SUITE, paper_linear_mpc
+>>> mpc, theta = paper_linear_mpc()
+>>> mpc.horizon, sorted(SUITE)[:2]
+(10, ['cartpole', 'double_integrator'])
 """
 
 from __future__ import annotations

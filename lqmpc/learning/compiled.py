@@ -15,6 +15,14 @@ solver cannot verify, an action outside the MPC's input bounds, a θ that would 
 (non-finite, too large, non-convex MPC), a Hessian that cannot be regularised — ends the
 block *before* that step, and the Python path (:meth:`QLearning.step`) takes it, with its
 own solver, fallbacks, counters and exceptions. The loop then continues compiled.
+
+The agent's :class:`~lqmpc.learning.safeguards.Safeguards` are checked after each block on
+every θ it produced (vectorised: the model checks cost ≈ 10 µs per step of the paper's
+example on this machine, :meth:`~lqmpc.learning.safeguards.BoundSafeguards.first_refused`);
+the first step a safeguard would have changed or refused is taken again by the Python path
+(the block is re-run up to it: the loop is deterministic given its inputs), so a run with
+safeguards that never act is the run without them, bit for bit. ``Safeguards.none()`` skips
+the checks.
 """
 
 from __future__ import annotations

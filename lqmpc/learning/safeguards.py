@@ -144,31 +144,51 @@ def _spectral_radius(A: Array) -> float:
     return float(np.abs(np.linalg.eigvals(A)).max(initial=0.0))
 
 
-def _growth(Ac: Array, horizon: int) -> Array:
-    """``max_{1 ≤ k ≤ N} ‖A_cᵏ‖₂`` of a stack of matrices ``(m, n, n)`` (1 for ``N = 0``)."""
+def _growth(Ac: Array, horizon: int, limit: float | None = None) -> Array:
+    """``max_{1 ≤ k ≤ N} ‖A_cᵏ‖₂`` of a stack of matrices ``(m, n, n)`` (1 for ``N = 0``).
+
+    With ``limit``, rows whose Frobenius bound (``‖·‖₂ ≤ ‖·‖_F``) stays below it are given
+    that bound instead of the exact value (both below ``limit``: the verdict is the same).
+    """
+    m = Ac.shape[0]
     M = np.broadcast_to(np.eye(Ac.shape[-1]), Ac.shape).copy()
-    g = np.ones(Ac.shape[0])
+    gF = np.ones(m)
+    pows = []
     with np.errstate(over="ignore", invalid="ignore"):
         for _ in range(horizon):
             M = Ac @ M
-            if not np.isfinite(M).all():
-                bad = ~np.isfinite(M).all(axis=(1, 2))
-                M[bad] = 0.0
-                g[bad] = np.inf
-            g = np.maximum(g, np.linalg.norm(M, 2, axis=(1, 2)))
-    return g
+            pows.append(M)
+            f = np.sqrt(np.einsum("kij,kij->k", M, M))
+            gF = np.maximum(gF, np.where(np.isfinite(f), f, np.inf))
+    if limit is None:
+        exact = np.arange(m)
+    else:
+        exact = np.flatnonzero(~(gF <= limit))
+    if exact.size:
+        g = np.ones(exact.size)
+        with np.errstate(over="ignore", invalid="ignore"):
+            for P in pows:
+                Pk = P[exact]
+                ok = np.isfinite(Pk).all(axis=(1, 2))
+                n2 = np.full(exact.size, np.inf)
+                if ok.any():
+                    n2[ok] = np.linalg.norm(Pk[ok], 2, axis=(1, 2))
+                g = np.maximum(g, n2)
+        gF[exact] = g
+    return gF
 
 
 def _stabilizability(A: Array, B: Array) -> Array:
     """Smallest ``σ_min([A − λI, B]) / max(1, ‖[A, B]‖)`` over the eigenvalues ``|λ| ≥ 1``.
 
     For a stack ``A (m, n, n)``, ``B (m, n, nu)``. Zero means an unstable mode that the input
-    cannot reach (PBH test); ``inf`` where ``A`` is stable.
+    cannot reach (PBH test); ``inf`` where ``A`` is stable. ``σ_min²`` is the smallest
+    eigenvalue of the Gram matrix ``(A − λI)(A − λI)ᴴ + BBᵀ`` (of the scaled pair).
     """
     m, n = A.shape[0], A.shape[1]
     lam = np.linalg.eigvals(A)
     AB = np.concatenate([A, B], axis=2)
-    scale = np.maximum(1.0, np.linalg.norm(AB, 2, axis=(1, 2)))
+    scale = np.maximum(1.0, np.sqrt(np.einsum("kij,kij->k", AB, AB)))  # ≥ ‖[A, B]‖₂
     worst = np.full(m, np.inf)
     eye = np.eye(n)
     for k in range(n):
@@ -176,9 +196,11 @@ def _stabilizability(A: Array, B: Array) -> Array:
         if not unstable.any():
             continue
         rows = np.flatnonzero(unstable)
-        M = AB[rows].astype(complex)
-        M[:, :, :n] -= lam[rows, k][:, None, None] * eye
-        smin = np.linalg.svd(M, compute_uv=False).min(axis=1) / scale[rows]
+        sc = scale[rows][:, None, None]
+        Al = (A[rows] - lam[rows, k][:, None, None] * eye) / sc
+        Bs = B[rows] / sc
+        G = Al @ np.conj(np.swapaxes(Al, 1, 2)) + Bs @ np.swapaxes(Bs, 1, 2)
+        smin = np.sqrt(np.maximum(np.linalg.eigvalsh(G)[:, 0], 0.0))
         worst[rows] = np.minimum(worst[rows], smin)
     return worst
 
@@ -194,31 +216,60 @@ def _condensed_model(mpc: Any, A: Array, B: Array) -> tuple[Array | None, int]:
     return Ac, int(getattr(mpc, "horizon", 0))
 
 
-def _judge(A: Array, B: Array, mpc: Any, rho_max: float | None, growth_max: float | None,
-           stabilizable: bool, tol: float) -> list[ModelCheck]:
-    """Return the first failed model check of each matrix of a stack (see :func:`check_model`)."""
+def _verdicts(A: Array, B: Array, mpc: Any, rho_max: float | None, growth_max: float | None,
+              stabilizable: bool, tol: float) -> tuple[Array, dict[str, Array], int]:
+    """Which model check each matrix of a stack fails first (0: none; see :data:`_CHECKS`)."""
     m = A.shape[0]
-    out = [ModelCheck(True, "", 0.0, 0.0, "")] * m
+    code = np.zeros(m, dtype=int)
     rho = np.abs(np.linalg.eigvals(A)).max(axis=1)
-    pbh = _stabilizability(A, B) if stabilizable else np.full(m, np.inf)
+    vals = {"spectral_radius": rho}
+    if rho_max is not None:
+        code[rho > rho_max] = 1
+    if stabilizable:
+        todo = np.flatnonzero(code == 0)
+        pbh = np.full(m, np.inf)
+        if todo.size:
+            pbh[todo] = _stabilizability(A[todo], B[todo])
+        code[(code == 0) & (pbh <= tol)] = 2
+        vals["stabilizable"] = pbh
     Ac, N = _condensed_model(mpc, A, B)
-    growth = _growth(Ac, N) if (growth_max is not None and Ac is not None) else np.ones(m)
-    for i in range(m):
-        if rho_max is not None and rho[i] > rho_max:
-            out[i] = ModelCheck(False, "spectral_radius", float(rho[i]), rho_max,
-                                f"the learned A has spectral radius {rho[i]:.4g} > "
-                                f"max_spectral_radius={rho_max:.4g}")
-        elif pbh[i] <= tol:
-            out[i] = ModelCheck(False, "stabilizable", float(pbh[i]), tol,
-                                "the learned (A, B) is not stabilizable: an eigenvalue of A "
-                                "with |λ| ≥ 1 is (nearly) unreachable by B (PBH margin "
-                                f"{pbh[i]:.3g} ≤ {tol:.1g})")
-        elif growth_max is not None and growth[i] > growth_max:
-            out[i] = ModelCheck(False, "growth", float(growth[i]), growth_max,
-                                f"the condensed model grows by max_k‖Aᵏ‖ = {growth[i]:.3g} > "
-                                f"max_growth={growth_max:.3g} over the horizon N={N}: the "
-                                "condensed Hessian becomes ill-conditioned (≈ growth²)")
-    return out
+    if growth_max is not None and Ac is not None:
+        todo = np.flatnonzero(code == 0)
+        growth = np.ones(m)
+        if todo.size:
+            growth[todo] = _growth(Ac[todo], N, growth_max)
+        code[(code == 0) & (growth > growth_max)] = 3
+        vals["growth"] = growth
+    return code, vals, N
+
+
+_CHECKS = ("", "spectral_radius", "stabilizable", "growth")
+
+
+def _judge(A: Array, B: Array, mpc: Any, rho_max: float | None, growth_max: float | None,
+           stabilizable: bool, tol: float) -> tuple[int | None, ModelCheck]:
+    """Return the first matrix of a stack that fails a model check, and the check.
+
+    ``(None, ok)`` if every one passes (see :func:`check_model`).
+    """
+    code, vals, N = _verdicts(A, B, mpc, rho_max, growth_max, stabilizable, tol)
+    bad = np.flatnonzero(code)
+    if not bad.size:
+        return None, ModelCheck(True, "", 0.0, 0.0, "")
+    i = int(bad[0])
+    check = _CHECKS[code[i]]
+    v = float(vals[check][i])
+    if check == "spectral_radius":
+        msg = (f"the learned A has spectral radius {v:.4g} > "
+               f"max_spectral_radius={rho_max:.4g}")
+        return i, ModelCheck(False, check, v, float(rho_max), msg)
+    if check == "stabilizable":
+        msg = ("the learned (A, B) is not stabilizable: an eigenvalue of A with |λ| ≥ 1 is "
+               f"(nearly) unreachable by B (PBH margin {v:.3g} ≤ {tol:.1g})")
+        return i, ModelCheck(False, check, v, tol, msg)
+    msg = (f"the condensed model grows by max_k‖Aᵏ‖ = {v:.3g} > max_growth={growth_max:.3g} "
+           f"over the horizon N={N}: the condensed Hessian becomes ill-conditioned (≈ growth²)")
+    return i, ModelCheck(False, check, v, float(growth_max), msg)
 
 
 def has_model(theta: ParamSet) -> bool:
@@ -255,7 +306,7 @@ def check_model(theta: ParamSet, mpc: Any, *, max_spectral_radius: float | None,
     """
     A = np.asarray(theta.values["A"], dtype=float)[None]
     B = np.asarray(theta.values["B"], dtype=float)[None]
-    return _judge(A, B, mpc, max_spectral_radius, max_growth, stabilizable, tol)[0]
+    return _judge(A, B, mpc, max_spectral_radius, max_growth, stabilizable, tol)[1]
 
 
 def field_scales(theta: ParamSet) -> Array:
@@ -482,8 +533,8 @@ class BoundSafeguards:
             bad |= ((rows < self.lower) | (rows > self.upper)).any(axis=1)
         if self.model:
             A, B = self._stacks(rows)
-            res = _judge(A, B, self.mpc, self.rho_max, self.growth_max,
-                         self.spec.stabilizable, 1e-7)
-            bad |= np.array([not r.ok for r in res])
+            code = _verdicts(A, B, self.mpc, self.rho_max, self.growth_max,
+                             self.spec.stabilizable, 1e-7)[0]
+            bad |= code != 0
         hit = np.flatnonzero(bad)
         return int(hit[0]) if hit.size else None
