@@ -507,7 +507,12 @@ def section_suite(d) -> str:
            "closed = 1 − gap_end/gap_start (100 %: the oracle's cost; more: better than the "
            "oracle, which is not the optimal policy). Mean ± std over the seeds; \"improved\" "
            "counts the seeds whose test cost after the run is below the start's. The defaults "
-           "were chosen on seeds 100–101 only; the seeds below chose nothing.", ""]
+           "were chosen on seeds 100–101 only; the seeds below chose nothing. "
+           "\"closed, last θ\" is the mean gap closed by the θ at the end of learning, before the rollback (what the "
+           "agent alone achieves). Bayesian optimisation (Optuna's TPE over θ₀ ± 0.5 field "
+           "scales) gets the agents' plant steps (learning plus validation episodes), one "
+           "episode per trial, and its best trial's θ is run on the same test episodes. "
+           "\"diverged\" counts runs that stopped on a DivergenceError (then rolled back).", ""]
     if d is None:
         return "\n".join(out) + "\n" + _missing("bench_suite.py")
     cfg = d["config"]
@@ -517,11 +522,12 @@ def section_suite(d) -> str:
                      f"{s['gap_start_mean']:.4g} ± {s['gap_start_std']:.2g}",
                      f"{s['gap_end_mean']:.4g} ± {s['gap_end_std']:.2g}",
                      f"{100 * s['closed_mean']:.0f} ± {100 * s['closed_std']:.0f} %",
+                     "—" if s["agent"] == "bo" else f"{100 * s['closed_last_mean']:.0f} %",
                      f"{s['improved']}/{s['runs']}", str(s["diverged"]),
                      f"{s['plant_steps_mean']:.0f}"))
-    out.append(_table(["problem", "agent", "gap start", "gap end", "closed", "improved",
-                       "diverged", "plant steps"], rows,
-                      ["---", "---", "---:", "---:", "---:", "---:", "---:", "---:"]))
+    out.append(_table(["problem", "agent", "gap start", "gap end", "closed",
+                       "closed, last θ", "improved", "diverged", "plant steps"], rows,
+                      ["---", "---", "---:", "---:", "---:", "---:", "---:", "---:", "---:"]))
     seeds = cfg.get("seeds")
     out += ["", f"Seeds {seeds}; {cfg['steps']} learning steps per run, validation every "
             f"{cfg['eval_every']} steps on {cfg['eval_episodes']} episodes, "

@@ -24,12 +24,16 @@ Array = NDArray[np.float64]
 class RmsState(NamedTuple):
     """State of :func:`rms_normalised`: samples seen and the running sum of ``∇Q²``."""
 
+    __module__ = "lqmpc.learning.rules"  # its public home (pickles, checkpoints)
+
     count: int
     sum_sq: Array
 
 
 class AdamState(NamedTuple):
     """State of :func:`adam`: updates taken, first and second moment estimates."""
+
+    __module__ = "lqmpc.learning.rules"  # its public home (pickles, checkpoints)
 
     count: int
     mu: Array
@@ -38,6 +42,8 @@ class AdamState(NamedTuple):
 
 class RmsPropState(NamedTuple):
     """State of :func:`rmsprop`: updates taken and the running mean of ``g²``."""
+
+    __module__ = "lqmpc.learning.rules"  # its public home (pickles, checkpoints)
 
     count: int
     nu: Array

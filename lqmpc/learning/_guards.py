@@ -23,6 +23,8 @@ Array = NDArray[np.float64]
 class ProjectionState(NamedTuple):
     """Number of steps :func:`project_spd` had to project."""
 
+    __module__ = "lqmpc.learning.rules"  # its public home (pickles, checkpoints)
+
     projections: int
 
 
@@ -156,6 +158,8 @@ def project_spd(
 
 class TrustRegionState(NamedTuple):
     """Number of steps :func:`trust_region` (or :func:`bounds`) had to change."""
+
+    __module__ = "lqmpc.learning.rules"  # its public home (pickles, checkpoints)
 
     clipped: int
 

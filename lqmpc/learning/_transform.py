@@ -45,9 +45,13 @@ class GradientTransformation(NamedTuple):
 class EmptyState(NamedTuple):
     """State of a stateless rule."""
 
+    __module__ = "lqmpc.learning.rules"  # its public home (pickles, checkpoints)
+
 
 class ScaleState(NamedTuple):
     """Number of updates taken (drives schedules)."""
+
+    __module__ = "lqmpc.learning.rules"  # its public home (pickles, checkpoints)
 
     count: int
 
