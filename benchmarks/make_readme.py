@@ -508,10 +508,11 @@ def section_suite(d) -> str:
            "oracle, which is not the optimal policy). Mean ± std over the seeds; \"improved\" "
            "counts the seeds whose test cost after the run is below the start's. The defaults "
            "were chosen on seeds 100–101 only; the seeds below chose nothing. "
-           "\"closed, last θ\" is the mean gap closed by the θ at the end of learning, "
-           "before the rollback (what the agent alone achieves). Bayesian optimisation "
-           "(Optuna's TPE over θ₀ ± 0.5 field scales) gets the agents' plant steps (learning plus validation episodes), one "
-           "episode per trial, and its best trial's θ is run on the same test episodes. "
+           "\"closed, last θ\" is the mean gap closed by the θ at the end of learning, before the "
+           "rollback (what the agent alone achieves). Bayesian optimisation (Optuna's TPE over "
+           "θ₀ ± 0.5 field scales) gets the agents' plant steps (learning plus validation "
+           "episodes), one episode per trial, and its best trial's θ is run on the same test "
+           "episodes. "
            "\"diverged\" counts runs that stopped on a DivergenceError (then rolled back).", ""]
     if d is None:
         return "\n".join(out) + "\n" + _missing("bench_suite.py")
