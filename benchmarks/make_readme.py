@@ -513,7 +513,10 @@ def section_suite(d) -> str:
            "θ₀ ± 0.5 field scales) gets the agents' plant steps (learning plus validation "
            "episodes), one episode per trial, and its best trial's θ is run on the same test "
            "episodes. "
-           "\"diverged\" counts runs that stopped on a DivergenceError (then rolled back).", ""]
+           "\"diverged\" counts runs that stopped on a DivergenceError (then rolled back). "
+           "The test episodes are the same for every seed (paired comparisons), so the "
+           "start's gap has no spread; the seeds vary the learning plant and the validation "
+           "episodes.", ""]
     if d is None:
         return "\n".join(out) + "\n" + _missing("bench_suite.py")
     cfg = d["config"]
@@ -539,6 +542,12 @@ def section_suite(d) -> str:
             f"{cfg['test_episodes']}`.", ""]
     bad = [s for s in d["summary"] if s["agent"] != "bo" and (s["improved"] < s["runs"]
                                                              or s["diverged"])]
+    worse = [s for s in d["summary"] if s["agent"] != "bo" and s["closed_last_mean"] < 0]
+    if worse:
+        out += ["Without the rollback the θ at the end of learning is worse than the start "
+                "on average for: " + ", ".join(f"{s['problem']}/{s['agent']}" for s in worse)
+                + " — the held-out validation, not the learning alone, keeps those runs from "
+                "ending worse than they started.", ""]
     if bad:
         out += ["Pairs that miss the acceptance (improvement on every seed, no divergence): "
                 + ", ".join(f"{s['problem']}/{s['agent']} ({s['improved']}/{s['runs']} "
