@@ -17,8 +17,10 @@ block *before* that step, and the Python path (:meth:`QLearning.step`) takes it,
 own solver, fallbacks, counters and exceptions. The loop then continues compiled.
 
 The agent's :class:`~lqmpc.learning.safeguards.Safeguards` are checked after each block on
-every θ it produced (vectorised: the model checks cost ≈ 10 µs per step of the paper's
-example on this machine, :meth:`~lqmpc.learning.safeguards.BoundSafeguards.first_refused`);
+every θ it produced (vectorised,
+:meth:`~lqmpc.learning.safeguards.BoundSafeguards.first_refused`: on the paper's example
+38.7/45.0 µs per step with the default checks against 38.0/40.4 µs with
+``Safeguards.none()``, two alternated runs of 8000 steps on the loaded 2-core machine);
 the first step a safeguard would have changed or refused is taken again by the Python path
 (the block is re-run up to it: the loop is deterministic given its inputs), so a run with
 safeguards that never act is the run without them, bit for bit. ``Safeguards.none()`` skips
