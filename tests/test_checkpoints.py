@@ -190,3 +190,56 @@ def test_sigkill_at_random_moments_then_resume_is_bitwise_the_uninterrupted_run(
     b = np.load(out / "full" / "history.npz")
     for k in FIELDS:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def _agents_with_every_state_type():
+    """Agents whose state holds each rule, exploration and buffer state of the package."""
+    from lqmpc.envs import PaperLinearSystem
+    from lqmpc.examples import paper_linear_mpc
+    from lqmpc.learning import (
+        DPGActorCritic,
+        QLearning,
+        ReplayBuffer,
+        UpdateStrategy,
+        ornstein_uhlenbeck,
+        rules,
+        stepwise,
+    )
+
+    def q(rule, **kw):
+        mpc, theta = paper_linear_mpc()
+        return QLearning(PaperLinearSystem(), mpc, theta, rule, **kw)
+
+    mpc, theta = paper_linear_mpc()
+    return {
+        "adam+trust_region+ou": q(rules.chain(rules.adam(1e-4), rules.trust_region(0.05)),
+                                  exploration=ornstein_uhlenbeck(0.1)),
+        "rmsprop+stepwise": q(rules.rmsprop(1e-5), exploration=stepwise(0.1, hold=3)),
+        "prioritized replay (batch)": q(
+            rules.sgd(1e-6), update_strategy=UpdateStrategy(10, "step"),
+            replay=ReplayBuffer(50, prioritized=True, seed=3), replay_samples=2,
+            replay_start=5, exploration=ornstein_uhlenbeck(0.1)),
+        "dpg+adam": DPGActorCritic(PaperLinearSystem(), mpc, theta, rules.adam(1e-5),
+                                   exploration=ornstein_uhlenbeck(0.05)),
+    }
+
+
+@pytest.mark.parametrize("name", ["adam+trust_region+ou", "rmsprop+stepwise",
+                                  "prioritized replay (batch)", "dpg+adam"])
+def test_resume_with_adaptive_rules_noise_and_replay_is_bitwise(tmp_path, name):
+    """A run stopped at step 25 and resumed from its checkpoint equals the uninterrupted one."""
+    from lqmpc.experiments import run_agent
+
+    def fresh():
+        agent = _agents_with_every_state_type()[name]
+        agent.reset(seed=11)
+        return agent
+
+    whole = run_agent(fresh(), 50, tmp_path / "whole", checkpoint_every=25, chunk=5)
+    run_agent(fresh(), 25, tmp_path / "split", checkpoint_every=25, chunk=5)
+    split = run_agent(fresh(), 50, tmp_path / "split", checkpoint_every=25, chunk=5,
+                      resume=True)
+    assert split.resumed_from == 25
+    for f in ("states", "actions", "costs", "td_errors", "theta"):
+        a, b = getattr(whole.history, f), getattr(split.history, f)
+        assert np.array_equal(a, b, equal_nan=True), f

@@ -13,11 +13,11 @@ import numpy as np
 import scipy.linalg as sla
 from numpy.typing import ArrayLike
 
-from .core.validation import as_vector, check_choice, check_gamma
-from .exceptions import OptionError, ParameterError
-from .mpc import THETA_FIELDS, LinearMPC, Theta
-from .mpc.spec import positive_int
-from .tree import TREE_FIELDS, TreeMPC, TreeTheta
+from ..core.validation import as_vector, check_choice, check_gamma
+from ..exceptions import OptionError, ParameterError
+from ..mpc import THETA_FIELDS, LinearMPC, Theta
+from ..mpc.spec import positive_int
+from ..tree import TREE_FIELDS, TreeMPC, TreeTheta
 
 __all__ = [
     "paper_linear_mpc",
