@@ -76,6 +76,13 @@ tree, misweighted W        0.0862 (57)     0.0329 (10.8)       0.0317 (0.2)
   learns to be less conservative: the first entry of ``b`` rises by ≈ 0.016 and ``x̲₁`` falls
   by ≈ 0.007 (the misweighted tree moves the other way, ≈ −0.016 and +0.016). For scale: the
   tree with the *real* ``A, B`` reaches 0.029.
+* **Re-measured on 10 fresh seeds (6–15)**, which chose no setting (same command with
+  ``--seeds 6,...,15 --epsilon 0.2 --schemes nominal,tree``): the "5 of 5" above does not
+  carry over to the final cost. The learned tree costs 0.0311 ± 0.0007 (no violation on any
+  seed) against 0.0322 ± 0.0014 (2.1 ± 2.4 violations per 1000 steps) for the nominal scheme,
+  lower on 7 of 10 seeds; while learning it violates ``x₁ ≥ 0`` on 79 ± 10 of the 2·10⁴ steps
+  against 235 ± 53 (fewer on 10 of 10). What the tree buys is safety while learning (and a
+  safe start), more than final cost.
 * The scenario probabilities barely move at these step sizes (``W`` changes by < 1e-4:
   ``∂Q/∂logits`` is small, the scenarios differ by ``b`` only); the misweighted tree
   improves through ``b``, ``B``, ``f`` and the bounds, not by re-learning ``W``.
