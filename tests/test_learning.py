@@ -402,3 +402,19 @@ def test_policy_fallback_when_v_solve_fails(monkeypatch):
     assert hist.flags[0] & FLAG_FALLBACK
     np.testing.assert_allclose(hist.actions[0], np.clip(plan[1], -1, 1))
     np.testing.assert_allclose(agent._action, np.clip(plan[2], -1, 1))
+
+
+def test_dpg_counts_only_due_actor_steps_as_skipped():
+    """Steps between two actor updates are not "skipped updates"; a due step not taken is."""
+    from lqmpc.learning import UpdateStrategy
+    from lqmpc.learning.history import FLAG_SKIPPED
+
+    mpc, th = paper_linear_mpc()
+    agent = DPGActorCritic(PaperLinearSystem(), mpc, th, rules.sgd(1e-7),
+                           update_strategy=UpdateStrategy(5))
+    agent.reset(seed=2)
+    hist = agent.run(20)
+    due = agent.counters.updates + agent.counters.skipped_updates
+    assert due == 4  # steps 5, 10, 15, 20
+    assert np.count_nonzero(hist.flags & FLAG_SKIPPED) == agent.counters.skipped_updates
+    assert np.count_nonzero(hist.flags & FLAG_UPDATED) == agent.counters.updates

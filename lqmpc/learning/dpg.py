@@ -423,8 +423,9 @@ class DPGActorCritic(Agent):
         counts = self._counts
         ended = terminated or truncated
         episodes = self._episodes + int(ended)
-        if self.update_strategy.due(steps=counts["steps"] + 1, episode_ended=ended,
-                                    episodes=episodes):
+        due = self.update_strategy.due(steps=counts["steps"] + 1, episode_ended=ended,
+                                       episodes=episodes)
+        if due:
             grad = self.critic.actor_gradient(self._J)
             if grad is not None and np.all(np.isfinite(grad)):
                 step, rule_state = self.rule.update(grad, self._rule_state, self._vec)
@@ -440,7 +441,7 @@ class DPGActorCritic(Agent):
                     counts["updates"] += 1
                     if self.critic.batch:
                         counts["replacements"] += 1
-        if not flags & FLAG_UPDATED:
+        if due and not flags & FLAG_UPDATED:  # an actor step was due and not taken
             flags |= FLAG_SKIPPED
             counts["skipped_updates"] += 1
         counts["steps"] += 1
