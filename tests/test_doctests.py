@@ -11,6 +11,7 @@ import pkgutil
 import pytest
 
 import lqmpc
+from lqmpc.exceptions import MissingDependencyError
 
 ALL_MODULES = sorted(
     m.name for m in pkgutil.walk_packages(lqmpc.__path__, "lqmpc.")
@@ -40,7 +41,11 @@ MUST_HAVE_EXAMPLES = [
 
 @pytest.mark.parametrize("name", ALL_MODULES)
 def test_docstring_examples(name):
-    result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
+    try:
+        module = importlib.import_module(name)
+    except MissingDependencyError as exc:  # an optional extra (torch, ray) not installed
+        pytest.skip(str(exc))
+    result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
     assert result.failed == 0
     if name in MUST_HAVE_EXAMPLES:
         assert result.attempted > 0, f"{name} lost its examples"
