@@ -160,7 +160,9 @@ def section_tree(d) -> str:
 
 
 def section_tree_learning(d, explore: bool = False) -> str:
-    cmd = ("python benchmarks/bench_tree.py --learning --steps 20000 --seeds 1,2,3,4,5 "
+    seeds = ",".join(str(x) for x in d["seeds"]) if d and "seeds" in d else "1,2,3,4,5"
+    steps = d["steps"] if d and "steps" in d else 20000
+    cmd = (f"python benchmarks/bench_tree.py --learning --steps {steps} --seeds {seeds} "
            "--alphas 1e-5")
     if explore:
         cmd += (" --epsilon 0.2 --explore-scale 0.3 "
@@ -591,24 +593,29 @@ def section_suite(d) -> str:
     return "\n".join(out)
 
 
+def sections(results: Path) -> dict[str, str]:
+    """Return every section of the README, keyed by the name ``--only`` takes."""
+    return {
+        "intro": INTRO,
+        "learning": section_learning(_load(results, "bench_learning")),
+        "learning_quality": section_learning_quality(_load(results, "bench_learning_quality")),
+        "qp": section_qp(_load(results, "bench_qp")),
+        "scaling": section_scaling(_load(results, "bench_scaling")),
+        "tree": section_tree(_load(results, "bench_tree")),
+        "tree_learning": section_tree_learning(_load(results, "bench_tree_learning")),
+        "tree_learning_explore": section_tree_learning(
+            _load(results, "bench_tree_learning_explore"), explore=True),
+        "memory": section_memory(_load(results, "bench_memory")),
+        "nmpc": section_nmpc(_load(results, "nmpc")),
+        "torch": section_torch(_load(results, "bench_torch")),
+        "suite": section_suite(_load(results, "bench_suite")),
+        "sweeps": SWEEPS,
+        "reproduction": REPRODUCTION,
+    }
+
+
 def render(results: Path) -> str:
-    parts = [
-        INTRO,
-        section_learning(_load(results, "bench_learning")),
-        section_learning_quality(_load(results, "bench_learning_quality")),
-        section_qp(_load(results, "bench_qp")),
-        section_scaling(_load(results, "bench_scaling")),
-        section_tree(_load(results, "bench_tree")),
-        section_tree_learning(_load(results, "bench_tree_learning")),
-        section_tree_learning(_load(results, "bench_tree_learning_explore"), explore=True),
-        section_memory(_load(results, "bench_memory")),
-        section_nmpc(_load(results, "nmpc")),
-        section_torch(_load(results, "bench_torch")),
-        section_suite(_load(results, "bench_suite")),
-        SWEEPS,
-        REPRODUCTION,
-    ]
-    return "\n".join(p.rstrip("\n") + "\n" for p in parts)
+    return "\n".join(p.rstrip("\n") + "\n" for p in sections(results).values())
 
 
 def splice(readme: str, section: str) -> str:
@@ -630,14 +637,23 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--results", type=Path, default=HERE / "results")
     p.add_argument("--out", type=Path, default=HERE / "README.md")
-    p.add_argument("--only", choices=["suite"],
-                   help="replace only this section of the existing README (the other "
-                        "sections' results need not be present)")
+    p.add_argument("--only", default=None,
+                   help="comma-separated sections to replace in the existing README (the other "
+                        "sections' results need not be present): "
+                        "learning, learning_quality, qp, scaling, tree, tree_learning, "
+                        "tree_learning_explore, memory, nmpc, torch, suite")
     args = p.parse_args(argv)
     if args.only:
-        text = splice(args.out.read_text(), section_suite(_load(args.results, "bench_suite")))
+        parts = sections(args.results)
+        names = [n.strip() for n in args.only.split(",") if n.strip()]
+        unknown = [n for n in names if n not in parts or n in ("intro", "sweeps", "reproduction")]
+        if unknown:
+            p.error(f"--only: unknown section(s) {unknown}")
+        text = args.out.read_text()
+        for n in names:
+            text = splice(text, parts[n])
         args.out.write_text(text)
-        print(f"updated the suite section of {args.out}")
+        print(f"updated the section(s) {', '.join(names)} of {args.out}")
         return
     text = render(args.results)
     args.out.write_text(text)
