@@ -294,13 +294,23 @@ def test_batch_q_learning_improves_closed_loop_cost():
 
 
 def test_dpg_improves_closed_loop_cost():
-    mpc, th = paper_linear_mpc(learnable=("x_lb", "f"))
-    agent = DPGActorCritic(PaperLinearSystem(), mpc, th, rules.sgd(1e-3),
-                           critic_learning_rate=1e-2, exploration=gaussian(0.1),
-                           actor_delay=100)
-    agent.reset(seed=1)
-    agent.run(800)
-    assert _improvement(mpc, th, agent.theta) < RATIO["dpg"]
+    """eq:PiGrad: DPG lowers the closed-loop cost on most seeds (the median of five).
+
+    Over 800 steps the run is chaotic: with ``sgd(1e-4)`` 10 of seeds 1–12 improve (ratio
+    0.06–0.31) and two end ≈ 8× worse (the learned x̲ relaxed to ≈ −0.3); one seed alone
+    flips with the last bits of the QP solver's answer, so the claim is over five seeds.
+    """
+    ratios = []
+    for seed in range(1, 6):
+        mpc, th = paper_linear_mpc(learnable=("x_lb", "f"))
+        agent = DPGActorCritic(PaperLinearSystem(), mpc, th, rules.sgd(1e-4),
+                               critic_learning_rate=1e-2, exploration=gaussian(0.1),
+                               actor_delay=100)
+        agent.reset(seed=seed)
+        agent.run(800)
+        ratios.append(_improvement(mpc, th, agent.theta))
+    assert sum(r < 1 for r in ratios) >= 3, ratios
+    assert np.median(ratios) < RATIO["dpg"], ratios
 
 
 def test_same_seed_same_history():

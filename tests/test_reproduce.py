@@ -281,12 +281,17 @@ def test_held_out_greedy_evaluation(tmp_path):
     ev = json.loads((out / "full" / "metrics.json").read_text())["evaluation"]
     assert ev["start"]["steps"] == ev["learned"]["steps"] == 100
     assert ev["start"]["plant_seed"] == ev["learned"]["plant_seed"] == 1003
-    # the start θ's evaluation is an independent greedy rollout of the initial θ
+    # each evaluation is an independent greedy rollout of its θ on a fresh scheme: it depends
+    # on (config, θ) only, not on the solver's warm starts left by the learning
     config = LinearConfig(scheme="tree", exploration="epsilon-greedy", epsilon=0.2,
                           explore_scale=0.3, learning_rate=1e-4, steps=300, seed=3)
-    agent = build_agent(config)
+    agent = build_agent(config, reset=False)
     again = greedy_evaluation(agent, agent.theta, 100, 1003)
     assert again == ev["start"]
+    final = json.loads((out / "full" / "metrics.json").read_text())["final_theta"]
+    assert list(final) == list(agent.theta.labels())
+    learned = agent.theta.unflatten(np.array(list(final.values())))
+    assert greedy_evaluation(build_agent(config, reset=False), learned, 100, 1003) == ev["learned"]
     assert ev["learned"]["stage_cost"] != ev["start"]["stage_cost"]
     assert "held-out greedy stage cost, learned θ" in (out / "comparison.md").read_text()
     with pytest.raises(Exception, match="eval_steps"):

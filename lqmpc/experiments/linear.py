@@ -172,10 +172,13 @@ def run_learning(
         metrics["diverged"] = res.diverged
     elif eval_steps:
         seed = EVAL_SEED_OFFSET + config.seed
+        # each θ runs on a freshly built scheme, so that the evaluation depends on (config, θ)
+        # only, not on the warm starts the learning left in the solver
+        fresh = build_agent(config, reset=False)
         metrics["evaluation"] = {
-            "start": greedy_evaluation(agent, build_agent(config, reset=False).theta,
-                                       eval_steps, seed),
-            "learned": greedy_evaluation(agent, agent.theta, eval_steps, seed),
+            "start": greedy_evaluation(fresh, fresh.theta, eval_steps, seed),
+            "learned": greedy_evaluation(build_agent(config, reset=False), agent.theta,
+                                         eval_steps, seed),
         }
     if out is not None:
         hist.export_npz(out / "history.npz")
