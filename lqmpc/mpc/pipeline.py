@@ -332,8 +332,11 @@ class SolvePipeline:
             # not exact: re-solve the KKT system on the identified (repaired) active set
             refined = refine(data, vec, builder, z, y, self.tol)
             if refined is not None:
-                z, y = refined
-                chk = kkt_check(data, vec, builder, z, y, self.tol)
+                chk_r = kkt_check(data, vec, builder, *refined, self.tol)
+                # an interior point accurate to rounding (the Riccati backend) is kept when
+                # the active set read from it (degenerate, weakly active rows) is wrong
+                if not (getattr(backend, "keep_if_better", False) and chk_r[0] > chk[0]):
+                    (z, y), chk = refined, chk_r
             if chk[0] > self.tol and hasattr(backend, "solve_tight"):
                 # the active set was not identified: solve to tight tolerances, refine again
                 raw = backend.solve_tight(data, vec)

@@ -69,6 +69,8 @@ REGISTRY: dict[str, BackendInfo] = {
                         ("condensed", "sparse"), ("sparse",)),
     "qpsolvers": BackendInfo("qpsolvers", "qpsolvers_", "QpsolversBackend", "qpsolvers",
                              "pip install qpsolvers clarabel", ("condensed", "sparse")),
+    "riccati": BackendInfo("riccati", "riccati_", "RiccatiBackend", "numpy", "pip install numpy",
+                           ("sparse",)),
 }
 
 #: Backend names accepted by :class:`lqmpc.LinearMPC` (``"qpsolvers:<name>"`` also works).

@@ -1,0 +1,597 @@
+r"""A primal-dual interior-point method for the sparse MPC QP, with a Riccati recursion per step.
+
+The stage-wise QP
+-----------------
+The sparse QP of :class:`lqmpc.mpc.sparse.SparseBuilder` (``eq:param_nmpc:valuefunction``
+for a linear model; Ruiz-equilibrated or not) is, stage by stage,
+
+.. math::
+
+    \min \sum_{k=0}^{N-1} \big[\tfrac12 [x_k; u_k]^\top \begin{bmatrix} Q_k & S_k^\top \\ S_k & R_k
+    \end{bmatrix} [x_k; u_k] + q_k^\top x_k + r_k^\top u_k\big] + \tfrac12 x_N^\top Q_N x_N
+    + q_N^\top x_N + \sum_{k,i} \big(w_{ki} σ_{ki} + \tfrac12 w^{(2)}_{ki} σ_{ki}^2\big)
+
+subject to ``x_{k+1} = A_k x_k + B_k u_k + c_k`` (``x_0 = 0``: the state ``s`` is already in
+``c_0`` and ``r_0``), the box ``u_lo ≤ u_k ≤ u_hi`` (components with ``u_lo = u_hi`` are
+fixed: ``u_0 = a`` of Qθ), and for every bounded state ``(k, i)`` with a slack the relaxed
+rows ``a^l x_{ki} + b^l σ_{ki} ≥ l_{ki}``, ``a^u x_{ki} + b^u σ_{ki} ≤ h_{ki}``,
+``σ_{ki} ≥ σ^{lo}_{ki}`` (unscaled: ``x + σ ≥ l``, ``x − σ ≤ h``, ``σ ≥ 0``;
+``eq:Const:Relaxation``).
+
+The method
+----------
+Mehrotra's predictor-corrector on the inequality rows ``G z ≤ h`` with slacks ``t`` and
+multipliers ``λ ≥ 0``. Each Newton system reduces, after eliminating ``t`` and ``λ``, to the
+equality-constrained QP with the Hessian ``Φ = P + Gᵀ diag(λ/t) G``; the slack ``σ_{ki}``
+couples to one state entry only and is eliminated in closed form (a scalar Schur
+complement), which leaves an LQ problem solved by the Riccati recursion
+
+.. math::
+
+    R^e_k = R_k + B_k^\top P_{k+1} B_k,\quad S^e_k = S_k + B_k^\top P_{k+1} A_k,\quad
+    P_k = Q_k + A_k^\top P_{k+1} A_k - S^{e\top}_k (R^e_k)^{-1} S^e_k,
+
+in ``O(N (nx + nu)^3)`` per iteration; the factorisation serves both the predictor and the
+corrector. The recursion is a block LDLᵀ factorisation of the reduced Hessian, so it needs
+``R^e_k ≻ 0`` at every stage — which holds exactly when the reduced Hessian of the barrier
+problem is positive definite, e.g. for indefinite stage costs whose reduced Hessian is (the
+``L̂`` of Theorem 1) — and reports :data:`RIC_NONCONVEX` when a Cholesky pivot fails.
+
+Multipliers: ``ν_k`` multiplies ``x_{k+1} − A_k x_k − B_k u_k − c_k = 0`` in the Lagrangian
+``f + Σ νᵀ(·) + Σ λ (g − h)``, so ``ν_k = −∂V_{k+1}/∂x_{k+1}``; ``λ ≥ 0`` per row. The
+adapter :mod:`lqmpc.solvers.riccati_` maps them to the dual convention of
+:mod:`lqmpc.mpc.qp`.
+
+:func:`riccati_ipm_numpy` is the reference (plain Python and numpy); :func:`riccati_ipm_nb`
+is the same algorithm compiled by numba (tested equal to rounding); :data:`riccati_ipm` is
+the one the package uses.
+"""
+
+from __future__ import annotations
+
+import types
+
+import numpy as np
+
+from ._numba import HAVE_NUMBA, njit
+
+__all__ = ["RIC_OPTIMAL", "RIC_MAX_ITER", "RIC_NONCONVEX", "RIC_FAILED", "riccati_ipm_numpy",
+           "riccati_ipm_nb", "riccati_ipm"]
+
+#: Statuses of :func:`riccati_ipm`.
+RIC_OPTIMAL, RIC_MAX_ITER, RIC_NONCONVEX, RIC_FAILED = 0, 1, 2, 3
+
+#: Fraction of the step to the boundary of the positive orthant.
+_TAU = 0.995
+
+
+def _chol_solve_mat(M, X, L):
+    """Cholesky ``M = L Lᵀ`` into ``L``; overwrite ``X`` with ``M⁻¹ X``. False if not ≻ 0."""
+    n = M.shape[0]
+    for j in range(n):
+        acc = M[j, j]
+        for k in range(j):
+            acc -= L[j, k] * L[j, k]
+        if not acc > 0.0 or not np.isfinite(acc):
+            return False
+        d = np.sqrt(acc)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            acc = M[i, j]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            L[i, j] = acc / d
+    _chol_apply(L, X)
+    return True
+
+
+def _chol_apply(L, X):
+    """Overwrite the columns of ``X`` with ``(L Lᵀ)⁻¹ X``."""
+    n = L.shape[0]
+    for c in range(X.shape[1]):
+        for i in range(n):
+            acc = X[i, c]
+            for k in range(i):
+                acc -= L[i, k] * X[k, c]
+            X[i, c] = acc / L[i, i]
+        for i in range(n - 1, -1, -1):
+            acc = X[i, c]
+            for k in range(i + 1, n):
+                acc -= L[k, i] * X[k, c]
+            X[i, c] = acc / L[i, i]
+
+
+def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl, asl, lo,
+                 axu, asu, hi, max_iter, tol, x, u, s, nu_, lamx, lamu):
+    """Solve the stage-wise QP of the module docstring (see :func:`riccati_ipm_numpy`)."""
+    N = R.shape[0]
+    nx = qx.shape[1]
+    nu = qu.shape[1]
+    nz = nx + nu
+    # ------------------------------------------------------------ rows and masks
+    # per state entry (k, i): rows L (lower), U (upper), G (σ ≥ σlo); per input: l, h
+    mL = sig & (lo > -np.inf)
+    mU = sig & (hi < np.inf)
+    mS = sig & (slo > -np.inf)
+    ml = (ulo > -np.inf) & ~ufix
+    mh = (uhi < np.inf) & ~ufix
+    n_rows = 0
+    for k in range(N + 1):
+        for i in range(nx):
+            n_rows += int(mL[k, i]) + int(mU[k, i]) + int(mS[k, i])
+    for k in range(N):
+        for i in range(nu):
+            n_rows += int(ml[k, i]) + int(mh[k, i])
+    # slacks t and multipliers λ of every row, stored (N+1, nx, 3) / (N, nu, 2)
+    tx = np.ones((N + 1, nx, 3))
+    lx = np.zeros((N + 1, nx, 3))
+    tu = np.ones((N, nu, 2))
+    lu = np.zeros((N, nu, 2))
+    # ------------------------------------------------------------ starting point
+    scale = 1.0
+    for k in range(N + 1):
+        for i in range(nx):
+            scale = max(scale, abs(qx[k, i]))
+            if sig[k, i]:
+                scale = max(scale, abs(sw[k, i]))
+    for k in range(N):
+        for i in range(nu):
+            scale = max(scale, abs(qu[k, i]))
+    x[:] = 0.0
+    u[:] = 0.0
+    s[:] = 0.0
+    nu_[:] = 0.0
+    for k in range(N):
+        for i in range(nu):
+            if ufix[k, i]:
+                u[k, i] = ulo[k, i]
+            elif ml[k, i] and mh[k, i]:
+                u[k, i] = 0.5 * (ulo[k, i] + uhi[k, i])
+            elif ml[k, i]:
+                u[k, i] = ulo[k, i] + 1.0
+            elif mh[k, i]:
+                u[k, i] = uhi[k, i] - 1.0
+    for k in range(N):
+        x[k + 1] = A[k] @ x[k] + B[k] @ u[k] + c[k]
+    for k in range(N + 1):
+        for i in range(nx):
+            if sig[k, i]:
+                need = 0.0
+                if mL[k, i] and asl[k, i] != 0.0:
+                    need = max(need, (lo[k, i] - axl[k, i] * x[k, i]) / asl[k, i])
+                if mU[k, i] and asu[k, i] != 0.0:
+                    need = max(need, (axu[k, i] * x[k, i] - hi[k, i]) / (-asu[k, i]))
+                base = slo[k, i] if mS[k, i] else 0.0
+                s[k, i] = max(need, base) + 1.0
+                wk = max(abs(sw[k, i]), 1e-300)
+                for r in range(3):
+                    lx[k, i, r] = 0.5 * wk
+    for k in range(N):
+        for i in range(nu):
+            d = max(abs(R[k, i, i]), 1e-300)
+            lu[k, i, 0] = d
+            lu[k, i, 1] = d
+    # row values → slacks t = h − g z (≥ 1 at the start)
+    for k in range(N + 1):
+        for i in range(nx):
+            if mL[k, i]:
+                tx[k, i, 0] = max(axl[k, i] * x[k, i] + asl[k, i] * s[k, i] - lo[k, i], 1.0)
+            if mU[k, i]:
+                tx[k, i, 1] = max(hi[k, i] - axu[k, i] * x[k, i] - asu[k, i] * s[k, i], 1.0)
+            if mS[k, i]:
+                tx[k, i, 2] = max(s[k, i] - slo[k, i], 1.0)
+    for k in range(N):
+        for i in range(nu):
+            if ml[k, i]:
+                tu[k, i, 0] = max(u[k, i] - ulo[k, i], 1.0)
+            if mh[k, i]:
+                tu[k, i, 1] = max(uhi[k, i] - u[k, i], 1.0)
+    # ------------------------------------------------------------ work arrays
+    rdx = np.zeros((N + 1, nx))
+    rdu = np.zeros((N, nu))
+    rds = np.zeros((N + 1, nx))
+    req = np.zeros((N, nx))
+    rpx = np.zeros((N + 1, nx, 3))
+    rpu = np.zeros((N, nu, 2))
+    rcx = np.zeros((N + 1, nx, 3))
+    rcu = np.zeros((N, nu, 2))
+    Qt = np.zeros((N + 1, nx, nx))
+    Rt = np.zeros((N, nu, nu))
+    bx = np.zeros((N + 1, nx))
+    bu = np.zeros((N, nu))
+    bs = np.zeros((N + 1, nx))
+    css = np.ones((N + 1, nx))
+    cxs = np.zeros((N + 1, nx))
+    Pm = np.zeros((N + 1, nx, nx))
+    pv = np.zeros((N + 1, nx))
+    Kg = np.zeros((N, nu, nx))
+    Lf = np.zeros((N, nu, nu))
+    kf = np.zeros((N, nu))
+    dx = np.zeros((N + 1, nx))
+    du = np.zeros((N, nu))
+    ds = np.zeros((N + 1, nx))
+    dnu = np.zeros((N, nx))
+    dtx = np.zeros((N + 1, nx, 3))
+    dlx = np.zeros((N + 1, nx, 3))
+    dtu = np.zeros((N, nu, 2))
+    dlu = np.zeros((N, nu, 2))
+    dtx_a = np.zeros((N + 1, nx, 3))
+    dlx_a = np.zeros((N + 1, nx, 3))
+    dtu_a = np.zeros((N, nu, 2))
+    dlu_a = np.zeros((N, nu, 2))
+    Re = np.zeros((nu, nu))
+    Se = np.zeros((nu, nx))
+    re = np.zeros((nu, 1))
+    ro = np.zeros(nu)
+    PB = np.zeros((nx, nu))
+    status = RIC_MAX_ITER
+    it = 0
+    m = max(n_rows, 1)
+    for it in range(1, max_iter + 1):
+        # -------------------------------------------------------- residuals
+        # dual: Φ-free stationarity P z + q + Gᵀλ + (dynamics)ᵀν
+        for k in range(N + 1):
+            if k >= 1:
+                rdx[k] = Q[k] @ x[k] + qx[k] + nu_[k - 1]
+                if k < N:
+                    rdx[k] += S[k].T @ u[k] - A[k].T @ nu_[k]
+            else:
+                rdx[k] = 0.0
+            for i in range(nx):
+                rds[k, i] = 0.0
+                if sig[k, i]:
+                    lL = lx[k, i, 0] if mL[k, i] else 0.0
+                    lU = lx[k, i, 1] if mU[k, i] else 0.0
+                    lS = lx[k, i, 2] if mS[k, i] else 0.0
+                    if k >= 1:
+                        rdx[k, i] += -axl[k, i] * lL + axu[k, i] * lU
+                    rds[k, i] = sw2[k, i] * s[k, i] + sw[k, i] - asl[k, i] * lL \
+                        + asu[k, i] * lU - lS
+        for k in range(N):
+            rdu[k] = R[k] @ u[k] + qu[k] - B[k].T @ nu_[k]
+            if k >= 1:
+                rdu[k] += S[k] @ x[k]
+            for i in range(nu):
+                if ufix[k, i]:
+                    rdu[k, i] = 0.0
+                else:
+                    if ml[k, i]:
+                        rdu[k, i] -= lu[k, i, 0]
+                    if mh[k, i]:
+                        rdu[k, i] += lu[k, i, 1]
+            req[k] = x[k + 1] - A[k] @ x[k] - B[k] @ u[k] - c[k]
+        # primal rows: g z + t − h, complementarity t λ
+        gap = 0.0
+        rp_max = 0.0
+        for k in range(N + 1):
+            for i in range(nx):
+                if mL[k, i]:
+                    rpx[k, i, 0] = -axl[k, i] * x[k, i] - asl[k, i] * s[k, i] + tx[k, i, 0] \
+                        + lo[k, i]
+                    gap += tx[k, i, 0] * lx[k, i, 0]
+                    rp_max = max(rp_max, abs(rpx[k, i, 0]) / (1.0 + abs(lo[k, i])))
+                if mU[k, i]:
+                    rpx[k, i, 1] = axu[k, i] * x[k, i] + asu[k, i] * s[k, i] + tx[k, i, 1] \
+                        - hi[k, i]
+                    gap += tx[k, i, 1] * lx[k, i, 1]
+                    rp_max = max(rp_max, abs(rpx[k, i, 1]) / (1.0 + abs(hi[k, i])))
+                if mS[k, i]:
+                    rpx[k, i, 2] = -s[k, i] + tx[k, i, 2] + slo[k, i]
+                    gap += tx[k, i, 2] * lx[k, i, 2]
+                    rp_max = max(rp_max, abs(rpx[k, i, 2]) / (1.0 + abs(slo[k, i])))
+        for k in range(N):
+            for i in range(nu):
+                if ml[k, i]:
+                    rpu[k, i, 0] = -u[k, i] + tu[k, i, 0] + ulo[k, i]
+                    gap += tu[k, i, 0] * lu[k, i, 0]
+                    rp_max = max(rp_max, abs(rpu[k, i, 0]) / (1.0 + abs(ulo[k, i])))
+                if mh[k, i]:
+                    rpu[k, i, 1] = u[k, i] + tu[k, i, 1] - uhi[k, i]
+                    gap += tu[k, i, 1] * lu[k, i, 1]
+                    rp_max = max(rp_max, abs(rpu[k, i, 1]) / (1.0 + abs(uhi[k, i])))
+        rd_max = 0.0
+        for k in range(N + 1):
+            for i in range(nx):
+                rd_max = max(rd_max, abs(rdx[k, i]), abs(rds[k, i]))
+        for k in range(N):
+            for i in range(nu):
+                rd_max = max(rd_max, abs(rdu[k, i]))
+            for i in range(nx):
+                rp_max = max(rp_max, abs(req[k, i]) / (1.0 + abs(c[k, i])))
+        mu = gap / m
+        if not (np.isfinite(rd_max) and np.isfinite(rp_max) and np.isfinite(mu)):
+            status = RIC_FAILED
+            break
+        if rd_max <= tol * scale and rp_max <= tol and mu <= 1e-2 * tol * scale:
+            status = RIC_OPTIMAL
+            break
+        if it == max_iter:
+            break
+        # -------------------------------------------------------- factorisation
+        for k in range(N + 1):
+            Qt[k] = Q[k]
+            for i in range(nx):
+                css[k, i] = 1.0
+                cxs[k, i] = 0.0
+                if sig[k, i]:
+                    DL = lx[k, i, 0] / tx[k, i, 0] if mL[k, i] else 0.0
+                    DU = lx[k, i, 1] / tx[k, i, 1] if mU[k, i] else 0.0
+                    DS = lx[k, i, 2] / tx[k, i, 2] if mS[k, i] else 0.0
+                    cxx = DL * axl[k, i] ** 2 + DU * axu[k, i] ** 2
+                    cxs[k, i] = DL * axl[k, i] * asl[k, i] + DU * axu[k, i] * asu[k, i]
+                    css[k, i] = sw2[k, i] + DL * asl[k, i] ** 2 + DU * asu[k, i] ** 2 + DS
+                    Qt[k, i, i] += cxx - cxs[k, i] ** 2 / css[k, i]
+        for k in range(N):
+            Rt[k] = R[k]
+            for i in range(nu):
+                if ml[k, i]:
+                    Rt[k, i, i] += lu[k, i, 0] / tu[k, i, 0]
+                if mh[k, i]:
+                    Rt[k, i, i] += lu[k, i, 1] / tu[k, i, 1]
+        Pm[N] = Qt[N]
+        ok = True
+        for k in range(N - 1, -1, -1):
+            PB[:, :] = Pm[k + 1] @ B[k]
+            Re[:, :] = Rt[k] + B[k].T @ PB
+            Se[:, :] = PB.T @ A[k]
+            if k >= 1:
+                Se += S[k]
+            for i in range(nu):
+                if ufix[k, i]:
+                    Re[i, :] = 0.0
+                    Re[:, i] = 0.0
+                    Re[i, i] = 1.0
+                    Se[i, :] = 0.0
+            Kg[k] = Se
+            if not _chol_solve_mat(Re, Kg[k], Lf[k]):
+                ok = False
+                break
+            if k >= 1:
+                Pm[k] = Qt[k] + A[k].T @ Pm[k + 1] @ A[k] - Se.T @ Kg[k]
+                Pm[k] = 0.5 * (Pm[k] + Pm[k].T)
+        if not ok:
+            status = RIC_NONCONVEX
+            break
+        # -------------------------------------------------------- predictor, corrector
+        alpha = 1.0
+        sigma_c = 0.0
+        for phase in range(2):
+            for k in range(N + 1):
+                for i in range(nx):
+                    for r in range(3):
+                        if phase == 0:
+                            rcx[k, i, r] = tx[k, i, r] * lx[k, i, r]
+                        else:
+                            rcx[k, i, r] = tx[k, i, r] * lx[k, i, r] \
+                                + dtx_a[k, i, r] * dlx_a[k, i, r] - sigma_c * mu
+            for k in range(N):
+                for i in range(nu):
+                    for r in range(2):
+                        if phase == 0:
+                            rcu[k, i, r] = tu[k, i, r] * lu[k, i, r]
+                        else:
+                            rcu[k, i, r] = tu[k, i, r] * lu[k, i, r] \
+                                + dtu_a[k, i, r] * dlu_a[k, i, r] - sigma_c * mu
+            # reduced right-hand sides: −r_d − Gᵀ(D r_p − r_c/t), σ eliminated
+            for k in range(N + 1):
+                for i in range(nx):
+                    bx[k, i] = -rdx[k, i]
+                    bs[k, i] = -rds[k, i]
+                    if sig[k, i]:
+                        if mL[k, i]:
+                            psi = (lx[k, i, 0] * rpx[k, i, 0] - rcx[k, i, 0]) / tx[k, i, 0]
+                            bx[k, i] += axl[k, i] * psi
+                            bs[k, i] += asl[k, i] * psi
+                        if mU[k, i]:
+                            psi = (lx[k, i, 1] * rpx[k, i, 1] - rcx[k, i, 1]) / tx[k, i, 1]
+                            bx[k, i] -= axu[k, i] * psi
+                            bs[k, i] -= asu[k, i] * psi
+                        if mS[k, i]:
+                            psi = (lx[k, i, 2] * rpx[k, i, 2] - rcx[k, i, 2]) / tx[k, i, 2]
+                            bs[k, i] += psi
+                        bx[k, i] -= cxs[k, i] * bs[k, i] / css[k, i]
+            for k in range(N):
+                for i in range(nu):
+                    bu[k, i] = -rdu[k, i]
+                    if ml[k, i]:
+                        bu[k, i] += (lu[k, i, 0] * rpu[k, i, 0] - rcu[k, i, 0]) / tu[k, i, 0]
+                    if mh[k, i]:
+                        bu[k, i] -= (lu[k, i, 1] * rpu[k, i, 1] - rcu[k, i, 1]) / tu[k, i, 1]
+                    if ufix[k, i]:
+                        bu[k, i] = 0.0
+            # backward: p_k (cost-to-go gradient), feedforward k_k
+            pv[N] = -bx[N]
+            for k in range(N - 1, -1, -1):
+                e = -req[k]
+                g = Pm[k + 1] @ e + pv[k + 1]
+                for i in range(nu):
+                    re[i, 0] = -bu[k, i]
+                re[:, 0] += B[k].T @ g
+                for i in range(nu):
+                    if ufix[k, i]:
+                        re[i, 0] = 0.0
+                # kf = −Re⁻¹ re (Lf holds Re's Cholesky factor); Kg = Re⁻¹ Se
+                for i in range(nu):
+                    ro[i] = re[i, 0]
+                _chol_apply(Lf[k], re)
+                kf[k] = -re[:, 0]
+                if k >= 1:
+                    # p_k = −b_x + Aᵀg − Seᵀ Re⁻¹ re
+                    pv[k] = -bx[k] + A[k].T @ g - Kg[k].T @ ro
+            # forward
+            dx[0] = 0.0
+            for k in range(N):
+                du[k] = -(Kg[k] @ dx[k]) + kf[k]
+                dx[k + 1] = A[k] @ dx[k] + B[k] @ du[k] - req[k]
+                dnu[k] = -(Pm[k + 1] @ dx[k + 1] + pv[k + 1])
+            # slacks, rows
+            for k in range(N + 1):
+                for i in range(nx):
+                    if sig[k, i]:
+                        dxi = dx[k, i] if k >= 1 else 0.0
+                        ds[k, i] = (bs[k, i] - cxs[k, i] * dxi) / css[k, i]
+                        if mL[k, i]:
+                            gdz = -axl[k, i] * dxi - asl[k, i] * ds[k, i]
+                            dlx[k, i, 0] = (lx[k, i, 0] * (gdz + rpx[k, i, 0])
+                                            - rcx[k, i, 0]) / tx[k, i, 0]
+                            dtx[k, i, 0] = -(rcx[k, i, 0] + tx[k, i, 0] * dlx[k, i, 0]) \
+                                / lx[k, i, 0]
+                        if mU[k, i]:
+                            gdz = axu[k, i] * dxi + asu[k, i] * ds[k, i]
+                            dlx[k, i, 1] = (lx[k, i, 1] * (gdz + rpx[k, i, 1])
+                                            - rcx[k, i, 1]) / tx[k, i, 1]
+                            dtx[k, i, 1] = -(rcx[k, i, 1] + tx[k, i, 1] * dlx[k, i, 1]) \
+                                / lx[k, i, 1]
+                        if mS[k, i]:
+                            gdz = -ds[k, i]
+                            dlx[k, i, 2] = (lx[k, i, 2] * (gdz + rpx[k, i, 2])
+                                            - rcx[k, i, 2]) / tx[k, i, 2]
+                            dtx[k, i, 2] = -(rcx[k, i, 2] + tx[k, i, 2] * dlx[k, i, 2]) \
+                                / lx[k, i, 2]
+            for k in range(N):
+                for i in range(nu):
+                    if ml[k, i]:
+                        gdz = -du[k, i]
+                        dlu[k, i, 0] = (lu[k, i, 0] * (gdz + rpu[k, i, 0]) - rcu[k, i, 0]) \
+                            / tu[k, i, 0]
+                        dtu[k, i, 0] = -(rcu[k, i, 0] + tu[k, i, 0] * dlu[k, i, 0]) / lu[k, i, 0]
+                    if mh[k, i]:
+                        gdz = du[k, i]
+                        dlu[k, i, 1] = (lu[k, i, 1] * (gdz + rpu[k, i, 1]) - rcu[k, i, 1]) \
+                            / tu[k, i, 1]
+                        dtu[k, i, 1] = -(rcu[k, i, 1] + tu[k, i, 1] * dlu[k, i, 1]) / lu[k, i, 1]
+            # step to the boundary
+            alpha = 1.0
+            for k in range(N + 1):
+                for i in range(nx):
+                    for r in range(3):
+                        on = (mL[k, i], mU[k, i], mS[k, i])[r]
+                        if on:
+                            if dtx[k, i, r] < 0.0:
+                                alpha = min(alpha, -tx[k, i, r] / dtx[k, i, r])
+                            if dlx[k, i, r] < 0.0:
+                                alpha = min(alpha, -lx[k, i, r] / dlx[k, i, r])
+            for k in range(N):
+                for i in range(nu):
+                    for r in range(2):
+                        on = ml[k, i] if r == 0 else mh[k, i]
+                        if on:
+                            if dtu[k, i, r] < 0.0:
+                                alpha = min(alpha, -tu[k, i, r] / dtu[k, i, r])
+                            if dlu[k, i, r] < 0.0:
+                                alpha = min(alpha, -lu[k, i, r] / dlu[k, i, r])
+            if phase == 0:
+                mu_aff = 0.0
+                for k in range(N + 1):
+                    for i in range(nx):
+                        for r in range(3):
+                            on = (mL[k, i], mU[k, i], mS[k, i])[r]
+                            if on:
+                                mu_aff += (tx[k, i, r] + alpha * dtx[k, i, r]) \
+                                    * (lx[k, i, r] + alpha * dlx[k, i, r])
+                for k in range(N):
+                    for i in range(nu):
+                        for r in range(2):
+                            on = ml[k, i] if r == 0 else mh[k, i]
+                            if on:
+                                mu_aff += (tu[k, i, r] + alpha * dtu[k, i, r]) \
+                                    * (lu[k, i, r] + alpha * dlu[k, i, r])
+                mu_aff /= m
+                sigma_c = (mu_aff / mu) ** 3 if mu > 0.0 else 0.0
+                sigma_c = min(max(sigma_c, 0.0), 1.0)
+                dtx_a[:] = dtx
+                dlx_a[:] = dlx
+                dtu_a[:] = dtu
+                dlu_a[:] = dlu
+        alpha = min(1.0, _TAU * alpha)
+        # -------------------------------------------------------- update
+        for k in range(N):
+            u[k] += alpha * du[k]
+            x[k + 1] += alpha * dx[k + 1]
+            nu_[k] += alpha * dnu[k]
+        for k in range(N + 1):
+            for i in range(nx):
+                if sig[k, i]:
+                    s[k, i] += alpha * ds[k, i]
+                    for r in range(3):
+                        tx[k, i, r] += alpha * dtx[k, i, r]
+                        lx[k, i, r] += alpha * dlx[k, i, r]
+        for k in range(N):
+            for i in range(nu):
+                for r in range(2):
+                    tu[k, i, r] += alpha * dtu[k, i, r]
+                    lu[k, i, r] += alpha * dlu[k, i, r]
+    # multipliers of the rows (zero where a row does not exist)
+    for k in range(N + 1):
+        for i in range(nx):
+            lamx[k, i, 0] = lx[k, i, 0] if mL[k, i] else 0.0
+            lamx[k, i, 1] = lx[k, i, 1] if mU[k, i] else 0.0
+            lamx[k, i, 2] = lx[k, i, 2] if mS[k, i] else 0.0
+    for k in range(N):
+        for i in range(nu):
+            lamu[k, i, 0] = lu[k, i, 0] if ml[k, i] else 0.0
+            lamu[k, i, 1] = lu[k, i, 1] if mh[k, i] else 0.0
+    return status, it
+
+
+def riccati_ipm_numpy(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl, asl,
+                      lo, axu, asu, hi, max_iter, tol, x, u, s, nu_, lamx, lamu):
+    """Interior-point solve of the stage-wise QP (reference implementation, numpy).
+
+    Parameters
+    ----------
+    Q : ndarray, shape (N+1, nx, nx)
+        State Hessians (``Q[0]`` unused: ``x_0`` is not a variable).
+    S : ndarray, shape (N, nu, nx)
+        Cross terms ``u_kᵀ S_k x_k`` (``S[0]`` unused).
+    R : ndarray, shape (N, nu, nu)
+        Input Hessians.
+    qx, qu : ndarray, shapes (N+1, nx), (N, nu)
+        Linear terms.
+    A, B, c : ndarray, shapes (N, nx, nx), (N, nx, nu), (N, nx)
+        Dynamics ``x_{k+1} = A_k x_k + B_k u_k + c_k`` (``A[0]`` unused).
+    ulo, uhi : ndarray, shape (N, nu)
+        Input bounds (``±inf`` allowed); ``ufix`` marks the fixed components (``u = ulo``).
+    sig : ndarray of bool, shape (N+1, nx)
+        State entries with a slack and relaxed rows.
+    sw, sw2, slo : ndarray, shape (N+1, nx)
+        Linear and quadratic slack weights, lower bound of the slack.
+    axl, asl, lo, axu, asu, hi : ndarray, shape (N+1, nx)
+        Rows ``axl·x + asl·σ ≥ lo`` and ``axu·x + asu·σ ≤ hi`` (``±inf``: no row).
+    max_iter : int
+        Iteration limit.
+    tol : float
+        Stop when the stationarity residual is below ``tol`` times the largest linear cost
+        term, the relative primal residual below ``tol`` and the mean complementarity below
+        ``tol/100`` times that scale.
+    x, u, s, nu_, lamx, lamu : ndarray
+        Outputs: states (N+1, nx) with ``x[0] = 0``, inputs (N, nu), slacks (N+1, nx),
+        dynamics multipliers (N, nx) and the row multipliers (all ``≥ 0``, zero where a row
+        does not exist): ``lamx`` (N+1, nx, 3) of the L, U and σ rows of the state entries,
+        ``lamu`` (N, nu, 2) of the lower and upper input bounds.
+
+    Returns
+    -------
+    status : int
+        :data:`RIC_OPTIMAL`, :data:`RIC_MAX_ITER`, :data:`RIC_NONCONVEX` (a Riccati pivot is
+        not positive definite: the reduced Hessian is not) or :data:`RIC_FAILED`.
+    iterations : int
+    """
+    return _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl, asl,
+                        lo, axu, asu, hi, max_iter, tol, x, u, s, nu_, lamx, lamu)
+
+
+def _compiled():
+    """The kernel compiled by numba: the same code object, with the compiled helpers bound."""
+    helpers = {"_chol_apply": njit(_chol_apply)}
+    helpers["_chol_solve_mat"] = njit(types.FunctionType(
+        _chol_solve_mat.__code__, {**globals(), **helpers}, "_chol_solve_mat"))
+    kernel = types.FunctionType(_riccati_ipm.__code__, {**globals(), **helpers},
+                                "_riccati_ipm")
+    return njit(kernel)
+
+
+#: :func:`riccati_ipm_numpy` compiled (None without numba)
+riccati_ipm_nb = _compiled() if HAVE_NUMBA else None
+#: the kernel the package uses
+riccati_ipm = riccati_ipm_nb if HAVE_NUMBA else riccati_ipm_numpy

@@ -1,0 +1,240 @@
+"""Riccati adapter: a structure-exploiting interior-point solve of the sparse MPC QP.
+
+The canonical sparse QP of :class:`lqmpc.mpc.sparse.SparseBuilder` (Ruiz-equilibrated or
+not) is read back into its stages once per θ (:func:`stage_data`: the Hessian blocks, the
+dynamics ``x_{k+1} = A x_k + B u_k + c_k`` and the relaxed state rows) and solved by the
+primal-dual interior-point method of :mod:`lqmpc.kernels.riccati`, whose Newton steps are
+Riccati recursions: ``O(N)`` per iteration, with no sparse factorisation. Indefinite stage
+costs are accepted when every Riccati pivot is positive definite (the reduced Hessian is);
+otherwise the status is ``"nonconvex"``.
+
+The interior point is accurate to ``tol`` but not exact; :class:`lqmpc.LinearMPC` then
+re-solves the KKT system on the active set it identifies (:func:`lqmpc.mpc.kkt.refine`) and
+verifies the point, so the multipliers are exact (``exact=False`` here).
+Duals follow :mod:`lqmpc.mpc.qp`: ``P z + q + [I 0]ᵀ y_b + Cᵀ y_g = 0``.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..exceptions import OptionError
+from ..kernels.riccati import RIC_MAX_ITER, RIC_NONCONVEX, RIC_OPTIMAL, riccati_ipm
+from .base import RawResult, check_known
+
+__all__ = ["RiccatiBackend", "DEFAULTS", "check_options", "known_options", "stage_data"]
+
+#: Settings of the interior-point method: the iteration limit and the relative tolerance.
+DEFAULTS = {"max_iter": 100, "tol": 1e-11}
+
+_STATUS = {RIC_OPTIMAL: "optimal", RIC_MAX_ITER: "max_iter", RIC_NONCONVEX: "nonconvex"}
+
+
+def known_options() -> tuple[str, ...]:
+    """Return the settings the Riccati backend knows, sorted."""
+    return tuple(sorted(DEFAULTS))
+
+
+def check_options(options: object) -> dict:
+    """Return ``options`` as a dict: the Riccati backend's settings (``max_iter``, ``tol``)."""
+    return check_known("riccati", options, known_options())
+
+
+def _kinds(b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Kind (0 input, 1 slack, 2 state), stage and component of every variable of ``z``."""
+    nx, nu, N = b.nx, b.nu, b.N
+    kind = np.empty(b.n, np.int64)
+    stage = np.empty(b.n, np.int64)
+    comp = np.empty(b.n, np.int64)
+    kind[: b.n_u] = 0
+    stage[: b.n_u] = np.repeat(np.arange(N), nu)
+    comp[: b.n_u] = np.tile(np.arange(nu), N)
+    kind[b.n_u : b.n_bounded] = 1
+    stage[b.n_u : b.n_bounded] = np.repeat(b.cstages, b.nbs)
+    comp[b.n_u : b.n_bounded] = np.tile(b.bi, b.ncs)
+    kind[b.ix0 :] = 2
+    stage[b.ix0 :] = np.repeat(np.arange(1, N + 1), nx)
+    comp[b.ix0 :] = np.tile(np.arange(nx), N)
+    return kind, stage, comp
+
+
+def stage_data(b, data) -> dict:
+    """Read the stages of the canonical sparse QP ``data`` of builder ``b`` (once per θ).
+
+    Raises
+    ------
+    ValueError
+        ``data`` does not have the structure of :class:`~lqmpc.mpc.sparse.SparseBuilder`'s QP
+        (an entry outside the stage blocks).
+    """
+    nx, nu, N = b.nx, b.nu, b.N
+    kind, stage, comp = _kinds(b)
+    P = sp.coo_matrix(data.P)
+    r, c, v = P.row, P.col, P.data
+    kr, kc, sr, sc = kind[r], kind[c], stage[r], stage[c]
+    Q = np.zeros((N + 1, nx, nx))
+    S = np.zeros((N, nu, nx))
+    R = np.zeros((N, nu, nu))
+    sw2 = np.zeros((N + 1, nx))
+    ok = np.zeros(r.size, bool)
+    off = r != c
+    for a_, b_, tgt in ((0, 0, R), (2, 2, Q)):
+        sel = (kr == a_) & (kc == b_) & (sr == sc)
+        np.add.at(tgt, (sr[sel], comp[r[sel]], comp[c[sel]]), v[sel])
+        sel2 = sel & off
+        np.add.at(tgt, (sr[sel2], comp[c[sel2]], comp[r[sel2]]), v[sel2])
+        ok |= sel
+    for a_, b_, iu, ix in ((0, 2, r, c), (2, 0, c, r)):
+        sel = (kr == a_) & (kc == b_) & (sr == sc)
+        np.add.at(S, (sr[sel], comp[iu[sel]], comp[ix[sel]]), v[sel])
+        ok |= sel
+    sel = (kr == 1) & (r == c)
+    sw2[stage[r[sel]], comp[r[sel]]] = v[sel]
+    ok |= sel
+    if not ok.all():
+        raise ValueError("the QP's Hessian is not stage-wise (not the sparse MPC structure)")
+    C = sp.coo_matrix(data.C)
+    r, c, v = C.row, C.col, C.data
+    ndyn = N * nx
+    dyn = r < ndyn
+    E = np.zeros((N, nx, nx))
+    F = np.zeros((N, nx, nx))
+    G = np.zeros((N, nx, nu))
+    rk, ri = r[dyn] // nx, r[dyn] % nx
+    cd, vd = c[dyn], v[dyn]
+    kd, sd = kind[cd], stage[cd]
+    on_e = (kd == 2) & (sd == rk + 1)
+    on_f = (kd == 2) & (sd == rk)
+    on_g = (kd == 0) & (sd == rk)
+    if not (on_e | on_f | on_g).all():
+        raise ValueError("the QP's dynamics rows are not stage-wise")
+    np.add.at(E, (rk[on_e], ri[on_e], comp[cd[on_e]]), vd[on_e])
+    np.add.at(F, (rk[on_f], ri[on_f], comp[cd[on_f]]), vd[on_f])
+    np.add.at(G, (rk[on_g], ri[on_g], comp[cd[on_g]]), vd[on_g])
+    Einv = np.linalg.inv(E)
+    A = -np.einsum("kij,kjl->kil", Einv, F)
+    B = -np.einsum("kij,kjl->kil", Einv, G)
+    # state rows: one state and one slack entry each; the first n_sigma are x + σ ≥ l
+    ax = np.zeros((2, N + 1, nx))
+    asg = np.zeros((2, N + 1, nx))
+    rowk = np.full((2, N + 1, nx), -1, np.int64)
+    st = ~dyn
+    rr, cc, vv = r[st] - ndyn, c[st], v[st]
+    side = rr // max(b.n_sigma, 1)
+    ks, ksg = kind[cc], stage[cc]
+    if not np.isin(ks, (1, 2)).all():
+        raise ValueError("the QP's state rows are not stage-wise")
+    xs = ks == 2
+    ax[side[xs], ksg[xs], comp[cc[xs]]] = vv[xs]
+    ss = ks == 1
+    asg[side[ss], ksg[ss], comp[cc[ss]]] = vv[ss]
+    rowk[side[ss], ksg[ss], comp[cc[ss]]] = ndyn + rr[ss]
+    sig = np.zeros((N + 1, nx), bool)
+    sig[stage[b.n_u : b.n_bounded], comp[b.n_u : b.n_bounded]] = True
+    c_ = np.ascontiguousarray
+    return {"Q": Q, "S": S, "R": R, "sw2": sw2, "A": c_(A), "B": c_(B), "Einv": Einv,
+            "axl": c_(ax[0]), "asl": c_(asg[0]), "axu": c_(ax[1]), "asu": c_(asg[1]),
+            "rows": rowk, "sig": sig, "kind": kind, "stage": stage, "comp": comp}
+
+
+class RiccatiBackend:
+    """Riccati interior-point solver of the sparse form for one problem kind (Vθ or Qθ).
+
+    ``options``: ``max_iter`` (default 100) and ``tol`` (the interior point's relative
+    tolerance, default ``1e-11``); an unknown key raises
+    :class:`~lqmpc.exceptions.OptionError` naming the known ones. Stateless: every solve
+    starts from the same interior point (no warm start).
+    """
+
+    name = "riccati"
+    #: no workspace carries over between solves (the pipeline does not retry cold)
+    stateless = True
+    #: the pipeline keeps this point when its active-set refinement is worse (a wrong
+    #: active set read from degenerate, weakly active rows)
+    keep_if_better = True
+
+    def __init__(self, builder, options: dict, is_q: bool) -> None:
+        if builder.form != "sparse":
+            raise OptionError("the riccati backend needs form='sparse' (the stage-wise QP)")
+        self.builder = builder
+        self.settings = dict(DEFAULTS)
+        self.settings.update(check_options(options))
+        self.is_q = is_q
+        b = builder
+        N, nx, nu = b.N, b.nx, b.nu
+        self._out = (np.zeros((N + 1, nx)), np.zeros((N, nu)), np.zeros((N + 1, nx)),
+                     np.zeros((N, nx)), np.zeros((N + 1, nx, 3)), np.zeros((N, nu, 2)))
+
+    def _stages(self, data) -> dict:
+        st = data.extra.get("riccati")
+        if st is None:
+            st = data.extra["riccati"] = stage_data(self.builder, data)
+        return st
+
+    def solve(self, data, vec, warm: bool = True) -> RawResult:
+        """Solve the QP ``data``/``vec`` from the interior (``warm`` is ignored)."""
+        del warm
+        b = self.builder
+        N, nx, nu = b.N, b.nx, b.nu
+        t0 = time.perf_counter()
+        st = self._stages(data)
+        q, lo_all, hi_all = vec.q, vec.lo_all, vec.hi_all
+        nb, ndyn = b.n_bounded, N * nx
+        qu = q[: b.n_u].reshape(N, nu)
+        qx = np.zeros((N + 1, nx))
+        qx[1:] = q[b.ix0 :].reshape(N, nx)
+        sw = np.zeros((N + 1, nx))
+        slo = np.full((N + 1, nx), -np.inf)
+        ks, cs = st["stage"][b.n_u : nb], st["comp"][b.n_u : nb]
+        sw[ks, cs] = q[b.n_u : nb]
+        slo[ks, cs] = lo_all[b.n_u : nb]
+        if np.any(hi_all[b.n_u : nb] < np.inf):
+            raise ValueError("the riccati backend needs slacks without upper bounds")
+        rhs = lo_all[nb : nb + ndyn].reshape(N, nx)
+        if not np.array_equal(rhs, hi_all[nb : nb + ndyn].reshape(N, nx)):
+            raise ValueError("the riccati backend needs the dynamics rows as equalities")
+        cvec = np.einsum("kij,kj->ki", st["Einv"], rhs)
+        ulo = np.ascontiguousarray(lo_all[: b.n_u].reshape(N, nu))
+        uhi = np.ascontiguousarray(hi_all[: b.n_u].reshape(N, nu))
+        ufix = ulo == uhi
+        rows = st["rows"]
+        lo = np.full((N + 1, nx), -np.inf)
+        hi = np.full((N + 1, nx), np.inf)
+        has = rows[0] >= 0
+        lo[has] = lo_all[nb + rows[0][has]]
+        if np.any(hi_all[nb + rows[0][has]] < np.inf):
+            raise ValueError("the riccati backend needs one-sided state rows")
+        has = rows[1] >= 0
+        hi[has] = hi_all[nb + rows[1][has]]
+        x, u, s, nuv, lamx, lamu = self._out
+        status, it = riccati_ipm(
+            st["Q"], st["S"], st["R"], qx, np.ascontiguousarray(qu), st["A"], st["B"], cvec,
+            ulo, uhi, ufix, st["sig"], sw, st["sw2"], slo, st["axl"], st["asl"], lo,
+            st["axu"], st["asu"], hi, int(self.settings["max_iter"]),
+            float(self.settings["tol"]), x, u, s, nuv, lamx, lamu)
+        z = np.empty(b.n)
+        z[: b.n_u] = u.ravel()
+        z[b.n_u : nb] = s[ks, cs]
+        z[b.ix0 :] = x[1:].ravel()
+        y = np.zeros(nb + b.m)
+        yu = lamu[:, :, 1] - lamu[:, :, 0]
+        y[: b.n_u] = yu.ravel()
+        y[b.n_u : nb] = -lamx[ks, cs, 2]
+        y[nb : nb + ndyn] = np.einsum("kji,kj->ki", st["Einv"], nuv).ravel()
+        for side, sgn in ((0, -1.0), (1, 1.0)):
+            has = rows[side] >= 0
+            y[nb + rows[side][has]] = sgn * lamx[:, :, side][has]
+        if ufix.any():  # multipliers of fixed inputs (u0 = a) from their stationarity
+            Pf = data.extra.get("P_csr")
+            if Pf is None:
+                Pf = sp.csr_matrix(data.P + sp.triu(data.P, 1).T)
+            g = Pf @ z + q + data.C.T @ y[nb:]
+            fix = np.flatnonzero(ufix.ravel())
+            y[fix] = -g[fix]
+        elapsed = time.perf_counter() - t0
+        name = _STATUS.get(status, "failed")
+        msg = f"Riccati interior point: {name} after {it} iterations"
+        return RawResult(z, y, name, int(it), elapsed, msg)
