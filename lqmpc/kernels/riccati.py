@@ -56,7 +56,7 @@ import numpy as np
 from ._numba import HAVE_NUMBA, njit
 
 __all__ = ["RIC_OPTIMAL", "RIC_MAX_ITER", "RIC_NONCONVEX", "RIC_FAILED", "riccati_ipm_numpy",
-           "riccati_ipm_nb", "riccati_ipm"]
+           "riccati_ipm_nb", "riccati_ipm", "reduced_pd_numpy", "reduced_pd_nb", "reduced_pd"]
 
 #: Statuses of :func:`riccati_ipm`.
 RIC_OPTIMAL, RIC_MAX_ITER, RIC_NONCONVEX, RIC_FAILED = 0, 1, 2, 3
@@ -101,13 +101,42 @@ def _chol_apply(L, X):
             X[i, c] = acc / L[i, i]
 
 
+def _mv(M, v, out, alpha, trans):
+    """``out ← out + α M v`` (``Mᵀ v`` with ``trans``), without temporaries."""
+    if trans:
+        for j in range(M.shape[1]):
+            acc = 0.0
+            for i in range(M.shape[0]):
+                acc += M[i, j] * v[i]
+            out[j] += alpha * acc
+    else:
+        for i in range(M.shape[0]):
+            acc = 0.0
+            for j in range(M.shape[1]):
+                acc += M[i, j] * v[j]
+            out[i] += alpha * acc
+
+
+def _mm(M, X, out, alpha, beta, trans):
+    """``out ← β·out + α M X`` (``Mᵀ X`` with ``trans``), without temporaries."""
+    for i in range(out.shape[0]):
+        for j in range(out.shape[1]):
+            acc = 0.0
+            if trans:
+                for k in range(M.shape[0]):
+                    acc += M[k, i] * X[k, j]
+            else:
+                for k in range(M.shape[1]):
+                    acc += M[i, k] * X[k, j]
+            out[i, j] = beta * out[i, j] + alpha * acc
+
+
 def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl, asl, lo,
                  axu, asu, hi, max_iter, tol, x, u, s, nu_, lamx, lamu):
     """Solve the stage-wise QP of the module docstring (see :func:`riccati_ipm_numpy`)."""
     N = R.shape[0]
     nx = qx.shape[1]
     nu = qu.shape[1]
-    nz = nx + nu
     # ------------------------------------------------------------ rows and masks
     # per state entry (k, i): rows L (lower), U (upper), G (σ ≥ σlo); per input: l, h
     mL = sig & (lo > -np.inf)
@@ -152,7 +181,9 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
             elif mh[k, i]:
                 u[k, i] = uhi[k, i] - 1.0
     for k in range(N):
-        x[k + 1] = A[k] @ x[k] + B[k] @ u[k] + c[k]
+        x[k + 1] = c[k]
+        _mv(A[k], x[k], x[k + 1], 1.0, False)
+        _mv(B[k], u[k], x[k + 1], 1.0, False)
     for k in range(N + 1):
         for i in range(nx):
             if sig[k, i]:
@@ -223,6 +254,9 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
     Se = np.zeros((nu, nx))
     re = np.zeros((nu, 1))
     ro = np.zeros(nu)
+    g = np.zeros(nx)
+    nneg = np.zeros(nx)
+    PA = np.zeros((nx, nx))
     PB = np.zeros((nx, nu))
     status = RIC_MAX_ITER
     it = 0
@@ -232,9 +266,14 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
         # dual: Φ-free stationarity P z + q + Gᵀλ + (dynamics)ᵀν
         for k in range(N + 1):
             if k >= 1:
-                rdx[k] = Q[k] @ x[k] + qx[k] + nu_[k - 1]
+                for i in range(nx):
+                    rdx[k, i] = qx[k, i] + nu_[k - 1, i]
+                _mv(Q[k], x[k], rdx[k], 1.0, False)
                 if k < N:
-                    rdx[k] += S[k].T @ u[k] - A[k].T @ nu_[k]
+                    _mv(S[k], u[k], rdx[k], 1.0, True)
+                    for i in range(nx):
+                        nneg[i] = -nu_[k, i]
+                    _mv(A[k], nneg, rdx[k], 1.0, True)
             else:
                 rdx[k] = 0.0
             for i in range(nx):
@@ -248,9 +287,14 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
                     rds[k, i] = sw2[k, i] * s[k, i] + sw[k, i] - asl[k, i] * lL \
                         + asu[k, i] * lU - lS
         for k in range(N):
-            rdu[k] = R[k] @ u[k] + qu[k] - B[k].T @ nu_[k]
+            for i in range(nx):
+                nneg[i] = -nu_[k, i]
+            for i in range(nu):
+                rdu[k, i] = qu[k, i]
+            _mv(R[k], u[k], rdu[k], 1.0, False)
+            _mv(B[k], nneg, rdu[k], 1.0, True)
             if k >= 1:
-                rdu[k] += S[k] @ x[k]
+                _mv(S[k], x[k], rdu[k], 1.0, False)
             for i in range(nu):
                 if ufix[k, i]:
                     rdu[k, i] = 0.0
@@ -259,7 +303,12 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
                         rdu[k, i] -= lu[k, i, 0]
                     if mh[k, i]:
                         rdu[k, i] += lu[k, i, 1]
-            req[k] = x[k + 1] - A[k] @ x[k] - B[k] @ u[k] - c[k]
+            for i in range(nx):
+                req[k, i] = c[k, i]
+            _mv(A[k], x[k], req[k], 1.0, False)
+            _mv(B[k], u[k], req[k], 1.0, False)
+            for i in range(nx):
+                req[k, i] = x[k + 1, i] - req[k, i]
         # primal rows: g z + t − h, complementarity t λ
         gap = 0.0
         rp_max = 0.0
@@ -331,11 +380,14 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
         Pm[N] = Qt[N]
         ok = True
         for k in range(N - 1, -1, -1):
-            PB[:, :] = Pm[k + 1] @ B[k]
-            Re[:, :] = Rt[k] + B[k].T @ PB
-            Se[:, :] = PB.T @ A[k]
+            _mm(Pm[k + 1], B[k], PB, 1.0, 0.0, False)
+            Re[:, :] = Rt[k]
+            _mm(B[k], PB, Re, 1.0, 1.0, True)
             if k >= 1:
-                Se += S[k]
+                Se[:, :] = S[k]
+            else:
+                Se[:, :] = 0.0
+            _mm(PB, A[k], Se, 1.0, 1.0, True)
             for i in range(nu):
                 if ufix[k, i]:
                     Re[i, :] = 0.0
@@ -347,8 +399,16 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
                 ok = False
                 break
             if k >= 1:
-                Pm[k] = Qt[k] + A[k].T @ Pm[k + 1] @ A[k] - Se.T @ Kg[k]
-                Pm[k] = 0.5 * (Pm[k] + Pm[k].T)
+                _mm(Pm[k + 1], A[k], PA, 1.0, 0.0, False)
+                Pk = Pm[k]
+                Pk[:, :] = Qt[k]
+                _mm(A[k], PA, Pk, 1.0, 1.0, True)
+                _mm(Se, Kg[k], Pk, -1.0, 1.0, True)
+                for i in range(nx):
+                    for j in range(i):
+                        a_ = 0.5 * (Pk[i, j] + Pk[j, i])
+                        Pk[i, j] = a_
+                        Pk[j, i] = a_
         if not ok:
             status = RIC_NONCONVEX
             break
@@ -402,11 +462,13 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
             # backward: p_k (cost-to-go gradient), feedforward k_k
             pv[N] = -bx[N]
             for k in range(N - 1, -1, -1):
-                e = -req[k]
-                g = Pm[k + 1] @ e + pv[k + 1]
+                for i in range(nx):
+                    g[i] = pv[k + 1, i]
+                    nneg[i] = -req[k, i]
+                _mv(Pm[k + 1], nneg, g, 1.0, False)
                 for i in range(nu):
                     re[i, 0] = -bu[k, i]
-                re[:, 0] += B[k].T @ g
+                _mv(B[k], g, re[:, 0], 1.0, True)
                 for i in range(nu):
                     if ufix[k, i]:
                         re[i, 0] = 0.0
@@ -417,13 +479,29 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
                 kf[k] = -re[:, 0]
                 if k >= 1:
                     # p_k = −b_x + Aᵀg − Seᵀ Re⁻¹ re
-                    pv[k] = -bx[k] + A[k].T @ g - Kg[k].T @ ro
+                    for i in range(nx):
+                        pv[k, i] = -bx[k, i]
+                    _mv(A[k], g, pv[k], 1.0, True)
+                    for i in range(nu):
+                        ro[i] = -ro[i]
+                    _mv(Kg[k], ro, pv[k], 1.0, True)
             # forward
             dx[0] = 0.0
             for k in range(N):
-                du[k] = -(Kg[k] @ dx[k]) + kf[k]
-                dx[k + 1] = A[k] @ dx[k] + B[k] @ du[k] - req[k]
-                dnu[k] = -(Pm[k + 1] @ dx[k + 1] + pv[k + 1])
+                for i in range(nu):
+                    du[k, i] = kf[k, i]
+                _mv(Kg[k], dx[k], du[k], -1.0, False)
+                for i in range(nx):
+                    dx[k + 1, i] = -req[k, i]
+                _mv(A[k], dx[k], dx[k + 1], 1.0, False)
+                _mv(B[k], du[k], dx[k + 1], 1.0, False)
+                for i in range(nx):
+                    dnu[k, i] = -pv[k + 1, i]
+                for i in range(nx):
+                    acc = 0.0
+                    for j in range(nx):
+                        acc += Pm[k + 1, i, j] * dx[k + 1, j]
+                    dnu[k, i] -= acc
             # slacks, rows
             for k in range(N + 1):
                 for i in range(nx):
@@ -534,6 +612,59 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
     return status, it
 
 
+def _reduced_pd(Q, S, R, A, B, ufix):
+    """Whether every Riccati pivot of the cost (no inequality rows) is positive definite."""
+    N = R.shape[0]
+    nx = Q.shape[1]
+    nu = R.shape[1]
+    Pm = Q[N].copy()
+    Pn = np.zeros((nx, nx))
+    PB = np.zeros((nx, nu))
+    PA = np.zeros((nx, nx))
+    Re = np.zeros((nu, nu))
+    Se = np.zeros((nu, nx))
+    Lf = np.zeros((nu, nu))
+    for k in range(N - 1, -1, -1):
+        _mm(Pm, B[k], PB, 1.0, 0.0, False)
+        Re[:, :] = R[k]
+        _mm(B[k], PB, Re, 1.0, 1.0, True)
+        if k >= 1:
+            Se[:, :] = S[k]
+        else:
+            Se[:, :] = 0.0
+        _mm(PB, A[k], Se, 1.0, 1.0, True)
+        for i in range(nu):
+            if ufix[k, i]:
+                Re[i, :] = 0.0
+                Re[:, i] = 0.0
+                Re[i, i] = 1.0
+                Se[i, :] = 0.0
+        Kg = Se.copy()
+        if not _chol_solve_mat(Re, Kg, Lf):
+            return False
+        if k >= 1:
+            _mm(Pm, A[k], PA, 1.0, 0.0, False)
+            Pn[:, :] = Q[k]
+            _mm(A[k], PA, Pn, 1.0, 1.0, True)
+            _mm(Se, Kg, Pn, -1.0, 1.0, True)
+            for i in range(nx):
+                for j in range(nx):
+                    Pm[i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
+    return True
+
+
+def reduced_pd_numpy(Q, S, R, A, B, ufix):
+    """Whether the reduced Hessian of the stage-wise QP's cost is positive definite.
+
+    The Riccati recursion of the module docstring without inequality rows: its pivots
+    ``R^e_k`` are all positive definite exactly when the Hessian of the cost restricted to
+    the dynamics (the condensed Hessian; Theorem 1's ``L̂`` may be indefinite stage by stage)
+    is positive definite. ``ufix`` marks inputs fixed by the problem (``u_0 = a``).
+    Reference implementation; :data:`reduced_pd` is the one the package uses.
+    """
+    return bool(_reduced_pd(Q, S, R, A, B, ufix))
+
+
 def riccati_ipm_numpy(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl, asl,
                       lo, axu, asu, hi, max_iter, tol, x, u, s, nu_, lamx, lamu):
     """Interior-point solve of the stage-wise QP (reference implementation, numpy).
@@ -582,16 +713,19 @@ def riccati_ipm_numpy(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, sl
 
 
 def _compiled():
-    """The kernel compiled by numba: the same code object, with the compiled helpers bound."""
-    helpers = {"_chol_apply": njit(_chol_apply)}
+    """Compile the kernels with numba: the same code objects, the compiled helpers bound."""
+    helpers = {"_chol_apply": njit(_chol_apply), "_mv": njit(_mv), "_mm": njit(_mm)}
     helpers["_chol_solve_mat"] = njit(types.FunctionType(
         _chol_solve_mat.__code__, {**globals(), **helpers}, "_chol_solve_mat"))
-    kernel = types.FunctionType(_riccati_ipm.__code__, {**globals(), **helpers},
-                                "_riccati_ipm")
-    return njit(kernel)
+    out = []
+    for fn in (_riccati_ipm, _reduced_pd):
+        out.append(njit(types.FunctionType(fn.__code__, {**globals(), **helpers},
+                                           fn.__name__)))
+    return out
 
 
-#: :func:`riccati_ipm_numpy` compiled (None without numba)
-riccati_ipm_nb = _compiled() if HAVE_NUMBA else None
-#: the kernel the package uses
+#: :func:`riccati_ipm_numpy` and :func:`reduced_pd_numpy` compiled (None without numba)
+riccati_ipm_nb, reduced_pd_nb = _compiled() if HAVE_NUMBA else (None, None)
+#: the kernels the package uses
 riccati_ipm = riccati_ipm_nb if HAVE_NUMBA else riccati_ipm_numpy
+reduced_pd = reduced_pd_nb if HAVE_NUMBA else reduced_pd_numpy

@@ -181,8 +181,12 @@ class _CT:
 _LICQ_DENSE_MAX = 300
 
 
-def licq(data, vec, builder, z, tol) -> bool:
-    """Whether the constraints at their bounds are linearly independent (rank test)."""
+def licq(data, vec, builder, z, tol, dense_max: int | None = None) -> bool:
+    """Whether the constraints at their bounds are linearly independent (rank test).
+
+    Up to ``dense_max`` variables (default :data:`_LICQ_DENSE_MAX`) a dense SVD, above it a
+    sparse LU of ``J Jᵀ``.
+    """
     nb, n = builder.n_bounded, builder.n
     Cz = data.C @ z
     zz = np.concatenate((z[:nb], Cz))
@@ -190,7 +194,7 @@ def licq(data, vec, builder, z, tol) -> bool:
     at = (np.abs(zz - vec.lo_all) <= ptol) | (np.abs(vec.hi_all - zz) <= ptol) | vec.eq_all
     if not at.any():
         return True
-    if n <= _LICQ_DENSE_MAX:  # small: a dense rank test
+    if n <= (_LICQ_DENSE_MAX if dense_max is None else dense_max):  # small: dense rank test
         Cd = data.C.toarray() if sp.issparse(data.C) else np.asarray(data.C)
         J = np.vstack([np.eye(nb, n), Cd])[at]
         return bool(np.linalg.matrix_rank(J) == J.shape[0])

@@ -95,12 +95,16 @@ class LinearMPC(SolvePipeline, SchemeMixin):
     discount_slack : bool
         Discount slack penalties by ``γ^k`` (as in ``eq:param_nmpc:cost``). Default True.
     form : {"auto", "condensed", "sparse"}
-        QP form. ``"auto"`` picks condensed when ``N·nx ≤ 320`` and ``N·nu ≤ 160`` (small
-        dense problems, fastest with an active-set solver; the crossover measured by
-        ``benchmarks/bench_scaling.py``) and sparse otherwise.
+        QP form. ``"auto"`` picks condensed when ``N·nx ≤ 320``, ``N·nu ≤ 160`` and
+        ``γ^N ≥ 10⁻³`` (small dense problems, fastest with an active-set solver; the
+        crossover measured by ``benchmarks/bench_scaling.py`` and
+        ``benchmarks/bench_long_horizon.py``, :func:`lqmpc.mpc.spec.auto_form`) and sparse
+        otherwise.
     solver : str
-        ``"auto"`` (DAQP for condensed, OSQP for sparse), ``"daqp"``, ``"osqp"``,
-        ``"qpsolvers"`` (Clarabel) or ``"qpsolvers:<name>"``.
+        ``"auto"`` (DAQP for condensed; for sparse, the Riccati interior point when the form
+        is ``"auto"`` too, else OSQP), ``"daqp"``, ``"osqp"``, ``"riccati"`` (sparse form
+        only: :mod:`lqmpc.solvers.riccati_`), ``"qpsolvers"`` (Clarabel) or
+        ``"qpsolvers:<name>"``.
     solver_options : dict, optional
         Settings of the backend: DAQP's or OSQP's (checked: an unknown name raises
         :class:`~lqmpc.exceptions.OptionError` listing the known ones), or passed through
@@ -124,9 +128,10 @@ class LinearMPC(SolvePipeline, SchemeMixin):
 
     Notes
     -----
-    The sparse form needs ``H_l ⪰ 0`` and ``H_Vf ⪰ 0``; the condensed form accepts
-    indefinite stage costs as long as the reduced Hessian is positive definite (the L̂ of
-    Theorem 1 is indefinite).
+    The sparse form with OSQP or Clarabel needs ``H_l ⪰ 0`` and ``H_Vf ⪰ 0``; the condensed
+    form and the sparse form with ``solver="riccati"`` accept indefinite stage costs as
+    long as the reduced Hessian is positive definite (the L̂ of Theorem 1 is indefinite);
+    the Riccati backend reports ``status="nonconvex"`` when it is not.
     """
 
     #: θ fields that define the QP's numbers (the per-θ cache compares them)
@@ -173,6 +178,8 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         if not self.tol > 0:
             raise ParameterError(f"tol must be > 0; got {self.tol!r}")
         self.refine = bool(refine)
+        if solver == "auto" and form == "auto" and spec.form == "sparse":
+            solver = "riccati"  # the structure-exploiting solve of long horizons
         solver = resolve_solver(solver, spec.form)
         self.solver = solver
         self.solver_options = check_options(solver, solver_options)
@@ -233,7 +240,7 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         ):
             c.theta = theta
             return c.data
-        if self.form == "sparse":
+        if self.form == "sparse" and self.solver != "riccati":  # Riccati: reduced Hessian ≻ 0
             for name in ("H_l", "H_Vf"):
                 lam = float(np.linalg.eigvalsh(theta.values[name]).min())
                 scale = max(1.0, float(np.abs(theta.values[name]).max()))

@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..core.validation import as_matrix, as_vector, check_choice, check_gamma, reject_complex
 from ..exceptions import OptionError, ParameterError
 
-__all__ = ["MPCSpec", "make_spec", "FORMS", "auto_form", "positive_int"]
+__all__ = ["MPCSpec", "make_spec", "FORMS", "auto_form", "positive_int", "AUTO_MIN_TAIL"]
 
 Array = NDArray[np.float64]
 
@@ -96,13 +96,23 @@ def positive_int(value: Any, name: str) -> int:
     return int(value)
 
 
-def auto_form(horizon: int, nx: int, nu: int) -> str:
-    """Return the form ``"auto"`` picks: condensed while ``N·nx ≤ 320`` and ``N·nu ≤ 160``.
+#: ``form="auto"`` leaves the condensed form when the last stage weighs less than this
+#: fraction of the first (``γ^N``; see :func:`auto_form`).
+AUTO_MIN_TAIL = 1e-3
 
-    The crossover measured by ``benchmarks/bench_scaling.py``: the dense condensed QP with
-    DAQP is faster up to ``N·nx ≈ 320`` (nx = 2: N ≤ 160; N = 20: nx ≤ 16).
+
+def auto_form(horizon: int, nx: int, nu: int, gamma: float = 1.0) -> str:
+    """Return the form ``"auto"`` picks: condensed while N·nx ≤ 320, N·nu ≤ 160, γ^N ≥ 10⁻³.
+
+    The size crossover is the one measured by ``benchmarks/bench_scaling.py``: the dense
+    condensed QP with DAQP is faster up to ``N·nx ≈ 320`` (nx = 2: N ≤ 160; N = 20:
+    nx ≤ 16). The discount bound is measured by ``benchmarks/bench_long_horizon.py``: with
+    ``γ^N`` below :data:`AUTO_MIN_TAIL` the discounted tail of the horizon is nearly flat
+    and degenerate, and the dense active-set solve needs hundreds of iterations or fails
+    (the paper's example, γ = 0.9: 0.2 s at N = 80, 22 of 40 states failed at N = 160),
+    while the sparse form with the Riccati interior point (``solver="auto"``) solves it.
     """
-    small = horizon * nx <= 320 and horizon * nu <= 160
+    small = horizon * nx <= 320 and horizon * nu <= 160 and gamma**horizon >= AUTO_MIN_TAIL
     return "condensed" if small else "sparse"
 
 
@@ -194,7 +204,7 @@ def make_spec(
         raise OptionError(f"form must be a string, one of {FORMS}; got {form!r}")
     check_choice(form, "form", FORMS)
     if form == "auto":
-        form = auto_form(horizon, nx, nu)
+        form = auto_form(horizon, nx, nu, gamma)
     if prestabilize is False or prestabilize is None:
         pre: Any = None
     elif prestabilize is True:

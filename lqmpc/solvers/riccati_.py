@@ -22,7 +22,13 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..exceptions import OptionError
-from ..kernels.riccati import RIC_MAX_ITER, RIC_NONCONVEX, RIC_OPTIMAL, riccati_ipm
+from ..kernels.riccati import (
+    RIC_MAX_ITER,
+    RIC_NONCONVEX,
+    RIC_OPTIMAL,
+    reduced_pd,
+    riccati_ipm,
+)
 from .base import RawResult, check_known
 
 __all__ = ["RiccatiBackend", "DEFAULTS", "check_options", "known_options", "stage_data"]
@@ -155,6 +161,8 @@ class RiccatiBackend:
     #: the pipeline keeps this point when its active-set refinement is worse (a wrong
     #: active set read from degenerate, weakly active rows)
     keep_if_better = True
+    #: the LICQ test of its (long, banded) QPs uses the sparse LU at every size
+    licq_dense_max = 0
 
     def __init__(self, builder, options: dict, is_q: bool) -> None:
         if builder.form != "sparse":
@@ -209,6 +217,15 @@ class RiccatiBackend:
             raise ValueError("the riccati backend needs one-sided state rows")
         has = rows[1] >= 0
         hi[has] = hi_all[nb + rows[1][has]]
+        key = ("pd", bool(ufix.any()))
+        pd = st.get(key)
+        if pd is None:  # once per θ: Theorem 1's condition, the reduced Hessian ≻ 0
+            pd = st[key] = bool(reduced_pd(st["Q"], st["S"], st["R"], st["A"], st["B"], ufix))
+        if not pd:
+            return RawResult(np.full(b.n, np.nan), np.full(nb + b.m, np.nan), "nonconvex", 0,
+                             time.perf_counter() - t0,
+                             "the reduced Hessian is not positive definite (a Riccati pivot "
+                             "failed): the MPC problem is not convex for this θ")
         x, u, s, nuv, lamx, lamu = self._out
         status, it = riccati_ipm(
             st["Q"], st["S"], st["R"], qx, np.ascontiguousarray(qu), st["A"], st["B"], cvec,
