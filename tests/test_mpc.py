@@ -444,7 +444,7 @@ def test_clone_and_pickle_after_solving():
 
 def test_no_constraints_and_long_horizon_sparse_default():
     mpc = LinearMPC(2, 1, 200)
-    assert mpc.form == "sparse" and mpc.solver == "osqp"
+    assert mpc.form == "sparse" and mpc.solver == "riccati"  # issue 16: form and solver "auto"
     th = Theta.create(2, 1, A=[[1, 0.1], [0, 1]], B=[[0], [0.1]], H_l=np.eye(3), H_Vf=np.eye(2))
     sol = mpc.value([1.0, 0.0], th)
     assert sol.success
