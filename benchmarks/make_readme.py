@@ -591,6 +591,48 @@ def section_suite(d) -> str:
     return "\n".join(out)
 
 
+def section_long_horizon(d) -> str:
+    """Long horizons with the defaults (issue 16): ``bench_long_horizon.py``."""
+    out = ["## Long horizons with the defaults: `bench_long_horizon.py`", ""]
+    if d is None:
+        return "\n".join(out) + "\n" + _missing("bench_long_horizon.py")
+    out += [
+        "The paper's example, `paper_linear_mpc(horizon=N)` with the defaults, on seeded "
+        "states (the first one failed with the old defaults); side by side the sparse form "
+        "with OSQP and the old defaults (condensed + DAQP up to N·nx = 320, on fewer states). "
+        "Medians in ms; |ΔV| against the definition solved by cvxpy + Clarabel, |ΔV| and "
+        f"|Δu0| against the sparse form with OSQP where it succeeds. Load {d['load']:.1f}.", "",
+        _table(["N", "default", "fails", "ms", "sparse+OSQP fails", "ms", "old default fails",
+                "ms", "max abs ΔV Clarabel", "max abs ΔV / Δu0 OSQP"],
+               [[r["N"], f"{r['form']}+{r['solver']}", f"{r['fail_default']}/{r['states']}",
+                 f"{r['default_ms']:.3g}", r["fail_sparse_osqp"], f"{r['sparse_osqp_ms']:.3g}",
+                 f"{r['fail_old_default']}/{r['old_states']}", f"{r['old_default_ms']:.4g}",
+                 f"{r['max_dV_clarabel']:.1e}",
+                 f"{r['max_dV_osqp']:.1e} / {r['max_du0_osqp']:.1e}"] for r in d["paper"]]),
+        "",
+        f"{d['failed_default']} failed solves with the defaults; agreement to 1e-6: "
+        f"{'yes' if d['match'] else 'no'}. t(N = {d['ratio_N']})/t(N = 10) = "
+        f"{d['ratio_default']:.0f} with the defaults (target ≤ {d['target_ratio']:g}; N = 10 "
+        f"stays condensed + DAQP, unchanged), {d['ratio_riccati']:.1f} for "
+        "the Riccati backend alone.", ""]
+    r = d["random"]
+    out += [
+        f"Random problem nx = {r['nx']}, nu = {r['nu']}, N = {r['N']} ({r['states']} states), "
+        "medians; |z − z*| is the distance from the exact verified point:", "",
+        _table(["solve", "ms", "median abs(z − z*)", "max abs(z − z*)"],
+               [[k, f"{r[f'raw_{k}_ms']:.3g}", f"{r[f'raw_{k}_err_median']:.1e}",
+                 f"{r[f'raw_{k}_err_max']:.1e}"]
+                for k in ("riccati", "osqp_polished", "osqp_eps1e-10")]),
+        "",
+        f"Raw solve: the Riccati interior point is {r['speedup_vs_polished']:.1f}× faster than "
+        f"OSQP polished and {r['speedup_vs_eps1e-10']:.1f}× faster than OSQP at ε = 1e-10 "
+        f"(target ≥ {d['target_speedup']:g}× at matched accuracy). The public `value` (exact "
+        f"multipliers after the active-set refinement and the verification): "
+        f"{r['value_riccati_ms']:.3g} ms against {r['value_osqp_ms']:.3g} ms "
+        f"({r['speedup_value']:.2f}×).", ""]
+    return "\n".join(out)
+
+
 def render(results: Path) -> str:
     parts = [
         INTRO,
@@ -598,6 +640,7 @@ def render(results: Path) -> str:
         section_learning_quality(_load(results, "bench_learning_quality")),
         section_qp(_load(results, "bench_qp")),
         section_scaling(_load(results, "bench_scaling")),
+        section_long_horizon(_load(results, "bench_long_horizon")),
         section_tree(_load(results, "bench_tree")),
         section_tree_learning(_load(results, "bench_tree_learning")),
         section_tree_learning(_load(results, "bench_tree_learning_explore"), explore=True),
