@@ -141,7 +141,10 @@ def stage_data(b, data) -> dict:
     sig = np.zeros((N + 1, nx), bool)
     sig[stage[b.n_u : b.n_bounded], comp[b.n_u : b.n_bounded]] = True
     c_ = np.ascontiguousarray
+    eye = bool(np.array_equal(E, np.broadcast_to(np.eye(nx), E.shape)))
+    has = (rowk[0] >= 0, rowk[1] >= 0)
     return {"Q": Q, "S": S, "R": R, "sw2": sw2, "A": c_(A), "B": c_(B), "Einv": Einv,
+            "eye": eye, "has": has, "rows_at": (rowk[0][has[0]], rowk[1][has[1]]),
             "axl": c_(ax[0]), "asl": c_(asg[0]), "axu": c_(ax[1]), "asu": c_(asg[1]),
             "rows": rowk, "sig": sig, "kind": kind, "stage": stage, "comp": comp}
 
@@ -204,19 +207,18 @@ class RiccatiBackend:
         rhs = lo_all[nb : nb + ndyn].reshape(N, nx)
         if not np.array_equal(rhs, hi_all[nb : nb + ndyn].reshape(N, nx)):
             raise ValueError("the riccati backend needs the dynamics rows as equalities")
-        cvec = np.einsum("kij,kj->ki", st["Einv"], rhs)
+        cvec = (np.ascontiguousarray(rhs) if st["eye"]
+                else np.einsum("kij,kj->ki", st["Einv"], rhs))
         ulo = np.ascontiguousarray(lo_all[: b.n_u].reshape(N, nu))
         uhi = np.ascontiguousarray(hi_all[: b.n_u].reshape(N, nu))
         ufix = ulo == uhi
-        rows = st["rows"]
+        has, at = st["has"], st["rows_at"]
         lo = np.full((N + 1, nx), -np.inf)
         hi = np.full((N + 1, nx), np.inf)
-        has = rows[0] >= 0
-        lo[has] = lo_all[nb + rows[0][has]]
-        if np.any(hi_all[nb + rows[0][has]] < np.inf):
+        lo[has[0]] = lo_all[nb + at[0]]
+        hi[has[1]] = hi_all[nb + at[1]]
+        if np.any(hi_all[nb + at[0]] < np.inf) or np.any(lo_all[nb + at[1]] > -np.inf):
             raise ValueError("the riccati backend needs one-sided state rows")
-        has = rows[1] >= 0
-        hi[has] = hi_all[nb + rows[1][has]]
         key = ("pd", bool(ufix.any()))
         pd = st.get(key)
         if pd is None:  # once per θ: Theorem 1's condition, the reduced Hessian ≻ 0
@@ -240,10 +242,10 @@ class RiccatiBackend:
         yu = lamu[:, :, 1] - lamu[:, :, 0]
         y[: b.n_u] = yu.ravel()
         y[b.n_u : nb] = -lamx[ks, cs, 2]
-        y[nb : nb + ndyn] = np.einsum("kji,kj->ki", st["Einv"], nuv).ravel()
-        for side, sgn in ((0, -1.0), (1, 1.0)):
-            has = rows[side] >= 0
-            y[nb + rows[side][has]] = sgn * lamx[:, :, side][has]
+        y[nb : nb + ndyn] = (nuv.ravel() if st["eye"] else
+                             np.einsum("kji,kj->ki", st["Einv"], nuv).ravel())
+        y[nb + at[0]] = -lamx[:, :, 0][has[0]]
+        y[nb + at[1]] = lamx[:, :, 1][has[1]]
         if ufix.any():  # multipliers of fixed inputs (u0 = a) from their stationarity
             Pf = data.extra.get("P_csr")
             if Pf is None:
