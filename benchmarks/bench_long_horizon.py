@@ -5,8 +5,9 @@
    with the old defaults at N = 40 and 160): failed solves, median solve time, and the
    largest difference of the value from the scheme's definition solved by cvxpy + Clarabel
    (tests/reference_qp.py) and of the value and input from the sparse form with OSQP (where
-   that succeeds). Side by side in the same loop: the sparse form with OSQP and the old
-   defaults (condensed + DAQP up to N·nx = 320, on fewer states: ≈ 3 s per solve at N = 160).
+   that succeeds). Side by side in the same loop: the sparse form with the Riccati backend,
+   the sparse form with OSQP and the old defaults (condensed + DAQP up to N·nx = 320), the
+   last two on fewer states (each ≈ 3 s per solve at N = 160).
 2. ``t(N = 160) / t(N = 10)`` of the defaults (target ≤ 20), and of the Riccati backend alone.
 3. A random problem (nx = 10, nu = 4, N = 30, as bench_scaling.py's): the raw Riccati
    interior point against OSQP's sparse solve, at matched accuracy (the distance of ``z`` from
@@ -63,7 +64,7 @@ def _timed(mpc, s, th):
     return sol, time.perf_counter() - t0
 
 
-def paper_rows(n_states: int, n_old: int) -> list[dict]:
+def paper_rows(n_states: int, n_old: int, n_osqp: int) -> list[dict]:
     rows = []
     S = paper_states(n_states)
     for N in HORIZONS:
@@ -79,13 +80,15 @@ def paper_rows(n_states: int, n_old: int) -> list[dict]:
         dv_ref, dv_o, du_o = [], [], []
         for i, s in enumerate(S):
             sd, td = _timed(dflt, s, th)
-            so, to = _timed(osqp, s, th)
-            sr, tr = _timed(ric10, s, th)
+            _, tr = _timed(ric10, s, th)
             t_d.append(td)
-            t_o.append(to)
             t_r.append(tr)
             fail_d += not sd.success
-            fail_o += not so.success
+            so = None
+            if i < n_osqp:
+                so, to = _timed(osqp, s, th)
+                t_o.append(to)
+                fail_o += not so.success
             if i < n_old:
                 sold, told = _timed(old, s, th)
                 t_old.append(told)
@@ -93,12 +96,13 @@ def paper_rows(n_states: int, n_old: int) -> list[dict]:
             status, value, _u0, _ = reference(P, s)
             if sd.success and status == "optimal":
                 dv_ref.append(abs(sd.value - value))
-            if sd.success and so.success:
+            if sd.success and so is not None and so.success:
                 dv_o.append(abs(sd.value - so.value))
                 du_o.append(float(np.abs(sd.u0 - so.u0).max()))
         rows.append({
             "N": N, "form": dflt.form, "solver": dflt.solver, "states": len(S),
-            "fail_default": fail_d, "fail_sparse_osqp": fail_o,
+            "fail_default": fail_d, "osqp_states": min(n_osqp, len(S)),
+            "fail_sparse_osqp": fail_o,
             "old_states": min(n_old, len(S)), "fail_old_default": fail_old,
             "default_ms": 1e3 * float(np.median(t_d)),
             "sparse_osqp_ms": 1e3 * float(np.median(t_o)),
@@ -112,7 +116,7 @@ def paper_rows(n_states: int, n_old: int) -> list[dict]:
         })
         r = rows[-1]
         print(f"N={N:4d} {r['form']}+{r['solver']}: fails {fail_d}/{len(S)} "
-              f"({r['default_ms']:.3g} ms) | sparse+osqp fails {fail_o} "
+              f"({r['default_ms']:.3g} ms) | sparse+osqp fails {fail_o}/{r['osqp_states']} "
               f"({r['sparse_osqp_ms']:.3g} ms) | old default fails {fail_old}/{r['old_states']} "
               f"({r['old_default_ms']:.4g} ms) | max|ΔV| Clarabel {r['max_dV_clarabel']:.1e}, "
               f"OSQP {r['max_dV_osqp']:.1e}, max|Δu0| OSQP {r['max_du0_osqp']:.1e}", flush=True)
@@ -188,16 +192,18 @@ def main(argv=None) -> None:
     ap.add_argument("--states", type=int, default=40)
     ap.add_argument("--old-states", type=int, default=10,
                     help="states for the old defaults (≈ 3 s per solve at N = 160)")
+    ap.add_argument("--osqp-states", type=int, default=20,
+                    help="states for the sparse form with OSQP (≈ 3 s per solve at N = 160)")
     ap.add_argument("--out", default=str(HERE / "results"))
     args = ap.parse_args(argv)
     global HORIZONS
-    n, n_old = args.states, args.old_states
+    n, n_old, n_osqp = args.states, args.old_states, args.osqp_states
     if args.quick:
         HORIZONS = [10, 40, 80]
-        n, n_old = 10, 3
+        n, n_old, n_osqp = 10, 3, 5
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"load average {load:.2f}; {platform.processor() or platform.machine()}")
-    rows = paper_rows(n, n_old)
+    rows = paper_rows(n, n_old, n_osqp)
     by = {r["N"]: r for r in rows}
     hi = max(by)
     ratio = by[hi]["default_ms"] / by[10]["default_ms"]

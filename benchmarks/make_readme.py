@@ -599,13 +599,15 @@ def section_long_horizon(d) -> str:
     out += [
         "The paper's example, `paper_linear_mpc(horizon=N)` with the defaults, on seeded "
         "states (the first one failed with the old defaults); side by side the sparse form "
-        "with OSQP and the old defaults (condensed + DAQP up to N·nx = 320, on fewer states). "
+        "with OSQP and the old defaults (condensed + DAQP up to N·nx = 320), both on fewer states. "
         "Medians in ms; |ΔV| against the definition solved by cvxpy + Clarabel, |ΔV| and "
         f"|Δu0| against the sparse form with OSQP where it succeeds. Load {d['load']:.1f}.", "",
-        _table(["N", "default", "fails", "ms", "sparse+OSQP fails", "ms", "old default fails",
-                "ms", "max abs ΔV Clarabel", "max abs ΔV / Δu0 OSQP"],
+        _table(["N", "default", "fails", "ms", "sparse+Riccati ms", "sparse+OSQP fails", "ms",
+                "old default fails", "ms", "max abs ΔV Clarabel", "max abs ΔV / Δu0 OSQP"],
                [[r["N"], f"{r['form']}+{r['solver']}", f"{r['fail_default']}/{r['states']}",
-                 f"{r['default_ms']:.3g}", r["fail_sparse_osqp"], f"{r['sparse_osqp_ms']:.3g}",
+                 f"{r['default_ms']:.3g}", f"{r['riccati_ms']:.3g}",
+                 f"{r['fail_sparse_osqp']}/{r['osqp_states']}",
+                 f"{r['sparse_osqp_ms']:.3g}",
                  f"{r['fail_old_default']}/{r['old_states']}", f"{r['old_default_ms']:.4g}",
                  f"{r['max_dV_clarabel']:.1e}",
                  f"{r['max_dV_osqp']:.1e} / {r['max_du0_osqp']:.1e}"] for r in d["paper"]]),
