@@ -8,9 +8,13 @@ Riccati recursions: ``O(N)`` per iteration, with no sparse factorisation. Indefi
 costs are accepted when every Riccati pivot is positive definite (the reduced Hessian is);
 otherwise the status is ``"nonconvex"``.
 
-The interior point is accurate to ``tol`` but not exact; :class:`lqmpc.LinearMPC` then
-re-solves the KKT system on the active set it identifies (:func:`lqmpc.mpc.kkt.refine`) and
-verifies the point, so the multipliers are exact (``exact=False`` here).
+The interior point is accurate to ``tol`` (relative) but not exact (``exact=False``):
+:class:`lqmpc.LinearMPC` then re-solves the KKT system on the active set it identifies
+(:func:`lqmpc.mpc.kkt.refine`) and verifies the point, so that the multipliers are those of
+an active-set solve. Where that refinement is worse than the interior point — an active
+set misread from degenerate, weakly active rows, as in the nearly flat discounted tail of a
+long horizon — the interior point is kept (``keep_if_better``) and verified by the same
+acceptance test; its multipliers are then accurate to ``tol``, not to rounding.
 Duals follow :mod:`lqmpc.mpc.qp`: ``P z + q + [I 0]ᵀ y_b + Cᵀ y_g = 0``.
 """
 
