@@ -599,7 +599,9 @@ def section_long_horizon(d) -> str:
     out += [
         "The paper's example, `paper_linear_mpc(horizon=N)` with the defaults, on seeded "
         "states (the first one failed with the old defaults); side by side the sparse form "
-        "with OSQP and the old defaults (condensed + DAQP up to N·nx = 320), both on fewer states. "
+        "with the Riccati backend, the sparse form "
+        "with OSQP and the old defaults (condensed + DAQP up to N·nx = 320), the last two on "
+        "fewer states. "
         "Medians in ms; |ΔV| against the definition solved by cvxpy + Clarabel, |ΔV| and "
         f"|Δu0| against the sparse form with OSQP where it succeeds. Load {d['load']:.1f}.", "",
         _table(["N", "default", "fails", "ms", "sparse+Riccati ms", "sparse+OSQP fails", "ms",
