@@ -185,3 +185,37 @@ def test_long_horizon_with_the_defaults_succeeds_and_matches_clarabel():
         np.testing.assert_allclose(sol.u0, u0, atol=1e-5)  # Clarabel's own accuracy
         g = mpc.grad_theta(sol, allow_subgradient=True).flatten()
         assert np.isfinite(g).all()
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_riccati_matches_daqp_over_the_scheme_options(seed):
+    """Infinite bounds, quadratic slack weights, terminal/x0 constraints, discounting."""
+    rng = np.random.default_rng(100 + seed)
+    nx, nu, N = int(rng.integers(1, 5)), int(rng.integers(1, 3)), int(rng.integers(2, 12))
+    A = rng.standard_normal((nx, nx))
+    A *= rng.uniform(0.5, 1.2) / max(abs(np.linalg.eigvals(A)))
+    M = rng.standard_normal((nx + nu, nx + nu))
+    kw = dict(gamma=float(rng.uniform(0.8, 1)),
+              u_lb=np.where(rng.random(nu) < 0.3, -np.inf, -rng.uniform(0.3, 1, nu)),
+              u_ub=np.where(rng.random(nu) < 0.3, np.inf, rng.uniform(0.3, 1, nu)),
+              x_lb=np.where(rng.random(nx) < 0.3, -np.inf, -rng.uniform(0.2, 1, nx)),
+              x_ub=np.where(rng.random(nx) < 0.3, np.inf, rng.uniform(0.2, 1, nx)),
+              w=float(rng.uniform(1, 50)), w2=float(rng.choice([0.0, 0.0, 1.0])),
+              constrain_x0=bool(rng.random() < 0.7), constrain_terminal=bool(rng.random() < 0.5),
+              discount_f=bool(rng.random() < 0.5), discount_slack=bool(rng.random() < 0.7))
+    th = Theta.create(nx, nu, A=A, B=rng.standard_normal((nx, nu)),
+                      H_l=M @ M.T / (nx + nu) + 0.1 * np.eye(nx + nu), H_Vf=np.eye(nx),
+                      h_l=0.3 * rng.standard_normal(nx + nu), f=0.1 * rng.standard_normal(nx + nu),
+                      b=0.1 * rng.standard_normal(nx), x_lb=0.05 * rng.standard_normal(nx),
+                      x_ub=0.05 * rng.standard_normal(nx))
+    ric = LinearMPC(nx, nu, N, form="sparse", solver="riccati", **kw)
+    cond = LinearMPC(nx, nu, N, form="condensed", **kw)
+    for _ in range(3):
+        s = rng.uniform(-1.5, 1.5, nx)
+        a = np.clip(rng.uniform(-1, 1, nu), kw["u_lb"], kw["u_ub"])
+        for r, c in ((ric.value(s, th), cond.value(s, th)),
+                     (ric.action_value(s, a, th), cond.action_value(s, a, th))):
+            assert r.success and c.success
+            assert "solved in" not in r.message  # no fallback form was needed
+            assert r.value == pytest.approx(c.value, rel=1e-8, abs=1e-8)
+            np.testing.assert_allclose(r.u0, c.u0, atol=1e-6)
