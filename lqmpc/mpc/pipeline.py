@@ -335,8 +335,10 @@ class SolvePipeline:
             if refined is not None:
                 chk_r = kkt_check(data, vec, builder, *refined, self.tol)
                 # an interior point accurate to rounding (the Riccati backend) is kept when
-                # the active set read from it (degenerate, weakly active rows) is wrong
-                if not (getattr(backend, "keep_if_better", False) and chk_r[0] > chk[0]):
+                # the active set read from it (degenerate, weakly active rows) is wrong: the
+                # refined point's residual is above the tolerance and the interior point's
+                if not (getattr(backend, "keep_if_better", False)
+                        and chk_r[0] > max(chk[0], self.tol)):
                     (z, y), chk = refined, chk_r
             if chk[0] > self.tol and hasattr(backend, "solve_tight"):
                 # the active set was not identified: solve to tight tolerances, refine again

@@ -11,10 +11,11 @@ otherwise the status is ``"nonconvex"``.
 The interior point is accurate to ``tol`` (relative) but not exact (``exact=False``):
 :class:`lqmpc.LinearMPC` then re-solves the KKT system on the active set it identifies
 (:func:`lqmpc.mpc.kkt.refine`) and verifies the point, so that the multipliers are those of
-an active-set solve. Where that refinement is worse than the interior point — an active
-set misread from degenerate, weakly active rows, as in the nearly flat discounted tail of a
-long horizon — the interior point is kept (``keep_if_better``) and verified by the same
-acceptance test; its multipliers are then accurate to ``tol``, not to rounding.
+an active-set solve. Where that refinement fails the tolerance and is worse than the
+interior point — an active set misread from degenerate, weakly active rows, as in the
+nearly flat discounted tail of a long horizon — the interior point is kept
+(``keep_if_better``) and verified by the same acceptance test; its multipliers are then
+accurate to ``tol``, not to rounding.
 Duals follow :mod:`lqmpc.mpc.qp`: ``P z + q + [I 0]ᵀ y_b + Cᵀ y_g = 0``.
 """
 
@@ -165,8 +166,8 @@ class RiccatiBackend:
     name = "riccati"
     #: no workspace carries over between solves (the pipeline does not retry cold)
     stateless = True
-    #: the pipeline keeps this point when its active-set refinement is worse (a wrong
-    #: active set read from degenerate, weakly active rows)
+    #: the pipeline keeps this point when its active-set refinement fails the tolerance and
+    #: is worse (a wrong active set read from degenerate, weakly active rows)
     keep_if_better = True
     #: the LICQ test of its (long, banded) QPs uses the sparse LU at every size
     licq_dense_max = 0
