@@ -184,7 +184,7 @@ _LICQ_DENSE_MAX = 300
 def licq(data, vec, builder, z, tol, dense_max: int | None = None) -> bool:
     """Whether the constraints at their bounds are linearly independent (rank test).
 
-    Up to ``dense_max`` variables (default :data:`_LICQ_DENSE_MAX`) a dense SVD, above it a
+    Up to ``dense_max`` variables (default ``_LICQ_DENSE_MAX`` = 300) a dense SVD, above it a
     sparse LU of ``J Jᵀ``.
     """
     nb, n = builder.n_bounded, builder.n
