@@ -34,9 +34,13 @@ from numpy.typing import ArrayLike, NDArray
 from ..core.scheme import SchemeKey, SchemeMixin, check_differentiable, check_point
 from ..core.validation import as_scalar, as_vector, is_finite_vector
 from ..exceptions import DifferentiationError, DimensionError, OptionError, ParameterError
+from ..kernels.dpolicy import DP_OK
+from ..kernels.dpolicy import dpolicy as _dpolicy
+from ..kernels.dpolicy import dpolicy_point_nb as _dpolicy_point
 from ..kernels.grad import grad_condensed as _grad_condensed
 from ..solvers import check_options, make_backend, resolve_solver
 from .condensed import CondensedBuilder
+from .kkt import active_sets
 from .pipeline import Attempt, SolvePipeline
 from .qp import Structured
 from .sensitivity import kkt_sensitivity, sensitivity_map, to_sparse_pd
@@ -549,9 +553,13 @@ class LinearMPC(SolvePipeline, SchemeMixin):
     ) -> Array:
         """∇θ πθ(s), shape ``(theta.n_learnable, nu)`` (``eq:dpolicy_dtheta``).
 
-        Solves the KKT system of Vθ(s) on the strongly active set (in the sparse form, whose
-        data are affine in θ) for the derivative of the primal-dual solution, and returns the
-        rows of ``∂u0/∂θ`` for the learnable entries of θ.
+        Differentiates the KKT system of Vθ(s) on the strongly active set of the verified
+        solution and returns the rows of ``∂u0/∂θ`` for the learnable entries of θ. A
+        solution of the scheme's own condensed QP (no prestabilisation) is differentiated
+        in the condensed form by one small solve of its reduced KKT matrix
+        (:mod:`lqmpc.kernels.dpolicy`, every θ field at once); other solutions (the sparse
+        form, a fallback form) by the KKT system of the sparse form, whose data are affine
+        in θ (:func:`lqmpc.mpc.sensitivity.kkt_sensitivity`). The two agree to rounding.
 
         Parameters
         ----------
@@ -568,8 +576,29 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         ------
         DifferentiationError
             ``solution`` is not a Vθ solution of this scheme at ``s`` and ``theta`` (the
-            message names the mismatch), or is not differentiable (see :meth:`grad_theta`).
+            message names the mismatch), is not differentiable (see :meth:`grad_theta`), or
+            the KKT matrix on its active set is singular.
         """
+        sol = self._sensitivity_solution(s, theta, solution, allow_subgradient)
+        if self._condensed_sensitivity(sol):
+            return self._sensitivity_condensed(sol)
+        return self._sensitivity(sol)[:, : self.nu]
+
+    def _policy_sensitivity_reference(
+        self, s: ArrayLike, theta: Theta, *, solution: MPCSolution | None = None,
+        allow_subgradient: bool = False,
+    ) -> Array:
+        """:meth:`policy_sensitivity` by the sparse form's KKT system (the reference).
+
+        The implementation before the condensed one: the sparse QP's data Jacobian (built
+        once) along the learnable entries and a sparse LU of the active set's KKT matrix.
+        Kept for the tests and as the fallback of solutions of other forms.
+        """
+        sol = self._sensitivity_solution(s, theta, solution, allow_subgradient)
+        return self._sensitivity(sol)[:, : self.nu]
+
+    def _sensitivity_solution(self, s, theta, solution, allow_subgradient) -> MPCSolution:
+        """Return the Vθ(s) solution to differentiate (solved if not given), checked."""
         if solution is None:
             solution = self.value(s, theta)
         else:
@@ -580,7 +609,38 @@ class LinearMPC(SolvePipeline, SchemeMixin):
             raise DifferentiationError("policy_sensitivity needs a Vθ(s) solution (kind 'V')")
         check_differentiable(solution, allow_subgradient, expected=MPCSolution,
                              origin=self._origin())
-        return self._sensitivity(solution)[:, : self.nu]
+        return solution
+
+    def _condensed_sensitivity(self, sol: MPCSolution) -> bool:
+        """Whether ``sol`` is differentiated in the condensed form (its own QP, no gain)."""
+        return (type(self.builder) is CondensedBuilder and self.builder.prestab is None
+                and sol._aux is not None)
+
+    def _sensitivity_condensed(self, sol: MPCSolution) -> Array:
+        """∂u0/∂θ_learnable of a condensed solution (:mod:`lqmpc.kernels.dpolicy`)."""
+        data = sol._aux[0]
+        b = self.builder
+        v = sol.theta.values
+        ex = data.extra
+        out = np.empty((self.nu, self._field_offsets[1][-1]))
+        c = np.ascontiguousarray
+        args = (ex["Phi"], ex["Gam"], ex["cvec"], ex["M"], b.row_stage, b.row_state,
+                b.n_sigma, c(v["H_l"]), c(v["h_l"]), c(v["f"]), c(v["H_Vf"]), c(v["h_Vf"]),
+                b.gpow, b.disc_f, out)
+        if _dpolicy_point is not None and "LS_all" in ex:  # one compiled call
+            status = _dpolicy_point(sol.s, sol._z, sol._y, data.P, data.C, ex["LS_all"],
+                                    ex["lo0"], ex["hi0"], ex["eqV"], self.tol, *args)
+        else:  # the numpy twins
+            vec = b.vectors(data, sol.s, None)
+            act_b, act_g, _ = active_sets(vec, data, b, sol._z, sol._y, self.tol)
+            status = _dpolicy(sol.s, sol._z, sol._y[b.n_bounded:], act_b, act_g, data.P,
+                              data.C, *args)
+        if status != DP_OK:
+            raise DifferentiationError(
+                "the KKT matrix on the active set is singular (LICQ or second-order "
+                "sufficient conditions fail); ∇θπθ is not defined here"
+            )
+        return out[:, sol.theta.flat_index()].T
 
     def _sparse_reference(self) -> SparseBuilder:
         if self.form == "sparse":
