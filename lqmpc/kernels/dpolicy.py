@@ -27,6 +27,8 @@ rounding); :data:`dpolicy` is the compiled kernel, or the twin without numba.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import scipy.linalg as sla
 
@@ -82,7 +84,9 @@ def dpolicy_numpy(s, z, yg, act_b, act_g, P, C, Phi, Gam, cvec, M, rstage, rstat
         return DP_OK
     V = np.zeros((0, len(cols)))
     if K.size:  # partial pivoting, the compiled kernel's singularity test
-        lu, piv = sla.lu_factor(K, check_finite=False)
+        with warnings.catch_warnings():  # a singular K is a status here, not a warning
+            warnings.simplefilter("ignore", sla.LinAlgWarning)
+            lu, piv = sla.lu_factor(K, check_finite=False)
         if not np.all(np.abs(np.diag(lu)) > _PIVOT_TOL * np.abs(K).max()):
             return DP_SINGULAR
         V = sla.lu_solve((lu, piv), rhs[:, cols], check_finite=False)
