@@ -593,6 +593,29 @@ def section_suite(d) -> str:
     return "\n".join(out)
 
 
+def section_sensitivity(d) -> str:
+    out = ["## ∇θπθ against one value call: `bench_sensitivity.py`", "",
+           "`policy_sensitivity` (the condensed KKT system on the active set, "
+           "`lqmpc.kernels.dpolicy`) next to one public `value` call and to the previous "
+           "sparse-form implementation, side by side per state (round robin), medians in µs; "
+           "ratios to `value`. `sens`: with the solution given; `sens+value`: "
+           "`policy_sensitivity(s, θ)`, which solves Vθ(s) first.", ""]
+    if d is None:
+        return "\n".join(out) + "\n" + _missing("bench_sensitivity.py")
+    rows = [(name, r["n_learnable"], _us(r["value_us"]), _us(r["sens_us"]),
+             f"{r['sens_over_value']:.2f}×", f"{r['sens_plus_value_over_value']:.2f}×",
+             _us(r["reference_us"]), f"{r['reference_over_value']:.1f}×",
+             f"{r['speedup_vs_reference']:.0f}×", f"{r['max_rel_diff_vs_reference']:.0e}")
+            for name, r in d["results"].items()]
+    out.append(_table(["problem", "learnable", "value", "sens", "sens/value",
+                       "(sens+value)/value", "reference", "reference/value", "speed-up",
+                       "max rel. diff"], rows))
+    out += ["", f"Load average {d.get('load_before', float('nan')):.1f} → "
+            f"{d.get('load_after', float('nan')):.1f} on {d.get('cpus', '?')} CPUs; "
+            f"{d.get('repeat', '?')} repeats per state.", ""]
+    return "\n".join(out)
+
+
 def sections(results: Path) -> dict[str, str]:
     """Return every section of the README, keyed by the name ``--only`` takes."""
     return {
@@ -608,6 +631,7 @@ def sections(results: Path) -> dict[str, str]:
         "memory": section_memory(_load(results, "bench_memory")),
         "nmpc": section_nmpc(_load(results, "nmpc")),
         "torch": section_torch(_load(results, "bench_torch")),
+        "sensitivity": section_sensitivity(_load(results, "bench_sensitivity")),
         "suite": section_suite(_load(results, "bench_suite")),
         "sweeps": SWEEPS,
         "reproduction": REPRODUCTION,
@@ -641,7 +665,7 @@ def main(argv=None) -> None:
                    help="comma-separated sections to replace in the existing README (the other "
                         "sections' results need not be present): "
                         "learning, learning_quality, qp, scaling, tree, tree_learning, "
-                        "tree_learning_explore, memory, nmpc, torch, suite")
+                        "tree_learning_explore, memory, nmpc, torch, sensitivity, suite")
     args = p.parse_args(argv)
     if args.only:
         parts = sections(args.results)
