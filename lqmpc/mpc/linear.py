@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import warnings
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -39,6 +40,7 @@ from ..kernels.dpolicy import dpolicy as _dpolicy
 from ..kernels.dpolicy import dpolicy_point_nb as _dpolicy_point
 from ..kernels.grad import grad_condensed as _grad_condensed
 from ..solvers import check_options, make_backend, resolve_solver
+from .batch import BatchSolution, solve_batch
 from .condensed import CondensedBuilder
 from .kkt import active_sets
 from .pipeline import Attempt, SolvePipeline
@@ -323,6 +325,82 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         if not is_finite_vector(a, self.nu):  # else: already what as_vector returns (itself)
             a = as_vector(a, "a", self.nu, context=f"(nu={self.nu})")
         return self._solve("Q", s, a, theta, warm)
+
+    # ------------------------------------------------------------------ batches
+    def value_batch(
+        self, S: ArrayLike, theta: Theta | Sequence[Theta], *, grad: bool = False,
+        sensitivity: bool = False, allow_subgradient: bool = False, threads: int | None = None,
+    ) -> BatchSolution:
+        """Vθ(s) for every row of ``S`` (shape ``(B, nx)``), multithreaded.
+
+        Parameters
+        ----------
+        S : array_like, shape (B, nx)
+            States.
+        theta : Theta or sequence of Theta
+            One θ for the batch, or one per sample (``B`` of them).
+        grad : bool
+            Also ∇θVθ (``eq:NMPCVgradient``) in the learnable entries.
+        sensitivity : bool
+            Also ∇θπθ (``eq:dpolicy_dtheta``), shape ``(B, n_learnable, nu)``.
+        allow_subgradient : bool
+            Give derivative rows at weakly active points too (one-sided).
+        threads : int, optional
+            Threads (default ``min(2, os.cpu_count())``); the results do not depend on it.
+
+        Returns
+        -------
+        BatchSolution
+            Arrays with one row per sample and the per-sample status (see
+            :mod:`lqmpc.mpc.batch`: how the batch is solved, what is bitwise).
+
+        Raises
+        ------
+        DimensionError
+            ``S`` is not a finite ``(B, nx)`` array, or ``theta`` a sequence of another length.
+        """
+        return solve_batch(self, "V", S, None, theta, grad=grad, sensitivity=sensitivity,
+                           allow_subgradient=allow_subgradient, threads=threads)
+
+    def action_value_batch(
+        self, S: ArrayLike, A: ArrayLike, theta: Theta | Sequence[Theta], *,
+        grad: bool = False, allow_subgradient: bool = False, threads: int | None = None,
+    ) -> BatchSolution:
+        """Qθ(s, a) for every row pair of ``S`` (``(B, nx)``) and ``A`` (``(B, nu)``).
+
+        An action outside the hard input bounds makes its sample infeasible
+        (``status[i] = "infeasible"``, ``success[i] = False``), as :meth:`action_value`
+        says. Otherwise as :meth:`value_batch` (``grad``: ∇θQθ, ``eq:NMPCQgradient``).
+        """
+        return solve_batch(self, "Q", S, A, theta, grad=grad,
+                           allow_subgradient=allow_subgradient, threads=threads)
+
+    def policy_batch(
+        self, S: ArrayLike, theta: Theta | Sequence[Theta], *, threads: int | None = None,
+    ) -> BatchSolution:
+        """πθ(s) for every row of ``S``: :meth:`value_batch`, whose ``u0`` is the policy.
+
+        A failed sample has ``u0[i] = NaN`` and ``success[i] = False`` (where
+        :meth:`policy` would raise).
+        """
+        return solve_batch(self, "V", S, None, theta, threads=threads)
+
+    def grad_theta_batch(
+        self, S: ArrayLike, theta: Theta | Sequence[Theta], *, A: ArrayLike | None = None,
+        allow_subgradient: bool = False, threads: int | None = None,
+    ) -> BatchSolution:
+        """∇θVθ(s) (or ∇θQθ(s, a) with ``A``) for every sample: ``.grad``, ``(B, n_learnable)``."""
+        kind = "V" if A is None else "Q"
+        return solve_batch(self, kind, S, A, theta, grad=True,
+                           allow_subgradient=allow_subgradient, threads=threads)
+
+    def policy_sensitivity_batch(
+        self, S: ArrayLike, theta: Theta | Sequence[Theta], *, allow_subgradient: bool = False,
+        threads: int | None = None,
+    ) -> BatchSolution:
+        """∇θπθ(s) for every row of ``S``: ``.sensitivity``, shape ``(B, n_learnable, nu)``."""
+        return solve_batch(self, "V", S, None, theta, sensitivity=True,
+                           allow_subgradient=allow_subgradient, threads=threads)
 
     # ------------------------------------------------------------------ pipeline hooks
     def _origin(self) -> SchemeKey:

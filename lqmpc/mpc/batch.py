@@ -1,0 +1,369 @@
+r"""Batched evaluation of :class:`lqmpc.LinearMPC`: Vθ, Qθ, πθ, ∇θ and ∇θπθ over many states.
+
+``mpc.value_batch(S, θ)`` solves Vθ(s) (``eq:param_nmpc:valuefunction``) for every row of
+``S`` (shape ``(B, nx)``), ``mpc.action_value_batch(S, A, θ)`` Qθ(s, a) (``eq:param_nmpc``)
+for every row pair, and ``mpc.policy_batch(S, θ)`` is ``value_batch``'s πθ(s)
+(``eq:ENMPC:Policy``); ``grad=True`` adds ∇θVθ/∇θQθ (``eq:NMPCVgradient``,
+``eq:NMPCQgradient``) and ``sensitivity=True`` ∇θπθ (``eq:dpolicy_dtheta``). They return a
+:class:`BatchSolution`: arrays with one row per sample and a **per-sample status** — one
+failed sample never raises and never spoils the others. ``theta`` is one θ for the whole
+batch or a sequence of ``B`` θ (many θ: one condensed QP per distinct θ object).
+
+How a batch is solved
+---------------------
+With the scheme's default structure (condensed form, no prestabilisation, no quadratic
+slack weight, a well-conditioned QP) and numba, the samples are split into contiguous
+chunks, one per thread (``threads``; default ``min(2, os.cpu_count())``), each solved by
+one compiled call that releases the GIL (:mod:`lqmpc.kernels.batch`): per sample the QP
+vectors, a cold solve of the compiled active-set solver (the one of the compiled learning
+loop), the KKT verification and the acceptance test of :mod:`lqmpc.mpc.verify` — the same
+tests and thresholds as ``value``. Every sample starts from the same working-set guess and
+refactorises, so its numbers are a function of that sample only: **the results are the same,
+bit for bit, for any number of threads and any chunking** (tested).
+
+A sample that the compiled path does not accept (or every sample, outside the default
+structure or without numba) is solved by the scheme's own pipeline from a cold start
+(``value(s, θ, warm=False)``: DAQP, refinement, the fallback forms), after the compiled
+chunks and in the sample order, so those results too are independent of the threads.
+``path[i]`` says which solved sample ``i``. The compiled solver and DAQP reach the same KKT
+point to rounding (tested against the loop over ``value`` to 1e-9); the numbers are not
+bitwise those of ``value``, whose DAQP solution is warm-started from the previous call.
+
+Per-sample status and derivatives
+---------------------------------
+``success[i]`` is ``value``'s verdict; ``status[i]`` its status (``"optimal"``,
+``"infeasible"`` — e.g. an action outside the hard input bounds —, ``"inaccurate"``, …).
+Derivative rows (``grad[i]``, ``sensitivity[i]``) are NaN where the sample is not
+differentiable: a failed solve, a weakly active constraint or an LICQ failure unless
+``allow_subgradient``, or (∇θπθ) a singular KKT matrix on the active set;
+``differentiable[i]`` says which rows are usable.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..exceptions import DifferentiationError, DimensionError, OptionError
+from ..kernels import batch as KB
+from ..kernels.activeset import row_ends
+from ..kernels.dpolicy import DP_OK
+from .condensed import CondensedBuilder
+from .kkt import licq as licq_holds
+from .pipeline import COND_SWITCH
+from .verify import ACCEPT_FACTOR, SOFT_FACTOR, stage_data, theta_data
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .linear import LinearMPC
+
+__all__ = ["BatchSolution", "solve_batch", "default_threads"]
+
+Array = NDArray[np.float64]
+
+
+def default_threads() -> int:
+    """Threads a batch uses by default: ``min(2, os.cpu_count())``."""
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class BatchSolution:
+    """Vθ or Qθ over a batch of ``B`` samples (see :mod:`lqmpc.mpc.batch`).
+
+    Attributes
+    ----------
+    kind : {"V", "Q"}
+        Which problem was solved.
+    S : ndarray, shape (B, nx)
+        States.
+    A : ndarray, shape (B, nu), or None
+        Actions (Qθ only).
+    value : ndarray, shape (B,)
+        Optimal values (NaN where not ``success``).
+    u0 : ndarray, shape (B, nu)
+        First inputs, πθ(s) for ``kind="V"`` (NaN where not ``success``).
+    success : ndarray of bool, shape (B,)
+        The sample's solve was verified (``value``'s meaning).
+    status : tuple of str
+        Each sample's status.
+    n_weakly_active : ndarray of int, shape (B,)
+        Weakly active constraints per sample.
+    licq : ndarray of bool, shape (B,)
+        Whether LICQ holds at each sample's solution.
+    iterations : ndarray of int, shape (B,)
+        Solver iterations per sample.
+    path : tuple of str
+        ``"compiled"`` or ``"pipeline"``: what solved each sample.
+    grad : ndarray, shape (B, n_learnable), or None
+        ∇θVθ/∇θQθ in the learnable entries (``grad=True``), NaN rows where not
+        ``differentiable``.
+    sensitivity : ndarray, shape (B, n_learnable, nu), or None
+        ∇θπθ (``sensitivity=True``, Vθ only), NaN rows where not differentiable.
+    differentiable : ndarray of bool, shape (B,)
+        Rows of ``grad``/``sensitivity`` that hold a derivative.
+    threads : int
+        Threads used.
+    """
+
+    kind: str
+    S: Array
+    A: Array | None
+    value: Array
+    u0: Array
+    success: NDArray[np.bool_]
+    status: tuple[str, ...]
+    n_weakly_active: NDArray[np.int64]
+    licq: NDArray[np.bool_]
+    iterations: NDArray[np.int64]
+    path: tuple[str, ...]
+    grad: Array | None
+    sensitivity: Array | None
+    differentiable: NDArray[np.bool_]
+    threads: int
+
+    def __len__(self) -> int:
+        return int(self.value.size)
+
+
+def _as_batch(X: ArrayLike, name: str, width: int) -> Array:
+    """``X`` as a C-contiguous float ``(B, width)`` array of finite numbers (checked)."""
+    arr = np.asarray(X, dtype=float)
+    if arr.ndim != 2 or arr.shape[1] != width:
+        raise DimensionError(f"{name} must have shape (B, {width}); got {arr.shape}")
+    if not np.isfinite(arr).all():
+        bad = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
+        raise DimensionError(f"{name} must be finite; row {bad} is {arr[bad]}")
+    return np.ascontiguousarray(arr)
+
+
+def _thetas(mpc: LinearMPC, theta: Any, B: int) -> list:
+    """One checked θ per sample (a single θ repeated, or a sequence of ``B``)."""
+    if isinstance(theta, mpc.theta_type):
+        th = mpc._check_theta(theta)
+        return [th] * B
+    if isinstance(theta, Sequence) and not isinstance(theta, (str, bytes)):
+        if len(theta) != B:
+            raise DimensionError(
+                f"theta must be one {mpc.theta_type.__name__} or a sequence of B = {B}; got "
+                f"{len(theta)}")
+        return [mpc._check_theta(t) for t in theta]
+    return [mpc._check_theta(theta)] * B
+
+
+def _threads(threads: int | None) -> int:
+    if threads is None:
+        return default_threads()
+    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
+        raise OptionError(f"threads must be a positive integer; got {threads!r}")
+    return int(threads)
+
+
+def _compiled_applies(mpc: LinearMPC, data: Any) -> bool:
+    """Whether the compiled batch solves this scheme's QP (see the module docstring)."""
+    b = mpc.builder
+    ex = data.extra
+    return (KB.HAVE_NUMBA and type(b) is CondensedBuilder and b.prestab is None
+            and not b.has_w_quad and "LS_all" in ex and ex.get("cond", np.inf) <= COND_SWITCH)
+
+
+def _chunks(idx: Array, threads: int) -> list[Array]:
+    """``idx`` in ``threads`` contiguous chunks (the last ones may be empty)."""
+    return [c for c in np.array_split(idx, threads) if c.size]
+
+
+def solve_batch(mpc: LinearMPC, kind: str, S: ArrayLike, A: ArrayLike | None, theta: Any, *,
+                grad: bool = False, sensitivity: bool = False,
+                allow_subgradient: bool = False, threads: int | None = None
+                ) -> BatchSolution:
+    """Solve Vθ (``kind="V"``) or Qθ over a batch (the engine of ``LinearMPC.*_batch``)."""
+    nx, nu = mpc.nx, mpc.nu
+    S = _as_batch(S, "S", nx)
+    B = S.shape[0]
+    Aq = None
+    if kind == "Q":
+        Aq = _as_batch(A, "A", nu)
+        if Aq.shape[0] != B:
+            raise DimensionError(f"A must have as many rows as S ({B}); got {Aq.shape[0]}")
+    if sensitivity and kind != "V":
+        raise OptionError("sensitivity=True needs Vθ(s) (value_batch/policy_batch)")
+    nthreads = _threads(threads)
+    thetas = _thetas(mpc, theta, B)
+    b = mpc.builder
+    n, ntot = b.n, b.n_bounded + b.m
+    nfull = int(mpc._field_offsets[1][-1])
+    Z = np.zeros((B, n))
+    Y = np.zeros((B, ntot))
+    val = np.full(B, np.nan)
+    code = np.full(B, KB.B_SOLVER, np.int64)
+    weak = np.zeros(B, np.int64)
+    its = np.zeros(B, np.int64)
+    mu0 = np.zeros((B, 2, nx))
+    G = np.full((B, nfull), np.nan) if grad else np.zeros((0, nfull))
+    SE = np.full((B, nu, nfull), np.nan) if sensitivity else np.zeros((0, nu, nfull))
+    sstat = np.full(B, DP_OK, np.int64)
+    compiled = np.zeros(B, bool)
+    groups: dict[int, list[int]] = {}
+    if all(th is thetas[0] for th in thetas):
+        groups = {id(thetas[0]): list(range(B))} if B else {}
+    else:
+        for i, th in enumerate(thetas):
+            groups.setdefault(id(th), []).append(i)
+    stages = None
+    pool = ThreadPoolExecutor(nthreads) if nthreads > 1 else None
+    try:
+        for members in groups.values():
+            th = thetas[members[0]]
+            data = mpc._data(th)
+            if not _compiled_applies(mpc, data):
+                continue
+            if stages is None:  # the scheme's, cached as the pipeline caches it
+                stages = mpc.__dict__.get("_stage_data")
+                if stages is None:
+                    stages = mpc.__dict__["_stage_data"] = stage_data(mpc._layout())
+            idx = np.asarray(members, np.int64)
+            if kind == "Q":  # an action outside the hard bounds: infeasible, as value says
+                inside = ((Aq[idx] >= mpc.u_lb) & (Aq[idx] <= mpc.u_ub)).all(axis=1)
+                idx = idx[inside]
+            tasks = _group_tasks(mpc, kind, th, data, S, Aq, idx, stages, Z, Y, val, code,
+                                 weak, its, mu0, grad, sensitivity, G, SE, sstat)
+            _run(pool, tasks, idx, nthreads)
+            compiled[idx] = True
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    return _assemble(mpc, kind, S, Aq, thetas, Z, Y, val, code, weak, its, G, SE, sstat,
+                     compiled, grad, sensitivity, allow_subgradient, nthreads)
+
+
+def _group_tasks(mpc, kind, th, data, S, Aq, idx, stages, Z, Y, val, code, weak, its, mu0,
+                 grad, sensitivity, G, SE, sstat):
+    """Return the compiled work of one θ over ``idx``: ``task(lo, hi)`` and ``scatter()``."""
+    b = mpc.builder
+    ex = data.extra
+    spec = mpc.spec
+    lo_x0, hi_x0 = b.bounds_offsets(th)
+    per_theta = data.extra.get("verify")
+    if per_theta is None:
+        per_theta = data.extra["verify"] = theta_data(mpc._layout(), th,
+                                                      mpc._models(th, data))
+    layout = b.__dict__.get("_verify_layout")
+    if layout is None:
+        layout = b.__dict__["_verify_layout"] = b.verify_layout()
+    is_q = kind == "Q"
+    v = th.values
+    c = np.ascontiguousarray
+    if "cend" not in ex:  # the rows' nonzero input ranges, once per θ
+        ex["cend"] = np.empty(b.n_sigma, np.int64)
+        row_ends(data.C, b.n_u, b.n_sigma, ex["cend"])
+    # the samples of this θ, gathered (the kernels index them 0..len-1)
+    Sg = c(S[idx])
+    Ag = c(Aq[idx]) if is_q else np.zeros((idx.size, mpc.nu))
+    k = idx.size
+    oz, oy, ov = np.zeros((k, b.n)), np.zeros((k, Y.shape[1])), np.full(k, np.nan)
+    oc, ow, oi = np.full(k, KB.B_SOLVER, np.int64), np.zeros(k, np.int64), np.zeros(k, np.int64)
+    om = np.zeros((k, 2, mpc.nx))
+    og = np.full((k, G.shape[1]), np.nan) if grad else G
+    ose = np.full((k, mpc.nu, SE.shape[2]), np.nan) if sensitivity else SE
+    oss = np.full(k, DP_OK, np.int64)
+    dargs = (ex["Phi"], ex["Gam"], ex["cvec"], ex["M"], b.row_stage, b.row_state, b.n_sigma,
+             c(v["H_l"]), c(v["h_l"]), c(v["f"]), c(v["H_Vf"]), c(v["h_Vf"]), b.gpow,
+             b.disc_f, mpc._no_gain)
+
+    def task(lo: int, hi: int) -> None:
+        KB.solve_chunk(lo, hi, Sg, Ag, is_q, data.P, data.C, ex["cend"], data.q0, data.Qs,
+                       ex["LS_all"], ex["lo0"], ex["hi0"], ex["eqQ"] if is_q else ex["eqV"],
+                       data.c0, data.cs, ex["Css_half"], b.n_u, b.n_sigma, mpc.nu, mpc.tol,
+                       spec.constrain_x0, c(lo_x0), c(hi_x0), c(spec.w), c(spec.w2), layout,
+                       b.zero_gain, per_theta[0], per_theta[1], stages, ACCEPT_FACTOR,
+                       SOFT_FACTOR, oz, oy, ov, oc, ow, oi, om)
+        if grad or sensitivity:
+            KB.derivs_chunk(lo, hi, Sg, oc == KB.B_ACCEPTED, oz, oy, om, data.P, data.C,
+                            ex["LS_all"], ex["lo0"], ex["hi0"], ex["eqV"], mpc.tol, *dargs,
+                            grad, sensitivity, og, ose, oss)
+
+    def scatter() -> None:
+        Z[idx], Y[idx], val[idx], code[idx], weak[idx], its[idx], mu0[idx] = (
+            oz, oy, ov, oc, ow, oi, om)
+        sstat[idx] = oss
+        if grad:
+            G[idx] = og
+        if sensitivity:
+            SE[idx] = ose
+
+    return task, scatter
+
+
+def _run(pool, tasks, idx, nthreads) -> None:
+    """Run ``task`` over contiguous sub-ranges of ``0..len(idx)`` (threads), then scatter."""
+    task, scatter = tasks
+    ranges = [(int(r[0]), int(r[-1]) + 1) for r in _chunks(np.arange(idx.size), nthreads)]
+    if pool is None or len(ranges) <= 1:
+        for lo, hi in ranges:
+            task(lo, hi)
+    else:
+        for fut in [pool.submit(task, lo, hi) for lo, hi in ranges]:
+            fut.result()
+    scatter()
+
+
+def _assemble(mpc, kind, S, Aq, thetas, Z, Y, val, code, weak, its, G, SE, sstat, compiled,
+              grad, sensitivity, allow_subgradient, nthreads) -> BatchSolution:
+    """Per-sample results: the compiled ones, then the pipeline for every other sample."""
+    B = S.shape[0]
+    nu = mpc.nu
+    b = mpc.builder
+    success = compiled & (code == KB.B_ACCEPTED)
+    status = np.where(success, "optimal", "").astype(object)
+    path = np.where(success, "compiled", "pipeline").astype(object)
+    licq = np.ones(B, bool)
+    u0 = np.full((B, nu), np.nan)
+    u0[success] = Z[success, :nu]
+    nl = thetas[0].n_learnable if B else 0
+    grads = np.full((B, nl), np.nan) if grad else None
+    sens = np.full((B, nl, nu), np.nan) if sensitivity else None
+    for i in np.flatnonzero(success & (weak > 0)):  # LICQ where a constraint is weakly active
+        data = mpc._data(thetas[i])
+        vec = b.vectors(data, S[i], None if Aq is None else Aq[i])
+        licq[i] = licq_holds(data, vec, b, Z[i], mpc.tol)
+    diff = success & (allow_subgradient | ((weak == 0) & licq))
+    if sensitivity:
+        diff &= sstat == DP_OK
+    index: dict[int, Array] = {}
+    for i in np.flatnonzero(diff):  # the learnable entries of each sample's θ
+        th = thetas[i]
+        fi = index.get(id(th))
+        if fi is None:
+            fi = index[id(th)] = th.flat_index()
+        if grad:
+            grads[i] = G[i, fi]
+        if sensitivity:
+            sens[i] = SE[i][:, fi].T
+    for i in np.flatnonzero(~success):  # the scheme's own pipeline, cold, in sample order
+        th = thetas[i]
+        sol = (mpc.value(S[i], th, warm=False) if kind == "V"
+               else mpc.action_value(S[i], Aq[i], th, warm=False))
+        val[i] = sol.value
+        u0[i] = sol.u0
+        success[i] = sol.success
+        status[i] = sol.status
+        weak[i] = sol.n_weakly_active
+        licq[i] = sol.licq
+        its[i] = sol.iterations
+        ok = sol.success and (allow_subgradient or (sol.n_weakly_active == 0 and sol.licq))
+        if ok and grad:
+            grads[i] = mpc.grad_vector(sol, allow_subgradient=True)
+        if ok and sensitivity:
+            try:
+                sens[i] = mpc.policy_sensitivity(S[i], th, solution=sol, allow_subgradient=True)
+            except DifferentiationError:  # a singular KKT matrix: not differentiable
+                ok = False
+        diff[i] = ok
+    val[~success] = np.nan
+    return BatchSolution(kind, S, Aq, val, u0, success, tuple(status), weak, licq, its,
+                         tuple(path), grads, sens, diff, nthreads)
