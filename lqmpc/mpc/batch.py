@@ -237,7 +237,8 @@ def solve_batch(mpc: LinearMPC, kind: str, S: ArrayLike, A: ArrayLike | None, th
     finally:
         if pool is not None:
             pool.shutdown()
-    return _assemble(mpc, kind, S, Aq, thetas, Z, Y, val, code, weak, its, G, SE, sstat,
+    nl = thetas[0].n_learnable if B else getattr(theta, "n_learnable", 0)
+    return _assemble(mpc, kind, S, Aq, thetas, nl, Z, Y, val, code, weak, its, G, SE, sstat,
                      compiled, grad, sensitivity, allow_subgradient, nthreads)
 
 
@@ -312,7 +313,7 @@ def _run(pool, tasks, idx, nthreads) -> None:
     scatter()
 
 
-def _assemble(mpc, kind, S, Aq, thetas, Z, Y, val, code, weak, its, G, SE, sstat, compiled,
+def _assemble(mpc, kind, S, Aq, thetas, nl, Z, Y, val, code, weak, its, G, SE, sstat, compiled,
               grad, sensitivity, allow_subgradient, nthreads) -> BatchSolution:
     """Per-sample results: the compiled ones, then the pipeline for every other sample."""
     B = S.shape[0]
@@ -324,7 +325,6 @@ def _assemble(mpc, kind, S, Aq, thetas, Z, Y, val, code, weak, its, G, SE, sstat
     licq = np.ones(B, bool)
     u0 = np.full((B, nu), np.nan)
     u0[success] = Z[success, :nu]
-    nl = thetas[0].n_learnable if B else 0
     grads = np.full((B, nl), np.nan) if grad else None
     sens = np.full((B, nl, nu), np.nan) if sensitivity else None
     for i in np.flatnonzero(success & (weak > 0)):  # LICQ where a constraint is weakly active
