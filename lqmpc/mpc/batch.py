@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import threading
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any
@@ -215,28 +216,24 @@ def solve_batch(mpc: LinearMPC, kind: str, S: ArrayLike, A: ArrayLike | None, th
         for i, th in enumerate(thetas):
             groups.setdefault(id(th), []).append(i)
     stages = None
-    pool = ThreadPoolExecutor(nthreads) if nthreads > 1 else None
-    try:
-        for members in groups.values():
-            th = thetas[members[0]]
-            data = mpc._data(th)
-            if not _compiled_applies(mpc, data):
-                continue
-            if stages is None:  # the scheme's, cached as the pipeline caches it
-                stages = mpc.__dict__.get("_stage_data")
-                if stages is None:
-                    stages = mpc.__dict__["_stage_data"] = stage_data(mpc._layout())
-            idx = np.asarray(members, np.int64)
-            if kind == "Q":  # an action outside the hard bounds: infeasible, as value says
-                inside = ((Aq[idx] >= mpc.u_lb) & (Aq[idx] <= mpc.u_ub)).all(axis=1)
-                idx = idx[inside]
-            tasks = _group_tasks(mpc, kind, th, data, S, Aq, idx, stages, Z, Y, val, code,
-                                 weak, its, mu0, grad, sensitivity, G, SE, sstat)
-            _run(pool, tasks, idx, nthreads)
-            compiled[idx] = True
-    finally:
-        if pool is not None:
-            pool.shutdown()
+    pool = _pool(nthreads - 1) if nthreads > 1 else None
+    for members in groups.values():
+        th = thetas[members[0]]
+        data = mpc._data(th)
+        if not _compiled_applies(mpc, data):
+            continue
+        if stages is None:  # the scheme's, cached as the pipeline caches it
+            stages = mpc.__dict__.get("_stage_data")
+            if stages is None:
+                stages = mpc.__dict__["_stage_data"] = stage_data(mpc._layout())
+        idx = np.asarray(members, np.int64)
+        if kind == "Q":  # an action outside the hard bounds: infeasible, as value says
+            inside = ((Aq[idx] >= mpc.u_lb) & (Aq[idx] <= mpc.u_ub)).all(axis=1)
+            idx = idx[inside]
+        tasks = _group_tasks(mpc, kind, th, data, S, Aq, idx, stages, Z, Y, val, code,
+                             weak, its, mu0, grad, sensitivity, G, SE, sstat)
+        _run(pool, tasks, idx, nthreads)
+        compiled[idx] = True
     nl = thetas[0].n_learnable if B else getattr(theta, "n_learnable", 0)
     return _assemble(mpc, kind, S, Aq, thetas, nl, Z, Y, val, code, weak, its, G, SE, sstat,
                      compiled, grad, sensitivity, allow_subgradient, nthreads)
@@ -300,15 +297,34 @@ def _group_tasks(mpc, kind, th, data, S, Aq, idx, stages, Z, Y, val, code, weak,
     return task, scatter
 
 
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+_POOLS_LOCK = threading.Lock()
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """Return the persistent pool of ``workers`` threads (created once per size)."""
+    with _POOLS_LOCK:
+        pool = _POOLS.get(workers)
+        if pool is None:
+            pool = _POOLS[workers] = ThreadPoolExecutor(workers,
+                                                        thread_name_prefix="lqmpc-batch")
+        return pool
+
+
 def _run(pool, tasks, idx, nthreads) -> None:
-    """Run ``task`` over contiguous sub-ranges of ``0..len(idx)`` (threads), then scatter."""
+    """Run ``task`` over contiguous sub-ranges of ``0..len(idx)`` (threads), then scatter.
+
+    The calling thread takes the last range itself; the pool's threads the others.
+    """
     task, scatter = tasks
     ranges = [(int(r[0]), int(r[-1]) + 1) for r in _chunks(np.arange(idx.size), nthreads)]
     if pool is None or len(ranges) <= 1:
         for lo, hi in ranges:
             task(lo, hi)
     else:
-        for fut in [pool.submit(task, lo, hi) for lo, hi in ranges]:
+        futs = [pool.submit(task, lo, hi) for lo, hi in ranges[:-1]]
+        task(*ranges[-1])
+        for fut in futs:
             fut.result()
     scatter()
 
