@@ -1,7 +1,8 @@
 """Write ``benchmarks/README.md`` from the benchmarks' JSON results.
 
 Reads ``benchmarks/results/`` (``bench_qp.json``, ``bench_scaling.json``, ``bench_torch.json``,
-``bench_learning.json``, ``bench_tree.json``, ``bench_memory.json``, ``nmpc.json``; a
+``bench_learning.json``, ``bench_tree.json``, ``bench_memory.json``, ``nmpc.json``,
+``bench_sensitivity.json``, ``bench_batch.json``; a
 missing file leaves its section saying how to produce it) and writes the tables with the
 explanations.
 
@@ -616,6 +617,45 @@ def section_sensitivity(d) -> str:
     return "\n".join(out)
 
 
+def section_batch(d) -> str:
+    out = ["## Batched evaluation: `bench_batch.py`", "",
+           "`policy_batch` over a batch of states of the paper example (shared θ) on 1 and 2 "
+           "threads, next to the loop of single `policy` calls, per state, medians in µs "
+           "(wall and CPU time: on a loaded machine 2 threads gain only what a free core "
+           "gives); `+sens`: with ∂u0/∂θ of every sample against `policy_sensitivity(s, θ)` "
+           "per state; `pipeline`: `value` on two scheme clones in two threads (whether "
+           "DAQP's call runs beside Python). cvxpylayers: its batched forward and forward + "
+           "backward of the same QP (JAX interface), with the errors of ∂u0/∂θ against "
+           "central differences.", ""]
+    if d is None:
+        return "\n".join(out) + "\n" + _missing("bench_batch.py")
+    r = d["lqmpc"]
+    pu, cu = r["per_state_us"], r["cpu_per_state_us"]
+    out.append(_table(["configuration", "wall µs/state", "CPU µs/state"],
+                      [(k.replace("_", " "), _us(pu[k]), _us(cu[k])) for k in pu]))
+    out += ["", f"Batch of {r['batch']}, {r['repeats']} rounds: 2 threads vs 1 "
+            f"**{r['speedup_2_threads_vs_1']:.2f}×**, vs single calls "
+            f"**{r['speedup_2_threads_vs_single_calls']:.1f}×** (1 thread "
+            f"{r['speedup_1_thread_vs_single_calls']:.1f}×); with ∂u0/∂θ vs single calls "
+            f"{r['sens_speedup_2_threads_vs_single']:.1f}×; the pipeline on 2 threads vs 1 "
+            f"{r['pipeline_speedup_2_threads_vs_1']:.2f}×. Max |Δu0| against the single "
+            f"calls {r['max_abs_u0_difference_vs_single_calls']:.0e}. Load average "
+            f"{d.get('load_before', float('nan')):.1f} → {d.get('load_after', float('nan')):.1f}"
+            f" on {d.get('cpus', '?')} CPUs.", ""]
+    c = d.get("cvxpylayers", {})
+    if "skipped" in c:
+        out += [f"cvxpylayers: skipped ({c['skipped']}).", ""]
+    elif c:
+        e = c["max_abs_du0_dtheta_error_vs_fd"]
+        out += [f"cvxpylayers ({c['interface']}, {c['solver']}): forward "
+                f"{_us(1e6 * c['forward_s'] / c['batch'])} µs/state, forward + backward "
+                f"{_us(1e6 * c['forward_backward_s'] / c['batch'])} µs/state; max |Δu0| "
+                f"{c['max_abs_u0_difference']:.0e}; max |∂u0/∂θ − central differences| "
+                f"over {c['points']} states: lqmpc {e['lqmpc']:.0e}, cvxpylayers "
+                f"{e['cvxpylayers']:.0e}.", ""]
+    return "\n".join(out)
+
+
 def sections(results: Path) -> dict[str, str]:
     """Return every section of the README, keyed by the name ``--only`` takes."""
     return {
@@ -632,6 +672,7 @@ def sections(results: Path) -> dict[str, str]:
         "nmpc": section_nmpc(_load(results, "nmpc")),
         "torch": section_torch(_load(results, "bench_torch")),
         "sensitivity": section_sensitivity(_load(results, "bench_sensitivity")),
+        "batch": section_batch(_load(results, "bench_batch")),
         "suite": section_suite(_load(results, "bench_suite")),
         "sweeps": SWEEPS,
         "reproduction": REPRODUCTION,
@@ -665,7 +706,8 @@ def main(argv=None) -> None:
                    help="comma-separated sections to replace in the existing README (the other "
                         "sections' results need not be present): "
                         "learning, learning_quality, qp, scaling, tree, tree_learning, "
-                        "tree_learning_explore, memory, nmpc, torch, sensitivity, suite")
+                        "tree_learning_explore, memory, nmpc, torch, sensitivity, batch, "
+                        "suite")
     args = p.parse_args(argv)
     if args.only:
         parts = sections(args.results)
