@@ -46,7 +46,7 @@ import os
 import threading
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -59,9 +59,6 @@ from .condensed import CondensedBuilder
 from .kkt import licq as licq_holds
 from .pipeline import COND_SWITCH
 from .verify import ACCEPT_FACTOR, SOFT_FACTOR, stage_data, theta_data
-
-if TYPE_CHECKING:  # pragma: no cover
-    from .linear import LinearMPC
 
 __all__ = ["BatchSolution", "solve_batch", "default_threads"]
 
@@ -143,7 +140,7 @@ def _as_batch(X: ArrayLike, name: str, width: int) -> Array:
     return np.ascontiguousarray(arr)
 
 
-def _thetas(mpc: LinearMPC, theta: Any, B: int) -> list:
+def _thetas(mpc: Any, theta: Any, B: int) -> list:
     """One checked θ per sample (a single θ repeated, or a sequence of ``B``)."""
     if isinstance(theta, mpc.theta_type):
         th = mpc._check_theta(theta)
@@ -165,7 +162,7 @@ def _threads(threads: int | None) -> int:
     return int(threads)
 
 
-def _compiled_applies(mpc: LinearMPC, data: Any) -> bool:
+def _compiled_applies(mpc: Any, data: Any) -> bool:
     """Whether the compiled batch solves this scheme's QP (see the module docstring)."""
     b = mpc.builder
     ex = data.extra
@@ -178,7 +175,7 @@ def _chunks(idx: Array, threads: int) -> list[Array]:
     return [c for c in np.array_split(idx, threads) if c.size]
 
 
-def solve_batch(mpc: LinearMPC, kind: str, S: ArrayLike, A: ArrayLike | None, theta: Any, *,
+def solve_batch(mpc: Any, kind: str, S: ArrayLike, A: ArrayLike | None, theta: Any, *,
                 grad: bool = False, sensitivity: bool = False,
                 allow_subgradient: bool = False, threads: int | None = None
                 ) -> BatchSolution:
