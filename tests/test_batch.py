@@ -204,3 +204,19 @@ def test_bad_batch_input_is_refused_by_name():
         mpc.value_batch(np.zeros((3, 2)), th, threads=0)
     empty = mpc.value_batch(np.zeros((0, 2)), th, grad=True)
     assert len(empty) == 0 and empty.grad.shape == (0, th.n_learnable)
+
+
+def test_the_tree_batch_is_its_cold_pipeline():
+    """TreeMPC inherits the batch methods; its QP is solved by its own pipeline."""
+    from lqmpc.examples import paper_tree_mpc
+
+    mpc, th = paper_tree_mpc()
+    S = _states(3, seed=9)
+    r = mpc.value_batch(S, th, grad=True)
+    assert set(r.path) == {"pipeline"} and r.success.all()
+    ref = mpc.clone()
+    for i, s in enumerate(S):
+        sol = ref.value(s, th, warm=False)
+        assert r.value[i] == sol.value
+        if r.differentiable[i]:
+            np.testing.assert_array_equal(r.grad[i], ref.grad_vector(sol))

@@ -12,6 +12,11 @@ A *scheme* is the function approximator of the paper: for parameters θ it defin
 
 :class:`lqmpc.LinearMPC`, :class:`lqmpc.TreeMPC` and :class:`lqmpc.nmpc.NonlinearMPC`
 implement it, and the learning agents of :mod:`lqmpc.learning` are written against it only.
+Batched evaluation is an optional extension outside the protocol (a scheme need not have
+it): :class:`lqmpc.LinearMPC` (and :class:`lqmpc.TreeMPC`, which inherits it) adds
+``value_batch``, ``action_value_batch``, ``policy_batch``, ``grad_theta_batch`` and
+``policy_sensitivity_batch`` over ``(B, nx)`` states, returning arrays with a per-sample
+status (:mod:`lqmpc.mpc.batch`).
 :class:`SolutionBase` holds the fields every solution shares; :func:`check_differentiable` is
 the one place that decides whether a solution may be differentiated.
 """
