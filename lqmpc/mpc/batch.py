@@ -42,6 +42,7 @@ differentiable: a failed solve, a weakly active constraint or an LICQ failure un
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import os
 import threading
 from collections.abc import Sequence
@@ -137,7 +138,7 @@ def _as_batch(X: ArrayLike, name: str, width: int) -> Array:
     if not np.isfinite(arr).all():
         bad = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
         raise DimensionError(f"{name} must be finite; row {bad} is {arr[bad]}")
-    return np.ascontiguousarray(arr)
+    return np.array(arr, order="C")  # a copy: the result keeps it
 
 
 def _thetas(mpc: Any, theta: Any, B: int) -> list:
@@ -168,11 +169,6 @@ def _compiled_applies(mpc: Any, data: Any) -> bool:
     ex = data.extra
     return (KB.HAVE_NUMBA and type(b) is CondensedBuilder and b.prestab is None
             and not b.has_w_quad and "LS_all" in ex and ex.get("cond", np.inf) <= COND_SWITCH)
-
-
-def _chunks(idx: Array, threads: int) -> list[Array]:
-    """``idx`` in ``threads`` contiguous chunks (the last ones may be empty)."""
-    return [c for c in np.array_split(idx, threads) if c.size]
 
 
 def solve_batch(mpc: Any, kind: str, S: ArrayLike, A: ArrayLike | None, theta: Any, *,
@@ -309,21 +305,38 @@ def _pool(workers: int) -> ThreadPoolExecutor:
 
 
 def _run(pool, tasks, idx, nthreads) -> None:
-    """Run ``task`` over contiguous sub-ranges of ``0..len(idx)`` (threads), then scatter.
+    """Run ``task`` over contiguous sub-ranges of ``0..len(idx)`` on threads, then scatter.
 
-    The calling thread takes the last range itself; the pool's threads the others.
+    The ranges (a few per thread) are taken in turn by the calling thread and the pool's
+    threads, whichever is free (a thread the machine does not schedule holds up at most one
+    range); every sample's numbers are the same whichever thread solves it.
     """
     task, scatter = tasks
-    ranges = [(int(r[0]), int(r[-1]) + 1) for r in _chunks(np.arange(idx.size), nthreads)]
-    if pool is None or len(ranges) <= 1:
-        for lo, hi in ranges:
-            task(lo, hi)
-    else:
-        futs = [pool.submit(task, lo, hi) for lo, hi in ranges[:-1]]
-        task(*ranges[-1])
-        for fut in futs:
-            fut.result()
+    k = idx.size
+    if pool is None or nthreads <= 1 or k < 2 * _MIN_CHUNK:
+        if k:
+            task(0, k)
+        scatter()
+        return
+    size = max(_MIN_CHUNK, -(-k // (_CHUNKS_PER_THREAD * nthreads)))
+    ranges = [(lo, min(lo + size, k)) for lo in range(0, k, size)]
+    counter = itertools.count()
+
+    def worker() -> None:
+        for j in iter(counter.__next__, None):  # next() of a count is atomic (GIL)
+            if j >= len(ranges):
+                return
+            task(*ranges[j])
+
+    futs = [pool.submit(worker) for _ in range(min(nthreads - 1, len(ranges) - 1))]
+    worker()
+    for fut in futs:
+        fut.result()
     scatter()
+
+
+#: Ranges per thread of :func:`_run`, and the fewest samples in a range.
+_CHUNKS_PER_THREAD, _MIN_CHUNK = 4, 8
 
 
 def _assemble(mpc, kind, S, Aq, thetas, nl, Z, Y, val, code, weak, its, G, SE, sstat, compiled,
