@@ -8,7 +8,8 @@ Problems: the paper's example (``paper_linear_mpc()``, its 16 learnable entries)
 4-state, 2-input, ``N = 10`` problem (the suite's spring chain at ``N = 10``) with **every**
 θ field learnable (128 entries), and the same problem with one learnable entry. For every
 state (a fixed random sample) the calls are timed in turn (round robin, ``--repeat`` times,
-the median kept), then the median over the states is reported:
+the median kept; the garbage collector off, as ``timeit`` does), then the median over the
+states is reported:
 
 * ``value``: one public ``mpc.value(s, θ)`` call (warm-started, as in a learning step);
 * ``sens``: ``policy_sensitivity(s, θ, solution=sol)`` — the condensed KKT system on the
@@ -23,6 +24,7 @@ Writes ``benchmarks/results/bench_sensitivity.json``. Timings are not asserted a
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import platform
@@ -81,12 +83,15 @@ def bench(mpc, th, S, states, repeat):
         ref = mpc._policy_sensitivity_reference(s, th, solution=sol)
         err = max(err, float(np.max(np.abs(new - ref)) / max(1.0, np.max(np.abs(ref)))))
         t = {k: [] for k in per}
+        gc.disable()  # as timeit: no collection inside a timed call
         for _ in range(repeat):
+            _t(lambda s=s, sol=sol: mpc._policy_sensitivity_reference(s, th, solution=sol),
+               t["reference"])
+            mpc.value(s, th)  # untimed: the timed calls below follow a light call
             _t(lambda s=s: mpc.value(s, th), t["value"])
             _t(lambda s=s, sol=sol: mpc.policy_sensitivity(s, th, solution=sol), t["sens"])
             _t(lambda s=s: mpc.policy_sensitivity(s, th), t["sens+value"])
-            _t(lambda s=s, sol=sol: mpc._policy_sensitivity_reference(s, th, solution=sol),
-               t["reference"])
+        gc.enable()
         for k in per:
             per[k].append(float(np.median(t[k])))
     med = {k: float(np.median(v)) for k, v in per.items()}

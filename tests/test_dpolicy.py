@@ -202,3 +202,19 @@ def test_other_forms_use_the_reference():
     assert not sparse._condensed_sensitivity(sol2)
     np.testing.assert_allclose(sparse.policy_sensitivity(sol2.s, th, solution=sol2),
                                mpc.policy_sensitivity(sol.s, th, solution=sol), atol=1e-7)
+
+
+def test_weakly_active_points_are_refused_or_one_sided_as_before():
+    """A state on its stage-0 bound is weakly active: refused, and with allow_subgradient
+    the one-sided derivative equals the reference's."""
+    mpc, th, _ = CASES["paper"]()
+    s = np.array([0.0, 0.3])  # x_lb[0] = 0: the stage-0 bound holds with equality
+    sol = mpc.value(s, th)
+    assert sol.success and sol.n_weakly_active
+    with pytest.raises(DifferentiationError, match="weakly active"):
+        mpc.policy_sensitivity(s, th, solution=sol)
+    with pytest.raises(DifferentiationError, match="weakly active"):
+        mpc._policy_sensitivity_reference(s, th, solution=sol)
+    new = mpc.policy_sensitivity(s, th, solution=sol, allow_subgradient=True)
+    ref = mpc._policy_sensitivity_reference(s, th, solution=sol, allow_subgradient=True)
+    np.testing.assert_allclose(new, ref, rtol=0, atol=1e-10 * max(1.0, np.abs(ref).max()))
