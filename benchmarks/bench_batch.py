@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from lqmpc.examples import paper_linear_mpc
+from lqmpc.kernels import batch as KB
 
 HERE = Path(__file__).resolve().parent
 ORDER = ["s", "f", "A", "B", "b", "x_lb", "x_ub"]
@@ -119,6 +120,8 @@ def bench_lqmpc(batch, repeats):
                                             / med["pipeline_2_threads"]),
         "max_abs_u0_difference_vs_single_calls": float(np.max(np.abs(r.u0 - loop))),
         "all_success": bool(r.success.all()),
+        "kernels_nogil": bool(KB.solve_chunk.targetoptions.get("nogil")
+                              and KB.derivs_chunk.targetoptions.get("nogil")),
         "compiled_samples": int(sum(p == "compiled" for p in r.path)),
     }
 
