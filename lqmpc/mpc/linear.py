@@ -358,6 +358,20 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         ------
         DimensionError
             ``S`` is not a finite ``(B, nx)`` array, or ``theta`` a sequence of another length.
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> from lqmpc.examples import paper_linear_mpc
+        >>> mpc, theta = paper_linear_mpc()
+        >>> S = np.array([[0.2, 0.1], [0.5, -0.3], [0.9, 0.4]])
+        >>> out = mpc.value_batch(S, theta, grad=True, threads=2)
+        >>> out.success.tolist(), out.u0.shape, out.grad.shape
+        ([True, True, True], (3, 1), (3, 16))
+        >>> A = np.array([[0.1], [2.0], [-0.5]])  # 2.0 is outside the input bounds [-1, 1]
+        >>> q = mpc.action_value_batch(S, A, theta)
+        >>> q.success.tolist(), q.status[1], bool(np.isnan(q.value[1]))
+        ([True, False, True], 'infeasible', True)
         """
         return solve_batch(self, "V", S, None, theta, grad=grad, sensitivity=sensitivity,
                            allow_subgradient=allow_subgradient, threads=threads)
