@@ -9,7 +9,9 @@ On the paper's example (``paper_linear_mpc()``, shared θ), in one process, side
 
 1. ``policy_batch(S, θ, threads=1)`` and ``threads=2`` on ``--batch`` states, against the
    loop of single ``policy(s, θ)`` calls over the same states (warm-started, the usual use);
-   per-state times and the ratios (1 thread / 2 threads, single calls / 2 threads). The CPU
+   per-state times and the ratios (1 thread / 2 threads, single calls / 2 threads), of the
+   medians and of the best rounds (what the two threads give when the machine lends the
+   process two cores). The CPU
    time of each batch (``getrusage``) is recorded too: on a loaded machine the wall-clock
    ratio of 2 threads is bounded by the cores the process actually gets.
 2. Forward + backward: ``value_batch(S, θ, sensitivity=True)`` (∂u0/∂θ of every sample)
@@ -102,12 +104,17 @@ def bench_lqmpc(batch, repeats):
             wall[k].append(w)
             cpu[k].append(c)
     med = {k: float(np.median(v)) / batch for k, v in wall.items()}
+    best = {k: float(np.min(v)) / batch for k, v in wall.items()}
     medc = {k: float(np.median(v)) / batch for k, v in cpu.items()}
     r = mpc.policy_batch(S, th, threads=2)
     loop = np.array([single.policy(s, th) for s in S])
     return {
         "batch": batch, "repeats": repeats,
         "per_state_us": {k: 1e6 * v for k, v in med.items()},
+        "best_per_state_us": {k: 1e6 * v for k, v in best.items()},
+        "best_speedup_2_threads_vs_1": best["batch_1_thread"] / best["batch_2_threads"],
+        "best_speedup_2_threads_vs_single_calls": (best["single_calls"]
+                                                   / best["batch_2_threads"]),
         "cpu_per_state_us": {k: 1e6 * v for k, v in medc.items()},
         "speedup_2_threads_vs_1": med["batch_1_thread"] / med["batch_2_threads"],
         "speedup_2_threads_vs_single_calls": med["single_calls"] / med["batch_2_threads"],
@@ -257,6 +264,8 @@ def main(argv=None) -> None:
     print(f"paper example, {a.batch} states, shared θ; per state, medians of {a.repeats}")
     for k in pu:
         print(f"  {k:24s} {pu[k]:8.1f} µs wall  {cu[k]:8.1f} µs CPU")
+    print(f"best of {a.repeats}: 2 threads vs 1 {res['best_speedup_2_threads_vs_1']:.2f}×, vs "
+          f"single calls {res['best_speedup_2_threads_vs_single_calls']:.1f}×")
     print(f"policy_batch 2 threads vs 1: {res['speedup_2_threads_vs_1']:.2f}×; vs single "
           f"calls: {res['speedup_2_threads_vs_single_calls']:.1f}× (1 thread: "
           f"{res['speedup_1_thread_vs_single_calls']:.1f}×); with ∂u0/∂θ vs single: "
