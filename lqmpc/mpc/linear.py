@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import warnings
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -34,9 +35,14 @@ from numpy.typing import ArrayLike, NDArray
 from ..core.scheme import SchemeKey, SchemeMixin, check_differentiable, check_point
 from ..core.validation import as_scalar, as_vector, is_finite_vector
 from ..exceptions import DifferentiationError, DimensionError, OptionError, ParameterError
+from ..kernels.dpolicy import DP_OK
+from ..kernels.dpolicy import dpolicy as _dpolicy
+from ..kernels.dpolicy import dpolicy_point_nb as _dpolicy_point
 from ..kernels.grad import grad_condensed as _grad_condensed
 from ..solvers import check_options, make_backend, resolve_solver
+from .batch import BatchSolution, solve_batch
 from .condensed import CondensedBuilder
+from .kkt import active_sets
 from .pipeline import Attempt, SolvePipeline
 from .qp import Structured
 from .sensitivity import kkt_sensitivity, sensitivity_map, to_sparse_pd
@@ -327,6 +333,96 @@ class LinearMPC(SolvePipeline, SchemeMixin):
             a = as_vector(a, "a", self.nu, context=f"(nu={self.nu})")
         return self._solve("Q", s, a, theta, warm)
 
+    # ------------------------------------------------------------------ batches
+    def value_batch(
+        self, S: ArrayLike, theta: Theta | Sequence[Theta], *, grad: bool = False,
+        sensitivity: bool = False, allow_subgradient: bool = False, threads: int | None = None,
+    ) -> BatchSolution:
+        """Vθ(s) for every row of ``S`` (shape ``(B, nx)``), multithreaded.
+
+        Parameters
+        ----------
+        S : array_like, shape (B, nx)
+            States.
+        theta : Theta or sequence of Theta
+            One θ for the batch, or one per sample (``B`` of them).
+        grad : bool
+            Also ∇θVθ (``eq:NMPCVgradient``) in the learnable entries.
+        sensitivity : bool
+            Also ∇θπθ (``eq:dpolicy_dtheta``), shape ``(B, n_learnable, nu)``.
+        allow_subgradient : bool
+            Give derivative rows at weakly active points too (one-sided).
+        threads : int, optional
+            Threads (default ``min(2, os.cpu_count())``); the results do not depend on it.
+
+        Returns
+        -------
+        BatchSolution
+            Arrays with one row per sample and the per-sample status (see
+            :mod:`lqmpc.mpc.batch`: how the batch is solved, what is bitwise).
+
+        Raises
+        ------
+        DimensionError
+            ``S`` is not a finite ``(B, nx)`` array, or ``theta`` a sequence of another length.
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> from lqmpc.examples import paper_linear_mpc
+        >>> mpc, theta = paper_linear_mpc()
+        >>> S = np.array([[0.2, 0.1], [0.5, -0.3], [0.9, 0.4]])
+        >>> out = mpc.value_batch(S, theta, grad=True, threads=2)
+        >>> out.success.tolist(), out.u0.shape, out.grad.shape
+        ([True, True, True], (3, 1), (3, 16))
+        >>> A = np.array([[0.1], [2.0], [-0.5]])  # 2.0 is outside the input bounds [-1, 1]
+        >>> q = mpc.action_value_batch(S, A, theta)
+        >>> q.success.tolist(), q.status[1], bool(np.isnan(q.value[1]))
+        ([True, False, True], 'infeasible', True)
+        """
+        return solve_batch(self, "V", S, None, theta, grad=grad, sensitivity=sensitivity,
+                           allow_subgradient=allow_subgradient, threads=threads)
+
+    def action_value_batch(
+        self, S: ArrayLike, A: ArrayLike, theta: Theta | Sequence[Theta], *,
+        grad: bool = False, allow_subgradient: bool = False, threads: int | None = None,
+    ) -> BatchSolution:
+        """Qθ(s, a) for every row pair of ``S`` (``(B, nx)``) and ``A`` (``(B, nu)``).
+
+        An action outside the hard input bounds makes its sample infeasible
+        (``status[i] = "infeasible"``, ``success[i] = False``), as :meth:`action_value`
+        says. Otherwise as :meth:`value_batch` (``grad``: ∇θQθ, ``eq:NMPCQgradient``).
+        """
+        return solve_batch(self, "Q", S, A, theta, grad=grad,
+                           allow_subgradient=allow_subgradient, threads=threads)
+
+    def policy_batch(
+        self, S: ArrayLike, theta: Theta | Sequence[Theta], *, threads: int | None = None,
+    ) -> BatchSolution:
+        """πθ(s) for every row of ``S``: :meth:`value_batch`, whose ``u0`` is the policy.
+
+        A failed sample has ``u0[i] = NaN`` and ``success[i] = False`` (where
+        :meth:`policy` would raise).
+        """
+        return solve_batch(self, "V", S, None, theta, threads=threads)
+
+    def grad_theta_batch(
+        self, S: ArrayLike, theta: Theta | Sequence[Theta], *, A: ArrayLike | None = None,
+        allow_subgradient: bool = False, threads: int | None = None,
+    ) -> BatchSolution:
+        """∇θVθ(s) (or ∇θQθ(s, a) with ``A``) for every sample: ``.grad``, ``(B, n_learnable)``."""
+        kind = "V" if A is None else "Q"
+        return solve_batch(self, kind, S, A, theta, grad=True,
+                           allow_subgradient=allow_subgradient, threads=threads)
+
+    def policy_sensitivity_batch(
+        self, S: ArrayLike, theta: Theta | Sequence[Theta], *, allow_subgradient: bool = False,
+        threads: int | None = None,
+    ) -> BatchSolution:
+        """∇θπθ(s) for every row of ``S``: ``.sensitivity``, shape ``(B, n_learnable, nu)``."""
+        return solve_batch(self, "V", S, None, theta, sensitivity=True,
+                           allow_subgradient=allow_subgradient, threads=threads)
+
     # ------------------------------------------------------------------ pipeline hooks
     def _origin(self) -> SchemeKey:
         """Return the identity every solution of this scheme carries (class and structure)."""
@@ -556,9 +652,13 @@ class LinearMPC(SolvePipeline, SchemeMixin):
     ) -> Array:
         """∇θ πθ(s), shape ``(theta.n_learnable, nu)`` (``eq:dpolicy_dtheta``).
 
-        Solves the KKT system of Vθ(s) on the strongly active set (in the sparse form, whose
-        data are affine in θ) for the derivative of the primal-dual solution, and returns the
-        rows of ``∂u0/∂θ`` for the learnable entries of θ.
+        Differentiates the KKT system of Vθ(s) on the strongly active set of the verified
+        solution and returns the rows of ``∂u0/∂θ`` for the learnable entries of θ. A
+        solution of the scheme's own condensed QP (no prestabilisation) is differentiated
+        in the condensed form by one small solve of its reduced KKT matrix
+        (:mod:`lqmpc.kernels.dpolicy`, every θ field at once); other solutions (the sparse
+        form, a fallback form) by the KKT system of the sparse form, whose data are affine
+        in θ (:func:`lqmpc.mpc.sensitivity.kkt_sensitivity`). The two agree to rounding.
 
         Parameters
         ----------
@@ -575,8 +675,29 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         ------
         DifferentiationError
             ``solution`` is not a Vθ solution of this scheme at ``s`` and ``theta`` (the
-            message names the mismatch), or is not differentiable (see :meth:`grad_theta`).
+            message names the mismatch), is not differentiable (see :meth:`grad_theta`), or
+            the KKT matrix on its active set is singular.
         """
+        sol = self._sensitivity_solution(s, theta, solution, allow_subgradient)
+        if self._condensed_sensitivity(sol):
+            return self._sensitivity_condensed(sol)
+        return self._sensitivity(sol)[:, : self.nu]
+
+    def _policy_sensitivity_reference(
+        self, s: ArrayLike, theta: Theta, *, solution: MPCSolution | None = None,
+        allow_subgradient: bool = False,
+    ) -> Array:
+        """:meth:`policy_sensitivity` by the sparse form's KKT system (the reference).
+
+        The implementation before the condensed one: the sparse QP's data Jacobian (built
+        once) along the learnable entries and a sparse LU of the active set's KKT matrix.
+        Kept for the tests and as the fallback of solutions of other forms.
+        """
+        sol = self._sensitivity_solution(s, theta, solution, allow_subgradient)
+        return self._sensitivity(sol)[:, : self.nu]
+
+    def _sensitivity_solution(self, s, theta, solution, allow_subgradient) -> MPCSolution:
+        """Return the Vθ(s) solution to differentiate (solved if not given), checked."""
         if solution is None:
             solution = self.value(s, theta)
         else:
@@ -587,7 +708,38 @@ class LinearMPC(SolvePipeline, SchemeMixin):
             raise DifferentiationError("policy_sensitivity needs a Vθ(s) solution (kind 'V')")
         check_differentiable(solution, allow_subgradient, expected=MPCSolution,
                              origin=self._origin())
-        return self._sensitivity(solution)[:, : self.nu]
+        return solution
+
+    def _condensed_sensitivity(self, sol: MPCSolution) -> bool:
+        """Whether ``sol`` is differentiated in the condensed form (its own QP, no gain)."""
+        return (type(self.builder) is CondensedBuilder and self.builder.prestab is None
+                and sol._aux is not None)
+
+    def _sensitivity_condensed(self, sol: MPCSolution) -> Array:
+        """∂u0/∂θ_learnable of a condensed solution (:mod:`lqmpc.kernels.dpolicy`)."""
+        data = sol._aux[0]
+        b = self.builder
+        v = sol.theta.values
+        ex = data.extra
+        out = np.empty((self.nu, self._field_offsets[1][-1]))
+        c = np.ascontiguousarray
+        args = (ex["Phi"], ex["Gam"], ex["cvec"], ex["M"], b.row_stage, b.row_state,
+                b.n_sigma, c(v["H_l"]), c(v["h_l"]), c(v["f"]), c(v["H_Vf"]), c(v["h_Vf"]),
+                b.gpow, b.disc_f, out)
+        if _dpolicy_point is not None and "LS_all" in ex:  # one compiled call
+            status = _dpolicy_point(sol.s, sol._z, sol._y, data.P, data.C, ex["LS_all"],
+                                    ex["lo0"], ex["hi0"], ex["eqV"], self.tol, *args)
+        else:  # the numpy twins
+            vec = b.vectors(data, sol.s, None)
+            act_b, act_g, _ = active_sets(vec, data, b, sol._z, sol._y, self.tol)
+            status = _dpolicy(sol.s, sol._z, sol._y[b.n_bounded:], act_b, act_g, data.P,
+                              data.C, *args)
+        if status != DP_OK:
+            raise DifferentiationError(
+                "the KKT matrix on the active set is singular (LICQ or second-order "
+                "sufficient conditions fail); ∇θπθ is not defined here"
+            )
+        return out[:, sol.theta.flat_index()].T
 
     def _sparse_reference(self) -> SparseBuilder:
         if self.form == "sparse":
