@@ -144,7 +144,8 @@ def test_a_second_run_on_the_same_folder_refuses_to_start(tmp_path):
 
 def test_two_cli_runs_on_one_folder_do_not_mix(tmp_path):
     args = [sys.executable, "-m", "lqmpc", "reproduce", "linear", "--steps", "3000",
-            "--variants", "full", "--out", str(tmp_path), "--no-progress", "--no-figures"]
+            "--variants", "full", "--out", str(tmp_path), "--no-progress", "--no-figures",
+            "--backend", "python"]  # the compiled default would finish before the second starts
     first = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     t0 = time.time()
     while not (tmp_path / "full" / "history").exists() and time.time() - t0 < 60:

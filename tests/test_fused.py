@@ -404,7 +404,7 @@ def test_unsupported_configurations_name_the_argument():
     env = PaperLinearSystem(cost="mpcrl")
     with pytest.raises(ParameterError, match="exploration"):
         QLearning(env, mpc, theta, rules.sgd(1e-3), backend="compiled",
-                  exploration=exploration.gaussian(0.1))
+                  exploration=exploration.ornstein_uhlenbeck(0.1))
     with pytest.raises(ParameterError, match="policy_update_every"):
         QLearning(env, mpc, theta, rules.sgd(1e-3), backend="compiled",
                   policy_update_every=10)
@@ -431,3 +431,84 @@ def test_missing_numba_is_a_clear_error(monkeypatch):
     mpc, theta = mpcrl_linear_mpc()
     with pytest.raises(MissingDependencyError, match="numba"):
         QLearning(PaperLinearSystem(), mpc, theta, rules.sgd(1e-3), backend="compiled")
+
+
+# ---------------------------------------------------------------------- exploration
+
+_EXPLORATIONS = {
+    "epsilon-greedy": lambda: exploration.epsilon_greedy(0.3, 0.2),
+    "gaussian": lambda: exploration.gaussian(0.1),
+    "gaussian-per-input": lambda: exploration.gaussian([0.05]),
+}
+
+
+def _explore_state(agent):
+    xs = agent._explore_state
+    return xs.moves, xs.rng.bit_generator.state
+
+
+@pytest.mark.parametrize("name", sorted(_EXPLORATIONS))
+@pytest.mark.parametrize("preset, steps", [("paper", 50), ("mpcrl", 20)])
+def test_compiled_exploration_matches_python_path(name, preset, steps):
+    """ε-greedy and Gaussian exploration: the same random stream as the Python path (the
+    same moves, flags, counters and generator state) and θ, TD errors, actions to rounding."""
+    hp_agent = _agent("python", preset, exploration=_EXPLORATIONS[name]())
+    hp = hp_agent.run(steps)
+    ac = _agent("compiled", preset, exploration=_EXPLORATIONS[name]())
+    hc = ac.run(steps)
+    assert ac._fused_stats["compiled_steps"] == steps and ac._fused_python_steps == 0
+    np.testing.assert_allclose(hc.theta, hp.theta, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(hc.td_errors, hp.td_errors, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(hc.actions, hp.actions, rtol=0, atol=1e-7)
+    assert np.array_equal(hc.flags & ~np.uint8(4), hp.flags & ~np.uint8(4))
+    assert ac.counters.explored == hp_agent.counters.explored > 0
+    assert ac.counters._replace(subgradients=0) == hp_agent.counters._replace(subgradients=0)
+    assert _explore_state(ac) == _explore_state(hp_agent)
+    assert ac._action_flags == hp_agent._action_flags
+
+
+def test_compiled_exploration_blocks_handover_and_resume_are_exact(monkeypatch):
+    """Blocks of any size, steps handed to the Python path and a resume keep the stream."""
+    ex = exploration.epsilon_greedy(0.3, 0.2)
+    h1 = _agent("compiled", exploration=ex).run(300)
+    a2 = _agent("compiled", exploration=ex)
+    h2 = a2.run(100)
+    state = _as_data(a2.state_dict())
+    a2.run(137, history=h2)
+    a2.run(63, history=h2)
+    for name in ("states", "actions", "costs", "td_errors", "flags", "theta"):
+        assert np.array_equal(getattr(h1, name)[:300], getattr(h2, name)[:300]), name
+    a3 = _agent("compiled", exploration=ex)
+    a3.load_state_dict(state)
+    h3 = a3.run(200)
+    assert np.array_equal(h3.theta, h2.theta[100:301])
+    assert _explore_state(a3) == _explore_state(a2) and a3.counters == a2.counters
+    # a step the loop hands over (forced every 5 steps) draws its exploration in step()
+    real = fk.fused_q_learning
+
+    def stop_at_5(k, *args):
+        n, code = real(min(k, 5), *args)
+        return n, (fk.RUN_PYTHON_STEP if n < k else code)
+
+    monkeypatch.setattr(fk, "fused_q_learning", stop_at_5)
+    a4 = _agent("compiled", exploration=ex)
+    h4 = a4.run(40)
+    assert a4._fused_python_steps == 6
+    py = _agent("python", exploration=ex)
+    hp = py.run(40)
+    assert _explore_state(a4) == _explore_state(py)
+    assert np.array_equal(h4.flags & ~np.uint8(4), hp.flags & ~np.uint8(4))
+    np.testing.assert_allclose(h4.theta, hp.theta, rtol=0, atol=1e-8)
+
+
+def test_custom_exploration_is_refused_by_name():
+    """A strategy the loop does not know (same name, other sample) takes the Python path."""
+    mpc, theta = mpcrl_linear_mpc()
+    env = PaperLinearSystem(cost="mpcrl")
+    fake = exploration.Exploration(exploration.gaussian(0.1).init,
+                                   lambda u0, st, lb, ub: (u0, st), "gaussian")
+    with pytest.raises(ParameterError, match="exploration='gaussian'"):
+        QLearning(env, mpc, theta, rules.sgd(1e-3), backend="compiled", exploration=fake)
+    for ex in (exploration.ornstein_uhlenbeck(0.1), exploration.stepwise(0.1)):
+        agent = QLearning(env, mpc, theta, rules.sgd(1e-3), backend="auto", exploration=ex)
+        assert agent.backend_in_use == "python" and "exploration" in agent.backend_reason

@@ -124,7 +124,7 @@ def test_compiled_backend_refusals_name_backend(tmp_path):
     from lqmpc.exceptions import ParameterError
 
     for kw in ({"algorithm": "batch-q"}, {"algorithm": "dpg"}, {"clip_step": 0.1},
-               {"exploration": "epsilon-greedy"}, {"scheme": "tree"}):
+               {"scheme": "tree"}):
         with pytest.raises(ParameterError, match="backend='compiled'.*" + next(iter(kw))):
             LinearConfig(backend="compiled", **kw)
     with pytest.raises(ValueError, match="backend"):

@@ -95,7 +95,7 @@ def test_learning_backend_is_a_cell_setting_and_old_markers_still_skip(tmp_path)
     (marker,) = (tmp_path / "cells").rglob(DONE)
     done = json.loads(marker.read_text())
     assert done["config"]["backend"] == "compiled"
-    base = {"steps": 30}
+    base = {"steps": 30, "backend": "python"}  # a marker without the field: a Python run
     res = run_sweep(GRID, [1], tmp_path / "old", base=base)
     assert res.status["ran"] == 2
     for c in sweep_cells(GRID, [1], tmp_path / "old", base=base):  # as an older lqmpc wrote it

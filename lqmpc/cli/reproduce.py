@@ -69,10 +69,11 @@ def _add_linear_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--explore-scale", type=float, default=0.1)
     parser.add_argument("--clip-step", type=positive_float, default=None,
                         help="clip the norm of every θ step")
-    parser.add_argument("--backend", choices=list(BACKENDS), default="python",
-                        help="how q-learning/lstd-q take their steps: python (default) or "
-                        "compiled (blocks of steps in one numba loop, same results to "
-                        "rounding; no exploration, clip-step or tree)")
+    parser.add_argument("--backend", choices=list(BACKENDS), default="auto",
+                        help="how the agent takes its steps: auto (default: the compiled "
+                        "numba loop whenever it applies, else python, the reason in "
+                        "metrics.json), python (the reference path) or compiled (refuse "
+                        "what the loop cannot run); the two agree to rounding")
     parser.add_argument("--variants", choices=["both", "full", "no-model"], default="both",
                         help="learn the full θ, θ without the model, or both (default)")
     parser.add_argument("--eval-steps", type=non_negative_int, default=0,

@@ -52,7 +52,7 @@ NO_MODEL_LEARNABLE = ("V0", "x_lb", "x_ub", "f")
 #: Learning rate per algorithm when none is given (paper: α = 1e-6; mpcrl: 5e-2 Newton).
 DEFAULT_LEARNING_RATES = {"q-learning": 1e-6, "batch-q": 1e-6, "lstd-q": 5e-2, "dpg": 1e-3}
 _EXPLORATIONS = ("none", "epsilon-greedy", "gaussian")
-#: Values of ``LinearConfig.backend`` (those of ``QLearning(backend=...)``).
+#: Values of ``LinearConfig.backend`` (those of ``QLearning(backend=...)``; default "auto").
 BACKENDS = compiled.BACKENDS
 #: Algorithms that ``backend="compiled"`` runs (on-policy Q-learning: SGD or Newton rule).
 COMPILED_ALGORITHMS = ("q-learning", "lstd-q")
@@ -101,15 +101,16 @@ class LinearConfig:
         scenarios e ∈ {−0.1, −0.05, 0} of b, learned probabilities).
     tree_weights : tuple of float, optional
         Initial scenario probabilities of the tree (default uniform).
-    backend : {"python", "compiled"}
-        How the Q-learning agent takes its steps (``QLearning(backend=...)``): ``"python"``
-        (default; the documented numbers of the main job were measured with it) or
-        ``"compiled"``, whole blocks of steps in one numba loop
-        (:mod:`lqmpc.learning.compiled`), for ``algorithm`` ``"q-learning"`` or ``"lstd-q"``
-        on the nominal scheme without exploration or ``clip_step``. Results agree with the
-        Python path to rounding (the run is chaotic, so long runs differ in detail, not in
-        quality). Part of the configuration: a checkpoint resumes only with the backend it
-        was written with.
+    backend : {"auto", "python", "compiled"}
+        How the agent takes its steps (``QLearning(backend=...)``). ``"auto"`` (default):
+        whole blocks of steps in one numba loop (:mod:`lqmpc.learning.compiled`) whenever it
+        applies — ``algorithm`` ``"q-learning"`` or ``"lstd-q"`` on the nominal scheme
+        without ``clip_step`` — else the Python path, with the reason in the agent's
+        ``backend_reason`` and in the run's ``metrics["backend"]``. ``"python"``: always
+        :meth:`~lqmpc.learning.QLearning.step` by step (the reference). ``"compiled"``:
+        refuse what the loop cannot run. The compiled loop agrees with the Python path to
+        rounding (the run is chaotic, so long runs differ in detail, not in quality). Part of
+        the configuration: a checkpoint resumes only with the backend it was written with.
     """
 
     preset: str = "paper"
@@ -126,7 +127,7 @@ class LinearConfig:
     clip_step: float | None = None
     scheme: str = "nominal"
     tree_weights: tuple[float, ...] | None = None
-    backend: str = "python"
+    backend: str = "auto"
 
     def __post_init__(self) -> None:
         check_choice(self.preset, "preset", PRESETS)
@@ -191,8 +192,6 @@ class LinearConfig:
             why = f"algorithm={self.algorithm!r} (only {', '.join(COMPILED_ALGORITHMS)})"
         elif self.scheme != "nominal":
             why = f"scheme={self.scheme!r} (only the nominal LinearMPC)"
-        elif self.exploration_name != "none":
-            why = f"exploration={self.exploration_name!r} (only greedy actions)"
         elif self.clip_step is not None:
             why = "clip_step (only the bare rule chained with skip_nonfinite)"
         if why is not None:
@@ -232,6 +231,7 @@ class LinearConfig:
         fields = {f.name for f in dataclasses.fields(cls)}
         kw = {k: v for k, v in data.items() if k in fields}
         kw["learnable"] = tuple(kw.get("learnable", PAPER_LEARNABLE))
+        kw.setdefault("backend", "python")  # written before there was a backend: Python
         return cls(**kw)
 
 
@@ -266,7 +266,7 @@ def _scheme(config: LinearConfig):
 def build_agent(config: LinearConfig, *, reset: bool = True):
     """Build the plant, the MPC and the agent of ``config`` (reset with its seed).
 
-    Q-learning and LSTD-Q agents get ``backend=config.backend``; their rule is
+    Every agent gets ``backend=config.backend``; the rule of Q-learning and LSTD-Q is
     ``rules.chain(<sgd or newton>, [clip_by_norm,] skip_nonfinite())``, which the compiled
     backend runs when there is no ``clip_step``.
 
@@ -297,7 +297,7 @@ def build_agent(config: LinearConfig, *, reset: bool = True):
             agent = QLearning(
                 env, mpc, theta, rule, exploration=explore,
                 policy_update_every=config.policy_update_every,
-                behaviour_mpc=_scheme(config)[0],
+                behaviour_mpc=_scheme(config)[0], backend=config.backend,
             )
         else:
             agent = QLearning(env, mpc, theta, rule, exploration=explore,
@@ -306,7 +306,7 @@ def build_agent(config: LinearConfig, *, reset: bool = True):
         rule = rules.chain(rules.sgd(alpha), *extra)
         agent = DPGActorCritic(
             env, mpc, theta, rule, critic_learning_rate=config.critic_learning_rate,
-            exploration=explore, actor_delay=100,
+            exploration=explore, actor_delay=100, backend=config.backend,
         )
     if reset:
         agent.reset(seed=env_seed(config))

@@ -40,6 +40,7 @@ from .store import DEFAULT_CHUNK, HistoryReader
 
 __all__ = [
     "RunResult",
+    "backend_record",
     "greedy_evaluation",
     "run_learning",
     "reproduce_linear",
@@ -168,6 +169,7 @@ def run_learning(
                           wall_time=res.wall_time, violations=VIOLATIONS,
                           reference={"A": PaperLinearSystem.A_TRUE,
                                      "B": PaperLinearSystem.B_TRUE})
+    metrics["backend"] = backend_record(agent, config.backend)
     if res.diverged is not None:
         metrics["diverged"] = res.diverged
     elif eval_steps:
@@ -186,6 +188,17 @@ def run_learning(
             plot_run(hist.to_arrays(max_points=FIGURE_POINTS), out, title=desc,
                      bounds=PAPER_BOUNDS)
     return RunResult(metrics, hist, out, res.diverged)
+
+
+def backend_record(agent: Any, asked: str) -> dict[str, Any]:
+    """How the run took its steps: ``metrics["backend"]`` of :func:`run_learning`.
+
+    ``asked`` (the config's backend), ``used`` (``"compiled"`` or ``"python"``, as at the end
+    of the run) and ``reason`` (why the Python path; None if compiled). The same for a
+    resumed run as for an uninterrupted one.
+    """
+    return {"asked": asked, "used": agent.backend_in_use,
+            "reason": getattr(agent, "backend_reason", None)}
 
 
 def summary_line(label: str, metrics: dict[str, Any]) -> str:

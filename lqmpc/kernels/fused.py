@@ -4,7 +4,10 @@ One call takes a block of learning steps: the per-θ condensing
 (:func:`lqmpc.kernels.condense.condense_into`), the Qθ and Vθ solves by the warm-started
 active-set solver (:mod:`lqmpc.kernels.activeset`) verified with the shared KKT test
 (:func:`lqmpc.kernels.kkt.kkt_ranges` on the condensed structure), ∇θQ
-(:func:`lqmpc.kernels.grad.grad_condensed`), the TD error, the rule and the plant step.
+(:func:`lqmpc.kernels.grad.grad_condensed`), the TD error, the rule, the plant step and the
+next action ``sat(πθ(s) + d_k)`` with the exploration ``d_k`` drawn by the driver (``xflag[k]``
+says whether step ``k`` explores; ``aflag`` carries the fallback/exploration flags of the
+action the next step applies, in and out).
 The loop allocates its arrays once per block; each of the Qθ and Vθ solves has its own
 active-set workspace, whose Cholesky factor of the free block of ``P_uu`` is reused while the
 free set stays the same (the Vθ one starts from the factor of the condition check). The
@@ -143,9 +146,9 @@ def _reg_chol(H, beta, growth, L):  # pragma: no cover - compiled
 @njit
 def _fused(K, iconf, fconf, s, act, vec, plan, rule_count, rule_shift, Hbar, fxV, posV,
            fxQ, posQ, counts, envA, envB, envQ, envR, envlb, envub, envw, envulb, envuub,
-           noise, gpow, disc_f, x_lb_nom, x_ub_nom, rows_x, row_state, row_stage, w_lin,
-           w_quad, lb_t, ub_t, consts_t, u_lb, u_ub, w_x0, w2_x0, fixed_full, src1,
-           src2, offs, gidx, out_s, out_a, out_L, out_td, out_flags,
+           noise, xflag, xdelta, aflag, gpow, disc_f, x_lb_nom, x_ub_nom, rows_x, row_state,
+           row_stage, w_lin, w_quad, lb_t, ub_t, consts_t, u_lb, u_ub, w_x0, w2_x0, fixed_full,
+           src1, src2, offs, gidx, out_s, out_a, out_L, out_td, out_flags,
            out_theta):  # pragma: no cover - compiled
     nx, nu, Nu, ns, nl = iconf[0], iconf[1], iconf[3], iconf[4], iconf[5]
     constrain_x0, rule_kind, allow_sub = iconf[6], iconf[7], iconf[8]
@@ -207,6 +210,7 @@ def _fused(K, iconf, fconf, s, act, vec, plan, rule_count, rule_shift, Hbar, fxV
     fv = fxV.copy()
     pv = posV.copy()
     dirty = True
+    applied = aflag[0]  # FLAG_FALLBACK/FLAG_EXPLORED of the action the next step applies
     for k in range(K):
         # ---- θ_k: fields and the condensed QP (once per θ)
         if dirty:
@@ -297,7 +301,7 @@ def _fused(K, iconf, fconf, s, act, vec, plan, rule_count, rule_shift, Hbar, fxV
         if not (np.isfinite(Qval) and np.isfinite(Vval)):
             return k, RUN_PYTHON_STEP
         # ---- TD error, ∇θQ and the rule
-        flags = 0
+        flags = applied
         tau = L + gamma * Vval - Qval
         updated = False
         have_g = True
@@ -380,13 +384,22 @@ def _fused(K, iconf, fconf, s, act, vec, plan, rule_count, rule_shift, Hbar, fxV
             flags |= 8
             counts[1] += 1
         counts[3] += 1
-        # ---- record, next action a_{k+1} = πθ(s_{k+1}) (greedy, clipped)
+        if applied & 32:  # FLAG_EXPLORED: counters.explored
+            counts[7] += 1
+        if applied & 16:  # FLAG_FALLBACK: counters.fallback_actions
+            counts[8] += 1
+        # ---- record, next action a_{k+1} = sat(πθ(s_{k+1}) + e_k) (e_k drawn by the driver)
         for i in range(nx):
             out_s[k, i] = s[i]
             s[i] = s_next[i]
         for i in range(nu):
             out_a[k, i] = a[i]
-            act[i] = min(max(zv[i], u_lb[i]), u_ub[i])
+            if xflag[k]:
+                act[i] = min(max(zv[i] + xdelta[k, i], u_lb[i]), u_ub[i])
+            else:
+                act[i] = min(max(zv[i], u_lb[i]), u_ub[i])
+        applied = 32 if xflag[k] else 0
+        aflag[0] = applied
         for i in range(Nu):
             plan[i] = zv[i]
         out_L[k] = L

@@ -456,6 +456,16 @@ class Agent:
         """Take one plant step and one learning update."""
         raise NotImplementedError
 
+    @property
+    def backend_in_use(self) -> str:
+        """``"compiled"`` or ``"python"``: how :meth:`run` takes its steps now.
+
+        ``"compiled"`` exactly when ``backend_reason`` is None (an agent with a ``backend``
+        argument sets it at construction and at every :meth:`run`; the reason says why the
+        Python path was taken).
+        """
+        return "python" if getattr(self, "backend_reason", "") is not None else "compiled"
+
     def _run_block(self, steps: int, history: Any, callback: Any) -> bool:
         """Take the steps another way (e.g. compiled); False: take them with :meth:`step`."""
         del steps, history, callback

@@ -5,10 +5,16 @@ learning steps: per-θ condensing (the kernel of :class:`lqmpc.mpc.CondensedBuil
 Qθ and Vθ solves by a warm-started active-set solver verified with the KKT check of
 :class:`lqmpc.LinearMPC`, ∇θQ (the kernel of :meth:`LinearMPC.grad_theta`), the TD error,
 the rule (:func:`~lqmpc.learning.rules.newton` or :func:`~lqmpc.learning.rules.sgd`, bare or
-chained with :func:`~lqmpc.learning.rules.skip_nonfinite` alone) and the plant step of
-:class:`lqmpc.envs.LinearSystemEnv`. The plant noise is drawn from the plant's own generator
-in blocks, one draw per step in the same order as the Python path, so the same seed gives the
-same noise.
+chained with :func:`~lqmpc.learning.rules.skip_nonfinite` alone) the plant step of
+:class:`lqmpc.envs.LinearSystemEnv` and the exploration of the next action. The plant noise is
+drawn from the plant's own generator in blocks, one draw per step in the same order as the
+Python path, so the same seed gives the same noise; the exploration
+(:func:`~lqmpc.learning.exploration.epsilon_greedy` or
+:func:`~lqmpc.learning.exploration.gaussian`) is drawn from the agent's exploration generator
+by :func:`draw_exploration` exactly as its ``sample`` draws it (one uniform per step, a normal
+vector when ε-greedy explores; a normal vector every step), so the same seed gives the same
+moves, and the loop applies ``a = sat(πθ(s) + σe)`` with the same operations. The draws of
+steps the loop does not take go back to the generators.
 
 A step the loop cannot take exactly as the Python path would — a solve the active-set
 solver cannot verify, an action outside the MPC's input bounds, a θ that would be rejected
@@ -29,6 +35,7 @@ the checks.
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -41,6 +48,7 @@ from ..exceptions import MissingDependencyError, ParameterError
 from ..kernels import fused as _fk
 from ..mpc import THETA_FIELDS, CondensedBuilder, LinearMPC, theta_shapes
 from ..mpc.theta import SYMMETRIC_FIELDS
+from . import exploration as _exploration
 from . import rules as _rules
 from .history import StepRecord
 from .rules import NewtonState, ScaleState, SkipState
@@ -48,12 +56,19 @@ from .rules import NewtonState, ScaleState, SkipState
 #: an agent of :class:`lqmpc.learning.QLearning` (not imported: it imports this module)
 QLearning = Any
 
-__all__ = ["BACKENDS", "check_compiled", "run_compiled", "FusedWarmStart"]
+__all__ = ["BACKENDS", "PYTHON_ASKED", "check_backend", "check_compiled", "fallback_reason",
+           "use_compiled", "run_compiled", "FusedWarmStart"]
 
 Array = NDArray[np.float64]
 
-#: Values of ``QLearning(backend=...)``.
-BACKENDS = ("python", "compiled")
+#: Values of ``QLearning(backend=...)``: ``"auto"`` takes the compiled loop whenever
+#: :func:`check_compiled` accepts the agent, else the Python path (reason in
+#: ``agent.backend_reason``).
+BACKENDS = ("python", "compiled", "auto")
+#: ``agent.backend_reason`` of an agent built with ``backend="python"``.
+PYTHON_ASKED = "backend='python' was asked for"
+
+_log = logging.getLogger(__name__)
 
 #: Most steps per compiled block (bounds the pre-drawn noise and the block outputs).
 _BLOCK = 4096
@@ -82,8 +97,52 @@ class FusedWarmStart:
 
 
 def _unsupported(argument: str, why: str) -> ParameterError:
-    return ParameterError(f"backend='compiled' does not support {argument}: {why}; "
-                          "use backend='python'")
+    exc = ParameterError(f"backend='compiled' does not support {argument}: {why}; "
+                         "use backend='python'")
+    exc.reason = f"the compiled loop does not support {argument} ({why})"  # type: ignore[attr-defined]
+    return exc
+
+
+def check_backend(backend: Any) -> str:
+    """Return ``backend`` if it is one of :data:`BACKENDS`, else raise ParameterError."""
+    if not isinstance(backend, str) or backend not in BACKENDS:
+        raise ParameterError(
+            f"backend must be one of {', '.join(map(repr, BACKENDS))}; got {backend!r}")
+    return backend
+
+
+def use_compiled(agent: Any) -> bool:
+    """Whether ``agent.run`` takes the compiled loop now; records why not.
+
+    ``backend="compiled"``: always (:func:`run_compiled` raises if it cannot).
+    ``backend="auto"``: when :func:`fallback_reason` finds nothing against it. Sets
+    ``agent.backend_reason`` (None: compiled) and logs a change of reason at INFO level on
+    the ``lqmpc.learning.compiled`` logger.
+    """
+    if agent.backend == "compiled":
+        reason = None
+    elif agent.backend == "python":
+        reason = PYTHON_ASKED
+    else:
+        reason = fallback_reason(agent)
+    if reason != agent.backend_reason and reason is not None and agent.backend == "auto":
+        _log.info("%s(backend='auto') takes the Python path: %s", type(agent).__name__,
+                  reason)
+    agent.backend_reason = reason
+    return reason is None
+
+
+def fallback_reason(agent: QLearning) -> str | None:
+    """Why ``agent`` cannot take the compiled loop (None: it can).
+
+    The reason :func:`check_compiled` would raise, as one sentence (``backend="auto"``
+    records it in ``agent.backend_reason`` and takes the Python path).
+    """
+    try:
+        check_compiled(agent)
+    except (ParameterError, MissingDependencyError) as exc:
+        return getattr(exc, "reason", None) or str(exc)
+    return None
 
 
 def _rules_fn(fn: Any, name: str) -> bool:
@@ -159,8 +218,12 @@ def check_compiled(agent: QLearning) -> None:
         The argument named in the message is not supported (use ``backend="python"``).
     """
     if not _fk.HAVE_NUMBA:
-        raise MissingDependencyError(
+        exc = MissingDependencyError(
             "backend='compiled' needs numba (pip install numba); use backend='python'")
+        exc.reason = "numba is not installed (pip install numba)"  # type: ignore[attr-defined]
+        raise exc
+    if not hasattr(agent, "on_policy"):  # not a QLearning agent
+        raise _unsupported(type(agent).__name__, "only QLearning and lstd_q_learning agents")
     mpc = agent.mpc
     if type(mpc) is not LinearMPC:
         raise _unsupported(f"mpc={type(mpc).__name__}", "only a LinearMPC (no tree schemes)")
@@ -176,8 +239,10 @@ def check_compiled(agent: QLearning) -> None:
     if not agent.on_policy:
         raise _unsupported(f"policy_update_every={agent.policy_update_every!r}",
                            "only on-policy Q-learning (policy_update_every=1)")
-    if agent.exploration.name != "none":
-        raise _unsupported(f"exploration={agent.exploration.name!r}", "only greedy actions")
+    if explore_spec(agent.exploration) is None:
+        raise _unsupported(f"exploration={agent.exploration.name!r}",
+                           "only no_exploration(), epsilon_greedy(...) and gaussian(...) of "
+                           "lqmpc.learning.exploration")
     if callable(agent.second_order):
         raise _unsupported("second_order=<callable>", "only second_order=True/False")
     kind = rule_spec(agent.rule)[0]
@@ -190,6 +255,50 @@ def check_compiled(agent: QLearning) -> None:
         why = ("only an unwrapped LinearSystemEnv (e.g. PaperLinearSystem) with its own step "
                "and the quadratic (Q, R) stage cost")
         raise _unsupported(f"env={cls.__name__}", why)
+
+
+def explore_spec(exploration: Any) -> tuple[int, float, Array] | None:
+    """``(kind, ε, σ)`` of an exploration the loop runs, else None.
+
+    ``kind``: 0 for :func:`~lqmpc.learning.exploration.no_exploration`, 1 for
+    :func:`~lqmpc.learning.exploration.epsilon_greedy`, 2 for
+    :func:`~lqmpc.learning.exploration.gaussian` (recognised by their ``sample`` function
+    and its ``spec``; a custom strategy of the same name is not one of them).
+    """
+    fn = getattr(exploration, "sample", None)
+    spec = getattr(fn, "spec", None)
+    kinds = {"none": ("no_exploration", 0), "epsilon-greedy": ("epsilon_greedy", 1),
+             "gaussian": ("gaussian", 2)}
+    if not isinstance(spec, dict) or spec.get("name") not in kinds \
+            or getattr(fn, "__module__", None) != _exploration.__name__:
+        return None
+    maker, kind = kinds[spec["name"]]
+    if getattr(fn, "__qualname__", "") != f"{maker}.<locals>.sample":
+        return None
+    return kind, float(spec.get("epsilon", 1.0)), np.asarray(spec.get("scale", 0.0), float)
+
+
+def draw_exploration(spec: tuple[int, float, Array], rng: np.random.Generator, k: int,
+                     nu: int) -> tuple[NDArray[np.uint8], Array]:
+    """Draw the exploration of ``k`` steps from ``rng`` as ``sample`` would draw them.
+
+    Returns ``(flag, d)``: ``flag[i]`` whether the action planned at step ``i`` explores and
+    ``d[i] = σ e_i`` its perturbation (``a = sat(u0⋆ + d[i])``). ε-greedy draws one uniform
+    per step and ``e ~ N(0, I)`` when it explores; Gaussian draws ``e`` every step (one
+    block draw: the same numbers as ``k`` draws of shape ``(nu,)``).
+    """
+    kind, eps, sc = spec
+    flag = np.zeros(k, np.uint8)
+    d = np.zeros((k, nu))
+    if kind == 2:
+        d[:] = sc * rng.standard_normal((k, nu))
+        flag[:] = 1
+    elif kind == 1:
+        for i in range(k):
+            if rng.random() < eps:
+                d[i] = sc * rng.standard_normal(nu)
+                flag[i] = 1
+    return flag, d
 
 
 class _Static(dict):
@@ -232,8 +341,9 @@ def _static(agent: QLearning) -> _Static:
              b.w_lin, b.w_quad, b.lb_template, b.ub_template, b.consts_template.copy(), mpc.u_lb,
              mpc.u_ub, mpc.w, mpc.w2),
         theta=(full, src1, src2, offs, np.array(gidx, np.int64)),
-        key=(id(agent.rule), id(agent.env), id(mpc), th.learnable),
+        key=(id(agent.rule), id(agent.env), id(mpc), th.learnable, id(agent.exploration)),
         chained=base_rule(agent.rule)[1],
+        explore=explore_spec(agent.exploration),
     )
 
 
@@ -283,22 +393,25 @@ def _block(agent: QLearning, st: _Static, k: int, nx: int, nu: int, nl: int) -> 
     Draws the block's noise from the plant's generator (the caller restores it).
     """
     noise = agent.env.draw_noise(k)
+    xflag, xdelta = draw_exploration(st["explore"], agent._explore_state.rng, k, nu)
+    aflag = np.array([agent._action_flags], np.int64)
     s = np.array(agent._s, dtype=float)
     act = np.array(agent._action, dtype=float)
     vec = agent._vec.copy()
     plan = _plan_array(agent)
     count, shift, Hbar = _rule_arrays(agent, nl)
     w = agent._fused_warm.copy()
-    counts = np.zeros(8, np.int64)
+    counts = np.zeros(9, np.int64)
     rows = (np.empty((k, nx)), np.empty((k, nu)), np.empty(k), np.empty(k),
             np.empty(k, np.uint8), np.empty((k, nl)))
     t0 = time.perf_counter()
     n, _code = _fk.fused_q_learning(
         k, st["iconf"], st["fconf"], s, act, vec, plan, count, shift, Hbar, w.fx_v,
-        w.pos_v, w.fx_q, w.pos_q, counts, *st["env"], noise, *st["mpc"],
+        w.pos_v, w.fx_q, w.pos_q, counts, *st["env"], noise, xflag, xdelta, aflag, *st["mpc"],
         *st["theta"], *rows)
     return {"n": int(n), "t": time.perf_counter() - t0, "theta": rows[5],
-            "state": (s, act, vec, plan, count, shift, Hbar, w, counts), "rows": rows}
+            "state": (s, act, vec, plan, count, shift, Hbar, w, counts, aflag),
+            "rows": rows, "explored": xflag}
 
 
 def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> None:
@@ -309,7 +422,8 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
     """
     check_compiled(agent)
     st = getattr(agent, "_fused_static", None)
-    key = (id(agent.rule), id(agent.env), id(agent.mpc), agent.theta.learnable)
+    key = (id(agent.rule), id(agent.env), id(agent.mpc), agent.theta.learnable,
+           id(agent.exploration))
     if st is None or st["key"] != key:
         st = _static(agent)
         agent._fused_static = st
@@ -328,6 +442,8 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
         n = 0
         if k > 0:
             rng_state = env.np_random.bit_generator.state
+            xrng = agent._explore_state.rng
+            xrng_state = xrng.bit_generator.state
             out = _block(agent, st, k, nx, nu, nl)
             n, t_kernel = out["n"], out["t"]
             if n and guard.active:
@@ -336,14 +452,17 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
                 i = guard.first_refused(agent._vec, out["theta"][:n])
                 if i is not None:
                     env.np_random.bit_generator.state = rng_state
+                    xrng.bit_generator.state = xrng_state
                     out = _block(agent, st, i, nx, nu, nl) if i else {"n": 0, "t": 0.0}
                     n, t_kernel = out["n"], t_kernel + out["t"]
                     k = i + 1  # n < k: the Python path takes step i
-            if n < k:  # the noise of the untaken steps goes back to the generator
+            if n < k:  # the draws of the untaken steps go back to the generators
                 env.np_random.bit_generator.state = rng_state
                 env.draw_noise(n)
+                xrng.bit_generator.state = xrng_state
+                draw_exploration(st["explore"], xrng, n, nu)
             if n:
-                s, act, vec, plan, count, shift, Hbar, w, counts = out["state"]
+                s, act, vec, plan, count, shift, Hbar, w, counts, aflag = out["state"]
                 out_s, out_a, out_L, out_td, out_flags, out_theta = out["rows"]
                 agent._s = s
                 agent._action = act
@@ -353,7 +472,10 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
                 agent._theta = agent._theta.unflatten(vec)
                 agent._plan = plan.reshape(agent.mpc.horizon, nu)
                 agent._plan_index = 1
-                agent._action_flags = 0  # the loop's actions are greedy, from verified solves
+                # the loop's actions come from verified solves (no fallback), explored or not
+                agent._action_flags = int(aflag[0])
+                xs = agent._explore_state
+                agent._explore_state = xs._replace(moves=xs.moves + int(out["explored"][:n].sum()))
                 rs = _base_state(agent)
                 if isinstance(rs, NewtonState):
                     rs = NewtonState(int(count[0]), Hbar.copy() if st["fconf"][4] > 0 else None,
@@ -368,6 +490,8 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
                 c["skipped_updates"] += int(counts[1])
                 c["subgradients"] += int(counts[2])
                 c["steps"] += int(counts[3])
+                c["explored"] += int(counts[7])
+                c["fallback_actions"] += int(counts[8])
                 fs = agent._fused_stats
                 fs["compiled_steps"] += n
                 fs["q_iterations"] += int(counts[4])

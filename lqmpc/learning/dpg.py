@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from ..core.params import ParamSet
 from ..core.scheme import Scheme, is_usable
 from ..exceptions import DifferentiationError, DivergenceError, ParameterError
+from . import compiled as _compiled
 from . import rules as _rules
 from .base import Agent
 from .defaults import DEFAULT_ACTOR_LEARNING_RATE, default_rule
@@ -310,6 +311,11 @@ class DPGActorCritic(Agent):
     line_search : LineSearch, optional
         Backtracking line search on each batch actor step (an :class:`LSTDCritic`; off by
         default, see :class:`~lqmpc.learning.evaluate.LineSearch`).
+    backend : {"python", "auto"}
+        How :meth:`run` takes its steps. The compiled loop does not cover DPG yet, so both
+        take :meth:`step` by step; ``"auto"`` records why in ``backend_reason`` (as
+        :class:`~lqmpc.learning.QLearning` does) and ``"compiled"`` raises
+        :class:`~lqmpc.exceptions.ParameterError`.
     """
 
     def __init__(
@@ -331,6 +337,7 @@ class DPGActorCritic(Agent):
         max_abs_theta: float = 1e6,
         safeguards: Safeguards | None = None,
         line_search: LineSearch | None = None,
+        backend: str = "python",
     ) -> None:
         super().__init__(
             env, mpc, theta, gamma=gamma,
@@ -370,6 +377,12 @@ class DPGActorCritic(Agent):
         critic.reset(theta.n_learnable, mpc.nx, mpc.nu)
         self._pi: Array | None = None
         self._J: Array | None = None
+        #: the backend asked for; why :meth:`run` takes the Python path (None: compiled)
+        self.backend = _compiled.check_backend(backend)
+        self.backend_reason: str | None = _compiled.PYTHON_ASKED
+        if backend == "compiled":
+            _compiled.check_compiled(self)
+        _compiled.use_compiled(self)
 
     @property
     def w(self) -> Array | None:

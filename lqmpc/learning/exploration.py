@@ -73,6 +73,7 @@ def no_exploration() -> Exploration:
     def sample(u0, state, lb, ub):
         return np.clip(u0, lb, ub), state
 
+    sample.spec = {"name": "none"}  # type: ignore[attr-defined]  # read by the compiled loop
     return Exploration(_init, sample, "none")
 
 
@@ -105,6 +106,7 @@ def epsilon_greedy(epsilon: float = 0.1, scale: ArrayLike = 1.0) -> Exploration:
             return a, ExplorationState(rng, state.moves + 1)
         return np.clip(u0, lb, ub), state
 
+    sample.spec = {"name": "epsilon-greedy", "epsilon": eps, "scale": sc}  # type: ignore[attr-defined]
     return Exploration(_init, sample, "epsilon-greedy")
 
 
@@ -120,6 +122,7 @@ def gaussian(scale: ArrayLike = 0.1) -> Exploration:
         a = np.clip(u0 + sc * state.rng.standard_normal(u0.shape), lb, ub)
         return a, ExplorationState(state.rng, state.moves + 1)
 
+    sample.spec = {"name": "gaussian", "scale": sc}  # type: ignore[attr-defined]
     return Exploration(_init, sample, "gaussian")
 
 

@@ -121,17 +121,22 @@ class QLearning(Agent):
     line_search : LineSearch, optional
         Backtracking line search on each replacement of the behaviour θ (batch mode; off by
         default, see :class:`~lqmpc.learning.evaluate.LineSearch`).
-    backend : {"python", "compiled"}
+    backend : {"python", "compiled", "auto"}
         How :meth:`run` takes its steps. ``"python"`` (default): :meth:`step` by step, any
-        configuration. ``"compiled"``: whole blocks of steps in one numba loop
-        (:mod:`lqmpc.learning.compiled`; 14–18× faster on mpcrl's example) for
-        on-policy Q-learning without exploration on a condensed :class:`LinearMPC` (no
-        prestabilisation, ℓ1 slacks only) with the rule ``rules.newton(α)`` (with
-        ``second_order=True``, as :func:`lstd_q_learning` builds it) or ``rules.sgd(α)``
-        (constant α; bare or as ``rules.chain(rule, rules.skip_nonfinite())``, nothing else
-        chained), on an unwrapped :class:`lqmpc.envs.LinearSystemEnv` with a
-        quadratic stage cost (e.g. :class:`lqmpc.envs.PaperLinearSystem`). Its QPs are solved
-        by its own warm-started active-set solver and verified with the same KKT check; a
+        configuration. ``"auto"``: the compiled loop whenever it applies (checked at every
+        :meth:`run`), else the Python path, with the reason in ``backend_reason`` (None
+        while compiled; also logged at INFO level on ``lqmpc.learning.compiled``) and
+        ``backend_in_use`` saying which. ``"compiled"``: whole blocks of steps in one numba
+        loop (:mod:`lqmpc.learning.compiled`; 14–18× faster on mpcrl's example) for on-policy
+        Q-learning, greedy or with :func:`~.exploration.epsilon_greedy` or
+        :func:`~.exploration.gaussian` exploration (the same random stream), on a condensed
+        :class:`LinearMPC` (no prestabilisation, ℓ1 slacks only) with the rule
+        ``rules.newton(α)`` (with ``second_order=True``, as :func:`lstd_q_learning` builds
+        it) or ``rules.sgd(α)`` (constant α; bare or as
+        ``rules.chain(rule, rules.skip_nonfinite())``, nothing else chained), on an unwrapped
+        :class:`lqmpc.envs.LinearSystemEnv` with a quadratic stage cost (e.g.
+        :class:`lqmpc.envs.PaperLinearSystem`). Its QPs are solved by its own warm-started
+        active-set solver and verified with the same KKT check; a
         step it cannot take exactly as the Python path would (an unverified solve, a θ the
         Python path rejects, ...) is taken by :meth:`step`, which counts, falls back and
         raises as usual. The results agree with the Python path to rounding (the runs are
@@ -182,12 +187,10 @@ class QLearning(Agent):
             allow_subgradient=allow_subgradient, max_abs_theta=max_abs_theta,
             safeguards=safeguards,
         )
-        if backend not in compiled.BACKENDS:
-            raise ParameterError(
-                f"backend must be one of {', '.join(map(repr, compiled.BACKENDS))}; "
-                f"got {backend!r}"
-            )
-        self.backend = backend
+        #: the backend asked for (see the class docstring)
+        self.backend = compiled.check_backend(backend)
+        #: why :meth:`run` takes the Python path (None: the compiled loop)
+        self.backend_reason: str | None = compiled.PYTHON_ASKED
         self._fused_warm: compiled.FusedWarmStart | None = None
         # diagnostics of the compiled loop, zeroed with the counters by reset()
         self._fused_stats = compiled.fused_stats()
@@ -233,6 +236,7 @@ class QLearning(Agent):
         self._btheta = self._theta
         if backend == "compiled":
             compiled.check_compiled(self)
+        compiled.use_compiled(self)
 
     @property
     def behaviour_theta(self) -> ParamSet:
@@ -422,7 +426,7 @@ class QLearning(Agent):
             self.replay.load(extra["replay"])
 
     def _run_block(self, steps: int, history: Any, callback: Any) -> bool:
-        if self.backend != "compiled":
+        if not compiled.use_compiled(self):
             return False
         compiled.run_compiled(self, steps, history, callback)
         return True
