@@ -120,8 +120,21 @@ def _loadavg() -> list[float] | None:
 # ---------------------------------------------------------------------- mpcrl
 
 
-def run_mpcrl_script(repo: Path, which: str, seed: int, cap: int, tmp: Path) -> dict:
-    """Run mpcrl's example ``which`` (copied unmodified into ``tmp``) for ``seed``."""
+def run_mpcrl_script(repo: Path, which: str, seed: int, cap: int, tmp: Path,
+                     cache: Path | None = None) -> dict:
+    """Run mpcrl's example ``which`` (copied unmodified into ``tmp``) for ``seed``.
+
+    With ``cache``, a run recorded there for the same script, seed and step cap is reused
+    (marked ``"cached"``, with the time it was measured) and a new run is recorded there.
+    """
+    name = f"{which}-{seed}-cap{cap}.json"
+    if cache is not None and (cache / name).exists():
+        rec = json.loads((cache / name).read_text())
+        n = len(rec["costs"])
+        return {"seed": seed, "env_seed": rec["env_seeds"][0], "steps": n,
+                "train_s": rec["train_s"], "script_s": rec["script_s"], "process_s": None,
+                "steps_per_s": n / rec["train_s"], "costs": rec["costs"], "cached": True,
+                "measured_at": rec.get("measured_at")}
     src = repo / SCRIPTS[which]
     script = tmp / src.name
     shutil.copyfile(src, script)
@@ -136,6 +149,10 @@ def run_mpcrl_script(repo: Path, which: str, seed: int, cap: int, tmp: Path) -> 
     if proc.returncode != 0:
         raise RuntimeError(f"mpcrl's {src.name} failed (seed {seed}):\n{proc.stderr[-3000:]}")
     rec = json.loads(out.read_text())
+    rec["measured_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    if cache is not None:
+        cache.mkdir(parents=True, exist_ok=True)
+        (cache / name).write_text(json.dumps(rec))
     n = len(rec["costs"])
     return {"seed": seed, "env_seed": rec["env_seeds"][0], "steps": n,
             "train_s": rec["train_s"], "script_s": rec["script_s"], "process_s": wall,
@@ -230,7 +247,11 @@ def main(argv=None) -> None:
     p.add_argument("--dpg-steps", type=int, default=STEPS, help="the same for DPG")
     p.add_argument("--mpcrl-seeds", type=int, default=None,
                    help="run mpcrl's scripts on the first N seeds only (default all)")
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--mpcrl-cache", type=Path, default=None,
+                   help="reuse (and record) mpcrl's runs in this folder: a slow machine can "
+                   "gather them over several invocations")
+    p.add_argument("--repeats", type=int, default=3, help="lqmpc runs per Q-learning timing")
+    p.add_argument("--dpg-repeats", type=int, default=1, help="lqmpc runs per DPG timing")
     p.add_argument("--only", choices=["q", "dpg"], default=None)
     p.add_argument("--out", type=Path, default=HERE / "results")
     args = p.parse_args(argv)
@@ -242,7 +263,8 @@ def main(argv=None) -> None:
         p.error("--mpcrl-repo is needed (or --no-mpcrl)")
     res: dict = {"python": platform.python_version(), "cpus": os.cpu_count(),
                  "load_average_at_start": _loadavg(), "seeds": seeds,
-                 "steps": {w: steps[w] for w in which}, "repeats": args.repeats, "runs": {}}
+                 "steps": {w: steps[w] for w in which}, "repeats": args.repeats,
+                 "dpg_repeats": args.dpg_repeats, "runs": {}}
     env_seeds = {w: {s: int(np.random.default_rng(s).integers(2**32)) for s in seeds}
                  for w in which}
     if use_mpcrl:
@@ -253,7 +275,8 @@ def main(argv=None) -> None:
                 runs = []
                 cap = steps[w] if steps[w] < STEPS else 0
                 for s in seeds[:n_m]:
-                    r = run_mpcrl_script(args.mpcrl_repo, w, s, cap, Path(tmp))
+                    r = run_mpcrl_script(args.mpcrl_repo, w, s, cap, Path(tmp),
+                                         args.mpcrl_cache)
                     print(f"mpcrl {SCRIPTS[w]} seed {s}: {r['steps']} steps, "
                           f"{r['steps_per_s']:.1f} steps/s, last-1000 cost "
                           f"{last_mean(r['costs']):.4f}", flush=True)
@@ -267,7 +290,8 @@ def main(argv=None) -> None:
             continue
         runs = []
         for s in seeds:
-            r = run_lqmpc(kind, env_seeds[w][s], steps[w], args.repeats)
+            r = run_lqmpc(kind, env_seeds[w][s], steps[w],
+                          args.dpg_repeats if w == "dpg" else args.repeats)
             r["seed"] = s
             runs.append(r)
         print(f"{kind}: {np.median([r['steps_per_s'] for r in runs]):,.0f} steps/s "

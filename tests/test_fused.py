@@ -512,3 +512,59 @@ def test_custom_exploration_is_refused_by_name():
     for ex in (exploration.ornstein_uhlenbeck(0.1), exploration.stepwise(0.1)):
         agent = QLearning(env, mpc, theta, rules.sgd(1e-3), backend="auto", exploration=ex)
         assert agent.backend_in_use == "python" and "exploration" in agent.backend_reason
+
+
+# ---------------------------------------------------------------------- batch Q-learning
+
+
+@pytest.mark.parametrize("preset, every, explore", [("mpcrl", 10, False), ("paper", 7, True)])
+def test_compiled_batch_q_learning_matches_python_path(preset, every, explore):
+    """Batch mode (eq:Qlearning:OffPolicy): θ̃ learned every step, the behaviour θ replaced
+    every N steps and the action planned from it; the same replacements, flags and θ_b as
+    the Python path, θ to rounding."""
+    kw = {"policy_update_every": every}
+    if explore:
+        kw["exploration"] = exploration.gaussian(0.1)
+    if preset == "paper":  # a smaller step: batch mode with sgd(1e-4) diverges at step ~57
+        mpc, theta = paper_linear_mpc()
+
+        def make(backend):
+            a = QLearning(PaperLinearSystem(), mpc.clone(), theta, rules.sgd(1e-5),
+                          backend=backend, **kw)
+            a.reset(seed=SEED)
+            return a
+    else:
+        def make(backend):
+            return _agent(backend, preset, **kw)
+    py, comp = make("python"), make("compiled")
+    assert comp.backend_in_use == "compiled" and not comp.on_policy
+    hp, hc = py.run(60), comp.run(60)
+    assert comp._fused_stats["compiled_steps"] == 60 and comp._fused_python_steps == 0
+    np.testing.assert_allclose(hc.theta, hp.theta, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(hc.actions, hp.actions, rtol=0, atol=1e-5)
+    assert np.array_equal(hc.flags & ~np.uint8(4), hp.flags & ~np.uint8(4))
+    assert comp.counters.replacements == py.counters.replacements == 60 // every
+    np.testing.assert_allclose(comp._bvec, py._bvec, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(comp._bprev[0], py._bprev[0], rtol=0, atol=1e-7)
+    # a step handed to the Python path and a resume keep the cadence
+    state = _as_data(comp.state_dict())
+    cont = comp.run(25)
+    again = make("compiled")
+    again.load_state_dict(state)
+    assert np.array_equal(again.run(25).theta, cont.theta)
+    assert again.counters == comp.counters
+
+
+def test_batch_mode_fallbacks_name_the_argument():
+    mpc, theta = mpcrl_linear_mpc()
+    env = PaperLinearSystem(cost="mpcrl")
+    other, _ = mpcrl_linear_mpc(horizon=8)
+    from lqmpc.learning import ReplayBuffer, UpdateStrategy
+
+    for kw, word in (({"update_strategy": UpdateStrategy(1, "episode")}, "update_strategy"),
+                     ({"policy_update_every": 5, "behaviour_mpc": other}, "behaviour_mpc"),
+                     ({"replay": ReplayBuffer(100)}, "replay")):
+        with pytest.raises(ParameterError, match=word):
+            QLearning(env, mpc, theta, rules.sgd(1e-3), backend="compiled", **kw)
+        agent = QLearning(env, mpc, theta, rules.sgd(1e-3), backend="auto", **kw)
+        assert agent.backend_in_use == "python" and word in agent.backend_reason

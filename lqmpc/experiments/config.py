@@ -54,8 +54,8 @@ DEFAULT_LEARNING_RATES = {"q-learning": 1e-6, "batch-q": 1e-6, "lstd-q": 5e-2, "
 _EXPLORATIONS = ("none", "epsilon-greedy", "gaussian")
 #: Values of ``LinearConfig.backend`` (those of ``QLearning(backend=...)``; default "auto").
 BACKENDS = compiled.BACKENDS
-#: Algorithms that ``backend="compiled"`` runs (on-policy Q-learning: SGD or Newton rule).
-COMPILED_ALGORITHMS = ("q-learning", "lstd-q")
+#: Algorithms that ``backend="compiled"`` runs (on-policy and batch Q-learning: SGD or Newton).
+COMPILED_ALGORITHMS = ("q-learning", "lstd-q", "batch-q")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,13 +104,14 @@ class LinearConfig:
     backend : {"auto", "python", "compiled"}
         How the agent takes its steps (``QLearning(backend=...)``). ``"auto"`` (default):
         whole blocks of steps in one numba loop (:mod:`lqmpc.learning.compiled`) whenever it
-        applies — ``algorithm`` ``"q-learning"`` or ``"lstd-q"`` on the nominal scheme
-        without ``clip_step`` — else the Python path, with the reason in the agent's
-        ``backend_reason`` and in the run's ``metrics["backend"]``. ``"python"``: always
-        :meth:`~lqmpc.learning.QLearning.step` by step (the reference). ``"compiled"``:
-        refuse what the loop cannot run. The compiled loop agrees with the Python path to
-        rounding (the run is chaotic, so long runs differ in detail, not in quality). Part of
-        the configuration: a checkpoint resumes only with the backend it was written with.
+        applies — ``algorithm`` ``"q-learning"``, ``"lstd-q"`` or ``"batch-q"`` on the nominal
+        scheme without ``clip_step``, with any ``exploration`` — else the Python path, with
+        the reason in the agent's ``backend_reason`` and in the run's ``metrics["backend"]``.
+        ``"python"``: always :meth:`~lqmpc.learning.QLearning.step` by step (the reference).
+        ``"compiled"``: refuse what the loop cannot run. The compiled loop agrees with the
+        Python path to rounding (the run is chaotic, so long runs differ in detail, not in
+        quality). Part of the configuration: a checkpoint resumes only with the backend it
+        was written with (one written before the field existed reads as ``"python"``).
     """
 
     preset: str = "paper"

@@ -144,9 +144,65 @@ def _reg_chol(H, beta, growth, L):  # pragma: no cover - compiled
     return False, tau
 
 @njit
+def _theta_qp(vec, full, src1, src2, offs, nx, nu, Nu, ns, fld, consts, mpct, cws, LV, lfV,
+              lfQ, rg, lo_x0, hi_x0, counts):  # pragma: no cover - compiled
+    """θ's fields and its condensed QP into ``cws``: ``(c0, ok)`` (ok: ``Puu`` well conditioned).
+
+    ``Puu``'s Cholesky factor (the condition check) becomes the V solve's factor while all
+    inputs are free: the same numbers as ``_chol`` would compute.
+    """
+    H_lam, h_lam, H_l, h_l, f, H_Vf, h_Vf, A, B, b, x_lb, x_ub = fld
+    gpow, disc_f, x_lb_nom, x_ub_nom, rows_x, row_state, w_lin, w_quad, lb_t, ub_t = mpct
+    for i in range(full.size):
+        if src1[i] >= 0:
+            full[i] = 0.5 * (vec[src1[i]] + vec[src2[i]])
+    _fields_into(full, offs, nx, nu, H_lam, h_lam, H_l, h_l, f, H_Vf, h_Vf, A, B,
+                 b, x_lb, x_ub)
+    consts[0] = full[offs[0]]
+    consts[1] = full[offs[3]]
+    consts[2] = full[offs[6]]
+    consts[3] = full[offs[10]]
+    lfV[0] = -1
+    lfQ[0] = -1
+    c0, cond = condense_into(
+        A, B, b, H_l, h_l, f, H_Vf, h_Vf, gpow, disc_f, x_lb_nom, x_lb,
+        x_ub_nom, x_ub, rows_x, row_state, w_lin, w_quad, lb_t, ub_t, h_lam,
+        H_lam, consts, cws, LV)
+    counts[6] += 1
+    cend = cws[21]
+    for r in range(2 * ns):
+        rg[3][r] = cend[r % ns]
+    if not cond < 1e15:
+        return c0, False
+    lfV[0] = Nu
+    for i in range(Nu):
+        lfV[1 + i] = i
+    for i in range(nx):
+        lo_x0[i] = x_lb_nom[i] + x_lb[i]
+        hi_x0[i] = x_ub_nom[i] + x_ub[i]
+    return c0, True
+
+@njit
+def _snapshot(cws, qb):  # pragma: no cover - compiled
+    """Copy the V solve's data of the condensed QP in ``cws`` into ``qb`` (the behaviour QP)."""
+    P, C, cend, q0, Qs, LS_all, lo0, hi0, eqV, cs, Css_half = qb
+    P[:] = cws[17]
+    Qs[:] = cws[18]
+    q0[:] = cws[19]
+    C[:] = cws[20]
+    cend[:] = cws[21]
+    LS_all[:] = cws[22]
+    lo0[:] = cws[23]
+    hi0[:] = cws[24]
+    eqV[:] = cws[25]
+    cs[:] = cws[27]
+    Css_half[:] = cws[28]
+
+@njit
 def _fused(K, iconf, fconf, s, act, vec, plan, rule_count, rule_shift, Hbar, fxV, posV,
            fxQ, posQ, counts, envA, envB, envQ, envR, envlb, envub, envw, envulb, envuub,
-           noise, xflag, xdelta, aflag, gpow, disc_f, x_lb_nom, x_ub_nom, rows_x, row_state,
+           noise, xflag, xdelta, aflag, bconf, bvec, bprev, gpow, disc_f, x_lb_nom, x_ub_nom,
+           rows_x, row_state,
            row_stage, w_lin, w_quad, lb_t, ub_t, consts_t, u_lb, u_ub, w_x0, w2_x0, fixed_full,
            src1, src2, offs, gidx, out_s, out_a, out_L, out_td, out_flags,
            out_theta):  # pragma: no cover - compiled
@@ -209,39 +265,38 @@ def _fused(K, iconf, fconf, s, act, vec, plan, rule_count, rule_shift, Hbar, fxV
     pq = posQ.copy()
     fv = fxV.copy()
     pv = posV.copy()
+    fld = (H_lam, h_lam, H_l, h_l, f, H_Vf, h_Vf, A, B, b, x_lb, x_ub)
+    mpct = (gpow, disc_f, x_lb_nom, x_ub_nom, rows_x, row_state, w_lin, w_quad, lb_t, ub_t)
+    # batch mode (bconf = (frequency, skip_first, steps before the block); frequency 0:
+    # on-policy): the behaviour θ_b's QP, its V solve's work arrays and warm start
+    freq, skip, steps0 = bconf[0], bconf[1], bconf[2]
+    batch = freq > 0
+    qb = (np.empty_like(P), np.empty_like(C), np.empty_like(cend), np.empty_like(q0),
+          np.empty_like(Qs), np.empty_like(LS_all), np.empty_like(lo0), np.empty_like(hi0),
+          np.empty_like(eqV), np.empty_like(cs), np.empty_like(Css_half))
+    wsB = as_workspace(Nu, ns)
+    rgB = structure_ranges(Nu, ns)
+    zb = np.zeros(n)
+    yb = np.zeros(ntot)
+    fb = fxV.copy()
+    pb = posV.copy()
+    c0b = 0.0
+    if batch:
+        c0b, ok = _theta_qp(bvec, full, src1, src2, offs, nx, nu, Nu, ns, fld, consts, mpct,
+                            cws, LV, lfV, lfQ, rgB, lo_x0, hi_x0, counts)
+        if not ok:
+            return 0, RUN_PYTHON_STEP
+        _snapshot(cws, qb)
+    zp = zb if batch else zv  # the solve the next action is planned from
     dirty = True
     applied = aflag[0]  # FLAG_FALLBACK/FLAG_EXPLORED of the action the next step applies
     for k in range(K):
         # ---- θ_k: fields and the condensed QP (once per θ)
         if dirty:
-            for i in range(full.size):
-                if src1[i] >= 0:
-                    full[i] = 0.5 * (vec[src1[i]] + vec[src2[i]])
-            _fields_into(full, offs, nx, nu, H_lam, h_lam, H_l, h_l, f, H_Vf, h_Vf, A, B,
-                         b, x_lb, x_ub)
-            consts[0] = full[offs[0]]
-            consts[1] = full[offs[3]]
-            consts[2] = full[offs[6]]
-            consts[3] = full[offs[10]]
-            # Puu's Cholesky factor (the condition check) is the V solve's factor while
-            # all inputs are free: the same numbers as _chol would compute
-            lfV[0] = -1
-            lfQ[0] = -1
-            c0, cond = condense_into(
-                A, B, b, H_l, h_l, f, H_Vf, h_Vf, gpow, disc_f, x_lb_nom, x_lb,
-                x_ub_nom, x_ub, rows_x, row_state, w_lin, w_quad, lb_t, ub_t, h_lam,
-                H_lam, consts, cws, LV)
-            counts[6] += 1
-            for r in range(2 * ns):
-                rg[3][r] = cend[r % ns]
-            if not cond < 1e15:
+            c0, ok = _theta_qp(vec, full, src1, src2, offs, nx, nu, Nu, ns, fld, consts,
+                               mpct, cws, LV, lfV, lfQ, rg, lo_x0, hi_x0, counts)
+            if not ok:
                 return k, RUN_PYTHON_STEP  # Python raises DivergenceError
-            lfV[0] = Nu
-            for i in range(Nu):
-                lfV[1 + i] = i
-            for i in range(nx):
-                lo_x0[i] = x_lb_nom[i] + x_lb[i]
-                hi_x0[i] = x_ub_nom[i] + x_ub[i]
             dirty = False
         # ---- plant step (LinearSystemEnv.step with a quadratic stage cost)
         for i in range(nu):
@@ -365,21 +420,57 @@ def _fused(K, iconf, fconf, s, act, vec, plan, rule_count, rule_shift, Hbar, fxV
                     big = max(big, abs(new_vec[i]))
                 if big > max_abs:
                     return k, RUN_PYTHON_STEP
-                # nothing can fail from here on: commit the rule state
-                rule_count[0] += 1
-                if rule_kind == 1:
-                    rule_shift[0] = shift
-                    if averaging > 0.0:
-                        for i in range(nl):
-                            for j in range(nl):
-                                Hbar[i, j] = Hb_new[i, j]
-                updated = True
+                updated = True  # committed below, once the step cannot fail
                 flags |= 1  # FLAG_UPDATED
-                counts[0] += 1
-                if flags & 4:
-                    counts[2] += 1
             else:
                 flags |= 8
+        # ---- batch mode: θ_b ← θ̃ when due (eq:Qlearning:OffPolicy), then πθ_b(s_{k+1})
+        replaced = False
+        src = vec
+        if batch:
+            st = steps0 + counts[3] + 1
+            if st > skip and (st - skip) % freq == 0:
+                src = new_vec if updated else vec
+                # θ̃_{k+1} = θ_b: its QP, condensed now, is the next step's θ̃ QP too
+                c0, ok = _theta_qp(src, full, src1, src2, offs, nx, nu, Nu, ns, fld, consts,
+                                   mpct, cws, LV, lfV, lfQ, rg, lo_x0, hi_x0, counts)
+                if not ok:
+                    return k, RUN_PYTHON_STEP
+                _snapshot(cws, qb)
+                for r in range(2 * ns):
+                    rgB[3][r] = rg[3][r]
+                c0b = c0
+                wsB[18][0] = -1
+                replaced = True
+            for i in range(Nu):
+                fb[i] = fv[i]
+            for r in range(ns):
+                pb[r] = pv[r]
+            ok_b, quad_b, _, it_b = _solve_mpc(
+                qb[0], qb[1], qb[2], qb[3], qb[4], qb[5], qb[6], qb[7], qb[8], c0b, qb[9],
+                qb[10], s_next, a, False, Nu, ns, nu, fb, pb, tol, zb, yb, qw, low, hiw, statw,
+                wsB, rgB)
+            counts[5] += it_b
+            if not (ok_b and np.isfinite(quad_b)):
+                return k, RUN_PYTHON_STEP
+        # ---- nothing can fail from here on: commit the rule state and θ_b
+        if updated:
+            rule_count[0] += 1
+            if rule_kind == 1:
+                rule_shift[0] = shift
+                if averaging > 0.0:
+                    for i in range(nl):
+                        for j in range(nl):
+                            Hbar[i, j] = Hb_new[i, j]
+            counts[0] += 1
+            if flags & 4:
+                counts[2] += 1
+        if replaced:
+            flags |= 64  # FLAG_REPLACED
+            counts[9] += 1
+            for i in range(nl):
+                bprev[i] = bvec[i]
+                bvec[i] = src[i]
         if not updated:
             flags |= 8
             counts[1] += 1
@@ -395,20 +486,20 @@ def _fused(K, iconf, fconf, s, act, vec, plan, rule_count, rule_shift, Hbar, fxV
         for i in range(nu):
             out_a[k, i] = a[i]
             if xflag[k]:
-                act[i] = min(max(zv[i] + xdelta[k, i], u_lb[i]), u_ub[i])
+                act[i] = min(max(zp[i] + xdelta[k, i], u_lb[i]), u_ub[i])
             else:
-                act[i] = min(max(zv[i], u_lb[i]), u_ub[i])
+                act[i] = min(max(zp[i], u_lb[i]), u_ub[i])
         applied = 32 if xflag[k] else 0
         aflag[0] = applied
         for i in range(Nu):
-            plan[i] = zv[i]
+            plan[i] = zp[i]
         out_L[k] = L
         out_td[k] = tau
         out_flags[k] = flags
         if updated:
             for i in range(nl):
                 vec[i] = new_vec[i]
-            dirty = True
+            dirty = not replaced  # a replacement condensed θ̃_{k+1} already
         for i in range(nl):
             out_theta[k, i] = vec[i]
         for i in range(Nu):

@@ -236,9 +236,10 @@ def check_compiled(agent: QLearning) -> None:
         raise _unsupported("w2/w2_f > 0", "only ℓ1 slack penalties")
     if b.n_sigma == 0:
         raise _unsupported("a scheme without state bounds", "the solver assumes slack rows")
+    if getattr(agent, "replay", None) is not None:
+        raise _unsupported("replay", "no experience replay")
     if not agent.on_policy:
-        raise _unsupported(f"policy_update_every={agent.policy_update_every!r}",
-                           "only on-policy Q-learning (policy_update_every=1)")
+        _check_batch(agent)
     if explore_spec(agent.exploration) is None:
         raise _unsupported(f"exploration={agent.exploration.name!r}",
                            "only no_exploration(), epsilon_greedy(...) and gaussian(...) of "
@@ -255,6 +256,37 @@ def check_compiled(agent: QLearning) -> None:
         why = ("only an unwrapped LinearSystemEnv (e.g. PaperLinearSystem) with its own step "
                "and the quadratic (Q, R) stage cost")
         raise _unsupported(f"env={cls.__name__}", why)
+
+
+def _check_batch(agent: QLearning) -> None:
+    """Refuse a batch mode (``eq:Qlearning:OffPolicy``) the loop does not implement."""
+    strategy = agent.update_strategy
+    if strategy.hook != "step":
+        raise _unsupported(f"update_strategy={strategy!r}",
+                           "batch mode only every N steps (hook='step')")
+    if agent.line_search is not None:
+        raise _unsupported("line_search", "batch mode without a line search")
+    bm = agent.behaviour_mpc
+    same = type(bm) is LinearMPC and bm.form == agent.mpc.form \
+        and type(bm.builder) is CondensedBuilder and bm.prestabilize is None
+    if same:
+        mine, theirs = _mpc_arrays(agent.mpc), _mpc_arrays(bm)
+        same = len(mine) == len(theirs) and all(
+            np.shape(x) == np.shape(y) and np.array_equal(x, y)
+            for x, y in zip(mine, theirs, strict=True))
+    if not same:
+        raise _unsupported("this behaviour_mpc",
+                           "batch mode needs a behaviour MPC of the same structure as mpc "
+                           "(the default clone, or an equal scheme)")
+
+
+def _mpc_arrays(mpc: LinearMPC) -> tuple[Any, ...]:
+    """Return the arrays of ``mpc`` the loop reads besides θ (they define its QP structure)."""
+    b = mpc.builder
+    return (b.gpow, b.disc_f, mpc.x_lb, mpc.x_ub, b.rows_x, b.row_state, b.row_stage,
+            b.w_lin, b.w_quad, b.lb_template, b.ub_template, b.consts_template, mpc.u_lb,
+            mpc.u_ub, mpc.w, mpc.w2, mpc.horizon, mpc.tol, int(mpc.constrain_x0),
+            b.n_u, b.n_sigma, b.has_w_quad)
 
 
 def explore_spec(exploration: Any) -> tuple[int, float, Array] | None:
@@ -340,6 +372,8 @@ def _static(agent: QLearning) -> _Static:
         mpc=(b.gpow, b.disc_f, mpc.x_lb, mpc.x_ub, b.rows_x, b.row_state, b.row_stage,
              b.w_lin, b.w_quad, b.lb_template, b.ub_template, b.consts_template.copy(), mpc.u_lb,
              mpc.u_ub, mpc.w, mpc.w2),
+        batch=(0, 0) if agent.on_policy else (int(agent.update_strategy.frequency),
+                                              int(agent.update_strategy.skip_first)),
         theta=(full, src1, src2, offs, np.array(gidx, np.int64)),
         key=(id(agent.rule), id(agent.env), id(mpc), th.learnable, id(agent.exploration)),
         chained=base_rule(agent.rule)[1],
@@ -395,22 +429,26 @@ def _block(agent: QLearning, st: _Static, k: int, nx: int, nu: int, nl: int) -> 
     noise = agent.env.draw_noise(k)
     xflag, xdelta = draw_exploration(st["explore"], agent._explore_state.rng, k, nu)
     aflag = np.array([agent._action_flags], np.int64)
+    bconf = np.array([*st["batch"], agent._counts["steps"]], np.int64)
+    bvec = np.array(agent._bvec, dtype=float)
+    bprev = np.array(agent._bvec, dtype=float)
     s = np.array(agent._s, dtype=float)
     act = np.array(agent._action, dtype=float)
     vec = agent._vec.copy()
     plan = _plan_array(agent)
     count, shift, Hbar = _rule_arrays(agent, nl)
     w = agent._fused_warm.copy()
-    counts = np.zeros(9, np.int64)
+    counts = np.zeros(10, np.int64)
     rows = (np.empty((k, nx)), np.empty((k, nu)), np.empty(k), np.empty(k),
             np.empty(k, np.uint8), np.empty((k, nl)))
     t0 = time.perf_counter()
     n, _code = _fk.fused_q_learning(
         k, st["iconf"], st["fconf"], s, act, vec, plan, count, shift, Hbar, w.fx_v,
-        w.pos_v, w.fx_q, w.pos_q, counts, *st["env"], noise, xflag, xdelta, aflag, *st["mpc"],
+        w.pos_v, w.fx_q, w.pos_q, counts, *st["env"], noise, xflag, xdelta, aflag, bconf,
+        bvec, bprev, *st["mpc"],
         *st["theta"], *rows)
     return {"n": int(n), "t": time.perf_counter() - t0, "theta": rows[5],
-            "state": (s, act, vec, plan, count, shift, Hbar, w, counts, aflag),
+            "state": (s, act, vec, plan, count, shift, Hbar, w, counts, aflag, bvec, bprev),
             "rows": rows, "explored": xflag}
 
 
@@ -462,7 +500,8 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
                 xrng.bit_generator.state = xrng_state
                 draw_exploration(st["explore"], xrng, n, nu)
             if n:
-                s, act, vec, plan, count, shift, Hbar, w, counts, aflag = out["state"]
+                s, act, vec, plan, count, shift, Hbar, w, counts, aflag, bvec, bprev = \
+                    out["state"]
                 out_s, out_a, out_L, out_td, out_flags, out_theta = out["rows"]
                 agent._s = s
                 agent._action = act
@@ -491,6 +530,11 @@ def run_compiled(agent: QLearning, steps: int, history: Any, callback: Any) -> N
                 c["subgradients"] += int(counts[2])
                 c["steps"] += int(counts[3])
                 c["explored"] += int(counts[7])
+                if counts[9]:  # batch mode: θ_b ← θ̃ (the last replacement's θ_b before it)
+                    c["replacements"] += int(counts[9])
+                    agent._bprev = (bprev, agent._theta.unflatten(bprev))
+                    agent._bvec = bvec
+                    agent._btheta = agent._theta.unflatten(bvec)
                 c["fallback_actions"] += int(counts[8])
                 fs = agent._fused_stats
                 fs["compiled_steps"] += n

@@ -128,7 +128,9 @@ class QLearning(Agent):
         while compiled; also logged at INFO level on ``lqmpc.learning.compiled``) and
         ``backend_in_use`` saying which. ``"compiled"``: whole blocks of steps in one numba
         loop (:mod:`lqmpc.learning.compiled`; 14–18× faster on mpcrl's example) for on-policy
-        Q-learning, greedy or with :func:`~.exploration.epsilon_greedy` or
+        Q-learning or batch mode (``policy_update_every=N`` or an ``UpdateStrategy`` on
+        steps, the default behaviour MPC or one of the same structure, no line search; no
+        replay in either mode), greedy or with :func:`~.exploration.epsilon_greedy` or
         :func:`~.exploration.gaussian` exploration (the same random stream), on a condensed
         :class:`LinearMPC` (no prestabilisation, ℓ1 slacks only) with the rule
         ``rules.newton(α)`` (with ``second_order=True``, as :func:`lstd_q_learning` builds
