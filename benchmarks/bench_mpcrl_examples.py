@@ -15,8 +15,10 @@ plant cost ``cost="mpcrl"``) on the same plant noise (the seed the script's envi
 
 * ``lqmpc-q``: :func:`lqmpc.learning.lstd_q_learning` (Newton, α = 5·10⁻², no exploration,
   mpcrl's ``q_learning.py``), ``backend="auto"`` (the compiled loop);
-* ``lqmpc-q-eps``, ``lqmpc-q-gauss``: the same with ε-greedy (ε = 0.1, σ = 0.1) and Gaussian
-  (σ = 0.05) exploration, compiled — the Q-learning-with-exploration configurations;
+* ``lqmpc-q-eps``, ``lqmpc-q-gauss``: the same with ε-greedy (ε = 0.05, σ = 0.05) and
+  Gaussian (σ = 0.02) exploration, compiled — the Q-learning-with-exploration configurations
+  (the Newton step with more exploration, ε-greedy 0.1/0.1 or Gaussian 0.05, falls into a bad
+  attractor on some seeds: last-1000 cost ≈ 20 against ≈ 0.06);
 * ``lqmpc-dpg``: :class:`lqmpc.learning.DPGActorCritic` with an :class:`~lqmpc.learning.LSTDCritic`
   on batches of 100 steps, sgd α = 10⁻⁶, OU exploration (σ = 0.05, θ = 0.15), as in mpcrl's
   ``dpg.py``. The compiled loop does not cover DPG: ``backend="auto"`` takes the Python path
@@ -180,8 +182,8 @@ def _lqmpc_agent(kind: str):
                               update_strategy=UpdateStrategy(100),
                               exploration=exploration.ornstein_uhlenbeck(0.05, theta=0.15),
                               backend="auto")
-    ex = {"lqmpc-q": None, "lqmpc-q-eps": exploration.epsilon_greedy(0.1, 0.1),
-          "lqmpc-q-gauss": exploration.gaussian(0.05)}[kind]
+    ex = {"lqmpc-q": None, "lqmpc-q-eps": exploration.epsilon_greedy(0.05, 0.05),
+          "lqmpc-q-gauss": exploration.gaussian(0.02)}[kind]
     return lstd_q_learning(env, mpc, theta, learning_rate=5e-2, exploration=ex,
                            backend="auto")
 

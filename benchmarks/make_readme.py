@@ -377,8 +377,10 @@ def section_mpcrl_examples(d) -> str:
            "unmodified from a temporary copy; only `LearningAgent.train` is timed and given "
            "the seed, and the stage costs are read from the script's `MonitorEpisodes`. lqmpc "
            "runs mpcrl's formulation on the same plant noise: LSTD Q-learning (`backend=\"auto\"`"
-           ": compiled) greedy as in the script, with ε-greedy (ε = 0.1, σ = 0.1) and with "
-           "Gaussian (σ = 0.05) exploration, and DPG with an LSTD critic on batches of 100 "
+           ": compiled) greedy as in the script, with ε-greedy (ε = 0.05, σ = 0.05) and with "
+           "Gaussian (σ = 0.02) exploration (with more exploration, ε-greedy 0.1/0.1 or "
+           "Gaussian 0.05, the Newton step falls into a bad attractor on some seeds), and DPG "
+           "with an LSTD critic on batches of 100 "
            "(OU σ = 0.05). Steps/s: lqmpc the median of repeated runs (JIT excluded), mpcrl "
            "the training steps over the training time. Last-1000 cost: mean stage cost over "
            "the last 1000 steps of each seed's run (of all its steps when shorter).", ""]
@@ -399,6 +401,12 @@ def section_mpcrl_examples(d) -> str:
     if dpg:
         out += [f"lqmpc's DPG runs on the `{dpg[0]['backend']}` path: "
                 f"{dpg[0]['backend_reason'] or 'compiled'}.", ""]
+    cached = [r.get("measured_at") for k, runs in d["runs"].items() if k.startswith("mpcrl")
+              for r in runs if r.get("cached")]
+    if cached:
+        out += [f"{len(cached)} of mpcrl's runs were measured by an earlier invocation "
+                f"(`--mpcrl-cache`, {min(cached)} to {max(cached)}), on the same loaded "
+                "machine; the ratios are therefore not from one side-by-side run.", ""]
     v = d.get("versions", {})
     ver = ", ".join(f"{k} {x}" for k, x in v.items())
     out += [f"{ver + '; ' if ver else ''}load average {d.get('load_average_at_start')} → "
@@ -414,7 +422,8 @@ command's `comparison.md`); rerun it to check them.*
 
 `lqmpc reproduce linear` (defaults: preset `paper`, on-policy Q-learning `eq:Qlearning:OnPolicy`,
 α = 10⁻⁶, no exploration, 5·10⁵ steps, seed 1; both variants in parallel with `--jobs 2`,
-about 3.5 min on an idle 2-core machine). First vs last 10 % (50 000 steps each):
+about 3.5 min on an idle 2-core machine on the Python path). First vs last 10 % (50 000 steps
+each):
 
 | | full θ (V0, x̲, x̄, b, f, A, B) | no model adaptation (V0, x̲, x̄, f) |
 |---|---:|---:|
@@ -424,6 +433,25 @@ about 3.5 min on an idle 2-core machine). First vs last 10 % (50 000 steps each)
 | x₁ < 0, last 10 % | **1** | 4462 |
 | TD error mean, first 10 % | 0.119 | 0.206 |
 | TD error mean, last 10 % | **0.0046** (median 0.0031, std 0.023) | 0.156 |
+
+The table is the Python path's (`--backend python`, measured 2026-12-13). The default is now
+`--backend auto`, which runs the job in the compiled loop: 2 min 27 s for both variants with
+`--jobs 2` at a load average of 10–12 on the shared 2-core machine (55 s of CPU time in
+all). Its numbers, seeds 1–5 (mean ± std, first → last 10 %; 2026-12-22):
+
+| | full θ | no model adaptation |
+|---|---:|---:|
+| stage cost | 0.1217 ± 0.0011 → 0.0331 ± 0.0002 | 0.2028 ± 0.0029 → 0.1896 ± 0.0014 |
+| x₁ < 0 | 2802 ± 44 → 0 (every seed) | 4282 ± 96 → 4069 ± 54 |
+| TD error mean | 0.1021 ± 0.0010 → 0.00529 ± 0.00009 | 0.173 ± 0.003 → 0.143 ± 0.001 |
+
+They are outside the seed spread of the Python path's: the two paths choose different
+multipliers at weakly active slack bounds (both valid subgradients; seed 1, step 112: DAQP's
+verified point has −45 on a slack bound at a KKT residual of 2·10⁻⁸, the compiled solver's
+exact point 0), so the runs part at the first such step and learn differently: the first
+5·10⁴ steps of seed 1 cost 0.136 with 3284 violations on the Python path (current code),
+0.121 with 2761 in the compiled loop; over the first 5000 steps, seeds 1–3: 0.393, 0.377,
+0.362 (Python) against 0.370, 0.352, 0.365 (compiled).
 
 Full θ: b changes by (−0.0552, +0.0198) (mostly its first entry, the noisy state); A goes
 from [[1, 0.25], [0, 1]] to [[1.0008, 0.2381], [0.0010, 1.0036]] and B from [0.0312, 0.25] to

@@ -123,8 +123,7 @@ def test_compiled_backend_runs_the_main_job_agents(tmp_path, algorithm):
 def test_compiled_backend_refusals_name_backend(tmp_path):
     from lqmpc.exceptions import ParameterError
 
-    for kw in ({"algorithm": "batch-q"}, {"algorithm": "dpg"}, {"clip_step": 0.1},
-               {"scheme": "tree"}):
+    for kw in ({"algorithm": "dpg"}, {"clip_step": 0.1}, {"scheme": "tree"}):
         with pytest.raises(ParameterError, match="backend='compiled'.*" + next(iter(kw))):
             LinearConfig(backend="compiled", **kw)
     with pytest.raises(ValueError, match="backend"):
