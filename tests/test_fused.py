@@ -20,7 +20,14 @@ from lqmpc.kernels import activeset as fas
 from lqmpc.kernels import condense as fcd
 from lqmpc.kernels import fused as fk
 from lqmpc.kernels import kkt as fkkt
-from lqmpc.learning import QLearning, compiled, exploration, lstd_q_learning, rules
+from lqmpc.learning import (
+    QLearning,
+    UpdateStrategy,
+    compiled,
+    exploration,
+    lstd_q_learning,
+    rules,
+)
 
 pytestmark = pytest.mark.skipif(not fk.HAVE_NUMBA, reason="the compiled backend needs numba")
 
@@ -405,9 +412,9 @@ def test_unsupported_configurations_name_the_argument():
     with pytest.raises(ParameterError, match="exploration"):
         QLearning(env, mpc, theta, rules.sgd(1e-3), backend="compiled",
                   exploration=exploration.ornstein_uhlenbeck(0.1))
-    with pytest.raises(ParameterError, match="policy_update_every"):
+    with pytest.raises(ParameterError, match="update_strategy"):  # batch mode by episodes
         QLearning(env, mpc, theta, rules.sgd(1e-3), backend="compiled",
-                  policy_update_every=10)
+                  update_strategy=UpdateStrategy(2, "episode"))
     with pytest.raises(ParameterError, match="rule"):
         QLearning(env, mpc, theta, rules.chain(rules.sgd(1e-3), rules.clip(1.0)),
                   backend="compiled")
