@@ -57,7 +57,7 @@ from .rules import NewtonState, ScaleState, SkipState
 QLearning = Any
 
 __all__ = ["BACKENDS", "PYTHON_ASKED", "check_backend", "check_compiled", "fallback_reason",
-           "use_compiled", "run_compiled", "FusedWarmStart"]
+           "use_compiled", "run_compiled", "explore_spec", "draw_exploration", "FusedWarmStart"]
 
 Array = NDArray[np.float64]
 
