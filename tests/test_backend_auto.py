@@ -68,7 +68,7 @@ def test_auto_falls_back_with_the_reason_and_is_the_python_path(caplog):
     (LinearConfig(clip_step=1.0), "rule"),
 ])
 def test_every_unsupported_case_has_a_reason(config, word):
-    agent = build_agent(config.replace(steps=5))
+    agent = build_agent(config.replace(steps=5, backend="auto"))
     assert agent.backend == "auto" and agent.backend_in_use == "python"
     assert word in agent.backend_reason
 
