@@ -17,6 +17,13 @@ stabilizability and conditioning; a refused step is backtracked or skipped and r
 the scheme rejects is reverted to the θ before the update (or raises, with the diagnosed
 cause, when there is nothing to revert to). Projections, clipping and schedules are also
 available as rules (:mod:`.rules`).
+
+Per-solve parameters ``p`` (references, a disturbance preview, ``u_{−1}`` of a general
+:class:`lqmpc.LinearMPC`): the convention is that the plant reports the ``p`` that goes with
+the observation it returns as ``info["p"]`` (of ``reset`` and of ``step``), or, failing that,
+from a method ``env.mpc_p()`` called right after ``reset``/``step``. The agent then solves every
+problem at that observation with that ``p`` (and the sensitivities with it). Experience
+replay does not store ``p``: an agent with replay refuses a plant that reports one.
 """
 
 from __future__ import annotations
@@ -217,17 +224,42 @@ class Agent:
         """One plant step: ``(s_next, applied action, L, terminated, truncated)``."""
         s_next, reward, terminated, truncated, info = self.env.step(action)
         s_next = np.asarray(s_next, dtype=float)
+        self._remember_p(s_next, info)
         a = np.asarray(info.get("action", action), dtype=float)
         return s_next, a, stage_cost(reward, info), bool(terminated), bool(truncated)
 
     def _env_reset(self, seed: int | None = None, options: dict | None = None) -> Array:
-        s, _ = self.env.reset(seed=seed, options=options)
+        s, info = self.env.reset(seed=seed, options=options)
         s = np.asarray(s, dtype=float).ravel()
         if s.shape != (self.mpc.nx,):
             raise DimensionError(
                 f"env's observation has {s.size} entries; the MPC has nx={self.mpc.nx} "
                 "(the scheme needs the full state: wrap the env to return it)")
+        self._remember_p(s, info)
         return s
+
+    def _remember_p(self, s: Array, info: Any) -> None:
+        """Keep the plant's per-solve parameters for observation ``s`` (module docstring)."""
+        p = info.get("p") if isinstance(info, dict) else None
+        if p is None:
+            getter = getattr(self.env, "mpc_p", None)
+            p = getter() if callable(getter) else None
+        store = self.__dict__.setdefault("_p_states", {})
+        if p is None:
+            return
+        if getattr(self, "replay", None) is not None:
+            raise ParameterError(
+                "the plant reports per-solve parameters p, which experience replay does not "
+                "store (a replayed transition would be solved with the wrong p); use "
+                "replay=None")
+        if len(store) >= 4:
+            store.pop(next(iter(store)))
+        store[id(s)] = (s, p)
+
+    def _p_kw(self, s: Array) -> dict[str, Any]:
+        """``{"p": p}`` for an observation the plant gave a ``p`` with, else ``{}``."""
+        hit = self.__dict__.get("_p_states", {}).get(id(s))
+        return {"p": hit[1]} if hit is not None and hit[0] is s else {}
 
     # -------------------------------------------------------------- helpers
     def _plan_action(self, sol: Any) -> tuple[Array, int]:
@@ -390,10 +422,11 @@ class Agent:
         key = (role, "V" if a is None else "Q")
         self._last_solves.pop(key, None)
         self._last_solves[key] = (s, a, theta)
+        kw = self._p_kw(s)
         try:
             if a is None:
-                return mpc.value(s, theta)
-            return mpc.action_value(s, a, theta)
+                return mpc.value(s, theta, **kw)
+            return mpc.action_value(s, a, theta, **kw)
         except ParameterError as exc:
             return self._scheme_rejected(role, s, a, theta, exc)
 
@@ -526,7 +559,17 @@ class Agent:
         if callable(env_state):
             env_entry: dict[str, Any] = {"env": env_state()}
         else:
-            env_entry = {"env_object": copy.deepcopy(self.env)}
+            try:
+                env_entry = {"env_object": copy.deepcopy(self.env)}
+            except Exception as exc:  # noqa: BLE001 - any copy failure, reported by name
+                raise ParameterError(
+                    f"state_dict() must copy the plant {type(self.env).__name__}: it has no "
+                    "state_dict()/load_state_dict() of its own, so the whole env object is "
+                    "deep-copied (pickled) to continue the run exactly, and that failed "
+                    f"({type(exc).__name__}: {exc}). Make the env picklable (no open files, "
+                    "locks, generators of foreign libraries or lambdas among its attributes) "
+                    "or give it state_dict()/load_state_dict() methods returning plain data"
+                ) from exc
         return {
             "class": type(self).__name__,
             "vec": self._vec.copy(),

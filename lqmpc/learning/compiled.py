@@ -164,6 +164,11 @@ def check_compiled(agent: QLearning) -> None:
     mpc = agent.mpc
     if type(mpc) is not LinearMPC:
         raise _unsupported(f"mpc={type(mpc).__name__}", "only a LinearMPC (no tree schemes)")
+    if getattr(mpc, "general", None) is not None:
+        raise _unsupported(
+            "the general terms of LinearMPC (stage rows, terminal sets, rates, per-stage or "
+            "hard bounds, per-solve parameters p)",
+            "the compiled loop implements the default QP only and would ignore them")
     if mpc.form != "condensed" or type(mpc.builder) is not CondensedBuilder:
         raise _unsupported(f"form={mpc.form!r}", "only form='condensed'")
     if mpc.prestabilize is not None:

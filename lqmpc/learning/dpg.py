@@ -388,7 +388,8 @@ class DPGActorCritic(Agent):
             return sol, None
         try:
             J = self.mpc.policy_sensitivity(
-                s, self._theta, solution=sol, allow_subgradient=self.allow_subgradient
+                s, self._theta, solution=sol, allow_subgradient=self.allow_subgradient,
+                **self._p_kw(s),
             )
         except DifferentiationError:
             self._count(sensitivity_failures=1)

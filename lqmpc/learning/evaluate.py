@@ -184,12 +184,14 @@ def evaluate_policy(scheme: Any, theta: Any, env: gym.Env, *, episodes: int, see
     out = np.empty(int(episodes))
     taken = failed = 0
     for e in range(int(episodes)):
-        s = np.asarray(plant.reset(seed=int(seed) + e)[0], dtype=float)
+        s, info = plant.reset(seed=int(seed) + e)
+        s = np.asarray(s, dtype=float)
         u = np.zeros(scheme.nu)
         total, k = 0.0, 0
         while steps is None or k < steps:
+            kw = _p_kw(plant, info)
             try:
-                sol = scheme.value(s, theta)
+                sol = scheme.value(s, theta, **kw)
             except ParameterError:
                 return EvalResult(float("inf"), float("nan"), out[:e], taken, failed)
             if sol.success:
@@ -205,6 +207,15 @@ def evaluate_policy(scheme: Any, theta: Any, env: gym.Env, *, episodes: int, see
         taken += k
         out[e] = total
     return EvalResult(float(out.mean()), float(out.std()), out, taken, failed)
+
+
+def _p_kw(plant: Any, info: Any) -> dict[str, Any]:
+    """Return the plant's per-solve parameters (``info["p"]`` or ``plant.mpc_p()``) as keywords."""
+    p = info.get("p") if isinstance(info, dict) else None
+    if p is None:
+        getter = getattr(plant, "mpc_p", None)
+        p = getter() if callable(getter) else None
+    return {} if p is None else {"p": p}
 
 
 class EvalRecord(NamedTuple):

@@ -37,13 +37,23 @@ from ..exceptions import DifferentiationError, DimensionError, OptionError, Para
 from ..kernels.grad import grad_condensed as _grad_condensed
 from ..solvers import check_options, make_backend, resolve_solver
 from .condensed import CondensedBuilder
+from .general import (
+    GeneralCondensedBuilder,
+    GeneralSparseBuilder,
+    as_xi,
+    check_shapes,
+    grad_lagrangian,
+    p_of,
+    sensitivity_data,
+    theta_jacobian,
+)
 from .pipeline import Attempt, SolvePipeline
 from .qp import Structured
 from .sensitivity import kkt_sensitivity, sensitivity_map, to_sparse_pd
 from .solution import MPCSolution
 from .sparse import SparseBuilder
 from .spec import MPCSpec, make_spec
-from .theta import THETA_FIELDS, Theta, theta_shapes
+from .theta import THETA_FIELDS, GeneralTheta, Theta, theta_shapes
 
 __all__ = ["LinearMPC"]
 
@@ -121,9 +131,44 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         given ``(nu, nx)`` gain, or with ``True`` the LQR gain of θ's model), which keeps
         the condensed Hessian well conditioned for unstable models and long horizons.
         The optimum is unchanged.
+    C, D, e : array_like, optional
+        Stage rows ``C x_k + D u_k ≤ e + θ.e`` for ``k = 0..N-1``, shapes ``(nc, nx)``,
+        ``(nc, nu)`` (default zeros) and ``(nc,)`` or ``(N, nc)`` (per stage). Hard unless
+        ``w_c``/``w2_c`` give the row a slack weight. θ gets the learnable offset field
+        ``e`` (:class:`~lqmpc.mpc.theta.GeneralTheta`; ``∇_e = −Σ_k μ_c,k``). A row with
+        ``D = 0`` is not imposed at ``k = 0`` (``x_0 = s`` is given).
+    w_c, w2_c : array_like, optional
+        ℓ1 and quadratic slack weights per stage row (``… ≤ e + σ``, cost
+        ``γ^k (w_c σ + ½ w2_c σ²)``); default 0 (hard).
+    C_f, e_f, w_cf, w2_cf : array_like, optional
+        Terminal set ``C_f x_N ≤ e_f + θ.e_f`` (θ's learnable offset field ``e_f``), hard
+        unless given slack weights.
+    C_eq, e_eq : array_like, optional
+        Terminal equality ``C_eq x_N = e_eq`` (hard).
+    R_du : array_like, optional
+        Input-rate weight ``(nu, nu)`` (or its diagonal): the cost gets
+        ``Σ_k γ^k (u_k − u_{k−1})ᵀ R_du (u_k − u_{k−1})`` with ``u_{−1} = p["u_prev"]``.
+    du_lb, du_ub : array_like, optional
+        Hard rate bounds ``du_lb ≤ u_k − u_{k−1} ≤ du_ub``.
+    x_hard : bool or array_like of bool, optional
+        Make the state bounds of these states hard on ``x_1..x_N`` (no slack; a bound on
+        ``x_0 = s`` is then not imposed). A hard problem without a feasible point is a
+        solution with ``status="infeasible"`` and ``success=False``.
+    per_solve : bool
+        Accept per-solve parameters ``p`` (references, a disturbance preview, ``u_{−1}``)
+        without any other general term (every general scheme accepts them).
 
     Notes
     -----
+    Per-stage bounds: ``u_lb``/``u_ub`` of shape ``(N, nu)`` and ``x_lb``/``x_ub`` of shape
+    ``(N+1, nx)`` vary along the horizon (``self.u_lb`` is then stage 0's, the bound of the
+    applied input). Any general option builds the QP of :mod:`lqmpc.mpc.general` (in the
+    requested form, solved by every backend); without them the QP is the one of
+    :mod:`lqmpc.mpc.condensed`/:mod:`lqmpc.mpc.sparse`, unchanged. The per-solve
+    parameters (``p=`` of :meth:`value`, :meth:`action_value`, :meth:`policy`,
+    :meth:`policy_sensitivity`) only change the QP's vectors: a new reference costs a
+    vector update, not a re-assembly.
+
     The sparse form needs ``H_l ⪰ 0`` and ``H_Vf ⪰ 0``; the condensed form accepts
     indefinite stage costs as long as the reduced Hessian is positive definite (the L̂ of
     Theorem 1 is indefinite).
@@ -160,13 +205,36 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         tol: float = 1e-8,
         refine: bool = True,
         prestabilize: bool | ArrayLike = False,
+        C: ArrayLike | None = None,
+        D: ArrayLike | None = None,
+        e: ArrayLike | None = None,
+        w_c: ArrayLike | None = None,
+        w2_c: ArrayLike | None = None,
+        C_f: ArrayLike | None = None,
+        e_f: ArrayLike | None = None,
+        w_cf: ArrayLike | None = None,
+        w2_cf: ArrayLike | None = None,
+        C_eq: ArrayLike | None = None,
+        e_eq: ArrayLike | None = None,
+        R_du: ArrayLike | None = None,
+        du_lb: ArrayLike | None = None,
+        du_ub: ArrayLike | None = None,
+        x_hard: bool | ArrayLike | None = None,
+        per_solve: bool = False,
     ) -> None:
+        general = {k: v for k, v in (
+            ("C", C), ("D", D), ("e", e), ("w_c", w_c), ("w2_c", w2_c), ("C_f", C_f),
+            ("e_f", e_f), ("w_cf", w_cf), ("w2_cf", w2_cf), ("C_eq", C_eq), ("e_eq", e_eq),
+            ("R_du", R_du), ("du_lb", du_lb), ("du_ub", du_ub), ("x_hard", x_hard))
+            if v is not None}
+        if per_solve:
+            general["per_solve"] = True
         spec = make_spec(
             nx, nu, horizon, gamma=gamma, u_lb=u_lb, u_ub=u_ub, x_lb=x_lb, x_ub=x_ub, w=w,
             w_f=w_f, w2=w2, w2_f=w2_f, constrain_x0=constrain_x0,
             constrain_stages=constrain_stages, constrain_terminal=constrain_terminal,
             discount_f=discount_f, discount_slack=discount_slack, form=form,
-            prestabilize=prestabilize,
+            prestabilize=prestabilize, **general,
         )
         self._set_spec(spec)
         self.tol = as_scalar(tol, "tol")
@@ -176,8 +244,17 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         solver = resolve_solver(solver, spec.form)
         self.solver = solver
         self.solver_options = check_options(solver, solver_options)
-        self.builder = (CondensedBuilder(spec) if spec.form == "condensed"
-                        else SparseBuilder(spec))
+        self.general = spec.general
+        if self.general is None:
+            self.builder = (CondensedBuilder(spec) if spec.form == "condensed"
+                            else SparseBuilder(spec))
+        else:
+            self.builder = (GeneralCondensedBuilder(spec) if spec.form == "condensed"
+                            else GeneralSparseBuilder(spec))
+            if self.general.nc or self.general.ncf:
+                self.theta_type = GeneralTheta
+                self._theta_fields = tuple(GeneralTheta.FIELDS)
+        self._jac: dict = {}
         self._sparse_ref: SparseBuilder | None = None
         self._backends: dict[Any, Any] = {}
         self._cache = _Cache()
@@ -202,6 +279,7 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         state["_cache"] = _Cache()
         state["_alt_cache"] = {}
         state["_sens_map"] = None
+        state["_jac"] = {}
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -209,8 +287,15 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         self._no_gain = np.zeros((0, self.nx))
 
     # ------------------------------------------------------------------ θ helpers
-    def default_theta(self, *, learnable: tuple[str, ...] = (), **fields: ArrayLike) -> Theta:
-        """Return a θ for this scheme (zeros except the given fields)."""
+    def default_theta(self, *, learnable: Any = (), **fields: ArrayLike) -> Theta:
+        """Return a θ for this scheme (zeros except the given fields).
+
+        With stage rows or a terminal set it is a :class:`~lqmpc.mpc.theta.GeneralTheta`
+        (the offsets ``e``, ``e_f`` sized to the rows).
+        """
+        if self.theta_type is GeneralTheta:
+            return GeneralTheta.create(self.nx, self.nu, nc=self.general.nc,
+                                       ncf=self.general.ncf, learnable=learnable, **fields)
         return Theta.create(self.nx, self.nu, learnable=learnable, **fields)
 
     def _check_theta(self, theta: Theta) -> Theta:
@@ -221,6 +306,8 @@ class LinearMPC(SolvePipeline, SchemeMixin):
                 f"theta has nx={theta.nx}, nu={theta.nu}; this scheme has nx={self.nx}, "
                 f"nu={self.nu}"
             )
+        if self.general is not None:
+            check_shapes(theta, self.spec)
         return theta
 
     def _data(self, theta: Theta):
@@ -304,27 +391,83 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         return b
 
     # ------------------------------------------------------------------ public API
-    def value(self, s: ArrayLike, theta: Theta, *, warm: bool = True) -> MPCSolution:
-        """Solve Vθ(s) (``eq:param_nmpc:valuefunction``)."""
-        return self._solve("V", s, None, theta, warm)
+    def value(self, s: ArrayLike, theta: Theta, *, warm: bool = True,
+              p: Any = None) -> MPCSolution:
+        """Solve Vθ(s) (``eq:param_nmpc:valuefunction``).
+
+        Parameters
+        ----------
+        s : array_like
+            State.
+        theta : Theta
+            Parameters.
+        warm : bool
+            Warm-start the backend from the previous solve.
+        p : mapping, optional
+            Per-solve parameters of a general scheme (not learned): ``"x_ref"`` (``(nx,)``
+            or ``(N+1, nx)``), ``"u_ref"`` (``(nu,)`` or ``(N, nu)``), ``"d"`` (the
+            disturbance preview added to the model, ``(nx,)`` or ``(N, nx)``) and
+            ``"u_prev"`` (``u_{−1}``); missing entries are zero. Only the QP's vectors
+            change.
+
+        Raises
+        ------
+        OptionError
+            ``p`` given to a scheme without general terms (build it with
+            ``per_solve=True``).
+        """
+        return self._solve("V", s, None, theta, warm, self._p(p))
+
+    def _p(self, p: Any):
+        if p is None:
+            return None
+        if self.general is None:
+            raise OptionError("this scheme takes no per-solve parameters p: build it with "
+                              "LinearMPC(..., per_solve=True) (or any general option)")
+        return p_of(self, p)
 
     def action_value(
-        self, s: ArrayLike, a: ArrayLike, theta: Theta, *, warm: bool = True
+        self, s: ArrayLike, a: ArrayLike, theta: Theta, *, warm: bool = True, p: Any = None
     ) -> MPCSolution:
         """Solve Qθ(s, a) (``eq:param_nmpc`` with ``u0 = a``, ``eq:Input:Embedding``).
 
         An ``a`` outside the hard input bounds makes the problem infeasible: the solution
-        then has ``status="infeasible"`` and ``success=False``.
+        then has ``status="infeasible"`` and ``success=False``. ``p``: as in :meth:`value`.
         """
         if not is_finite_vector(a, self.nu):  # else: already what as_vector returns (itself)
             a = as_vector(a, "a", self.nu, context=f"(nu={self.nu})")
-        return self._solve("Q", s, a, theta, warm)
+        return self._solve("Q", s, a, theta, warm, self._p(p))
+
+    def policy(self, s: ArrayLike, theta: Theta, *, p: Any = None) -> Array:
+        """πθ(s) = u0⋆ (``eq:ENMPC:Policy``); ``p`` as in :meth:`value`.
+
+        Raises
+        ------
+        InfeasibleError
+            The problem is infeasible (a :class:`~lqmpc.exceptions.SolverError`).
+        SolverError
+            The solve failed or could not be verified.
+        """
+        if p is None:
+            return SchemeMixin.policy(self, s, theta)
+        from ..exceptions import InfeasibleError, SolverError
+
+        sol = self.value(s, theta, p=p)
+        if not sol.success:
+            cls = InfeasibleError if sol.status == "infeasible" else SolverError
+            raise cls(f"Vθ(s) solve failed with status {sol.status!r}: {sol.message}")
+        return np.array(sol.u0, dtype=float)
 
     # ------------------------------------------------------------------ pipeline hooks
     def _origin(self) -> SchemeKey:
         """Return the identity every solution of this scheme carries (class and structure)."""
         if self._key is None:
-            self._key = SchemeKey.of(self, self.spec)
+            items = {f.name: getattr(self.spec, f.name) for f in dataclasses.fields(self.spec)}
+            gen = items.pop("general")
+            if gen is not None:  # the default scheme keeps the key it always had
+                items.update({f"general.{f.name}": getattr(gen, f.name)
+                              for f in dataclasses.fields(gen)})
+            self._key = SchemeKey.of(self, items)
         return self._key
 
     def _layout(self):
@@ -347,6 +490,14 @@ class LinearMPC(SolvePipeline, SchemeMixin):
 
     def _fallback_labels(self, ill: bool) -> tuple[str, ...]:
         """Return the forms tried after the scheme's own QP (see :mod:`lqmpc.mpc.pipeline`)."""
+        if self.general is not None:  # the general QP in its other form
+            if self.form == "sparse":
+                small = self.builder.n_bounded <= _CONDENSED_MAX
+                own = ("sparse",) if self.solver != resolve_solver("auto", "sparse") else ()
+                return ("ruiz", *own, "condensed") if small else ("ruiz", *own)
+            own = ("condensed",) if self.solver != resolve_solver("auto", "condensed") else ()
+            labels = (*own, "sparse", "sparse+ruiz")
+            return labels if ill else ("ruiz", *labels)
         if self.form == "sparse":  # the condensed forms are invariant to the states' scaling
             small = self.horizon * self.nu + self.builder.n_sigma <= _CONDENSED_MAX
             own = ("sparse",) if self.solver != resolve_solver("auto", "sparse") else ()
@@ -363,6 +514,13 @@ class LinearMPC(SolvePipeline, SchemeMixin):
     def _fallback_builder(self, base: str):
         """Return the builder of fallback form ``base`` (built once)."""
         b = self._alt_builders.get(base)
+        if b is None and self.general is not None:
+            if base == "sparse":
+                b = self._sparse_reference()
+            else:
+                b = GeneralCondensedBuilder(self.spec.replace(form="condensed"),
+                                            self._sparse_reference())
+            self._alt_builders[base] = b
         if b is None:
             if base == "sparse":
                 b = self._sparse_reference()
@@ -384,7 +542,11 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         sigma0, mu_lb0, mu_ub0, _, _ = att.stage0
         is_q = kind == "Q"
 
+        p = att.p
+
         def recover(z=z, y=y):
+            if getattr(builder, "general", False):
+                return builder.recover(data, theta, s_arr, z, y, is_q, p)
             pd = builder.recover(data, theta, s_arr, z, y, is_q)
             pd.sigma[0] = sigma0
             pd.mu_lb[0] = mu_lb0
@@ -414,7 +576,7 @@ class LinearMPC(SolvePipeline, SchemeMixin):
             kkt_residual=float(att.res), n_weakly_active=att.n_weak, licq=bool(att.licq),
             message=message, origin=self._origin(), _pd=recover, backend=self._backend_name(),
             form=builder.form, _z=z, _y=y,
-            _aux=(data, mu_lb0, mu_ub0) if primary else None,
+            _aux=(data, mu_lb0, mu_ub0) if primary else None, p=p,
         )
 
     def _failed(self, kind, s, a, theta, status, message, raw=None):
@@ -460,6 +622,8 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         check_differentiable(solution, allow_subgradient, expected=MPCSolution,
                              origin=self._origin())
         th = solution.theta
+        if self.general is not None:
+            return self._grad_general(solution)
         if (_grad_condensed is not None and type(self.builder) is CondensedBuilder
                 and solution._aux is not None):
             return self._grad_compiled(solution)
@@ -490,6 +654,39 @@ class LinearMPC(SolvePipeline, SchemeMixin):
             "x_ub": -pd.mu_ub.sum(axis=0),
         }
         return Theta._trusted(th.nx, th.nu, grads, th.learnable, th.masks, check=False)
+
+    def _jacobian(self, theta: Theta, learnable_only: bool = True) -> dict:
+        """Return the θ-Jacobian of the general sparse QP along θ's learnable entries (or all)."""
+        which = theta.flat_index() if learnable_only else None
+        key = (type(theta), tuple(theta.shapes().items()),
+               None if which is None else which.tobytes())
+        jac = self._jac.get(key)
+        if jac is None:
+            vals = {k: np.zeros(sh) for k, sh in theta.shapes().items()}
+            zero = type(theta)._trusted(self.nx, self.nu, vals, (), {}, check=False)
+            if len(self._jac) > 16:
+                self._jac.clear()
+            jac = self._jac[key] = theta_jacobian(self._sparse_reference(), zero, which)
+        return jac
+
+    def _grad_all_general(self, solution: MPCSolution, learnable_only: bool = True) -> Array:
+        """∇θℒ along the learnable (or every) entry of θ, from the sparse primal-dual point."""
+        sb = self._sparse_reference()
+        pd = solution.primal_dual
+        xi = as_xi(solution.s, solution.p, sb)
+        return grad_lagrangian(sb, self._jacobian(solution.theta, learnable_only), pd.zs,
+                               pd.ys, xi, None, None)
+
+    def _grad_general(self, solution: MPCSolution) -> Theta:
+        out = self._grad_all_general(solution, False)
+        th = solution.theta
+        grads = {}
+        i = 0
+        for name, shape in th.shapes().items():
+            n = int(np.prod(shape)) if shape else 1
+            grads[name] = out[i:i + n].reshape(shape)
+            i += n
+        return type(th)._trusted(th.nx, th.nu, grads, th.learnable, th.masks, check=False)
 
     @functools.cached_property
     def _field_offsets(self) -> tuple[dict, Array]:
@@ -535,6 +732,10 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         differentiate an unverified or non-differentiable solve). Schemes that override
         :meth:`grad_theta` (e.g. the tree) go through it.
         """
+        if self.general is not None:
+            check_differentiable(solution, allow_subgradient, expected=MPCSolution,
+                                 origin=self._origin())
+            return self._grad_all_general(solution)
         if (_grad_condensed is None or type(self).grad_theta is not LinearMPC.grad_theta
                 or type(self.builder) is not CondensedBuilder
                 or getattr(solution, "_aux", None) is None):
@@ -545,7 +746,7 @@ class LinearMPC(SolvePipeline, SchemeMixin):
 
     def policy_sensitivity(
         self, s: ArrayLike, theta: Theta, *, solution: MPCSolution | None = None,
-        allow_subgradient: bool = False,
+        allow_subgradient: bool = False, p: Any = None,
     ) -> Array:
         """∇θ πθ(s), shape ``(theta.n_learnable, nu)`` (``eq:dpolicy_dtheta``).
 
@@ -563,6 +764,8 @@ class LinearMPC(SolvePipeline, SchemeMixin):
             A Vθ(s) solution of this scheme to reuse, solved at this ``s`` and ``theta``.
         allow_subgradient : bool
             Accept weakly active constraints (the result is then one-sided).
+        p : mapping, optional
+            Per-solve parameters (as in :meth:`value`); must be those of ``solution``.
 
         Raises
         ------
@@ -571,22 +774,29 @@ class LinearMPC(SolvePipeline, SchemeMixin):
             message names the mismatch), or is not differentiable (see :meth:`grad_theta`).
         """
         if solution is None:
-            solution = self.value(s, theta)
+            solution = self.value(s, theta, p=p)
         else:
             check_differentiable(solution, True, expected=MPCSolution, origin=self._origin())
             s_arr = as_vector(s, "s", self.nx, context=f"(nx={self.nx})")
             check_point(solution, s_arr, self._check_theta(theta))
+            pv = self._p(p)
+            if self.general is not None and not np.array_equal(
+                    self.builder._zero_p() if pv is None else pv,
+                    self.builder._zero_p() if solution.p is None else solution.p):
+                raise DifferentiationError("the solution was solved with other per-solve "
+                                           "parameters p than the given ones")
         if solution.kind != "V":
             raise DifferentiationError("policy_sensitivity needs a Vθ(s) solution (kind 'V')")
         check_differentiable(solution, allow_subgradient, expected=MPCSolution,
                              origin=self._origin())
         return self._sensitivity(solution)[:, : self.nu]
 
-    def _sparse_reference(self) -> SparseBuilder:
+    def _sparse_reference(self) -> Any:
         if self.form == "sparse":
             return self.builder  # type: ignore[return-value]
         if self._sparse_ref is None:
-            self._sparse_ref = SparseBuilder(self.spec)
+            self._sparse_ref = (SparseBuilder(self.spec) if self.general is None
+                                else self.builder.sb)
         return self._sparse_ref
 
     def _sensitivity_map(self) -> dict:
@@ -600,6 +810,17 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         """d(z_sparse)/dθ_learnable for the solution, shape (n_learnable, n_sparse)."""
         sb = self._sparse_reference()
         th = sol.theta
+        if self.general is not None:
+            if self.form == "sparse":
+                data = self._data(th)
+            else:
+                data = self._data(th).extra["sparse"]
+            vec = sb.vectors(data, sol.s, sol.a, sol.p)
+            pd = sol.primal_dual
+            jac = self._jacobian(th)
+            Dl = sensitivity_data(sb, jac, slice(None))
+            return kkt_sensitivity(sb, data, vec, pd.zs, pd.ys, as_xi(sol.s, sol.p, sb), Dl,
+                                   jac["offs"], self.tol, P_rc=jac["P_rc"], C_rc=jac["C_rc"])
         data = sb.assemble(th) if self.form != "sparse" else self._data(th)
         vec = sb.vectors(data, sol.s, sol.a)
         z, y = to_sparse_pd(sb, sol.primal_dual, sol.kind == "Q")

@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 
 from ..exceptions import ParameterError
 from ..solvers import RawResult, make_backend, resolve_solver
+from .general import general_accept
 from .kkt import kkt_check, refine
 from .kkt import licq as licq_holds
 from .scaling import ruiz, scale_data, scale_vectors, unscale
@@ -80,6 +81,7 @@ class Attempt(NamedTuple):
     label: str
     status: str
     reason: str
+    p: Any = None
 
 
 def same_fields(a: Any, b: Any, fields: tuple[str, ...]) -> bool:
@@ -99,16 +101,19 @@ class SolvePipeline:
     """
 
     # ------------------------------------------------------------------ the loop
-    def _solve(self, kind: str, s: Array, a: Array | None, theta: Any, warm: bool):
-        core = self._solve_core(kind, s, a, theta, warm)
+    def _solve(self, kind: str, s: Array, a: Array | None, theta: Any, warm: bool,
+               p: Array | None = None):
+        core = self._solve_core(kind, s, a, theta, warm, p)
         if not isinstance(core, Attempt):
             return core  # refused before any solve (a outside the input bounds)
         return self._make_solution(kind, a, core)
 
-    def _solve_core(self, kind: str, s: Any, a: Array | None, theta: Any, warm: bool):
+    def _solve_core(self, kind: str, s: Any, a: Array | None, theta: Any, warm: bool,
+                    p: Array | None = None):
         """Validate, solve, verify and fall back; an accepted or failed :class:`Attempt`.
 
         Returns a failed solution instead when ``a`` lies outside the hard input bounds.
+        ``p``: the per-solve parameter vector of a general scheme (None: zero).
         """
         from ..core.validation import as_vector
 
@@ -126,14 +131,14 @@ class SolvePipeline:
         tried: list[Attempt] = []
         if not ill:
             att = self._attempt(kind, "", self.builder, data, self._backend(kind), s_arr, a,
-                                theta, warm)
+                                theta, warm, p=p)
             if att.success:
                 return att
             tried.append(att)
             if warm and not getattr(self._backend(kind), "stateless", False):
                 # a warm start can mislead a solver; retry once from scratch
                 att = self._attempt(kind, "", self.builder, data, self._backend(kind), s_arr,
-                                    a, theta, False)
+                                    a, theta, False, p=p)
                 if att.success:
                     return att
             self._drop_warm(kind)
@@ -143,14 +148,14 @@ class SolvePipeline:
                 continue
             builder, adata, scaling, backend = alt(kind)
             att = self._attempt(kind, label, builder, adata, backend, s_arr, a, theta, False,
-                                scaling)
+                                scaling, p=p)
             if att.success:
                 return att
             self._backends.pop((label, kind), None)  # no workspace survives a failure
             tried.append(att)
         if ill:  # the ill-conditioned condensed QP itself, last
             att = self._attempt(kind, "", self.builder, data, self._backend(kind), s_arr, a,
-                                theta, False)
+                                theta, False, p=p)
             if att.success:
                 return att
             tried.insert(0, att)
@@ -159,6 +164,9 @@ class SolvePipeline:
         if not_pd:  # as before the fallbacks existed: a θ the condensed form cannot take
             raise ParameterError(not_pd)
         first = tried[0]
+        if getattr(self, "general", None) is not None and first.status != "infeasible" \
+                and any(t.status == "infeasible" for t in tried):
+            first = first._replace(status="infeasible")  # a backend proved it infeasible
         reasons = "; ".join(f"{t.label or self.form}: {t.reason}" for t in tried if t.reason)
         if ill:
             reasons = (f"the condensed Hessian is ill-conditioned "
@@ -167,13 +175,13 @@ class SolvePipeline:
 
     def _attempt(self, kind: str, label: str, builder: Any, data: Any, backend: Any,
                  s: Array, a: Array | None, theta: Any, warm: bool,
-                 scaling: tuple | None = None) -> Attempt:
+                 scaling: tuple | None = None, p: Array | None = None) -> Attempt:
         """Solve the QP ``data`` of ``builder`` with ``backend``, make it exact and verify it.
 
         ``scaling``: ``(Scaling, scaled data)``; the backend and the repair then work on the
         scaled QP, and the point is unscaled before the verification on ``data``.
         """
-        vec = builder.vectors(data, s, a)
+        vec = builder.vectors(data, s, a) if p is None else builder.vectors(data, s, a, p)
         st0 = builder.stage0(theta, s)
         sdata, svec = data, vec
         if scaling is not None:
@@ -193,7 +201,7 @@ class SolvePipeline:
         if raw.status not in _VERIFIABLE:
             return Attempt(s, theta, data, vec, raw, None, None, float("inf"), 0, float("nan"),
                            False, False, st0, builder, float("nan"), label, raw.status,
-                           f"the backend returned {raw.status!r} ({raw.message})")
+                           f"the backend returned {raw.status!r} ({raw.message})", p)
         try:
             raw, z, y, chk = self._verified_point(sdata, svec, backend, raw, warm, builder)
         except Exception as exc:  # noqa: BLE001 - a solver that raises has failed
@@ -201,7 +209,7 @@ class SolvePipeline:
                             f"the backend raised {type(exc).__name__}: {exc}")
             return Attempt(s, theta, data, vec, raw, None, None, float("inf"), 0, float("nan"),
                            False, False, st0, builder, float("nan"), label, "failed",
-                           raw.message)
+                           raw.message, p)
         if scaling is not None:
             z, y = unscale(z, y, S, svec.nb)
             chk = kkt_check(data, vec, builder, z, y, self.tol)
@@ -213,12 +221,16 @@ class SolvePipeline:
         success = res <= self.tol * ACCEPT_FACTOR
         reason = "" if success else f"KKT residual {res:.2g} above {self.tol * ACCEPT_FACTOR:.2g}"
         if success:
-            verdict = self._accept(builder, data, vec, z, y, value, theta, s, a, st0[0])
+            if getattr(builder, "general", False):
+                verdict = general_accept(builder, data, vec, z, y, value, theta, s, a, p,
+                                         self.tol)
+            else:
+                verdict = self._accept(builder, data, vec, z, y, value, theta, s, a, st0[0])
             success = verdict.ok
             reason = verdict.reason
         return Attempt(s, theta, data, vec, raw, z, y, res, n_weak + st0[4], quad, licq,
                        success, st0, builder, value, label,
-                       "optimal" if success else "inaccurate", reason)
+                       "optimal" if success else "inaccurate", reason, p)
 
     def _accept(self, builder, data, vec, z, y, value, theta, s, a, sigma0):
         """Run the acceptance test of :mod:`lqmpc.mpc.verify` on the point ``z, y``."""

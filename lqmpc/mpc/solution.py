@@ -51,6 +51,8 @@ class MPCSolution(SolutionBase):
         Whether the constraints at their bounds are linearly independent.
     backend, form : str
         Solver and QP form used.
+    p : ndarray or None
+        The per-solve parameter vector of a general scheme (None: zero or none).
     """
 
     _pd: Any = dataclasses.field(default=None, repr=False)
@@ -59,6 +61,7 @@ class MPCSolution(SolutionBase):
     _z: Array | None = dataclasses.field(default=None, repr=False)
     _y: Array | None = dataclasses.field(default=None, repr=False)
     _aux: Any = dataclasses.field(default=None, repr=False)
+    p: Array | None = dataclasses.field(default=None, repr=False)
 
     @functools.cached_property
     def primal_dual(self) -> Structured:

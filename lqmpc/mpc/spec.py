@@ -19,7 +19,8 @@ from numpy.typing import ArrayLike, NDArray
 from ..core.validation import as_matrix, as_vector, check_choice, check_gamma, reject_complex
 from ..exceptions import OptionError, ParameterError
 
-__all__ = ["MPCSpec", "make_spec", "FORMS", "auto_form", "positive_int"]
+__all__ = ["MPCSpec", "GeneralSpec", "make_spec", "FORMS", "auto_form", "positive_int",
+           "GENERAL_OPTIONS"]
 
 Array = NDArray[np.float64]
 
@@ -51,6 +52,9 @@ class MPCSpec:
         The QP form (``"auto"`` already resolved).
     prestabilize : None, "lqr" or ndarray
         Condensed form only: the prestabilising gain (``"lqr"``: θ's LQR gain).
+    general : GeneralSpec or None
+        The general terms (stage rows, terminal set, rates, per-stage or hard bounds,
+        per-solve parameters); None for the default scheme, whose QP is unchanged.
     """
 
     nx: int
@@ -73,10 +77,81 @@ class MPCSpec:
     discount_slack: bool
     form: str
     prestabilize: Any = None
+    general: Any = None
 
     def replace(self, **changes: Any) -> MPCSpec:
         """Return a copy with some attributes replaced (not re-validated)."""
         return dataclasses.replace(self, **changes)
+
+
+#: The keyword arguments of :class:`lqmpc.LinearMPC` that make a scheme *general*.
+GENERAL_OPTIONS = ("C", "D", "e", "w_c", "w2_c", "C_f", "e_f", "w_cf", "w2_cf", "C_eq",
+                   "e_eq", "R_du", "du_lb", "du_ub", "x_hard", "per_solve")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class GeneralSpec:
+    """The general terms of a linear MPC scheme (see :class:`lqmpc.LinearMPC`).
+
+    Attributes
+    ----------
+    u_lb, u_ub : ndarray, shape (N, nu)
+        Hard input bounds per stage.
+    x_lb, x_ub : ndarray, shape (N+1, nx)
+        State bounds per stage (nominal values; θ's ``x_lb``/``x_ub`` are added).
+    x_hard : ndarray of bool, shape (nx,)
+        States whose bounds are hard on ``x_1..x_N`` (no slack; not imposed on ``x_0 = s``).
+    C, D : ndarray, shapes (nc, nx), (nc, nu)
+        Stage rows ``C x_k + D u_k ≤ e_k + θ.e``, ``k = 0..N-1``.
+    e : ndarray, shape (N, nc)
+        Their right-hand sides per stage.
+    w_c, w2_c : ndarray, shape (nc,)
+        ℓ1 and quadratic slack weights per row; a row with both zero is hard.
+    C_f, e_f, w_cf, w2_cf : ndarray
+        Terminal rows ``C_f x_N ≤ e_f + θ.e_f`` and their slack weights.
+    C_eq, e_eq : ndarray
+        Terminal equality ``C_eq x_N = e_eq`` (hard).
+    R_du : ndarray, shape (nu, nu)
+        Input-rate weight: ``Σ_k γ^k (u_k − u_{k−1})ᵀ R_du (u_k − u_{k−1})``.
+    du_lb, du_ub : ndarray, shape (nu,)
+        Hard rate bounds ``du_lb ≤ u_k − u_{k−1} ≤ du_ub`` (``±inf``: none).
+    """
+
+    u_lb: Array
+    u_ub: Array
+    x_lb: Array
+    x_ub: Array
+    x_hard: NDArray[np.bool_]
+    C: Array
+    D: Array
+    e: Array
+    w_c: Array
+    w2_c: Array
+    C_f: Array
+    e_f: Array
+    w_cf: Array
+    w2_cf: Array
+    C_eq: Array
+    e_eq: Array
+    R_du: Array
+    du_lb: Array
+    du_ub: Array
+
+    @property
+    def nc(self) -> int:
+        """Number of stage rows."""
+        return int(self.C.shape[0])
+
+    @property
+    def ncf(self) -> int:
+        """Number of terminal rows."""
+        return int(self.C_f.shape[0])
+
+    @property
+    def has_rate(self) -> bool:
+        """Whether a rate penalty or a rate bound is present."""
+        return bool(np.any(self.R_du) or np.isfinite(self.du_lb).any()
+                    or np.isfinite(self.du_ub).any())
 
 
 def positive_int(value: Any, name: str) -> int:
@@ -143,6 +218,7 @@ def make_spec(
     discount_slack: bool = True,
     form: str = "auto",
     prestabilize: bool | ArrayLike | None = False,
+    **general: Any,
 ) -> MPCSpec:
     """Validate the structural options of :class:`lqmpc.LinearMPC` and build the spec.
 
@@ -161,6 +237,22 @@ def make_spec(
     horizon = positive_int(horizon, "horizon")
     gamma = check_gamma(gamma)
     ctx = f"(nx={nx}, nu={nu})"
+    unknown = sorted(set(general) - set(GENERAL_OPTIONS))
+    if unknown:
+        raise OptionError(f"unknown LinearMPC option(s) {unknown}; the general ones are "
+                          f"{list(GENERAL_OPTIONS)}")
+    staged = {}
+    for name, val in (("u_lb", u_lb), ("u_ub", u_ub), ("x_lb", x_lb), ("x_ub", x_ub)):
+        if val is not None and np.ndim(val) == 2:
+            rows = horizon if name.startswith("u") else horizon + 1
+            n = nu if name.startswith("u") else nx
+            staged[name] = _staged(val, name, rows, n)
+    if staged:  # the structural checks below see the loosest bound of every entry
+        u_lb = staged["u_lb"][0] if "u_lb" in staged else u_lb
+        u_ub = staged["u_ub"][0] if "u_ub" in staged else u_ub
+        x_lb = staged["x_lb"].min(axis=0) if "x_lb" in staged else x_lb
+        x_ub = staged["x_ub"].max(axis=0) if "x_ub" in staged else x_ub
+    x_hard = _bool_mask(general.get("x_hard", False), "x_hard", nx)
     u_lb_a = _vec(u_lb, "u_lb", nu, -np.inf, ctx)
     u_ub_a = _vec(u_ub, "u_ub", nu, np.inf, ctx)
     x_lb_a = _vec(x_lb, "x_lb", nx, -np.inf, ctx)
@@ -184,8 +276,10 @@ def make_spec(
         if np.any(~np.isfinite(arr)) or np.any(arr < 0):
             raise ParameterError(f"{name} must be finite and ≥ 0")
     bounded = np.flatnonzero(np.isfinite(x_lb_a) | np.isfinite(x_ub_a))
+    soft_bounded = bounded[~x_hard[bounded]]
     for name in ("w", "w_f"):
-        if np.any(weights[name][bounded] + weights[name.replace("w", "w2")][bounded] <= 0):
+        if np.any(weights[name][soft_bounded]
+                  + weights[name.replace("w", "w2")][soft_bounded] <= 0):
             raise ParameterError(
                 f"{name} must be > 0 for every state with a finite bound (a slack "
                 "without cost leaves the bound meaningless); make the bound infinite instead"
@@ -205,10 +299,133 @@ def make_spec(
         if form != "condensed":
             raise OptionError("prestabilize needs form='condensed'")
         pre = as_matrix(prestabilize, "prestabilize", (nu, nx)).copy()
+    gen = None
+    if staged or any(k != "per_solve" and general[k] is not None for k in general) \
+            or general.get("per_solve"):
+        if pre is not None:
+            raise OptionError("prestabilize is not available with the general terms "
+                              f"({sorted(k for k in general if general[k] is not None)})")
+        gen = _general_spec(nx, nu, horizon, staged, u_lb_a, u_ub_a, x_lb_a, x_ub_a,
+                            x_hard, general)
     return MPCSpec(
         nx=nx, nu=nu, horizon=horizon, gamma=gamma, u_lb=u_lb_a, u_ub=u_ub_a, x_lb=x_lb_a,
         x_ub=x_ub_a, w=w_a, w_f=w_f_a, w2=w2_a, w2_f=w2_f_a, bounded_states=bounded,
         constrain_x0=bool(constrain_x0), constrain_stages=bool(constrain_stages),
         constrain_terminal=bool(constrain_terminal), discount_f=bool(discount_f),
-        discount_slack=bool(discount_slack), form=form, prestabilize=pre,
+        discount_slack=bool(discount_slack), form=form, prestabilize=pre, general=gen,
     )
+
+
+def _staged(value: Any, name: str, rows: int, n: int) -> Array:
+    """Return a per-stage bound of shape ``(rows, n)`` (no NaN)."""
+    reject_complex(value, name)
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ParameterError(f"{name} must be numeric; got {value!r}") from exc
+    if arr.shape != (rows, n):
+        from ..exceptions import DimensionError
+
+        raise DimensionError(f"{name} per stage must have shape ({rows}, {n}); got {arr.shape}")
+    if np.isnan(arr).any():
+        raise ParameterError(f"{name} must not contain NaN")
+    return arr
+
+
+def _bool_mask(value: Any, name: str, n: int) -> NDArray[np.bool_]:
+    """``True``/``False`` or a boolean vector of length ``n``."""
+    if value is None or value is False or value is True:
+        return np.full(n, bool(value))
+    arr = np.asarray(value)
+    if arr.dtype != bool or arr.shape != (n,):
+        raise ParameterError(f"{name} must be True, False or a boolean vector of length {n}; "
+                             f"got {value!r}")
+    return arr.copy()
+
+
+def _rows(value: Any, name: str, ncols: int | None, nrows: int | None = None) -> Array:
+    """Return a row matrix ``(nrows, ncols)``."""
+    if value is None:
+        return np.zeros((0 if nrows is None else nrows, ncols or 0))
+    arr = as_matrix(value, name, (nrows, ncols))
+    return arr.copy()
+
+
+def _weights(value: Any, name: str, n: int) -> Array:
+    arr = _vec(value, name, n, 0.0, f"(one per row, {n} rows)")
+    if np.any(~np.isfinite(arr)) or np.any(arr < 0):
+        raise ParameterError(f"{name} must be finite and ≥ 0")
+    return arr
+
+
+def _general_spec(nx, nu, N, staged, u_lb, u_ub, x_lb, x_ub, x_hard, g) -> GeneralSpec:
+    """Validate the general options of :class:`lqmpc.LinearMPC` (names in the messages)."""
+    from ..exceptions import DimensionError
+
+    ul = staged.get("u_lb", np.tile(u_lb, (N, 1)))
+    uu = staged.get("u_ub", np.tile(u_ub, (N, 1)))
+    xl = staged.get("x_lb", np.tile(x_lb, (N + 1, 1)))
+    xu = staged.get("x_ub", np.tile(x_ub, (N + 1, 1)))
+    for name, lo, hi in (("u", ul, uu), ("x", xl, xu)):
+        if np.any(lo > hi):
+            raise ParameterError(f"{name}_lb must be ≤ {name}_ub elementwise (every stage)")
+        if np.any(lo == np.inf) or np.any(hi == -np.inf):
+            raise ParameterError(f"{name}_lb must not be +inf nor {name}_ub -inf")
+    C = g.get("C")
+    D = g.get("D")
+    e = g.get("e")
+    if (C is None) != (e is None) or (D is not None and C is None):
+        raise ParameterError("stage rows need C and e (and optionally D): C x_k + D u_k ≤ e")
+    Cm = _rows(C, "C", nx)
+    nc = Cm.shape[0]
+    Dm = np.zeros((nc, nu)) if D is None else _rows(D, "D", nu, nc)
+    if nc:
+        reject_complex(e, "e")
+        ea = np.array(e, dtype=float)
+        if ea.ndim <= 1:
+            ea = np.tile(as_vector(np.atleast_1d(ea), "e", nc, finite=False,
+                                   context=f"(nc={nc} rows of C)"), (N, 1))
+        elif ea.shape != (N, nc):
+            raise DimensionError(f"e must have shape ({nc},) or ({N}, {nc}) (per stage); "
+                                 f"got {ea.shape}")
+        if np.isnan(ea).any() or np.any(ea == -np.inf):
+            raise ParameterError("e must not contain NaN or -inf")
+    else:
+        ea = np.zeros((N, 0))
+    w_c = _weights(g.get("w_c"), "w_c", nc)
+    w2_c = _weights(g.get("w2_c"), "w2_c", nc)
+    C_f = g.get("C_f")
+    e_f = g.get("e_f")
+    if (C_f is None) != (e_f is None):
+        raise ParameterError("a terminal set needs C_f and e_f: C_f x_N ≤ e_f")
+    Cf = _rows(C_f, "C_f", nx)
+    ncf = Cf.shape[0]
+    ef = _vec(e_f, "e_f", ncf, 0.0, f"(ncf={ncf} rows of C_f)")
+    if np.any(ef == -np.inf):
+        raise ParameterError("e_f must not contain -inf")
+    w_cf = _weights(g.get("w_cf"), "w_cf", ncf)
+    w2_cf = _weights(g.get("w2_cf"), "w2_cf", ncf)
+    C_eq = g.get("C_eq")
+    e_eq = g.get("e_eq")
+    if (C_eq is None) != (e_eq is None):
+        raise ParameterError("a terminal equality needs C_eq and e_eq: C_eq x_N = e_eq")
+    Ce = _rows(C_eq, "C_eq", nx)
+    ee = _vec(e_eq, "e_eq", Ce.shape[0], 0.0, f"({Ce.shape[0]} rows of C_eq)")
+    if not np.isfinite(ee).all():
+        raise ParameterError("e_eq must be finite")
+    R = g.get("R_du")
+    if R is None:
+        Rm = np.zeros((nu, nu))
+    else:
+        Rm = np.diag(_vec(R, "R_du", nu, 0.0, f"(nu={nu})")) if np.ndim(R) <= 1 \
+            else as_matrix(R, "R_du", (nu, nu), symmetric=True).copy()
+        if not np.isfinite(Rm).all() or np.linalg.eigvalsh(Rm).min() < -1e-12 * max(
+                1.0, float(np.abs(Rm).max())):
+            raise ParameterError("R_du must be finite and positive semidefinite")
+    dl = _vec(g.get("du_lb"), "du_lb", nu, -np.inf, f"(nu={nu})")
+    du = _vec(g.get("du_ub"), "du_ub", nu, np.inf, f"(nu={nu})")
+    if np.any(dl > du) or np.any(dl == np.inf) or np.any(du == -np.inf):
+        raise ParameterError("du_lb must be ≤ du_ub elementwise (and neither +inf/-inf)")
+    return GeneralSpec(u_lb=ul, u_ub=uu, x_lb=xl, x_ub=xu, x_hard=x_hard, C=Cm, D=Dm, e=ea,
+                       w_c=w_c, w2_c=w2_c, C_f=Cf, e_f=ef, w_cf=w_cf, w2_cf=w2_cf, C_eq=Ce,
+                       e_eq=ee, R_du=Rm, du_lb=dl, du_ub=du)

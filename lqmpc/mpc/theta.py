@@ -10,11 +10,15 @@ invertible map between θ and the flat vector a learning rule updates (see
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import Any, ClassVar
 
-from ..core.params import ParamSet
+import numpy as np
 
-__all__ = ["Theta", "THETA_FIELDS", "SYMMETRIC_FIELDS", "theta_shapes"]
+from ..core.params import ParamSet, readonly
+from ..exceptions import ParameterError
+
+__all__ = ["Theta", "THETA_FIELDS", "SYMMETRIC_FIELDS", "theta_shapes", "GeneralTheta",
+           "GENERAL_FIELDS"]
 
 #: Every field of θ in canonical order, with a one-line meaning.
 THETA_FIELDS: dict[str, str] = {
@@ -101,3 +105,72 @@ class Theta(ParamSet):
     def shapes_for(cls, nx: int, nu: int) -> dict[str, tuple[int, ...]]:
         """Shape of every field (see :func:`theta_shapes`)."""
         return theta_shapes(nx, nu)
+
+
+#: The θ fields a scheme with stage rows or a terminal set adds (after :data:`THETA_FIELDS`).
+GENERAL_FIELDS: dict[str, str] = {
+    "e": "offset of the right-hand side of the stage rows C x + D u ≤ e + θ.e",
+    "e_f": "offset of the right-hand side of the terminal rows C_f x_N ≤ e_f + θ.e_f",
+}
+
+
+class GeneralTheta(Theta):
+    """θ of a scheme with stage rows or a terminal set: :class:`Theta` plus ``e``, ``e_f``.
+
+    Every :class:`Theta` field plus the learnable offsets ``e`` (one per stage row) and
+    ``e_f`` (one per terminal row).
+
+    Build one with :meth:`lqmpc.LinearMPC.default_theta` or :meth:`create` (``nc``, ``ncf``:
+    the numbers of rows). The offsets enter like ``x_lb``/``x_ub`` do: the gradient of
+    ``e`` is ``−Σ_k μ_c,k`` (the multipliers of its rows).
+
+    Examples
+    --------
+    >>> th = GeneralTheta.create(2, 1, nc=3, ncf=1, learnable=("e",))
+    >>> th.labels()
+    ['e[0]', 'e[1]', 'e[2]']
+    """
+
+    FIELDS: ClassVar[dict[str, str]] = {**THETA_FIELDS, **GENERAL_FIELDS}
+
+    def shapes(self) -> dict[str, tuple[int, ...]]:
+        """Shape of every field (the row counts are the lengths of ``e`` and ``e_f``)."""
+        v = self.values
+        return {**theta_shapes(self.nx, self.nu),
+                "e": (int(np.size(v["e"])),), "e_f": (int(np.size(v["e_f"])),)}
+
+    @classmethod
+    def create(  # type: ignore[override]
+        cls, nx: int, nu: int, *, nc: int = 0, ncf: int = 0, learnable: Any = None,
+        **fields: Any,
+    ) -> GeneralTheta:
+        """Create θ; missing fields are zero, ``e``/``e_f`` have ``nc``/``ncf`` entries.
+
+        Raises
+        ------
+        DimensionError
+            ``e`` or ``e_f`` of another length than ``nc``/``ncf``, or a field of the wrong
+            shape.
+        """
+        e = fields.pop("e", None)
+        e_f = fields.pop("e_f", None)
+        base = Theta.create(nx, nu, **fields)
+        values = dict(base.values)
+        for name, val, n in (("e", e, nc), ("e_f", e_f, ncf)):
+            if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+                raise ParameterError(f"n{'c' if name == 'e' else 'cf'} must be an integer ≥ 0;"
+                                     f" got {n!r}")
+            values[name] = readonly(np.zeros(int(n)) if val is None else
+                                    cls.check_value(name, val, (int(n),), nx, nu))
+        return cls._trusted(base.nx, base.nu, values, learnable)
+
+    @classmethod
+    def from_dict(cls, data: Any) -> GeneralTheta:
+        """Inverse of :meth:`to_dict`."""
+        vals = dict(data["values"])
+        learn: Any = list(data["learnable"])
+        if data.get("masks"):
+            learn = {**{k: True for k in learn},
+                     **{k: np.asarray(m, dtype=bool) for k, m in data["masks"].items()}}
+        return cls.create(int(data["nx"]), int(data["nu"]), nc=len(vals.get("e", [])),
+                          ncf=len(vals.get("e_f", [])), learnable=learn, **vals)

@@ -104,6 +104,11 @@ class TreeMPC(LinearMPC):
             small = n_u <= 250 and self.n_scenarios * horizon * nx <= 400
             form = "condensed" if small else "sparse"
         super().__init__(nx, nu, horizon, form=form, **options)
+        if self.general is not None:
+            raise OptionError(
+                "TreeMPC does not support the general options of LinearMPC (stage rows, "
+                "terminal sets, rates, per-stage or hard bounds, per-solve parameters); "
+                "use LinearMPC")
         base = self.spec
         self.spec = TreeSpec(**{f.name: getattr(base, f.name) for f in dataclasses.fields(base)},
                              n_scenarios=self.n_scenarios,

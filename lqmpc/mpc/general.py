@@ -1,0 +1,899 @@
+r"""The general linear MPC QP: stage rows, terminal sets, rates, references, previews.
+
+Built only when :class:`lqmpc.LinearMPC` is given one of the general options (the default
+scheme keeps the builders of :mod:`lqmpc.mpc.condensed` and :mod:`lqmpc.mpc.sparse`). The
+scheme is ``eq:param_nmpc:valuefunction`` with
+
+.. math::
+
+    V_θ(s, p) = \min\; V_0 + λ_θ(s)
+      + \sum_{k=0}^{N-1} \big[γ^k l_θ(z_k − r_k) + d_k f^\top z_k
+      + γ^k (u_k − u_{k-1})^\top R_Δ (u_k − u_{k-1})\big]
+      + γ^N V^f_θ(x_N − r^x_N) + \text{slack costs}
+
+(``z_k = [x_k; u_k]``, ``r_k = [r^x_k; r^u_k]``), subject to
+``x_{k+1} = A x_k + B u_k + b + δ_k``, ``x_0 = s``, the hard input bounds per stage, the state
+bounds per stage (relaxed by slacks as in ``eq:Const:Relaxation``, or hard on ``x_1..x_N``),
+the stage rows ``C x_k + D u_k ≤ e_k + θ.e`` (``k = 0..N-1``; rows that involve only
+``x_0 = s`` are not imposed), the terminal rows ``C_f x_N ≤ e_f + θ.e_f``, the terminal
+equality ``C_eq x_N = e_eq`` and the rate bounds ``du_lb ≤ u_k − u_{k−1} ≤ du_ub``. A row with
+a slack weight is soft: ``… ≤ e + σ``, ``σ ≥ 0``, cost ``γ^k (w σ + ½ w2 σ²)``
+(undiscounted with ``discount_slack=False``). The per-solve parameters
+``p = (r^x, r^u, δ, u_{−1})`` (:func:`p_vector`) are not learned: they enter only the QP's
+vectors, through ``ξ = [s; p]``: ``q = q0 + Q_ξ ξ``, bounds ``lo0 + L_ξ ξ``, constant
+``c0 + c_ξᵀξ + ½ ξᵀ C_ξξ ξ``.
+
+:class:`GeneralSparseBuilder` keeps every state (``x_0`` too, fixed by the row ``x_0 = s``)
+with a fixed sparsity pattern; :class:`GeneralCondensedBuilder` eliminates them from it.
+Both recover the sparse primal-dual point, on which the gradient
+(:func:`grad_lagrangian`: ``∇θℒ`` through the exact θ-Jacobian of the sparse QP's data,
+which are affine in θ) and the policy sensitivity (the KKT system of the sparse QP,
+:func:`lqmpc.mpc.sensitivity.kkt_sensitivity`) are computed. Dual convention:
+:mod:`lqmpc.mpc.qp`; ``χ`` multiplies ``A x_k + B u_k + b + δ_k − x_{k+1}``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import ArrayLike, NDArray
+
+from ..core.validation import reject_complex
+from ..exceptions import DimensionError, ParameterError
+from .qp import QPData, QPVectors, Structured
+from .verify import ACCEPT_FACTOR, Verdict, _relative_kkt
+
+__all__ = ["GeneralSparseBuilder", "GeneralCondensedBuilder", "p_vector", "P_KEYS",
+           "grad_lagrangian", "theta_jacobian", "general_accept"]
+
+Array = NDArray[np.float64]
+
+#: The keys of a per-solve parameter mapping ``p`` (see :func:`p_vector`).
+P_KEYS = ("x_ref", "u_ref", "d", "u_prev")
+
+
+def p_sizes(nx: int, nu: int, N: int) -> dict[str, tuple[int, int]]:
+    """Stage count and width of every block of the per-solve vector ``p``."""
+    return {"x_ref": (N + 1, nx), "u_ref": (N, nu), "d": (N, nx), "u_prev": (1, nu)}
+
+
+def p_vector(p: Any, nx: int, nu: int, N: int) -> Array:
+    """Validate the per-solve parameters and return them as one vector.
+
+    Parameters
+    ----------
+    p : mapping or None
+        ``"x_ref"``: state reference, shape ``(nx,)`` (every stage) or ``(N+1, nx)``;
+        ``"u_ref"``: input reference, ``(nu,)`` or ``(N, nu)``; ``"d"``: disturbance or
+        offset preview added to the model, ``(nx,)`` or ``(N, nx)``; ``"u_prev"``: the input
+        applied before, ``u_{−1}``, ``(nu,)``. Missing entries are zero.
+
+    Raises
+    ------
+    ParameterError
+        An unknown key, a non-finite entry.
+    DimensionError
+        An entry of the wrong shape (the message names the key).
+    """
+    sizes = p_sizes(nx, nu, N)
+    out = np.zeros(sum(r * c for r, c in sizes.values()))
+    if p is None:
+        return out
+    if not hasattr(p, "items"):
+        raise ParameterError(f"p must be a mapping with keys {list(P_KEYS)}; got "
+                             f"{type(p).__name__}")
+    unknown = sorted(set(p) - set(P_KEYS))
+    if unknown:
+        raise ParameterError(f"p has unknown key(s) {unknown}; known: {list(P_KEYS)}")
+    i = 0
+    for key, (rows, width) in sizes.items():
+        n = rows * width
+        val = p.get(key)
+        if val is not None:
+            reject_complex(val, f"p[{key!r}]")
+            try:
+                arr = np.asarray(val, dtype=float)
+            except (TypeError, ValueError) as exc:
+                raise ParameterError(f"p[{key!r}] must be numeric; got {val!r}") from exc
+            if arr.shape == (width,):
+                arr = np.broadcast_to(arr, (rows, width))
+            elif arr.shape != (rows, width) and not (rows == 1 and arr.shape == (width,)):
+                raise DimensionError(
+                    f"p[{key!r}] must have shape ({width},) or ({rows}, {width}); got "
+                    f"{arr.shape}")
+            if not np.isfinite(arr).all():
+                raise ParameterError(f"p[{key!r}] must be finite")
+            out[i:i + n] = arr.ravel()
+        i += n
+    return out
+
+
+class _Rows:
+    """The logical constraint rows of a general scheme (one entry per row, as arrays)."""
+
+    def __init__(self, spec: Any) -> None:
+        g = spec.general
+        nx, nu, N = spec.nx, spec.nu, spec.horizon
+        gp = spec.gamma ** np.arange(N + 1)
+        k_, cx, cu, cp, lo, hi, field, idx, w1, w2, kind = ([] for _ in range(11))
+
+        def add(k, x, u, prev, lo_, hi_, fld, ix, wl, wq, kd):
+            k_.append(k)
+            cx.append(np.zeros(nx) if x is None else x)
+            cu.append(np.zeros(nu) if u is None else u)
+            cp.append(np.zeros(nu) if prev is None else prev)
+            lo.append(lo_)
+            hi.append(hi_)
+            field.append(fld)
+            idx.append(ix)
+            disc = gp[k] if spec.discount_slack else 1.0
+            w1.append(disc * wl)
+            w2.append(disc * wq)
+            kind.append(kd)
+
+        stages = []
+        if spec.constrain_x0:
+            stages.append(0)
+        if spec.constrain_stages:
+            stages.extend(range(1, N))
+        if spec.constrain_terminal:
+            stages.append(N)
+        eye_x, eye_u = np.eye(nx), np.eye(nu)
+        for k in stages:
+            wl = spec.w_f if k == N else spec.w
+            wq = spec.w2_f if k == N else spec.w2
+            for i in range(nx):
+                lo_i, hi_i = g.x_lb[k, i], g.x_ub[k, i]
+                if not (np.isfinite(lo_i) or np.isfinite(hi_i)):
+                    continue
+                if g.x_hard[i]:
+                    if k == 0:
+                        continue  # x_0 = s is given: a hard bound on it is not imposed
+                    add(k, eye_x[i], None, None, lo_i, hi_i, "x", i, 0.0, 0.0, "x")
+                else:
+                    add(k, eye_x[i], None, None, lo_i, hi_i, "x", i, wl[i], wq[i], "x")
+        for k in range(N):
+            for r in range(g.nc):
+                if k == 0 and not np.any(g.D[r]):
+                    continue  # a row on x_0 = s alone constrains no decision
+                add(k, g.C[r], g.D[r], None, -np.inf, g.e[k, r], "e", r, g.w_c[r],
+                    g.w2_c[r], "c")
+        for r in range(g.ncf):
+            add(N, g.C_f[r], None, None, -np.inf, g.e_f[r], "e_f", r, g.w_cf[r], g.w2_cf[r],
+                "f")
+        for r in range(g.C_eq.shape[0]):
+            add(N, g.C_eq[r], None, None, g.e_eq[r], g.e_eq[r], None, 0, 0.0, 0.0, "eq")
+        for k in range(N):
+            for i in range(nu):
+                if np.isfinite(g.du_lb[i]) or np.isfinite(g.du_ub[i]):
+                    add(k, None, eye_u[i], -eye_u[i], g.du_lb[i], g.du_ub[i], "du", i, 0.0,
+                        0.0, "du")
+        n = len(k_)
+        self.n = n
+        self.k = np.array(k_, dtype=int)
+        self.cx = np.array(cx).reshape(n, nx)
+        self.cu = np.array(cu).reshape(n, nu)
+        self.cp = np.array(cp).reshape(n, nu)
+        self.lo = np.array(lo, dtype=float)
+        self.hi = np.array(hi, dtype=float)
+        self.field = field
+        self.idx = np.array(idx, dtype=int)
+        self.w1 = np.array(w1, dtype=float)
+        self.w2 = np.array(w2, dtype=float)
+        self.kind = kind
+        self.soft = (self.w1 > 0) | (self.w2 > 0)
+
+
+class _Pattern:
+    """A fixed sparsity pattern whose values are affine in a source vector.
+
+    Entry ``t`` at ``(r[t], c[t])`` has the value ``const[t] + scale[t] · src[idx[t]]``
+    (``idx = −1``: the constant alone); duplicates add up.
+    """
+
+    def __init__(self, shape, r, c, const, scale, idx) -> None:
+        r = np.asarray(r, dtype=np.int64)
+        c = np.asarray(c, dtype=np.int64)
+        self.shape = shape
+        lin = c * shape[0] + r
+        uniq, slot = np.unique(lin, return_inverse=True)
+        self.slot = slot
+        self.nnz = uniq.size
+        self.indices = (uniq % shape[0]).astype(np.int32)
+        cols = uniq // shape[0]
+        self.indptr = np.concatenate(([0], np.cumsum(np.bincount(cols, minlength=shape[1]))))
+        self.indptr = self.indptr.astype(np.int32)
+        self.const = np.asarray(const, dtype=float)
+        self.scale = np.asarray(scale, dtype=float)
+        self.idx = np.asarray(idx, dtype=np.int64)
+
+    def matrix(self, src: Array) -> sp.csc_matrix:
+        vals = self.const + self.scale * np.append(src, 0.0)[self.idx]
+        data = np.bincount(self.slot, weights=vals, minlength=self.nnz)
+        return sp.csc_matrix((data, self.indices.copy(), self.indptr.copy()), shape=self.shape)
+
+
+class GeneralSparseBuilder:
+    """Sparse QP of the general scheme (module docstring): ``z = [u, σ, x_0..x_N]``.
+
+    Simple bounds on ``u`` (per stage) and ``σ ≥ 0``; general rows: the dynamics (``x_0 =
+    s`` first, equalities), then one row per hard constraint row and one per finite side
+    of a soft one. The patterns of ``P`` (upper triangle) and ``C`` are fixed at
+    construction; θ only changes values. Requires ``H_l ⪰ 0`` and ``H_Vf ⪰ 0``.
+    """
+
+    form = "sparse"
+    general = True
+
+    def __init__(self, spec: Any) -> None:
+        self.spec = spec
+        nx, nu, N = spec.nx, spec.nu, spec.horizon
+        self.nx, self.nu, self.N = nx, nu, N
+        self.gpow = spec.gamma ** np.arange(N + 1)
+        self.disc_f = self.gpow[:N] if spec.discount_f else np.ones(N)
+        self.rows = R = _Rows(spec)
+        self.n_u = N * nu
+        self.soft_rows = np.flatnonzero(R.soft)
+        self.n_sigma = int(self.soft_rows.size)
+        self.w_lin = R.w1[self.soft_rows]
+        self.w_quad = R.w2[self.soft_rows]
+        self.n_bounded = self.n_u + self.n_sigma
+        self.ix0 = self.n_bounded
+        self.n = self.ix0 + (N + 1) * nx
+        self.zero_gain = np.zeros((nu, nx))
+        self.sizes = p_sizes(nx, nu, N)
+        self.n_p = sum(r * c for r, c in self.sizes.values())
+        self.n_xi = nx + self.n_p
+        off = nx
+        self.xi_off = {}
+        for key, (r, c) in self.sizes.items():
+            self.xi_off[key] = off
+            off += r * c
+        self._build()
+
+    # -------------------------------------------------------------- indices
+    def xi(self, k: int) -> int:
+        """Index of ``x_k`` in ``z``."""
+        return self.ix0 + k * self.nx
+
+    def ui(self, k: int) -> int:
+        """Index of ``u_k`` in ``z``."""
+        return k * self.nu
+
+    def _build(self) -> None:
+        nx, nu, N, R = self.nx, self.nu, self.N, self.rows
+        nz = nx + nu
+        # θ source of the matrices: [H_l, H_Vf, A, B] raveled
+        self.src_off = {"H_l": 0, "H_Vf": nz * nz, "A": nz * nz + nx * nx,
+                        "B": nz * nz + 2 * nx * nx}
+        pr, pc, pconst, pscale, pidx = [], [], [], [], []
+
+        def pent(r, c, const, scale, idx):
+            if r > c:
+                r, c = c, r
+            pr.append(r)
+            pc.append(c)
+            pconst.append(const)
+            pscale.append(scale)
+            pidx.append(idx)
+
+        for k in range(N):
+            gi = np.r_[self.xi(k) + np.arange(nx), self.ui(k) + np.arange(nu)]
+            for a in range(nz):
+                for b in range(nz):
+                    if gi[a] <= gi[b]:
+                        # the upper entry stores H[a, b] (H symmetric)
+                        pent(gi[a], gi[b], 0.0, self.gpow[k], a * nz + b)
+        xN = self.xi(N) + np.arange(nx)
+        for a in range(nx):
+            for b in range(a, nx):
+                pent(xN[a], xN[b], 0.0, self.gpow[N], self.src_off["H_Vf"] + a * nx + b)
+        Rdu = self.spec.general.R_du
+        if np.any(Rdu):
+            for k in range(N):
+                uk = self.ui(k) + np.arange(nu)
+                for a in range(nu):
+                    for b in range(a, nu):
+                        pent(uk[a], uk[b], 2 * self.gpow[k] * Rdu[a, b], 0.0, -1)
+                if k >= 1:
+                    up = self.ui(k - 1) + np.arange(nu)
+                    for a in range(nu):
+                        for b in range(a, nu):
+                            pent(up[a], up[b], 2 * self.gpow[k] * Rdu[a, b], 0.0, -1)
+                        for b in range(nu):
+                            pent(up[a], uk[b], -2 * self.gpow[k] * Rdu[a, b], 0.0, -1)
+        for j in range(self.n_sigma):
+            pent(self.n_u + j, self.n_u + j, self.w_quad[j], 0.0, -1)
+        self.P_pat = _Pattern((self.n, self.n), pr, pc, pconst, pscale, pidx)
+        # C: dynamics ((N+1) nx rows), then the constraint rows
+        cr, cc, cconst, cscale, cidx = [], [], [], [], []
+
+        def cent(r, c, const, scale, idx):
+            cr.append(r)
+            cc.append(c)
+            cconst.append(const)
+            cscale.append(scale)
+            cidx.append(idx)
+
+        for i in range(nx):
+            cent(i, self.xi(0) + i, 1.0, 0.0, -1)
+        for k in range(N):
+            r0 = (k + 1) * nx
+            for i in range(nx):
+                cent(r0 + i, self.xi(k + 1) + i, 1.0, 0.0, -1)
+                for j in range(nx):
+                    cent(r0 + i, self.xi(k) + j, 0.0, -1.0, self.src_off["A"] + i * nx + j)
+                for j in range(nu):
+                    cent(r0 + i, self.ui(k) + j, 0.0, -1.0, self.src_off["B"] + i * nu + j)
+        self.n_dyn = (N + 1) * nx
+        row = self.n_dyn
+        # QP rows of the logical rows: (logical row, side) with side 0 both, -1 lower, +1 upper
+        q_rows, q_side = [], []
+        sig_of = -np.ones(R.n, dtype=int)
+        sig_of[self.soft_rows] = np.arange(self.n_sigma)
+        for r in range(R.n):
+            sides = [0] if not R.soft[r] else [s for s, b in ((-1, R.lo[r]), (1, R.hi[r]))
+                                               if np.isfinite(b)]
+            for side in sides:
+                k = R.k[r]
+                for j in np.flatnonzero(R.cx[r]):
+                    cent(row, self.xi(k) + j, R.cx[r, j], 0.0, -1)
+                if k < N:
+                    for j in np.flatnonzero(R.cu[r]):
+                        cent(row, self.ui(k) + j, R.cu[r, j], 0.0, -1)
+                if k >= 1:
+                    for j in np.flatnonzero(R.cp[r]):
+                        cent(row, self.ui(k - 1) + j, R.cp[r, j], 0.0, -1)
+                if side:
+                    cent(row, self.n_u + sig_of[r], -float(side), 0.0, -1)
+                q_rows.append(r)
+                q_side.append(side)
+                row += 1
+        self.offset_rows = {
+            name: np.array([i for i, fl in enumerate(R.field) if fl == name], dtype=int)
+            for name in ("x", "e", "e_f")}
+        self.q_rows = np.array(q_rows, dtype=int)
+        self.q_side = np.array(q_side, dtype=int)
+        self.sig_of = sig_of
+        self.m = row
+        self.C_pat = _Pattern((self.m, self.n), cr, cc, cconst, cscale, cidx)
+        # L_ξ: ξ → row bounds (θ-independent): x_0 = s, δ_k on the dynamics, u_{-1} at k = 0
+        Lr, Lc, Lv = list(range(nx)), list(range(nx)), [1.0] * nx
+        od = self.xi_off["d"]
+        for k in range(N):
+            for i in range(nx):
+                Lr.append((k + 1) * nx + i)
+                Lc.append(od + k * nx + i)
+                Lv.append(1.0)
+        ou = self.xi_off["u_prev"]
+        for t, r in enumerate(self.q_rows):
+            if R.k[r] == 0 and np.any(R.cp[r]):
+                for j in np.flatnonzero(R.cp[r]):
+                    Lr.append(self.n_dyn + t)
+                    Lc.append(ou + j)
+                    Lv.append(-R.cp[r, j])
+        self.L_xi = sp.csr_matrix((Lv, (Lr, Lc)), shape=(self.m, self.n_xi))
+        # static parts of the row bounds
+        lo = np.zeros(self.m)
+        hi = np.zeros(self.m)
+        qlo = np.where(self.q_side == 1, -np.inf, R.lo[self.q_rows])
+        qhi = np.where(self.q_side == -1, np.inf, R.hi[self.q_rows])
+        lo[self.n_dyn:] = qlo
+        hi[self.n_dyn:] = qhi
+        self.lo_static, self.hi_static = lo, hi
+        g = self.spec.general
+        self.lb = np.concatenate([g.u_lb.ravel(), np.zeros(self.n_sigma)])
+        self.ub = np.concatenate([g.u_ub.ravel(), np.full(self.n_sigma, np.inf)])
+        nb = self.n_bounded
+        LS = sp.vstack([sp.csr_matrix((nb, self.n_xi)), self.L_xi], format="csr")
+        self.LS_all = LS
+        self._lo0_static = np.concatenate([self.lb, lo])
+        self._hi0_static = np.concatenate([self.ub, hi])
+
+    # -------------------------------------------------------------- numbers
+    def assemble(self, theta: Any) -> QPData:
+        """Build the per-θ data (``Qs``/``Ls``/``cs``/``Css``: the maps in ``ξ = [s; p]``)."""
+        return self.assemble_values(theta.values)
+
+    def assemble_values(self, v: Any) -> QPData:
+        """:meth:`assemble` from a mapping of θ's fields (``e``/``e_f`` may be absent)."""
+        nx, nu, N, R = self.nx, self.nu, self.N, self.rows
+        g = self.gpow
+        H, h, f = v["H_l"], v["h_l"], v["f"]
+        HV, hV = v["H_Vf"], v["h_Vf"]
+        src = np.concatenate([H.ravel(), HV.ravel(), v["A"].ravel(), v["B"].ravel()])
+        P = self.P_pat.matrix(src)
+        C = self.C_pat.matrix(src)
+        n = self.n
+        q0 = np.zeros(n)
+        df = self.disc_f
+        q0[: self.n_u] = (g[:N, None] * h[nx:] + df[:, None] * f[nx:]).ravel()
+        q0[self.n_u: self.n_bounded] = self.w_lin
+        qx = np.empty((N + 1, nx))
+        qx[:N] = g[:N, None] * h[:nx] + df[:, None] * f[:nx]
+        qx[N] = g[N] * hV
+        q0[self.ix0:] = qx.ravel()
+        # Q_ξ: the references shift the linear terms by −γ^k H r_k
+        Qx = np.zeros((n, self.n_xi))
+        oxr, our = self.xi_off["x_ref"], self.xi_off["u_ref"]
+        for k in range(N):
+            rows = np.r_[self.xi(k) + np.arange(nx), self.ui(k) + np.arange(nu)]
+            cols = np.r_[oxr + k * nx + np.arange(nx), our + k * nu + np.arange(nu)]
+            Qx[np.ix_(rows, cols)] = -g[k] * H
+        rN = self.xi(N) + np.arange(nx)
+        cN = oxr + N * nx + np.arange(nx)
+        Qx[np.ix_(rN, cN)] = -g[N] * HV
+        Rdu = self.spec.general.R_du
+        ou = self.xi_off["u_prev"]
+        Qx[:nu, ou:ou + nu] = -2.0 * Rdu
+        # bounds: θ offsets on the constraint rows (x_lb/x_ub on the state rows, e, e_f)
+        lo_r, hi_r = R.lo.copy(), R.hi.copy()
+        for name, sel in self.offset_rows.items():
+            if name == "x":
+                lo_r[sel] += v["x_lb"][R.idx[sel]]
+                hi_r[sel] += v["x_ub"][R.idx[sel]]
+            elif name in v:
+                hi_r[sel] += v[name][R.idx[sel]]
+        lo = self.lo_static.copy()
+        hi = self.hi_static.copy()
+        qr, qs = self.q_rows, self.q_side
+        lo[self.n_dyn:] = np.where(qs == 1, -np.inf, lo_r[qr])
+        hi[self.n_dyn:] = np.where(qs == -1, np.inf, hi_r[qr])
+        lo[nx:self.n_dyn] = np.tile(v["b"], N)
+        hi[nx:self.n_dyn] = lo[nx:self.n_dyn]
+        # the constant: c0 + c_ξᵀξ + ½ ξᵀ C_ξξ ξ
+        c0 = float(v["V0"] + v["c_lam"] + v["c_l"] * g[:N].sum() + g[N] * v["c_Vf"])
+        cs = np.zeros(self.n_xi)
+        Css = np.zeros((self.n_xi, self.n_xi))
+        cs[:nx] = v["h_lam"]
+        Css[:nx, :nx] = v["H_lam"]
+        for k in range(N):
+            cols = np.r_[oxr + k * nx + np.arange(nx), our + k * nu + np.arange(nu)]
+            cs[cols] = -g[k] * h
+            Css[np.ix_(cols, cols)] = g[k] * H
+        cs[cN] = -g[N] * hV
+        Css[np.ix_(cN, cN)] = g[N] * HV
+        Css[ou:ou + nu, ou:ou + nu] = 2.0 * Rdu
+        return QPData(P, C, q0, Qx, lo, hi, self.L_xi, self.lb, self.ub, c0, cs, Css,
+                      {"lo0": np.concatenate([self.lb, lo]),
+                       "hi0": np.concatenate([self.ub, hi]), "LS_all": self.LS_all,
+                       "A": np.asarray(v["A"], dtype=float)})
+
+    def vectors(self, data: QPData, s: Array, a: Array | None, p: Array | None = None
+                ) -> QPVectors:
+        """Per-solve vectors for ``ξ = [s; p]`` (and ``u_0 = a`` for Qθ)."""
+        ex = data.extra
+        xi = np.concatenate((s, self._zero_p() if p is None else p))
+        sh = ex["LS_all"] @ xi
+        lo = ex["lo0"] + sh
+        hi = ex["hi0"] + sh
+        eq = ex.get("eqV")
+        if eq is None:
+            eq = ex["eqV"] = ex["lo0"] == ex["hi0"]
+            eqq = eq.copy()
+            eqq[: self.nu] = True
+            ex["eqQ"] = eqq
+        if a is not None:
+            lo[: self.nu] = a
+            hi[: self.nu] = a
+            eq = ex["eqQ"]
+        q = data.q0 + data.Qs @ xi
+        const = data.c0 + xi @ (data.cs + 0.5 * (data.Css @ xi))
+        return QPVectors(q, lo, hi, eq, float(const), self.n_bounded)
+
+    def _zero_p(self) -> Array:
+        z = self.__dict__.get("_zp")
+        if z is None:
+            z = self.__dict__["_zp"] = np.zeros(self.n_p)
+            z.setflags(write=False)
+        return z
+
+    def stage0(self, theta: Any, s: Array) -> tuple[Array, Array, Array, float, int]:
+        """No closed-form stage 0 here (``x_0`` is a variable): zeros."""
+        z = np.zeros(self.nx)
+        return z, z, z, 0.0, 0
+
+    def verify_layout(self) -> tuple:  # pragma: no cover - the general test does not use it
+        """Unused: :func:`general_accept` reads the primal itself."""
+        return ()
+
+    # -------------------------------------------------------------- recovery
+    def sparse_point(self, data: QPData, s: Array, p: Array | None, z: Array, y: Array
+                     ) -> tuple[Array, Array]:
+        """Return the sparse primal-dual point (this form's own)."""
+        return z, y
+
+    def structured(self, zs: Array, ys: Array, is_q: bool) -> Structured:
+        """Structured primal-dual solution from the sparse point ``zs, ys``."""
+        nx, nu, N, R = self.nx, self.nu, self.N, self.rows
+        x = zs[self.ix0:].reshape(N + 1, nx).copy()
+        u = zs[: self.n_u].reshape(N, nu).copy()
+        nb = self.n_bounded
+        yb, yg = ys[:nb], ys[nb:]
+        yu = yb[: self.n_u].reshape(N, nu).copy()
+        zeta = yu[0].copy() if is_q else np.zeros(nu)
+        if is_q:  # u_0 = a: its multiplier is ζ, not a bound's
+            yu[0] = 0.0
+        nu_lb, nu_ub = np.maximum(-yu, 0.0), np.maximum(yu, 0.0)
+        chi = -yg[nx:self.n_dyn].reshape(N, nx)
+        yr = yg[self.n_dyn:]
+        mu_lb = np.zeros((N + 1, nx))
+        mu_ub = np.zeros((N + 1, nx))
+        sigma = np.zeros((N + 1, nx))
+        mu_sigma = np.zeros((N + 1, nx))
+        mu_rows = np.zeros(R.n)  # ≥ 0 on the upper side, ≤ 0 on the lower side
+        np.add.at(mu_rows, self.q_rows, yr)
+        sig = zs[self.n_u:nb]
+        musig = -yb[self.n_u:]
+        for r in range(R.n):
+            if R.kind[r] != "x":
+                continue
+            k, i = R.k[r], R.idx[r]
+            sel = self.q_rows == r
+            yv = yr[sel]
+            mu_lb[k, i] = float(np.maximum(-yv, 0.0).sum())
+            mu_ub[k, i] = float(np.maximum(yv, 0.0).sum())
+            j = self.sig_of[r]
+            if j >= 0:
+                sigma[k, i] = sig[j]
+                mu_sigma[k, i] = musig[j]
+        out = Structured(x, u, sigma, chi, mu_lb, mu_ub, nu_lb, nu_ub, zeta, mu_sigma)
+        out.rows = mu_rows  # type: ignore[attr-defined]
+        out.zs, out.ys = zs, ys  # type: ignore[attr-defined]
+        return out
+
+    def recover(self, data: QPData, theta: Any, s: Array, z: Array, y: Array, is_q: bool,
+                p: Array | None = None):
+        """Structured primal-dual solution from the QP's ``z`` and ``y``."""
+        zs, ys = self.sparse_point(data, s, p, z, y)
+        return self.structured(zs, ys, is_q)
+
+
+class GeneralCondensedBuilder:
+    """Condensed QP of the general scheme: the states eliminated from the sparse one.
+
+    ``z = [u, σ]`` (all simply bounded); general rows: the sparse form's constraint rows
+    with ``x = T z + t(ξ)`` substituted. The per-solve maps stay affine in ``ξ = [s; p]``.
+    """
+
+    form = "condensed"
+    general = True
+
+    def __init__(self, spec: Any, sparse: GeneralSparseBuilder | None = None) -> None:
+        self.spec = spec
+        self.sb = sb = GeneralSparseBuilder(spec) if sparse is None else sparse
+        for name in ("nx", "nu", "N", "gpow", "disc_f", "rows", "n_u", "n_sigma", "w_lin",
+                     "w_quad", "n_bounded", "zero_gain", "n_xi", "n_p", "xi_off", "sizes"):
+            setattr(self, name, getattr(sb, name))
+        self.n = sb.n_bounded
+        self.m = sb.m - sb.n_dyn
+        nx = self.nx
+        cL = np.r_[np.arange(nx), sb.xi_off["d"] + np.arange(self.N * nx)]
+        cQ = np.setdiff1d(np.arange(self.n_xi), cL)
+        self._cols = (cL, cQ)
+        self.stage0 = sb.stage0
+        self._zero_p = sb._zero_p
+
+    def assemble(self, theta: Any) -> QPData:
+        """Condense the sparse data of θ (dense elimination of the states)."""
+        return self.condense(self.sb.assemble(theta))
+
+    def condense(self, sd: QPData) -> QPData:
+        """Return the condensed data of the sparse data ``sd``."""
+        sb = self.sb
+        nb, nd = sb.n_bounded, sb.n_dyn
+        Pu = sd.P.toarray()
+        Pf = Pu + np.triu(Pu, 1).T
+        C = sd.C.toarray()
+        E_w = C[:nd, :nb]
+        G_w, G_x = C[nd:, :nb], C[nd:, nb:]
+        A = sd.extra["A"]
+        T = -_forward(A, E_w)
+        t0 = _forward(A, sd.l0[:nd, None])[:, 0]
+        # only s and the preview δ move the dynamics; only the references and u_{-1} the cost
+        cL, cQ = self._cols
+        Tx = np.zeros((nd, self.n_xi))
+        Tx[:, cL] = _forward(A, sd.Ls[:nd][:, cL].toarray())
+        Pww, Pwx, Pxx = Pf[:nb, :nb], Pf[:nb, nb:], Pf[nb:, nb:]
+        PxT = Pwx.T + Pxx @ T
+        Pr = Pww + Pwx @ T + T.T @ PxT
+        Pr = 0.5 * (Pr + Pr.T)
+        q0w, q0x = sd.q0[:nb], sd.q0[nb:]
+        Qw, Qx = sd.Qs[:nb], sd.Qs[nb:]
+        q0 = q0w + T.T @ q0x + PxT.T @ t0
+        Qs = Qw + T.T @ Qx
+        Qs[:, cL] += PxT.T @ Tx[:, cL]
+        Pt0 = Pxx @ t0
+        c0 = sd.c0 + q0x @ t0 + 0.5 * t0 @ Pt0
+        cs = sd.cs + Tx.T @ (q0x + Pt0) + Qx.T @ t0
+        Css = sd.Css.copy()
+        QT = Qx[:, cQ].T @ Tx[:, cL]
+        Css[np.ix_(cQ, cL)] += QT
+        Css[np.ix_(cL, cQ)] += QT.T
+        TL = Tx[:, cL]
+        Css[np.ix_(cL, cL)] += TL.T @ Pxx @ TL
+        Gr = G_w + G_x @ T
+        shift = G_x @ t0
+        l0 = sd.l0[nd:] - shift
+        u0 = sd.u0[nd:] - shift
+        Ls = sd.Ls[nd:].toarray() - G_x @ Tx
+        LS_all = np.vstack([np.zeros((nb, self.n_xi)), Ls])
+        Puu = Pr[: self.n_u, : self.n_u]
+        try:
+            Lc = np.linalg.cholesky(Puu)
+            d = np.abs(np.diag(Lc))
+            cond = float((d.max() / d.min()) ** 2)
+        except np.linalg.LinAlgError:
+            cond = float("inf")
+        extra = {"T": T, "t0": t0, "Tx": Tx, "Pxw": PxT - Pxx @ T, "Pxx": Pxx,
+                 "q0x": q0x, "Qx": Qx, "G_x": G_x, "A": A, "sparse": sd, "Puu": Puu,
+                 "cond": cond, "LS_all": LS_all, "lo0": np.concatenate([sd.lb, l0]),
+                 "hi0": np.concatenate([sd.ub, u0])}
+        return QPData(Pr, Gr, q0, Qs, l0, u0, Ls, sd.lb, sd.ub, float(c0), cs, Css, extra)
+
+    def vectors(self, data: QPData, s: Array, a: Array | None, p: Array | None = None
+                ) -> QPVectors:
+        """Per-solve vectors (as :meth:`GeneralSparseBuilder.vectors`)."""
+        return GeneralSparseBuilder.vectors(self, data, s, a, p)  # type: ignore[arg-type]
+
+    def sparse_point(self, data: QPData, s: Array, p: Array | None, z: Array, y: Array
+                     ) -> tuple[Array, Array]:
+        """Return the sparse primal-dual point: states from the model, ``χ`` from stationarity."""
+        ex = data.extra
+        xi = np.concatenate((s, self._zero_p() if p is None else p))
+        x = ex["T"] @ z + ex["t0"] + ex["Tx"] @ xi
+        nb = self.n_bounded
+        yG = y[nb:]
+        qx = ex["q0x"] + ex["Qx"] @ xi
+        r = ex["Pxw"] @ z + ex["Pxx"] @ x + qx + ex["G_x"].T @ yG
+        yE = -_backward(ex["A"], r)
+        return np.concatenate((z, x)), np.concatenate((y[:nb], yE, yG))
+
+    def structured(self, zs: Array, ys: Array, is_q: bool) -> Structured:
+        """As :meth:`GeneralSparseBuilder.structured`."""
+        return self.sb.structured(zs, ys, is_q)
+
+    def recover(self, data: QPData, theta: Any, s: Array, z: Array, y: Array, is_q: bool,
+                p: Array | None = None):
+        """Structured primal-dual solution (through the sparse point)."""
+        zs, ys = self.sparse_point(data, s, p, z, y)
+        return self.sb.structured(zs, ys, is_q)
+
+    def verify_layout(self) -> tuple:  # pragma: no cover - the general test does not use it
+        """Unused: :func:`general_accept` reads the primal itself."""
+        return ()
+
+
+def _forward(A: Array, R: Array) -> Array:
+    """Solve ``E X = R`` for the dynamics rows ``E`` (``x_0 = ·``, ``x_{k+1} − A x_k = ·``)."""
+    nx = A.shape[0]
+    X = np.array(R, dtype=float, copy=True)
+    for k in range(1, X.shape[0] // nx):
+        X[k * nx:(k + 1) * nx] += A @ X[(k - 1) * nx:k * nx]
+    return X
+
+
+def _backward(A: Array, r: Array) -> Array:
+    """Solve ``Eᵀ y = r`` (the transpose of :func:`_forward`'s system)."""
+    nx = A.shape[0]
+    y = np.array(r, dtype=float, copy=True)
+    for k in range(y.shape[0] // nx - 2, -1, -1):
+        y[k * nx:(k + 1) * nx] += A.T @ y[(k + 1) * nx:(k + 2) * nx]
+    return y
+
+
+# ------------------------------------------------------------------ θ-Jacobian, gradient
+def _flat(sb: GeneralSparseBuilder, d: QPData) -> Array:
+    """Return the θ-dependent numbers of the sparse data (infinite bounds as 0).
+
+    Blocks ``P.data, C.data, q0, Q_ξ, l0, u0, L_ξ`` (the order of
+    :func:`lqmpc.mpc.sensitivity.flat_qp_data`; ``L_ξ`` is θ-independent), then ``c0, c_ξ,
+    C_ξξ``.
+    """
+    return np.concatenate([
+        d.P.data, d.C.data, d.q0, d.Qs.ravel(),
+        np.where(np.isfinite(d.l0), d.l0, 0.0), np.where(np.isfinite(d.u0), d.u0, 0.0),
+        np.zeros(sb.m * sb.n_xi), [d.c0], d.cs, d.Css.ravel(),
+    ])
+
+
+def theta_jacobian(sb: GeneralSparseBuilder, zero: Any, which: Any = None) -> dict[str, Any]:
+    """Return the exact Jacobian of the sparse data w.r.t. entries of θ (affine data).
+
+    ``zero``: a θ of the scheme's kind with every field zero. Column ``j`` moves entry
+    ``which[j]`` of the full flat θ (default: every entry; symmetric fields along their
+    symmetric direction). Stored sparse.
+    """
+    base_d = sb.assemble(zero)
+    base = _flat(sb, base_d)
+    cols = []
+    values = dict(zero.values)
+    pos = 0
+    keep = None if which is None else set(int(w) for w in which)
+    for name, shape in zero.shapes().items():
+        n = int(np.prod(shape)) if shape else 1
+        sym = name in type(zero).SYMMETRIC
+        for i in range(n):
+            pos += 1
+            if keep is not None and pos - 1 not in keep:
+                continue
+            e = np.zeros(n)
+            e[i] = 1.0
+            arr = e.reshape(shape) if shape else e.reshape(())
+            if sym:
+                arr = 0.5 * (arr + arr.T)
+            vals = dict(values)
+            vals[name] = arr
+            diff = _flat(sb, sb.assemble_values(vals)) - base
+            cols.append(sp.csc_matrix(diff[:, None]))
+    D = sp.hstack(cols, format="csc") if cols else sp.csc_matrix((base.size, 0))
+    sizes = [base_d.P.data.size, base_d.C.data.size, sb.n, sb.n * sb.n_xi, sb.m, sb.m,
+             sb.m * sb.n_xi, 1, sb.n_xi, sb.n_xi * sb.n_xi]
+    Pr = base_d.P.indices.copy()
+    Pc = np.repeat(np.arange(sb.n), np.diff(base_d.P.indptr))
+    Cr = base_d.C.indices.copy()
+    Cc = np.repeat(np.arange(sb.n), np.diff(base_d.C.indptr))
+    return {"D": D, "offs": np.cumsum([0, *sizes]), "P_rc": (Pr, Pc), "C_rc": (Cr, Cc)}
+
+
+def grad_lagrangian(sb: GeneralSparseBuilder, jac: dict, zs: Array, ys: Array, xi: Array,
+                    lo: Array, hi: Array) -> Array:
+    """``∇θℒ`` at the sparse primal-dual point, for every entry of θ (the flat order).
+
+    ``ℒ = ½zᵀPz + qᵀz + const + Σ_i y_i (row_i z − bound_i)`` with the bound of the
+    active side (``y_i > 0``: upper, ``y_i < 0``: lower); the simple bounds do not depend
+    on θ. ``lo``, ``hi``: the general rows' bounds of the solve (unused except for their
+    sides' finiteness).
+    """
+    del lo, hi
+    D, offs = jac["D"], jac["offs"]
+    Pr, Pc = jac["P_rc"]
+    Cr, Cc = jac["C_rc"]
+    nb = sb.n_bounded
+    yg = ys[nb:]
+    w = np.empty(offs[-1])
+    w[offs[0]:offs[1]] = np.where(Pr == Pc, 0.5, 1.0) * zs[Pr] * zs[Pc]
+    w[offs[1]:offs[2]] = yg[Cr] * zs[Cc]
+    w[offs[2]:offs[3]] = zs
+    w[offs[3]:offs[4]] = np.outer(zs, xi).ravel()
+    w[offs[4]:offs[5]] = -np.minimum(yg, 0.0)
+    w[offs[5]:offs[6]] = -np.maximum(yg, 0.0)
+    w[offs[6]:offs[7]] = 0.0
+    w[offs[7]] = 1.0
+    w[offs[8]:offs[9]] = xi
+    w[offs[9]:offs[10]] = 0.5 * np.outer(xi, xi).ravel()
+    return D.T @ w
+
+
+# ------------------------------------------------------------------ acceptance
+def trajectory_cost(sb: GeneralSparseBuilder, v: Any, s: Array, p: Array, x: Array,
+                    u: Array, sig: Array) -> tuple[float, float]:
+    """Return the cost of a trajectory recomputed from θ and ``p``, and its scale.
+
+    ``x`` (N+1, nx), ``u`` (N, nu), ``sig``: the slacks of the soft rows.
+    """
+    nx, nu, N = sb.nx, sb.nu, sb.N
+    g, df = sb.gpow, sb.disc_f
+    o = sb.xi_off
+    pv = np.concatenate((s, p))
+    xr = pv[o["x_ref"]:o["x_ref"] + (N + 1) * nx].reshape(N + 1, nx)
+    ur = pv[o["u_ref"]:o["u_ref"] + N * nu].reshape(N, nu)
+    up = pv[o["u_prev"]:o["u_prev"] + nu]
+    H, h, f = v["H_l"], v["h_l"], v["f"]
+    z = np.hstack((x[:N], u))
+    dz = z - np.hstack((xr[:N], ur))
+    stage = 0.5 * np.einsum("ki,ij,kj->k", dz, H, dz) + dz @ h + v["c_l"]
+    adz = np.abs(dz)
+    stage_abs = 0.5 * np.einsum("ki,ij,kj->k", adz, np.abs(H), adz) + adz @ np.abs(h) \
+        + abs(float(v["c_l"]))
+    dN = x[N] - xr[N]
+    term = 0.5 * dN @ v["H_Vf"] @ dN + v["h_Vf"] @ dN + v["c_Vf"]
+    adN = np.abs(dN)
+    term_abs = 0.5 * adN @ np.abs(v["H_Vf"]) @ adN + np.abs(v["h_Vf"]) @ adN \
+        + abs(float(v["c_Vf"]))
+    lam = 0.5 * s @ v["H_lam"] @ s + v["h_lam"] @ s
+    lam_abs = 0.5 * np.abs(s) @ np.abs(v["H_lam"]) @ np.abs(s) + np.abs(v["h_lam"]) @ np.abs(s)
+    du = np.diff(np.vstack((up, u)), axis=0)
+    Rdu = sb.spec.general.R_du
+    rate = np.einsum("ki,ij,kj->k", du, Rdu, du)
+    rate_abs = np.einsum("ki,ij,kj->k", np.abs(du), np.abs(Rdu), np.abs(du))
+    slack = sb.w_lin @ sig + 0.5 * sb.w_quad @ (sig * sig)
+    lin = df @ (z @ f)
+    J = (float(v["V0"] + v["c_lam"]) + lam + g[:N] @ stage + lin + g[N] * term
+         + g[:N] @ rate + slack)
+    scale = (abs(float(v["V0"])) + abs(float(v["c_lam"])) + lam_abs + g[:N] @ stage_abs
+             + df @ (np.abs(z) @ np.abs(f)) + g[N] * term_abs + g[:N] @ rate_abs
+             + sb.w_lin @ np.abs(sig) + 0.5 * sb.w_quad @ (sig * sig))
+    return float(J), float(scale)
+
+
+def general_accept(builder: Any, data: QPData, vec: QPVectors, z: Array, y: Array,
+                   value: float, theta: Any, s: Array, a: Array | None, p: Array | None,
+                   tol: float) -> Verdict:
+    """Run the acceptance test of :mod:`lqmpc.mpc.verify` for a general scheme.
+
+    Row-wise stationarity and the duality gap of the QP solved; the trajectory (simulated
+    from ``s`` with θ's model and the preview for the condensed form, read and checked
+    against the model for the sparse one) within the input bounds and ``u_0 = a``; the
+    reported value equal to the trajectory's cost recomputed from θ and ``p``.
+    """
+    sb = builder.sb if isinstance(builder, GeneralCondensedBuilder) else builder
+    thr = ACCEPT_FACTOR * tol
+    stat, gap = _relative_kkt(data, vec, z, y)
+    if not (math.isfinite(value) and math.isfinite(stat)):
+        return Verdict(False, float("nan"), float("nan"), np.inf, np.inf, np.inf, np.inf,
+                       np.inf, "the point or its value is not finite")
+    nx, nu, N = sb.nx, sb.nu, sb.N
+    v = theta.values
+    pv = sb._zero_p() if p is None else p
+    o = sb.xi_off["d"] - nx
+    d = pv[o:o + N * nx].reshape(N, nx)
+    u = z[: sb.n_u].reshape(N, nu)
+    sig = z[sb.n_u: sb.n_bounded]
+    A, B, b = v["A"], v["B"], v["b"]
+    if isinstance(builder, GeneralCondensedBuilder):
+        x = np.empty((N + 1, nx))
+        x[0] = s
+        for k in range(N):
+            x[k + 1] = A @ x[k] + B @ u[k] + b + d[k]
+        dyn = 0.0
+    else:
+        x = z[sb.ix0:].reshape(N + 1, nx)
+        res = x[1:] - x[:N] @ A.T - u @ B.T - b - d
+        den = np.abs(x[1:]) + np.abs(x[:N]) @ np.abs(A).T + np.abs(u) @ np.abs(B).T \
+            + np.abs(b) + np.abs(d)
+        r0 = np.abs(x[0] - s) / np.maximum(np.abs(s), 1e-300)
+        dyn = float(max(np.max(np.abs(res) / np.maximum(den, 1e-300), initial=0.0),
+                        np.max(np.where(np.abs(x[0] - s) > 0, r0, 0.0), initial=0.0)))
+    if not (np.isfinite(x).all() and np.isfinite(u).all()):
+        return Verdict(False, float("nan"), float("nan"), stat, gap, np.inf, np.inf, np.inf,
+                       "the trajectory is not finite")
+    g = sb.spec.general
+    viol = np.maximum(np.maximum(g.u_lb - u, u - g.u_ub), 0.0) / np.maximum(np.abs(u), 1.0)
+    inp = float(viol.max(initial=0.0))
+    if a is not None:
+        inp = max(inp, float(np.max(np.abs(u[0] - a) / np.maximum(np.abs(a), 1.0))))
+    J, scale = trajectory_cost(sb, v, s, pv, x, u, sig)
+    tests = (
+        (stat <= thr, f"relative stationarity residual {stat:.2g} > {thr:.2g}"),
+        (dyn <= thr, f"the returned states violate the model (relative residual {dyn:.2g})"),
+        (inp <= thr, f"the returned inputs violate their bounds (relative {inp:.2g})"),
+        (gap <= thr * (scale + 1e-300),
+         f"duality gap {gap:.2g}, relative {gap / max(scale, 1e-300):.2g} of the cost"),
+        (abs(value - J) <= thr * (scale + 1e-300),
+         f"the value {value:.10g} differs from the cost {J:.10g} of the returned trajectory "
+         f"(relative {abs(value - J) / max(scale, 1e-300):.2g})"),
+    )
+    reason = next((msg for ok, msg in tests if not ok), "")
+    return Verdict(not reason, J, scale, stat, gap, dyn, inp, 0.0, reason)
+
+
+def check_shapes(theta: Any, spec: Any) -> None:
+    """Refuse a θ whose ``e``/``e_f`` do not match the scheme's rows (names the field)."""
+    g = spec.general
+    for name, n in (("e", g.nc), ("e_f", g.ncf)):
+        if name in theta.values and theta.values[name].shape != (n,):
+            raise DimensionError(
+                f"θ field {name} has shape {theta.values[name].shape}; this scheme has {n} "
+                f"{'stage' if name == 'e' else 'terminal'} row(s): use mpc.default_theta()")
+
+
+def sensitivity_data(sb: GeneralSparseBuilder, jac: dict, cols: Any) -> Array:
+    """Return the dense data Jacobian (for :func:`~lqmpc.mpc.sensitivity.kkt_sensitivity`)."""
+    D = jac["D"][:, cols]
+    return D[: jac["offs"][7]].toarray()
+
+
+def as_xi(s: Array, p: Array | None, sb: GeneralSparseBuilder) -> Array:
+    """``ξ = [s; p]``."""
+    return np.concatenate((s, sb._zero_p() if p is None else p))
+
+
+def p_of(mpc: Any, p: ArrayLike | None) -> Array | None:
+    """Validate ``p`` for a scheme (None stays None: zero parameters)."""
+    if p is None:
+        return None
+    return p_vector(p, mpc.nx, mpc.nu, mpc.horizon)
