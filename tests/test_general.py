@@ -283,3 +283,28 @@ def test_compiled_loop_refuses_general_terms():
     with pytest.raises(ParameterError, match="general terms"):
         QLearning(PaperLinearSystem(), mpc, th, rules.sgd(1e-6), backend="compiled",
                   exploration=None)
+
+
+@pytest.mark.parametrize("simulate", [True, False])
+def test_general_check_kernel_matches_numpy_twin(simulate):
+    pytest.importorskip("numba")
+    from lqmpc.kernels.general import general_check_nb, general_check_numpy
+
+    rng = np.random.default_rng(3)
+    nx, nu, N, ns = 3, 2, 4, 5
+    n_u = N * nu
+    z = rng.standard_normal(n_u + ns + (N + 1) * nx)
+    z[n_u:n_u + ns] = np.abs(z[n_u:n_u + ns])
+    s = rng.standard_normal(nx)
+    M = rng.standard_normal
+    model = (M((nx, nx)), M((nx, nu)), M(nx), M((N, nx)))
+    refs = (M((N + 1, nx)), M((N, nu)), M(nu))
+    sym = lambda n: (lambda X: X + X.T)(M((n, n)))  # noqa: E731
+    cost = (sym(nx + nu), M(nx + nu), M(nx + nu), sym(nx), M(nx), sym(nx), M(nx),
+            np.array([0.3, 0.5, 0.1, -0.2]))
+    stages = (0.9 ** np.arange(N + 1), np.ones(N), sym(nu), np.abs(M(ns)), np.abs(M(ns)),
+              -np.ones((N, nu)), np.ones((N, nu)))
+    for a in (np.full(nu, np.nan), z[:nu] + 0.1):
+        ref = general_check_numpy(s, z, n_u, n_u + ns, simulate, model, refs, cost, stages, a)
+        got = general_check_nb(s, z, n_u, n_u + ns, simulate, model, refs, cost, stages, a)
+        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)

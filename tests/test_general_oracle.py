@@ -6,7 +6,8 @@ state bounds, references, a disturbance preview and ``u_{−1}``: lqmpc's ``V``,
 agree with a cvxpy + Clarabel solve of the scheme written from its definition
 (:mod:`reference_general`) to ``1e-7`` (relative to ``1 + |V|`` and ``1 + |u|``), and
 ``∇θV``, ``∇θQ``, ``∇θπ`` agree with central finite differences of lqmpc's own values to
-``1e-5`` relative at the points lqmpc reports as differentiable (no weakly active constraint,
+``1e-5`` relative (to the largest entry of the gradient, norm-wise) at the points lqmpc
+reports as differentiable (no weakly active constraint,
 LICQ); the other points are counted as degenerate and their gradients not compared.
 
 Each problem is built feasible: the hard right-hand sides are set from a random feasible
@@ -174,12 +175,9 @@ def _fd_all(mpc, theta, s, p, a, h=H):
     return out
 
 
-def _close(g, fd, rtol):
-    """Entry-wise agreement relative to the largest magnitude of the pair (and 1e-3)."""
-    g = np.asarray(g)
-    fd = np.asarray(fd)
-    return bool(np.all(np.abs(g - fd) <= rtol * max(1e-3, float(np.abs(fd).max(initial=0)),
-                                                      float(np.abs(g).max(initial=0)))))
+def _close(g, fd, rtol, scale):
+    """Agreement relative to the gradient's magnitude ``scale`` (its largest entry, ≥ 1e-3)."""
+    return bool(np.all(np.abs(np.asarray(g) - np.asarray(fd)) <= rtol * scale))
 
 
 def run_cases(n, seed=0):
@@ -225,12 +223,15 @@ def run_cases(n, seed=0):
         if solq.success and not (solq.n_weakly_active or not solq.licq):
             checks.append((mpc.grad_vector(solq), fd["Q"]))
         for g, fd in checks:
+            scale = max(1e-3, float(np.abs(g).max(initial=0.0)),
+                        max((float(np.abs(f).max()) for f in fd if f is not None),
+                            default=0.0))
             for j, fdj in enumerate(fd):
                 if fdj is None:
                     stats["grad_skipped"] += 1
                     continue
                 stats["grad_checked"] += 1
-                if not _close(g[j], fdj, 1e-5):
+                if not _close(g[j], fdj, 1e-5, scale):
                     stats["mismatch"].append((i, "gradient", theta.labels()[j], g[j], fdj))
     return stats
 

@@ -43,8 +43,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..core.validation import reject_complex
 from ..exceptions import DimensionError, ParameterError
+from ..kernels.general import general_check
 from .qp import QPData, QPVectors, Structured
-from .verify import ACCEPT_FACTOR, Verdict, _relative_kkt
+from .verify import _NO_A, ACCEPT_FACTOR, Verdict, _relative_kkt
 
 __all__ = ["GeneralSparseBuilder", "GeneralCondensedBuilder", "p_vector", "P_KEYS",
            "grad_lagrangian", "theta_jacobian", "general_accept"]
@@ -467,15 +468,20 @@ class GeneralSparseBuilder:
         """Per-solve vectors for ``ξ = [s; p]`` (and ``u_0 = a`` for Qθ)."""
         ex = data.extra
         xi = np.concatenate((s, self._zero_p() if p is None else p))
-        sh = ex["LS_all"] @ xi
-        lo = ex["lo0"] + sh
-        hi = ex["hi0"] + sh
         eq = ex.get("eqV")
         if eq is None:
             eq = ex["eqV"] = ex["lo0"] == ex["hi0"]
             eqq = eq.copy()
             eqq[: self.nu] = True
             ex["eqQ"] = eqq
+            LS = ex["LS_all"]
+            if not sp.issparse(LS):  # the columns of ξ that move a bound (s, δ, u_{-1})
+                cols = np.flatnonzero(np.any(LS != 0, axis=0))
+                ex["LS_cols"] = (np.ascontiguousarray(LS[:, cols]), cols)
+        hit = ex.get("LS_cols")
+        sh = ex["LS_all"] @ xi if hit is None else hit[0] @ xi[hit[1]]
+        lo = ex["lo0"] + sh
+        hi = ex["hi0"] + sh
         if a is not None:
             lo[: self.nu] = a
             hi[: self.nu] = a
@@ -483,6 +489,29 @@ class GeneralSparseBuilder:
         q = data.q0 + data.Qs @ xi
         const = data.c0 + xi @ (data.cs + 0.5 * (data.Css @ xi))
         return QPVectors(q, lo, hi, eq, float(const), self.n_bounded)
+
+    def p_blocks(self, p: Array | None) -> tuple[Array, Array, Array, Array]:
+        """Views ``(δ, r^x, r^u, u_{−1})`` of the per-solve vector ``p`` (None: zero)."""
+        pv = self._zero_p() if p is None else p
+        nx, nu, N = self.nx, self.nu, self.N
+        o = {k: v - nx for k, v in self.xi_off.items()}
+        return (pv[o["d"]:o["d"] + N * nx].reshape(N, nx),
+                pv[o["x_ref"]:o["x_ref"] + (N + 1) * nx].reshape(N + 1, nx),
+                pv[o["u_ref"]:o["u_ref"] + N * nu].reshape(N, nu),
+                pv[o["u_prev"]:o["u_prev"] + nu])
+
+    @property
+    def check_stages(self) -> tuple:
+        """The per-scheme data of :func:`lqmpc.kernels.general.general_check`."""
+        st = self.__dict__.get("_check_stages")
+        if st is None:
+            c = np.ascontiguousarray
+            g = self.spec.general
+            st = self.__dict__["_check_stages"] = (
+                c(self.gpow, dtype=float), c(self.disc_f, dtype=float), c(g.R_du, dtype=float),
+                c(self.w_lin, dtype=float), c(self.w_quad, dtype=float),
+                c(g.u_lb, dtype=float), c(g.u_ub, dtype=float))
+        return st
 
     def _zero_p(self) -> Array:
         z = self.__dict__.get("_zp")
@@ -566,7 +595,8 @@ class GeneralCondensedBuilder:
         self.spec = spec
         self.sb = sb = GeneralSparseBuilder(spec) if sparse is None else sparse
         for name in ("nx", "nu", "N", "gpow", "disc_f", "rows", "n_u", "n_sigma", "w_lin",
-                     "w_quad", "n_bounded", "zero_gain", "n_xi", "n_p", "xi_off", "sizes"):
+                     "w_quad", "n_bounded", "zero_gain", "n_xi", "n_p", "xi_off", "sizes",
+                     "ix0"):
             setattr(self, name, getattr(sb, name))
         self.n = sb.n_bounded
         self.m = sb.m - sb.n_dyn
@@ -769,47 +799,6 @@ def grad_lagrangian(sb: GeneralSparseBuilder, jac: dict, zs: Array, ys: Array, x
 
 
 # ------------------------------------------------------------------ acceptance
-def trajectory_cost(sb: GeneralSparseBuilder, v: Any, s: Array, p: Array, x: Array,
-                    u: Array, sig: Array) -> tuple[float, float]:
-    """Return the cost of a trajectory recomputed from θ and ``p``, and its scale.
-
-    ``x`` (N+1, nx), ``u`` (N, nu), ``sig``: the slacks of the soft rows.
-    """
-    nx, nu, N = sb.nx, sb.nu, sb.N
-    g, df = sb.gpow, sb.disc_f
-    o = sb.xi_off
-    pv = np.concatenate((s, p))
-    xr = pv[o["x_ref"]:o["x_ref"] + (N + 1) * nx].reshape(N + 1, nx)
-    ur = pv[o["u_ref"]:o["u_ref"] + N * nu].reshape(N, nu)
-    up = pv[o["u_prev"]:o["u_prev"] + nu]
-    H, h, f = v["H_l"], v["h_l"], v["f"]
-    z = np.hstack((x[:N], u))
-    dz = z - np.hstack((xr[:N], ur))
-    stage = 0.5 * np.einsum("ki,ij,kj->k", dz, H, dz) + dz @ h + v["c_l"]
-    adz = np.abs(dz)
-    stage_abs = 0.5 * np.einsum("ki,ij,kj->k", adz, np.abs(H), adz) + adz @ np.abs(h) \
-        + abs(float(v["c_l"]))
-    dN = x[N] - xr[N]
-    term = 0.5 * dN @ v["H_Vf"] @ dN + v["h_Vf"] @ dN + v["c_Vf"]
-    adN = np.abs(dN)
-    term_abs = 0.5 * adN @ np.abs(v["H_Vf"]) @ adN + np.abs(v["h_Vf"]) @ adN \
-        + abs(float(v["c_Vf"]))
-    lam = 0.5 * s @ v["H_lam"] @ s + v["h_lam"] @ s
-    lam_abs = 0.5 * np.abs(s) @ np.abs(v["H_lam"]) @ np.abs(s) + np.abs(v["h_lam"]) @ np.abs(s)
-    du = np.diff(np.vstack((up, u)), axis=0)
-    Rdu = sb.spec.general.R_du
-    rate = np.einsum("ki,ij,kj->k", du, Rdu, du)
-    rate_abs = np.einsum("ki,ij,kj->k", np.abs(du), np.abs(Rdu), np.abs(du))
-    slack = sb.w_lin @ sig + 0.5 * sb.w_quad @ (sig * sig)
-    lin = df @ (z @ f)
-    J = (float(v["V0"] + v["c_lam"]) + lam + g[:N] @ stage + lin + g[N] * term
-         + g[:N] @ rate + slack)
-    scale = (abs(float(v["V0"])) + abs(float(v["c_lam"])) + lam_abs + g[:N] @ stage_abs
-             + df @ (np.abs(z) @ np.abs(f)) + g[N] * term_abs + g[:N] @ rate_abs
-             + sb.w_lin @ np.abs(sig) + 0.5 * sb.w_quad @ (sig * sig))
-    return float(J), float(scale)
-
-
 def general_accept(builder: Any, data: QPData, vec: QPVectors, z: Array, y: Array,
                    value: float, theta: Any, s: Array, a: Array | None, p: Array | None,
                    tol: float) -> Verdict:
@@ -818,7 +807,8 @@ def general_accept(builder: Any, data: QPData, vec: QPVectors, z: Array, y: Arra
     Row-wise stationarity and the duality gap of the QP solved; the trajectory (simulated
     from ``s`` with θ's model and the preview for the condensed form, read and checked
     against the model for the sparse one) within the input bounds and ``u_0 = a``; the
-    reported value equal to the trajectory's cost recomputed from θ and ``p``.
+    reported value equal to the trajectory's cost recomputed from θ and ``p``
+    (:mod:`lqmpc.kernels.general`).
     """
     sb = builder.sb if isinstance(builder, GeneralCondensedBuilder) else builder
     thr = ACCEPT_FACTOR * tol
@@ -826,37 +816,25 @@ def general_accept(builder: Any, data: QPData, vec: QPVectors, z: Array, y: Arra
     if not (math.isfinite(value) and math.isfinite(stat)):
         return Verdict(False, float("nan"), float("nan"), np.inf, np.inf, np.inf, np.inf,
                        np.inf, "the point or its value is not finite")
-    nx, nu, N = sb.nx, sb.nu, sb.N
-    v = theta.values
-    pv = sb._zero_p() if p is None else p
-    o = sb.xi_off["d"] - nx
-    d = pv[o:o + N * nx].reshape(N, nx)
-    u = z[: sb.n_u].reshape(N, nu)
-    sig = z[sb.n_u: sb.n_bounded]
-    A, B, b = v["A"], v["B"], v["b"]
-    if isinstance(builder, GeneralCondensedBuilder):
-        x = np.empty((N + 1, nx))
-        x[0] = s
-        for k in range(N):
-            x[k + 1] = A @ x[k] + B @ u[k] + b + d[k]
-        dyn = 0.0
-    else:
-        x = z[sb.ix0:].reshape(N + 1, nx)
-        res = x[1:] - x[:N] @ A.T - u @ B.T - b - d
-        den = np.abs(x[1:]) + np.abs(x[:N]) @ np.abs(A).T + np.abs(u) @ np.abs(B).T \
-            + np.abs(b) + np.abs(d)
-        r0 = np.abs(x[0] - s) / np.maximum(np.abs(s), 1e-300)
-        dyn = float(max(np.max(np.abs(res) / np.maximum(den, 1e-300), initial=0.0),
-                        np.max(np.where(np.abs(x[0] - s) > 0, r0, 0.0), initial=0.0)))
-    if not (np.isfinite(x).all() and np.isfinite(u).all()):
+    per = data.extra.get("gcheck")
+    if per is None:
+        v = theta.values
+        c = np.ascontiguousarray
+        consts = np.array([float(v["V0"] + v["c_lam"]), abs(float(v["V0"])) +
+                           abs(float(v["c_lam"])), float(v["c_l"]), float(v["c_Vf"])])
+        per = data.extra["gcheck"] = (
+            (c(v["A"], dtype=float), c(v["B"], dtype=float), c(v["b"], dtype=float)),
+            tuple(c(v[k], dtype=float) for k in ("H_l", "h_l", "f", "H_Vf", "h_Vf", "H_lam",
+                                                 "h_lam")) + (consts,))
+    model0, cost = per
+    D, XR, UR, UP = sb.p_blocks(p)
+    J, scale, dyn, inp = general_check(
+        s, z, sb.n_u, sb.ix0, isinstance(builder, GeneralCondensedBuilder), (*model0, D),
+        (XR, UR, UP), cost, sb.check_stages, _NO_A[sb.nu] if a is None else
+        np.ascontiguousarray(a, dtype=float))
+    if not math.isfinite(J):
         return Verdict(False, float("nan"), float("nan"), stat, gap, np.inf, np.inf, np.inf,
                        "the trajectory is not finite")
-    g = sb.spec.general
-    viol = np.maximum(np.maximum(g.u_lb - u, u - g.u_ub), 0.0) / np.maximum(np.abs(u), 1.0)
-    inp = float(viol.max(initial=0.0))
-    if a is not None:
-        inp = max(inp, float(np.max(np.abs(u[0] - a) / np.maximum(np.abs(a), 1.0))))
-    J, scale = trajectory_cost(sb, v, s, pv, x, u, sig)
     tests = (
         (stat <= thr, f"relative stationarity residual {stat:.2g} > {thr:.2g}"),
         (dyn <= thr, f"the returned states violate the model (relative residual {dyn:.2g})"),
