@@ -28,7 +28,7 @@ __all__ = ["general_check_numpy", "general_check_nb", "general_check"]
 
 
 def general_check_numpy(s, z, n_u, ix0, simulate, model, refs, cost, stages, a):
-    """Reference implementation (see the module docstring).
+    """Compute the check in numpy (the reference implementation; see the module docstring).
 
     Parameters
     ----------

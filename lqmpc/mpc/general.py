@@ -491,7 +491,7 @@ class GeneralSparseBuilder:
         return QPVectors(q, lo, hi, eq, float(const), self.n_bounded)
 
     def p_blocks(self, p: Array | None) -> tuple[Array, Array, Array, Array]:
-        """Views ``(δ, r^x, r^u, u_{−1})`` of the per-solve vector ``p`` (None: zero)."""
+        """Return views ``(δ, r^x, r^u, u_{−1})`` of the per-solve vector ``p`` (None: zero)."""
         pv = self._zero_p() if p is None else p
         nx, nu, N = self.nx, self.nu, self.N
         o = {k: v - nx for k, v in self.xi_off.items()}
