@@ -591,12 +591,36 @@ def section_suite(d) -> str:
     return "\n".join(out)
 
 
+def section_general(d) -> str:
+    out = ["## General scheme with a new reference: `bench_general.py`", "",
+           "Issue 15's target: one Vθ evaluation of a 4-state, 2-input, N = 10 scheme with 4 "
+           "polytopic rows and an input-rate penalty, with a new reference `p` each call, "
+           "against the box-only evaluation of the same problem (the default scheme), side "
+           "by side on the same closed-loop states. Medians in µs (best of the repeats).", ""]
+    if d is None:
+        return "\n".join(out) + "\n" + _missing("bench_general.py")
+    r = d["results"]
+    rows = [("box-only V (default scheme)", _us(r["box_us"]), "1.0×"),
+            ("general V, new reference each call", _us(r["general_new_p_us"]),
+             f"{r['ratio']:.2f}×"),
+            ("general V, same p", _us(r["general_same_p_us"]),
+             f"{r['general_same_p_us'] / r['box_us']:.2f}×"),
+            ("vector update of a new p alone", _us(r["vectors_us"]), "")]
+    out.append(_table(["evaluation", "median µs", "vs box-only"], rows))
+    load = d.get("loadavg", [float("nan")])[0]
+    out += ["", f"{d.get('states', '?')} states, {d.get('repeat', '?')} repeats, load average "
+            f"{load:.1f} during the run; targets: ≤ {d['targets']['ratio']}× and ≤ "
+            f"{d['targets']['general_us']:.0f} µs.", ""]
+    return "\n".join(out)
+
+
 def render(results: Path) -> str:
     parts = [
         INTRO,
         section_learning(_load(results, "bench_learning")),
         section_learning_quality(_load(results, "bench_learning_quality")),
         section_qp(_load(results, "bench_qp")),
+        section_general(_load(results, "bench_general")),
         section_scaling(_load(results, "bench_scaling")),
         section_tree(_load(results, "bench_tree")),
         section_tree_learning(_load(results, "bench_tree_learning")),
