@@ -308,3 +308,31 @@ def test_general_check_kernel_matches_numpy_twin(simulate):
         ref = general_check_numpy(s, z, n_u, n_u + ns, simulate, model, refs, cost, stages, a)
         got = general_check_nb(s, z, n_u, n_u + ns, simulate, model, refs, cost, stages, a)
         np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
+
+
+# ------------------------------------------------------------------ learnable entries
+def test_learnable_masks_and_index_strings():
+    mask = np.array([[False, True], [False, False]])
+    th = Theta.create(2, 1, A=A2, B=B2, H_l=np.eye(3), H_Vf=np.eye(2),
+                      learnable={"A": mask, "b": True})
+    assert th.labels() == ["A[0,1]", "b[0]", "b[1]"]
+    same = Theta.create(2, 1, A=A2, B=B2, H_l=np.eye(3), H_Vf=np.eye(2),
+                        learnable=("A[0,1]", "b"))
+    assert same.labels() == th.labels()
+    new = th.unflatten([0.3, 1.0, 2.0])
+    assert new.A[0, 1] == 0.3 and new.A[0, 0] == A2[0, 0] and list(new.b) == [1.0, 2.0]
+    np.testing.assert_array_equal(new.flatten(), [0.3, 1.0, 2.0])
+    with pytest.raises(DimensionError, match="field A"):
+        Theta.create(2, 1, learnable={"A": np.ones((3, 3), bool)})
+    with pytest.raises(ParameterError, match="out of range"):
+        Theta.create(2, 1, learnable=("A[2,0]",))
+    # the gradient follows the mask, in the default and the general scheme alike
+    full = th.replace(learnable=("A", "b"))
+    for mpc in (LinearMPC(2, 1, 5, u_lb=-1, u_ub=1),
+                LinearMPC(2, 1, 5, u_lb=-1, u_ub=1, R_du=0.2)):
+        sol, solf = mpc.value([0.4, 0.1], th), mpc.value([0.4, 0.1], full)
+        g, gf = mpc.grad_vector(sol), mpc.grad_vector(solf)
+        np.testing.assert_allclose(g, gf[[1, 4, 5]], rtol=1e-12, atol=1e-14)
+        S = mpc.policy_sensitivity([0.4, 0.1], th, solution=sol)
+        Sf = mpc.policy_sensitivity([0.4, 0.1], full, solution=solf)
+        np.testing.assert_allclose(S, Sf[[1, 4, 5]], rtol=1e-10, atol=1e-14)
