@@ -86,30 +86,37 @@ def p_vector(p: Any, nx: int, nu: int, N: int) -> Array:
     if not hasattr(p, "items"):
         raise ParameterError(f"p must be a mapping with keys {list(P_KEYS)}; got "
                              f"{type(p).__name__}")
-    unknown = sorted(set(p) - set(P_KEYS))
-    if unknown:
+    if not set(p) <= _P_SET:
+        unknown = sorted(set(p) - _P_SET)
         raise ParameterError(f"p has unknown key(s) {unknown}; known: {list(P_KEYS)}")
     i = 0
     for key, (rows, width) in sizes.items():
         n = rows * width
         val = p.get(key)
         if val is not None:
-            reject_complex(val, f"p[{key!r}]")
-            try:
-                arr = np.asarray(val, dtype=float)
-            except (TypeError, ValueError) as exc:
-                raise ParameterError(f"p[{key!r}] must be numeric; got {val!r}") from exc
-            if arr.shape == (width,):
-                arr = np.broadcast_to(arr, (rows, width))
-            elif arr.shape != (rows, width) and not (rows == 1 and arr.shape == (width,)):
+            if not (type(val) is np.ndarray and val.dtype == np.float64):
+                reject_complex(val, f"p[{key!r}]")
+                try:
+                    val = np.asarray(val, dtype=float)
+                except (TypeError, ValueError) as exc:
+                    raise ParameterError(f"p[{key!r}] must be numeric; got {val!r}") from exc
+            if val.shape == (rows, width) or (rows == 1 and val.shape == (width,)):
+                out[i:i + n] = val.ravel()
+            elif val.shape == (width,):
+                out[i:i + n].reshape(rows, width)[:] = val
+            else:
                 raise DimensionError(
                     f"p[{key!r}] must have shape ({width},) or ({rows}, {width}); got "
-                    f"{arr.shape}")
-            if not np.isfinite(arr).all():
-                raise ParameterError(f"p[{key!r}] must be finite")
-            out[i:i + n] = arr.ravel()
+                    f"{val.shape}")
         i += n
+    if not np.isfinite(out).all():
+        bad = next(k for k, v in p.items() if v is not None
+                   and not np.isfinite(np.asarray(v, dtype=float)).all())
+        raise ParameterError(f"p[{bad!r}] must be finite")
     return out
+
+
+_P_SET = frozenset(P_KEYS)
 
 
 class _Rows:
