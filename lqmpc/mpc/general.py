@@ -543,7 +543,14 @@ class GeneralSparseBuilder:
         return z, y
 
     def structured(self, zs: Array, ys: Array, is_q: bool) -> Structured:
-        """Structured primal-dual solution from the sparse point ``zs, ys``."""
+        """Structured primal-dual solution from the sparse point ``zs, ys``.
+
+        Besides the fields of :class:`~lqmpc.mpc.qp.Structured` (the state-bound rows in
+        ``mu_lb``/``mu_ub``/``sigma``) it carries ``rows``, the multiplier of every logical
+        row (the order of ``self.rows``: state bounds, stage rows, terminal rows and
+        equality, rate bounds; ``> 0`` on an active upper side, ``< 0`` on a lower one), and
+        ``zs``, ``ys``, the sparse primal-dual point the gradients are computed at.
+        """
         nx, nu, N, R = self.nx, self.nu, self.N, self.rows
         x = zs[self.ix0:].reshape(N + 1, nx).copy()
         u = zs[: self.n_u].reshape(N, nu).copy()

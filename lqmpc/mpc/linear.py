@@ -605,7 +605,10 @@ class LinearMPC(SolvePipeline, SchemeMixin):
 
         The gradient is ``∇θ ℒθ(s, y⋆)`` at the primal-dual solution: for every θ field the
         partial derivative of the Lagrangian, e.g. ``∇_A = Σ_k χ_{k+1} x_kᵀ``,
-        ``∇_{x_lb} = Σ_k μ_lb,k``, ``∇_{H_l} = ½ Σ_k γ^k z_k z_kᵀ``.
+        ``∇_{x_lb} = Σ_k μ_lb,k``, ``∇_{H_l} = ½ Σ_k γ^k z_k z_kᵀ``. For a general scheme
+        (:mod:`lqmpc.mpc.general`) it is evaluated at the sparse primal-dual point through
+        the exact θ-Jacobian of the QP's data (``∇_{H_l} = ½ Σ_k γ^k (z_k − r_k)(z_k −
+        r_k)ᵀ`` with the references, ``∇_e = −Σ_k μ_c,k``).
 
         Returns
         -------
