@@ -213,6 +213,11 @@ def run_cases(n, seed=0):
             stats["mismatch"].append((i, "Q reference", stq))
             continue
         stats["compared"] += 1
+        R = mpc._sparse_reference().rows
+        act = np.abs(sol.primal_dual.rows) > 1e-9
+        for name, sel in (("active_hard_rows", ~R.soft & (np.array(R.kind) != "eq")),
+                          ("active_soft_rows", R.soft)):
+            stats[name] = stats.get(name, 0) + int(np.any(act & sel))
         degenerate = sol.n_weakly_active or not sol.licq
         if degenerate:
             stats["degenerate"] += 1
@@ -242,6 +247,8 @@ def _check(n, seed):
     assert not stats["mismatch"], stats["mismatch"][:5]
     assert stats["compared"] >= 0.95 * n
     assert stats["grad_checked"] > 10 * (stats["compared"] - stats["degenerate"])
+    # the random problems exercise the constraints: hard and soft rows active in many
+    assert stats["active_hard_rows"] > 0.1 * n and stats["active_soft_rows"] > 0.1 * n
 
 
 def test_general_against_oracle():
