@@ -528,9 +528,13 @@ class GeneralSparseBuilder:
         return z
 
     def stage0(self, theta: Any, s: Array) -> tuple[Array, Array, Array, float, int]:
-        """No closed-form stage 0 here (``x_0`` is a variable): zeros."""
-        z = np.zeros(self.nx)
-        return z, z, z, 0.0, 0
+        """No closed-form stage 0 here (``x_0`` is a variable): zeros (read-only)."""
+        out = self.__dict__.get("_stage0")
+        if out is None:
+            z = np.zeros(self.nx)
+            z.setflags(write=False)
+            out = self.__dict__["_stage0"] = (z, z, z, 0.0, 0)
+        return out
 
     def verify_layout(self) -> tuple:  # pragma: no cover - the general test does not use it
         """Unused: :func:`general_accept` reads the primal itself."""

@@ -54,7 +54,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from ..exceptions import DifferentiationError, LqmpcError
+from ..exceptions import DifferentiationError, LqmpcError, OptionError
 from ..mpc import LinearMPC, Theta
 from ..mpc.sensitivity import data_offsets, kkt_sensitivity, sensitivity_map, to_sparse_pd
 from ..mpc.sparse import SparseBuilder
@@ -102,6 +102,11 @@ class Sensitivities:
     """
 
     def __init__(self, mpc: LinearMPC) -> None:
+        if getattr(mpc, "general", None) is not None:
+            raise OptionError(
+                "MPCLayer differentiates the default LinearMPC only; this scheme has general "
+                "terms (stage rows, terminal sets, rates, per-stage or hard bounds, per-solve "
+                "parameters) that its sensitivities would ignore")
         self.mpc = mpc
         self.sb = mpc.builder if mpc.form == "sparse" else SparseBuilder(mpc.spec)
         self._map = sensitivity_map(self.sb, Theta.create(mpc.nx, mpc.nu))
