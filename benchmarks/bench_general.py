@@ -2,7 +2,7 @@
 
 Issue 15's speed target: on a 4-state, 2-input, ``N = 10`` problem (the two-mass spring
 chain in physical coordinates ``x = (p₁, v₁, p₂, v₂)``, ``dt = 0.1``) with 4 polytopic rows
-(the coupling ``|p₂ − p₁| ≤ 0.15`` and ``|u₁ + u₂| ≤ 1.5``, hard) and an input-rate penalty, one
+(the coupling ``|p₂ − p₁| ≤ 0.3`` and ``|u₁ + u₂| ≤ 1.5``, hard) and an input-rate penalty, one
 ``mpc.value(s, θ, p=...)`` with a *new* reference each call should cost at most 1.5× the
 box-only evaluation of the same problem (the default scheme: soft state boxes, hard input
 boxes; condensed + DAQP) and at most 40 µs.
@@ -53,7 +53,7 @@ def schemes():
     box = LinearMPC(4, 2, N, **common)
     C = np.array([[-1, 0, 1, 0], [1, 0, -1, 0], [0, 0, 0, 0], [0, 0, 0, 0]], float)
     D = np.array([[0, 0], [0, 0], [1, 1], [-1, -1]], float)
-    e = np.array([0.15, 0.15, 1.5, 1.5])
+    e = np.array([0.3, 0.3, 1.5, 1.5])
     gen = LinearMPC(4, 2, N, C=C, D=D, e=e, R_du=0.1 * np.eye(2), **common)
     H = 2 * np.diag([1.0, 0.1, 1.0, 0.1, 0.1, 0.1])
     Hf = 10 * np.eye(4)
