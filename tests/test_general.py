@@ -336,3 +336,24 @@ def test_learnable_masks_and_index_strings():
         S = mpc.policy_sensitivity([0.4, 0.1], th, solution=sol)
         Sf = mpc.policy_sensitivity([0.4, 0.1], full, solution=solf)
         np.testing.assert_allclose(S, Sf[[1, 4, 5]], rtol=1e-10, atol=1e-14)
+
+
+def test_rollouts_and_evaluation_pass_p_from_the_env():
+    from lqmpc.experiments.runner import greedy_rollout
+    from lqmpc.learning.evaluate import evaluate_policy
+
+    mpc = LinearMPC(2, 1, 5, gamma=0.9, u_lb=-1, u_ub=1, R_du=0.1)
+    th = _theta(mpc)
+    seen = []
+    orig = LinearMPC.value
+
+    def value(self, s, theta, *, warm=True, p=None):
+        seen.append(p)
+        return orig(self, s, theta, warm=warm, p=p)
+
+    mpc.value = value.__get__(mpc)  # type: ignore[method-assign]
+    roll = greedy_rollout(mpc, th, _env(), 6, 0)
+    assert roll.failed_solves == 0
+    res = evaluate_policy(mpc, th, _env(), episodes=1, seed=0, steps=4)
+    assert res.failed_solves == 0
+    assert len(seen) == 10 and all(p is not None and "x_ref" in p for p in seen)

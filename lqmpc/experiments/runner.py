@@ -34,6 +34,7 @@ import numpy as np
 from ..exceptions import CheckpointError, DivergenceError, ParameterError
 from ..learning import History
 from ..learning.base import stage_cost
+from ..learning.evaluate import plant_p
 from .checkpoint import read_checkpoint, restore_history, save_checkpoint
 from .io import json_default
 from .lock import FolderLock
@@ -348,7 +349,7 @@ def greedy_rollout(scheme: Any, theta: Any, env: Any, steps: int, seed: int, *,
     """
     steps = _positive(steps, "steps", zero=True)
     env = copy.deepcopy(env) if copy_env else env
-    s, _ = env.reset(seed=int(seed))
+    s, info = env.reset(seed=int(seed))
     s = np.asarray(s, dtype=float)
     u = np.zeros(scheme.nu) if u_start is None else np.array(u_start, dtype=float)
     X = np.empty((steps + 1, scheme.nx))
@@ -357,7 +358,7 @@ def greedy_rollout(scheme: Any, theta: Any, env: Any, steps: int, seed: int, *,
     infos: dict[str, list] = {k: [] for k in info_keys}
     failed = 0
     for k in range(steps):
-        sol = scheme.value(s, theta)
+        sol = scheme.value(s, theta, **plant_p(env, info))  # the plant's p, if it has one
         if sol.success:
             u = np.array(sol.u0, dtype=float)
         else:

@@ -31,7 +31,7 @@ from ..exceptions import DivergenceError, ParameterError
 from .base import stage_cost
 from .history import History
 
-__all__ = ["Monitor", "EpisodeRecord", "EvalResult", "EvalRecord", "evaluate_policy",
+__all__ = ["plant_p", "Monitor", "EpisodeRecord", "EvalResult", "EvalRecord", "evaluate_policy",
            "Evaluate", "LineSearch"]
 
 Array = NDArray[np.float64]
@@ -189,7 +189,7 @@ def evaluate_policy(scheme: Any, theta: Any, env: gym.Env, *, episodes: int, see
         u = np.zeros(scheme.nu)
         total, k = 0.0, 0
         while steps is None or k < steps:
-            kw = _p_kw(plant, info)
+            kw = plant_p(plant, info)
             try:
                 sol = scheme.value(s, theta, **kw)
             except ParameterError:
@@ -209,8 +209,11 @@ def evaluate_policy(scheme: Any, theta: Any, env: gym.Env, *, episodes: int, see
     return EvalResult(float(out.mean()), float(out.std()), out, taken, failed)
 
 
-def _p_kw(plant: Any, info: Any) -> dict[str, Any]:
-    """Return the plant's per-solve parameters (``info["p"]`` or ``plant.mpc_p()``) as keywords."""
+def plant_p(plant: Any, info: Any) -> dict[str, Any]:
+    """Return the plant's per-solve parameters (``info["p"]`` or ``plant.mpc_p()``) as keywords.
+
+    ``{}`` when the plant reports none (see :mod:`lqmpc.learning.base` for the convention).
+    """
     p = info.get("p") if isinstance(info, dict) else None
     if p is None:
         getter = getattr(plant, "mpc_p", None)
