@@ -357,3 +357,13 @@ def test_rollouts_and_evaluation_pass_p_from_the_env():
     res = evaluate_policy(mpc, th, _env(), episodes=1, seed=0, steps=4)
     assert res.failed_solves == 0
     assert len(seen) == 10 and all(p is not None and "x_ref" in p for p in seen)
+
+
+def test_general_theta_in_data_only_checkpoints():
+    from lqmpc.experiments.serialize import from_data, to_data
+
+    th = GeneralTheta.create(2, 1, nc=2, ncf=1, e=[0.1, 0.2], A=A2,
+                             learnable={"e": True, "A": np.array([[True, False], [False, False]])})
+    tree, arrays = to_data({"theta": th})
+    back = from_data(tree, arrays)["theta"]
+    assert type(back) is GeneralTheta and back.labels() == th.labels() and back.allclose(th)

@@ -42,6 +42,7 @@ STATE_TYPES: dict[str, type | None] = dict.fromkeys((
     "lqmpc.learning.history.Counters",
     "lqmpc.learning.compiled.FusedWarmStart",
     "lqmpc.mpc.theta.Theta",
+    "lqmpc.mpc.theta.GeneralTheta",
     "lqmpc.tree.theta.TreeTheta",
     "lqmpc.nmpc.theta.NMPCTheta",
 ))
