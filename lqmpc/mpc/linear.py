@@ -284,6 +284,8 @@ class LinearMPC(SolvePipeline, SchemeMixin):
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
+        self.__dict__.setdefault("general", None)  # pickled before the general terms existed
+        self.__dict__.setdefault("_jac", {})
         self._no_gain = np.zeros((0, self.nx))
 
     # ------------------------------------------------------------------ θ helpers
