@@ -24,7 +24,8 @@ from lqmpc.exceptions import (
 )
 from lqmpc.learning import DPGActorCritic, QLearning, rules
 from lqmpc.mpc.condensed import CondensedBuilder
-from lqmpc.mpc.general import GeneralCondensedBuilder, GeneralSparseBuilder
+from lqmpc.mpc.general import GeneralSparseBuilder
+from lqmpc.mpc.general_condensed import GeneralCondensedBuilder
 from lqmpc.mpc.sparse import SparseBuilder
 from lqmpc.mpc.theta import GeneralTheta
 

@@ -329,8 +329,11 @@ class SchemeMixin:
     :meth:`policy`, :meth:`grad_vector` and :meth:`clone`, written once for every scheme.
     """
 
-    def policy(self, s: ArrayLike, theta: ParamSet) -> Array:
+    def policy(self, s: ArrayLike, theta: ParamSet, **kw: Any) -> Array:
         """πθ(s) = u0⋆ (``eq:ENMPC:Policy``).
+
+        Keyword arguments (e.g. the per-solve parameters ``p=`` of a general
+        :class:`lqmpc.LinearMPC`) are passed to ``value``.
 
         Raises
         ------
@@ -339,7 +342,7 @@ class SchemeMixin:
         SolverError
             The solve failed or could not be verified.
         """
-        sol = self.value(s, theta)  # type: ignore[attr-defined]
+        sol = self.value(s, theta, **kw)  # type: ignore[attr-defined]
         if not sol.success:
             cls = InfeasibleError if sol.status == "infeasible" else SolverError
             raise cls(f"Vθ(s) solve failed with status {sol.status!r}: {sol.message}")

@@ -37,15 +37,14 @@ from ..exceptions import DifferentiationError, DimensionError, OptionError, Para
 from ..kernels.grad import grad_condensed as _grad_condensed
 from ..solvers import check_options, make_backend, resolve_solver
 from .condensed import CondensedBuilder
-from .general import (
-    GeneralCondensedBuilder,
-    GeneralSparseBuilder,
-    as_xi,
+from .general import GeneralSparseBuilder
+from .general_condensed import GeneralCondensedBuilder
+from .general_diff import (
     check_shapes,
-    grad_lagrangian,
+    grad_all_general,
+    grad_theta_general,
     p_of,
-    sensitivity_data,
-    theta_jacobian,
+    sensitivity_general,
 )
 from .pipeline import Attempt, SolvePipeline
 from .qp import Structured
@@ -440,26 +439,6 @@ class LinearMPC(SolvePipeline, SchemeMixin):
             a = as_vector(a, "a", self.nu, context=f"(nu={self.nu})")
         return self._solve("Q", s, a, theta, warm, self._p(p))
 
-    def policy(self, s: ArrayLike, theta: Theta, *, p: Any = None) -> Array:
-        """πθ(s) = u0⋆ (``eq:ENMPC:Policy``); ``p`` as in :meth:`value`.
-
-        Raises
-        ------
-        InfeasibleError
-            The problem is infeasible (a :class:`~lqmpc.exceptions.SolverError`).
-        SolverError
-            The solve failed or could not be verified.
-        """
-        if p is None:
-            return SchemeMixin.policy(self, s, theta)
-        from ..exceptions import InfeasibleError, SolverError
-
-        sol = self.value(s, theta, p=p)
-        if not sol.success:
-            cls = InfeasibleError if sol.status == "infeasible" else SolverError
-            raise cls(f"Vθ(s) solve failed with status {sol.status!r}: {sol.message}")
-        return np.array(sol.u0, dtype=float)
-
     # ------------------------------------------------------------------ pipeline hooks
     def _origin(self) -> SchemeKey:
         """Return the identity every solution of this scheme carries (class and structure)."""
@@ -628,7 +607,7 @@ class LinearMPC(SolvePipeline, SchemeMixin):
                              origin=self._origin())
         th = solution.theta
         if self.general is not None:
-            return self._grad_general(solution)
+            return grad_theta_general(self, solution)
         if (_grad_condensed is not None and type(self.builder) is CondensedBuilder
                 and solution._aux is not None):
             return self._grad_compiled(solution)
@@ -659,39 +638,6 @@ class LinearMPC(SolvePipeline, SchemeMixin):
             "x_ub": -pd.mu_ub.sum(axis=0),
         }
         return Theta._trusted(th.nx, th.nu, grads, th.learnable, th.masks, check=False)
-
-    def _jacobian(self, theta: Theta, learnable_only: bool = True) -> dict:
-        """Return the θ-Jacobian of the general sparse QP along θ's learnable entries (or all)."""
-        which = theta.flat_index() if learnable_only else None
-        key = (type(theta), tuple(theta.shapes().items()),
-               None if which is None else which.tobytes())
-        jac = self._jac.get(key)
-        if jac is None:
-            vals = {k: np.zeros(sh) for k, sh in theta.shapes().items()}
-            zero = type(theta)._trusted(self.nx, self.nu, vals, (), {}, check=False)
-            if len(self._jac) > 16:
-                self._jac.clear()
-            jac = self._jac[key] = theta_jacobian(self._sparse_reference(), zero, which)
-        return jac
-
-    def _grad_all_general(self, solution: MPCSolution, learnable_only: bool = True) -> Array:
-        """∇θℒ along the learnable (or every) entry of θ, from the sparse primal-dual point."""
-        sb = self._sparse_reference()
-        pd = solution.primal_dual
-        xi = as_xi(solution.s, solution.p, sb)
-        return grad_lagrangian(sb, self._jacobian(solution.theta, learnable_only), pd.zs,
-                               pd.ys, xi, None, None)
-
-    def _grad_general(self, solution: MPCSolution) -> Theta:
-        out = self._grad_all_general(solution, False)
-        th = solution.theta
-        grads = {}
-        i = 0
-        for name, shape in th.shapes().items():
-            n = int(np.prod(shape)) if shape else 1
-            grads[name] = out[i:i + n].reshape(shape)
-            i += n
-        return type(th)._trusted(th.nx, th.nu, grads, th.learnable, th.masks, check=False)
 
     @functools.cached_property
     def _field_offsets(self) -> tuple[dict, Array]:
@@ -740,7 +686,7 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         if self.general is not None:
             check_differentiable(solution, allow_subgradient, expected=MPCSolution,
                                  origin=self._origin())
-            return self._grad_all_general(solution)
+            return grad_all_general(self, solution)
         if (_grad_condensed is None or type(self).grad_theta is not LinearMPC.grad_theta
                 or type(self.builder) is not CondensedBuilder
                 or getattr(solution, "_aux", None) is None):
@@ -816,16 +762,7 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         sb = self._sparse_reference()
         th = sol.theta
         if self.general is not None:
-            if self.form == "sparse":
-                data = self._data(th)
-            else:
-                data = self._data(th).extra["sparse"]
-            vec = sb.vectors(data, sol.s, sol.a, sol.p)
-            pd = sol.primal_dual
-            jac = self._jacobian(th)
-            Dl = sensitivity_data(sb, jac, slice(None))
-            return kkt_sensitivity(sb, data, vec, pd.zs, pd.ys, as_xi(sol.s, sol.p, sb), Dl,
-                                   jac["offs"], self.tol, P_rc=jac["P_rc"], C_rc=jac["C_rc"])
+            return sensitivity_general(self, sol)
         data = sb.assemble(th) if self.form != "sparse" else self._data(th)
         vec = sb.vectors(data, sol.s, sol.a)
         z, y = to_sparse_pd(sb, sol.primal_dual, sol.kind == "Q")

@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 
 from ..exceptions import ParameterError
 from ..solvers import RawResult, make_backend, resolve_solver
-from .general import general_accept
+from .general_diff import general_accept
 from .kkt import kkt_check, refine
 from .kkt import licq as licq_holds
 from .scaling import ruiz, scale_data, scale_vectors, unscale
