@@ -29,7 +29,7 @@ from .verify import _NO_A, ACCEPT_FACTOR, Verdict, _relative_kkt
 
 __all__ = ["grad_lagrangian", "theta_jacobian", "general_accept", "sensitivity_data",
            "check_shapes", "as_xi", "p_of", "jacobian_of", "grad_all_general",
-           "grad_theta_general", "sensitivity_general"]
+           "grad_theta_general", "sensitivity_general", "general_fallbacks"]
 
 Array = NDArray[np.float64]
 
@@ -251,3 +251,16 @@ def sensitivity_general(mpc: Any, sol: Any) -> Array:
     Dl = sensitivity_data(sb, jac, slice(None))
     return kkt_sensitivity(sb, data, vec, pd.zs, pd.ys, as_xi(sol.s, sol.p, sb), Dl,
                            jac["offs"], mpc.tol, P_rc=jac["P_rc"], C_rc=jac["C_rc"])
+
+
+def general_fallbacks(mpc: Any, ill: bool, condensed_max: int) -> tuple[str, ...]:
+    """Return the forms a general scheme tries after its own QP (its QP in the other form)."""
+    from ..solvers import resolve_solver
+
+    if mpc.form == "sparse":
+        small = mpc.builder.n_bounded <= condensed_max
+        own = ("sparse",) if mpc.solver != resolve_solver("auto", "sparse") else ()
+        return ("ruiz", *own, "condensed") if small else ("ruiz", *own)
+    own = ("condensed",) if mpc.solver != resolve_solver("auto", "condensed") else ()
+    labels = (*own, "sparse", "sparse+ruiz")
+    return labels if ill else ("ruiz", *labels)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import warnings
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -33,26 +34,29 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..core.scheme import SchemeKey, SchemeMixin, check_differentiable, check_point
 from ..core.validation import as_scalar, as_vector, is_finite_vector
-from ..exceptions import DifferentiationError, DimensionError, OptionError, ParameterError
+from ..exceptions import DifferentiationError, OptionError, ParameterError
+from ..kernels.dpolicy import DP_OK
+from ..kernels.dpolicy import dpolicy as _dpolicy
+from ..kernels.dpolicy import dpolicy_point_nb as _dpolicy_point
 from ..kernels.grad import grad_condensed as _grad_condensed
 from ..solvers import check_options, make_backend, resolve_solver
+from .batch import BatchSolution, solve_batch
 from .condensed import CondensedBuilder
-from .general import GeneralSparseBuilder
-from .general_condensed import GeneralCondensedBuilder
 from .general_diff import (
-    check_shapes,
+    general_fallbacks,
     grad_all_general,
     grad_theta_general,
-    p_of,
     sensitivity_general,
 )
+from .kkt import active_sets
+from .linear_parts import LinearParts
 from .pipeline import Attempt, SolvePipeline
 from .qp import Structured
 from .sensitivity import kkt_sensitivity, sensitivity_map, to_sparse_pd
 from .solution import MPCSolution
 from .sparse import SparseBuilder
-from .spec import MPCSpec, make_spec
-from .theta import THETA_FIELDS, GeneralTheta, Theta, theta_shapes
+from .spec import GENERAL_OPTIONS, MPCSpec, make_spec
+from .theta import THETA_FIELDS, Theta, theta_shapes
 
 __all__ = ["LinearMPC"]
 
@@ -69,7 +73,7 @@ class _Cache:
     data: Any = None
 
 
-class LinearMPC(SolvePipeline, SchemeMixin):
+class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
     """Parametric linear MPC scheme, solved as a QP built once and updated in place.
 
     Parameters
@@ -104,12 +108,16 @@ class LinearMPC(SolvePipeline, SchemeMixin):
     discount_slack : bool
         Discount slack penalties by ``γ^k`` (as in ``eq:param_nmpc:cost``). Default True.
     form : {"auto", "condensed", "sparse"}
-        QP form. ``"auto"`` picks condensed when ``N·nx ≤ 320`` and ``N·nu ≤ 160`` (small
-        dense problems, fastest with an active-set solver; the crossover measured by
-        ``benchmarks/bench_scaling.py``) and sparse otherwise.
+        QP form. ``"auto"`` picks condensed when ``N·nx ≤ 320``, ``N·nu ≤ 160`` and
+        ``γ^N ≥ 10⁻³`` (small dense problems, fastest with an active-set solver; the
+        crossover measured by ``benchmarks/bench_scaling.py`` and
+        ``benchmarks/bench_long_horizon.py``, :func:`lqmpc.mpc.spec.auto_form`) and sparse
+        otherwise.
     solver : str
-        ``"auto"`` (DAQP for condensed, OSQP for sparse), ``"daqp"``, ``"osqp"``,
-        ``"qpsolvers"`` (Clarabel) or ``"qpsolvers:<name>"``.
+        ``"auto"`` (DAQP for condensed; for sparse, the Riccati interior point when the form
+        is ``"auto"`` too, else OSQP), ``"daqp"``, ``"osqp"``, ``"riccati"`` (sparse form
+        only: :mod:`lqmpc.solvers.riccati_`), ``"qpsolvers"`` (Clarabel) or
+        ``"qpsolvers:<name>"``.
     solver_options : dict, optional
         Settings of the backend: DAQP's or OSQP's (checked: an unknown name raises
         :class:`~lqmpc.exceptions.OptionError` listing the known ones), or passed through
@@ -130,47 +138,18 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         given ``(nu, nx)`` gain, or with ``True`` the LQR gain of θ's model), which keeps
         the condensed Hessian well conditioned for unstable models and long horizons.
         The optimum is unchanged.
-    C, D, e : array_like, optional
-        Stage rows ``C x_k + D u_k ≤ e + θ.e`` for ``k = 0..N-1``, shapes ``(nc, nx)``,
-        ``(nc, nu)`` (default zeros) and ``(nc,)`` or ``(N, nc)`` (per stage). Hard unless
-        ``w_c``/``w2_c`` give the row a slack weight. θ gets the learnable offset field
-        ``e`` (:class:`~lqmpc.mpc.theta.GeneralTheta`; ``∇_e = −Σ_k μ_c,k``). A row with
-        ``D = 0`` is not imposed at ``k = 0`` (``x_0 = s`` is given).
-    w_c, w2_c : array_like, optional
-        ℓ1 and quadratic slack weights per stage row (``… ≤ e + σ``, cost
-        ``γ^k (w_c σ + ½ w2_c σ²)``); default 0 (hard).
-    C_f, e_f, w_cf, w2_cf : array_like, optional
-        Terminal set ``C_f x_N ≤ e_f + θ.e_f`` (θ's learnable offset field ``e_f``), hard
-        unless given slack weights.
-    C_eq, e_eq : array_like, optional
-        Terminal equality ``C_eq x_N = e_eq`` (hard).
-    R_du : array_like, optional
-        Input-rate weight ``(nu, nu)`` (or its diagonal): the cost gets
-        ``Σ_k γ^k (u_k − u_{k−1})ᵀ R_du (u_k − u_{k−1})`` with ``u_{−1} = p["u_prev"]``.
-    du_lb, du_ub : array_like, optional
-        Hard rate bounds ``du_lb ≤ u_k − u_{k−1} ≤ du_ub``.
-    x_hard : bool or array_like of bool, optional
-        Make the state bounds of these states hard on ``x_1..x_N`` (no slack; a bound on
-        ``x_0 = s`` is then not imposed). A hard problem without a feasible point is a
-        solution with ``status="infeasible"`` and ``success=False``.
+    C, D, e, w_c, w2_c, C_f, e_f, w_cf, w2_cf, C_eq, e_eq, R_du, du_lb, du_ub, x_hard : optional
+        The general terms (:mod:`lqmpc.mpc.general`); per-stage bounds are ``(N, nu)`` /
+        ``(N+1, nx)`` arrays.
     per_solve : bool
-        Accept per-solve parameters ``p`` (references, a disturbance preview, ``u_{−1}``)
-        without any other general term (every general scheme accepts them).
+        Accept per-solve parameters ``p=`` without any other general term.
 
     Notes
     -----
-    Per-stage bounds: ``u_lb``/``u_ub`` of shape ``(N, nu)`` and ``x_lb``/``x_ub`` of shape
-    ``(N+1, nx)`` vary along the horizon (``self.u_lb`` is then stage 0's, the bound of the
-    applied input). Any general option builds the QP of :mod:`lqmpc.mpc.general` (in the
-    requested form, solved by every backend); without them the QP is the one of
-    :mod:`lqmpc.mpc.condensed`/:mod:`lqmpc.mpc.sparse`, unchanged. The per-solve
-    parameters (``p=`` of :meth:`value`, :meth:`action_value`, :meth:`policy`,
-    :meth:`policy_sensitivity`) only change the QP's vectors: a new reference costs a
-    vector update, not a re-assembly.
-
-    The sparse form needs ``H_l ⪰ 0`` and ``H_Vf ⪰ 0``; the condensed form accepts
-    indefinite stage costs as long as the reduced Hessian is positive definite (the L̂ of
-    Theorem 1 is indefinite).
+    The sparse form with OSQP or Clarabel needs ``H_l ⪰ 0`` and ``H_Vf ⪰ 0``; the condensed
+    form and the sparse form with ``solver="riccati"`` accept indefinite stage costs as
+    long as the reduced Hessian is positive definite (the L̂ of Theorem 1 is indefinite);
+    the Riccati backend reports ``status="nonconvex"`` when it is not.
     """
 
     #: θ fields that define the QP's numbers (the per-θ cache compares them)
@@ -204,30 +183,17 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         tol: float = 1e-8,
         refine: bool = True,
         prestabilize: bool | ArrayLike = False,
-        C: ArrayLike | None = None,
-        D: ArrayLike | None = None,
-        e: ArrayLike | None = None,
-        w_c: ArrayLike | None = None,
-        w2_c: ArrayLike | None = None,
-        C_f: ArrayLike | None = None,
-        e_f: ArrayLike | None = None,
-        w_cf: ArrayLike | None = None,
-        w2_cf: ArrayLike | None = None,
-        C_eq: ArrayLike | None = None,
-        e_eq: ArrayLike | None = None,
-        R_du: ArrayLike | None = None,
-        du_lb: ArrayLike | None = None,
-        du_ub: ArrayLike | None = None,
-        x_hard: bool | ArrayLike | None = None,
+        C: ArrayLike | None = None, D: ArrayLike | None = None, e: ArrayLike | None = None,
+        w_c: ArrayLike | None = None, w2_c: ArrayLike | None = None,
+        C_f: ArrayLike | None = None, e_f: ArrayLike | None = None,
+        w_cf: ArrayLike | None = None, w2_cf: ArrayLike | None = None,
+        C_eq: ArrayLike | None = None, e_eq: ArrayLike | None = None,
+        R_du: ArrayLike | None = None, du_lb: ArrayLike | None = None,
+        du_ub: ArrayLike | None = None, x_hard: bool | ArrayLike | None = None,
         per_solve: bool = False,
     ) -> None:
-        general = {k: v for k, v in (
-            ("C", C), ("D", D), ("e", e), ("w_c", w_c), ("w2_c", w2_c), ("C_f", C_f),
-            ("e_f", e_f), ("w_cf", w_cf), ("w2_cf", w2_cf), ("C_eq", C_eq), ("e_eq", e_eq),
-            ("R_du", R_du), ("du_lb", du_lb), ("du_ub", du_ub), ("x_hard", x_hard))
-            if v is not None}
-        if per_solve:
-            general["per_solve"] = True
+        given = locals()
+        general = {k: given[k] for k in GENERAL_OPTIONS if given[k] is not None}
         spec = make_spec(
             nx, nu, horizon, gamma=gamma, u_lb=u_lb, u_ub=u_ub, x_lb=x_lb, x_ub=x_ub, w=w,
             w_f=w_f, w2=w2, w2_f=w2_f, constrain_x0=constrain_x0,
@@ -240,19 +206,16 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         if not self.tol > 0:
             raise ParameterError(f"tol must be > 0; got {self.tol!r}")
         self.refine = bool(refine)
+        if solver == "auto" and form == "auto" and spec.form == "sparse" \
+                and spec.general is None:
+            solver = "riccati"  # the structure-exploiting solve of long horizons
+        if spec.general is not None and str(solver).startswith("riccati"):
+            raise OptionError("solver='riccati' solves the default QP only, not the general "
+                              "terms; use 'osqp' or 'qpsolvers'")
         solver = resolve_solver(solver, spec.form)
         self.solver = solver
         self.solver_options = check_options(solver, solver_options)
-        self.general = spec.general
-        if self.general is None:
-            self.builder = (CondensedBuilder(spec) if spec.form == "condensed"
-                            else SparseBuilder(spec))
-        else:
-            self.builder = (GeneralCondensedBuilder(spec) if spec.form == "condensed"
-                            else GeneralSparseBuilder(spec))
-            if self.general.nc or self.general.ncf:
-                self.theta_type = GeneralTheta
-                self._theta_fields = tuple(GeneralTheta.FIELDS)
+        self._make_builder(spec)
         self._jac: dict = {}
         self._sparse_ref: SparseBuilder | None = None
         self._backends: dict[Any, Any] = {}
@@ -288,29 +251,6 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         self._no_gain = np.zeros((0, self.nx))
 
     # ------------------------------------------------------------------ θ helpers
-    def default_theta(self, *, learnable: Any = (), **fields: ArrayLike) -> Theta:
-        """Return a θ for this scheme (zeros except the given fields).
-
-        With stage rows or a terminal set it is a :class:`~lqmpc.mpc.theta.GeneralTheta`
-        (the offsets ``e``, ``e_f`` sized to the rows).
-        """
-        if self.theta_type is GeneralTheta:
-            return GeneralTheta.create(self.nx, self.nu, nc=self.general.nc,
-                                       ncf=self.general.ncf, learnable=learnable, **fields)
-        return Theta.create(self.nx, self.nu, learnable=learnable, **fields)
-
-    def _check_theta(self, theta: Theta) -> Theta:
-        if not isinstance(theta, Theta):
-            raise ParameterError(f"theta must be a lqmpc.Theta; got {type(theta).__name__}")
-        if theta.nx != self.nx or theta.nu != self.nu:
-            raise DimensionError(
-                f"theta has nx={theta.nx}, nu={theta.nu}; this scheme has nx={self.nx}, "
-                f"nu={self.nu}"
-            )
-        if self.general is not None:
-            check_shapes(theta, self.spec)
-        return theta
-
     def _data(self, theta: Theta):
         c = self._cache
         if c.theta is theta:
@@ -321,7 +261,7 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         ):
             c.theta = theta
             return c.data
-        if self.form == "sparse":
+        if self.form == "sparse" and self.solver != "riccati":  # Riccati: reduced Hessian ≻ 0
             for name in ("H_l", "H_Vf"):
                 lam = float(np.linalg.eigvalsh(theta.values[name]).min())
                 scale = max(1.0, float(np.abs(theta.values[name]).max()))
@@ -396,36 +336,11 @@ class LinearMPC(SolvePipeline, SchemeMixin):
               p: Any = None) -> MPCSolution:
         """Solve Vθ(s) (``eq:param_nmpc:valuefunction``).
 
-        Parameters
-        ----------
-        s : array_like
-            State.
-        theta : Theta
-            Parameters.
-        warm : bool
-            Warm-start the backend from the previous solve.
-        p : mapping, optional
-            Per-solve parameters of a general scheme (not learned): ``"x_ref"`` (``(nx,)``
-            or ``(N+1, nx)``), ``"u_ref"`` (``(nu,)`` or ``(N, nu)``), ``"d"`` (the
-            disturbance preview added to the model, ``(nx,)`` or ``(N, nx)``) and
-            ``"u_prev"`` (``u_{−1}``); missing entries are zero. Only the QP's vectors
-            change.
-
-        Raises
-        ------
-        OptionError
-            ``p`` given to a scheme without general terms (build it with
-            ``per_solve=True``).
+        ``p``: the per-solve parameters of a general scheme (:func:`lqmpc.mpc.general.p_vector`:
+        ``x_ref``, ``u_ref``, ``d``, ``u_prev``); they only change the QP's vectors. A scheme
+        without general terms raises :class:`~lqmpc.exceptions.OptionError` for a ``p``.
         """
         return self._solve("V", s, None, theta, warm, self._p(p))
-
-    def _p(self, p: Any):
-        if p is None:
-            return None
-        if self.general is None:
-            raise OptionError("this scheme takes no per-solve parameters p: build it with "
-                              "LinearMPC(..., per_solve=True) (or any general option)")
-        return p_of(self, p)
 
     def action_value(
         self, s: ArrayLike, a: ArrayLike, theta: Theta, *, warm: bool = True, p: Any = None
@@ -439,18 +354,97 @@ class LinearMPC(SolvePipeline, SchemeMixin):
             a = as_vector(a, "a", self.nu, context=f"(nu={self.nu})")
         return self._solve("Q", s, a, theta, warm, self._p(p))
 
-    # ------------------------------------------------------------------ pipeline hooks
-    def _origin(self) -> SchemeKey:
-        """Return the identity every solution of this scheme carries (class and structure)."""
-        if self._key is None:
-            items = {f.name: getattr(self.spec, f.name) for f in dataclasses.fields(self.spec)}
-            gen = items.pop("general")
-            if gen is not None:  # the default scheme keeps the key it always had
-                items.update({f"general.{f.name}": getattr(gen, f.name)
-                              for f in dataclasses.fields(gen)})
-            self._key = SchemeKey.of(self, items)
-        return self._key
+    # ------------------------------------------------------------------ batches
+    def value_batch(
+        self, S: ArrayLike, theta: Theta | Sequence[Theta], *, grad: bool = False,
+        sensitivity: bool = False, allow_subgradient: bool = False, threads: int | None = None,
+    ) -> BatchSolution:
+        """Vθ(s) for every row of ``S`` (shape ``(B, nx)``), multithreaded.
 
+        Parameters
+        ----------
+        S : array_like, shape (B, nx)
+            States.
+        theta : Theta or sequence of Theta
+            One θ for the batch, or one per sample (``B`` of them).
+        grad : bool
+            Also ∇θVθ (``eq:NMPCVgradient``) in the learnable entries.
+        sensitivity : bool
+            Also ∇θπθ (``eq:dpolicy_dtheta``), shape ``(B, n_learnable, nu)``.
+        allow_subgradient : bool
+            Give derivative rows at weakly active points too (one-sided).
+        threads : int, optional
+            Threads (default ``min(2, os.cpu_count())``); the results do not depend on it.
+
+        Returns
+        -------
+        BatchSolution
+            Arrays with one row per sample and the per-sample status (see
+            :mod:`lqmpc.mpc.batch`: how the batch is solved, what is bitwise).
+
+        Raises
+        ------
+        DimensionError
+            ``S`` is not a finite ``(B, nx)`` array, or ``theta`` a sequence of another length.
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> from lqmpc.examples import paper_linear_mpc
+        >>> mpc, theta = paper_linear_mpc()
+        >>> S = np.array([[0.2, 0.1], [0.5, -0.3], [0.9, 0.4]])
+        >>> out = mpc.value_batch(S, theta, grad=True, threads=2)
+        >>> out.success.tolist(), out.u0.shape, out.grad.shape
+        ([True, True, True], (3, 1), (3, 16))
+        >>> A = np.array([[0.1], [2.0], [-0.5]])  # 2.0 is outside the input bounds [-1, 1]
+        >>> q = mpc.action_value_batch(S, A, theta)
+        >>> q.success.tolist(), q.status[1], bool(np.isnan(q.value[1]))
+        ([True, False, True], 'infeasible', True)
+        """
+        return solve_batch(self, "V", S, None, theta, grad=grad, sensitivity=sensitivity,
+                           allow_subgradient=allow_subgradient, threads=threads)
+
+    def action_value_batch(
+        self, S: ArrayLike, A: ArrayLike, theta: Theta | Sequence[Theta], *,
+        grad: bool = False, allow_subgradient: bool = False, threads: int | None = None,
+    ) -> BatchSolution:
+        """Qθ(s, a) for every row pair of ``S`` (``(B, nx)``) and ``A`` (``(B, nu)``).
+
+        An action outside the hard input bounds makes its sample infeasible
+        (``status[i] = "infeasible"``, ``success[i] = False``), as :meth:`action_value`
+        says. Otherwise as :meth:`value_batch` (``grad``: ∇θQθ, ``eq:NMPCQgradient``).
+        """
+        return solve_batch(self, "Q", S, A, theta, grad=grad,
+                           allow_subgradient=allow_subgradient, threads=threads)
+
+    def policy_batch(
+        self, S: ArrayLike, theta: Theta | Sequence[Theta], *, threads: int | None = None,
+    ) -> BatchSolution:
+        """πθ(s) for every row of ``S``: :meth:`value_batch`, whose ``u0`` is the policy.
+
+        A failed sample has ``u0[i] = NaN`` and ``success[i] = False`` (where
+        :meth:`policy` would raise).
+        """
+        return solve_batch(self, "V", S, None, theta, threads=threads)
+
+    def grad_theta_batch(
+        self, S: ArrayLike, theta: Theta | Sequence[Theta], *, A: ArrayLike | None = None,
+        allow_subgradient: bool = False, threads: int | None = None,
+    ) -> BatchSolution:
+        """∇θVθ(s) (or ∇θQθ(s, a) with ``A``) for every sample: ``.grad``, ``(B, n_learnable)``."""
+        kind = "V" if A is None else "Q"
+        return solve_batch(self, kind, S, A, theta, grad=True,
+                           allow_subgradient=allow_subgradient, threads=threads)
+
+    def policy_sensitivity_batch(
+        self, S: ArrayLike, theta: Theta | Sequence[Theta], *, allow_subgradient: bool = False,
+        threads: int | None = None,
+    ) -> BatchSolution:
+        """∇θπθ(s) for every row of ``S``: ``.sensitivity``, shape ``(B, n_learnable, nu)``."""
+        return solve_batch(self, "V", S, None, theta, sensitivity=True,
+                           allow_subgradient=allow_subgradient, threads=threads)
+
+    # ------------------------------------------------------------------ pipeline hooks
     def _layout(self):
         """Return the nominal layout the acceptance test reads (discounts, stages, bounds)."""
         return self.builder
@@ -472,13 +466,7 @@ class LinearMPC(SolvePipeline, SchemeMixin):
     def _fallback_labels(self, ill: bool) -> tuple[str, ...]:
         """Return the forms tried after the scheme's own QP (see :mod:`lqmpc.mpc.pipeline`)."""
         if self.general is not None:  # the general QP in its other form
-            if self.form == "sparse":
-                small = self.builder.n_bounded <= _CONDENSED_MAX
-                own = ("sparse",) if self.solver != resolve_solver("auto", "sparse") else ()
-                return ("ruiz", *own, "condensed") if small else ("ruiz", *own)
-            own = ("condensed",) if self.solver != resolve_solver("auto", "condensed") else ()
-            labels = (*own, "sparse", "sparse+ruiz")
-            return labels if ill else ("ruiz", *labels)
+            return general_fallbacks(self, ill, _CONDENSED_MAX)
         if self.form == "sparse":  # the condensed forms are invariant to the states' scaling
             small = self.horizon * self.nu + self.builder.n_sigma <= _CONDENSED_MAX
             own = ("sparse",) if self.solver != resolve_solver("auto", "sparse") else ()
@@ -491,28 +479,6 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         if ill:  # the same ill-conditioned QP with another backend would not help
             return tuple(lb for lb in labels if lb != "condensed")
         return ("ruiz", *labels)
-
-    def _fallback_builder(self, base: str):
-        """Return the builder of fallback form ``base`` (built once)."""
-        b = self._alt_builders.get(base)
-        if b is None and self.general is not None:
-            if base == "sparse":
-                b = self._sparse_reference()
-            else:
-                b = GeneralCondensedBuilder(self.spec.replace(form="condensed"),
-                                            self._sparse_reference())
-            self._alt_builders[base] = b
-        if b is None:
-            if base == "sparse":
-                b = self._sparse_reference()
-            elif base == "condensed":
-                b = CondensedBuilder(self.spec.replace(form="condensed"))
-            elif base == "prestabilized":
-                b = CondensedBuilder(self.spec.replace(form="condensed", prestabilize="lqr"))
-            else:  # pragma: no cover - the labels are the scheme's own
-                raise OptionError(f"unknown fallback form {base!r}")
-            self._alt_builders[base] = b
-        return b
 
     def _make_solution(self, kind: str, a: Array | None, att: Attempt) -> MPCSolution:
         """Build the :class:`MPCSolution` of an accepted or failed attempt."""
@@ -701,9 +667,13 @@ class LinearMPC(SolvePipeline, SchemeMixin):
     ) -> Array:
         """∇θ πθ(s), shape ``(theta.n_learnable, nu)`` (``eq:dpolicy_dtheta``).
 
-        Solves the KKT system of Vθ(s) on the strongly active set (in the sparse form, whose
-        data are affine in θ) for the derivative of the primal-dual solution, and returns the
-        rows of ``∂u0/∂θ`` for the learnable entries of θ.
+        Differentiates the KKT system of Vθ(s) on the strongly active set of the verified
+        solution and returns the rows of ``∂u0/∂θ`` for the learnable entries of θ. A
+        solution of the scheme's own condensed QP (no prestabilisation) is differentiated
+        in the condensed form by one small solve of its reduced KKT matrix
+        (:mod:`lqmpc.kernels.dpolicy`, every θ field at once); other solutions (the sparse
+        form, a fallback form) by the KKT system of the sparse form, whose data are affine
+        in θ (:func:`lqmpc.mpc.sensitivity.kkt_sensitivity`). The two agree to rounding.
 
         Parameters
         ----------
@@ -722,8 +692,30 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         ------
         DifferentiationError
             ``solution`` is not a Vθ solution of this scheme at ``s`` and ``theta`` (the
-            message names the mismatch), or is not differentiable (see :meth:`grad_theta`).
+            message names the mismatch), is not differentiable (see :meth:`grad_theta`), or
+            the KKT matrix on its active set is singular.
         """
+        sol = self._sensitivity_solution(s, theta, solution, allow_subgradient, p)
+        if self._condensed_sensitivity(sol):
+            return self._sensitivity_condensed(sol)
+        return self._sensitivity(sol)[:, : self.nu]
+
+    def _policy_sensitivity_reference(
+        self, s: ArrayLike, theta: Theta, *, solution: MPCSolution | None = None,
+        allow_subgradient: bool = False,
+    ) -> Array:
+        """:meth:`policy_sensitivity` by the sparse form's KKT system (the reference).
+
+        The implementation before the condensed one: the sparse QP's data Jacobian (built
+        once) along the learnable entries and a sparse LU of the active set's KKT matrix.
+        Kept for the tests and as the fallback of solutions of other forms.
+        """
+        sol = self._sensitivity_solution(s, theta, solution, allow_subgradient)
+        return self._sensitivity(sol)[:, : self.nu]
+
+    def _sensitivity_solution(self, s, theta, solution, allow_subgradient,
+                              p=None) -> MPCSolution:
+        """Return the Vθ(s) solution to differentiate (solved if not given), checked."""
         if solution is None:
             solution = self.value(s, theta, p=p)
         else:
@@ -740,7 +732,38 @@ class LinearMPC(SolvePipeline, SchemeMixin):
             raise DifferentiationError("policy_sensitivity needs a Vθ(s) solution (kind 'V')")
         check_differentiable(solution, allow_subgradient, expected=MPCSolution,
                              origin=self._origin())
-        return self._sensitivity(solution)[:, : self.nu]
+        return solution
+
+    def _condensed_sensitivity(self, sol: MPCSolution) -> bool:
+        """Whether ``sol`` is differentiated in the condensed form (its own QP, no gain)."""
+        return (type(self.builder) is CondensedBuilder and self.builder.prestab is None
+                and sol._aux is not None)
+
+    def _sensitivity_condensed(self, sol: MPCSolution) -> Array:
+        """∂u0/∂θ_learnable of a condensed solution (:mod:`lqmpc.kernels.dpolicy`)."""
+        data = sol._aux[0]
+        b = self.builder
+        v = sol.theta.values
+        ex = data.extra
+        out = np.empty((self.nu, self._field_offsets[1][-1]))
+        c = np.ascontiguousarray
+        args = (ex["Phi"], ex["Gam"], ex["cvec"], ex["M"], b.row_stage, b.row_state,
+                b.n_sigma, c(v["H_l"]), c(v["h_l"]), c(v["f"]), c(v["H_Vf"]), c(v["h_Vf"]),
+                b.gpow, b.disc_f, out)
+        if _dpolicy_point is not None and "LS_all" in ex:  # one compiled call
+            status = _dpolicy_point(sol.s, sol._z, sol._y, data.P, data.C, ex["LS_all"],
+                                    ex["lo0"], ex["hi0"], ex["eqV"], self.tol, *args)
+        else:  # the numpy twins
+            vec = b.vectors(data, sol.s, None)
+            act_b, act_g, _ = active_sets(vec, data, b, sol._z, sol._y, self.tol)
+            status = _dpolicy(sol.s, sol._z, sol._y[b.n_bounded:], act_b, act_g, data.P,
+                              data.C, *args)
+        if status != DP_OK:
+            raise DifferentiationError(
+                "the KKT matrix on the active set is singular (LICQ or second-order "
+                "sufficient conditions fail); ∇θπθ is not defined here"
+            )
+        return out[:, sol.theta.flat_index()].T
 
     def _sparse_reference(self) -> Any:
         if self.form == "sparse":

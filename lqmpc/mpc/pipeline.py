@@ -216,7 +216,8 @@ class SolvePipeline:
         res, n_weak, quad = chk
         licq = True
         if n_weak:
-            licq = licq_holds(data, vec, builder, z, self.tol)
+            licq = licq_holds(data, vec, builder, z, self.tol,
+                              dense_max=getattr(backend, "licq_dense_max", None))
         value = self._qp_value(data, vec, quad, st0[3])
         success = res <= self.tol * ACCEPT_FACTOR
         reason = "" if success else f"KKT residual {res:.2g} above {self.tol * ACCEPT_FACTOR:.2g}"
@@ -344,8 +345,13 @@ class SolvePipeline:
             # not exact: re-solve the KKT system on the identified (repaired) active set
             refined = refine(data, vec, builder, z, y, self.tol)
             if refined is not None:
-                z, y = refined
-                chk = kkt_check(data, vec, builder, z, y, self.tol)
+                chk_r = kkt_check(data, vec, builder, *refined, self.tol)
+                # an interior point accurate to rounding (the Riccati backend) is kept when
+                # the active set read from it (degenerate, weakly active rows) is wrong: the
+                # refined point's residual is above the tolerance and the interior point's
+                if not (getattr(backend, "keep_if_better", False)
+                        and chk_r[0] > max(chk[0], self.tol)):
+                    (z, y), chk = refined, chk_r
             if chk[0] > self.tol and hasattr(backend, "solve_tight"):
                 # the active set was not identified: solve to tight tolerances, refine again
                 raw = backend.solve_tight(data, vec)
