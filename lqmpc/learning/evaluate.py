@@ -31,7 +31,7 @@ from ..exceptions import DivergenceError, ParameterError
 from .base import stage_cost
 from .history import History
 
-__all__ = ["Monitor", "EpisodeRecord", "EvalResult", "EvalRecord", "evaluate_policy",
+__all__ = ["plant_p", "Monitor", "EpisodeRecord", "EvalResult", "EvalRecord", "evaluate_policy",
            "Evaluate", "LineSearch"]
 
 Array = NDArray[np.float64]
@@ -184,12 +184,14 @@ def evaluate_policy(scheme: Any, theta: Any, env: gym.Env, *, episodes: int, see
     out = np.empty(int(episodes))
     taken = failed = 0
     for e in range(int(episodes)):
-        s = np.asarray(plant.reset(seed=int(seed) + e)[0], dtype=float)
+        s, info = plant.reset(seed=int(seed) + e)
+        s = np.asarray(s, dtype=float)
         u = np.zeros(scheme.nu)
         total, k = 0.0, 0
         while steps is None or k < steps:
+            kw = plant_p(plant, info)
             try:
-                sol = scheme.value(s, theta)
+                sol = scheme.value(s, theta, **kw)
             except ParameterError:
                 return EvalResult(float("inf"), float("nan"), out[:e], taken, failed)
             if sol.success:
@@ -205,6 +207,18 @@ def evaluate_policy(scheme: Any, theta: Any, env: gym.Env, *, episodes: int, see
         taken += k
         out[e] = total
     return EvalResult(float(out.mean()), float(out.std()), out, taken, failed)
+
+
+def plant_p(plant: Any, info: Any) -> dict[str, Any]:
+    """Return the plant's per-solve parameters (``info["p"]`` or ``plant.mpc_p()``) as keywords.
+
+    ``{}`` when the plant reports none (see :mod:`lqmpc.learning.base` for the convention).
+    """
+    p = info.get("p") if isinstance(info, dict) else None
+    if p is None:
+        getter = getattr(plant, "mpc_p", None)
+        p = getter() if callable(getter) else None
+    return {} if p is None else {"p": p}
 
 
 class EvalRecord(NamedTuple):

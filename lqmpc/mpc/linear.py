@@ -34,7 +34,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..core.scheme import SchemeKey, SchemeMixin, check_differentiable, check_point
 from ..core.validation import as_scalar, as_vector, is_finite_vector
-from ..exceptions import DifferentiationError, DimensionError, OptionError, ParameterError
+from ..exceptions import DifferentiationError, OptionError, ParameterError
 from ..kernels.dpolicy import DP_OK
 from ..kernels.dpolicy import dpolicy as _dpolicy
 from ..kernels.dpolicy import dpolicy_point_nb as _dpolicy_point
@@ -42,13 +42,20 @@ from ..kernels.grad import grad_condensed as _grad_condensed
 from ..solvers import check_options, make_backend, resolve_solver
 from .batch import BatchSolution, solve_batch
 from .condensed import CondensedBuilder
+from .general_diff import (
+    general_fallbacks,
+    grad_all_general,
+    grad_theta_general,
+    sensitivity_general,
+)
 from .kkt import active_sets
+from .linear_parts import LinearParts
 from .pipeline import Attempt, SolvePipeline
 from .qp import Structured
 from .sensitivity import kkt_sensitivity, sensitivity_map, to_sparse_pd
 from .solution import MPCSolution
 from .sparse import SparseBuilder
-from .spec import MPCSpec, make_spec
+from .spec import GENERAL_OPTIONS, MPCSpec, make_spec
 from .theta import THETA_FIELDS, Theta, theta_shapes
 
 __all__ = ["LinearMPC"]
@@ -66,7 +73,7 @@ class _Cache:
     data: Any = None
 
 
-class LinearMPC(SolvePipeline, SchemeMixin):
+class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
     """Parametric linear MPC scheme, solved as a QP built once and updated in place.
 
     Parameters
@@ -131,6 +138,11 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         given ``(nu, nx)`` gain, or with ``True`` the LQR gain of θ's model), which keeps
         the condensed Hessian well conditioned for unstable models and long horizons.
         The optimum is unchanged.
+    C, D, e, w_c, w2_c, C_f, e_f, w_cf, w2_cf, C_eq, e_eq, R_du, du_lb, du_ub, x_hard : optional
+        The general terms (:mod:`lqmpc.mpc.general`); per-stage bounds are ``(N, nu)`` /
+        ``(N+1, nx)`` arrays.
+    per_solve : bool
+        Accept per-solve parameters ``p=`` without any other general term.
 
     Notes
     -----
@@ -171,26 +183,40 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         tol: float = 1e-8,
         refine: bool = True,
         prestabilize: bool | ArrayLike = False,
+        C: ArrayLike | None = None, D: ArrayLike | None = None, e: ArrayLike | None = None,
+        w_c: ArrayLike | None = None, w2_c: ArrayLike | None = None,
+        C_f: ArrayLike | None = None, e_f: ArrayLike | None = None,
+        w_cf: ArrayLike | None = None, w2_cf: ArrayLike | None = None,
+        C_eq: ArrayLike | None = None, e_eq: ArrayLike | None = None,
+        R_du: ArrayLike | None = None, du_lb: ArrayLike | None = None,
+        du_ub: ArrayLike | None = None, x_hard: bool | ArrayLike | None = None,
+        per_solve: bool = False,
     ) -> None:
+        given = locals()
+        general = {k: given[k] for k in GENERAL_OPTIONS if given[k] is not None}
         spec = make_spec(
             nx, nu, horizon, gamma=gamma, u_lb=u_lb, u_ub=u_ub, x_lb=x_lb, x_ub=x_ub, w=w,
             w_f=w_f, w2=w2, w2_f=w2_f, constrain_x0=constrain_x0,
             constrain_stages=constrain_stages, constrain_terminal=constrain_terminal,
             discount_f=discount_f, discount_slack=discount_slack, form=form,
-            prestabilize=prestabilize,
+            prestabilize=prestabilize, **general,
         )
         self._set_spec(spec)
         self.tol = as_scalar(tol, "tol")
         if not self.tol > 0:
             raise ParameterError(f"tol must be > 0; got {self.tol!r}")
         self.refine = bool(refine)
-        if solver == "auto" and form == "auto" and spec.form == "sparse":
+        if solver == "auto" and form == "auto" and spec.form == "sparse" \
+                and spec.general is None:
             solver = "riccati"  # the structure-exploiting solve of long horizons
+        if spec.general is not None and str(solver).startswith("riccati"):
+            raise OptionError("solver='riccati' solves the default QP only, not the general "
+                              "terms; use 'osqp' or 'qpsolvers'")
         solver = resolve_solver(solver, spec.form)
         self.solver = solver
         self.solver_options = check_options(solver, solver_options)
-        self.builder = (CondensedBuilder(spec) if spec.form == "condensed"
-                        else SparseBuilder(spec))
+        self._make_builder(spec)
+        self._jac: dict = {}
         self._sparse_ref: SparseBuilder | None = None
         self._backends: dict[Any, Any] = {}
         self._cache = _Cache()
@@ -215,27 +241,16 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         state["_cache"] = _Cache()
         state["_alt_cache"] = {}
         state["_sens_map"] = None
+        state["_jac"] = {}
         return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
+        self.__dict__.setdefault("general", None)  # pickled before the general terms existed
+        self.__dict__.setdefault("_jac", {})
         self._no_gain = np.zeros((0, self.nx))
 
     # ------------------------------------------------------------------ θ helpers
-    def default_theta(self, *, learnable: tuple[str, ...] = (), **fields: ArrayLike) -> Theta:
-        """Return a θ for this scheme (zeros except the given fields)."""
-        return Theta.create(self.nx, self.nu, learnable=learnable, **fields)
-
-    def _check_theta(self, theta: Theta) -> Theta:
-        if not isinstance(theta, Theta):
-            raise ParameterError(f"theta must be a lqmpc.Theta; got {type(theta).__name__}")
-        if theta.nx != self.nx or theta.nu != self.nu:
-            raise DimensionError(
-                f"theta has nx={theta.nx}, nu={theta.nu}; this scheme has nx={self.nx}, "
-                f"nu={self.nu}"
-            )
-        return theta
-
     def _data(self, theta: Theta):
         c = self._cache
         if c.theta is theta:
@@ -317,21 +332,27 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         return b
 
     # ------------------------------------------------------------------ public API
-    def value(self, s: ArrayLike, theta: Theta, *, warm: bool = True) -> MPCSolution:
-        """Solve Vθ(s) (``eq:param_nmpc:valuefunction``)."""
-        return self._solve("V", s, None, theta, warm)
+    def value(self, s: ArrayLike, theta: Theta, *, warm: bool = True,
+              p: Any = None) -> MPCSolution:
+        """Solve Vθ(s) (``eq:param_nmpc:valuefunction``).
+
+        ``p``: the per-solve parameters of a general scheme (:func:`lqmpc.mpc.general.p_vector`:
+        ``x_ref``, ``u_ref``, ``d``, ``u_prev``); they only change the QP's vectors. A scheme
+        without general terms raises :class:`~lqmpc.exceptions.OptionError` for a ``p``.
+        """
+        return self._solve("V", s, None, theta, warm, self._p(p))
 
     def action_value(
-        self, s: ArrayLike, a: ArrayLike, theta: Theta, *, warm: bool = True
+        self, s: ArrayLike, a: ArrayLike, theta: Theta, *, warm: bool = True, p: Any = None
     ) -> MPCSolution:
         """Solve Qθ(s, a) (``eq:param_nmpc`` with ``u0 = a``, ``eq:Input:Embedding``).
 
         An ``a`` outside the hard input bounds makes the problem infeasible: the solution
-        then has ``status="infeasible"`` and ``success=False``.
+        then has ``status="infeasible"`` and ``success=False``. ``p``: as in :meth:`value`.
         """
         if not is_finite_vector(a, self.nu):  # else: already what as_vector returns (itself)
             a = as_vector(a, "a", self.nu, context=f"(nu={self.nu})")
-        return self._solve("Q", s, a, theta, warm)
+        return self._solve("Q", s, a, theta, warm, self._p(p))
 
     # ------------------------------------------------------------------ batches
     def value_batch(
@@ -424,12 +445,6 @@ class LinearMPC(SolvePipeline, SchemeMixin):
                            allow_subgradient=allow_subgradient, threads=threads)
 
     # ------------------------------------------------------------------ pipeline hooks
-    def _origin(self) -> SchemeKey:
-        """Return the identity every solution of this scheme carries (class and structure)."""
-        if self._key is None:
-            self._key = SchemeKey.of(self, self.spec)
-        return self._key
-
     def _layout(self):
         """Return the nominal layout the acceptance test reads (discounts, stages, bounds)."""
         return self.builder
@@ -450,6 +465,8 @@ class LinearMPC(SolvePipeline, SchemeMixin):
 
     def _fallback_labels(self, ill: bool) -> tuple[str, ...]:
         """Return the forms tried after the scheme's own QP (see :mod:`lqmpc.mpc.pipeline`)."""
+        if self.general is not None:  # the general QP in its other form
+            return general_fallbacks(self, ill, _CONDENSED_MAX)
         if self.form == "sparse":  # the condensed forms are invariant to the states' scaling
             small = self.horizon * self.nu + self.builder.n_sigma <= _CONDENSED_MAX
             own = ("sparse",) if self.solver != resolve_solver("auto", "sparse") else ()
@@ -463,21 +480,6 @@ class LinearMPC(SolvePipeline, SchemeMixin):
             return tuple(lb for lb in labels if lb != "condensed")
         return ("ruiz", *labels)
 
-    def _fallback_builder(self, base: str):
-        """Return the builder of fallback form ``base`` (built once)."""
-        b = self._alt_builders.get(base)
-        if b is None:
-            if base == "sparse":
-                b = self._sparse_reference()
-            elif base == "condensed":
-                b = CondensedBuilder(self.spec.replace(form="condensed"))
-            elif base == "prestabilized":
-                b = CondensedBuilder(self.spec.replace(form="condensed", prestabilize="lqr"))
-            else:  # pragma: no cover - the labels are the scheme's own
-                raise OptionError(f"unknown fallback form {base!r}")
-            self._alt_builders[base] = b
-        return b
-
     def _make_solution(self, kind: str, a: Array | None, att: Attempt) -> MPCSolution:
         """Build the :class:`MPCSolution` of an accepted or failed attempt."""
         s_arr, theta = att.s, att.theta
@@ -487,7 +489,11 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         sigma0, mu_lb0, mu_ub0, _, _ = att.stage0
         is_q = kind == "Q"
 
+        p = att.p
+
         def recover(z=z, y=y):
+            if getattr(builder, "general", False):
+                return builder.recover(data, theta, s_arr, z, y, is_q, p)
             pd = builder.recover(data, theta, s_arr, z, y, is_q)
             pd.sigma[0] = sigma0
             pd.mu_lb[0] = mu_lb0
@@ -517,7 +523,7 @@ class LinearMPC(SolvePipeline, SchemeMixin):
             kkt_residual=float(att.res), n_weakly_active=att.n_weak, licq=bool(att.licq),
             message=message, origin=self._origin(), _pd=recover, backend=self._backend_name(),
             form=builder.form, _z=z, _y=y,
-            _aux=(data, mu_lb0, mu_ub0) if primary else None,
+            _aux=(data, mu_lb0, mu_ub0) if primary else None, p=p,
         )
 
     def _failed(self, kind, s, a, theta, status, message, raw=None):
@@ -546,7 +552,10 @@ class LinearMPC(SolvePipeline, SchemeMixin):
 
         The gradient is ``∇θ ℒθ(s, y⋆)`` at the primal-dual solution: for every θ field the
         partial derivative of the Lagrangian, e.g. ``∇_A = Σ_k χ_{k+1} x_kᵀ``,
-        ``∇_{x_lb} = Σ_k μ_lb,k``, ``∇_{H_l} = ½ Σ_k γ^k z_k z_kᵀ``.
+        ``∇_{x_lb} = Σ_k μ_lb,k``, ``∇_{H_l} = ½ Σ_k γ^k z_k z_kᵀ``. For a general scheme
+        (:mod:`lqmpc.mpc.general`) it is evaluated at the sparse primal-dual point through
+        the exact θ-Jacobian of the QP's data (``∇_{H_l} = ½ Σ_k γ^k (z_k − r_k)(z_k −
+        r_k)ᵀ`` with the references, ``∇_e = −Σ_k μ_c,k``).
 
         Returns
         -------
@@ -563,6 +572,8 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         check_differentiable(solution, allow_subgradient, expected=MPCSolution,
                              origin=self._origin())
         th = solution.theta
+        if self.general is not None:
+            return grad_theta_general(self, solution)
         if (_grad_condensed is not None and type(self.builder) is CondensedBuilder
                 and solution._aux is not None):
             return self._grad_compiled(solution)
@@ -638,6 +649,10 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         differentiate an unverified or non-differentiable solve). Schemes that override
         :meth:`grad_theta` (e.g. the tree) go through it.
         """
+        if self.general is not None:
+            check_differentiable(solution, allow_subgradient, expected=MPCSolution,
+                                 origin=self._origin())
+            return grad_all_general(self, solution)
         if (_grad_condensed is None or type(self).grad_theta is not LinearMPC.grad_theta
                 or type(self.builder) is not CondensedBuilder
                 or getattr(solution, "_aux", None) is None):
@@ -648,7 +663,7 @@ class LinearMPC(SolvePipeline, SchemeMixin):
 
     def policy_sensitivity(
         self, s: ArrayLike, theta: Theta, *, solution: MPCSolution | None = None,
-        allow_subgradient: bool = False,
+        allow_subgradient: bool = False, p: Any = None,
     ) -> Array:
         """∇θ πθ(s), shape ``(theta.n_learnable, nu)`` (``eq:dpolicy_dtheta``).
 
@@ -670,6 +685,8 @@ class LinearMPC(SolvePipeline, SchemeMixin):
             A Vθ(s) solution of this scheme to reuse, solved at this ``s`` and ``theta``.
         allow_subgradient : bool
             Accept weakly active constraints (the result is then one-sided).
+        p : mapping, optional
+            Per-solve parameters (as in :meth:`value`); must be those of ``solution``.
 
         Raises
         ------
@@ -678,7 +695,7 @@ class LinearMPC(SolvePipeline, SchemeMixin):
             message names the mismatch), is not differentiable (see :meth:`grad_theta`), or
             the KKT matrix on its active set is singular.
         """
-        sol = self._sensitivity_solution(s, theta, solution, allow_subgradient)
+        sol = self._sensitivity_solution(s, theta, solution, allow_subgradient, p)
         if self._condensed_sensitivity(sol):
             return self._sensitivity_condensed(sol)
         return self._sensitivity(sol)[:, : self.nu]
@@ -696,14 +713,21 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         sol = self._sensitivity_solution(s, theta, solution, allow_subgradient)
         return self._sensitivity(sol)[:, : self.nu]
 
-    def _sensitivity_solution(self, s, theta, solution, allow_subgradient) -> MPCSolution:
+    def _sensitivity_solution(self, s, theta, solution, allow_subgradient,
+                              p=None) -> MPCSolution:
         """Return the Vθ(s) solution to differentiate (solved if not given), checked."""
         if solution is None:
-            solution = self.value(s, theta)
+            solution = self.value(s, theta, p=p)
         else:
             check_differentiable(solution, True, expected=MPCSolution, origin=self._origin())
             s_arr = as_vector(s, "s", self.nx, context=f"(nx={self.nx})")
             check_point(solution, s_arr, self._check_theta(theta))
+            pv = self._p(p)
+            if self.general is not None and not np.array_equal(
+                    self.builder._zero_p() if pv is None else pv,
+                    self.builder._zero_p() if solution.p is None else solution.p):
+                raise DifferentiationError("the solution was solved with other per-solve "
+                                           "parameters p than the given ones")
         if solution.kind != "V":
             raise DifferentiationError("policy_sensitivity needs a Vθ(s) solution (kind 'V')")
         check_differentiable(solution, allow_subgradient, expected=MPCSolution,
@@ -741,11 +765,12 @@ class LinearMPC(SolvePipeline, SchemeMixin):
             )
         return out[:, sol.theta.flat_index()].T
 
-    def _sparse_reference(self) -> SparseBuilder:
+    def _sparse_reference(self) -> Any:
         if self.form == "sparse":
             return self.builder  # type: ignore[return-value]
         if self._sparse_ref is None:
-            self._sparse_ref = SparseBuilder(self.spec)
+            self._sparse_ref = (SparseBuilder(self.spec) if self.general is None
+                                else self.builder.sb)
         return self._sparse_ref
 
     def _sensitivity_map(self) -> dict:
@@ -759,6 +784,8 @@ class LinearMPC(SolvePipeline, SchemeMixin):
         """d(z_sparse)/dθ_learnable for the solution, shape (n_learnable, n_sparse)."""
         sb = self._sparse_reference()
         th = sol.theta
+        if self.general is not None:
+            return sensitivity_general(self, sol)
         data = sb.assemble(th) if self.form != "sparse" else self._data(th)
         vec = sb.vectors(data, sol.s, sol.a)
         z, y = to_sparse_pd(sb, sol.primal_dual, sol.kind == "Q")

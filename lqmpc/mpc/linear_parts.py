@@ -1,0 +1,104 @@
+"""Parts of :class:`lqmpc.LinearMPC`: θ helpers, the scheme's identity, its fallback forms.
+
+Kept apart from :mod:`lqmpc.mpc.linear` (one module per concept, each under 800 lines); the
+methods read the scheme's attributes (``spec``, ``general``, ``builder``, …) only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from numpy.typing import ArrayLike
+
+from ..core.scheme import SchemeKey
+from ..exceptions import DimensionError, OptionError, ParameterError
+from .condensed import CondensedBuilder
+from .general import GeneralSparseBuilder
+from .general_condensed import GeneralCondensedBuilder
+from .general_diff import check_shapes, p_of
+from .sparse import SparseBuilder
+from .theta import GeneralTheta, Theta
+
+__all__ = ["LinearParts"]
+
+
+class LinearParts:
+    """θ helpers, identity and fallback builders of :class:`lqmpc.LinearMPC` (a mixin)."""
+
+    def _make_builder(self, spec: Any) -> None:
+        """Set ``general``, the builder of the spec's form and, with rows, θ's kind."""
+        self.general = spec.general
+        if self.general is None:
+            self.builder = (CondensedBuilder(spec) if spec.form == "condensed"
+                            else SparseBuilder(spec))
+            return
+        self.builder = (GeneralCondensedBuilder(spec) if spec.form == "condensed"
+                        else GeneralSparseBuilder(spec))
+        if self.general.nc or self.general.ncf:
+            self.theta_type = GeneralTheta
+            self._theta_fields = tuple(GeneralTheta.FIELDS)
+
+    def default_theta(self, *, learnable: Any = (), **fields: ArrayLike) -> Theta:
+        """Return a θ for this scheme (zeros except the given fields).
+
+        With stage rows or a terminal set it is a :class:`~lqmpc.mpc.theta.GeneralTheta`
+        (the offsets ``e``, ``e_f`` sized to the rows).
+        """
+        if self.theta_type is GeneralTheta:
+            return GeneralTheta.create(self.nx, self.nu, nc=self.general.nc,
+                                       ncf=self.general.ncf, learnable=learnable, **fields)
+        return Theta.create(self.nx, self.nu, learnable=learnable, **fields)
+
+    def _check_theta(self, theta: Theta) -> Theta:
+        if not isinstance(theta, Theta):
+            raise ParameterError(f"theta must be a lqmpc.Theta; got {type(theta).__name__}")
+        if theta.nx != self.nx or theta.nu != self.nu:
+            raise DimensionError(
+                f"theta has nx={theta.nx}, nu={theta.nu}; this scheme has nx={self.nx}, "
+                f"nu={self.nu}"
+            )
+        if self.general is not None:
+            check_shapes(theta, self.spec)
+        return theta
+
+    def _p(self, p: Any):
+        if p is None:
+            return None
+        if self.general is None:
+            raise OptionError("this scheme takes no per-solve parameters p: build it with "
+                              "LinearMPC(..., per_solve=True) (or any general option)")
+        return p_of(self, p)
+
+    def _origin(self) -> SchemeKey:
+        """Return the identity every solution of this scheme carries (class and structure)."""
+        if self._key is None:
+            items = {f.name: getattr(self.spec, f.name) for f in dataclasses.fields(self.spec)}
+            gen = items.pop("general")
+            if gen is not None:  # the default scheme keeps the key it always had
+                items.update({f"general.{f.name}": getattr(gen, f.name)
+                              for f in dataclasses.fields(gen)})
+            self._key = SchemeKey.of(self, items)
+        return self._key
+
+    def _fallback_builder(self, base: str):
+        """Return the builder of fallback form ``base`` (built once)."""
+        b = self._alt_builders.get(base)
+        if b is None and self.general is not None:
+            if base == "sparse":
+                b = self._sparse_reference()
+            else:
+                b = GeneralCondensedBuilder(self.spec.replace(form="condensed"),
+                                            self._sparse_reference())
+            self._alt_builders[base] = b
+        if b is None:
+            if base == "sparse":
+                b = self._sparse_reference()
+            elif base == "condensed":
+                b = CondensedBuilder(self.spec.replace(form="condensed"))
+            elif base == "prestabilized":
+                b = CondensedBuilder(self.spec.replace(form="condensed", prestabilize="lqr"))
+            else:  # pragma: no cover - the labels are the scheme's own
+                raise OptionError(f"unknown fallback form {base!r}")
+            self._alt_builders[base] = b
+        return b
