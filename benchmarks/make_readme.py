@@ -801,8 +801,9 @@ def sections(results: Path) -> dict[str, str]:
     """Return every section of the README, keyed by the name ``--only`` takes."""
     return {
         "intro": INTRO,
-        "learning": section_learning(_load(results, "bench_learning")),
-        "learning_quality": section_learning_quality(_load(results, "bench_learning_quality")),
+        # one key: the quality is a subsection (###) of the learning section
+        "learning": section_learning(_load(results, "bench_learning")).rstrip("\n") + "\n\n"
+        + section_learning_quality(_load(results, "bench_learning_quality")),
         "mpcrl_examples": section_mpcrl_examples(_load(results, "bench_mpcrl_examples")),
         "qp": section_qp(_load(results, "bench_qp")),
         "general": section_general(_load(results, "bench_general")),
@@ -849,7 +850,8 @@ def main(argv=None) -> None:
     p.add_argument("--only", default=None,
                    help="comma-separated sections to replace in the existing README (the other "
                         "sections' results need not be present); the names are the keys of "
-                        "sections(): learning, qp, scaling, long_horizon, suite, ...")
+                        "sections(): learning (with its quality subsection), qp, scaling, "
+                        "long_horizon, suite, ...")
     args = p.parse_args(argv)
     if args.only:
         parts = sections(args.results)
