@@ -277,3 +277,25 @@ def test_line_search_on_the_closed_loop_shrinks_a_harmful_step():
     # b = (1, 1) is a wrong model; the line search keeps the behaviour θ or a small step
     assert np.all(agent.behaviour_theta.b <= 1.0)
     assert agent.line_search_steps > 0
+
+
+def test_one_matrix_model_checks_agree_with_the_stacked_checks():
+    """The per-step path (one matrix, 2-D arrays, a sub-multiplicative shortcut) gives the
+    verdicts of the stacked path that checks the compiled loop's blocks."""
+    from lqmpc.learning.safeguards import _growth, _stabilizability
+
+    rng = np.random.default_rng(7)
+    for t in range(400):
+        n, nu = int(rng.integers(1, 5)), int(rng.integers(1, 3))
+        A = rng.normal(size=(n, n)) * rng.uniform(0.2, 2.5)
+        B = rng.normal(size=(n, nu)) * (t % 5 != 0)  # B = 0: unstable modes unreachable
+        N, lim = int(rng.integers(0, 30)), (None, 10.0, 1e3, 1e6)[t % 4]
+        g1, g2 = _growth(A[None], N, lim)[0], _growth(np.stack([A, A]), N, lim)[0]
+        if lim is None:
+            assert g1 == pytest.approx(g2, rel=1e-12) or (np.isinf(g1) and np.isinf(g2))
+        else:
+            assert (g1 > lim) == (g2 > lim)
+        p1, p2 = _stabilizability(A[None], B[None])[0], _stabilizability(
+            np.stack([A, A]), np.stack([B, B]))[0]
+        assert (p1 <= 1e-7) == (p2 <= 1e-7)
+        assert p1 == pytest.approx(p2, abs=1e-7) or (np.isinf(p1) and np.isinf(p2))

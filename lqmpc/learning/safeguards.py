@@ -54,6 +54,7 @@ The rest of safe learning, and whether it is on by default:
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from typing import Any, NamedTuple
 
@@ -149,8 +150,13 @@ def _growth(Ac: Array, horizon: int, limit: float | None = None) -> Array:
 
     With ``limit``, rows whose Frobenius bound (``‖·‖₂ ≤ ‖·‖_F``) stays below it are given
     that bound instead of the exact value (both below ``limit``: the verdict is the same).
+    A stack of one matrix (the check of every Python-path step) takes a loop over 2-D
+    arrays (:func:`_growth_one`): the same verdicts without the per-call cost of the
+    stacked operations.
     """
     m = Ac.shape[0]
+    if m == 1:
+        return np.array([_growth_one(Ac[0], horizon, limit)])
     M = np.broadcast_to(np.eye(Ac.shape[-1]), Ac.shape).copy()
     gF = np.ones(m)
     pows = []
@@ -178,15 +184,47 @@ def _growth(Ac: Array, horizon: int, limit: float | None = None) -> Array:
     return gF
 
 
-def _stabilizability(A: Array, B: Array) -> Array:
+def _growth_one(Ac: Array, horizon: int, limit: float | None) -> float:
+    """:func:`_growth` of one matrix ``(n, n)``.
+
+    With ``limit``, the sub-multiplicative bound ``max(1, ‖A_c‖_F^N) ≥ ‖A_cᵏ‖₂`` is tried
+    first: below ``limit`` it decides the verdict without forming a power.
+    """
+    if limit is not None and horizon > 0:
+        nf = math.sqrt(float(np.vdot(Ac, Ac)))
+        with np.errstate(over="ignore"):
+            bound = max(1.0, nf ** horizon) if math.isfinite(nf) else math.inf
+        if bound <= limit:
+            return bound
+    M = np.eye(Ac.shape[0])
+    g = 1.0
+    pows = []
+    with np.errstate(over="ignore", invalid="ignore"):
+        for _ in range(horizon):
+            M = Ac @ M
+            pows.append(M)
+            f = math.sqrt(float(np.vdot(M, M))) if np.isfinite(M).all() else math.inf
+            g = max(g, f if math.isfinite(f) else math.inf)
+        if limit is not None and g <= limit:
+            return g
+        g = 1.0
+        for P in pows:
+            g = max(g, float(np.linalg.norm(P, 2)) if np.isfinite(P).all() else math.inf)
+    return g
+
+
+def _stabilizability(A: Array, B: Array, lam: Array | None = None) -> Array:
     """Smallest ``σ_min([A − λI, B]) / max(1, ‖[A, B]‖)`` over the eigenvalues ``|λ| ≥ 1``.
 
     For a stack ``A (m, n, n)``, ``B (m, n, nu)``. Zero means an unstable mode that the input
     cannot reach (PBH test); ``inf`` where ``A`` is stable. ``σ_min²`` is the smallest
-    eigenvalue of the Gram matrix ``(A − λI)(A − λI)ᴴ + BBᵀ`` (of the scaled pair).
+    eigenvalue of the Gram matrix ``(A − λI)(A − λI)ᴴ + BBᵀ`` (of the scaled pair). ``lam``:
+    the eigenvalues of ``A`` if already computed.
     """
     m, n = A.shape[0], A.shape[1]
-    lam = np.linalg.eigvals(A)
+    lam = np.linalg.eigvals(A) if lam is None else lam
+    if m == 1:  # one matrix (every Python-path step): the same verdicts with 2-D arrays
+        return np.array([_stabilizability_one(A[0], B[0], lam[0])])
     AB = np.concatenate([A, B], axis=2)
     scale = np.maximum(1.0, np.sqrt(np.einsum("kij,kij->k", AB, AB)))  # ≥ ‖[A, B]‖₂
     worst = np.full(m, np.inf)
@@ -202,6 +240,22 @@ def _stabilizability(A: Array, B: Array) -> Array:
         G = Al @ np.conj(np.swapaxes(Al, 1, 2)) + Bs @ np.swapaxes(Bs, 1, 2)
         smin = np.sqrt(np.maximum(np.linalg.eigvalsh(G)[:, 0], 0.0))
         worst[rows] = np.minimum(worst[rows], smin)
+    return worst
+
+
+def _stabilizability_one(A: Array, B: Array, lam: Array) -> float:
+    """:func:`_stabilizability` of one pair ``A (n, n)``, ``B (n, nu)``."""
+    AB = np.concatenate([A, B], axis=1)
+    sc = max(1.0, math.sqrt(float(np.vdot(AB, AB))))
+    Bs = B / sc
+    BB = Bs @ Bs.T
+    eye = np.eye(A.shape[0])
+    worst = math.inf
+    for lk in lam:
+        if abs(lk) >= 1.0 - 1e-12:
+            Al = (A - lk * eye) / sc
+            G = Al @ np.conj(Al.T) + BB
+            worst = min(worst, math.sqrt(max(float(np.linalg.eigvalsh(G)[0]), 0.0)))
     return worst
 
 
@@ -221,7 +275,8 @@ def _verdicts(A: Array, B: Array, mpc: Any, rho_max: float | None, growth_max: f
     """Which model check each matrix of a stack fails first (0: none; see :data:`_CHECKS`)."""
     m = A.shape[0]
     code = np.zeros(m, dtype=int)
-    rho = np.abs(np.linalg.eigvals(A)).max(axis=1)
+    lam = np.linalg.eigvals(A)
+    rho = np.abs(lam).max(axis=1)
     vals = {"spectral_radius": rho}
     if rho_max is not None:
         code[rho > rho_max] = 1
@@ -229,7 +284,7 @@ def _verdicts(A: Array, B: Array, mpc: Any, rho_max: float | None, growth_max: f
         todo = np.flatnonzero(code == 0)
         pbh = np.full(m, np.inf)
         if todo.size:
-            pbh[todo] = _stabilizability(A[todo], B[todo])
+            pbh[todo] = _stabilizability(A[todo], B[todo], lam[todo])
         code[(code == 0) & (pbh <= tol)] = 2
         vals["stabilizable"] = pbh
     Ac, N = _condensed_model(mpc, A, B)
