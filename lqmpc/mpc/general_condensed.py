@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .general import GeneralSparseBuilder
-from .qp import QPData, QPVectors, Structured
+from .qp import QPData, QPVectors, Structured, cholesky_condition
 
 __all__ = ["GeneralCondensedBuilder"]
 
@@ -92,12 +92,7 @@ class GeneralCondensedBuilder:
         Ls = sd.Ls[nd:].toarray() - G_x @ Tx
         LS_all = np.vstack([np.zeros((nb, self.n_xi)), Ls])
         Puu = Pr[: self.n_u, : self.n_u]
-        try:
-            Lc = np.linalg.cholesky(Puu)
-            d = np.abs(np.diag(Lc))
-            cond = float((d.max() / d.min()) ** 2)
-        except np.linalg.LinAlgError:
-            cond = float("inf")
+        cond = cholesky_condition(Puu)
         extra = {"T": T, "t0": t0, "Tx": Tx, "Pxw": PxT - Pxx @ T, "Pxx": Pxx,
                  "q0x": q0x, "Qx": Qx, "G_x": G_x, "A": A, "sparse": sd, "Puu": Puu,
                  "cond": cond, "LS_all": LS_all, "lo0": np.concatenate([sd.lb, l0]),

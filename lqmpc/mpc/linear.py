@@ -51,7 +51,7 @@ from .general_diff import (
 from .kkt import active_sets
 from .linear_parts import LinearParts
 from .pipeline import Attempt, SolvePipeline
-from .qp import Structured
+from .qp import Structured, cholesky_condition
 from .sensitivity import kkt_sensitivity, sensitivity_map, to_sparse_pd
 from .solution import MPCSolution
 from .sparse import SparseBuilder
@@ -292,12 +292,7 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
         Puu = data.extra["Puu"]
         cond = data.extra.get("cond")  # computed by the compiled assembly
         if cond is None:
-            try:
-                Lc = np.linalg.cholesky(Puu)
-                d = np.abs(np.diag(Lc))
-                cond = float((d.max() / d.min()) ** 2)
-            except np.linalg.LinAlgError:
-                cond = float("inf")
+            cond = cholesky_condition(Puu)
         if not cond < 1e15:  # beyond 1/ε: positive definite in floating point or not at all?
             lam = float(np.linalg.eigvalsh(Puu).min()) if Puu.size else 0.0
             if not (np.isfinite(Puu).all() and lam >= -1e-10 * max(1.0, float(np.abs(Puu).max()))):

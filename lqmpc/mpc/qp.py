@@ -43,9 +43,22 @@ if TYPE_CHECKING:  # pragma: no cover
     from ..core.params import ParamSet as Theta
     from .spec import MPCSpec
 
-__all__ = ["QPData", "QPVectors", "Structured", "QPLayout"]
+__all__ = ["QPData", "QPVectors", "Structured", "QPLayout", "cholesky_condition"]
 
 Array = NDArray[np.float64]
+
+
+def cholesky_condition(P: Array) -> float:
+    """Condition number of ``P`` estimated from its Cholesky factor ``L``.
+
+    ``(max diag L / min diag L)²``, the estimate the condensed Hessian's check uses; ``inf``
+    if the factorisation fails (``P`` not positive definite).
+    """
+    try:
+        d = np.abs(np.diag(np.linalg.cholesky(P)))
+    except np.linalg.LinAlgError:
+        return float("inf")
+    return float((d.max() / d.min()) ** 2)
 
 
 @dataclasses.dataclass
