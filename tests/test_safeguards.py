@@ -299,3 +299,28 @@ def test_one_matrix_model_checks_agree_with_the_stacked_checks():
             np.stack([A, A]), np.stack([B, B]))[0]
         assert (p1 <= 1e-7) == (p2 <= 1e-7)
         assert p1 == pytest.approx(p2, abs=1e-7) or (np.isinf(p1) and np.isinf(p2))
+
+
+def test_safeguard_events_survive_a_checkpoint(tmp_path):
+    from lqmpc.experiments.checkpoint import read_checkpoint, save_checkpoint
+
+    env, mpc, theta = _system()
+    guard = Safeguards(trust_region=0.1, trust_absolute=0.01)
+    agent = QLearning(env, mpc, theta, _fixed(lambda p: np.ones_like(p)), safeguards=guard)
+    agent.reset(seed=0)
+    history = agent.run(3)
+    events = list(agent.safeguard_events)
+    assert len(events) == 3 and all(e.check == "trust_region" for e in events)
+    save_checkpoint(tmp_path / "checkpoint.json", {"what": "test"}, agent, history, 0.0)
+    env2, mpc2, theta2 = _system()
+    resumed = QLearning(env2, mpc2, theta2, _fixed(lambda p: np.ones_like(p)),
+                        safeguards=guard)
+    resumed.reset(seed=5)
+    resumed.load_state_dict(read_checkpoint(tmp_path / "checkpoint.json")["agent"])
+    assert list(resumed.safeguard_events) == events
+    assert type(resumed.safeguard_events[0]).__name__ == "SafeguardEvent"
+    # and the run continues as the uninterrupted one, events included
+    agent.step()
+    resumed.step()
+    assert list(resumed.safeguard_events) == list(agent.safeguard_events)
+    np.testing.assert_array_equal(resumed.theta_vector, agent.theta_vector)

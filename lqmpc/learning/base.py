@@ -593,6 +593,7 @@ class Agent:
             "obs": None if self._s is None else self._s.copy(),
             **env_entry,
             "last_solves": list(self._last_solves.items()),
+            "safeguard_events": [tuple(e) for e in self.safeguard_events],
             "extra": self._extra_state(),
         }
 
@@ -626,6 +627,9 @@ class Agent:
         else:
             self.env.load_state_dict(state["env"])
         self._load_extra_state(state["extra"])
+        self.safeguard_events.clear()  # a checkpoint before they were stored has none
+        self.safeguard_events.extend(
+            SafeguardEvent(*e) for e in state.get("safeguard_events", ()))
         self._last_solves = dict(state["last_solves"])
         self._replay_solves()
 
