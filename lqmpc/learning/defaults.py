@@ -30,19 +30,29 @@ from . import rules
 from .safeguards import field_scales
 from .schedules import InverseTime
 
-__all__ = ["default_rule", "DEFAULT_LEARNING_RATE", "DEFAULT_ACTOR_LEARNING_RATE",
-           "DEFAULT_KAPPA", "DEFAULT_TRUST_REGION"]
+__all__ = ["default_rule", "natural_actor_rule", "DEFAULT_LEARNING_RATE",
+           "DEFAULT_ACTOR_LEARNING_RATE", "DEFAULT_KAPPA", "DEFAULT_TRUST_REGION",
+           "DEFAULT_NATURAL_STEP", "DEFAULT_NATURAL_RIDGE", "DEFAULT_DPG_BATCH"]
 
 #: ``α`` of :func:`default_rule`: the first steps move an entry by about 0.03 % of its scale.
 DEFAULT_LEARNING_RATE = 3e-4
-#: ``α`` of the default actor rule of :class:`~lqmpc.learning.DPGActorCritic` (ten times
-#: smaller: the critic's estimate of the policy gradient is noisier than the TD semi-gradient,
-#: and Adam turns noise into full-size steps).
+#: ``α`` of the actor rule of a :class:`~lqmpc.learning.DPGActorCritic` that takes plain
+#: gradient steps (``actor_step="gradient"``, e.g. with a :class:`~lqmpc.learning.CompatibleCritic`
+#: and no rule; ten times smaller: the critic's estimate of the policy gradient is noisier than
+#: the TD semi-gradient, and Adam turns noise into full-size steps).
 DEFAULT_ACTOR_LEARNING_RATE = 3e-5
 #: ``κ`` of the decay ``α/(1 + k/κ)`` (updates at full step).
 DEFAULT_KAPPA = 1000.0
-#: Relative trust region of :func:`default_rule`.
+#: Relative trust region of :func:`default_rule` (and of :func:`natural_actor_rule`).
 DEFAULT_TRUST_REGION = 0.05
+#: Fisher length ``β`` of the default DPG actor's natural step
+#: (:func:`lqmpc.learning.dpg.natural_policy_step`): the RMS change of the greedy action,
+#: in units of the exploration's standard deviation.
+DEFAULT_NATURAL_STEP = 0.5
+#: Relative ridge of the natural step's Fisher matrix (``λ · tr(F)/n_θ``).
+DEFAULT_NATURAL_RIDGE = 1e-3
+#: Shortest batch of the default DPG agent's LSTD critic (at least ten samples per weight).
+DEFAULT_DPG_BATCH = 250
 
 
 def default_rule(theta: ParamSet, *, learning_rate: float = DEFAULT_LEARNING_RATE,
@@ -74,3 +84,32 @@ def default_rule(theta: ParamSet, *, learning_rate: float = DEFAULT_LEARNING_RAT
         rules.trust_region(float(trust_region), 10.0 * float(learning_rate) * s),
         rules.skip_nonfinite(),
     )
+
+
+def natural_actor_rule(theta: ParamSet, *,
+                       trust_region: float = DEFAULT_TRUST_REGION) -> rules.GradientTransformation:
+    """Return the actor rule of the default :class:`~lqmpc.learning.DPGActorCritic`.
+
+    ``chain(sgd(1), trust_region(ρ, ρ s), skip_nonfinite())`` with ``s = field_scales(theta)``:
+    the natural step (:func:`lqmpc.learning.dpg.natural_policy_step`) already has its length,
+    so the rule takes it as it is, bounded entry by entry by the trust region
+    ``|Δθ_i| ≤ ρ max(|θ_i|, s_i)``.
+
+    Parameters
+    ----------
+    theta : ParamSet
+        The initial θ (its layout and field magnitudes).
+    trust_region : float
+        ``ρ``.
+
+    Examples
+    --------
+    >>> from lqmpc.examples import double_integrator
+    >>> rule = natural_actor_rule(double_integrator().theta)
+    >>> [t.spec["name"] for t in rule.spec["transforms"]]
+    ['sgd', 'trust_region', 'skip_nonfinite']
+    """
+    s = field_scales(theta)
+    return rules.chain(rules.sgd(1.0), rules.trust_region(float(trust_region),
+                                                          float(trust_region) * s),
+                       rules.skip_nonfinite())

@@ -34,11 +34,18 @@ from ..exceptions import DifferentiationError, DivergenceError, ParameterError
 from . import compiled as _compiled
 from . import rules as _rules
 from .base import Agent
-from .defaults import DEFAULT_ACTOR_LEARNING_RATE, default_rule
+from .defaults import (
+    DEFAULT_ACTOR_LEARNING_RATE,
+    DEFAULT_DPG_BATCH,
+    DEFAULT_NATURAL_RIDGE,
+    DEFAULT_NATURAL_STEP,
+    default_rule,
+    natural_actor_rule,
+)
 from .evaluate import LineSearch
 from .exploration import Exploration, gaussian
 from .history import FLAG_FAILED_SOLVE, FLAG_SAFEGUARD, FLAG_SKIPPED, FLAG_UPDATED, StepRecord
-from .safeguards import Safeguards
+from .safeguards import Safeguards, field_scales
 from .update import UpdateStrategy, as_strategy
 
 __all__ = [
@@ -48,6 +55,7 @@ __all__ = [
     "quadratic_features",
     "affine_features",
     "fit_lstd_critic",
+    "natural_policy_step",
 ]
 
 Array = NDArray[np.float64]
@@ -98,6 +106,85 @@ def fit_lstd_critic(phi: Array, phi_next: Array, psi: Array, cost: Array, gamma:
     A = A + ridge * float(np.abs(np.diag(A)).mean()) * np.eye(A.shape[0])
     sol = np.linalg.solve(A, xi.T @ cost)
     return sol[: phi.shape[1]], sol[phi.shape[1]:]
+
+
+def natural_policy_step(G: Array, dq: Array, noise: Array, scales: Array, *,
+                        step: float = DEFAULT_NATURAL_STEP,
+                        ridge: float = DEFAULT_NATURAL_RIDGE) -> Array | None:
+    r"""Natural-gradient actor step of a batch: ``Δθ = −β S d / √(dᵀ F d)``.
+
+    The policy gradient ``eq:PiGrad``, ``∇θJ = E[∇θπθ ∇aQ]``, estimated on the batch
+    ``g = (1/m) Σ J_k ∇aQ_w(s_k)``, is preconditioned by the Fisher information of the
+    behaviour policy ``a ~ N(πθ(s), Σ̂²)`` (Kakade's natural gradient; for a deterministic
+    policy with Gaussian exploration ``F = E[J Σ̂⁻² Jᵀ]``), written in the scaled coordinates
+    ``θ = S z`` (``S = diag(scales)``, the field magnitudes) so that its ridge is scale-free:
+
+    .. math::
+
+        F = \frac1m \sum_k S J_k Σ̂^{-2} J_k^T S,\qquad
+        d = (F + λ\,\mathrm{tr}(F)/n_θ\, I)^{-1} S g,\qquad
+        Δθ = -β\, S d / \sqrt{d^T F d}.
+
+    ``√(dᵀ F d)`` is the RMS over the batch of ``‖Σ̂⁻¹ J_kᵀ S d‖``, the change of the greedy
+    action in units of the exploration's standard deviation: the step moves the actions by
+    ``β`` standard deviations (RMS), the region where the critic's advantage, fitted from
+    actions ``a = πθ(s) + e``, is informed (a trust region in the policy's KL divergence,
+    ``KL ≈ β²/2``). The step is invariant to the units of the cost (the gradient's length
+    cancels), of the actions (``Σ̂``) and, up to the ridge, to a reparametrisation of θ.
+    ``L`` is a cost: the step goes down the gradient.
+
+    Parameters
+    ----------
+    G : ndarray, shape (m, n_θ, nu)
+        Policy sensitivities ``J_k = ∇θπθ(s_k)`` (``eq:dpolicy_dtheta``).
+    dq : ndarray, shape (m, nu)
+        The critic's ``∇aQ_w(s_k, πθ(s_k))``.
+    noise : ndarray, shape (m', nu)
+        Exploration ``e = a − πθ(s)`` of the batch; ``Σ̂ = diag(rms(e))`` per input (an
+        input that was not explored is left out of the step).
+    scales : ndarray, shape (n_θ,)
+        ``S`` (:func:`~lqmpc.learning.safeguards.field_scales`).
+    step : float
+        ``β`` (default :data:`~lqmpc.learning.defaults.DEFAULT_NATURAL_STEP` = 0.5).
+    ridge : float
+        ``λ`` (default :data:`~lqmpc.learning.defaults.DEFAULT_NATURAL_RIDGE` = 10⁻³).
+
+    Returns
+    -------
+    ndarray or None
+        ``Δθ`` (shape ``(n_θ,)``), None when nothing was explored or the gradient is zero.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> G = np.ones((4, 1, 1)); dq = np.full((4, 1), 3.0); e = np.full((4, 1), 0.1)
+    >>> natural_policy_step(G, dq, e, np.ones(1))  # the action moves by 0.5 σ = 0.05, downhill
+    array([-0.05])
+    """
+    for name, v in (("step", step), ("ridge", ridge)):
+        if not (np.isfinite(v) and v > 0):
+            raise ParameterError(f"{name} must be finite and > 0; got {v!r}")
+    noise = np.asarray(noise, dtype=float)
+    if noise.size == 0:
+        return None
+    sig = np.sqrt(np.mean(noise ** 2, axis=0))
+    on = np.isfinite(sig) & (sig > 0)
+    if not np.any(on):
+        return None
+    sc = np.asarray(scales, dtype=float)
+    Gs = np.asarray(G, dtype=float)[:, :, on] * sc[None, :, None]  # S J_k, explored inputs
+    m, n = Gs.shape[0], Gs.shape[1]
+    Gn = Gs / sig[on][None, None, :]
+    F = np.einsum("kij,klj->il", Gn, Gn) / m
+    g = np.einsum("kij,kj->i", Gs, np.asarray(dq, dtype=float)[:, on]) / m
+    tr = float(np.trace(F))
+    if not (np.isfinite(tr) and tr > 0 and np.all(np.isfinite(g))):
+        return None
+    d = np.linalg.solve(F + (ridge * tr / n) * np.eye(n), g)
+    length = float(np.sqrt(max(float(d @ F @ d), 0.0)))
+    if not (np.isfinite(length) and length > 0):
+        return None
+    return -(float(step) / length) * (sc * d)
 
 
 class CompatibleCritic:
@@ -235,20 +322,22 @@ class LSTDCritic:
         if self.v is not None:
             tau = float(L + gamma * self.v @ phi_next - self.v @ phi - self.w @ psi)
         ok = J is not None and bool(np.all(np.isfinite(J)))
-        self._rows.append((phi, phi_next, psi, float(L), J if ok else None, phi1))
+        self._rows.append((phi, phi_next, psi, float(L), J if ok else None, phi1,
+                           np.asarray(a - pi, dtype=float)))
         return tau
 
-    def actor_gradient(self, J: Array | None) -> Array | None:
-        """Fit on the batch, return the batch mean of ``J_k W φ₁(s_k)`` and start a new batch.
+    def fit_batch(self) -> tuple[Array, Array, Array] | None:
+        """Fit on the batch and start a new one: ``(G, dq, noise)`` of the samples with a ``J``.
 
-        ``J`` (the last step's) is not used: every sample carries its own. None when the
-        batch is empty or no sample has a sensitivity.
+        ``G`` (shape ``(m, n_θ, nu)``) stacks the sensitivities ``J_k``, ``dq`` (``(m, nu)``)
+        the fitted ``∇aQ_w(s_k) = W φ₁(s_k)``, ``noise`` (``(m', nu)``) the batch's
+        exploration ``a_k − πθ(s_k)``. None when the batch is empty or no sample has a
+        sensitivity.
         """
-        del J
         rows, self._rows = self._rows, []
         if not rows:
             return None
-        phi, phi_next, psi, cost, Js, phi1 = zip(*rows, strict=True)
+        phi, phi_next, psi, cost, Js, phi1, noise = zip(*rows, strict=True)
         v, w = fit_lstd_critic(np.array(phi), np.array(phi_next), np.array(psi),
                                np.array(cost), self._gamma, self.ridge)
         self.v, self.w = v, w
@@ -258,7 +347,27 @@ class LSTDCritic:
         W = w.reshape(self._nu, -1)  # ψ = e ⊗ φ₁, so ∇_a Q_w(s) = W φ₁(s)
         dq = np.array(phi1)[ok] @ W.T  # (m_ok, nu)
         G = np.array([Js[i] for i in ok])
-        return np.einsum("kij,kj->i", G, dq) / len(ok)
+        E = np.array([e for e in noise if e is not None]).reshape(-1, self._nu)
+        return G, dq, E
+
+    def actor_gradient(self, J: Array | None) -> Array | None:
+        """Fit on the batch, return the batch mean of ``J_k W φ₁(s_k)`` and start a new batch.
+
+        ``J`` (the last step's) is not used: every sample carries its own. None when the
+        batch is empty or no sample has a sensitivity.
+        """
+        del J
+        fit = self.fit_batch()
+        if fit is None:
+            return None
+        G, dq, _ = fit
+        return np.einsum("kij,kj->i", G, dq) / G.shape[0]
+
+    def n_weights(self, nx: int) -> int:
+        """Weights ``v, W`` fitted per batch for ``nx`` states (``dim φ + nu · dim φ₁``)."""
+        z = np.zeros(nx)
+        return int(np.asarray(self.features(z)).size
+                   + self._nu * np.asarray(self.advantage_features(z)).size)
 
     def state(self) -> dict[str, Any]:
         """Return the fit and the pending batch (for checkpoints)."""
@@ -270,7 +379,8 @@ class LSTDCritic:
         """Restore :meth:`state`."""
         self.v = None if state["v"] is None else np.array(state["v"])
         self.w = None if state["w"] is None else np.array(state["w"])
-        self._rows = list(state["rows"])
+        # a checkpoint before the exploration was kept holds 6-tuples (no noise: None)
+        self._rows = [r if len(r) == 7 else (*r, None) for r in state["rows"]]
         self._nu = int(state["nu"])
         self._gamma = float(state.get("gamma", 1.0))
 
@@ -284,28 +394,62 @@ class DPGActorCritic(Agent):
     ``θ ← θ − α g``); then ``Vθ(s_{k+1})`` and ``J_{k+1}`` are solved with the θ now in force
     and the next action is planned.
 
+    **The default agent** ``DPGActorCritic(env, mpc, θ)`` (no rule, critic, update strategy,
+    critic step sizes or actor delay given) is the batch natural actor–critic: an
+    :class:`LSTDCritic` (``Q_w(s, a) = vᵀφ(s) + (a − πθ(s))ᵀ W φ₁(s)``, the paper's remedy of
+    its last paragraph) fitted on batches of
+    ``max(DEFAULT_DPG_BATCH, 10 · n_w)`` = max(250, 10 × its number of weights) steps, and
+    after each batch one *natural* actor step (:func:`natural_policy_step`): ``eq:PiGrad``'s
+    gradient preconditioned by the Fisher information of the exploring policy, of a fixed
+    length — the greedy actions move by ``natural_step`` = 0.5 exploration standard
+    deviations (RMS over the batch) — through :func:`~lqmpc.learning.defaults.natural_actor_rule`
+    (the 5 % trust region per entry) and the safeguards. Every factor of the step is
+    scale-free: the critic is refitted from scratch on each batch (no critic step size, no
+    warm-up), the step's length does not depend on the units of the cost or of θ.
+    This default changed: before, it was the online normalised :class:`CompatibleCritic`
+    with an Adam actor step every step (α = 3·10⁻⁵), which made θ worse on the learning
+    suite (:mod:`lqmpc.examples.suite`; issue 17): the critic's ``w`` is TD(0)'s running,
+    unconverged estimate, and Adam turns its noise into full-size steps. Giving a ``rule``,
+    ``critic_learning_rate``, ``baseline_learning_rate`` or ``actor_delay`` keeps the
+    compatible critic and the plain gradient step of before, bitwise.
+
     Parameters
     ----------
     env, mpc, theta
         As for :class:`~lqmpc.learning.QLearning` (any :class:`~lqmpc.core.scheme.Scheme`).
     rule : GradientTransformation, optional
-        Actor rule, fed the critic's ``g`` (default
+        Actor rule. With ``actor_step="gradient"`` it is fed the critic's ``g`` (default
         :func:`~lqmpc.learning.defaults.default_rule` with
-        ``learning_rate=DEFAULT_ACTOR_LEARNING_RATE`` = 3·10⁻⁵).
+        ``learning_rate=DEFAULT_ACTOR_LEARNING_RATE`` = 3·10⁻⁵); with ``"natural"`` it is fed
+        ``−Δθ`` of :func:`natural_policy_step` (default
+        :func:`~lqmpc.learning.defaults.natural_actor_rule`: ``sgd(1)`` takes the step as it
+        is, within a 5 % trust region).
     critic : CompatibleCritic or LSTDCritic, optional
-        Default: ``CompatibleCritic(critic_learning_rate, baseline_learning_rate, features)``,
-        normalised (``normalise=True``) when no ``rule`` is given either: the fully default
-        agent is scale-free.
-    critic_learning_rate, baseline_learning_rate, features
-        Options of the default compatible critic (``α_w``, ``α_v``, ``φ``).
+        Default: an ``LSTDCritic(features)`` for the default agent (see above); otherwise
+        ``CompatibleCritic(critic_learning_rate, baseline_learning_rate, features)``,
+        normalised (``normalise=True``) when no ``rule`` is given.
+    critic_learning_rate, baseline_learning_rate : float, optional
+        ``α_w`` (default 10⁻² when a compatible critic is built) and ``α_v`` (default
+        ``α_w``) of the default compatible critic; giving either builds it.
+    features : callable
+        ``φ(s)`` of the default critic's baseline (:func:`quadratic_features`).
     update_strategy : UpdateStrategy or int, optional
-        When the actor steps. Default ``UpdateStrategy(1, skip_first=actor_delay)`` for the
-        compatible critic; an LSTD critic needs the batch length (e.g. ``UpdateStrategy(2000)``
+        When the actor steps. Default ``UpdateStrategy(1, skip_first=actor_delay)`` for a
+        compatible critic; ``UpdateStrategy(max(250, 10 · n_w))`` for the default LSTD
+        critic; a user's LSTD critic needs the batch length (e.g. ``UpdateStrategy(2000)``
         or ``2000``).
     exploration : Exploration, optional
         Default :func:`~.exploration.gaussian` with σ = 0.1 (the critic needs ``a ≠ πθ(s)``).
     actor_delay : int
-        Steps before the first actor update (with the default strategy).
+        Steps before the first actor update (with the default strategy of a compatible
+        critic; giving it > 0 builds one).
+    actor_step : {"natural", "gradient"}, optional
+        What the rule is fed: the natural step of :func:`natural_policy_step` (needs an
+        :class:`LSTDCritic`) or the plain gradient estimate. Default ``"natural"`` when the
+        critic is an :class:`LSTDCritic` and no rule is given, else ``"gradient"``.
+    natural_step : float
+        ``β`` of :func:`natural_policy_step` (default
+        :data:`~lqmpc.learning.defaults.DEFAULT_NATURAL_STEP` = 0.5).
     allow_subgradient, max_abs_theta, safeguards
         As for :class:`~lqmpc.learning.QLearning`.
     line_search : LineSearch, optional
@@ -316,6 +460,14 @@ class DPGActorCritic(Agent):
         take :meth:`step` by step; ``"auto"`` records why in ``backend_reason`` (as
         :class:`~lqmpc.learning.QLearning` does) and ``"compiled"`` raises
         :class:`~lqmpc.exceptions.ParameterError`.
+
+    Examples
+    --------
+    >>> from lqmpc.examples import double_integrator
+    >>> p = double_integrator()
+    >>> agent = DPGActorCritic(p.make_env(), p.scheme(), p.theta)
+    >>> type(agent.critic).__name__, agent.actor_step, agent.update_strategy.frequency
+    ('LSTDCritic', 'natural', 250)
     """
 
     def __init__(
@@ -326,13 +478,15 @@ class DPGActorCritic(Agent):
         rule: _rules.GradientTransformation | None = None,
         *,
         critic: CompatibleCritic | LSTDCritic | None = None,
-        critic_learning_rate: float = 1e-2,
+        critic_learning_rate: float | None = None,
         baseline_learning_rate: float | None = None,
         features: Features = quadratic_features,
         update_strategy: UpdateStrategy | int | None = None,
         gamma: float | None = None,
         exploration: Exploration | None = None,
         actor_delay: int = 0,
+        actor_step: str | None = None,
+        natural_step: float = DEFAULT_NATURAL_STEP,
         allow_subgradient: bool = True,
         max_abs_theta: float = 1e6,
         safeguards: Safeguards | None = None,
@@ -345,27 +499,50 @@ class DPGActorCritic(Agent):
             allow_subgradient=allow_subgradient, max_abs_theta=max_abs_theta,
             safeguards=safeguards,
         )
-        if critic is None:  # an agent given no rule gets the scale-free (normalised) critic
-            critic = CompatibleCritic(critic_learning_rate, baseline_learning_rate, features,
-                                      normalise=rule is None)
+        if isinstance(actor_delay, bool) or int(actor_delay) != actor_delay or actor_delay < 0:
+            raise ParameterError(f"actor_delay must be an integer ≥ 0; got {actor_delay!r}")
+        if not (np.isfinite(natural_step) and natural_step > 0):
+            raise ParameterError(f"natural_step must be finite and > 0; got {natural_step!r}")
+        default_agent = (critic is None and rule is None and update_strategy is None
+                         and critic_learning_rate is None and baseline_learning_rate is None
+                         and actor_delay == 0 and actor_step in (None, "natural"))
+        if critic is None and default_agent:
+            critic = LSTDCritic(features)
+        elif critic is None:  # an agent given no rule gets the scale-free (normalised) critic
+            critic = CompatibleCritic(1e-2 if critic_learning_rate is None
+                                      else critic_learning_rate, baseline_learning_rate,
+                                      features, normalise=rule is None)
         if not isinstance(critic, (CompatibleCritic, LSTDCritic)):
             raise ParameterError(
                 f"critic must be a CompatibleCritic or an LSTDCritic; got {type(critic).__name__}")
-        if isinstance(actor_delay, bool) or int(actor_delay) != actor_delay or actor_delay < 0:
-            raise ParameterError(f"actor_delay must be an integer ≥ 0; got {actor_delay!r}")
+        if actor_step is None:
+            actor_step = "natural" if critic.batch and rule is None else "gradient"
+        if actor_step not in ("natural", "gradient"):
+            raise ParameterError(
+                f"actor_step must be 'natural' or 'gradient'; got {actor_step!r}")
+        if actor_step == "natural" and not critic.batch:
+            raise ParameterError(
+                "actor_step='natural' needs an LSTDCritic (the step is computed from a batch)")
+        critic.reset(theta.n_learnable, mpc.nx, mpc.nu)
         if update_strategy is None:
-            if critic.batch:
+            if critic.batch and not default_agent:
                 raise ParameterError(
                     "an LSTDCritic learns from batches: give update_strategy=N (the batch "
                     "length), e.g. UpdateStrategy(2000)")
-            update_strategy = UpdateStrategy(1, skip_first=int(actor_delay))
+            update_strategy = (UpdateStrategy(max(DEFAULT_DPG_BATCH, 10 * critic.n_weights(
+                mpc.nx))) if critic.batch else UpdateStrategy(1, skip_first=int(actor_delay)))
         if rule is None:
-            rule = default_rule(theta, learning_rate=DEFAULT_ACTOR_LEARNING_RATE)
+            rule = (natural_actor_rule(theta) if actor_step == "natural"
+                    else default_rule(theta, learning_rate=DEFAULT_ACTOR_LEARNING_RATE))
         if not isinstance(rule, _rules.GradientTransformation):
             raise ParameterError(
                 f"rule must be an lqmpc.learning.rules.GradientTransformation; got "
                 f"{type(rule).__name__}")
         self.rule = rule
+        #: what the rule is fed: "natural" (:func:`natural_policy_step`) or "gradient"
+        self.actor_step = actor_step
+        self.natural_step = float(natural_step)
+        self._scales = field_scales(theta)
         self.line_search = line_search
         #: plant steps spent by the line search's evaluations (copies of the plant)
         self.line_search_steps = 0
@@ -374,7 +551,6 @@ class DPGActorCritic(Agent):
         self.actor_delay = int(actor_delay)
         self._rule_state: Any = None
         self._episodes = 0
-        critic.reset(theta.n_learnable, mpc.nx, mpc.nu)
         self._pi: Array | None = None
         self._J: Array | None = None
         #: the backend asked for; why :meth:`run` takes the Python path (None: compiled)
@@ -383,6 +559,17 @@ class DPGActorCritic(Agent):
         if backend == "compiled":
             _compiled.check_compiled(self)
         _compiled.use_compiled(self)
+
+    def _actor_gradient(self) -> Array | None:
+        """Return what the rule is fed at a due actor step (None: nothing to step on)."""
+        if self.actor_step == "gradient":
+            return self.critic.actor_gradient(self._J)
+        fit = self.critic.fit_batch()
+        if fit is None:
+            return None
+        step = natural_policy_step(*fit, self._scales, step=self.natural_step,
+                                   ridge=DEFAULT_NATURAL_RIDGE)
+        return None if step is None else -step
 
     @property
     def w(self) -> Array | None:
@@ -440,7 +627,7 @@ class DPGActorCritic(Agent):
         due = self.update_strategy.due(steps=counts["steps"] + 1, episode_ended=ended,
                                        episodes=episodes)
         if due:
-            grad = self.critic.actor_gradient(self._J)
+            grad = self._actor_gradient()
             if grad is not None and np.all(np.isfinite(grad)):
                 step, rule_state = self.rule.update(grad, self._rule_state, self._vec)
                 self._rule_state = rule_state
