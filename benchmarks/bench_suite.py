@@ -4,7 +4,7 @@
 
     python benchmarks/bench_suite.py [--problems all] [--agents all] [--seeds 1..5]
         [--steps 2000] [--eval-every 500] [--eval-episodes 3] [--test-episodes 10]
-        [--jobs 1] [--no-bo] [--out benchmarks/results/bench_suite.json]
+        [--jobs 1] [--no-bo] [--merge] [--out benchmarks/results/bench_suite.json]
 
 For each problem of :data:`lqmpc.examples.SUITE` (a mismatched model, noise, an oracle θ
 with the true model) and each agent built with the library's **default** settings —
@@ -13,8 +13,9 @@ with the true model) and each agent built with the library's **default** setting
 * ``lstd-q``: ``lstd_q_learning(env, mpc, θ₀)`` (Newton step α = 0.05),
 * ``batch-q``: ``QLearning(env, mpc, θ₀, update_strategy=UpdateStrategy(1, "episode"))``
   (θ̃ replaces the behaviour θ at the end of every episode; the default rule),
-* ``dpg``: ``DPGActorCritic(env, mpc, θ₀)`` (the normalised compatible critic, Gaussian
-  exploration σ = 0.1, the default rule with the actor's α = 3·10⁻⁵) —
+* ``dpg``: ``DPGActorCritic(env, mpc, θ₀)`` (Gaussian exploration σ = 0.1, the batch LSTD
+  critic refitted every 250 steps, one natural-gradient actor step per batch that moves the
+  greedy actions by 0.5 σ RMS, within the 5 % trust region) —
 
 and each seed, the agent learns for ``--steps`` plant steps (episodes of the problem's length
 from random initial states, plant seeded with the seed) inside
@@ -33,6 +34,9 @@ episodes.
 
 Writes ``--out`` (JSON: configuration, per-run records, summary) and the per-run CSV next to
 it, and prints the table of ``benchmarks/README.md`` (``make_readme.py`` renders it).
+``--merge`` keeps the records of an existing ``--out`` that this run does not redo (same
+problem, agent and seed; the settings must be the same) and writes the union: e.g. re-run the
+DPG rows alone with ``--agents dpg --no-bo --merge``; the wall time is then the sum.
 """
 
 from __future__ import annotations
@@ -165,6 +169,26 @@ def _seeds(text: str) -> list[int]:
     return [int(x) for x in text.split(",")]
 
 
+SAME = ("steps", "eval_every", "eval_episodes", "test_episodes", "validation_seed", "test_seed")
+
+
+def _merge(old: dict, records: list[dict], config: dict, wall: float
+           ) -> tuple[list[dict], dict, float]:
+    """Union of an earlier run's records and this run's (this run's win on the same key)."""
+    prev = old["config"]
+    diff = [k for k in SAME if prev.get(k) != config.get(k)]
+    if diff:
+        raise SystemExit(f"--merge: the earlier run used other settings ({', '.join(diff)})")
+    new = {(r["problem"], r["agent"], r["seed"]) for r in records}
+    kept = [r for r in old["records"] if (r["problem"], r["agent"], r["seed"]) not in new]
+    merged = dict(config)
+    for k in ("seeds", "problems", "agents"):
+        merged[k] = sorted(set(prev.get(k, [])) | set(config[k]))
+    merged["merged"] = [*prev.get("merged", [prev]), config]
+    print(f"merged {len(kept)} earlier records with {len(records)} new ones")
+    return kept + records, merged, wall + float(old.get("wall_s", 0.0))
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--problems", default="all")
@@ -176,6 +200,8 @@ def main(argv=None) -> None:
     ap.add_argument("--test-episodes", type=int, default=10)
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--no-bo", action="store_true")
+    ap.add_argument("--merge", action="store_true",
+                    help="keep the records of an existing --out that this run does not redo")
     ap.add_argument("--out", type=Path, default=HERE / "results" / "bench_suite.json")
     args = ap.parse_args(argv)
     problems = list(SUITE) if args.problems == "all" else args.problems.split(",")
@@ -206,14 +232,16 @@ def main(argv=None) -> None:
                 print(f"{pr:18s} {'bo':10s} seed {sd}: gap {r['gap_start']:.4g} -> "
                       f"{r['gap_end']:.4g} ({r['trials']} trials, {r['plant_steps']} steps)",
                       flush=True)
-    summary = summarise(records)
     wall = time.perf_counter() - t0
-    print(table(summary))
-    print(f"wall time {wall:.0f} s")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
     config.update(seeds=seeds, problems=problems, agents=agents,
                   validation_seed=VALIDATION_SEED, test_seed=TEST_SEED)
+    if args.merge and args.out.exists():
+        records, config, wall = _merge(json.loads(args.out.read_text()), records, config, wall)
+    summary = summarise(records)
+    print(table(summary))
+    print(f"wall time {wall:.0f} s")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"config": config, "records": records, "summary": summary,
                                     "wall_s": wall, "machine": platform.platform()},
                                    indent=1, default=str))

@@ -271,10 +271,10 @@ def test_economic_cost_is_indefinite_and_spring_chain_coupling_is_a_box():
 
 def test_default_agents_run_on_a_suite_problem():
     p = SUITE["cartpole"]()
-    for agent in (QLearning(p.make_env(), p.scheme(), p.theta),
-                  DPGActorCritic(p.make_env(), p.scheme(), p.theta)):
-        agent.reset(seed=0)
-        agent.run(20)
+    for agent, steps in ((QLearning(p.make_env(), p.scheme(), p.theta), 20),
+                         (DPGActorCritic(p.make_env(), p.scheme(), p.theta), 250)):
+        agent.reset(seed=0)  # the default DPG agent steps after each batch of 250 steps
+        agent.run(steps)
         assert agent.counters.updates > 0 and np.isfinite(agent.theta_vector).all()
 
 
