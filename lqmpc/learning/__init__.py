@@ -37,6 +37,7 @@ from .dpg import (
     LSTDCritic,
     affine_features,
     fit_lstd_critic,
+    natural_policy_step,
     quadratic_features,
 )
 from .evaluate import EvalRecord, EvalResult, Evaluate, LineSearch, Monitor, evaluate_policy
@@ -100,6 +101,7 @@ __all__ = [
     "stage_cost",
     "QLearning",
     "DPGActorCritic",
+    "natural_policy_step",
     "CompatibleCritic",
     "LSTDCritic",
     "lstd_q_learning",

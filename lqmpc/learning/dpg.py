@@ -14,6 +14,13 @@ reward convention of Silver et al.). Two critics:
   of samples, an advantage linear in the action so that ``∇aQ_w(s) = W φ₁(s)``; the actor
   takes one step per batch along the batch mean of ``J_k W φ₁(s_k)``.
 
+Two actor steps: the plain gradient estimate fed to a rule (``actor_step="gradient"``), or the
+natural step of :func:`natural_policy_step` (``"natural"``, an :class:`LSTDCritic`): the
+gradient preconditioned by the Fisher information of the exploring policy, of a fixed length
+in action space (the greedy actions move by ``β`` exploration standard deviations, RMS). The
+default agent ``DPGActorCritic(env, mpc, θ)`` is the LSTD critic with the natural step (see
+:class:`DPGActorCritic`).
+
 When the actor steps is the agent's :class:`~lqmpc.learning.update.UpdateStrategy` (every step
 after ``actor_delay`` for the compatible critic; every batch for the LSTD critic). The next
 action is planned with the θ in force after the step's update.
