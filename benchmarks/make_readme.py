@@ -597,7 +597,7 @@ SUITE_AGENTS = {
 }
 
 
-def section_suite(d) -> str:
+def section_suite(d, fresh=None) -> str:
     out = ["## Learning beyond the paper's examples: `bench_suite.py`", "",
            "Every agent with the library's **default** settings (no rule, step size or "
            "exploration chosen per problem) on the problems of `lqmpc.examples.SUITE`, each "
@@ -615,7 +615,8 @@ def section_suite(d) -> str:
            "closed = 1 − gap_end/gap_start (100 %: the oracle's cost; more: better than the "
            "oracle, which is not the optimal policy). Mean ± std over the seeds; \"improved\" "
            "counts the seeds whose test cost after the run is below the start's. The defaults "
-           "were chosen on seeds 100–101 only; the seeds below chose nothing. "
+           "were chosen on seeds 100–101 only (DPG's, a batch LSTD critic and a natural-"
+           "gradient actor step, on seeds 100–104); the seeds below chose nothing. "
            "\"closed, last θ\" is the mean gap closed by the θ at the end of learning, before the "
            "rollback (what the agent alone achieves). Bayesian optimisation (Optuna's TPE over "
            "θ₀ ± 0.5 field scales) gets the agents' plant steps (learning plus validation "
@@ -648,6 +649,21 @@ def section_suite(d) -> str:
             f"--seeds {seeds[0]}..{seeds[-1]} --steps {cfg['steps']} --eval-every "
             f"{cfg['eval_every']} --eval-episodes {cfg['eval_episodes']} --test-episodes "
             f"{cfg['test_episodes']}`.", ""]
+    if fresh is not None:
+        fs = fresh["config"]["seeds"]
+        out += [f"Fresh seeds {fs[0]}–{fs[-1]} (the same command with `--seeds "
+                f"{fs[0]}..{fs[-1]}` and `--agents {','.join(fresh['config']['agents'])} "
+                "--no-bo`):", ""]
+        out.append(_table(["problem", "agent", "gap end", "closed", "closed, last θ",
+                           "improved", "diverged"],
+                          [(s["problem"], SUITE_AGENTS.get(s["agent"], s["agent"]),
+                            f"{s['gap_end_mean']:.4g} ± {s['gap_end_std']:.2g}",
+                            f"{100 * s['closed_mean']:.0f} ± {100 * s['closed_std']:.0f} %",
+                            f"{100 * s['closed_last_mean']:.0f} %",
+                            f"{s['improved']}/{s['runs']}", str(s["diverged"]))
+                           for s in fresh["summary"]],
+                          ["---", "---", "---:", "---:", "---:", "---:", "---:"]))
+        out.append("")
     bad = [s for s in d["summary"] if s["agent"] != "bo" and (s["improved"] < s["runs"]
                                                              or s["diverged"])]
     worse = [s for s in d["summary"] if s["agent"] != "bo" and s["closed_last_mean"] < 0]
@@ -818,7 +834,8 @@ def sections(results: Path) -> dict[str, str]:
         "torch": section_torch(_load(results, "bench_torch")),
         "sensitivity": section_sensitivity(_load(results, "bench_sensitivity")),
         "batch": section_batch(_load(results, "bench_batch")),
-        "suite": section_suite(_load(results, "bench_suite")),
+        "suite": section_suite(_load(results, "bench_suite"),
+                               _load(results, "bench_suite_fresh")),
         "sweeps": SWEEPS,
         "reproduction": REPRODUCTION,
     }

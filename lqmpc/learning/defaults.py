@@ -17,10 +17,17 @@ Robbins–Monro decay (:class:`~lqmpc.learning.schedules.InverseTime`), a trust 
 NaN guard. An entry thus moves by about ``α s_i`` per update at first, whatever the costs'
 and the gradients' units, and the decay lets the noisy TD steps average out.
 
-The defaults ``α = 3·10⁻⁴`` (``3·10⁻⁵`` for the DPG actor, whose gradient estimate is
-noisier), ``κ = 1000``, ``ρ = 0.05`` were chosen on the learning suite
+The defaults ``α = 3·10⁻⁴`` (``3·10⁻⁵`` for a DPG actor taking plain gradient steps, whose
+gradient estimate is noisier), ``κ = 1000``, ``ρ = 0.05`` were chosen on the learning suite
 (:mod:`lqmpc.examples.suite`) with seeds 100–101 only; ``benchmarks/bench_suite.py`` reports
 them on seeds 1–5 (``benchmarks/README.md``).
+
+The default DPG agent takes natural steps instead (:func:`natural_actor_rule`,
+:func:`lqmpc.learning.dpg.natural_policy_step`, ``eq:PiGrad``): a step of Fisher length
+``β = 0.5`` (the greedy actions move by half an exploration standard deviation, RMS) after
+each batch of at least 250 steps, within the trust region ``ρ``. ``β`` and the batch were
+the first values tried; they were compared with ``β = 1`` and without the trust region on
+seeds 100–104 of the suite only.
 """
 
 from __future__ import annotations
