@@ -186,7 +186,10 @@ def _merge(old: dict, records: list[dict], config: dict, wall: float
         merged[k] = sorted(set(prev.get(k, [])) | set(config[k]))
     merged["merged"] = [*prev.get("merged", [prev]), config]
     print(f"merged {len(kept)} earlier records with {len(records)} new ones")
-    return kept + records, merged, wall + float(old.get("wall_s", 0.0))
+    order = list(SUITE), (*AGENTS, "bo")
+    out = sorted(kept + records, key=lambda r: (order[0].index(r["problem"]),
+                                                 order[1].index(r["agent"]), r["seed"]))
+    return out, merged, wall + float(old.get("wall_s", 0.0))
 
 
 def main(argv=None) -> None:
