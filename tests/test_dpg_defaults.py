@@ -14,6 +14,7 @@ import pytest
 from lqmpc.envs import PaperLinearSystem
 from lqmpc.examples import SUITE, paper_linear_mpc
 from lqmpc.exceptions import ParameterError
+from lqmpc.experiments.serialize import from_data, to_data
 from lqmpc.learning import (
     CompatibleCritic,
     DPGActorCritic,
@@ -135,3 +136,22 @@ def test_lstd_batch_from_an_old_checkpoint_still_fits():
     agent.critic.load(state)
     G, dq, noise = agent.critic.fit_batch()
     assert G.shape[0] == 30 and dq.shape == (30, 1) and noise.shape == (0, 1)
+
+
+def test_default_dpg_resumes_mid_batch_on_the_same_trajectory():
+    """A checkpoint inside a batch (rows with their exploration) resumes exactly."""
+    def make():
+        p = SUITE["double_integrator"]()
+        return DPGActorCritic(p.make_env(), p.scheme(), p.theta)
+
+    full = make()
+    full.reset(seed=7)
+    h_full = full.run(520)
+    first = make()
+    first.reset(seed=7)
+    h = first.run(380)
+    resumed = make()
+    resumed.load_state_dict(from_data(*to_data(first.state_dict())))
+    h = resumed.run(140, history=h)
+    np.testing.assert_array_equal(h.theta, h_full.theta)
+    assert resumed.counters == full.counters and full.counters.updates == 2
