@@ -227,7 +227,8 @@ def spring_chain(*, stiffness: float = 1.0, damping: float = 0.1, model_stiffnes
         x0_high=[0.5, 0.2, 0.1, 0.1],
         horizon=15, gamma=0.95, episode_steps=60, learnable=learnable,
         notes="coupling |p2 - p1| <= d written as a soft box on the transformed state "
-              "z3 = p2 - p1 (no general polytopic rows in LinearMPC yet)")
+              "z3 = p2 - p1: the same soft row as LinearMPC(C=..., e=...) in the "
+              "original coordinates, kept in this form so the suite's numbers stay comparable")
 
 
 def _cartpole_matrices(cart_mass: float, pole_mass: float, length: float,
