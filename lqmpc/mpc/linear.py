@@ -48,6 +48,7 @@ from .general_diff import (
     grad_theta_general,
     sensitivity_general,
 )
+from .hot import hot_path
 from .kkt import active_sets
 from .linear_parts import LinearParts
 from .pipeline import Attempt, SolvePipeline
@@ -65,6 +66,11 @@ __all__ = ["LinearMPC"]
 _CONDENSED_MAX = 2000
 
 Array = NDArray[np.float64]
+
+#: The hooks the hot path computes inline (a subclass that overrides one takes the
+#: step-by-step path).
+_HOT_HOOKS = ("_make_solution", "_qp_value", "_layout", "_models", "_shared_slacks",
+              "_accept", "_finish", "_verify_data", "_check_theta", "_data")
 
 
 @dataclasses.dataclass
@@ -242,6 +248,7 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
         state["_alt_cache"] = {}
         state["_sens_map"] = None
         state["_jac"] = {}
+        state.pop("_hot", None)
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -318,6 +325,12 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
                 stacklevel=5,
             )
             self._warned_cond = True
+
+    def _hot_path(self):
+        """Return the hot path of the default structure (:func:`lqmpc.mpc.hot.hot_path`)."""
+        cls = type(self)
+        same = all(getattr(cls, h) is getattr(LinearMPC, h) for h in _HOT_HOOKS)
+        return hot_path(self) if same else None
 
     def _backend(self, kind: str):
         b = self._backends.get(kind)

@@ -30,6 +30,7 @@ acceptance test existed.
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -44,7 +45,7 @@ from .kkt import licq as licq_holds
 from .scaling import ruiz, scale_data, scale_vectors, unscale
 from .verify import ACCEPT_FACTOR, accept, stage_data, theta_data
 
-__all__ = ["SolvePipeline", "COND_SWITCH", "Attempt"]
+__all__ = ["SolvePipeline", "COND_SWITCH", "Attempt", "raised"]
 
 Array = NDArray[np.float64]
 
@@ -118,8 +119,8 @@ class SolvePipeline:
         from ..core.validation import as_vector
 
         if (isinstance(s, np.ndarray) and s.dtype == np.float64 and s.shape == (self.nx,)
-                and np.isfinite(s).all()):
-            s_arr = s.copy()  # fast path: already a finite float vector
+                and math.isfinite(s @ s)):
+            s_arr = s.copy()  # fast path: a finite float vector (sᵀs overflows: validated)
         else:
             s_arr = as_vector(s, "s", self.nx, context=f"(nx={self.nx})")
         theta = self._check_theta(theta)
@@ -128,10 +129,31 @@ class SolvePipeline:
             return self._failed(kind, s_arr, a, theta, "infeasible",
                                 "a lies outside the hard input bounds [u_lb, u_ub]")
         ill = self._ill_conditioned(data)
+        first = None
+        if not ill and p is None:
+            hot = self.__dict__.get("_hot", False)
+            if hot is False:
+                hot = self.__dict__["_hot"] = self._hot_path()
+            if hot is not None:
+                first = hot.first(self, kind, s_arr, a, theta, data, warm)
+        return self._solve_from(kind, s_arr, a, theta, data, ill, warm, p, first)
+
+    def _hot_path(self) -> Any:
+        """Return the scheme's hot path (:mod:`lqmpc.mpc.hot`); None: the default, none."""
+        return None
+
+    def _solve_from(self, kind: str, s_arr: Array, a: Array | None, theta: Any, data: Any,
+                    ill: bool, warm: bool, p: Array | None = None,
+                    first: Attempt | None = None):
+        """:meth:`_solve_core` after the validation; ``first``: the first attempt, if made.
+
+        The hot path (:mod:`lqmpc.mpc.hot`) makes the first attempt of a well-conditioned QP
+        itself and continues here when it is not accepted.
+        """
         tried: list[Attempt] = []
         if not ill:
-            att = self._attempt(kind, "", self.builder, data, self._backend(kind), s_arr, a,
-                                theta, warm, p=p)
+            att = first if first is not None else self._attempt(
+                kind, "", self.builder, data, self._backend(kind), s_arr, a, theta, warm, p=p)
             if att.success:
                 return att
             tried.append(att)
@@ -187,7 +209,7 @@ class SolvePipeline:
         if scaling is not None:
             S, sdata = scaling
             svec = scale_vectors(vec, S)
-        if not (_finite_data(sdata) and (not label or (
+        if not (finite_data(sdata) and (not label or (
                 np.isfinite(svec.q).all() and _in_range(svec.lo_all)
                 and _in_range(svec.hi_all)))):
             raw = RawResult(np.zeros(0), np.zeros(0), "failed", 0, 0.0,
@@ -196,8 +218,18 @@ class SolvePipeline:
             try:
                 raw = backend.solve(sdata, svec, warm)
             except Exception as exc:  # noqa: BLE001 - a solver that raises has failed
-                raw = RawResult(np.zeros(0), np.zeros(0), "failed", 0, 0.0,
-                                f"the backend raised {type(exc).__name__}: {exc}")
+                raw = raised(exc)
+        return self._finish(kind, label, builder, data, backend, s, a, theta, warm, vec, st0,
+                            raw, scaling, p)
+
+    def _finish(self, kind: str, label: str, builder: Any, data: Any, backend: Any, s: Array,
+                a: Array | None, theta: Any, warm: bool, vec: Any, st0: tuple, raw: Any,
+                scaling: tuple | None = None, p: Array | None = None) -> Attempt:
+        """:meth:`_attempt` after the backend's solve ``raw`` of the vectors ``vec``."""
+        sdata, svec = data, vec
+        if scaling is not None:
+            S, sdata = scaling
+            svec = scale_vectors(vec, S)
         if raw.status not in _VERIFIABLE:
             return Attempt(s, theta, data, vec, raw, None, None, float("inf"), 0, float("nan"),
                            False, False, st0, builder, float("nan"), label, raw.status,
@@ -235,6 +267,13 @@ class SolvePipeline:
 
     def _accept(self, builder, data, vec, z, y, value, theta, s, a, sigma0):
         """Run the acceptance test of :mod:`lqmpc.mpc.verify` on the point ``z, y``."""
+        layout, stages, per_theta = self._verify_data(builder, data, theta)
+        K = data.extra.get("K")
+        return accept(data, vec, z, y, value, layout, builder.zero_gain if K is None else K,
+                      sigma0, per_theta, stages, s, a, self.tol, self._shared_slacks())
+
+    def _verify_data(self, builder: Any, data: Any, theta: Any) -> tuple:
+        """``(layout, stages, per_theta)`` of the acceptance test (each built once, cached)."""
         layout = builder.__dict__.get("_verify_layout")
         if layout is None:
             layout = builder.__dict__["_verify_layout"] = builder.verify_layout()
@@ -245,9 +284,7 @@ class SolvePipeline:
         if per_theta is None:
             per_theta = data.extra["verify"] = theta_data(self._layout(), theta,
                                                           self._models(theta, data))
-        K = data.extra.get("K")
-        return accept(data, vec, z, y, value, layout, builder.zero_gain if K is None else K,
-                      sigma0, per_theta, stages, s, a, self.tol, self._shared_slacks())
+        return layout, stages, per_theta
 
     def _ill_conditioned(self, data: Any) -> bool:
         """Whether the condensed Hessian's condition number is above :data:`COND_SWITCH`."""
@@ -372,7 +409,13 @@ class SolvePipeline:
         return raw, z, y, chk
 
 
-def _finite_data(data: Any) -> bool:
+def raised(exc: Exception) -> RawResult:
+    """Return the failed result of a backend that raised ``exc``."""
+    return RawResult(np.zeros(0), np.zeros(0), "failed", 0, 0.0,
+                     f"the backend raised {type(exc).__name__}: {exc}")
+
+
+def finite_data(data: Any) -> bool:
     """Whether the QP matrices are finite (checked once per data object)."""
     ok = data.extra.get("finite")
     if ok is None:

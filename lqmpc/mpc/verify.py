@@ -34,7 +34,8 @@ from numpy.typing import NDArray
 from ..kernels.kkt import kkt_relative, kkt_relative_numpy
 from ..kernels.verify import check_point
 
-__all__ = ["Verdict", "stage_data", "theta_data", "accept", "ACCEPT_FACTOR", "SOFT_FACTOR"]
+__all__ = ["Verdict", "stage_data", "theta_data", "accept", "judge", "no_action",
+           "ACCEPT_FACTOR", "SOFT_FACTOR"]
 
 Array = NDArray[np.float64]
 
@@ -202,14 +203,27 @@ def accept(
     shared : bool
         The tree's shared slacks.
     """
-    thr = ACCEPT_FACTOR * tol
     stat, gap = _relative_kkt(data, vec, z, y)  # inf unless z, y and the row sums are finite
+    if not (math.isfinite(value) and math.isfinite(stat)):
+        return judge(value, stat, gap, (0.0, 0.0, 0.0, 0.0, 0.0), tol)
+    aa = no_action(K.shape[0]) if a is None else np.ascontiguousarray(a, dtype=float)
+    point = check_point(s, z, layout, K, np.ascontiguousarray(sigma0), per_theta[0],
+                        per_theta[1], stages, bool(shared), aa)
+    return judge(value, stat, gap, point, tol)
+
+
+def judge(value: float, stat: float, gap: float, point: tuple, tol: float) -> Verdict:
+    """Return the verdict of :func:`accept` from its numbers.
+
+    ``stat, gap``: :func:`lqmpc.kernels.kkt.kkt_relative`; ``point``: ``(J, scale, dyn, inp,
+    soft)`` of :func:`lqmpc.kernels.verify.check_point` (not read when ``value`` or ``stat``
+    is not finite).
+    """
     if not (math.isfinite(value) and math.isfinite(stat)):
         return Verdict(False, float("nan"), float("nan"), np.inf, np.inf, np.inf, np.inf,
                        np.inf, "the point or its value is not finite")
-    aa = _NO_A[K.shape[0]] if a is None else np.ascontiguousarray(a, dtype=float)
-    J, scale, dyn, inp, soft = check_point(s, z, layout, K, np.ascontiguousarray(sigma0),
-                                           per_theta[0], per_theta[1], stages, bool(shared), aa)
+    thr = ACCEPT_FACTOR * tol
+    J, scale, dyn, inp, soft = point
     reason = ""
     if not stat <= thr:
         reason = f"relative stationarity residual {stat:.2g} > {thr:.2g}"
@@ -227,6 +241,11 @@ def accept(
         reason = (f"the value {value:.10g} differs from the cost {J:.10g} of the returned "
                   f"trajectory (relative {abs(value - J) / max(scale, 1e-300):.2g})")
     return Verdict(not reason, J, scale, stat, gap, dyn, inp, soft, reason)
+
+
+def no_action(nu: int) -> Array:
+    """Return the read-only ``a`` of a Vθ solve for :func:`check_point` (``[nan] * nu``)."""
+    return _NO_A[nu]
 
 
 class _NoAction(dict):

@@ -91,16 +91,40 @@ class DaqpBackend:
             self.model.update(f=vec.q, bupper=bu, blower=bl)
         x, _fval, flag, info = self.model.solve()
         elapsed = time.perf_counter() - t0
-        if flag < 0 or not np.isfinite(x).all():
-            self.model = None  # a failed or non-finite solve leaves no warm start behind
+        return self.result(x, info["lam"], flag, info["iterations"], elapsed,
+                           flag >= 0 and bool(np.isfinite(x).all()))
+
+    def ready(self, data, warm: bool) -> bool:
+        """Whether :meth:`update_solve` applies: a warm solve of the QP ``data`` set up last."""
+        return warm and self.model is not None and self._data_id == id(data)
+
+    def update_solve(self, q, lo, hi):
+        """:meth:`solve`'s warm branch on the arrays: ``(x, lam, exitflag, iterations, seconds)``.
+
+        Only when :meth:`ready`; the caller checks the point and builds the result with
+        :meth:`result` (the same calls to DAQP as :meth:`solve`, in the same order).
+        """
+        t0 = time.perf_counter()
+        self.model.update(f=q, bupper=hi, blower=lo)
+        x, _fval, flag, info = self.model.solve()
+        return x, info["lam"], flag, info["iterations"], time.perf_counter() - t0
+
+    def result(self, x, lam, flag: int, iterations: int, elapsed: float,
+               ok: bool, copy: bool = True) -> RawResult:
+        """Return the :class:`RawResult` of a solve (copies of ``x`` and ``lam`` if ``copy``).
+
+        ``ok``: the exit flag is not negative and ``x`` finite; otherwise the workspace is
+        dropped, so that a failed or non-finite solve leaves no warm start behind.
+        """
+        if not ok:
+            self.model = None
             return RawResult(
-                np.asarray(x, float), np.asarray(info["lam"], float), _status(flag),
-                int(info["iterations"]), elapsed, f"DAQP exitflag {flag}",
+                np.asarray(x, float), np.asarray(lam, float), _status(flag),
+                int(iterations), elapsed, f"DAQP exitflag {flag}",
             )
-        return RawResult(
-            np.array(x, dtype=float), np.array(info["lam"], dtype=float), "optimal",
-            int(info["iterations"]), elapsed, exact=True,
-        )
+        if copy:
+            x, lam = np.array(x, dtype=float), np.array(lam, dtype=float)
+        return RawResult(x, lam, "optimal", int(iterations), elapsed, exact=True)
 
     def _fail(self, flag: int, t0: float) -> RawResult:
         n = self.builder.n

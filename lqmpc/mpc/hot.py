@@ -1,0 +1,155 @@
+r"""The thin hot path of ``value``/``action_value`` on the default structure.
+
+On the scheme's default structure — the condensed QP without prestabilisation or general
+terms, solved by DAQP, with numba — a warm ``value``/``action_value`` call whose QP is set up
+in DAQP's workspace takes :meth:`HotPath.first`: one compiled call for the QP vectors and
+the stage-0 step (:func:`lqmpc.kernels.hot.hot_pre_nb`), DAQP's update and solve, one
+compiled call for every number of the verification (:func:`lqmpc.kernels.hot.hot_post_nb`:
+the KKT check of :func:`lqmpc.mpc.kkt.kkt_check` and the acceptance test of
+:func:`lqmpc.mpc.verify.accept`), judged with the same thresholds
+(:func:`lqmpc.mpc.verify.judge`). It is the first attempt of
+:meth:`lqmpc.mpc.pipeline.SolvePipeline._attempt`, computed by the same kernels in the same
+order with the same calls to DAQP, so that **every number is the same bit for bit** (the
+value, the primal and dual vectors, the status, the gradients; tested against the
+step-by-step path on random states with active constraints and slacks).
+
+Whatever is not the common case goes the step-by-step way from where it stands: a cold or
+first solve, a QP that DAQP must set up again (a new θ), an ill-conditioned QP, a state that
+is not a finite float vector (validated there, with its error) and, after the solve, a
+failed or non-finite DAQP solve or a point that is not exact to ``1e-11`` (the cold re-solve
+and the refinement of :meth:`~lqmpc.mpc.pipeline.SolvePipeline._verified_point`) continue in
+:meth:`~lqmpc.mpc.pipeline.SolvePipeline._finish` with the same objects; a point that is not
+accepted continues in the fallbacks of
+:meth:`~lqmpc.mpc.pipeline.SolvePipeline._solve_from`. The verification is the same test
+(issue 14): a failed or inaccurate solve stays a status, never a number.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..kernels.hot import HAVE_NUMBA, hot_post, hot_pre
+from .kkt import licq as licq_holds
+from .pipeline import Attempt, finite_data, raised
+from .qp import QPVectors
+from .verify import ACCEPT_FACTOR, judge, no_action
+
+__all__ = ["HotPath", "hot_path"]
+
+Array = NDArray[np.float64]
+
+#: The KKT residual below which an active-set point is exact (no cold re-solve, no
+#: refinement): :meth:`lqmpc.mpc.pipeline.SolvePipeline._verified_point`'s bound.
+EXACT = 1e-11
+
+
+def hot_path(mpc: Any) -> HotPath | None:
+    """Return the scheme's :class:`HotPath`, or None where it does not apply (see the module)."""
+    from ..solvers.daqp_ import DaqpBackend
+    from .condensed import CondensedBuilder
+
+    b = mpc.builder
+    if not (HAVE_NUMBA and type(b) is CondensedBuilder and b.prestab is None
+            and mpc.general is None and mpc.solver == "daqp"):
+        return None
+    if type(mpc._backend("V")) is not DaqpBackend:  # pragma: no cover - the registry's
+        return None
+    return HotPath(mpc)
+
+
+class HotPath:
+    """The per-scheme constants of the hot path (see the module docstring)."""
+
+    def __init__(self, mpc: Any) -> None:
+        b = mpc.builder
+        spec = mpc.spec
+        self.builder = b
+        self.nx, self.nu, self.n, self.nb = b.nx, b.nu, b.n, b.n_bounded
+        self.mt = b.n_bounded + b.m
+        self.cx0 = bool(spec.constrain_x0)
+        c = np.ascontiguousarray
+        self.w, self.w2 = c(spec.w, dtype=float), c(spec.w2, dtype=float)
+        self.no_a = no_action(b.nu)
+        self.K = b.zero_gain
+
+    def per_theta(self, mpc: Any, data: Any, theta: Any) -> tuple:
+        """Return the per-θ arrays of both kernels (cached in ``data.extra["hot"]``)."""
+        ex = data.extra
+        hit = ex.get("hot")
+        if hit is None:
+            c = np.ascontiguousarray
+            lo, hi = self.builder.bounds_offsets(theta)
+            layout, stages, (model, cost) = mpc._verify_data(self.builder, data, theta)
+            vmap, n_u, sig_k, sig_j, x_off = layout
+            pre = (data.q0, data.Qs, ex["LS_all"], ex["lo0"], ex["hi0"], data.c0, data.cs,
+                   ex["Css_half"], c(lo, dtype=float), c(hi, dtype=float), self.w, self.w2,
+                   self.cx0)
+            post = (vmap, n_u, sig_k, sig_j, x_off, self.K) + (None,) + tuple(model) \
+                + tuple(cost) + tuple(stages) + (False,)
+            hit = ex["hot"] = (pre, post[:6], post[7:], np.asarray(data.P),
+                               np.asarray(data.C))
+        return hit
+
+    def first(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
+              warm: bool):
+        """Make the first attempt of a solve; None where the step-by-step path makes it.
+
+        None is returned before anything changes (no backend call), so that the caller
+        makes the same attempt the step-by-step way.
+        """
+        backend = mpc._backend(kind)
+        if "LS_all" not in data.extra or not backend.ready(data, warm) \
+                or not finite_data(data):
+            return None
+        pre, post_a, post_b, P, C = self.per_theta(mpc, data, theta)
+        is_q = a is not None
+        q = np.empty(self.n)
+        lo = np.empty(self.mt)
+        hi = np.empty(self.mt)
+        st = np.empty((3, self.nx))
+        aa = self.no_a if a is None else a
+        const, cost0, weak0 = hot_pre(s, aa, is_q, *pre, q, lo, hi, st)
+        st0 = (st[0], st[1], st[2], float(cost0), int(weak0))
+        const = float(const)
+        eq = data.extra["eqQ" if is_q else "eqV"]
+        builder = self.builder
+        try:
+            x, lam, flag, iters, elapsed = backend.update_solve(q, lo, hi)
+        except Exception as exc:  # noqa: BLE001 - a solver that raises has failed
+            vec = QPVectors(q, lo, hi, eq, const, self.nb)
+            return mpc._finish(kind, "", builder, data, backend, s, a, theta, warm, vec, st0,
+                               raised(exc))
+        tol = mpc.tol
+        if flag < 0:
+            raw = backend.result(x, lam, flag, iters, elapsed, False)
+            vec = QPVectors(q, lo, hi, eq, const, self.nb)
+            return mpc._finish(kind, "", builder, data, backend, s, a, theta, warm, vec, st0,
+                               raw)
+        z = np.array(x, dtype=float)  # copies, as DaqpBackend.solve makes them
+        y = np.array(lam, dtype=float)
+        (zfin, res, n_weak, quad, stat, gap, J, scale, dyn, inp, soft) = hot_post(
+            P, C, q, lo, hi, eq, z, y, self.nb, tol, s, *post_a, st[0], *post_b, aa)
+        raw = backend.result(z, y, flag, iters, elapsed, zfin, copy=False)
+        vec = QPVectors(q, lo, hi, eq, const, self.nb)
+        if not zfin or not res <= EXACT:  # the step-by-step path from here (same objects)
+            return mpc._finish(kind, "", builder, data, backend, s, a, theta, warm, vec, st0,
+                               raw)
+        z, y = raw.z, raw.y
+        licq = True
+        if n_weak:
+            licq = licq_holds(data, vec, builder, z, tol,
+                              dense_max=getattr(backend, "licq_dense_max", None))
+        value = quad + const + cost0  # LinearMPC._qp_value
+        thr = tol * ACCEPT_FACTOR
+        success = res <= thr
+        reason = "" if success else f"KKT residual {res:.2g} above {thr:.2g}"
+        if success:
+            verdict = judge(value, stat, gap, (J, scale, dyn, inp, soft), tol)
+            success = verdict.ok
+            reason = verdict.reason
+        return Attempt(s, theta, data, vec, raw, z, y, res, n_weak + weak0, quad, licq,
+                       success, st0, builder, value, "", "optimal" if success else "inaccurate",
+                       reason, None)
