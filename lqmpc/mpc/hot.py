@@ -101,10 +101,14 @@ class HotPath:
         makes the same attempt the step-by-step way.
         """
         backend = mpc._backend(kind)
-        if "LS_all" not in data.extra or not backend.ready(data, warm) \
-                or not finite_data(data):
+        if not backend.ready(data, warm):
             return None
-        pre, post_a, post_b, P, C = self.per_theta(mpc, data, theta)
+        hit = data.extra.get("hot")
+        if hit is None:
+            if "LS_all" not in data.extra or not finite_data(data):
+                return None
+            hit = self.per_theta(mpc, data, theta)
+        pre, post_a, post_b, P, C = hit
         is_q = a is not None
         q = np.empty(self.n)
         lo = np.empty(self.mt)

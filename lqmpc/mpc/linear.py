@@ -524,7 +524,7 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
         elif not primary:
             message = f"{message}; solved in the {att.label} form" if message else \
                 f"solved in the {att.label} form"
-        return MPCSolution(
+        return MPCSolution._trusted(
             kind=kind, s=s_arr, a=a, theta=theta, value=value, u0=u0,
             status=att.status, success=bool(att.success),
             iterations=att.raw.iterations, solve_time=att.raw.solve_time,
@@ -620,6 +620,14 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
         sizes = [int(np.prod(sh)) if sh else 1 for sh in shapes.values()]
         return shapes, np.cumsum([0, *sizes])
 
+    @functools.cached_property
+    def _field_views(self) -> tuple[tuple[str, slice, tuple | None], ...]:
+        """``(name, slice, shape)`` of every θ field in the flat vector (shape None: 1-D)."""
+        shapes, offs = self._field_offsets
+        return tuple((name, slice(int(offs[i]), int(offs[i + 1])),
+                      None if len(shape) == 1 else shape)
+                     for i, (name, shape) in enumerate(shapes.items()))
+
     def _grad_all(self, solution: MPCSolution) -> Array:
         """∇θℒ of every θ field, flattened in canonical order (compiled, condensed form)."""
         data, mu_lb0, mu_ub0 = solution._aux
@@ -642,11 +650,8 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
         """:meth:`grad_theta` for the condensed form in one compiled kernel (same values)."""
         out = self._grad_all(solution)
         out.setflags(write=False)
-        shapes, offs = self._field_offsets
-        grads = {
-            name: out[offs[i] : offs[i + 1]].reshape(shape)
-            for i, (name, shape) in enumerate(shapes.items())
-        }
+        grads = {name: out[sl] if shape is None else out[sl].reshape(shape)
+                 for name, sl, shape in self._field_views}
         th = solution.theta
         return Theta._trusted(th.nx, th.nu, grads, th.learnable, th.masks, check=False)
 

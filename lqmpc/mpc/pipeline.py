@@ -37,6 +37,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from ..core.validation import as_vector
 from ..exceptions import ParameterError
 from ..solvers import RawResult, make_backend, resolve_solver
 from .general_diff import general_accept
@@ -53,6 +54,8 @@ Array = NDArray[np.float64]
 #: after the better-conditioned forms (prestabilised, sparse). The paper's example stays
 #: below 20 over its learning runs; at 1e8 the condensing has lost half of the digits.
 COND_SWITCH = 1e8
+
+_F64 = np.dtype(np.float64)
 
 #: Backend statuses whose point is worth verifying (the others are failed attempts).
 _VERIFIABLE = ("optimal", "inaccurate", "max_iter")
@@ -116,9 +119,7 @@ class SolvePipeline:
         Returns a failed solution instead when ``a`` lies outside the hard input bounds.
         ``p``: the per-solve parameter vector of a general scheme (None: zero).
         """
-        from ..core.validation import as_vector
-
-        if (isinstance(s, np.ndarray) and s.dtype == np.float64 and s.shape == (self.nx,)
+        if (type(s) is np.ndarray and s.dtype is _F64 and s.shape == (self.nx,)
                 and math.isfinite(s @ s)):
             s_arr = s.copy()  # fast path: a finite float vector (sᵀs overflows: validated)
         else:

@@ -63,6 +63,18 @@ class MPCSolution(SolutionBase):
     _aux: Any = dataclasses.field(default=None, repr=False)
     p: Array | None = dataclasses.field(default=None, repr=False)
 
+    @classmethod
+    def _trusted(cls, **fields: Any) -> MPCSolution:
+        """Build from checked fields without the frozen dataclass's ``__init__`` (same object).
+
+        The package's fast constructor: the fields not given take their defaults.
+        """
+        sol = object.__new__(cls)
+        d = sol.__dict__
+        d.update(_DEFAULTS)
+        d.update(fields)
+        return sol
+
     @functools.cached_property
     def primal_dual(self) -> Structured:
         """States, inputs, slacks and multipliers (recovered from the QP on first access)."""
@@ -83,3 +95,8 @@ class MPCSolution(SolutionBase):
     def sigma(self) -> Array:
         """Slacks, shape (N+1, nx)."""
         return self.primal_dual.sigma
+
+
+#: The defaults of :class:`MPCSolution`'s fields (those :meth:`MPCSolution._trusted` fills).
+_DEFAULTS = {f.name: f.default for f in dataclasses.fields(MPCSolution)
+             if f.default is not dataclasses.MISSING}
