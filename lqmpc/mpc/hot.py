@@ -1,7 +1,8 @@
 r"""The thin hot path of ``value``/``action_value`` on the default structure.
 
 On the scheme's default structure — the condensed QP without prestabilisation or general
-terms, solved by DAQP, with numba — a warm ``value``/``action_value`` call whose QP is set up
+terms, solved by DAQP (or by the opt-in ``solver="activeset"``,
+:mod:`lqmpc.solvers.activeset_`, through the same two methods), with numba — a warm ``value``/``action_value`` call whose QP is set up
 in DAQP's workspace takes :meth:`HotPath.first`: one compiled call for the QP vectors and
 the stage-0 step (:func:`lqmpc.kernels.hot.hot_pre_nb`), DAQP's update and solve, one
 compiled call for every number of the verification (:func:`lqmpc.kernels.hot.hot_post_nb`:
@@ -48,14 +49,15 @@ EXACT = 1e-11
 
 def hot_path(mpc: Any) -> HotPath | None:
     """Return the scheme's :class:`HotPath`, or None where it does not apply (see the module)."""
+    from ..solvers.activeset_ import ActiveSetBackend
     from ..solvers.daqp_ import DaqpBackend
     from .condensed import CondensedBuilder
 
     b = mpc.builder
     if not (HAVE_NUMBA and type(b) is CondensedBuilder and b.prestab is None
-            and mpc.general is None and mpc.solver == "daqp"):
+            and mpc.general is None and mpc.solver in ("daqp", "activeset")):
         return None
-    if type(mpc._backend("V")) is not DaqpBackend:  # pragma: no cover - the registry's
+    if type(mpc._backend("V")) not in (DaqpBackend, ActiveSetBackend):  # pragma: no cover
         return None
     return HotPath(mpc)
 

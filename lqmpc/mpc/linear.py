@@ -123,7 +123,10 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
         ``"auto"`` (DAQP for condensed; for sparse, the Riccati interior point when the form
         is ``"auto"`` too, else OSQP), ``"daqp"``, ``"osqp"``, ``"riccati"`` (sparse form
         only: :mod:`lqmpc.solvers.riccati_`), ``"qpsolvers"`` (Clarabel) or
-        ``"qpsolvers:<name>"``.
+        ``"qpsolvers:<name>"`` or ``"activeset"`` (opt-in, condensed form without
+        prestabilisation or quadratic slack weights: the compiled active-set solver of the
+        compiled learning loop, :mod:`lqmpc.solvers.activeset_`, verified the same way and
+        cross-checked by DAQP when a point is not accepted).
     solver_options : dict, optional
         Settings of the backend: DAQP's or OSQP's (checked: an unknown name raises
         :class:`~lqmpc.exceptions.OptionError` listing the known ones), or passed through
@@ -232,6 +235,8 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
         self._warned_cond = False
         self._key: SchemeKey | None = None
         self._no_gain = np.zeros((0, self.nx))
+        if solver == "activeset":
+            self._backend("V")  # refuses a structure the solver does not take, now
 
     def _set_spec(self, spec: MPCSpec) -> None:
         """Keep the validated structure and mirror its fields as attributes."""

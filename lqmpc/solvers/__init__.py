@@ -1,7 +1,7 @@
 """QP solver backends behind one protocol, and the registry that knows them.
 
 Each adapter is one module with a trailing underscore (``osqp_``, ``daqp_``,
-``qpsolvers_``) so that it never shadows the real package. An adapter is *persistent*: it
+``qpsolvers_``, ``riccati_``, ``activeset_``) so that it never shadows the real package. An adapter is *persistent*: it
 is created once per problem kind (Vθ or Qθ) and keeps the solver's workspace, so a new θ is
 a value update and a new state is a vector update, each warm-started from the previous
 solution. :class:`~lqmpc.solvers.base.Backend` writes the protocol down;
@@ -71,6 +71,8 @@ REGISTRY: dict[str, BackendInfo] = {
                              "pip install qpsolvers clarabel", ("condensed", "sparse")),
     "riccati": BackendInfo("riccati", "riccati_", "RiccatiBackend", "numpy", "pip install numpy",
                            ("sparse",)),
+    "activeset": BackendInfo("activeset", "activeset_", "ActiveSetBackend", "numba",
+                             "pip install numba", ("condensed",)),
 }
 
 #: Backend names accepted by :class:`lqmpc.LinearMPC` (``"qpsolvers:<name>"`` also works).
