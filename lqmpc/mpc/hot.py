@@ -2,13 +2,13 @@ r"""The thin hot path of ``value``/``action_value`` on the default structure.
 
 On the scheme's default structure — the condensed QP without prestabilisation or general
 terms, solved by DAQP (or by the opt-in ``solver="activeset"``,
-:mod:`lqmpc.solvers.activeset_`, through the same two methods), with numba — a warm ``value``/``action_value`` call whose QP is set up
-in DAQP's workspace takes :meth:`HotPath.first`: one compiled call for the QP vectors and
-the stage-0 step (:func:`lqmpc.kernels.hot.hot_pre_nb`), DAQP's update and solve, one
-compiled call for every number of the verification (:func:`lqmpc.kernels.hot.hot_post_nb`:
-the KKT check of :func:`lqmpc.mpc.kkt.kkt_check` and the acceptance test of
-:func:`lqmpc.mpc.verify.accept`), judged with the same thresholds
-(:func:`lqmpc.mpc.verify.judge`). It is the first attempt of
+:mod:`lqmpc.solvers.activeset_`, through the same two methods), with numba — a warm
+``value``/``action_value`` call whose QP is set up in DAQP's workspace takes
+:meth:`HotPath.first`: one compiled call for the QP vectors and the stage-0 step
+(:func:`lqmpc.kernels.hot.hot_pre_nb`), DAQP's update and solve, one compiled call for every
+number of the verification (:func:`lqmpc.kernels.hot.hot_post_nb`: the KKT check of
+:func:`lqmpc.mpc.kkt.kkt_check` and the acceptance test of :func:`lqmpc.mpc.verify.accept`),
+judged with the same thresholds (:func:`lqmpc.mpc.verify.judge`). It is the first attempt of
 :meth:`lqmpc.mpc.pipeline.SolvePipeline._attempt`, computed by the same kernels in the same
 order with the same calls to DAQP, so that **every number is the same bit for bit** (the
 value, the primal and dual vectors, the status, the gradients; tested against the

@@ -1,10 +1,11 @@
 """QP solver backends behind one protocol, and the registry that knows them.
 
-Each adapter is one module with a trailing underscore (``osqp_``, ``daqp_``,
-``qpsolvers_``, ``riccati_``, ``activeset_``) so that it never shadows the real package. An adapter is *persistent*: it
-is created once per problem kind (Vθ or Qθ) and keeps the solver's workspace, so a new θ is
-a value update and a new state is a vector update, each warm-started from the previous
-solution. :class:`~lqmpc.solvers.base.Backend` writes the protocol down;
+Each adapter is one module with a trailing underscore (``osqp_``, ``daqp_``, ``qpsolvers_``,
+``riccati_``, ``activeset_``) so that it never shadows the real package. An adapter is
+*persistent*: it is created once per problem kind (Vθ or Qθ) and keeps the solver's
+workspace, so a new θ is a value update and a new state is a vector update, each
+warm-started from the previous solution. :class:`~lqmpc.solvers.base.Backend` writes the
+protocol down;
 :data:`REGISTRY` is the single place a solver name is checked (:func:`resolve_solver`) and
 that names the ``pip install`` of a missing one.
 """

@@ -120,8 +120,8 @@ class ActiveSetBackend:
         t0 = time.perf_counter()
         z = np.zeros(self.Nu + self.ns)
         y = np.zeros(self.Nu + 3 * self.ns)
-        st, it = as_solve_ws(self.P, self.C, self.cend, q, lo, hi, self.Nu, self.ns, self.fx, self.pos,
-                             self.max_iter, z, y, self.n_repair, self.ws)
+        st, it = as_solve_ws(self.P, self.C, self.cend, q, lo, hi, self.Nu, self.ns, self.fx,
+                             self.pos, self.max_iter, z, y, self.n_repair, self.ws)
         flag = 1 if st == AS_OPTIMAL else (-4 if st == AS_MAX_ITER else -2)
         return z, y, flag, int(it), time.perf_counter() - t0
 
