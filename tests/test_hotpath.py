@@ -68,8 +68,9 @@ def _states(rng, n):
     return rng.uniform([-0.4, -1.4], [1.4, 1.4], size=(n, 2))
 
 
-def test_value_and_action_value_bitwise(taken):
-    hot, ref, th = _pair()
+@pytest.mark.parametrize("solver", ["daqp", "activeset"])
+def test_value_and_action_value_bitwise(taken, solver):
+    hot, ref, th = _pair(solver=solver)
     rng = np.random.default_rng(7)
     S = _states(rng, 240)
     A = rng.uniform(-1.3, 1.3, size=(240, 1))
@@ -96,8 +97,9 @@ def test_value_and_action_value_bitwise(taken):
     assert taken["hot"] > 200
 
 
-def test_policy_bitwise_over_theta_updates(taken):
-    hot, ref, th = _pair()
+@pytest.mark.parametrize("solver", ["daqp", "activeset"])
+def test_policy_bitwise_over_theta_updates(taken, solver):
+    hot, ref, th = _pair(solver=solver)
     rng = np.random.default_rng(11)
     S = _states(rng, 120)
     for i, s in enumerate(S):
@@ -106,7 +108,7 @@ def test_policy_bitwise_over_theta_updates(taken):
             th = th.replace(b=b, f=th.values["f"] + rng.normal(scale=0.05, size=3))
         assert np.array_equal(hot.policy(s, th), ref.policy(s, th))
         _assert_same(hot.value(s, th, warm=i % 7 != 3), ref.value(s, th, warm=i % 7 != 3))
-    assert taken["hot"] > 150 and taken["declined"] >= 6  # θ updates and cold solves
+    assert taken["hot"] > 150 and taken["declined"] >= 6  # θ updates (DAQP) and cold solves
 
 
 @pytest.mark.parametrize("options", [dict(tol=1e-17), dict(solver_options={"iter_limit": 2})])

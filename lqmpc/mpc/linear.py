@@ -636,19 +636,21 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
     def _grad_all(self, solution: MPCSolution) -> Array:
         """∇θℒ of every θ field, flattened in canonical order (compiled, condensed form)."""
         data, mu_lb0, mu_ub0 = solution._aux
-        b = self.builder
-        v = solution.theta.values
-        ex = data.extra
-        K = ex.get("K")
-        offs = self._field_offsets[1]
-        out = np.empty(offs[-1])
-        nb = b.n_bounded
-        _grad_condensed(
-            solution.s, solution._z[: b.n_u], ex["Phi"], ex["Gam"], ex["cvec"], ex["M"],
-            self._no_gain if K is None else K, solution._y[nb:], b.row_stage,
-            b.row_state, b.n_sigma, mu_lb0, mu_ub0, v["H_l"], v["h_l"], v["f"], v["H_Vf"],
-            v["h_Vf"], b.gpow, b.disc_f, out,
-        )
+        args = data.extra.get("grad_args")
+        if args is None:  # the kernel's per-θ and per-scheme arguments, gathered once
+            b = self.builder
+            ex = data.extra
+            v = solution.theta.values
+            K = ex.get("K")
+            args = data.extra["grad_args"] = (
+                (ex["Phi"], ex["Gam"], ex["cvec"], ex["M"], self._no_gain if K is None else K),
+                (b.row_stage, b.row_state, b.n_sigma),
+                (v["H_l"], v["h_l"], v["f"], v["H_Vf"], v["h_Vf"], b.gpow, b.disc_f),
+                b.n_u, b.n_bounded, int(self._field_offsets[1][-1]))
+        a1, a2, a3, n_u, nb, size = args
+        out = np.empty(size)
+        _grad_condensed(solution.s, solution._z[:n_u], *a1, solution._y[nb:], *a2, mu_lb0,
+                        mu_ub0, *a3, out)
         return out
 
     def _grad_compiled(self, solution: MPCSolution) -> Theta:
