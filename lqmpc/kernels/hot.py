@@ -22,12 +22,13 @@ from __future__ import annotations
 import numpy as np
 
 from ._numba import HAVE_NUMBA, njit
+from .activeset import AS_OPTIMAL, as_solve_ws
 from .condense import stage0_nb, stage0_numpy
 from .kkt import kkt_dense_numpy, kkt_ranges, kkt_relative_nb, kkt_relative_numpy
 from .verify import check_point_nb, check_point_numpy
 
-__all__ = ["HAVE_NUMBA", "hot_pre_nb", "hot_pre_numpy", "hot_post_nb", "hot_post_numpy", "hot_pre",
-           "hot_post"]
+__all__ = ["HAVE_NUMBA", "hot_as_nb", "hot_pre_nb", "hot_pre_numpy", "hot_post_nb",
+           "hot_post_numpy", "hot_pre", "hot_post"]
 
 
 def hot_pre_numpy(s, a, is_q, q0, Qs, LS, lo0, hi0, c0, cs, Css_half, blo, bhi, w, w2, cx0,
@@ -145,6 +146,37 @@ def hot_post_nb(P, C, q, lo, hi, eq, z, y, nb, tol, s, vmap, n_u, sig_k, sig_j, 
         s, z, (vmap, n_u, sig_k, sig_j, x_off), K, sigma0, (A, B, b, W, mlo, mhi),
         (H_l, h_l, f, H_Vf, h_Vf, H_lam, h_lam, consts), (g, df, wl, wq, u_lb, u_ub), shared, a)
     return zfin, res, nweak, quad, stat, gap, J, scale, dyn, inp, soft
+
+
+@njit
+def hot_as_nb(s, a, is_q, q0, Qs, LS, lo0, hi0, c0, cs, Css_half, blo, bhi, w, w2, cx0, q, lo,
+              hi, st, P, C, cend, fx, pos, max_iter, n_repair, ws, z, y, eq, tol, vmap, n_u,
+              sig_k, sig_j, x_off, K, A, B, b, W, mlo, mhi, H_l, h_l, f, H_Vf, h_Vf, H_lam,
+              h_lam, consts, g, df, wl, wq, u_lb, u_ub, shared):  # pragma: no cover - compiled
+    """:func:`hot_pre_nb`, the active-set solve and :func:`hot_post_nb` in one call.
+
+    The solve is :func:`lqmpc.kernels.activeset.as_solve_ws` of the condensed QP (``P``,
+    ``C``, ``cend``; working set ``fx``, ``pos`` and workspace ``ws``, updated in place),
+    filling ``z`` and ``y``. Returns ``(const, cost0, weak0, status, iterations)`` followed by
+    :func:`hot_post_nb`'s numbers (``z_finite`` False, residual ``inf`` when the solve did
+    not reach :data:`~lqmpc.kernels.activeset.AS_OPTIMAL`). The numpy path is the
+    step-by-step one (:func:`hot_pre_numpy`, the solver, :func:`hot_post_numpy`).
+    """
+    const, cost0, weak0 = hot_pre_nb(s, a, is_q, q0, Qs, LS, lo0, hi0, c0, cs, Css_half, blo,
+                                     bhi, w, w2, cx0, q, lo, hi, st)
+    Nu = n_u
+    ns = sig_k.size
+    code, it = as_solve_ws(P, C, cend, q, lo, hi, Nu, ns, fx, pos, max_iter, z, y, n_repair,
+                           ws)
+    if code != AS_OPTIMAL:
+        return (const, cost0, weak0, code, it, False, np.inf, 0, np.nan, np.inf, np.inf,
+                np.nan, np.nan, np.inf, np.inf, np.inf)
+    zfin, res, nweak, quad, stat, gap, J, scale, dyn, inp, soft = hot_post_nb(
+        P, C, q, lo, hi, eq, z, y, z.size, tol, s, vmap, n_u, sig_k, sig_j, x_off, K, st[0],
+        A, B, b, W, mlo, mhi, H_l, h_l, f, H_Vf, h_Vf, H_lam, h_lam, consts, g, df, wl, wq,
+        u_lb, u_ub, shared, a)
+    return (const, cost0, weak0, code, it, zfin, res, nweak, quad, stat, gap, J, scale, dyn,
+            inp, soft)
 
 
 #: The implementations the package uses (compiled when numba is installed).

@@ -27,12 +27,13 @@ accepted continues in the fallbacks of
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from ..kernels.hot import HAVE_NUMBA, hot_post, hot_pre
+from ..kernels.hot import HAVE_NUMBA, hot_as_nb, hot_post, hot_pre
 from .kkt import licq as licq_holds
 from .pipeline import Attempt, finite_data, raised
 from .qp import QPVectors
@@ -76,6 +77,8 @@ class HotPath:
         self.w, self.w2 = c(spec.w, dtype=float), c(spec.w2, dtype=float)
         self.no_a = no_action(b.nu)
         self.K = b.zero_gain
+        #: the backend is the compiled active-set solver: one call for the whole attempt
+        self.fused = mpc.solver == "activeset"
 
     def per_theta(self, mpc: Any, data: Any, theta: Any) -> tuple:
         """Return the per-θ arrays of both kernels (cached in ``data.extra["hot"]``)."""
@@ -117,32 +120,50 @@ class HotPath:
         hi = np.empty(self.mt)
         st = np.empty((3, self.nx))
         aa = self.no_a if a is None else a
-        const, cost0, weak0 = hot_pre(s, aa, is_q, *pre, q, lo, hi, st)
-        st0 = (st[0], st[1], st[2], float(cost0), int(weak0))
-        const = float(const)
         eq = data.extra["eqQ" if is_q else "eqV"]
         builder = self.builder
-        try:
-            x, lam, flag, iters, elapsed = backend.update_solve(q, lo, hi)
-        except Exception as exc:  # noqa: BLE001 - a solver that raises has failed
-            vec = QPVectors(q, lo, hi, eq, const, self.nb)
-            return mpc._finish(kind, "", builder, data, backend, s, a, theta, warm, vec, st0,
-                               raised(exc))
         tol = mpc.tol
-        if flag < 0:
-            raw = backend.result(x, lam, flag, iters, elapsed, False)
-            vec = QPVectors(q, lo, hi, eq, const, self.nb)
-            return mpc._finish(kind, "", builder, data, backend, s, a, theta, warm, vec, st0,
-                               raw)
-        z = np.array(x, dtype=float)  # copies, as DaqpBackend.solve makes them
-        y = np.array(lam, dtype=float)
-        (zfin, res, n_weak, quad, stat, gap, J, scale, dyn, inp, soft) = hot_post(
-            P, C, q, lo, hi, eq, z, y, self.nb, tol, s, *post_a, st[0], *post_b, aa)
-        raw = backend.result(z, y, flag, iters, elapsed, zfin, copy=False)
+        if self.fused:  # the active-set solver: vectors, solve and checks in one call
+            z = np.zeros(self.n)
+            y = np.zeros(self.mt)
+            t0 = time.perf_counter()
+            try:
+                (const, cost0, weak0, code, iters, zfin, res, n_weak, quad, stat, gap, J,
+                 scale, dyn, inp, soft) = hot_as_nb(
+                    s, aa, is_q, *pre, q, lo, hi, st, backend.P, backend.C, backend.cend,
+                    backend.fx, backend.pos, backend.max_iter, backend.n_repair, backend.ws,
+                    z, y, eq, tol, *post_a, *post_b)
+            except Exception as exc:  # noqa: BLE001 - pragma: no cover - a kernel that raises
+                return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, q, lo, hi,
+                                      eq, st, 0.0, 0.0, 0, raised(exc))
+            flag = backend.flag(code)
+            raw = backend.result(z, y, flag, iters, time.perf_counter() - t0,
+                                 flag >= 0 and zfin, copy=False)
+            if flag < 0 or not zfin or not res <= EXACT:
+                return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, q, lo, hi,
+                                      eq, st, const, cost0, weak0, raw)
+        else:
+            const, cost0, weak0 = hot_pre(s, aa, is_q, *pre, q, lo, hi, st)
+            try:
+                x, lam, flag, iters, elapsed = backend.update_solve(q, lo, hi)
+            except Exception as exc:  # noqa: BLE001 - a solver that raises has failed
+                return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, q, lo, hi,
+                                      eq, st, const, cost0, weak0, raised(exc))
+            if flag < 0:
+                raw = backend.result(x, lam, flag, iters, elapsed, False)
+                return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, q, lo, hi,
+                                      eq, st, const, cost0, weak0, raw)
+            z = np.array(x, dtype=float)  # copies, as DaqpBackend.solve makes them
+            y = np.array(lam, dtype=float)
+            (zfin, res, n_weak, quad, stat, gap, J, scale, dyn, inp, soft) = hot_post(
+                P, C, q, lo, hi, eq, z, y, self.nb, tol, s, *post_a, st[0], *post_b, aa)
+            raw = backend.result(z, y, flag, iters, elapsed, zfin, copy=False)
+            if not zfin or not res <= EXACT:  # the step-by-step path from here
+                return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, q, lo, hi,
+                                      eq, st, const, cost0, weak0, raw)
+        const = float(const)
+        st0 = (st[0], st[1], st[2], float(cost0), int(weak0))
         vec = QPVectors(q, lo, hi, eq, const, self.nb)
-        if not zfin or not res <= EXACT:  # the step-by-step path from here (same objects)
-            return mpc._finish(kind, "", builder, data, backend, s, a, theta, warm, vec, st0,
-                               raw)
         z, y = raw.z, raw.y
         licq = True
         if n_weak:
@@ -159,3 +180,12 @@ class HotPath:
         return Attempt(s, theta, data, vec, raw, z, y, res, n_weak + weak0, quad, licq,
                        success, st0, builder, value, "", "optimal" if success else "inaccurate",
                        reason, None)
+
+    def _stepwise(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
+                  warm: bool, backend: Any, q: Array, lo: Array, hi: Array, eq: Array,
+                  st: Array, const: float, cost0: float, weak0: int, raw: Any) -> Attempt:
+        """Continue the attempt the step-by-step way after the solve ``raw`` (same objects)."""
+        vec = QPVectors(q, lo, hi, eq, float(const), self.nb)
+        st0 = (st[0], st[1], st[2], float(cost0), int(weak0))
+        return mpc._finish(kind, "", self.builder, data, backend, s, a, theta, warm, vec, st0,
+                           raw)

@@ -103,7 +103,8 @@ class ActiveSetBackend:
             self.pos = default_pos(vec.lo_all, vec.hi_all, self.Nu, self.ns)
             self.ws[-1][0] = -1
         x, lam, flag, it, elapsed = self.update_solve(vec.q, vec.lo_all, vec.hi_all)
-        return self.result(x, lam, flag, it, elapsed, flag >= 0, copy=False)
+        return self.result(x, lam, flag, it, elapsed, flag >= 0 and bool(np.isfinite(x).all()),
+                           copy=False)
 
     def ready(self, data, warm: bool) -> bool:
         """Whether a warm solve of ``data`` can start from the stored working set."""
@@ -122,8 +123,12 @@ class ActiveSetBackend:
         y = np.zeros(self.Nu + 3 * self.ns)
         st, it = as_solve_ws(self.P, self.C, self.cend, q, lo, hi, self.Nu, self.ns, self.fx,
                              self.pos, self.max_iter, z, y, self.n_repair, self.ws)
-        flag = 1 if st == AS_OPTIMAL else (-4 if st == AS_MAX_ITER else -2)
-        return z, y, flag, int(it), time.perf_counter() - t0
+        return z, y, self.flag(st), int(it), time.perf_counter() - t0
+
+    @staticmethod
+    def flag(status: int) -> int:
+        """Return the exit flag of a solver status: 1 optimal, −4 iteration limit, else −2."""
+        return 1 if status == AS_OPTIMAL else (-4 if status == AS_MAX_ITER else -2)
 
     def result(self, x, lam, flag: int, iterations: int, elapsed: float, ok: bool,
                copy: bool = True) -> RawResult:
