@@ -12,8 +12,10 @@ state and in this order:
   implementation before it; the same numbers bit for bit);
 * **value (default)**: the public ``mpc.value`` on the default path (condensed + DAQP, the
   hot path of :mod:`lqmpc.mpc.hot`), exact multipliers and the full verification;
-* **value (activeset)**: ``mpc.value`` of ``LinearMPC(..., solver="activeset")`` (opt-in), if
-  that backend exists;
+* **raw activeset**: the compiled active-set solver's warm-started solve
+  (:meth:`lqmpc.solvers.activeset_.ActiveSetBackend.update_solve`) on the same QP data;
+* **value (activeset)**: ``mpc.value`` of ``LinearMPC(..., solver="activeset")`` (opt-in),
+  vectors, solve and verification in one compiled call;
 * **grad_theta**: ``mpc.grad_theta`` of the default value's solution (subgradients allowed,
   so that every state counts).
 
@@ -86,7 +88,11 @@ def main() -> None:
                 np.zeros(v0.hi_all.size, dtype=np.int32))
     names = ["raw DAQP", "value (step by step)", "value (default)", "grad_theta"]
     if act is not None:
-        names.insert(3, "value (activeset)")
+        from lqmpc.solvers.activeset_ import ActiveSetBackend
+
+        names[3:3] = ["raw activeset", "value (activeset)"]
+        asb = ActiveSetBackend(b, {}, False)
+        asb.solve(data, v0, False)
     T = {k: np.empty(len(S)) for k in names}
     pc = time.perf_counter
     # warm-up (compilation, caches) on the first states
@@ -110,8 +116,12 @@ def main() -> None:
         T["value (default)"][i] = t3 - t2
         if act is not None:
             t4 = pc()
+            asb.ready(data, True)
+            asb.update_solve(v.q, v.lo_all, v.hi_all)
+            t5 = pc()
             act.value(s, th)
-            T["value (activeset)"][i] = pc() - t4
+            T["raw activeset"][i] = t5 - t4
+            T["value (activeset)"][i] = pc() - t5
         if sol.success:
             ok += 1
             t5 = pc()
@@ -124,13 +134,18 @@ def main() -> None:
     raw = med["raw DAQP"]
     val = med["value (default)"]
     rows = []
+    # the ratio to the raw call each value wraps (DAQP's, or the active-set solver's)
+    wraps = {"value (step by step)": raw, "value (default)": raw,
+             "value (activeset)": med.get("raw activeset", np.nan)}
     print(f"paper example, {len(S)} states ({ok} solved), load average {load0[0]:.2f} → "
           f"{load1[0]:.2f}, {platform.processor() or platform.machine()}")
-    print(f"{'':24s} {'median µs':>10s} {'/ raw DAQP':>11s} {'/ value':>8s}")
+    print(f"{'':24s} {'median µs':>10s} {'/ raw DAQP':>11s} {'/ its raw':>10s} "
+          f"{'/ value':>8s}")
     for k in names:
-        rows.append({"name": k, "median_us": med[k], "ratio_raw": med[k] / raw,
-                     "ratio_value": med[k] / val})
-        print(f"{k:24s} {med[k]:10.1f} {med[k] / raw:11.2f} {med[k] / val:8.2f}")
+        own = med[k] / wraps[k] if k in wraps else np.nan
+        rows.append({"name": k, "median_us": med[k], "ratio_raw_daqp": med[k] / raw,
+                     "ratio_own_raw": own, "ratio_value": med[k] / val})
+        print(f"{k:24s} {med[k]:10.1f} {med[k] / raw:11.2f} {own:10.2f} {med[k] / val:8.2f}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     res = {"states": len(S), "solved": ok, "seed": args.seed, "loadavg_before": load0,

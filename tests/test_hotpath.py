@@ -133,7 +133,7 @@ def test_bad_state_is_refused_the_same_way():
         with pytest.raises(LqmpcError) as e2:
             ref.value(bad, th)
         assert str(e1.value) == str(e2.value)
-    big = np.array([1e200, 0.0])  # sᵀs overflows: validated by as_vector, then solved
+    big = np.array([1e200, 0.0])  # finite: solved (and refused by the checks) the same way
     _assert_same(hot.value(big, th), ref.value(big, th), grads=False)
 
 

@@ -6,6 +6,7 @@ e.g. ``B must have shape (2, 1) to match A (2, 2); got (1, 2)``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -16,6 +17,7 @@ from ..exceptions import DimensionError, OptionError, ParameterError
 __all__ = [
     "reject_complex",
     "is_finite_vector",
+    "all_finite",
     "check_choice",
     "as_matrix",
     "as_vector",
@@ -154,7 +156,18 @@ def is_finite_vector(value: object, n: int) -> bool:
     ``numpy.ndarray`` of dtype float64, shape ``(n,)``, every entry finite.
     """
     return (type(value) is np.ndarray and value.dtype == np.float64  # type: ignore[union-attr]
-            and value.shape == (n,) and bool(np.isfinite(value).all()))  # type: ignore[union-attr]
+            and value.shape == (n,) and all_finite(value))  # type: ignore[union-attr]
+
+
+def all_finite(v: NDArray[np.float64]) -> bool:
+    """Whether every entry of the float vector ``v`` is finite (no NaN, no ±inf).
+
+    A short vector is tested entry by entry in Python (a few times faster than numpy's
+    ``isfinite(v).all()`` for the states and inputs of a solve), a long one by numpy.
+    """
+    if v.size <= 32:
+        return all(map(math.isfinite, v.tolist()))
+    return bool(np.isfinite(v).all())
 
 
 def as_scalar(value: ArrayLike, name: str, *, finite: bool = True) -> float:

@@ -30,14 +30,13 @@ acceptance test existed.
 
 from __future__ import annotations
 
-import math
 from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from ..core.validation import as_vector
+from ..core.validation import all_finite, as_vector
 from ..exceptions import ParameterError
 from ..solvers import RawResult, make_backend, resolve_solver
 from .general_diff import general_accept
@@ -120,8 +119,8 @@ class SolvePipeline:
         ``p``: the per-solve parameter vector of a general scheme (None: zero).
         """
         if (type(s) is np.ndarray and s.dtype is _F64 and s.shape == (self.nx,)
-                and math.isfinite(s @ s)):
-            s_arr = s.copy()  # fast path: a finite float vector (sᵀs overflows: validated)
+                and all_finite(s)):
+            s_arr = s.copy()  # fast path: already a finite float vector
         else:
             s_arr = as_vector(s, "s", self.nx, context=f"(nx={self.nx})")
         theta = self._check_theta(theta)
