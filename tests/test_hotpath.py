@@ -137,20 +137,22 @@ def test_bad_state_is_refused_the_same_way():
     _assert_same(hot.value(big, th), ref.value(big, th), grads=False)
 
 
-def test_kernels_agree_with_their_numpy_twins():
-    mpc, th = paper_linear_mpc()
+@pytest.mark.parametrize("solver", ["daqp", "activeset"])
+def test_kernels_agree_with_their_numpy_twins(solver):
+    mpc, th = paper_linear_mpc(solver=solver)
     rng = np.random.default_rng(5)
     mpc.value(np.array([0.5, 0.0]), th)
     hp = mpc._hot
     data = mpc._data(th)
-    pre, post_a, post_b, P, C = hp.per_theta(mpc, data, th)
+    ft, ot = hp.per_theta(mpc, data, th)
+    fs, os_, si, d = hp.scheme
     for k, s in enumerate(_states(rng, 30)):
         is_q = k % 2 == 1
         a = rng.uniform(-1, 1, size=1) if is_q else hp.no_a
         outs = []
-        for fn in (KH.hot_pre_nb, KH.hot_pre_numpy):
+        for fn in (KH.hot_pre_packed_nb, KH.hot_pre_packed_numpy):
             q, lo, hi, st = np.empty(hp.n), np.empty(hp.mt), np.empty(hp.mt), np.empty((3, 2))
-            r = fn(s, a, is_q, *pre, q, lo, hi, st)
+            r = fn(s, a, is_q, ft, ot, fs, os_, si, d, q, lo, hi, st)
             outs.append((q, lo, hi, st, np.array(r, dtype=float)))
         for x, y in zip(*outs, strict=True):
             np.testing.assert_allclose(x, y, rtol=1e-14, atol=1e-14)
@@ -159,10 +161,21 @@ def test_kernels_agree_with_their_numpy_twins():
         sol = mpc.action_value(s, a, th) if is_q else mpc.value(s, th)
         if sol._z is None:
             continue
-        args = (P, C, q, lo, hi, eq, sol._z, sol._y, hp.nb, mpc.tol, s, *post_a, st[0],
-                *post_b, a)
-        r_nb = KH.hot_post_nb(*args)
-        r_np = KH.hot_post_numpy(*args)
+        args = (ft, ot, fs, os_, si, d, q, lo, hi, eq, sol._z, sol._y, mpc.tol, s, st[0], a)
+        r_nb = KH.hot_post_packed_nb(*args)
+        r_np = KH.hot_post_packed_numpy(*args)
         assert r_nb[0] == r_np[0] and r_nb[2] == r_np[2]
         np.testing.assert_allclose(np.array(r_nb[1:], float), np.array(r_np[1:], float),
                                    rtol=1e-10, atol=1e-13)
+
+
+def test_packed_workspace_is_the_workspace():
+    from lqmpc.kernels.activeset import as_workspace
+
+    for Nu, ns in ((10, 18), (3, 0), (1, 2)):
+        ref = as_workspace(Nu, ns)
+        got = KH.packed_workspace(Nu, ns)[4]
+        assert len(got) == len(ref)
+        for x, y in zip(got, ref, strict=True):
+            assert x.shape == y.shape and x.dtype == y.dtype and x.flags.c_contiguous
+        assert np.array_equal(got[14], ref[14]) and got[18][0] == ref[18][0] == -1

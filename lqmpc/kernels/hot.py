@@ -28,7 +28,9 @@ from .kkt import kkt_dense_numpy, kkt_ranges, kkt_relative_nb, kkt_relative_nump
 from .verify import check_point_nb, check_point_numpy
 
 __all__ = ["HAVE_NUMBA", "hot_as_nb", "hot_pre_nb", "hot_pre_numpy", "hot_post_nb",
-           "hot_post_numpy", "hot_pre", "hot_post"]
+           "hot_post_numpy", "hot_pre", "hot_post", "pack", "unpack_theta", "unpack_scheme",
+           "ws_views", "hot_pre_packed_nb", "hot_pre_packed_numpy", "hot_post_packed_nb",
+           "hot_post_packed_numpy", "hot_as_packed_nb", "packed_workspace"]
 
 
 def hot_pre_numpy(s, a, is_q, q0, Qs, LS, lo0, hi0, c0, cs, Css_half, blo, bhi, w, w2, cx0,
@@ -179,6 +181,143 @@ def hot_as_nb(s, a, is_q, q0, Qs, LS, lo0, hi0, c0, cs, Css_half, blo, bhi, w, w
             inp, soft)
 
 
+# ---------------------------------------------------------------------- packed arguments
+# A compiled call costs a type check per argument: the per-θ and per-scheme arrays of the
+# kernels above travel packed in a few flat buffers (copies of the same numbers) and are
+# unpacked into views inside the call, so that the hot path passes ~20 arguments, not ~60.
+# ``d`` holds the dimensions ``[n, nx, nu, mt, m, N, n_u, x_off, cx0, ns]``.
+
+def pack(arrays, dtype=float) -> tuple[np.ndarray, np.ndarray]:
+    """Return ``(buffer, offsets)``: the arrays' entries one after the other (C order)."""
+    parts = [np.ascontiguousarray(x, dtype=dtype).ravel() for x in arrays]
+    offs = np.cumsum([0] + [x.size for x in parts]).astype(np.int64)
+    return np.concatenate(parts).astype(dtype), offs
+
+
+def unpack_theta(ft, ot, d):
+    """Return views of the per-θ buffer: the ``pre`` arguments, ``P, C``, model and cost.
+
+    The packed order is ``q0, Qs, LS, lo0, hi0, [c0], cs, Css_half, blo, bhi`` (the θ part of
+    :func:`hot_pre_nb`'s arguments), ``P, C``, ``A, B, b, W, lo, hi`` (one scenario) and
+    ``H_l, h_l, f, H_Vf, h_Vf, H_lam, h_lam, consts``.
+    """
+    n, nx, nu, mt, m = d[0], d[1], d[2], d[3], d[4]
+    nz = nx + nu
+    pre = (ft[ot[0]:ot[1]], ft[ot[1]:ot[2]].reshape((n, nx)),
+           ft[ot[2]:ot[3]].reshape((mt, nx)), ft[ot[3]:ot[4]], ft[ot[4]:ot[5]], ft[ot[5]],
+           ft[ot[6]:ot[7]], ft[ot[7]:ot[8]].reshape((nx, nx)), ft[ot[8]:ot[9]],
+           ft[ot[9]:ot[10]])
+    PC = (ft[ot[10]:ot[11]].reshape((n, n)), ft[ot[11]:ot[12]].reshape((m, n)))
+    model = (ft[ot[12]:ot[13]].reshape((1, nx, nx)), ft[ot[13]:ot[14]].reshape((1, nx, nu)),
+             ft[ot[14]:ot[15]].reshape((1, nx)), ft[ot[15]:ot[16]], ft[ot[16]:ot[17]],
+             ft[ot[17]:ot[18]])
+    cost = (ft[ot[18]:ot[19]].reshape((nz, nz)), ft[ot[19]:ot[20]], ft[ot[20]:ot[21]],
+            ft[ot[21]:ot[22]].reshape((nx, nx)), ft[ot[22]:ot[23]],
+            ft[ot[23]:ot[24]].reshape((nx, nx)), ft[ot[24]:ot[25]], ft[ot[25]:ot[26]])
+    return pre, PC, model, cost
+
+
+def unpack_scheme(fs, os_, si, d):
+    """Return views of the per-scheme buffers: ``(w, w2)``, the layout and ``K``, stages.
+
+    Packed floats: ``w, w2, K, g, df, wl, wq, u_lb, u_ub``; integers: ``vmap`` (one row of
+    ``n``), ``sig_k``, ``sig_j``.
+    """
+    n, nx, nu, N, n_u, x_off, ns = d[0], d[1], d[2], d[5], d[6], d[7], d[9]
+    ww = (fs[os_[0]:os_[1]], fs[os_[1]:os_[2]])
+    layout = (si[0:n].reshape((1, n)), n_u, si[n:n + ns], si[n + ns:n + 2 * ns], x_off,
+              fs[os_[2]:os_[3]].reshape((nu, nx)))
+    stages = (fs[os_[3]:os_[4]], fs[os_[4]:os_[5]], fs[os_[5]:os_[6]].reshape((N + 1, nx)),
+              fs[os_[6]:os_[7]].reshape((N + 1, nx)), fs[os_[7]:os_[8]], fs[os_[8]:os_[9]])
+    return ww, layout, stages
+
+
+unpack_theta_nb = njit(unpack_theta)
+unpack_scheme_nb = njit(unpack_scheme)
+
+
+def hot_pre_packed_numpy(s, a, is_q, ft, ot, fs, os_, si, d, q, lo, hi, st):
+    """:func:`hot_pre_numpy` on the packed buffers (see :func:`unpack_theta`)."""
+    pre = unpack_theta(ft, ot, d)[0]
+    ww = unpack_scheme(fs, os_, si, d)[0]
+    return hot_pre_numpy(s, a, is_q, *pre, *ww, d[8] != 0, q, lo, hi, st)
+
+
+@njit
+def hot_pre_packed_nb(s, a, is_q, ft, ot, fs, os_, si, d, q, lo, hi,
+                      st):  # pragma: no cover - compiled
+    """Compiled :func:`hot_pre_packed_numpy`."""
+    pre = unpack_theta_nb(ft, ot, d)[0]
+    ww = unpack_scheme_nb(fs, os_, si, d)[0]
+    return hot_pre_nb(s, a, is_q, *pre, *ww, d[8] != 0, q, lo, hi, st)
+
+
+def hot_post_packed_numpy(ft, ot, fs, os_, si, d, q, lo, hi, eq, z, y, tol, s, sigma0, a):
+    """:func:`hot_post_numpy` on the packed buffers (``nb = n``, one scenario, no sharing)."""
+    _, PC, model, cost = unpack_theta(ft, ot, d)
+    _, layout, stages = unpack_scheme(fs, os_, si, d)
+    return hot_post_numpy(*PC, q, lo, hi, eq, z, y, d[0], tol, s, *layout, sigma0, *model,
+                          *cost, *stages, False, a)
+
+
+@njit
+def hot_post_packed_nb(ft, ot, fs, os_, si, d, q, lo, hi, eq, z, y, tol, s, sigma0,
+                       a):  # pragma: no cover - compiled
+    """Compiled :func:`hot_post_packed_numpy`."""
+    _, PC, model, cost = unpack_theta_nb(ft, ot, d)
+    _, layout, stages = unpack_scheme_nb(fs, os_, si, d)
+    return hot_post_nb(*PC, q, lo, hi, eq, z, y, d[0], tol, s, *layout, sigma0, *model,
+                       *cost, *stages, False, a)
+
+
+def ws_views(wf, wo, wi, wio, Nu, ns):
+    """Return the workspace tuple of :func:`lqmpc.kernels.activeset.as_solve_ws` as views.
+
+    Floats ``bp, sl, g, U, Ucur, nu_x, lam, L, Y, S, Ls, rhs, tmp, v`` in ``wf`` (offsets
+    ``wo``), integers ``nbp, free, kin, sidx, lfree`` in ``wi`` (offsets ``wio``), in the
+    order of :func:`~lqmpc.kernels.activeset.as_workspace`'s tuple.
+    """
+    return (wf[wo[0]:wo[1]].reshape((ns, 2)), wf[wo[1]:wo[2]].reshape((ns, 3)),
+            wi[wio[0]:wio[1]], wf[wo[2]:wo[3]], wf[wo[3]:wo[4]], wf[wo[4]:wo[5]],
+            wf[wo[5]:wo[6]], wf[wo[6]:wo[7]], wi[wio[1]:wio[2]], wi[wio[2]:wio[3]],
+            wf[wo[7]:wo[8]].reshape((Nu, Nu)), wf[wo[8]:wo[9]].reshape((Nu, ns)),
+            wf[wo[9]:wo[10]].reshape((ns, ns)), wf[wo[10]:wo[11]].reshape((ns, ns)),
+            wi[wio[3]:wio[4]], wf[wo[11]:wo[12]], wf[wo[12]:wo[13]], wf[wo[13]:wo[14]],
+            wi[wio[4]:wio[5]])
+
+
+ws_views_nb = njit(ws_views)
+
+
+def packed_workspace(Nu: int, ns: int) -> tuple:
+    """``(wf, wo, wi, wio, ws)``: an :func:`~lqmpc.kernels.activeset.as_workspace` in two buffers.
+
+    ``ws`` is the tuple of views (:func:`ws_views`), initialised as ``as_workspace`` does.
+    """
+    fl = [(ns, 2), (ns, 3), (Nu,), (Nu,), (Nu,), (Nu,), (ns,), (Nu, Nu), (Nu, ns), (ns, ns),
+          (ns, ns), (ns,), (Nu,), (Nu,)]
+    it = [(ns,), (Nu,), (ns,), (ns,), (Nu + 1,)]
+    wf, wo = pack([np.zeros(sh) for sh in fl])
+    wi, wio = pack([np.zeros(sh, np.int64) for sh in it], dtype=np.int64)
+    ws = ws_views(wf, wo, wi, wio, Nu, ns)
+    ws[14][:] = np.arange(ns)
+    ws[18][0] = -1
+    return wf, wo, wi, wio, ws
+
+
+@njit
+def hot_as_packed_nb(s, a, is_q, ft, ot, fs, os_, si, d, eq, q, lo, hi, st, z, y, tol, cend,
+                     fx, pos, max_iter, n_repair, wf, wo, wi,
+                     wio):  # pragma: no cover - compiled
+    """:func:`hot_as_nb` on the packed buffers (the workspace by :func:`ws_views`)."""
+    pre, PC, model, cost = unpack_theta_nb(ft, ot, d)
+    ww, layout, stages = unpack_scheme_nb(fs, os_, si, d)
+    ws = ws_views_nb(wf, wo, wi, wio, d[6], d[9])
+    return hot_as_nb(s, a, is_q, *pre, *ww, d[8] != 0, q, lo, hi, st, *PC, cend, fx, pos,
+                     max_iter, n_repair, ws, z, y, eq, tol, *layout, *model, *cost, *stages,
+                     False)
+
+
 #: The implementations the package uses (compiled when numba is installed).
-hot_pre = hot_pre_nb if HAVE_NUMBA else hot_pre_numpy
-hot_post = hot_post_nb if HAVE_NUMBA else hot_post_numpy
+hot_pre = hot_pre_packed_nb if HAVE_NUMBA else hot_pre_packed_numpy
+hot_post = hot_post_packed_nb if HAVE_NUMBA else hot_post_packed_numpy

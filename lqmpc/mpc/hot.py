@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..kernels.hot import HAVE_NUMBA, hot_as_nb, hot_post, hot_pre
+from ..kernels.hot import HAVE_NUMBA, hot_as_packed_nb, hot_post, hot_pre, pack
 from .kkt import licq as licq_holds
 from .pipeline import Attempt, finite_data, raised
 from .qp import QPVectors
@@ -79,23 +79,30 @@ class HotPath:
         self.K = b.zero_gain
         #: the backend is the compiled active-set solver: one call for the whole attempt
         self.fused = mpc.solver == "activeset"
+        #: the packed per-scheme buffers ``(fs, os, si, d)`` (built with the first θ's)
+        self.scheme: tuple | None = None
 
     def per_theta(self, mpc: Any, data: Any, theta: Any) -> tuple:
-        """Return the per-θ arrays of both kernels (cached in ``data.extra["hot"]``)."""
+        """Return the kernels' packed per-θ buffers ``(ft, ot)`` (cached in ``data.extra``).
+
+        Also packs the per-scheme buffers the first time (:mod:`lqmpc.kernels.hot`).
+        """
         ex = data.extra
         hit = ex.get("hot")
-        if hit is None:
-            c = np.ascontiguousarray
+        if hit is None or self.scheme is None:
             lo, hi = self.builder.bounds_offsets(theta)
             layout, stages, (model, cost) = mpc._verify_data(self.builder, data, theta)
-            vmap, n_u, sig_k, sig_j, x_off = layout
-            pre = (data.q0, data.Qs, ex["LS_all"], ex["lo0"], ex["hi0"], data.c0, data.cs,
-                   ex["Css_half"], c(lo, dtype=float), c(hi, dtype=float), self.w, self.w2,
-                   self.cx0)
-            post = (vmap, n_u, sig_k, sig_j, x_off, self.K) + (None,) + tuple(model) \
-                + tuple(cost) + tuple(stages) + (False,)
-            hit = ex["hot"] = (pre, post[:6], post[7:], np.asarray(data.P),
-                               np.asarray(data.C))
+            if self.scheme is None:
+                vmap, n_u, sig_k, sig_j, x_off = layout
+                b = self.builder
+                fs, os_ = pack([self.w, self.w2, self.K, *stages])
+                si = np.concatenate([vmap.ravel(), sig_k, sig_j]).astype(np.int64)
+                d = np.array([self.n, self.nx, self.nu, self.mt, b.m, b.N, n_u, x_off,
+                              int(self.cx0), b.n_sigma], dtype=np.int64)
+                self.scheme = (fs, os_, si, d)
+            ft, ot = pack([data.q0, data.Qs, ex["LS_all"], ex["lo0"], ex["hi0"], [data.c0],
+                           data.cs, ex["Css_half"], lo, hi, data.P, data.C, *model, *cost])
+            hit = ex["hot"] = (ft, ot)
         return hit
 
     def first(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
@@ -109,11 +116,12 @@ class HotPath:
         if not backend.ready(data, warm):
             return None
         hit = data.extra.get("hot")
-        if hit is None:
+        if hit is None or self.scheme is None:
             if "LS_all" not in data.extra or not finite_data(data):
                 return None
             hit = self.per_theta(mpc, data, theta)
-        pre, post_a, post_b, P, C = hit
+        ft, ot = hit
+        fs, os_, si, d = self.scheme
         is_q = a is not None
         q = np.empty(self.n)
         lo = np.empty(self.mt)
@@ -121,7 +129,6 @@ class HotPath:
         st = np.empty((3, self.nx))
         aa = self.no_a if a is None else a
         eq = data.extra["eqQ" if is_q else "eqV"]
-        builder = self.builder
         tol = mpc.tol
         if self.fused:  # the active-set solver: vectors, solve and checks in one call
             z = np.zeros(self.n)
@@ -129,10 +136,10 @@ class HotPath:
             t0 = time.perf_counter()
             try:
                 (const, cost0, weak0, code, iters, zfin, res, n_weak, quad, stat, gap, J,
-                 scale, dyn, inp, soft) = hot_as_nb(
-                    s, aa, is_q, *pre, q, lo, hi, st, backend.P, backend.C, backend.cend,
-                    backend.fx, backend.pos, backend.max_iter, backend.n_repair, backend.ws,
-                    z, y, eq, tol, *post_a, *post_b)
+                 scale, dyn, inp, soft) = hot_as_packed_nb(
+                    s, aa, is_q, ft, ot, fs, os_, si, d, eq, q, lo, hi, st, z, y, tol,
+                    backend.cend, backend.fx, backend.pos, backend.max_iter, backend.n_repair,
+                    backend.wf, backend.wo, backend.wi, backend.wio)
             except Exception as exc:  # noqa: BLE001 - pragma: no cover - a kernel that raises
                 return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, q, lo, hi,
                                       eq, st, 0.0, 0.0, 0, raised(exc))
@@ -143,7 +150,7 @@ class HotPath:
                 return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, q, lo, hi,
                                       eq, st, const, cost0, weak0, raw)
         else:
-            const, cost0, weak0 = hot_pre(s, aa, is_q, *pre, q, lo, hi, st)
+            const, cost0, weak0 = hot_pre(s, aa, is_q, ft, ot, fs, os_, si, d, q, lo, hi, st)
             try:
                 x, lam, flag, iters, elapsed = backend.update_solve(q, lo, hi)
             except Exception as exc:  # noqa: BLE001 - a solver that raises has failed
@@ -156,11 +163,12 @@ class HotPath:
             z = np.array(x, dtype=float)  # copies, as DaqpBackend.solve makes them
             y = np.array(lam, dtype=float)
             (zfin, res, n_weak, quad, stat, gap, J, scale, dyn, inp, soft) = hot_post(
-                P, C, q, lo, hi, eq, z, y, self.nb, tol, s, *post_a, st[0], *post_b, aa)
+                ft, ot, fs, os_, si, d, q, lo, hi, eq, z, y, tol, s, st[0], aa)
             raw = backend.result(z, y, flag, iters, elapsed, zfin, copy=False)
             if not zfin or not res <= EXACT:  # the step-by-step path from here
                 return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, q, lo, hi,
                                       eq, st, const, cost0, weak0, raw)
+        builder = self.builder
         const = float(const)
         st0 = (st[0], st[1], st[2], float(cost0), int(weak0))
         vec = QPVectors(q, lo, hi, eq, const, self.nb)

@@ -22,14 +22,8 @@ import time
 import numpy as np
 
 from ..exceptions import OptionError
-from ..kernels.activeset import (
-    AS_MAX_ITER,
-    AS_OPTIMAL,
-    as_solve_ws,
-    as_workspace,
-    default_pos,
-    row_ends,
-)
+from ..kernels.activeset import AS_MAX_ITER, AS_OPTIMAL, as_solve_ws, default_pos, row_ends
+from ..kernels.hot import packed_workspace
 from .base import RawResult, check_known
 
 __all__ = ["ActiveSetBackend", "check_options", "known_options"]
@@ -80,7 +74,8 @@ class ActiveSetBackend:
         n = self.Nu + self.ns
         self.max_iter = int(self.options.get("max_iter", 3 * n + 10))
         self.n_repair = int(self.options.get("n_repair", 4))
-        self.ws = as_workspace(self.Nu, self.ns)
+        # the workspace in two buffers (views in ``ws``), so that the hot path passes it whole
+        self.wf, self.wo, self.wi, self.wio, self.ws = packed_workspace(self.Nu, self.ns)
         self.cend = np.zeros(self.ns, np.int64)
         self.fx: np.ndarray | None = None
         self.pos: np.ndarray | None = None
