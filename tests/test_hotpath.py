@@ -124,6 +124,29 @@ def test_failures_take_the_same_way(options):
     assert other >= 2  # failed, or solved in a fallback form
 
 
+def test_a_replaced_solve_is_obeyed(taken):
+    """A backend whose solve is replaced (a subclass, a fault injection) is driven by it."""
+    from lqmpc.solvers.daqp_ import DaqpBackend
+
+    mpc, th = paper_linear_mpc()
+    s = np.array([0.5, 0.1])
+    mpc.value(s, th)  # the first solve sets DAQP up (the step-by-step way)
+    before = dict(taken)
+    calls = []
+    solve = DaqpBackend.solve
+
+    def spy(self, data, vec, warm=True):
+        calls.append(warm)
+        return solve(self, data, vec, warm)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(DaqpBackend, "solve", spy)
+        mpc.value(s, th)
+    assert calls == [True] and taken["declined"] == before["declined"] + 1
+    mpc.value(s, th)
+    assert taken["hot"] == before["hot"] + 1
+
+
 @pytest.mark.filterwarnings("ignore:overflow:RuntimeWarning")
 def test_bad_state_is_refused_the_same_way():
     hot, ref, th = _pair()

@@ -39,7 +39,7 @@ from .pipeline import Attempt, finite_data, raised
 from .qp import QPVectors
 from .verify import ACCEPT_FACTOR, judge, no_action
 
-__all__ = ["HotPath", "hot_path"]
+__all__ = ["HotPath", "hot_path", "grad_args", "HOOKS"]
 
 Array = NDArray[np.float64]
 
@@ -48,19 +48,48 @@ Array = NDArray[np.float64]
 EXACT = 1e-11
 
 
-def hot_path(mpc: Any) -> HotPath | None:
-    """Return the scheme's :class:`HotPath`, or None where it does not apply (see the module)."""
+#: The hooks of :class:`lqmpc.LinearMPC` the hot path computes inline (a subclass that
+#: overrides one takes the step-by-step path).
+HOOKS = ("_make_solution", "_qp_value", "_layout", "_models", "_shared_slacks", "_accept",
+         "_finish", "_verify_data", "_check_theta", "_data")
+
+
+def hot_path(mpc: Any, base: type) -> HotPath | None:
+    """Return the scheme's :class:`HotPath`, or None where it does not apply (see the module).
+
+    ``base``: the class whose :data:`HOOKS` the hot path inlines (``LinearMPC``).
+    """
     from ..solvers.activeset_ import ActiveSetBackend
     from ..solvers.daqp_ import DaqpBackend
     from .condensed import CondensedBuilder
 
     b = mpc.builder
+    if not all(getattr(type(mpc), h) is getattr(base, h) for h in HOOKS):
+        return None
     if not (HAVE_NUMBA and type(b) is CondensedBuilder and b.prestab is None
             and mpc.general is None and mpc.solver in ("daqp", "activeset")):
         return None
     if type(mpc._backend("V")) not in (DaqpBackend, ActiveSetBackend):  # pragma: no cover
         return None
     return HotPath(mpc)
+
+
+def grad_args(mpc: Any, data: Any, theta: Any) -> tuple:
+    """Return the arguments of :func:`lqmpc.kernels.grad.grad_condensed` (cached per θ).
+
+    ``((Phi, Gam, cvec, M, K), (rows' stages, states, n_σ), (H_l, h_l, f, H_Vf, h_Vf, γ^k,
+    d_k), n_u, n_b, size of ∇θ)`` for :meth:`lqmpc.LinearMPC.grad_theta`.
+    """
+    b = mpc.builder
+    ex = data.extra
+    v = theta.values
+    K = ex.get("K")
+    args = ex["grad_args"] = (
+        (ex["Phi"], ex["Gam"], ex["cvec"], ex["M"], mpc._no_gain if K is None else K),
+        (b.row_stage, b.row_state, b.n_sigma),
+        (v["H_l"], v["h_l"], v["f"], v["H_Vf"], v["h_Vf"], b.gpow, b.disc_f),
+        b.n_u, b.n_bounded, int(mpc._field_offsets[1][-1]))
+    return args
 
 
 class HotPath:
@@ -79,6 +108,8 @@ class HotPath:
         self.K = b.zero_gain
         #: the backend is the compiled active-set solver: one call for the whole attempt
         self.fused = mpc.solver == "activeset"
+        #: the backend's own solve, the one the hot path stands for
+        self.solve = type(mpc._backend("V")).solve
         #: the packed per-scheme buffers ``(fs, os, si, d)`` (built with the first θ's)
         self.scheme: tuple | None = None
 
@@ -113,8 +144,8 @@ class HotPath:
         makes the same attempt the step-by-step way.
         """
         backend = mpc._backend(kind)
-        if not backend.ready(data, warm):
-            return None
+        if type(backend).solve is not self.solve or not backend.ready(data, warm):
+            return None  # a replaced solve (a subclass, a test's fault injection) is obeyed
         hit = data.extra.get("hot")
         if hit is None or self.scheme is None:
             if "LS_all" not in data.extra or not finite_data(data):

@@ -48,7 +48,7 @@ from .general_diff import (
     grad_theta_general,
     sensitivity_general,
 )
-from .hot import hot_path
+from .hot import grad_args, hot_path
 from .kkt import active_sets
 from .linear_parts import LinearParts
 from .pipeline import Attempt, SolvePipeline
@@ -66,11 +66,6 @@ __all__ = ["LinearMPC"]
 _CONDENSED_MAX = 2000
 
 Array = NDArray[np.float64]
-
-#: The hooks the hot path computes inline (a subclass that overrides one takes the
-#: step-by-step path).
-_HOT_HOOKS = ("_make_solution", "_qp_value", "_layout", "_models", "_shared_slacks",
-              "_accept", "_finish", "_verify_data", "_check_theta", "_data")
 
 
 @dataclasses.dataclass
@@ -123,10 +118,8 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
         ``"auto"`` (DAQP for condensed; for sparse, the Riccati interior point when the form
         is ``"auto"`` too, else OSQP), ``"daqp"``, ``"osqp"``, ``"riccati"`` (sparse form
         only: :mod:`lqmpc.solvers.riccati_`), ``"qpsolvers"`` (Clarabel) or
-        ``"qpsolvers:<name>"`` or ``"activeset"`` (opt-in, condensed form without
-        prestabilisation or quadratic slack weights: the compiled active-set solver of the
-        compiled learning loop, :mod:`lqmpc.solvers.activeset_`, verified the same way and
-        cross-checked by DAQP when a point is not accepted).
+        ``"qpsolvers:<name>"`` or ``"activeset"`` (opt-in, the compiled learning loop's
+        active-set solver, :mod:`lqmpc.solvers.activeset_`; DAQP when it is not accepted).
     solver_options : dict, optional
         Settings of the backend: DAQP's or OSQP's (checked: an unknown name raises
         :class:`~lqmpc.exceptions.OptionError` listing the known ones), or passed through
@@ -333,9 +326,7 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
 
     def _hot_path(self):
         """Return the hot path of the default structure (:func:`lqmpc.mpc.hot.hot_path`)."""
-        cls = type(self)
-        same = all(getattr(cls, h) is getattr(LinearMPC, h) for h in _HOT_HOOKS)
-        return hot_path(self) if same else None
+        return hot_path(self, LinearMPC)
 
     def _backend(self, kind: str):
         b = self._backends.get(kind)
@@ -636,17 +627,7 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
     def _grad_all(self, solution: MPCSolution) -> Array:
         """∇θℒ of every θ field, flattened in canonical order (compiled, condensed form)."""
         data, mu_lb0, mu_ub0 = solution._aux
-        args = data.extra.get("grad_args")
-        if args is None:  # the kernel's per-θ and per-scheme arguments, gathered once
-            b = self.builder
-            ex = data.extra
-            v = solution.theta.values
-            K = ex.get("K")
-            args = data.extra["grad_args"] = (
-                (ex["Phi"], ex["Gam"], ex["cvec"], ex["M"], self._no_gain if K is None else K),
-                (b.row_stage, b.row_state, b.n_sigma),
-                (v["H_l"], v["h_l"], v["f"], v["H_Vf"], v["h_Vf"], b.gpow, b.disc_f),
-                b.n_u, b.n_bounded, int(self._field_offsets[1][-1]))
+        args = data.extra.get("grad_args") or grad_args(self, data, solution.theta)
         a1, a2, a3, n_u, nb, size = args
         out = np.empty(size)
         _grad_condensed(solution.s, solution._z[:n_u], *a1, solution._y[nb:], *a2, mu_lb0,
