@@ -202,3 +202,32 @@ def test_packed_workspace_is_the_workspace():
         for x, y in zip(got, ref, strict=True):
             assert x.shape == y.shape and x.dtype == y.dtype and x.flags.c_contiguous
         assert np.array_equal(got[14], ref[14]) and got[18][0] == ref[18][0] == -1
+
+
+def test_gradient_theta_fields_are_made_on_first_read():
+    """grad_theta's θ holds the flat gradient; its fields, made when read, are the views."""
+    import copy
+    import pickle
+
+    mpc, th = paper_linear_mpc()
+    s = np.array([0.7, -0.2])
+    sol = mpc.value(s, th)
+    g = mpc.grad_theta(sol, allow_subgradient=True)
+    assert "values" not in g.__dict__
+    flat = g.flatten()  # read from the flat vector, no fields made
+    assert "values" not in g.__dict__
+    full = mpc._grad_all(sol)
+    assert np.array_equal(flat, full[th.flat_index()])
+    shapes, offs = mpc._field_offsets
+    for i, (name, shape) in enumerate(shapes.items()):
+        v = g.values[name]
+        assert v.shape == shape and v.dtype == np.float64 and not v.flags.writeable
+        assert np.array_equal(v, full[offs[i]:offs[i + 1]].reshape(shape))
+    assert np.array_equal(g.flatten(), flat) and g.A is g.values["A"]
+    assert np.array_equal(np.concatenate([g.values[k].ravel() for k in g.learnable]), flat)
+    for other in (pickle.loads(pickle.dumps(mpc.grad_theta(sol, allow_subgradient=True))),
+                  copy.deepcopy(mpc.grad_theta(sol, allow_subgradient=True))):
+        assert np.array_equal(other.flatten(), flat)
+        assert all(np.array_equal(other.values[k], g.values[k]) for k in shapes)
+    with pytest.raises(AttributeError):
+        _ = g.not_a_field

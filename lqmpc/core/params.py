@@ -377,6 +377,22 @@ class ParamSet:
             object.__setattr__(th, "masks", masks if masks is not None else {})
         return th
 
+    @classmethod
+    def _trusted_flat(cls: type[P], nx: int, nu: int, flat: Array, views: tuple,
+                      learnable: Any, masks: Mapping[str, Any]) -> P:
+        """Build from the read-only flat vector of every field; ``values`` made on first use.
+
+        ``views``: ``(name, slice, shape)`` of every field in ``flat`` (shape None: the
+        slice as it is, 1-D). The fields are views of ``flat`` with those shapes, the same
+        arrays :meth:`_trusted` would be given; :meth:`flatten` reads ``flat`` directly
+        until they exist (the fast constructor of the gradients).
+        """
+        th = object.__new__(cls)
+        d = th.__dict__
+        d.update(nx=nx, nu=nu, learnable=learnable, masks=masks if masks is not None else {},
+                 _flat=flat, _views=views)
+        return th
+
     def replace(self: P, *, learnable: Any = None, **fields: ArrayLike) -> P:
         """Return a copy with some fields (and optionally ``learnable``) replaced."""
         cls = type(self)
@@ -402,11 +418,15 @@ class ParamSet:
             ) from None
 
     def __getattr__(self, name: str) -> Any:
-        """Give attribute access to fields, e.g. ``theta.A``."""
-        try:
-            values = object.__getattribute__(self, "values")
-        except AttributeError:
-            raise AttributeError(name) from None
+        """Give attribute access to fields, e.g. ``theta.A`` (and make lazy ``values``)."""
+        d = self.__dict__
+        values = d.get("values")
+        if values is None:
+            if "_flat" not in d:
+                raise AttributeError(name)
+            values = d["values"] = _views_of(d["_flat"], d["_views"])
+        if name == "values":
+            return values
         if name in values:
             return values[name]
         raise AttributeError(name)
@@ -455,6 +475,9 @@ class ParamSet:
         """Concatenate the learnable entries (canonical order, row-major) into one vector."""
         if not self.learnable:
             return np.zeros(0)
+        flat = self.__dict__.get("_flat")
+        if flat is not None:  # lazy values (:meth:`_trusted_flat`): the same entries
+            return flat[_flat_index(self)]
         vals = self.values
         if not self.masks:
             return np.concatenate([vals[k].ravel() for k in self.learnable])
@@ -555,6 +578,17 @@ class ParamSet:
             np.allclose(self.values[k], other.values[k], rtol=rtol, atol=atol)
             for k in type(self).FIELDS
         )
+
+
+def _views_of(flat: Array, views: tuple) -> dict[str, Array]:
+    """Return the fields of :meth:`ParamSet._trusted_flat`: views of ``flat`` (read-only)."""
+    values = {}
+    for name, sl, shape in views:
+        v = flat[sl]
+        if shape is not None:
+            v.shape = shape
+        values[name] = v
+    return values
 
 
 def _flat_index(theta: ParamSet) -> NDArray[np.intp]:

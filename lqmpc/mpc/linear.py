@@ -638,10 +638,8 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
         """:meth:`grad_theta` for the condensed form in one compiled kernel (same values)."""
         out = self._grad_all(solution)
         out.setflags(write=False)
-        grads = {name: out[sl] if shape is None else out[sl].reshape(shape)
-                 for name, sl, shape in self._field_views}
-        th = solution.theta
-        return Theta._trusted(th.nx, th.nu, grads, th.learnable, th.masks, check=False)
+        th = solution.theta  # the fields: views of out, made when first read
+        return Theta._trusted_flat(th.nx, th.nu, out, self._field_views, th.learnable, th.masks)
 
     def grad_vector(self, solution: MPCSolution, *, allow_subgradient: bool = False) -> Array:
         """``grad_theta(solution, ...).flatten()`` without building the :class:`Theta`.
