@@ -17,7 +17,9 @@ state and in this order:
 * **value (activeset)**: ``mpc.value`` of ``LinearMPC(..., solver="activeset")`` (opt-in),
   vectors, solve and verification in one compiled call;
 * **grad_theta**: ``mpc.grad_theta`` of the default value's solution (subgradients allowed,
-  so that every state counts).
+  so that every state counts); its fields are made when first read, so
+* **grad_theta + fields**: the same call followed by reading every field of the returned θ
+  (``g.values``) and ``g.flatten()``, what a user of the fields pays.
 
 Each is timed per call with ``time.perf_counter`` and the medians over the states are
 reported, with the ratios to raw DAQP and grad/value, and the machine's load average
@@ -86,7 +88,8 @@ def main() -> None:
     v0 = vecs[0]
     model.setup(data.P, v0.q, data.C, v0.hi_all, v0.lo_all,
                 np.zeros(v0.hi_all.size, dtype=np.int32))
-    names = ["raw DAQP", "value (step by step)", "value (default)", "grad_theta"]
+    names = ["raw DAQP", "value (step by step)", "value (default)", "grad_theta",
+             "grad_theta + fields"]
     if act is not None:
         from lqmpc.solvers.activeset_ import ActiveSetBackend
 
@@ -126,9 +129,13 @@ def main() -> None:
             ok += 1
             t5 = pc()
             mpc.grad_theta(sol, allow_subgradient=True)
-            T["grad_theta"][i] = pc() - t5
+            t6 = pc()
+            g = mpc.grad_theta(sol, allow_subgradient=True)
+            _ = g.values, g.flatten()
+            T["grad_theta"][i] = t6 - t5
+            T["grad_theta + fields"][i] = pc() - t6
         else:
-            T["grad_theta"][i] = np.nan
+            T["grad_theta"][i] = T["grad_theta + fields"][i] = np.nan
     load1 = os.getloadavg()
     med = {k: float(np.nanmedian(t)) * 1e6 for k, t in T.items()}
     raw = med["raw DAQP"]
