@@ -23,6 +23,9 @@ and the refinement of :meth:`~lqmpc.mpc.pipeline.SolvePipeline._verified_point`)
 accepted continues in the fallbacks of
 :meth:`~lqmpc.mpc.pipeline.SolvePipeline._solve_from`. The verification is the same test
 (issue 14): a failed or inaccurate solve stays a status, never a number.
+
+``mpc.__dict__["_hot"] = None`` switches the hot path off for one scheme (the step-by-step
+path alone: the reference of the tests and of ``benchmarks/bench_hotpath.py``).
 """
 
 from __future__ import annotations
