@@ -48,6 +48,7 @@ from .general_diff import (
     grad_theta_general,
     sensitivity_general,
 )
+from .hot import grad_args, hot_path
 from .kkt import active_sets
 from .linear_parts import LinearParts
 from .pipeline import Attempt, SolvePipeline
@@ -117,7 +118,8 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
         ``"auto"`` (DAQP for condensed; for sparse, the Riccati interior point when the form
         is ``"auto"`` too, else OSQP), ``"daqp"``, ``"osqp"``, ``"riccati"`` (sparse form
         only: :mod:`lqmpc.solvers.riccati_`), ``"qpsolvers"`` (Clarabel) or
-        ``"qpsolvers:<name>"``.
+        ``"qpsolvers:<name>"`` or ``"activeset"`` (opt-in, the compiled learning loop's
+        active-set solver, :mod:`lqmpc.solvers.activeset_`; DAQP when it is not accepted).
     solver_options : dict, optional
         Settings of the backend: DAQP's or OSQP's (checked: an unknown name raises
         :class:`~lqmpc.exceptions.OptionError` listing the known ones), or passed through
@@ -226,6 +228,8 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
         self._warned_cond = False
         self._key: SchemeKey | None = None
         self._no_gain = np.zeros((0, self.nx))
+        if solver == "activeset":
+            self._backend("V")  # refuses a structure the solver does not take, now
 
     def _set_spec(self, spec: MPCSpec) -> None:
         """Keep the validated structure and mirror its fields as attributes."""
@@ -242,6 +246,7 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
         state["_alt_cache"] = {}
         state["_sens_map"] = None
         state["_jac"] = {}
+        state.pop("_hot", None)
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -318,6 +323,10 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
                 stacklevel=5,
             )
             self._warned_cond = True
+
+    def _hot_path(self):
+        """Return the hot path of the default structure (:func:`lqmpc.mpc.hot.hot_path`)."""
+        return hot_path(self, LinearMPC)
 
     def _backend(self, kind: str):
         b = self._backends.get(kind)
@@ -511,7 +520,7 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
         elif not primary:
             message = f"{message}; solved in the {att.label} form" if message else \
                 f"solved in the {att.label} form"
-        return MPCSolution(
+        return MPCSolution._trusted(
             kind=kind, s=s_arr, a=a, theta=theta, value=value, u0=u0,
             status=att.status, success=bool(att.success),
             iterations=att.raw.iterations, solve_time=att.raw.solve_time,
@@ -607,35 +616,30 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
         sizes = [int(np.prod(sh)) if sh else 1 for sh in shapes.values()]
         return shapes, np.cumsum([0, *sizes])
 
+    @functools.cached_property
+    def _field_views(self) -> tuple[tuple[str, slice, tuple | None], ...]:
+        """``(name, slice, shape)`` of every θ field in the flat vector (shape None: 1-D)."""
+        shapes, offs = self._field_offsets
+        return tuple((name, slice(int(offs[i]), int(offs[i + 1])),
+                      None if len(shape) == 1 else shape)
+                     for i, (name, shape) in enumerate(shapes.items()))
+
     def _grad_all(self, solution: MPCSolution) -> Array:
         """∇θℒ of every θ field, flattened in canonical order (compiled, condensed form)."""
         data, mu_lb0, mu_ub0 = solution._aux
-        b = self.builder
-        v = solution.theta.values
-        ex = data.extra
-        K = ex.get("K")
-        offs = self._field_offsets[1]
-        out = np.empty(offs[-1])
-        nb = b.n_bounded
-        _grad_condensed(
-            solution.s, solution._z[: b.n_u], ex["Phi"], ex["Gam"], ex["cvec"], ex["M"],
-            self._no_gain if K is None else K, solution._y[nb:], b.row_stage,
-            b.row_state, b.n_sigma, mu_lb0, mu_ub0, v["H_l"], v["h_l"], v["f"], v["H_Vf"],
-            v["h_Vf"], b.gpow, b.disc_f, out,
-        )
+        args = data.extra.get("grad_args") or grad_args(self, data, solution.theta)
+        a1, a2, a3, n_u, nb, size = args
+        out = np.empty(size)
+        _grad_condensed(solution.s, solution._z[:n_u], *a1, solution._y[nb:], *a2, mu_lb0,
+                        mu_ub0, *a3, out)
         return out
 
     def _grad_compiled(self, solution: MPCSolution) -> Theta:
         """:meth:`grad_theta` for the condensed form in one compiled kernel (same values)."""
         out = self._grad_all(solution)
         out.setflags(write=False)
-        shapes, offs = self._field_offsets
-        grads = {
-            name: out[offs[i] : offs[i + 1]].reshape(shape)
-            for i, (name, shape) in enumerate(shapes.items())
-        }
-        th = solution.theta
-        return Theta._trusted(th.nx, th.nu, grads, th.learnable, th.masks, check=False)
+        th = solution.theta  # the fields: views of out, made when first read
+        return Theta._trusted_flat(th.nx, th.nu, out, self._field_views, th.learnable, th.masks)
 
     def grad_vector(self, solution: MPCSolution, *, allow_subgradient: bool = False) -> Array:
         """``grad_theta(solution, ...).flatten()`` without building the :class:`Theta`.

@@ -1,0 +1,233 @@
+r"""The thin hot path of ``value``/``action_value`` on the default structure.
+
+On the scheme's default structure — the condensed QP without prestabilisation or general
+terms, solved by DAQP (or by the opt-in ``solver="activeset"``,
+:mod:`lqmpc.solvers.activeset_`, through the same two methods), with numba — a warm
+``value``/``action_value`` call whose QP is set up in DAQP's workspace takes
+:meth:`HotPath.first`: one compiled call for the QP vectors and the stage-0 step
+(:func:`lqmpc.kernels.hot.hot_pre_nb`), DAQP's update and solve, one compiled call for every
+number of the verification (:func:`lqmpc.kernels.hot.hot_post_nb`: the KKT check of
+:func:`lqmpc.mpc.kkt.kkt_check` and the acceptance test of :func:`lqmpc.mpc.verify.accept`),
+judged with the same thresholds (:func:`lqmpc.mpc.verify.judge`). It is the first attempt of
+:meth:`lqmpc.mpc.pipeline.SolvePipeline._attempt`, computed by the same kernels in the same
+order with the same calls to DAQP, so that **every number is the same bit for bit** (the
+value, the primal and dual vectors, the status, the gradients; tested against the
+step-by-step path on random states with active constraints and slacks).
+
+Whatever is not the common case goes the step-by-step way from where it stands: a cold or
+first solve, a QP that DAQP must set up again (a new θ), an ill-conditioned QP, a state that
+is not a finite float vector (validated there, with its error) and, after the solve, a
+failed or non-finite DAQP solve or a point that is not exact to ``1e-11`` (the cold re-solve
+and the refinement of :meth:`~lqmpc.mpc.pipeline.SolvePipeline._verified_point`) continue in
+:meth:`~lqmpc.mpc.pipeline.SolvePipeline._finish` with the same objects; a point that is not
+accepted continues in the fallbacks of
+:meth:`~lqmpc.mpc.pipeline.SolvePipeline._solve_from`. The verification is the same test
+(issue 14): a failed or inaccurate solve stays a status, never a number.
+
+``mpc.__dict__["_hot"] = None`` switches the hot path off for one scheme (the step-by-step
+path alone: the reference of the tests and of ``benchmarks/bench_hotpath.py``).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..kernels.hot import HAVE_NUMBA, hot_as_packed_nb, hot_post, hot_pre, pack
+from .kkt import licq as licq_holds
+from .pipeline import Attempt, finite_data, raised
+from .qp import QPVectors
+from .verify import ACCEPT_FACTOR, judge, no_action
+
+__all__ = ["HotPath", "hot_path", "grad_args", "HOOKS"]
+
+Array = NDArray[np.float64]
+
+#: The KKT residual below which an active-set point is exact (no cold re-solve, no
+#: refinement): :meth:`lqmpc.mpc.pipeline.SolvePipeline._verified_point`'s bound.
+EXACT = 1e-11
+
+
+#: The hooks of :class:`lqmpc.LinearMPC` the hot path computes inline (a subclass that
+#: overrides one takes the step-by-step path).
+HOOKS = ("_make_solution", "_qp_value", "_layout", "_models", "_shared_slacks", "_accept",
+         "_finish", "_verify_data", "_check_theta", "_data")
+
+
+def hot_path(mpc: Any, base: type) -> HotPath | None:
+    """Return the scheme's :class:`HotPath`, or None where it does not apply (see the module).
+
+    ``base``: the class whose :data:`HOOKS` the hot path inlines (``LinearMPC``).
+    """
+    from ..solvers.activeset_ import ActiveSetBackend
+    from ..solvers.daqp_ import DaqpBackend
+    from .condensed import CondensedBuilder
+
+    b = mpc.builder
+    if not all(getattr(type(mpc), h) is getattr(base, h) for h in HOOKS):
+        return None
+    if not (HAVE_NUMBA and type(b) is CondensedBuilder and b.prestab is None
+            and mpc.general is None and mpc.solver in ("daqp", "activeset")):
+        return None
+    if type(mpc._backend("V")) not in (DaqpBackend, ActiveSetBackend):  # pragma: no cover
+        return None
+    return HotPath(mpc)
+
+
+def grad_args(mpc: Any, data: Any, theta: Any) -> tuple:
+    """Return the arguments of :func:`lqmpc.kernels.grad.grad_condensed` (cached per θ).
+
+    ``((Phi, Gam, cvec, M, K), (rows' stages, states, n_σ), (H_l, h_l, f, H_Vf, h_Vf, γ^k,
+    d_k), n_u, n_b, size of ∇θ)`` for :meth:`lqmpc.LinearMPC.grad_theta`.
+    """
+    b = mpc.builder
+    ex = data.extra
+    v = theta.values
+    K = ex.get("K")
+    args = ex["grad_args"] = (
+        (ex["Phi"], ex["Gam"], ex["cvec"], ex["M"], mpc._no_gain if K is None else K),
+        (b.row_stage, b.row_state, b.n_sigma),
+        (v["H_l"], v["h_l"], v["f"], v["H_Vf"], v["h_Vf"], b.gpow, b.disc_f),
+        b.n_u, b.n_bounded, int(mpc._field_offsets[1][-1]))
+    return args
+
+
+class HotPath:
+    """The per-scheme constants of the hot path (see the module docstring)."""
+
+    def __init__(self, mpc: Any) -> None:
+        b = mpc.builder
+        spec = mpc.spec
+        self.builder = b
+        self.nx, self.nu, self.n, self.nb = b.nx, b.nu, b.n, b.n_bounded
+        self.mt = b.n_bounded + b.m
+        self.cx0 = bool(spec.constrain_x0)
+        c = np.ascontiguousarray
+        self.w, self.w2 = c(spec.w, dtype=float), c(spec.w2, dtype=float)
+        self.no_a = no_action(b.nu)
+        self.K = b.zero_gain
+        #: the backend is the compiled active-set solver: one call for the whole attempt
+        self.fused = mpc.solver == "activeset"
+        #: the backend's own solve, the one the hot path stands for
+        self.solve = type(mpc._backend("V")).solve
+        #: the packed per-scheme buffers ``(fs, os, si, d)`` (built with the first θ's)
+        self.scheme: tuple | None = None
+
+    def per_theta(self, mpc: Any, data: Any, theta: Any) -> tuple:
+        """Return the kernels' packed per-θ buffers ``(ft, ot)`` (cached in ``data.extra``).
+
+        Also packs the per-scheme buffers the first time (:mod:`lqmpc.kernels.hot`).
+        """
+        ex = data.extra
+        hit = ex.get("hot")
+        if hit is None or self.scheme is None:
+            lo, hi = self.builder.bounds_offsets(theta)
+            layout, stages, (model, cost) = mpc._verify_data(self.builder, data, theta)
+            if self.scheme is None:
+                vmap, n_u, sig_k, sig_j, x_off = layout
+                b = self.builder
+                fs, os_ = pack([self.w, self.w2, self.K, *stages])
+                si = np.concatenate([vmap.ravel(), sig_k, sig_j]).astype(np.int64)
+                d = np.array([self.n, self.nx, self.nu, self.mt, b.m, b.N, n_u, x_off,
+                              int(self.cx0), b.n_sigma], dtype=np.int64)
+                self.scheme = (fs, os_, si, d)
+            ft, ot = pack([data.q0, data.Qs, ex["LS_all"], ex["lo0"], ex["hi0"], [data.c0],
+                           data.cs, ex["Css_half"], lo, hi, data.P, data.C, *model, *cost])
+            hit = ex["hot"] = (ft, ot)
+        return hit
+
+    def first(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
+              warm: bool):
+        """Make the first attempt of a solve; None where the step-by-step path makes it.
+
+        None is returned before anything changes (no backend call), so that the caller
+        makes the same attempt the step-by-step way.
+        """
+        backend = mpc._backend(kind)
+        if type(backend).solve is not self.solve or not backend.ready(data, warm):
+            return None  # a replaced solve (a subclass, a test's fault injection) is obeyed
+        hit = data.extra.get("hot")
+        if hit is None or self.scheme is None:
+            if "LS_all" not in data.extra or not finite_data(data):
+                return None
+            hit = self.per_theta(mpc, data, theta)
+        ft, ot = hit
+        fs, os_, si, d = self.scheme
+        is_q = a is not None
+        q = np.empty(self.n)
+        lo = np.empty(self.mt)
+        hi = np.empty(self.mt)
+        st = np.empty((3, self.nx))
+        aa = self.no_a if a is None else a
+        eq = data.extra["eqQ" if is_q else "eqV"]
+        tol = mpc.tol
+        if self.fused:  # the active-set solver: vectors, solve and checks in one call
+            z = np.zeros(self.n)
+            y = np.zeros(self.mt)
+            t0 = time.perf_counter()
+            try:
+                (const, cost0, weak0, code, iters, zfin, res, n_weak, quad, stat, gap, J,
+                 scale, dyn, inp, soft) = hot_as_packed_nb(
+                    s, aa, is_q, ft, ot, fs, os_, si, d, eq, q, lo, hi, st, z, y, tol,
+                    backend.cend, backend.fx, backend.pos, backend.max_iter, backend.n_repair,
+                    backend.wf, backend.wo, backend.wi, backend.wio)
+            except Exception as exc:  # noqa: BLE001 - pragma: no cover - a kernel that raises
+                return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, q, lo, hi,
+                                      eq, st, 0.0, 0.0, 0, raised(exc))
+            flag = backend.flag(code)
+            raw = backend.result(z, y, flag, iters, time.perf_counter() - t0,
+                                 flag >= 0 and zfin, copy=False)
+            if flag < 0 or not zfin or not res <= EXACT:
+                return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, q, lo, hi,
+                                      eq, st, const, cost0, weak0, raw)
+        else:
+            const, cost0, weak0 = hot_pre(s, aa, is_q, ft, ot, fs, os_, si, d, q, lo, hi, st)
+            try:
+                x, lam, flag, iters, elapsed = backend.update_solve(q, lo, hi)
+            except Exception as exc:  # noqa: BLE001 - a solver that raises has failed
+                return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, q, lo, hi,
+                                      eq, st, const, cost0, weak0, raised(exc))
+            if flag < 0:
+                raw = backend.result(x, lam, flag, iters, elapsed, False)
+                return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, q, lo, hi,
+                                      eq, st, const, cost0, weak0, raw)
+            z = np.array(x, dtype=float)  # copies, as DaqpBackend.solve makes them
+            y = np.array(lam, dtype=float)
+            (zfin, res, n_weak, quad, stat, gap, J, scale, dyn, inp, soft) = hot_post(
+                ft, ot, fs, os_, si, d, q, lo, hi, eq, z, y, tol, s, st[0], aa)
+            raw = backend.result(z, y, flag, iters, elapsed, zfin, copy=False)
+            if not zfin or not res <= EXACT:  # the step-by-step path from here
+                return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, q, lo, hi,
+                                      eq, st, const, cost0, weak0, raw)
+        builder = self.builder
+        const = float(const)
+        st0 = (st[0], st[1], st[2], float(cost0), int(weak0))
+        vec = QPVectors(q, lo, hi, eq, const, self.nb)
+        z, y = raw.z, raw.y
+        licq = True
+        if n_weak:
+            licq = licq_holds(data, vec, builder, z, tol,
+                              dense_max=getattr(backend, "licq_dense_max", None))
+        value = quad + const + cost0  # LinearMPC._qp_value
+        thr = tol * ACCEPT_FACTOR
+        success = res <= thr
+        reason = "" if success else f"KKT residual {res:.2g} above {thr:.2g}"
+        if success:
+            verdict = judge(value, stat, gap, (J, scale, dyn, inp, soft), tol)
+            success = verdict.ok
+            reason = verdict.reason
+        return Attempt(s, theta, data, vec, raw, z, y, res, n_weak + weak0, quad, licq,
+                       success, st0, builder, value, "", "optimal" if success else "inaccurate",
+                       reason, None)
+
+    def _stepwise(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
+                  warm: bool, backend: Any, q: Array, lo: Array, hi: Array, eq: Array,
+                  st: Array, const: float, cost0: float, weak0: int, raw: Any) -> Attempt:
+        """Continue the attempt the step-by-step way after the solve ``raw`` (same objects)."""
+        vec = QPVectors(q, lo, hi, eq, float(const), self.nb)
+        st0 = (st[0], st[1], st[2], float(cost0), int(weak0))
+        return mpc._finish(kind, "", self.builder, data, backend, s, a, theta, warm, vec, st0,
+                           raw)
