@@ -772,6 +772,34 @@ def section_sensitivity(d) -> str:
     return "\n".join(out)
 
 
+def section_hotpath(d) -> str:
+    out = ["## The public hot path against the raw solver: `bench_hotpath.py`", "",
+           "The paper's example: per state (a closed loop with exploration noise, then random "
+           "states in the state box, so that bounds and slacks are active on many), medians in "
+           "µs of the raw DAQP update+solve on the same condensed QP data (the floor), the "
+           "public `value` with the hot path off (the step-by-step implementation; the same "
+           "numbers bit for bit), `value` on the default path (`lqmpc.mpc.hot`: vectors, "
+           "stage 0 and every number of the verification in compiled calls around DAQP's), "
+           "the opt-in `solver=\"activeset\"` (the compiled loop's active-set solver; "
+           "vectors, solve and verification in one compiled call) raw and through `value`, "
+           "and `grad_theta` (its fields are built when first read: with and without reading "
+           "them).", ""]
+    if d is None:
+        return "\n".join(out) + "\n" + _missing("bench_hotpath.py")
+
+    def ratio(x: float) -> str:
+        return "—" if x != x else f"{x:.2f}×"
+
+    rows = [(r["name"], _us(r["median_us"]), ratio(r["ratio_raw_daqp"]),
+             ratio(r["ratio_own_raw"]), ratio(r["ratio_value"])) for r in d["rows"]]
+    out.append(_table(["call", "median µs", "/ raw DAQP", "/ its own raw solver",
+                       "/ value (default)"], rows))
+    lb, la = d.get("loadavg_before", [float("nan")]), d.get("loadavg_after", [float("nan")])
+    out += ["", f"{d['states']} states ({d['solved']} solved), seed {d['seed']}; load "
+            f"average {lb[0]:.1f} → {la[0]:.1f}.", ""]
+    return "\n".join(out)
+
+
 def section_batch(d) -> str:
     out = ["## Batched evaluation: `bench_batch.py`", "",
            "`policy_batch` over a batch of states of the paper example (shared θ) on 1 and 2 "
@@ -823,6 +851,7 @@ def sections(results: Path) -> dict[str, str]:
         + section_learning_quality(_load(results, "bench_learning_quality")),
         "mpcrl_examples": section_mpcrl_examples(_load(results, "bench_mpcrl_examples")),
         "qp": section_qp(_load(results, "bench_qp")),
+        "hotpath": section_hotpath(_load(results, "bench_hotpath")),
         "general": section_general(_load(results, "bench_general")),
         "scaling": section_scaling(_load(results, "bench_scaling")),
         "long_horizon": section_long_horizon(_load(results, "bench_long_horizon")),
