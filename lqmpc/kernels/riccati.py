@@ -56,7 +56,8 @@ import numpy as np
 from ._numba import HAVE_NUMBA, njit
 
 __all__ = ["RIC_OPTIMAL", "RIC_MAX_ITER", "RIC_NONCONVEX", "RIC_FAILED", "riccati_ipm_numpy",
-           "riccati_ipm_nb", "riccati_ipm", "reduced_pd_numpy", "reduced_pd_nb", "reduced_pd"]
+           "riccati_ipm_nb", "riccati_ipm", "reduced_pd_numpy", "reduced_pd_nb", "reduced_pd",
+           "active_set_numpy", "active_set_nb", "active_set"]
 
 #: Statuses of :func:`riccati_ipm`.
 RIC_OPTIMAL, RIC_MAX_ITER, RIC_NONCONVEX, RIC_FAILED = 0, 1, 2, 3
@@ -129,6 +130,110 @@ def _mm(M, X, out, alpha, beta, trans):
                 for k in range(M.shape[1]):
                     acc += M[i, k] * X[k, j]
             out[i, j] = beta * out[i, j] + alpha * acc
+
+
+def _lq_factor(Qt, Rt, S, A, B, fix, Pm, Kg, Lf, PB, PA, Re, Se):
+    """Riccati factorisation of the LQ problem with stage Hessians ``Qt``, ``Rt``, ``S``.
+
+    The backward recursion of the module docstring, stage by stage: ``Re = Rt_k + Bᵀ P B``
+    (Cholesky factor into ``Lf[k]``), ``Se = S_k + Bᵀ P A``, ``Kg[k] = Re⁻¹ Se`` and
+    ``Pm[k] = Qt_k + Aᵀ P A − Seᵀ Kg[k]`` (symmetrised), with ``P = Pm[k+1]``; inputs marked
+    in ``fix`` (N, nu) are held fixed (their rows and columns of ``Re`` are the identity's).
+    ``PB``, ``PA``, ``Re``, ``Se`` are work arrays. False when a pivot ``Re`` is not
+    positive definite (the reduced Hessian is not).
+    """
+    N = Rt.shape[0]
+    nx = Qt.shape[1]
+    nu = Rt.shape[1]
+    Pm[N] = Qt[N]
+    for k in range(N - 1, -1, -1):
+        _mm(Pm[k + 1], B[k], PB, 1.0, 0.0, False)
+        Re[:, :] = Rt[k]
+        _mm(B[k], PB, Re, 1.0, 1.0, True)
+        if k >= 1:
+            Se[:, :] = S[k]
+        else:
+            Se[:, :] = 0.0
+        _mm(PB, A[k], Se, 1.0, 1.0, True)
+        for i in range(nu):
+            if fix[k, i]:
+                Re[i, :] = 0.0
+                Re[:, i] = 0.0
+                Re[i, i] = 1.0
+                Se[i, :] = 0.0
+        Kg[k] = Se
+        if not _chol_solve_mat(Re, Kg[k], Lf[k]):
+            return False
+        if k >= 1:
+            _mm(Pm[k + 1], A[k], PA, 1.0, 0.0, False)
+            Pk = Pm[k]
+            Pk[:, :] = Qt[k]
+            _mm(A[k], PA, Pk, 1.0, 1.0, True)
+            _mm(Se, Kg[k], Pk, -1.0, 1.0, True)
+            for i in range(nx):
+                for j in range(i):
+                    a_ = 0.5 * (Pk[i, j] + Pk[j, i])
+                    Pk[i, j] = a_
+                    Pk[j, i] = a_
+    return True
+
+
+def _lq_solve(Pm, Kg, Lf, A, B, bx, bu, req, fix, pv, kf, g, nneg, re, ro, dx, du, dnu):
+    """Solve one LQ (Newton) system on the factorisation of :func:`_lq_factor`.
+
+    Minimises ``½ dzᵀ Φ dz − bᵀ dz`` subject to ``dx_{k+1} = A_k dx_k + B_k du_k − req_k``,
+    ``dx_0 = 0`` and ``du = 0`` where ``fix``: the backward sweep (cost-to-go gradient
+    ``pv``, feedforward ``kf``) and the forward sweep (``dx``, ``du`` and the dynamics
+    multipliers ``dnu``). ``g``, ``nneg``, ``re`` (nu, 1) and ``ro`` are work arrays.
+    """
+    N = B.shape[0]
+    nx = B.shape[1]
+    nu = B.shape[2]
+    # backward: p_k (cost-to-go gradient), feedforward k_k
+    pv[N] = -bx[N]
+    for k in range(N - 1, -1, -1):
+        for i in range(nx):
+            g[i] = pv[k + 1, i]
+            nneg[i] = -req[k, i]
+        _mv(Pm[k + 1], nneg, g, 1.0, False)
+        for i in range(nu):
+            re[i, 0] = -bu[k, i]
+        _mv(B[k], g, re[:, 0], 1.0, True)
+        for i in range(nu):
+            if fix[k, i]:
+                re[i, 0] = 0.0
+        # kf = −Re⁻¹ re (Lf holds Re's Cholesky factor); Kg = Re⁻¹ Se
+        for i in range(nu):
+            ro[i] = re[i, 0]
+        _chol_apply(Lf[k], re)
+        for i in range(nu):
+            kf[k, i] = -re[i, 0]
+        if k >= 1:
+            # p_k = −b_x + Aᵀg − Seᵀ Re⁻¹ re
+            for i in range(nx):
+                pv[k, i] = -bx[k, i]
+            _mv(A[k], g, pv[k], 1.0, True)
+            for i in range(nu):
+                ro[i] = -ro[i]
+            _mv(Kg[k], ro, pv[k], 1.0, True)
+    # forward
+    for i in range(nx):
+        dx[0, i] = 0.0
+    for k in range(N):
+        for i in range(nu):
+            du[k, i] = kf[k, i]
+        _mv(Kg[k], dx[k], du[k], -1.0, False)
+        for i in range(nx):
+            dx[k + 1, i] = -req[k, i]
+        _mv(A[k], dx[k], dx[k + 1], 1.0, False)
+        _mv(B[k], du[k], dx[k + 1], 1.0, False)
+        for i in range(nx):
+            dnu[k, i] = -pv[k + 1, i]
+        for i in range(nx):
+            acc = 0.0
+            for j in range(nx):
+                acc += Pm[k + 1, i, j] * dx[k + 1, j]
+            dnu[k, i] -= acc
 
 
 def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl, asl, lo,
@@ -377,39 +482,7 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
                     Rt[k, i, i] += lu[k, i, 0] / tu[k, i, 0]
                 if mh[k, i]:
                     Rt[k, i, i] += lu[k, i, 1] / tu[k, i, 1]
-        Pm[N] = Qt[N]
-        ok = True
-        for k in range(N - 1, -1, -1):
-            _mm(Pm[k + 1], B[k], PB, 1.0, 0.0, False)
-            Re[:, :] = Rt[k]
-            _mm(B[k], PB, Re, 1.0, 1.0, True)
-            if k >= 1:
-                Se[:, :] = S[k]
-            else:
-                Se[:, :] = 0.0
-            _mm(PB, A[k], Se, 1.0, 1.0, True)
-            for i in range(nu):
-                if ufix[k, i]:
-                    Re[i, :] = 0.0
-                    Re[:, i] = 0.0
-                    Re[i, i] = 1.0
-                    Se[i, :] = 0.0
-            Kg[k] = Se
-            if not _chol_solve_mat(Re, Kg[k], Lf[k]):
-                ok = False
-                break
-            if k >= 1:
-                _mm(Pm[k + 1], A[k], PA, 1.0, 0.0, False)
-                Pk = Pm[k]
-                Pk[:, :] = Qt[k]
-                _mm(A[k], PA, Pk, 1.0, 1.0, True)
-                _mm(Se, Kg[k], Pk, -1.0, 1.0, True)
-                for i in range(nx):
-                    for j in range(i):
-                        a_ = 0.5 * (Pk[i, j] + Pk[j, i])
-                        Pk[i, j] = a_
-                        Pk[j, i] = a_
-        if not ok:
+        if not _lq_factor(Qt, Rt, S, A, B, ufix, Pm, Kg, Lf, PB, PA, Re, Se):
             status = RIC_NONCONVEX
             break
         # -------------------------------------------------------- predictor, corrector
@@ -459,49 +532,8 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
                         bu[k, i] -= (lu[k, i, 1] * rpu[k, i, 1] - rcu[k, i, 1]) / tu[k, i, 1]
                     if ufix[k, i]:
                         bu[k, i] = 0.0
-            # backward: p_k (cost-to-go gradient), feedforward k_k
-            pv[N] = -bx[N]
-            for k in range(N - 1, -1, -1):
-                for i in range(nx):
-                    g[i] = pv[k + 1, i]
-                    nneg[i] = -req[k, i]
-                _mv(Pm[k + 1], nneg, g, 1.0, False)
-                for i in range(nu):
-                    re[i, 0] = -bu[k, i]
-                _mv(B[k], g, re[:, 0], 1.0, True)
-                for i in range(nu):
-                    if ufix[k, i]:
-                        re[i, 0] = 0.0
-                # kf = −Re⁻¹ re (Lf holds Re's Cholesky factor); Kg = Re⁻¹ Se
-                for i in range(nu):
-                    ro[i] = re[i, 0]
-                _chol_apply(Lf[k], re)
-                kf[k] = -re[:, 0]
-                if k >= 1:
-                    # p_k = −b_x + Aᵀg − Seᵀ Re⁻¹ re
-                    for i in range(nx):
-                        pv[k, i] = -bx[k, i]
-                    _mv(A[k], g, pv[k], 1.0, True)
-                    for i in range(nu):
-                        ro[i] = -ro[i]
-                    _mv(Kg[k], ro, pv[k], 1.0, True)
-            # forward
-            dx[0] = 0.0
-            for k in range(N):
-                for i in range(nu):
-                    du[k, i] = kf[k, i]
-                _mv(Kg[k], dx[k], du[k], -1.0, False)
-                for i in range(nx):
-                    dx[k + 1, i] = -req[k, i]
-                _mv(A[k], dx[k], dx[k + 1], 1.0, False)
-                _mv(B[k], du[k], dx[k + 1], 1.0, False)
-                for i in range(nx):
-                    dnu[k, i] = -pv[k + 1, i]
-                for i in range(nx):
-                    acc = 0.0
-                    for j in range(nx):
-                        acc += Pm[k + 1, i, j] * dx[k + 1, j]
-                    dnu[k, i] -= acc
+            _lq_solve(Pm, Kg, Lf, A, B, bx, bu, req, ufix, pv, kf, g, nneg, re, ro, dx, du,
+                      dnu)
             # slacks, rows
             for k in range(N + 1):
                 for i in range(nx):
@@ -584,9 +616,11 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
         alpha = min(1.0, _TAU * alpha)
         # -------------------------------------------------------- update
         for k in range(N):
-            u[k] += alpha * du[k]
-            x[k + 1] += alpha * dx[k + 1]
-            nu_[k] += alpha * dnu[k]
+            for i in range(nu):
+                u[k, i] += alpha * du[k, i]
+            for i in range(nx):
+                x[k + 1, i] += alpha * dx[k + 1, i]
+                nu_[k, i] += alpha * dnu[k, i]
         for k in range(N + 1):
             for i in range(nx):
                 if sig[k, i]:
@@ -612,45 +646,344 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
     return status, it
 
 
+def _row(k, i, r, axl, asl, lo, axu, asu, hi, slo):
+    """Row ``r`` (0: L, 1: U, 2: σ) of state entry ``(k, i)`` as ``gx·x + gσ·σ ≤ h``."""
+    if r == 0:
+        return -axl[k, i], -asl[k, i], -lo[k, i]
+    if r == 1:
+        return axu[k, i], asu[k, i], hi[k, i]
+    return 0.0, -1.0, -slo[k, i]
+
+
+def _active_set(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl, asl, lo,
+                axu, asu, hi, wu, wx, identify, max_repairs, x, u, s, nu_, lamx, lamu):
+    """Exact solve of the stage-wise QP on a working set (see :func:`active_set_numpy`)."""
+    N = R.shape[0]
+    nx = qx.shape[1]
+    nu = qu.shape[1]
+    mL = sig & (lo > -np.inf)
+    mU = sig & (hi < np.inf)
+    mS = sig & (slo > -np.inf)
+    ml = (ulo > -np.inf) & ~ufix
+    mh = (uhi < np.inf) & ~ufix
+    if identify:  # the working set of an interior point: λ above the row's slack
+        for k in range(N):
+            for i in range(nu):
+                wu[k, i] = 0
+                if ml[k, i] and lamu[k, i, 0] > u[k, i] - ulo[k, i]:
+                    wu[k, i] = -1
+                elif mh[k, i] and lamu[k, i, 1] > uhi[k, i] - u[k, i]:
+                    wu[k, i] = 1
+        for k in range(N + 1):
+            for i in range(nx):
+                xki = x[k, i] if k >= 1 else 0.0
+                for r in range(3):
+                    wx[k, i, r] = 0
+                    ex = mL[k, i] if r == 0 else (mU[k, i] if r == 1 else mS[k, i])
+                    if ex:
+                        gx, gs, h = _row(k, i, r, axl, asl, lo, axu, asu, hi, slo)
+                        if lamx[k, i, r] > h - gx * xki - gs * s[k, i]:
+                            wx[k, i, r] = 1
+    # ------------------------------------------------------------ work arrays
+    Qt = np.zeros((N + 1, nx, nx))
+    qxt = np.zeros((N + 1, nx))
+    fixm = np.zeros((N, nu), np.bool_)
+    ub = np.zeros((N, nu))
+    xb = np.zeros((N + 1, nx))
+    bx = np.zeros((N + 1, nx))
+    bu = np.zeros((N, nu))
+    ez = np.zeros((N + 1, nx))
+    bz = np.zeros((N, nu))
+    req = np.zeros((N, nx))
+    Pm = np.zeros((N + 1, nx, nx))
+    Kg = np.zeros((N, nu, nx))
+    Lf = np.zeros((N, nu, nu))
+    pv = np.zeros((N + 1, nx))
+    kf = np.zeros((N, nu))
+    dx = np.zeros((N + 1, nx))
+    du = np.zeros((N, nu))
+    dnu = np.zeros((N, nx))
+    g = np.zeros(nx)
+    nneg = np.zeros(nx)
+    re = np.zeros((nu, 1))
+    ro = np.zeros(nu)
+    PB = np.zeros((nx, nu))
+    PA = np.zeros((nx, nx))
+    Re = np.zeros((nu, nu))
+    Se = np.zeros((nu, nx))
+    mode = np.zeros((N + 1, nx), np.int64)
+    ca = np.zeros((N + 1, nx))
+    cb = np.zeros((N + 1, nx))
+    eqj = np.zeros((N + 1, nx), np.int64)
+    eqk = np.zeros((N + 1) * nx, np.int64)
+    eqi = np.zeros((N + 1) * nx, np.int64)
+    eta = np.zeros(((N + 1) * nx, 1))
+    status = RIC_MAX_ITER
+    rep = 0
+    for rep in range(max_repairs + 1):  # noqa: B007 - returned
+        # -------------------------------------------------------- the working set's LQ problem
+        ok = True
+        neq = 0
+        for k in range(N + 1):
+            Qt[k] = Q[k]
+            for i in range(nx):
+                qxt[k, i] = qx[k, i]
+        for k in range(N + 1):
+            for i in range(nx):
+                mode[k, i] = -1
+                if not sig[k, i]:
+                    continue
+                na = 0
+                r1 = -1
+                r2 = -1
+                for r in range(3):
+                    ex = mL[k, i] if r == 0 else (mU[k, i] if r == 1 else mS[k, i])
+                    if ex and wx[k, i, r] != 0:
+                        if na == 0:
+                            r1 = r
+                        else:
+                            r2 = r
+                        na += 1
+                w1 = sw[k, i]
+                w2 = sw2[k, i]
+                if na == 0:  # a free slack: its own minimiser
+                    if not w2 > 0.0:
+                        ok = False
+                        break
+                    mode[k, i] = 0
+                    cb[k, i] = -w1 / w2
+                elif na == 1:  # σ = cb + ca·x from the active row, substituted into the cost
+                    gx, gs, h = _row(k, i, r1, axl, asl, lo, axu, asu, hi, slo)
+                    if gs == 0.0:
+                        ok = False
+                        break
+                    mode[k, i] = 1
+                    ca[k, i] = -gx / gs
+                    cb[k, i] = h / gs
+                    if k >= 1:
+                        Qt[k, i, i] += w2 * ca[k, i] ** 2
+                        qxt[k, i] += (w1 + w2 * cb[k, i]) * ca[k, i]
+                elif na == 2 and k >= 1:  # x and σ fixed: a state equality x = ca
+                    gx1, gs1, h1 = _row(k, i, r1, axl, asl, lo, axu, asu, hi, slo)
+                    gx2, gs2, h2 = _row(k, i, r2, axl, asl, lo, axu, asu, hi, slo)
+                    det = gx1 * gs2 - gs1 * gx2
+                    if not abs(det) > 1e-12 * (abs(gx1 * gs2) + abs(gs1 * gx2)):
+                        ok = False
+                        break
+                    mode[k, i] = 2
+                    ca[k, i] = (h1 * gs2 - gs1 * h2) / det
+                    cb[k, i] = (gx1 * h2 - h1 * gx2) / det
+                    eqj[k, i] = neq
+                    eqk[neq] = k
+                    eqi[neq] = i
+                    neq += 1
+                else:  # dependent active rows (LICQ fails): not a working set
+                    ok = False
+                    break
+            if not ok:
+                break
+        for k in range(N):
+            for i in range(nu):
+                fixm[k, i] = ufix[k, i] or wu[k, i] != 0
+                ub[k, i] = 0.0
+                if ufix[k, i] or wu[k, i] < 0:
+                    ub[k, i] = ulo[k, i]
+                elif wu[k, i] > 0:
+                    ub[k, i] = uhi[k, i]
+                if not np.isfinite(ub[k, i]):
+                    ok = False
+        if not ok:
+            status = RIC_FAILED
+            break
+        # the base point: the fixed inputs, zero elsewhere, the states it reaches
+        for i in range(nx):
+            xb[0, i] = 0.0
+        for k in range(N):
+            for i in range(nx):
+                xb[k + 1, i] = c[k, i]
+            if k >= 1:
+                _mv(A[k], xb[k], xb[k + 1], 1.0, False)
+            _mv(B[k], ub[k], xb[k + 1], 1.0, False)
+        # the negative gradient at the base point
+        for i in range(nx):
+            bx[0, i] = 0.0
+        for k in range(1, N + 1):
+            for i in range(nx):
+                bx[k, i] = -qxt[k, i]
+            _mv(Qt[k], xb[k], bx[k], -1.0, False)
+            if k < N:
+                _mv(S[k], ub[k], bx[k], -1.0, True)
+        for k in range(N):
+            for i in range(nu):
+                bu[k, i] = -qu[k, i]
+            _mv(R[k], ub[k], bu[k], -1.0, False)
+            if k >= 1:
+                _mv(S[k], xb[k], bu[k], -1.0, False)
+            for i in range(nu):
+                if fixm[k, i]:
+                    bu[k, i] = 0.0
+        if not _lq_factor(Qt, R, S, A, B, fixm, Pm, Kg, Lf, PB, PA, Re, Se):
+            status = RIC_FAILED
+            break
+        if neq > 0:  # the state equalities by their Schur complement E M Eᵀ (M: Φ's inverse)
+            Mn = np.zeros((neq, neq))
+            LM = np.zeros((neq, neq))
+            for j in range(neq):
+                ez[eqk[j], eqi[j]] = -1.0
+                _lq_solve(Pm, Kg, Lf, A, B, ez, bz, req, fixm, pv, kf, g, nneg, re, ro, dx,
+                          du, dnu)
+                ez[eqk[j], eqi[j]] = 0.0
+                for m_ in range(neq):
+                    Mn[m_, j] = -dx[eqk[m_], eqi[m_]]
+            _lq_solve(Pm, Kg, Lf, A, B, bx, bu, req, fixm, pv, kf, g, nneg, re, ro, dx, du, dnu)
+            for m_ in range(neq):
+                k_, i_ = eqk[m_], eqi[m_]
+                eta[m_, 0] = dx[k_, i_] + xb[k_, i_] - ca[k_, i_]
+                for j in range(m_):
+                    a_ = 0.5 * (Mn[m_, j] + Mn[j, m_])
+                    Mn[m_, j] = a_
+                    Mn[j, m_] = a_
+            if not _chol_solve_mat(Mn, eta[:neq], LM):
+                status = RIC_FAILED
+                break
+            for j in range(neq):
+                bx[eqk[j], eqi[j]] -= eta[j, 0]
+        _lq_solve(Pm, Kg, Lf, A, B, bx, bu, req, fixm, pv, kf, g, nneg, re, ro, dx, du, dnu)
+        # -------------------------------------------------------- the point and its multipliers
+        zmax = 0.0
+        for k in range(N):
+            for i in range(nu):
+                u[k, i] = ub[k, i] + du[k, i]
+                zmax = max(zmax, abs(u[k, i]))
+            for i in range(nx):
+                nu_[k, i] = dnu[k, i]
+        for i in range(nx):
+            x[0, i] = 0.0
+        for k in range(1, N + 1):
+            for i in range(nx):
+                x[k, i] = xb[k, i] + dx[k, i]
+                zmax = max(zmax, abs(x[k, i]))
+        lmax = 0.0
+        for k in range(N + 1):
+            for i in range(nx):
+                s[k, i] = 0.0
+                for r in range(3):
+                    lamx[k, i, r] = 0.0
+                if mode[k, i] < 0:
+                    continue
+                xki = x[k, i] if k >= 1 else 0.0
+                if mode[k, i] == 0:
+                    s[k, i] = cb[k, i]
+                elif mode[k, i] == 1:
+                    s[k, i] = cb[k, i] + ca[k, i] * xki
+                else:
+                    s[k, i] = cb[k, i]
+                wv = sw[k, i] + sw2[k, i] * s[k, i]
+                zmax = max(zmax, abs(s[k, i]))
+                r1 = -1
+                r2 = -1
+                for r in range(3):
+                    ex = mL[k, i] if r == 0 else (mU[k, i] if r == 1 else mS[k, i])
+                    if ex and wx[k, i, r] != 0:
+                        if r1 < 0:
+                            r1 = r
+                        else:
+                            r2 = r
+                if mode[k, i] == 1:  # σ-stationarity: w + w₂σ + λ gσ = 0
+                    gx, gs, h = _row(k, i, r1, axl, asl, lo, axu, asu, hi, slo)
+                    lamx[k, i, r1] = -wv / gs
+                elif mode[k, i] == 2:  # λ₁gx₁ + λ₂gx₂ = η, λ₁gσ₁ + λ₂gσ₂ = −(w + w₂σ)
+                    gx1, gs1, h1 = _row(k, i, r1, axl, asl, lo, axu, asu, hi, slo)
+                    gx2, gs2, h2 = _row(k, i, r2, axl, asl, lo, axu, asu, hi, slo)
+                    det = gx1 * gs2 - gs1 * gx2
+                    et = eta[eqj[k, i], 0]
+                    lamx[k, i, r1] = (et * gs2 + gx2 * wv) / det
+                    lamx[k, i, r2] = -(gx1 * wv + gs1 * et) / det
+                for r in range(3):
+                    lmax = max(lmax, abs(lamx[k, i, r]))
+        for k in range(N):
+            for i in range(nu):
+                ro[i] = qu[k, i]
+            _mv(R[k], u[k], ro, 1.0, False)
+            if k >= 1:
+                _mv(S[k], x[k], ro, 1.0, False)
+            for i in range(nx):
+                nneg[i] = -nu_[k, i]
+            _mv(B[k], nneg, ro, 1.0, True)
+            for i in range(nu):  # u-stationarity: ρ − λ_l + λ_h = 0
+                lamu[k, i, 0] = 0.0
+                lamu[k, i, 1] = 0.0
+                if ufix[k, i] or wu[k, i] < 0:
+                    lamu[k, i, 0] = ro[i]
+                elif wu[k, i] > 0:
+                    lamu[k, i, 1] = -ro[i]
+                lmax = max(lmax, abs(ro[i]) if fixm[k, i] else 0.0)
+        # -------------------------------------------------------- primal, then dual feasibility
+        ptol = 1e-11 * (1.0 + zmax)
+        dtol = 1e-11 * (1.0 + lmax)
+        worst = ptol
+        wk, wi, wr, wkind = -1, -1, -1, -1
+        for k in range(N):
+            for i in range(nu):
+                if wu[k, i] == 0 and not ufix[k, i]:
+                    if ml[k, i] and ulo[k, i] - u[k, i] > worst:
+                        worst = ulo[k, i] - u[k, i]
+                        wk, wi, wr, wkind = k, i, -1, 0
+                    if mh[k, i] and u[k, i] - uhi[k, i] > worst:
+                        worst = u[k, i] - uhi[k, i]
+                        wk, wi, wr, wkind = k, i, 1, 0
+        for k in range(N + 1):
+            for i in range(nx):
+                if not sig[k, i]:
+                    continue
+                xki = x[k, i] if k >= 1 else 0.0
+                for r in range(3):
+                    ex = mL[k, i] if r == 0 else (mU[k, i] if r == 1 else mS[k, i])
+                    if ex and wx[k, i, r] == 0:
+                        gx, gs, h = _row(k, i, r, axl, asl, lo, axu, asu, hi, slo)
+                        v = gx * xki + gs * s[k, i] - h
+                        if v > worst:
+                            worst = v
+                            wk, wi, wr, wkind = k, i, r, 1
+        if wkind == 0:
+            wu[wk, wi] = wr
+            continue
+        if wkind == 1:
+            wx[wk, wi, wr] = 1
+            continue
+        worst = dtol
+        for k in range(N):
+            for i in range(nu):
+                if wu[k, i] != 0 and not ufix[k, i]:
+                    v = -lamu[k, i, 0] if wu[k, i] < 0 else -lamu[k, i, 1]
+                    if v > worst:
+                        worst = v
+                        wk, wi, wkind = k, i, 0
+        for k in range(N + 1):
+            for i in range(nx):
+                for r in range(3):
+                    if wx[k, i, r] != 0 and -lamx[k, i, r] > worst:
+                        worst = -lamx[k, i, r]
+                        wk, wi, wr, wkind = k, i, r, 1
+        if wkind == 0:
+            wu[wk, wi] = 0
+            continue
+        if wkind == 1:
+            wx[wk, wi, wr] = 0
+            continue
+        status = RIC_OPTIMAL
+        break
+    return status, rep
+
+
 def _reduced_pd(Q, S, R, A, B, ufix):
     """Whether every Riccati pivot of the cost (no inequality rows) is positive definite."""
     N = R.shape[0]
     nx = Q.shape[1]
     nu = R.shape[1]
-    Pm = Q[N].copy()
-    Pn = np.zeros((nx, nx))
-    PB = np.zeros((nx, nu))
-    PA = np.zeros((nx, nx))
-    Re = np.zeros((nu, nu))
-    Se = np.zeros((nu, nx))
-    Lf = np.zeros((nu, nu))
-    for k in range(N - 1, -1, -1):
-        _mm(Pm, B[k], PB, 1.0, 0.0, False)
-        Re[:, :] = R[k]
-        _mm(B[k], PB, Re, 1.0, 1.0, True)
-        if k >= 1:
-            Se[:, :] = S[k]
-        else:
-            Se[:, :] = 0.0
-        _mm(PB, A[k], Se, 1.0, 1.0, True)
-        for i in range(nu):
-            if ufix[k, i]:
-                Re[i, :] = 0.0
-                Re[:, i] = 0.0
-                Re[i, i] = 1.0
-                Se[i, :] = 0.0
-        Kg = Se.copy()
-        if not _chol_solve_mat(Re, Kg, Lf):
-            return False
-        if k >= 1:
-            _mm(Pm, A[k], PA, 1.0, 0.0, False)
-            Pn[:, :] = Q[k]
-            _mm(A[k], PA, Pn, 1.0, 1.0, True)
-            _mm(Se, Kg, Pn, -1.0, 1.0, True)
-            for i in range(nx):
-                for j in range(nx):
-                    Pm[i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
-    return True
+    return _lq_factor(Q, R, S, A, B, ufix, np.zeros((N + 1, nx, nx)), np.zeros((N, nu, nx)),
+                      np.zeros((N, nu, nu)), np.zeros((nx, nu)), np.zeros((nx, nx)),
+                      np.zeros((nu, nu)), np.zeros((nu, nx)))
 
 
 def reduced_pd_numpy(Q, S, R, A, B, ufix):
@@ -712,20 +1045,72 @@ def riccati_ipm_numpy(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, sl
                         lo, axu, asu, hi, max_iter, tol, x, u, s, nu_, lamx, lamu)
 
 
+def active_set_numpy(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl, asl,
+                     lo, axu, asu, hi, wu, wx, identify, max_repairs, x, u, s, nu_, lamx, lamu):
+    """Exact solve of the stage-wise QP on a working set, repaired (reference, numpy).
+
+    The equality-constrained QP of the working set is solved by one Riccati factorisation
+    (:func:`_lq_factor`) and sweeps (:func:`_lq_solve`): an active input bound fixes its
+    input; a slack with one active row is eliminated (``σ = cb + ca·x``, substituted into
+    the stage cost), a slack with two active rows fixes its state entry, and those state
+    equalities are imposed through their Schur complement ``E M Eᵀ`` (one sweep per
+    equality). The multipliers follow from the stationarity of each slack and input. If the
+    point violates a row outside the working set the most violated row joins it, else if a
+    multiplier has the wrong sign the worst one leaves it (the primal-dual repair of
+    :func:`lqmpc.mpc.kkt.refine`), up to ``max_repairs`` times: a point with every row
+    feasible and every multiplier of the right sign (to ``1e-11``, relative) is the exact
+    optimum of the convex QP.
+
+    Parameters
+    ----------
+    Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl, asl, lo, axu, asu, hi
+        The stage-wise QP, as for :func:`riccati_ipm_numpy`.
+    wu : ndarray of int64, shape (N, nu)
+        Working set of the input bounds (−1 lower, +1 upper, 0 none; ``ufix`` inputs are
+        always fixed); updated in place to the final working set.
+    wx : ndarray of int64, shape (N+1, nx, 3)
+        Working set of the L, U and σ rows of the state entries (1 active); in place.
+    identify : bool
+        Read the starting working set from the interior point given in the outputs ``x``,
+        ``u``, ``s``, ``lamx``, ``lamu`` (a row is active when its multiplier exceeds its
+        slack) instead of ``wu``, ``wx``.
+    max_repairs : int
+        Working-set changes allowed.
+    x, u, s, nu_, lamx, lamu : ndarray
+        Outputs, as for :func:`riccati_ipm_numpy`; the multiplier of a fixed input
+        (``ufix``) is returned in ``lamu[..., 0]`` (its sign is free).
+
+    Returns
+    -------
+    status : int
+        :data:`RIC_OPTIMAL` (primal and dual feasible), :data:`RIC_MAX_ITER` (repairs
+        exhausted) or :data:`RIC_FAILED` (a working set with dependent rows, an infinite
+        bound or a pivot that is not positive definite).
+    repairs : int
+    """
+    return _active_set(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl, asl,
+                       lo, axu, asu, hi, wu, wx, identify, max_repairs, x, u, s, nu_, lamx,
+                       lamu)
+
+
 def _compiled():
     """Compile the kernels with numba: the same code objects, the compiled helpers bound."""
-    helpers = {"_chol_apply": njit(_chol_apply), "_mv": njit(_mv), "_mm": njit(_mm)}
-    helpers["_chol_solve_mat"] = njit(types.FunctionType(
-        _chol_solve_mat.__code__, {**globals(), **helpers}, "_chol_solve_mat"))
+    helpers = {"_chol_apply": njit(_chol_apply), "_mv": njit(_mv), "_mm": njit(_mm),
+               "_row": njit(_row)}
+    for fn in (_chol_solve_mat, _lq_factor, _lq_solve):  # in dependency order
+        helpers[fn.__name__] = njit(types.FunctionType(fn.__code__, {**globals(), **helpers},
+                                                       fn.__name__))
     out = []
-    for fn in (_riccati_ipm, _reduced_pd):
+    for fn in (_riccati_ipm, _reduced_pd, _active_set):
         out.append(njit(types.FunctionType(fn.__code__, {**globals(), **helpers},
                                            fn.__name__)))
     return out
 
 
-#: :func:`riccati_ipm_numpy` and :func:`reduced_pd_numpy` compiled (None without numba)
-riccati_ipm_nb, reduced_pd_nb = _compiled() if HAVE_NUMBA else (None, None)
+#: :func:`riccati_ipm_numpy`, :func:`reduced_pd_numpy` and :func:`active_set_numpy` compiled
+#: (None without numba)
+riccati_ipm_nb, reduced_pd_nb, active_set_nb = _compiled() if HAVE_NUMBA else (None,) * 3
 #: the kernels the package uses
 riccati_ipm = riccati_ipm_nb if HAVE_NUMBA else riccati_ipm_numpy
 reduced_pd = reduced_pd_nb if HAVE_NUMBA else reduced_pd_numpy
+active_set = active_set_nb if HAVE_NUMBA else active_set_numpy

@@ -8,14 +8,19 @@ Riccati recursions: ``O(N)`` per iteration, with no sparse factorisation. Indefi
 costs are accepted when every Riccati pivot is positive definite (the reduced Hessian is);
 otherwise the status is ``"nonconvex"``.
 
-The interior point is accurate to ``tol`` (relative) but not exact (``exact=False``):
-:class:`lqmpc.LinearMPC` then re-solves the KKT system on the active set it identifies
-(:func:`lqmpc.mpc.kkt.refine`) and verifies the point, so that the multipliers are those of
-an active-set solve. Where that refinement fails the tolerance and is worse than the
-interior point — an active set misread from degenerate, weakly active rows, as in the
-nearly flat discounted tail of a long horizon — the interior point is kept
-(``keep_if_better``) and verified by the same acceptance test; its multipliers are then
-accurate to ``tol``, not to rounding.
+The interior point is accurate to ``tol`` (relative) but not exact. The backend then
+solves the QP exactly on the active set the interior point identifies, again by Riccati
+recursions (:func:`lqmpc.kernels.riccati.active_set`: ``O(N)`` per working set, with a
+primal-dual repair of the working set), and returns that point as exact (``exact=True``)
+when it is primal and dual feasible; the next solve first tries the last optimal working
+set (a warm start that skips the interior point when the active set has not changed, as
+along a closed loop). Where the active-set phase fails, the interior point is returned
+with ``exact=False``: :class:`lqmpc.LinearMPC` then re-solves the KKT system on the
+active set it identifies (:func:`lqmpc.mpc.kkt.refine`) and verifies the point. Where
+that refinement fails the tolerance and is worse than the interior point — an active set
+misread from degenerate, weakly active rows, as in the nearly flat discounted tail of a
+long horizon — the interior point is kept (``keep_if_better``) and verified by the same
+acceptance test; its multipliers are then accurate to ``tol``, not to rounding.
 Duals follow :mod:`lqmpc.mpc.qp`: ``P z + q + [I 0]ᵀ y_b + Cᵀ y_g = 0``.
 """
 
@@ -31,6 +36,7 @@ from ..kernels.riccati import (
     RIC_MAX_ITER,
     RIC_NONCONVEX,
     RIC_OPTIMAL,
+    active_set,
     reduced_pd,
     riccati_ipm,
 )
@@ -38,8 +44,11 @@ from .base import RawResult, check_known
 
 __all__ = ["RiccatiBackend", "DEFAULTS", "check_options", "known_options", "stage_data"]
 
-#: Settings of the interior-point method: the iteration limit and the relative tolerance.
-DEFAULTS = {"max_iter": 100, "tol": 1e-11}
+#: Settings: the interior point's iteration limit and relative tolerance; the working-set
+#: changes of the exact active-set phase after the interior point (``max_repairs``; 0: no
+#: active-set phase, the pipeline refines the interior point) and from the last optimal
+#: working set before it (``warm_repairs``; 0: no warm start).
+DEFAULTS = {"max_iter": 100, "tol": 1e-11, "max_repairs": 50, "warm_repairs": 10}
 
 _STATUS = {RIC_OPTIMAL: "optimal", RIC_MAX_ITER: "max_iter", RIC_NONCONVEX: "nonconvex"}
 
@@ -50,7 +59,7 @@ def known_options() -> tuple[str, ...]:
 
 
 def check_options(options: object) -> dict:
-    """Return ``options`` as a dict: the Riccati backend's settings (``max_iter``, ``tol``)."""
+    """Return ``options`` as a dict: the Riccati backend's settings (see :data:`DEFAULTS`)."""
     return check_known("riccati", options, known_options())
 
 
@@ -155,17 +164,18 @@ def stage_data(b, data) -> dict:
 
 
 class RiccatiBackend:
-    """Riccati interior-point solver of the sparse form for one problem kind (Vθ or Qθ).
+    """Riccati solver of the sparse form for one problem kind (Vθ or Qθ).
 
     ``options``: ``max_iter`` (default 100) and ``tol`` (the interior point's relative
-    tolerance, default ``1e-11``); an unknown key raises
-    :class:`~lqmpc.exceptions.OptionError` naming the known ones. Stateless: every solve
-    starts from the same interior point (no warm start).
+    tolerance, default ``1e-11``), ``max_repairs`` (50) and ``warm_repairs`` (10) of the
+    exact active-set phase (see :data:`DEFAULTS`); an unknown key raises
+    :class:`~lqmpc.exceptions.OptionError` naming the known ones. The workspace is the last
+    optimal working set (a warm start; ``warm=False`` ignores it).
     """
 
     name = "riccati"
-    #: no workspace carries over between solves (the pipeline does not retry cold)
-    stateless = True
+    #: the workspace (the last working set) carries over: the pipeline retries cold
+    stateless = False
     #: the pipeline keeps this point when its active-set refinement fails the tolerance and
     #: is worse (a wrong active set read from degenerate, weakly active rows)
     keep_if_better = True
@@ -181,30 +191,37 @@ class RiccatiBackend:
         self.is_q = is_q
         b = builder
         N, nx, nu = b.N, b.nx, b.nu
-        self._out = (np.zeros((N + 1, nx)), np.zeros((N, nu)), np.zeros((N + 1, nx)),
-                     np.zeros((N, nx)), np.zeros((N + 1, nx, 3)), np.zeros((N, nu, 2)))
+        self._out = self._outputs(N, nx, nu)
+        self._out_as = self._outputs(N, nx, nu)
+        self._ws = None  # the last optimal working set (wu, wx)
+        self._ws_try = (np.zeros((N, nu), np.int64), np.zeros((N + 1, nx, 3), np.int64))
+
+    @staticmethod
+    def _outputs(N: int, nx: int, nu: int) -> tuple:
+        return (np.zeros((N + 1, nx)), np.zeros((N, nu)), np.zeros((N + 1, nx)),
+                np.zeros((N, nx)), np.zeros((N + 1, nx, 3)), np.zeros((N, nu, 2)))
 
     def _stages(self, data) -> dict:
         st = data.extra.get("riccati")
         if st is None:
             st = data.extra["riccati"] = stage_data(self.builder, data)
+            b = self.builder
+            st["ks"] = st["stage"][b.n_u : b.n_bounded]
+            st["cs"] = st["comp"][b.n_u : b.n_bounded]
         return st
 
-    def solve(self, data, vec, warm: bool = True) -> RawResult:
-        """Solve the QP ``data``/``vec`` from the interior (``warm`` is ignored)."""
-        del warm
+    def _problem(self, st: dict, vec) -> tuple:
+        """Return the stage-wise vectors of ``vec`` (ValueError off the structure)."""
         b = self.builder
         N, nx, nu = b.N, b.nx, b.nu
-        t0 = time.perf_counter()
-        st = self._stages(data)
         q, lo_all, hi_all = vec.q, vec.lo_all, vec.hi_all
         nb, ndyn = b.n_bounded, N * nx
-        qu = q[: b.n_u].reshape(N, nu)
+        qu = np.ascontiguousarray(q[: b.n_u].reshape(N, nu))
         qx = np.zeros((N + 1, nx))
         qx[1:] = q[b.ix0 :].reshape(N, nx)
         sw = np.zeros((N + 1, nx))
         slo = np.full((N + 1, nx), -np.inf)
-        ks, cs = st["stage"][b.n_u : nb], st["comp"][b.n_u : nb]
+        ks, cs = st["ks"], st["cs"]
         sw[ks, cs] = q[b.n_u : nb]
         slo[ks, cs] = lo_all[b.n_u : nb]
         if np.any(hi_all[b.n_u : nb] < np.inf):
@@ -224,21 +241,17 @@ class RiccatiBackend:
         hi[has[1]] = hi_all[nb + at[1]]
         if np.any(hi_all[nb + at[0]] < np.inf) or np.any(lo_all[nb + at[1]] > -np.inf):
             raise ValueError("the riccati backend needs one-sided state rows")
-        key = ("pd", bool(ufix.any()))
-        pd = st.get(key)
-        if pd is None:  # once per θ: Theorem 1's condition, the reduced Hessian ≻ 0
-            pd = st[key] = bool(reduced_pd(st["Q"], st["S"], st["R"], st["A"], st["B"], ufix))
-        if not pd:
-            return RawResult(np.full(b.n, np.nan), np.full(nb + b.m, np.nan), "nonconvex", 0,
-                             time.perf_counter() - t0,
-                             "the reduced Hessian is not positive definite (a Riccati pivot "
-                             "failed): the MPC problem is not convex for this θ")
-        x, u, s, nuv, lamx, lamu = self._out
-        status, it = riccati_ipm(
-            st["Q"], st["S"], st["R"], qx, np.ascontiguousarray(qu), st["A"], st["B"], cvec,
-            ulo, uhi, ufix, st["sig"], sw, st["sw2"], slo, st["axl"], st["asl"], lo,
-            st["axu"], st["asu"], hi, int(self.settings["max_iter"]),
-            float(self.settings["tol"]), x, u, s, nuv, lamx, lamu)
+        return (st["Q"], st["S"], st["R"], qx, qu, st["A"], st["B"], cvec, ulo, uhi, ufix,
+                st["sig"], sw, st["sw2"], slo, st["axl"], st["asl"], lo, st["axu"],
+                st["asu"], hi)
+
+    def _result(self, data, vec, st, out, status, it, t0, msg, exact) -> RawResult:
+        """Map the stage-wise point ``out`` to ``(z, y)`` of :mod:`lqmpc.mpc.qp`."""
+        b = self.builder
+        N, nx = b.N, b.nx
+        nb, ndyn = b.n_bounded, N * nx
+        ks, cs, has, at = st["ks"], st["cs"], st["has"], st["rows_at"]
+        x, u, s, nuv, lamx, lamu = out
         z = np.empty(b.n)
         z[: b.n_u] = u.ravel()
         z[b.n_u : nb] = s[ks, cs]
@@ -251,14 +264,57 @@ class RiccatiBackend:
                              np.einsum("kji,kj->ki", st["Einv"], nuv).ravel())
         y[nb + at[0]] = -lamx[:, :, 0][has[0]]
         y[nb + at[1]] = lamx[:, :, 1][has[1]]
-        if ufix.any():  # multipliers of fixed inputs (u0 = a) from their stationarity
+        fixed = vec.lo_all[: b.n_u] == vec.hi_all[: b.n_u]
+        if not exact and fixed.any():  # multipliers of fixed inputs (u0 = a), stationarity
             Pf = data.extra.get("P_csr")
             if Pf is None:
                 Pf = sp.csr_matrix(data.P + sp.triu(data.P, 1).T)
-            g = Pf @ z + q + data.C.T @ y[nb:]
-            fix = np.flatnonzero(ufix.ravel())
+            g = Pf @ z + vec.q + data.C.T @ y[nb:]
+            fix = np.flatnonzero(fixed)
             y[fix] = -g[fix]
-        elapsed = time.perf_counter() - t0
         name = _STATUS.get(status, "failed")
-        msg = f"Riccati interior point: {name} after {it} iterations"
-        return RawResult(z, y, name, int(it), elapsed, msg)
+        return RawResult(z, y, name, int(it), time.perf_counter() - t0, msg, exact=exact)
+
+    def solve(self, data, vec, warm: bool = True) -> RawResult:
+        """Solve the QP ``data``/``vec``: the last working set, else the interior point."""
+        b = self.builder
+        t0 = time.perf_counter()
+        st = self._stages(data)
+        args = self._problem(st, vec)
+        ufix = args[10]
+        key = ("pd", bool(ufix.any()))
+        pd = st.get(key)
+        if pd is None:  # once per θ: Theorem 1's condition, the reduced Hessian ≻ 0
+            pd = st[key] = bool(reduced_pd(st["Q"], st["S"], st["R"], st["A"], st["B"], ufix))
+        if not pd:
+            return RawResult(np.full(b.n, np.nan), np.full(b.n_bounded + b.m, np.nan),
+                             "nonconvex", 0, time.perf_counter() - t0,
+                             "the reduced Hessian is not positive definite (a Riccati pivot "
+                             "failed): the MPC problem is not convex for this θ")
+        cfg = self.settings
+        wu, wx = self._ws_try
+        if warm and self._ws is not None and int(cfg["warm_repairs"]) > 0:
+            wu[...], wx[...] = self._ws
+            status, rep = active_set(*args, wu, wx, False, int(cfg["warm_repairs"]),
+                                     *self._out_as)
+            if status == RIC_OPTIMAL:
+                self._ws = (wu.copy(), wx.copy())
+                return self._result(data, vec, st, self._out_as, status, rep, t0,
+                                    f"Riccati active set: optimal from the last working set "
+                                    f"after {rep} changes", True)
+        out = self._out
+        status, it = riccati_ipm(*args, int(cfg["max_iter"]), float(cfg["tol"]), *out)
+        name = _STATUS.get(status, "failed")
+        if status in (RIC_OPTIMAL, RIC_MAX_ITER) and int(cfg["max_repairs"]) > 0:
+            for a, o in zip(self._out_as, out, strict=True):
+                a[...] = o  # the interior point, from which the working set is read
+            st_as, rep = active_set(*args, wu, wx, True, int(cfg["max_repairs"]),
+                                    *self._out_as)
+            if st_as == RIC_OPTIMAL:
+                self._ws = (wu.copy(), wx.copy())
+                return self._result(data, vec, st, self._out_as, st_as, it, t0,
+                                    f"Riccati interior point ({name} after {it} iterations), "
+                                    f"then the active set after {rep} changes", True)
+        self._ws = None
+        return self._result(data, vec, st, out, status, it, t0,
+                            f"Riccati interior point: {name} after {it} iterations", False)
