@@ -121,7 +121,7 @@ def test_numba_kernel_agrees_with_numpy_twin(seed, monkeypatch):
     out = {}
     for name in ("riccati_ipm_numpy", "riccati_ipm_nb"):
         monkeypatch.setattr(adapter, "riccati_ipm", getattr(K, name))
-        raw = be.solve(data, vec)
+        raw = be.solve(data, vec, warm=False)  # the interior point (no last working set)
         out[name] = raw
         assert raw.status == "optimal"
     a, b = out["riccati_ipm_numpy"], out["riccati_ipm_nb"]

@@ -55,12 +55,16 @@ import numpy as np
 
 from ._numba import HAVE_NUMBA, njit
 
-__all__ = ["RIC_OPTIMAL", "RIC_MAX_ITER", "RIC_NONCONVEX", "RIC_FAILED", "riccati_ipm_numpy",
+__all__ = ["RIC_OPTIMAL", "RIC_MAX_ITER", "RIC_NONCONVEX", "RIC_FAILED", "RIC_INACCURATE",
+           "riccati_ipm_numpy",
            "riccati_ipm_nb", "riccati_ipm", "reduced_pd_numpy", "reduced_pd_nb", "reduced_pd",
            "active_set_numpy", "active_set_nb", "active_set"]
 
 #: Statuses of :func:`riccati_ipm`.
 RIC_OPTIMAL, RIC_MAX_ITER, RIC_NONCONVEX, RIC_FAILED = 0, 1, 2, 3
+#: Status of :func:`active_set`: primal and dual feasible to ``1e-9`` (relative), not to
+#: rounding (the point of :func:`lqmpc.mpc.kkt.refine`'s tolerances).
+RIC_INACCURATE = 4
 
 #: Fraction of the step to the boundary of the positive orthant.
 _TAU = 0.995
@@ -132,6 +136,185 @@ def _mm(M, X, out, alpha, beta, trans):
             out[i, j] = beta * out[i, j] + alpha * acc
 
 
+def _stage_pivot(Pn, Rk, Sk, Ak, Bk, fixk, first, PB, Re, Se):
+    """One stage's pivot ``Re = R_k + Bᵀ P B`` and ``Se = S_k + Bᵀ P A`` (``P = Pn``).
+
+    ``S_k`` is ignored at the ``first`` stage (``x_0 = 0``); inputs marked in ``fixk`` are
+    held fixed (their rows and columns of ``Re`` are the identity's, their rows of ``Se``
+    zero). ``PB`` is a work array.
+    """
+    _mm(Pn, Bk, PB, 1.0, 0.0, False)
+    Re[:, :] = Rk
+    _mm(Bk, PB, Re, 1.0, 1.0, True)
+    if first:
+        Se[:, :] = 0.0
+    else:
+        Se[:, :] = Sk
+    _mm(PB, Ak, Se, 1.0, 1.0, True)
+    for i in range(Rk.shape[0]):
+        if fixk[i]:
+            Re[i, :] = 0.0
+            Re[:, i] = 0.0
+            Re[i, i] = 1.0
+            Se[i, :] = 0.0
+
+
+def _lq_eq(Qt, R, S, A, B, fix, bx, bu, eqm, eqv, Pm, pv, dx, du, dnu, eta):
+    """Solve the LQ (Newton) system with state equalities, each absorbed by the inputs before.
+
+    As :func:`_lq_solve` with ``req = 0``, and the equalities ``dx_{k,i} = eqv[k, i]`` where
+    ``eqm[k, i]``: the equalities on ``x_{k+1}`` are imposed on the stage-``k`` inputs,
+    ``G u = e − E A x`` with ``G = E B_k`` (free columns), by the multiplier
+    ``η = W⁻¹((E A − G Kg) x − G kr − e)``, ``W = G Re⁻¹ Gᵀ``, which gives the gain
+    ``Kc = Kg + Re⁻¹Gᵀ Hη`` and feedforward ``kfc = −(kr + Re⁻¹Gᵀ hη)`` of the
+    constrained stage and its cost-to-go ``P_k = Qt + AᵀPA + KcᵀRe Kc − KcᵀSe − SeᵀKc``,
+    ``p_k = −b_x + Aᵀp + Seᵀkfc − Kcᵀ(Re kfc + re)``. The multipliers: ``eta[k, i]`` of the
+    equalities (Lagrangian term ``+η (x − e)``) and ``dnu_k = −(P dx + p)_{k+1} − Eᵀη``.
+    False when an equality cannot be absorbed (``W`` is not positive definite: more
+    equalities than free inputs, or a state the inputs do not move), or a pivot is not
+    positive definite.
+    """
+    N = R.shape[0]
+    nx = Qt.shape[1]
+    nu = R.shape[1]
+    PB = np.zeros((nx, nu))
+    PA = np.zeros((nx, nx))
+    Re = np.zeros((nu, nu))
+    Se = np.zeros((nu, nx))
+    Lf = np.zeros((nu, nu))
+    X = np.zeros((nu, 2 * nx + 1))
+    re0 = np.zeros(nu)
+    G = np.zeros((nx, nu))
+    W = np.zeros((nx, nx))
+    LW = np.zeros((nx, nx))
+    T = np.zeros((nx, nx + 1))
+    Kc = np.zeros((N, nu, nx))
+    kfc = np.zeros((N, nu))
+    He = np.zeros((N, nx, nx))
+    he = np.zeros((N, nx))
+    idx = np.zeros(nx, np.int64)
+    v = np.zeros(nu)
+    Pm[N] = Qt[N]
+    for i in range(nx):
+        pv[N, i] = -bx[N, i]
+    for k in range(N - 1, -1, -1):
+        _stage_pivot(Pm[k + 1], R[k], S[k], A[k], B[k], fix[k], k == 0, PB, Re, Se)
+        m = 0
+        for i in range(nx):
+            if eqm[k + 1, i]:
+                idx[m] = i
+                m += 1
+        # X = [Se | re | Gᵀ], re = −b_u + Bᵀp; then X ← Re⁻¹ X = [Kg | kr | Y]
+        for a in range(nu):
+            for j in range(nx):
+                X[a, j] = Se[a, j]
+            acc = -bu[k, a]
+            for j in range(nx):
+                acc += B[k, j, a] * pv[k + 1, j]
+            re0[a] = 0.0 if fix[k, a] else acc
+            X[a, nx] = re0[a]
+            for l_ in range(m):
+                G[l_, a] = 0.0 if fix[k, a] else B[k, idx[l_], a]
+                X[a, nx + 1 + l_] = G[l_, a]
+        if not _chol_solve_mat(Re, X[:, : nx + 1 + m], Lf):
+            return False
+        for a in range(nu):
+            for j in range(nx):
+                Kc[k, a, j] = X[a, j]
+            kfc[k, a] = -X[a, nx]
+        if m > 0:
+            for l_ in range(m):
+                for l2 in range(m):
+                    acc = 0.0
+                    for a in range(nu):
+                        acc += G[l_, a] * X[a, nx + 1 + l2]
+                    W[l_, l2] = acc
+                for j in range(nx):
+                    acc = A[k, idx[l_], j]
+                    for a in range(nu):
+                        acc -= G[l_, a] * X[a, j]
+                    T[l_, j] = acc
+                acc = eqv[k + 1, idx[l_]]
+                for a in range(nu):
+                    acc += G[l_, a] * X[a, nx]
+                T[l_, nx] = -acc
+            for l_ in range(m):
+                for l2 in range(l_):
+                    a_ = 0.5 * (W[l_, l2] + W[l2, l_])
+                    W[l_, l2] = a_
+                    W[l2, l_] = a_
+            if not _chol_solve_mat(W[:m, :m], T[:m], LW[:m, :m]):
+                return False
+            for l_ in range(m):
+                for j in range(nx):
+                    He[k, l_, j] = T[l_, j]
+                he[k, l_] = T[l_, nx]
+                for a in range(nu):
+                    y_ = X[a, nx + 1 + l_]
+                    for j in range(nx):
+                        Kc[k, a, j] += y_ * T[l_, j]
+                    kfc[k, a] -= y_ * T[l_, nx]
+        if k >= 1:
+            # P_k = Qt + AᵀPA + KcᵀRe Kc − KcᵀSe − SeᵀKc (the closed loop of the stage)
+            _mm(Pm[k + 1], A[k], PA, 1.0, 0.0, False)
+            Pk = Pm[k]
+            Pk[:, :] = Qt[k]
+            _mm(A[k], PA, Pk, 1.0, 1.0, True)
+            for i in range(nx):
+                for j in range(nx):
+                    acc = 0.0
+                    for a in range(nu):
+                        ra = 0.0
+                        for b_ in range(nu):
+                            ra += Re[a, b_] * Kc[k, b_, j]
+                        acc += Kc[k, a, i] * (ra - Se[a, j]) - Se[a, i] * Kc[k, a, j]
+                    Pk[i, j] += acc
+            for i in range(nx):
+                for j in range(i):
+                    a_ = 0.5 * (Pk[i, j] + Pk[j, i])
+                    Pk[i, j] = a_
+                    Pk[j, i] = a_
+            # p_k = −b_x + Aᵀp + Seᵀkfc − Kcᵀ(Re kfc + re)
+            for a in range(nu):
+                acc = re0[a]
+                for b_ in range(nu):
+                    acc += Re[a, b_] * kfc[k, b_]
+                v[a] = acc
+            for i in range(nx):
+                acc = -bx[k, i]
+                for j in range(nx):
+                    acc += A[k, j, i] * pv[k + 1, j]
+                for a in range(nu):
+                    acc += Se[a, i] * kfc[k, a] - Kc[k, a, i] * v[a]
+                pv[k, i] = acc
+    # forward
+    for i in range(nx):
+        dx[0, i] = 0.0
+    for k in range(N):
+        for a in range(nu):
+            du[k, a] = kfc[k, a]
+        _mv(Kc[k], dx[k], du[k], -1.0, False)
+        for i in range(nx):
+            dx[k + 1, i] = 0.0
+            eta[k + 1, i] = 0.0
+        _mv(A[k], dx[k], dx[k + 1], 1.0, False)
+        _mv(B[k], du[k], dx[k + 1], 1.0, False)
+        m = 0
+        for i in range(nx):
+            if eqm[k + 1, i]:
+                acc = he[k, m]
+                for j in range(nx):
+                    acc += He[k, m, j] * dx[k, j]
+                eta[k + 1, i] = acc
+                m += 1
+        for i in range(nx):
+            acc = pv[k + 1, i] + eta[k + 1, i]
+            for j in range(nx):
+                acc += Pm[k + 1, i, j] * dx[k + 1, j]
+            dnu[k, i] = -acc
+    return True
+
+
 def _lq_factor(Qt, Rt, S, A, B, fix, Pm, Kg, Lf, PB, PA, Re, Se):
     """Riccati factorisation of the LQ problem with stage Hessians ``Qt``, ``Rt``, ``S``.
 
@@ -144,23 +327,9 @@ def _lq_factor(Qt, Rt, S, A, B, fix, Pm, Kg, Lf, PB, PA, Re, Se):
     """
     N = Rt.shape[0]
     nx = Qt.shape[1]
-    nu = Rt.shape[1]
     Pm[N] = Qt[N]
     for k in range(N - 1, -1, -1):
-        _mm(Pm[k + 1], B[k], PB, 1.0, 0.0, False)
-        Re[:, :] = Rt[k]
-        _mm(B[k], PB, Re, 1.0, 1.0, True)
-        if k >= 1:
-            Se[:, :] = S[k]
-        else:
-            Se[:, :] = 0.0
-        _mm(PB, A[k], Se, 1.0, 1.0, True)
-        for i in range(nu):
-            if fix[k, i]:
-                Re[i, :] = 0.0
-                Re[:, i] = 0.0
-                Re[i, i] = 1.0
-                Se[i, :] = 0.0
+        _stage_pivot(Pm[k + 1], Rt[k], S[k], A[k], B[k], fix[k], k == 0, PB, Re, Se)
         Kg[k] = Se
         if not _chol_solve_mat(Re, Kg[k], Lf[k]):
             return False
@@ -666,23 +835,30 @@ def _active_set(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl
     mS = sig & (slo > -np.inf)
     ml = (ulo > -np.inf) & ~ufix
     mh = (uhi < np.inf) & ~ufix
-    if identify:  # the working set of an interior point: λ above the row's slack
+    if identify:
+        # the working set of an interior point: a row is active when its multiplier,
+        # relative to the stage's scale of multipliers (the slack weight; the input
+        # Hessian), exceeds its slack. The relative test separates the rows of a
+        # discounted tail, whose multipliers are as small as the slacks of inactive rows.
         for k in range(N):
             for i in range(nu):
                 wu[k, i] = 0
-                if ml[k, i] and lamu[k, i, 0] > u[k, i] - ulo[k, i]:
+                lsc = abs(R[k, i, i]) * (1.0 + abs(u[k, i])) + abs(qu[k, i]) + 1e-300
+                if ml[k, i] and lamu[k, i, 0] / lsc > u[k, i] - ulo[k, i]:
                     wu[k, i] = -1
-                elif mh[k, i] and lamu[k, i, 1] > uhi[k, i] - u[k, i]:
+                elif mh[k, i] and lamu[k, i, 1] / lsc > uhi[k, i] - u[k, i]:
                     wu[k, i] = 1
         for k in range(N + 1):
             for i in range(nx):
                 xki = x[k, i] if k >= 1 else 0.0
+                wsc = abs(sw[k, i]) + abs(sw2[k, i]) * (1.0 + abs(s[k, i])) + 1e-300
                 for r in range(3):
                     wx[k, i, r] = 0
                     ex = mL[k, i] if r == 0 else (mU[k, i] if r == 1 else mS[k, i])
                     if ex:
                         gx, gs, h = _row(k, i, r, axl, asl, lo, axu, asu, hi, slo)
-                        if lamx[k, i, r] > h - gx * xki - gs * s[k, i]:
+                        lsc = wsc / max(abs(gs), 1e-300)
+                        if lamx[k, i, r] / lsc > h - gx * xki - gs * s[k, i]:
                             wx[k, i, r] = 1
     # ------------------------------------------------------------ work arrays
     Qt = np.zeros((N + 1, nx, nx))
@@ -718,6 +894,9 @@ def _active_set(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl
     eqk = np.zeros((N + 1) * nx, np.int64)
     eqi = np.zeros((N + 1) * nx, np.int64)
     eta = np.zeros(((N + 1) * nx, 1))
+    eqm = np.zeros((N + 1, nx), np.bool_)
+    eqv = np.zeros((N + 1, nx))
+    eqeta = np.zeros((N + 1, nx))
     status = RIC_MAX_ITER
     rep = 0
     for rep in range(max_repairs + 1):  # noqa: B007 - returned
@@ -822,12 +1001,25 @@ def _active_set(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl
             for i in range(nu):
                 if fixm[k, i]:
                     bu[k, i] = 0.0
-        if not _lq_factor(Qt, R, S, A, B, fixm, Pm, Kg, Lf, PB, PA, Re, Se):
+        absorbed = False
+        if neq > 0:  # the state equalities absorbed by the inputs before them, if they can be
+            for k in range(N + 1):
+                for i in range(nx):
+                    eqm[k, i] = mode[k, i] == 2
+                    eqv[k, i] = ca[k, i] - xb[k, i] if eqm[k, i] else 0.0
+            absorbed = _lq_eq(Qt, R, S, A, B, fixm, bx, bu, eqm, eqv, Pm, pv, dx, du, dnu,
+                              eqeta)
+            for j in range(neq):
+                eta[j, 0] = eqeta[eqk[j], eqi[j]]
+        if not absorbed and not _lq_factor(Qt, R, S, A, B, fixm, Pm, Kg, Lf, PB, PA, Re, Se):
             status = RIC_FAILED
             break
-        if neq > 0:  # the state equalities by their Schur complement E M Eᵀ (M: Φ's inverse)
+        if neq > 0 and not absorbed:
+            # else by their Schur complement E M Eᵀ (M: the inverse of Φ on the dynamics)
             Mn = np.zeros((neq, neq))
             LM = np.zeros((neq, neq))
+            dsc = np.zeros(neq)
+            dv = np.zeros((neq, 1))
             for j in range(neq):
                 ez[eqk[j], eqi[j]] = -1.0
                 _lq_solve(Pm, Kg, Lf, A, B, ez, bz, req, fixm, pv, kf, g, nneg, re, ro, dx,
@@ -835,20 +1027,34 @@ def _active_set(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl
                 ez[eqk[j], eqi[j]] = 0.0
                 for m_ in range(neq):
                     Mn[m_, j] = -dx[eqk[m_], eqi[m_]]
-            _lq_solve(Pm, Kg, Lf, A, B, bx, bu, req, fixm, pv, kf, g, nneg, re, ro, dx, du, dnu)
+            for m_ in range(neq):  # symmetric, equilibrated by its diagonal
+                dsc[m_] = 1.0 / np.sqrt(Mn[m_, m_]) if Mn[m_, m_] > 0.0 else 0.0
             for m_ in range(neq):
-                k_, i_ = eqk[m_], eqi[m_]
-                eta[m_, 0] = dx[k_, i_] + xb[k_, i_] - ca[k_, i_]
-                for j in range(m_):
-                    a_ = 0.5 * (Mn[m_, j] + Mn[j, m_])
+                for j in range(m_ + 1):
+                    a_ = 0.5 * (Mn[m_, j] + Mn[j, m_]) * dsc[m_] * dsc[j]
                     Mn[m_, j] = a_
                     Mn[j, m_] = a_
-            if not _chol_solve_mat(Mn, eta[:neq], LM):
+            if not _chol_solve_mat(Mn, dv, LM):
                 status = RIC_FAILED
                 break
-            for j in range(neq):
-                bx[eqk[j], eqi[j]] -= eta[j, 0]
-        _lq_solve(Pm, Kg, Lf, A, B, bx, bu, req, fixm, pv, kf, g, nneg, re, ro, dx, du, dnu)
+            for m_ in range(neq):
+                eta[m_, 0] = 0.0
+            # η from the equalities' residual, refined twice (the Schur complement of a
+            # discounted tail is ill-conditioned): E x(η) = d
+            for _ in range(3):
+                _lq_solve(Pm, Kg, Lf, A, B, bx, bu, req, fixm, pv, kf, g, nneg, re, ro, dx,
+                          du, dnu)
+                for m_ in range(neq):
+                    k_, i_ = eqk[m_], eqi[m_]
+                    dv[m_, 0] = (dx[k_, i_] + xb[k_, i_] - ca[k_, i_]) * dsc[m_]
+                _chol_apply(LM, dv)
+                for j in range(neq):
+                    dv[j, 0] *= dsc[j]
+                    eta[j, 0] += dv[j, 0]
+                    bx[eqk[j], eqi[j]] -= dv[j, 0]
+        if not absorbed:
+            _lq_solve(Pm, Kg, Lf, A, B, bx, bu, req, fixm, pv, kf, g, nneg, re, ro, dx, du,
+                      dnu)
         # -------------------------------------------------------- the point and its multipliers
         zmax = 0.0
         for k in range(N):
@@ -919,19 +1125,31 @@ def _active_set(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl
                     lamu[k, i, 1] = -ro[i]
                 lmax = max(lmax, abs(ro[i]) if fixm[k, i] else 0.0)
         # -------------------------------------------------------- primal, then dual feasibility
-        ptol = 1e-11 * (1.0 + zmax)
-        dtol = 1e-11 * (1.0 + lmax)
+        # repairs at the tolerances of lqmpc.mpc.kkt.refine (1e-9, relative): every violated
+        # row joins (every wrong-signed one leaves) during the first half of the repairs, the
+        # worst one only afterwards
+        bulk = rep < max_repairs // 2
+        ptol = 1e-9 * (1.0 + zmax)
+        dtol = 1e-9 * (1.0 + lmax)
         worst = ptol
+        pmax = 0.0
+        nchg = 0
         wk, wi, wr, wkind = -1, -1, -1, -1
         for k in range(N):
             for i in range(nu):
                 if wu[k, i] == 0 and not ufix[k, i]:
-                    if ml[k, i] and ulo[k, i] - u[k, i] > worst:
-                        worst = ulo[k, i] - u[k, i]
-                        wk, wi, wr, wkind = k, i, -1, 0
-                    if mh[k, i] and u[k, i] - uhi[k, i] > worst:
-                        worst = u[k, i] - uhi[k, i]
-                        wk, wi, wr, wkind = k, i, 1, 0
+                    for side in (-1, 1):
+                        if side < 0:
+                            v = ulo[k, i] - u[k, i] if ml[k, i] else -np.inf
+                        else:
+                            v = u[k, i] - uhi[k, i] if mh[k, i] else -np.inf
+                        pmax = max(pmax, v)
+                        if bulk and v > ptol:
+                            wu[k, i] = side
+                            nchg += 1
+                        elif v > worst:
+                            worst = v
+                            wk, wi, wr, wkind = k, i, side, 0
         for k in range(N + 1):
             for i in range(nx):
                 if not sig[k, i]:
@@ -942,9 +1160,18 @@ def _active_set(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl
                     if ex and wx[k, i, r] == 0:
                         gx, gs, h = _row(k, i, r, axl, asl, lo, axu, asu, hi, slo)
                         v = gx * xki + gs * s[k, i] - h
-                        if v > worst:
+                        pmax = max(pmax, v)
+                        if bulk and v > ptol:
+                            wx[k, i, r] = 2  # joins after the scan of this entry
+                            nchg += 1
+                        elif v > worst:
                             worst = v
                             wk, wi, wr, wkind = k, i, r, 1
+                for r in range(3):
+                    if wx[k, i, r] == 2:
+                        wx[k, i, r] = 1
+        if nchg > 0:
+            continue
         if wkind == 0:
             wu[wk, wi] = wr
             continue
@@ -952,25 +1179,55 @@ def _active_set(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl
             wx[wk, wi, wr] = 1
             continue
         worst = dtol
+        dmax = 0.0
         for k in range(N):
             for i in range(nu):
                 if wu[k, i] != 0 and not ufix[k, i]:
                     v = -lamu[k, i, 0] if wu[k, i] < 0 else -lamu[k, i, 1]
-                    if v > worst:
+                    dmax = max(dmax, v)
+                    if bulk and v > dtol:
+                        wu[k, i] = 0
+                        nchg += 1
+                    elif v > worst:
                         worst = v
                         wk, wi, wkind = k, i, 0
         for k in range(N + 1):
             for i in range(nx):
                 for r in range(3):
-                    if wx[k, i, r] != 0 and -lamx[k, i, r] > worst:
-                        worst = -lamx[k, i, r]
-                        wk, wi, wr, wkind = k, i, r, 1
+                    if wx[k, i, r] != 0:
+                        v = -lamx[k, i, r]
+                        dmax = max(dmax, v)
+                        if bulk and v > dtol:
+                            wx[k, i, r] = 0
+                            nchg += 1
+                        elif v > worst:
+                            worst = v
+                            wk, wi, wr, wkind = k, i, r, 1
+        if nchg > 0:
+            continue
         if wkind == 0:
             wu[wk, wi] = 0
             continue
         if wkind == 1:
             wx[wk, wi, wr] = 0
             continue
+        # feasible at refine's tolerances; exact when feasible to rounding: a row violated by
+        # less than 1e-11 (relative), a multiplier of the wrong sign below 1e-13 (relative;
+        # set to zero: a weakly active row)
+        zt = 1e-13 * (1.0 + lmax)
+        if pmax > 1e-11 * (1.0 + zmax) or dmax > zt:
+            status = RIC_INACCURATE
+            break
+        for k in range(N):
+            for i in range(nu):
+                for r in range(2):
+                    if -zt <= lamu[k, i, r] < 0.0 and not ufix[k, i]:
+                        lamu[k, i, r] = 0.0
+        for k in range(N + 1):
+            for i in range(nx):
+                for r in range(3):
+                    if -zt <= lamx[k, i, r] < 0.0:
+                        lamx[k, i, r] = 0.0
         status = RIC_OPTIMAL
         break
     return status, rep
@@ -1055,11 +1312,13 @@ def active_set_numpy(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo
     the stage cost), a slack with two active rows fixes its state entry, and those state
     equalities are imposed through their Schur complement ``E M Eᵀ`` (one sweep per
     equality). The multipliers follow from the stationarity of each slack and input. If the
-    point violates a row outside the working set the most violated row joins it, else if a
-    multiplier has the wrong sign the worst one leaves it (the primal-dual repair of
-    :func:`lqmpc.mpc.kkt.refine`), up to ``max_repairs`` times: a point with every row
-    feasible and every multiplier of the right sign (to ``1e-11``, relative) is the exact
-    optimum of the convex QP.
+    point violates a row outside the working set by more than ``1e-9`` (relative) the
+    violated rows join it, else if multipliers have the wrong sign they leave it (the
+    primal-dual repair of :func:`lqmpc.mpc.kkt.refine`, at its tolerances; every change at
+    once during the first half of the repairs, the worst one only afterwards), up to
+    ``max_repairs`` times. A point with every row feasible to ``1e-11`` and every multiplier
+    of the right sign (to ``1e-13``, relative; those set to zero) is the exact optimum of
+    the convex QP.
 
     Parameters
     ----------
@@ -1083,9 +1342,10 @@ def active_set_numpy(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo
     Returns
     -------
     status : int
-        :data:`RIC_OPTIMAL` (primal and dual feasible), :data:`RIC_MAX_ITER` (repairs
-        exhausted) or :data:`RIC_FAILED` (a working set with dependent rows, an infinite
-        bound or a pivot that is not positive definite).
+        :data:`RIC_OPTIMAL` (primal and dual feasible to rounding: exact),
+        :data:`RIC_INACCURATE` (feasible to ``1e-9``, relative, only), :data:`RIC_MAX_ITER`
+        (repairs exhausted) or :data:`RIC_FAILED` (a working set with dependent rows, an
+        infinite bound or a pivot that is not positive definite).
     repairs : int
     """
     return _active_set(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl, asl,
@@ -1097,7 +1357,7 @@ def _compiled():
     """Compile the kernels with numba: the same code objects, the compiled helpers bound."""
     helpers = {"_chol_apply": njit(_chol_apply), "_mv": njit(_mv), "_mm": njit(_mm),
                "_row": njit(_row)}
-    for fn in (_chol_solve_mat, _lq_factor, _lq_solve):  # in dependency order
+    for fn in (_chol_solve_mat, _stage_pivot, _lq_factor, _lq_solve, _lq_eq):  # in order
         helpers[fn.__name__] = njit(types.FunctionType(fn.__code__, {**globals(), **helpers},
                                                        fn.__name__))
     out = []

@@ -305,7 +305,10 @@ class RiccatiBackend:
         out = self._out
         status, it = riccati_ipm(*args, int(cfg["max_iter"]), float(cfg["tol"]), *out)
         name = _STATUS.get(status, "failed")
-        if status in (RIC_OPTIMAL, RIC_MAX_ITER) and int(cfg["max_repairs"]) > 0:
+        # a pivot that fails in the last iterations (the reduced Hessian is positive
+        # definite: checked above) is the barrier's ill-conditioning: the iterate is usable
+        usable = status in (RIC_OPTIMAL, RIC_MAX_ITER) or (status == RIC_NONCONVEX and it > 1)
+        if usable and int(cfg["max_repairs"]) > 0:
             for a, o in zip(self._out_as, out, strict=True):
                 a[...] = o  # the interior point, from which the working set is read
             st_as, rep = active_set(*args, wu, wx, True, int(cfg["max_repairs"]),
@@ -315,6 +318,8 @@ class RiccatiBackend:
                 return self._result(data, vec, st, self._out_as, st_as, it, t0,
                                     f"Riccati interior point ({name} after {it} iterations), "
                                     f"then the active set after {rep} changes", True)
+            # not exact (e.g. multipliers of the wrong sign above rounding on the rows of a
+            # nearly flat discounted tail): the interior point, for the pipeline to refine
         self._ws = None
         return self._result(data, vec, st, out, status, it, t0,
                             f"Riccati interior point: {name} after {it} iterations", False)

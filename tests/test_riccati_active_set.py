@@ -1,0 +1,127 @@
+"""The exact active-set phase of the Riccati backend (issue 16, long horizons).
+
+References: the condensed form with DAQP (an exact active-set solve of the same scheme) and
+the numpy twin of every kernel.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lqmpc.examples import paper_linear_mpc
+from lqmpc.kernels import riccati as K
+from lqmpc.mpc.kkt import kkt_check
+
+#: paper-example states whose optimum at N = 20 has state equalities (a slack with both of
+#: its rows active), some with active input bounds too
+STATES = ([0.03242225, -0.06808291], [1.10910139, 0.6652883], [-0.02600341, -0.60297391])
+
+
+def _problem(N: int, s):
+    mpc, th = paper_linear_mpc(horizon=N, form="sparse", solver="riccati")
+    be = mpc._backend("V")
+    b = mpc.builder
+    data = mpc._data(th)
+    st = be._stages(data)
+    vec = b.vectors(data, np.asarray(s, float), None)
+    return mpc, be, b, data, st, vec, be._problem(st, vec)
+
+
+def _ipm_point(be, b, args):
+    out = be._outputs(b.N, b.nx, b.nu)
+    status, _ = K.riccati_ipm(*args, 100, 1e-11, *out)
+    assert status == K.RIC_OPTIMAL
+    return out
+
+
+def _run(kernel, args, b, out, identify, max_repairs, ws=None):
+    o = [a.copy() for a in out]
+    if ws is None:
+        wu = np.zeros((b.N, b.nu), np.int64)
+        wx = np.zeros((b.N + 1, b.nx, 3), np.int64)
+    else:
+        wu, wx = (w.copy() for w in ws)
+    status, rep = kernel(*args, wu, wx, identify, max_repairs, *o)
+    return status, rep, o, wu, wx
+
+
+@pytest.mark.skipif(K.active_set_nb is None, reason="numba is not installed")
+@pytest.mark.parametrize("s", STATES)
+def test_numba_active_set_agrees_with_numpy_twin(s):
+    _, be, b, _, _, _, args = _problem(20, s)
+    out = _ipm_point(be, b, args)
+    # from the interior point, and from the slacks at zero only (the repairs)
+    ws0 = (np.zeros((b.N, b.nu), np.int64), np.zeros((b.N + 1, b.nx, 3), np.int64))
+    ws0[1][:, :, 2] = 1
+    n_eq = []
+    for identify, max_repairs in ((True, 20), (False, 30)):
+        ref = _run(K.active_set_numpy, args, b, out, identify, max_repairs, ws0)
+        got = _run(K.active_set_nb, args, b, out, identify, max_repairs, ws0)
+        assert ref[0] == got[0] and ref[1] == got[1]
+        for a, c in zip(ref[2], got[2], strict=True):
+            np.testing.assert_allclose(c, a, rtol=1e-9, atol=1e-12)
+        np.testing.assert_array_equal(ref[3], got[3])
+        np.testing.assert_array_equal(ref[4], got[4])
+        n_eq.append(int((ref[4].sum(axis=2) == 2).sum()))
+    assert ref[1] > 0 and n_eq[0] >= 1  # repairs and state equalities were exercised
+
+
+@pytest.mark.parametrize("s", STATES)
+def test_absorbed_state_equalities_agree_with_their_schur_complement(s, monkeypatch):
+    """The equalities imposed on the inputs before them, or by their Schur complement."""
+    _, be, b, data, st, vec, args = _problem(20, s)
+    out = _ipm_point(be, b, args)
+    ref = _run(K.active_set_numpy, args, b, out, True, 20)
+    assert ref[0] == K.RIC_OPTIMAL
+    monkeypatch.setattr(K, "_lq_eq", lambda *a: False)  # the numpy twin reads the module
+    schur = _run(K.active_set_numpy, args, b, out, True, 20)
+    assert schur[0] == K.RIC_OPTIMAL
+    for a, c in zip(ref[2], schur[2], strict=True):
+        np.testing.assert_allclose(c, a, rtol=1e-8, atol=1e-10)
+    for o in (ref, schur):  # exact: the KKT residual of the QP at rounding
+        raw = be._result(data, vec, st, o[2], o[0], o[1], 0.0, "", True)
+        assert kkt_check(data, vec, b, raw.z, raw.y, 1e-8)[0] < 1e-11
+
+
+@pytest.mark.parametrize("N", [20, 30])
+def test_exact_points_match_the_condensed_form(N):
+    ric, th = paper_linear_mpc(horizon=N, form="sparse", solver="riccati")
+    cond, _ = paper_linear_mpc(horizon=N, form="condensed")
+    rng = np.random.default_rng(N)
+    n_exact = 0
+    for s in [*STATES, *np.column_stack([rng.uniform(-0.2, 1.2, 6), rng.uniform(-1, 1, 6)])]:
+        r, c = ric.value(s, th), cond.value(s, th)
+        assert r.success and c.success
+        assert r.value == pytest.approx(c.value, rel=1e-9, abs=1e-10)
+        np.testing.assert_allclose(r.u0, c.u0, atol=1e-8)
+        n_exact += "active set" in r.message
+    assert n_exact >= 6  # the active-set phase, not the pipeline's refinement, made them exact
+
+
+def test_warm_start_from_the_last_working_set_gives_the_cold_point():
+    mpc, th = paper_linear_mpc(horizon=30, form="sparse", solver="riccati")
+    b = mpc.builder
+    data = mpc._data(th)
+    be = mpc._backend("V")
+    s0 = np.array([0.5, -0.2])
+    be.solve(data, b.vectors(data, s0, None), warm=False)
+    vec = b.vectors(data, s0 + [1e-3, -1e-3], None)
+    warm = be.solve(data, vec, warm=True)
+    assert warm.exact and "last working set" in warm.message
+    cold = be.solve(data, vec, warm=False)
+    assert cold.exact and "interior point" in cold.message
+    np.testing.assert_allclose(warm.z, cold.z, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(warm.y, cold.y, rtol=1e-9, atol=1e-11)
+
+
+def test_active_set_phase_can_be_switched_off():
+    mpc, th = paper_linear_mpc(horizon=20, form="sparse", solver="riccati",
+                               solver_options={"max_repairs": 0, "warm_repairs": 0})
+    b = mpc.builder
+    data = mpc._data(th)
+    raw = mpc._backend("V").solve(data, b.vectors(data, np.array(STATES[0]), None))
+    assert not raw.exact and "active set" not in raw.message
+    sol = mpc.value(STATES[0], th)  # the pipeline refines the interior point, as before
+    ref, _ = paper_linear_mpc(horizon=20, form="condensed")
+    assert sol.success and sol.value == pytest.approx(ref.value(STATES[0], th).value, abs=1e-9)
