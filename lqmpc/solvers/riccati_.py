@@ -14,13 +14,14 @@ recursions (:func:`lqmpc.kernels.riccati.active_set`: ``O(N)`` per working set, 
 primal-dual repair of the working set), and returns that point as exact (``exact=True``)
 when it is primal and dual feasible; the next solve first tries the last optimal working
 set (a warm start that skips the interior point when the active set has not changed, as
-along a closed loop). Where the active-set phase fails, the interior point is returned
-with ``exact=False``: :class:`lqmpc.LinearMPC` then re-solves the KKT system on the
-active set it identifies (:func:`lqmpc.mpc.kkt.refine`) and verifies the point. Where
-that refinement fails the tolerance and is worse than the interior point — an active set
-misread from degenerate, weakly active rows, as in the nearly flat discounted tail of a
-long horizon — the interior point is kept (``keep_if_better``) and verified by the same
-acceptance test; its multipliers are then accurate to ``tol``, not to rounding.
+along a closed loop). Where the active-set phase fails — typically the nearly flat
+discounted tail of a long horizon, where rows ride their bounds with multipliers of
+≈ 1e-10 whose signs decide the active set — the interior point is returned with
+``exact=False``; :class:`lqmpc.LinearMPC` keeps it without a further refinement when its
+KKT residual is within the scheme's tolerance (``refines_itself``; its multipliers are
+then accurate to ``tol``, not to rounding) and verifies it by the same acceptance test;
+otherwise it re-solves the KKT system on the active set it identifies
+(:func:`lqmpc.mpc.kkt.refine`) and keeps the better point (``keep_if_better``).
 Duals follow :mod:`lqmpc.mpc.qp`: ``P z + q + [I 0]ᵀ y_b + Cᵀ y_g = 0``.
 """
 
@@ -48,7 +49,7 @@ __all__ = ["RiccatiBackend", "DEFAULTS", "check_options", "known_options", "stag
 #: changes of the exact active-set phase after the interior point (``max_repairs``; 0: no
 #: active-set phase, the pipeline refines the interior point) and from the last optimal
 #: working set before it (``warm_repairs``; 0: no warm start).
-DEFAULTS = {"max_iter": 100, "tol": 1e-11, "max_repairs": 50, "warm_repairs": 10}
+DEFAULTS = {"max_iter": 100, "tol": 1e-11, "max_repairs": 10, "warm_repairs": 10}
 
 _STATUS = {RIC_OPTIMAL: "optimal", RIC_MAX_ITER: "max_iter", RIC_NONCONVEX: "nonconvex"}
 
@@ -167,7 +168,7 @@ class RiccatiBackend:
     """Riccati solver of the sparse form for one problem kind (Vθ or Qθ).
 
     ``options``: ``max_iter`` (default 100) and ``tol`` (the interior point's relative
-    tolerance, default ``1e-11``), ``max_repairs`` (50) and ``warm_repairs`` (10) of the
+    tolerance, default ``1e-11``), ``max_repairs`` (10) and ``warm_repairs`` (10) of the
     exact active-set phase (see :data:`DEFAULTS`); an unknown key raises
     :class:`~lqmpc.exceptions.OptionError` naming the known ones. The workspace is the last
     optimal working set (a warm start; ``warm=False`` ignores it).
@@ -181,6 +182,9 @@ class RiccatiBackend:
     keep_if_better = True
     #: the LICQ test of its (long, banded) QPs uses the sparse LU at every size
     licq_dense_max = 0
+    #: a point it returns as not exact is one its own active-set phase could not make
+    #: exact: the pipeline keeps it, without a refinement, when it is within tolerance
+    refines_itself = True
 
     def __init__(self, builder, options: dict, is_q: bool) -> None:
         if builder.form != "sparse":
