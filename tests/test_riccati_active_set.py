@@ -125,3 +125,39 @@ def test_active_set_phase_can_be_switched_off():
     sol = mpc.value(STATES[0], th)  # the pipeline refines the interior point, as before
     ref, _ = paper_linear_mpc(horizon=20, form="condensed")
     assert sol.success and sol.value == pytest.approx(ref.value(STATES[0], th).value, abs=1e-9)
+
+
+def _licq_reference(b, data, st, atu, atx):
+    """The rank test of the rows ``atu``/``atx`` on the QP's own matrices (dense)."""
+    nb, n = b.n_bounded, b.n
+    at = np.zeros(nb + data.C.shape[0], bool)
+    at[: b.n_u] = atu.ravel()
+    at[b.n_u : nb] = atx[st["ks"], st["cs"], 2]
+    for side in (0, 1):
+        at[nb + st["rows_at"][side]] = atx[:, :, side][st["has"][side]]
+    at[nb : nb + b.N * b.nx] = True  # the dynamics
+    J = np.vstack([np.eye(nb, n), data.C.toarray()])[at]
+    return bool(np.linalg.matrix_rank(J) == J.shape[0])
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_stagewise_licq_agrees_with_the_rank_test(seed):
+    mpc, th = paper_linear_mpc(horizon=8, form="sparse", solver="riccati")
+    b = mpc.builder
+    data = mpc._data(th)
+    st = mpc._backend("V")._stages(data)
+    rng = np.random.default_rng(seed)
+    decided = {0: 0, 1: 0}
+    for _ in range(40):
+        atu = rng.random((b.N, b.nu)) < 0.3
+        atx = (rng.random((b.N + 1, b.nx, 3)) < rng.choice([0.1, 0.3, 0.5])) & st["sig"][..., None]
+        atx[:, :, :2] &= np.stack(st["has"], axis=-1)
+        args = (st["A"], st["B"], atu, atx, st["sig"], st["axl"], st["asl"], st["axu"],
+                st["asu"])
+        got = K.licq_numpy(*args)
+        if K.licq_nb is not None:
+            assert int(K.licq_nb(*args)) == got
+        if got >= 0:
+            decided[got] += 1
+            assert bool(got) == _licq_reference(b, data, st, atu, atx)
+    assert decided[0] and decided[1]  # both verdicts were exercised

@@ -58,7 +58,8 @@ from ._numba import HAVE_NUMBA, njit
 __all__ = ["RIC_OPTIMAL", "RIC_MAX_ITER", "RIC_NONCONVEX", "RIC_FAILED", "RIC_INACCURATE",
            "riccati_ipm_numpy",
            "riccati_ipm_nb", "riccati_ipm", "reduced_pd_numpy", "reduced_pd_nb", "reduced_pd",
-           "active_set_numpy", "active_set_nb", "active_set"]
+           "active_set_numpy", "active_set_nb", "active_set", "licq_numpy", "licq_nb",
+           "licq_rows"]
 
 #: Statuses of :func:`riccati_ipm`.
 RIC_OPTIMAL, RIC_MAX_ITER, RIC_NONCONVEX, RIC_FAILED = 0, 1, 2, 3
@@ -418,6 +419,12 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
     mS = sig & (slo > -np.inf)
     ml = (ulo > -np.inf) & ~ufix
     mh = (uhi < np.inf) & ~ufix
+    mrx = np.zeros((N + 1, nx, 3), np.bool_)  # the rows L, U, σ of each state entry
+    for k in range(N + 1):
+        for i in range(nx):
+            mrx[k, i, 0] = mL[k, i]
+            mrx[k, i, 1] = mU[k, i]
+            mrx[k, i, 2] = mS[k, i]
     n_rows = 0
     for k in range(N + 1):
         for i in range(nx):
@@ -744,7 +751,7 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
             for k in range(N + 1):
                 for i in range(nx):
                     for r in range(3):
-                        on = (mL[k, i], mU[k, i], mS[k, i])[r]
+                        on = mrx[k, i, r]
                         if on:
                             if dtx[k, i, r] < 0.0:
                                 alpha = min(alpha, -tx[k, i, r] / dtx[k, i, r])
@@ -764,7 +771,7 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
                 for k in range(N + 1):
                     for i in range(nx):
                         for r in range(3):
-                            on = (mL[k, i], mU[k, i], mS[k, i])[r]
+                            on = mrx[k, i, r]
                             if on:
                                 mu_aff += (tx[k, i, r] + alpha * dtx[k, i, r]) \
                                     * (lx[k, i, r] + alpha * dlx[k, i, r])
@@ -835,6 +842,12 @@ def _active_set(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl
     mS = sig & (slo > -np.inf)
     ml = (ulo > -np.inf) & ~ufix
     mh = (uhi < np.inf) & ~ufix
+    mrx = np.zeros((N + 1, nx, 3), np.bool_)  # the rows L, U, σ of each state entry
+    for k in range(N + 1):
+        for i in range(nx):
+            mrx[k, i, 0] = mL[k, i]
+            mrx[k, i, 1] = mU[k, i]
+            mrx[k, i, 2] = mS[k, i]
     if identify:
         # the working set of an interior point: a row is active when its multiplier,
         # relative to the stage's scale of multipliers (the slack weight; the input
@@ -854,7 +867,7 @@ def _active_set(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl
                 wsc = abs(sw[k, i]) + abs(sw2[k, i]) * (1.0 + abs(s[k, i])) + 1e-300
                 for r in range(3):
                     wx[k, i, r] = 0
-                    ex = mL[k, i] if r == 0 else (mU[k, i] if r == 1 else mS[k, i])
+                    ex = mrx[k, i, r]
                     if ex:
                         gx, gs, h = _row(k, i, r, axl, asl, lo, axu, asu, hi, slo)
                         lsc = wsc / max(abs(gs), 1e-300)
@@ -916,7 +929,7 @@ def _active_set(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl
                 r1 = -1
                 r2 = -1
                 for r in range(3):
-                    ex = mL[k, i] if r == 0 else (mU[k, i] if r == 1 else mS[k, i])
+                    ex = mrx[k, i, r]
                     if ex and wx[k, i, r] != 0:
                         if na == 0:
                             r1 = r
@@ -1089,7 +1102,7 @@ def _active_set(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl
                 r1 = -1
                 r2 = -1
                 for r in range(3):
-                    ex = mL[k, i] if r == 0 else (mU[k, i] if r == 1 else mS[k, i])
+                    ex = mrx[k, i, r]
                     if ex and wx[k, i, r] != 0:
                         if r1 < 0:
                             r1 = r
@@ -1156,7 +1169,7 @@ def _active_set(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl
                     continue
                 xki = x[k, i] if k >= 1 else 0.0
                 for r in range(3):
-                    ex = mL[k, i] if r == 0 else (mU[k, i] if r == 1 else mS[k, i])
+                    ex = mrx[k, i, r]
                     if ex and wx[k, i, r] == 0:
                         gx, gs, h = _row(k, i, r, axl, asl, lo, axu, asu, hi, slo)
                         v = gx * xki + gs * s[k, i] - h
@@ -1353,6 +1366,104 @@ def active_set_numpy(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo
                        lamu)
 
 
+def _licq(A, B, atu, atx, sig, axl, asl, axu, asu):
+    """Whether the rows at their bounds are independent (see :func:`licq_numpy`)."""
+    N = B.shape[0]
+    nx = B.shape[1]
+    nu = B.shape[2]
+    eqm = np.zeros((N + 1, nx), np.bool_)
+    for k in range(N + 1):
+        for i in range(nx):
+            if not sig[k, i]:
+                continue
+            c = 0
+            g1 = 0.0
+            s1 = 0.0
+            det = 0.0
+            for r in range(3):
+                if atx[k, i, r]:
+                    if r == 0:
+                        gx, gs = -axl[k, i], -asl[k, i]
+                    elif r == 1:
+                        gx, gs = axu[k, i], asu[k, i]
+                    else:
+                        gx, gs = 0.0, -1.0
+                    if c == 0:
+                        g1, s1 = gx, gs
+                    else:
+                        det = abs(g1 * gs - s1 * gx)
+                        if not det > 1e-12 * (abs(g1 * gs) + abs(s1 * gx)):
+                            return 0  # two rows on (x, σ) that are parallel
+                    c += 1
+            if c >= 3 or (c == 2 and k == 0):
+                return 0  # three rows on (x, σ), or two on σ alone (x_0 is no variable)
+            if c == 1 and s1 == 0.0:
+                if k == 0:
+                    return 0
+                eqm[k, i] = True
+            if c == 2:
+                eqm[k, i] = True  # x fixed: a state equality
+    # each stage's equalities on x_{k+1} of full row rank in the free inputs of stage k
+    G = np.zeros((nx, nu))
+    W = np.zeros((nx, nx))
+    L = np.zeros((nx, nx))
+    for k in range(N):
+        m = 0
+        gmax = 0.0
+        for i in range(nx):
+            if eqm[k + 1, i]:
+                for a in range(nu):
+                    G[m, a] = 0.0 if atu[k, a] else B[k, i, a]
+                    gmax = max(gmax, abs(G[m, a]))
+                m += 1
+        if m == 0:
+            continue
+        if m > nu or gmax == 0.0:
+            return -1  # carried to the stage before: not decided here
+        for i in range(m):
+            for j in range(m):
+                acc = 0.0
+                for a in range(nu):
+                    acc += G[i, a] * G[j, a]
+                W[i, j] = acc
+        # Cholesky with a relative pivot threshold (rank test of G Gᵀ)
+        for j in range(m):
+            acc = W[j, j]
+            for q in range(j):
+                acc -= L[j, q] * L[j, q]
+            if not acc > 1e-20 * gmax * gmax:
+                return -1
+            d = np.sqrt(acc)
+            L[j, j] = d
+            for i in range(j + 1, m):
+                acc = W[i, j]
+                for q in range(j):
+                    acc -= L[i, q] * L[j, q]
+                L[i, j] = acc / d
+    return 1
+
+
+def licq_numpy(A, B, atu, atx, sig, axl, asl, axu, asu):
+    """Whether the rows of the stage-wise QP at their bounds are linearly independent.
+
+    The dynamics rows are independent (each has its own ``x_{k+1}``); an input at a bound
+    or fixed (``atu``, shape (N, nu)) fixes its input; of the L, U and σ rows of a state
+    entry at their bounds (``atx``, shape (N+1, nx, 3)), one fixes the slack, two fix the
+    slack and the state entry (a state equality) and three are dependent. The state
+    equalities on ``x_{k+1}`` are independent of the rest when they have full row rank in
+    the free inputs of stage ``k`` (the Jacobian is then block triangular with full-row-rank
+    diagonal blocks). Reference implementation; :data:`licq_rows` is the one the package
+    uses.
+
+    Returns
+    -------
+    int
+        1 (independent), 0 (dependent) or −1 (not decided by this sufficient test: an
+        equality the inputs before it do not move).
+    """
+    return int(_licq(A, B, atu, atx, sig, axl, asl, axu, asu))
+
+
 def _compiled():
     """Compile the kernels with numba: the same code objects, the compiled helpers bound."""
     helpers = {"_chol_apply": njit(_chol_apply), "_mv": njit(_mv), "_mm": njit(_mm),
@@ -1361,16 +1472,18 @@ def _compiled():
         helpers[fn.__name__] = njit(types.FunctionType(fn.__code__, {**globals(), **helpers},
                                                        fn.__name__))
     out = []
-    for fn in (_riccati_ipm, _reduced_pd, _active_set):
+    for fn in (_riccati_ipm, _reduced_pd, _active_set, _licq):
         out.append(njit(types.FunctionType(fn.__code__, {**globals(), **helpers},
                                            fn.__name__)))
     return out
 
 
-#: :func:`riccati_ipm_numpy`, :func:`reduced_pd_numpy` and :func:`active_set_numpy` compiled
-#: (None without numba)
-riccati_ipm_nb, reduced_pd_nb, active_set_nb = _compiled() if HAVE_NUMBA else (None,) * 3
+#: :func:`riccati_ipm_numpy`, :func:`reduced_pd_numpy`, :func:`active_set_numpy` and
+#: :func:`licq_numpy` compiled (None without numba)
+riccati_ipm_nb, reduced_pd_nb, active_set_nb, licq_nb = (_compiled() if HAVE_NUMBA
+                                                         else (None,) * 4)
 #: the kernels the package uses
 riccati_ipm = riccati_ipm_nb if HAVE_NUMBA else riccati_ipm_numpy
 reduced_pd = reduced_pd_nb if HAVE_NUMBA else reduced_pd_numpy
 active_set = active_set_nb if HAVE_NUMBA else active_set_numpy
+licq_rows = licq_nb if HAVE_NUMBA else licq_numpy

@@ -216,8 +216,11 @@ class SolvePipeline:
         res, n_weak, quad = chk
         licq = True
         if n_weak:
-            licq = licq_holds(data, vec, builder, z, self.tol,
-                              dense_max=getattr(backend, "licq_dense_max", None))
+            own = getattr(backend, "licq", None)  # a structure-exploiting test (Riccati)
+            licq = None if own is None else own(data, vec, builder, z, self.tol)
+            if licq is None:
+                licq = licq_holds(data, vec, builder, z, self.tol,
+                                  dense_max=getattr(backend, "licq_dense_max", None))
         value = self._qp_value(data, vec, quad, st0[3])
         success = res <= self.tol * ACCEPT_FACTOR
         reason = "" if success else f"KKT residual {res:.2g} above {self.tol * ACCEPT_FACTOR:.2g}"

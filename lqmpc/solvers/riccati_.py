@@ -38,6 +38,7 @@ from ..kernels.riccati import (
     RIC_NONCONVEX,
     RIC_OPTIMAL,
     active_set,
+    licq_rows,
     reduced_pd,
     riccati_ipm,
 )
@@ -327,3 +328,33 @@ class RiccatiBackend:
         self._ws = None
         return self._result(data, vec, st, out, status, it, t0,
                             f"Riccati interior point: {name} after {it} iterations", False)
+
+    def licq(self, data, vec, builder, z, tol) -> bool | None:
+        """Whether the rows at their bounds at ``z`` are independent; None: not decided.
+
+        The rows at their bounds as :func:`lqmpc.mpc.kkt.licq` reads them (within
+        ``1e3·tol``, relative), tested on the stages (:func:`lqmpc.kernels.riccati.licq_rows`,
+        ``O(N)``); None where that sufficient test does not decide (the pipeline then runs
+        the sparse rank test).
+        """
+        b = self.builder
+        if builder is not b:
+            return None
+        st = self._stages(data)
+        N, nx, nu = b.N, b.nx, b.nu
+        nb = b.n_bounded
+        Cz = data.C @ z
+        zz = np.concatenate((z[:nb], Cz))
+        ptol = 1e3 * tol * (1.0 + np.abs(zz))
+        at = ((np.abs(zz - vec.lo_all) <= ptol) | (np.abs(vec.hi_all - zz) <= ptol)
+              | vec.eq_all)
+        atu = np.ascontiguousarray(at[: b.n_u].reshape(N, nu))
+        atx = np.zeros((N + 1, nx, 3), bool)
+        atx[st["ks"], st["cs"], 2] = at[b.n_u : nb]
+        has, rows_at = st["has"], st["rows_at"]
+        for side in (0, 1):
+            view = atx[:, :, side]
+            view[has[side]] = at[nb + rows_at[side]]
+        out = int(licq_rows(st["A"], st["B"], atu, atx, st["sig"], st["axl"], st["asl"],
+                            st["axu"], st["asu"]))
+        return None if out < 0 else bool(out)
