@@ -53,7 +53,7 @@ import types
 
 import numpy as np
 
-from ._numba import HAVE_NUMBA, njit
+from ._numba import HAVE_NUMBA, njit, numba
 
 __all__ = ["RIC_OPTIMAL", "RIC_MAX_ITER", "RIC_NONCONVEX", "RIC_FAILED", "RIC_INACCURATE",
            "riccati_ipm_numpy",
@@ -1466,8 +1466,11 @@ def licq_numpy(A, B, atu, atx, sig, axl, asl, axu, asu):
 
 def _compiled():
     """Compile the kernels with numba: the same code objects, the compiled helpers bound."""
-    helpers = {"_chol_apply": njit(_chol_apply), "_mv": njit(_mv), "_mm": njit(_mm),
-               "_row": njit(_row)}
+    def inline(fn):  # small helpers inlined: their array views' reference counts elided
+        return numba.njit(cache=True, nogil=True, inline="always")(fn)
+
+    helpers = {"_chol_apply": inline(_chol_apply), "_mv": inline(_mv), "_mm": inline(_mm),
+               "_row": inline(_row)}
     for fn in (_chol_solve_mat, _stage_pivot, _lq_factor, _lq_solve, _lq_eq):  # in order
         helpers[fn.__name__] = njit(types.FunctionType(fn.__code__, {**globals(), **helpers},
                                                        fn.__name__))
