@@ -42,9 +42,21 @@ Multipliers: ``ν_k`` multiplies ``x_{k+1} − A_k x_k − B_k u_k − c_k = 0``
 adapter :mod:`lqmpc.solvers.riccati_` maps them to the dual convention of
 :mod:`lqmpc.mpc.qp`.
 
+The exact active-set phase
+--------------------------
+:func:`active_set_numpy` solves the QP exactly on a working set (read from the interior
+point, or the last optimal one) with the same recursion (:func:`_lq_factor`,
+:func:`_lq_solve`; both built on one stage pivot, :func:`_stage_pivot`): an active input
+bound fixes its input, a slack with one active row is eliminated into the stage cost, and a
+slack with two active rows fixes its state entry — a state equality, imposed on the inputs
+of the stage before it by a constrained Riccati stage (:func:`_lq_eq`) or, where those
+inputs cannot absorb it, by its Schur complement. A primal-dual repair of the working set
+follows; the point is exact when it is primal and dual feasible to rounding.
+:func:`licq_numpy` tests the independence of the rows at their bounds on the same stages.
+
 :func:`riccati_ipm_numpy` is the reference (plain Python and numpy); :func:`riccati_ipm_nb`
 is the same algorithm compiled by numba (tested equal to rounding); :data:`riccati_ipm` is
-the one the package uses.
+the one the package uses; likewise ``active_set_*``, ``reduced_pd_*`` and ``licq_*``.
 """
 
 from __future__ import annotations

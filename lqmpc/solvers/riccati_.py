@@ -185,6 +185,7 @@ class RiccatiBackend:
     licq_dense_max = 0
     #: a point it returns as not exact is one its own active-set phase could not make
     #: exact: the pipeline keeps it, without a refinement, when it is within tolerance
+    #: (False when that phase is switched off, ``max_repairs=0``)
     refines_itself = True
 
     def __init__(self, builder, options: dict, is_q: bool) -> None:
@@ -193,6 +194,7 @@ class RiccatiBackend:
         self.builder = builder
         self.settings = dict(DEFAULTS)
         self.settings.update(check_options(options))
+        self.refines_itself = int(self.settings["max_repairs"]) > 0
         self.is_q = is_q
         b = builder
         N, nx, nu = b.N, b.nx, b.nu
