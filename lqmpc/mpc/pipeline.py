@@ -344,10 +344,7 @@ class SolvePipeline:
                 chk_cold = kkt_check(data, vec, builder, cold.z, cold.y, self.tol)
                 if chk_cold[0] < chk[0]:
                     raw, z, y, chk = cold, cold.z, cold.y, chk_cold
-        # a backend that made its own exact active-set attempt (Riccati) returns a point it
-        # could not make exact only when that attempt failed: kept when within tolerance
-        tried = getattr(backend, "refines_itself", False) and chk[0] <= self.tol
-        if self.refine and (chk[0] > 1e-11 or not exact) and not tried:
+        if self.refine and (chk[0] > 1e-11 or not exact):
             # not exact: re-solve the KKT system on the identified (repaired) active set
             refined = refine(data, vec, builder, z, y, self.tol)
             if refined is not None:

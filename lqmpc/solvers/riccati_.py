@@ -14,14 +14,14 @@ recursions (:func:`lqmpc.kernels.riccati.active_set`: ``O(N)`` per working set, 
 primal-dual repair of the working set), and returns that point as exact (``exact=True``)
 when it is primal and dual feasible; the next solve first tries the last optimal working
 set (a warm start that skips the interior point when the active set has not changed, as
-along a closed loop). Where the active-set phase fails — typically the nearly flat
-discounted tail of a long horizon, where rows ride their bounds with multipliers of
-≈ 1e-10 whose signs decide the active set — the interior point is returned with
-``exact=False``; :class:`lqmpc.LinearMPC` keeps it without a further refinement when its
-KKT residual is within the scheme's tolerance (``refines_itself``; its multipliers are
-then accurate to ``tol``, not to rounding) and verifies it by the same acceptance test;
-otherwise it re-solves the KKT system on the active set it identifies
-(:func:`lqmpc.mpc.kkt.refine`) and keeps the better point (``keep_if_better``).
+along a closed loop). Where the active-set phase does not reach an exact point —
+typically the nearly flat discounted tail of a long horizon, where rows ride their bounds
+with multipliers of ≈ 1e-10 whose signs decide the active set — the interior point is
+returned with ``exact=False``: :class:`lqmpc.LinearMPC` then re-solves the KKT system on
+the active set it identifies (:func:`lqmpc.mpc.kkt.refine`) and verifies the point. Where
+that refinement fails the tolerance and is worse than the interior point, the interior
+point is kept (``keep_if_better``) and verified by the same acceptance test; its
+multipliers are then accurate to ``tol``, not to rounding.
 Duals follow :mod:`lqmpc.mpc.qp`: ``P z + q + [I 0]ᵀ y_b + Cᵀ y_g = 0``.
 """
 
@@ -181,12 +181,9 @@ class RiccatiBackend:
     #: the pipeline keeps this point when its active-set refinement fails the tolerance and
     #: is worse (a wrong active set read from degenerate, weakly active rows)
     keep_if_better = True
-    #: the LICQ test of its (long, banded) QPs uses the sparse LU at every size
+    #: where its stage-wise LICQ test (:meth:`licq`) does not decide, the pipeline's test of
+    #: its (long, banded) QPs uses the sparse LU at every size
     licq_dense_max = 0
-    #: a point it returns as not exact is one its own active-set phase could not make
-    #: exact: the pipeline keeps it, without a refinement, when it is within tolerance
-    #: (False when that phase is switched off, ``max_repairs=0``)
-    refines_itself = True
 
     def __init__(self, builder, options: dict, is_q: bool) -> None:
         if builder.form != "sparse":
@@ -194,7 +191,6 @@ class RiccatiBackend:
         self.builder = builder
         self.settings = dict(DEFAULTS)
         self.settings.update(check_options(options))
-        self.refines_itself = int(self.settings["max_repairs"]) > 0
         self.is_q = is_q
         b = builder
         N, nx, nu = b.N, b.nx, b.nu
@@ -325,8 +321,9 @@ class RiccatiBackend:
                 return self._result(data, vec, st, self._out_as, st_as, it, t0,
                                     f"Riccati interior point ({name} after {it} iterations), "
                                     f"then the active set after {rep} changes", True)
-            # not exact (e.g. multipliers of the wrong sign above rounding on the rows of a
-            # nearly flat discounted tail): the interior point, for the pipeline to refine
+            # not exact (RIC_INACCURATE: feasible to refine's tolerances only, e.g. rows of a
+            # nearly flat discounted tail whose multipliers of ≈ 1e-10 have the wrong sign):
+            # the interior point, for the pipeline to refine as before
         self._ws = None
         return self._result(data, vec, st, out, status, it, t0,
                             f"Riccati interior point: {name} after {it} iterations", False)
