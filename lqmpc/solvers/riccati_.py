@@ -248,6 +248,29 @@ class RiccatiBackend:
                 st["sig"], sw, st["sw2"], slo, st["axl"], st["asl"], lo, st["axu"],
                 st["asu"], hi)
 
+    def _relative_ok(self, data, vec, st, z, y) -> bool:
+        """Whether ``(z, y)`` is stationary to ``1e-7`` row by row, relative to the row's terms.
+
+        The recursion's rounding is absolute in the scale of the first stages; in a deeply
+        discounted tail the terms of a row can be far smaller (the acceptance test of
+        :mod:`lqmpc.mpc.verify` is relative: ``100·tol``, ``1e-6`` at the default
+        ``tol``). A point that fails this is not returned as exact (the interior point goes
+        to the pipeline's refinement instead).
+        """
+        mats = st.get("abs")
+        if mats is None:
+            P = sp.csr_matrix(data.P + sp.triu(data.P, 1).T)
+            CT = sp.csr_matrix(data.C.T)
+            mats = st["abs"] = (P, abs(P), CT, abs(CT))
+        P, aP, CT, aCT = mats
+        nb = self.builder.n_bounded
+        stat = P @ z + vec.q + CT @ y[nb:]
+        stat[:nb] += y[:nb]
+        den = aP @ np.abs(z) + np.abs(vec.q) + aCT @ np.abs(y[nb:])
+        den[:nb] += np.abs(y[:nb])
+        r = np.abs(stat)
+        return bool(np.all(r <= 1e-7 * den))
+
     def _result(self, data, vec, st, out, status, it, t0, msg, exact) -> RawResult:
         """Map the stage-wise point ``out`` to ``(z, y)`` of :mod:`lqmpc.mpc.qp`."""
         b = self.builder
@@ -301,10 +324,12 @@ class RiccatiBackend:
             status, rep = active_set(*args, wu, wx, False, int(cfg["warm_repairs"]),
                                      *self._out_as)
             if status == RIC_OPTIMAL:
-                self._ws = (wu.copy(), wx.copy())
-                return self._result(data, vec, st, self._out_as, status, rep, t0,
-                                    f"Riccati active set: optimal from the last working set "
-                                    f"after {rep} changes", True)
+                res = self._result(data, vec, st, self._out_as, status, rep, t0,
+                                   f"Riccati active set: optimal from the last working set "
+                                   f"after {rep} changes", True)
+                if self._relative_ok(data, vec, st, res.z, res.y):
+                    self._ws = (wu.copy(), wx.copy())
+                    return res
         out = self._out
         status, it = riccati_ipm(*args, int(cfg["max_iter"]), float(cfg["tol"]), *out)
         name = _STATUS.get(status, "failed")
@@ -317,10 +342,12 @@ class RiccatiBackend:
             st_as, rep = active_set(*args, wu, wx, True, int(cfg["max_repairs"]),
                                     *self._out_as)
             if st_as == RIC_OPTIMAL:
-                self._ws = (wu.copy(), wx.copy())
-                return self._result(data, vec, st, self._out_as, st_as, it, t0,
-                                    f"Riccati interior point ({name} after {it} iterations), "
-                                    f"then the active set after {rep} changes", True)
+                res = self._result(data, vec, st, self._out_as, st_as, it, t0,
+                                   f"Riccati interior point ({name} after {it} iterations), "
+                                   f"then the active set after {rep} changes", True)
+                if self._relative_ok(data, vec, st, res.z, res.y):
+                    self._ws = (wu.copy(), wx.copy())
+                    return res
             # not exact (RIC_INACCURATE: feasible to refine's tolerances only, e.g. rows of a
             # nearly flat discounted tail whose multipliers of ≈ 1e-10 have the wrong sign):
             # the interior point, for the pipeline to refine as before
