@@ -11,6 +11,7 @@ import pytest
 
 from lqmpc.examples import paper_linear_mpc
 from lqmpc.kernels import riccati as K
+from lqmpc.kernels import riccati_as as KA
 from lqmpc.mpc.kkt import kkt_check
 
 #: paper-example states whose optimum at N = 20 has state equalities (a slack with both of
@@ -46,7 +47,7 @@ def _run(kernel, args, b, out, identify, max_repairs, ws=None):
     return status, rep, o, wu, wx
 
 
-@pytest.mark.skipif(K.active_set_nb is None, reason="numba is not installed")
+@pytest.mark.skipif(KA.active_set_nb is None, reason="numba is not installed")
 @pytest.mark.parametrize("s", STATES)
 def test_numba_active_set_agrees_with_numpy_twin(s):
     _, be, b, _, _, _, args = _problem(20, s)
@@ -56,8 +57,8 @@ def test_numba_active_set_agrees_with_numpy_twin(s):
     ws0[1][:, :, 2] = 1
     n_eq = []
     for identify, max_repairs in ((True, 20), (False, 30)):
-        ref = _run(K.active_set_numpy, args, b, out, identify, max_repairs, ws0)
-        got = _run(K.active_set_nb, args, b, out, identify, max_repairs, ws0)
+        ref = _run(KA.active_set_numpy, args, b, out, identify, max_repairs, ws0)
+        got = _run(KA.active_set_nb, args, b, out, identify, max_repairs, ws0)
         assert ref[0] == got[0] and ref[1] == got[1]
         for a, c in zip(ref[2], got[2], strict=True):
             np.testing.assert_allclose(c, a, rtol=1e-9, atol=1e-12)
@@ -72,10 +73,10 @@ def test_absorbed_state_equalities_agree_with_their_schur_complement(s, monkeypa
     """The equalities imposed on the inputs before them, or by their Schur complement."""
     _, be, b, data, st, vec, args = _problem(20, s)
     out = _ipm_point(be, b, args)
-    ref = _run(K.active_set_numpy, args, b, out, True, 20)
+    ref = _run(KA.active_set_numpy, args, b, out, True, 20)
     assert ref[0] == K.RIC_OPTIMAL
-    monkeypatch.setattr(K, "_lq_eq", lambda *a: False)  # the numpy twin reads the module
-    schur = _run(K.active_set_numpy, args, b, out, True, 20)
+    monkeypatch.setattr(KA, "_lq_eq", lambda *a: False)  # the numpy twin reads the module
+    schur = _run(KA.active_set_numpy, args, b, out, True, 20)
     assert schur[0] == K.RIC_OPTIMAL
     for a, c in zip(ref[2], schur[2], strict=True):
         np.testing.assert_allclose(c, a, rtol=1e-8, atol=1e-10)
@@ -154,9 +155,9 @@ def test_stagewise_licq_agrees_with_the_rank_test(seed):
         atx[:, :, :2] &= np.stack(st["has"], axis=-1)
         args = (st["A"], st["B"], atu, atx, st["sig"], st["axl"], st["asl"], st["axu"],
                 st["asu"])
-        got = K.licq_numpy(*args)
-        if K.licq_nb is not None:
-            assert int(K.licq_nb(*args)) == got
+        got = KA.licq_numpy(*args)
+        if KA.licq_nb is not None:
+            assert int(KA.licq_nb(*args)) == got
         if got >= 0:
             decided[got] += 1
             assert bool(got) == _licq_reference(b, data, st, atu, atx)

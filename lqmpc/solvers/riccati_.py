@@ -10,7 +10,7 @@ otherwise the status is ``"nonconvex"``.
 
 The interior point is accurate to ``tol`` (relative) but not exact. The backend then
 solves the QP exactly on the active set the interior point identifies, again by Riccati
-recursions (:func:`lqmpc.kernels.riccati.active_set`: ``O(N)`` per working set, with a
+recursions (:func:`lqmpc.kernels.riccati_as.active_set`: ``O(N)`` per working set, with a
 primal-dual repair of the working set), and returns that point as exact (``exact=True``)
 when it is primal and dual feasible; the next solve first tries the last optimal working
 set (a warm start that skips the interior point when the active set has not changed, as
@@ -37,11 +37,10 @@ from ..kernels.riccati import (
     RIC_MAX_ITER,
     RIC_NONCONVEX,
     RIC_OPTIMAL,
-    active_set,
-    licq_rows,
     reduced_pd,
     riccati_ipm,
 )
+from ..kernels.riccati_as import active_set, licq_rows
 from .base import RawResult, check_known
 
 __all__ = ["RiccatiBackend", "DEFAULTS", "check_options", "known_options", "stage_data"]
@@ -359,7 +358,7 @@ class RiccatiBackend:
         """Whether the rows at their bounds at ``z`` are independent; None: not decided.
 
         The rows at their bounds as :func:`lqmpc.mpc.kkt.licq` reads them (within
-        ``1e3·tol``, relative), tested on the stages (:func:`lqmpc.kernels.riccati.licq_rows`,
+        ``1e3·tol``, relative), tested on the stages (:data:`lqmpc.kernels.riccati_as.licq_rows`,
         ``O(N)``); None where that sufficient test does not decide (the pipeline then runs
         the sparse rank test).
         """
