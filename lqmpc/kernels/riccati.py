@@ -42,9 +42,13 @@ Multipliers: ``ν_k`` multiplies ``x_{k+1} − A_k x_k − B_k u_k − c_k = 0``
 adapter :mod:`lqmpc.solvers.riccati_` maps them to the dual convention of
 :mod:`lqmpc.mpc.qp`.
 
+The exact active-set phase (:mod:`lqmpc.kernels.riccati_as`) and the adapter build on the
+same LQ factorisation and sweeps (``_lq_factor``, ``_lq_solve``, one stage pivot
+``_stage_pivot``), compiled once here (:data:`HELPERS`).
+
 :func:`riccati_ipm_numpy` is the reference (plain Python and numpy); :func:`riccati_ipm_nb`
 is the same algorithm compiled by numba (tested equal to rounding); :data:`riccati_ipm` is
-the one the package uses.
+the one the package uses; likewise ``reduced_pd_*``.
 """
 
 from __future__ import annotations
@@ -53,13 +57,18 @@ import types
 
 import numpy as np
 
-from ._numba import HAVE_NUMBA, njit
+from ._numba import HAVE_NUMBA, njit, numba
 
-__all__ = ["RIC_OPTIMAL", "RIC_MAX_ITER", "RIC_NONCONVEX", "RIC_FAILED", "riccati_ipm_numpy",
-           "riccati_ipm_nb", "riccati_ipm", "reduced_pd_numpy", "reduced_pd_nb", "reduced_pd"]
+__all__ = ["RIC_OPTIMAL", "RIC_MAX_ITER", "RIC_NONCONVEX", "RIC_FAILED", "RIC_INACCURATE",
+           "HELPERS", "riccati_ipm_numpy", "riccati_ipm_nb", "riccati_ipm", "reduced_pd_numpy",
+           "reduced_pd_nb", "reduced_pd"]
 
 #: Statuses of :func:`riccati_ipm`.
 RIC_OPTIMAL, RIC_MAX_ITER, RIC_NONCONVEX, RIC_FAILED = 0, 1, 2, 3
+#: Status of :func:`lqmpc.kernels.riccati_as.active_set`: primal and dual feasible to
+#: ``1e-9`` (relative), not to rounding (the point of :func:`lqmpc.mpc.kkt.refine`'s
+#: tolerances).
+RIC_INACCURATE = 4
 
 #: Fraction of the step to the boundary of the positive orthant.
 _TAU = 0.995
@@ -131,6 +140,140 @@ def _mm(M, X, out, alpha, beta, trans):
             out[i, j] = beta * out[i, j] + alpha * acc
 
 
+def _stage_pivot(Pn, Rk, Sk, Ak, Bk, fixk, first, PB, Re, Se):
+    """One stage's pivot ``Re = R_k + Bᵀ P B`` and ``Se = S_k + Bᵀ P A`` (``P = Pn``).
+
+    ``S_k`` is ignored at the ``first`` stage (``x_0 = 0``); inputs marked in ``fixk`` are
+    held fixed (their rows and columns of ``Re`` are the identity's, their rows of ``Se``
+    zero). ``PB`` is a work array.
+    """
+    _mm(Pn, Bk, PB, 1.0, 0.0, False)
+    Re[:, :] = Rk
+    _mm(Bk, PB, Re, 1.0, 1.0, True)
+    if first:
+        Se[:, :] = 0.0
+    else:
+        Se[:, :] = Sk
+    _mm(PB, Ak, Se, 1.0, 1.0, True)
+    for i in range(Rk.shape[0]):
+        if fixk[i]:
+            Re[i, :] = 0.0
+            Re[:, i] = 0.0
+            Re[i, i] = 1.0
+            Se[i, :] = 0.0
+
+
+def _row_masks(sig, lo, hi, slo, ulo, uhi, ufix):
+    """Return the rows that exist: ``mL``, ``mU``, ``mS``, ``ml``, ``mh`` and ``mrx``.
+
+    The L, U and σ rows (N+1, nx) of the state entries with a slack and a finite bound, the
+    lower and upper bounds (N, nu) of the inputs that are not fixed, and ``mrx``
+    (N+1, nx, 3) stacking the three state rows.
+    """
+    mL = sig & (lo > -np.inf)
+    mU = sig & (hi < np.inf)
+    mS = sig & (slo > -np.inf)
+    ml = (ulo > -np.inf) & ~ufix
+    mh = (uhi < np.inf) & ~ufix
+    mrx = np.zeros((sig.shape[0], sig.shape[1], 3), np.bool_)
+    for k in range(sig.shape[0]):
+        for i in range(sig.shape[1]):
+            mrx[k, i, 0] = mL[k, i]
+            mrx[k, i, 1] = mU[k, i]
+            mrx[k, i, 2] = mS[k, i]
+    return mL, mU, mS, ml, mh, mrx
+
+
+def _lq_factor(Qt, Rt, S, A, B, fix, Pm, Kg, Lf, PB, PA, Re, Se):
+    """Riccati factorisation of the LQ problem with stage Hessians ``Qt``, ``Rt``, ``S``.
+
+    The backward recursion of the module docstring, stage by stage: ``Re = Rt_k + Bᵀ P B``
+    (Cholesky factor into ``Lf[k]``), ``Se = S_k + Bᵀ P A``, ``Kg[k] = Re⁻¹ Se`` and
+    ``Pm[k] = Qt_k + Aᵀ P A − Seᵀ Kg[k]`` (symmetrised), with ``P = Pm[k+1]``; inputs marked
+    in ``fix`` (N, nu) are held fixed (their rows and columns of ``Re`` are the identity's).
+    ``PB``, ``PA``, ``Re``, ``Se`` are work arrays. False when a pivot ``Re`` is not
+    positive definite (the reduced Hessian is not).
+    """
+    N = Rt.shape[0]
+    nx = Qt.shape[1]
+    Pm[N] = Qt[N]
+    for k in range(N - 1, -1, -1):
+        _stage_pivot(Pm[k + 1], Rt[k], S[k], A[k], B[k], fix[k], k == 0, PB, Re, Se)
+        Kg[k] = Se
+        if not _chol_solve_mat(Re, Kg[k], Lf[k]):
+            return False
+        if k >= 1:
+            _mm(Pm[k + 1], A[k], PA, 1.0, 0.0, False)
+            Pk = Pm[k]
+            Pk[:, :] = Qt[k]
+            _mm(A[k], PA, Pk, 1.0, 1.0, True)
+            _mm(Se, Kg[k], Pk, -1.0, 1.0, True)
+            for i in range(nx):
+                for j in range(i):
+                    a_ = 0.5 * (Pk[i, j] + Pk[j, i])
+                    Pk[i, j] = a_
+                    Pk[j, i] = a_
+    return True
+
+
+def _lq_solve(Pm, Kg, Lf, A, B, bx, bu, req, fix, pv, kf, g, nneg, re, ro, dx, du, dnu):
+    """Solve one LQ (Newton) system on the factorisation of ``_lq_factor``.
+
+    Minimises ``½ dzᵀ Φ dz − bᵀ dz`` subject to ``dx_{k+1} = A_k dx_k + B_k du_k − req_k``,
+    ``dx_0 = 0`` and ``du = 0`` where ``fix``: the backward sweep (cost-to-go gradient
+    ``pv``, feedforward ``kf``) and the forward sweep (``dx``, ``du`` and the dynamics
+    multipliers ``dnu``). ``g``, ``nneg``, ``re`` (nu, 1) and ``ro`` are work arrays.
+    """
+    N = B.shape[0]
+    nx = B.shape[1]
+    nu = B.shape[2]
+    # backward: p_k (cost-to-go gradient), feedforward k_k
+    pv[N] = -bx[N]
+    for k in range(N - 1, -1, -1):
+        for i in range(nx):
+            g[i] = pv[k + 1, i]
+            nneg[i] = -req[k, i]
+        _mv(Pm[k + 1], nneg, g, 1.0, False)
+        for i in range(nu):
+            re[i, 0] = -bu[k, i]
+        _mv(B[k], g, re[:, 0], 1.0, True)
+        for i in range(nu):
+            if fix[k, i]:
+                re[i, 0] = 0.0
+        # kf = −Re⁻¹ re (Lf holds Re's Cholesky factor); Kg = Re⁻¹ Se
+        for i in range(nu):
+            ro[i] = re[i, 0]
+        _chol_apply(Lf[k], re)
+        for i in range(nu):
+            kf[k, i] = -re[i, 0]
+        if k >= 1:
+            # p_k = −b_x + Aᵀg − Seᵀ Re⁻¹ re
+            for i in range(nx):
+                pv[k, i] = -bx[k, i]
+            _mv(A[k], g, pv[k], 1.0, True)
+            for i in range(nu):
+                ro[i] = -ro[i]
+            _mv(Kg[k], ro, pv[k], 1.0, True)
+    # forward
+    for i in range(nx):
+        dx[0, i] = 0.0
+    for k in range(N):
+        for i in range(nu):
+            du[k, i] = kf[k, i]
+        _mv(Kg[k], dx[k], du[k], -1.0, False)
+        for i in range(nx):
+            dx[k + 1, i] = -req[k, i]
+        _mv(A[k], dx[k], dx[k + 1], 1.0, False)
+        _mv(B[k], du[k], dx[k + 1], 1.0, False)
+        for i in range(nx):
+            dnu[k, i] = -pv[k + 1, i]
+        for i in range(nx):
+            acc = 0.0
+            for j in range(nx):
+                acc += Pm[k + 1, i, j] * dx[k + 1, j]
+            dnu[k, i] -= acc
+
+
 def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, axl, asl, lo,
                  axu, asu, hi, max_iter, tol, x, u, s, nu_, lamx, lamu):
     """Solve the stage-wise QP of the module docstring (see :func:`riccati_ipm_numpy`)."""
@@ -139,11 +282,7 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
     nu = qu.shape[1]
     # ------------------------------------------------------------ rows and masks
     # per state entry (k, i): rows L (lower), U (upper), G (σ ≥ σlo); per input: l, h
-    mL = sig & (lo > -np.inf)
-    mU = sig & (hi < np.inf)
-    mS = sig & (slo > -np.inf)
-    ml = (ulo > -np.inf) & ~ufix
-    mh = (uhi < np.inf) & ~ufix
+    mL, mU, mS, ml, mh, mrx = _row_masks(sig, lo, hi, slo, ulo, uhi, ufix)
     n_rows = 0
     for k in range(N + 1):
         for i in range(nx):
@@ -377,39 +516,7 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
                     Rt[k, i, i] += lu[k, i, 0] / tu[k, i, 0]
                 if mh[k, i]:
                     Rt[k, i, i] += lu[k, i, 1] / tu[k, i, 1]
-        Pm[N] = Qt[N]
-        ok = True
-        for k in range(N - 1, -1, -1):
-            _mm(Pm[k + 1], B[k], PB, 1.0, 0.0, False)
-            Re[:, :] = Rt[k]
-            _mm(B[k], PB, Re, 1.0, 1.0, True)
-            if k >= 1:
-                Se[:, :] = S[k]
-            else:
-                Se[:, :] = 0.0
-            _mm(PB, A[k], Se, 1.0, 1.0, True)
-            for i in range(nu):
-                if ufix[k, i]:
-                    Re[i, :] = 0.0
-                    Re[:, i] = 0.0
-                    Re[i, i] = 1.0
-                    Se[i, :] = 0.0
-            Kg[k] = Se
-            if not _chol_solve_mat(Re, Kg[k], Lf[k]):
-                ok = False
-                break
-            if k >= 1:
-                _mm(Pm[k + 1], A[k], PA, 1.0, 0.0, False)
-                Pk = Pm[k]
-                Pk[:, :] = Qt[k]
-                _mm(A[k], PA, Pk, 1.0, 1.0, True)
-                _mm(Se, Kg[k], Pk, -1.0, 1.0, True)
-                for i in range(nx):
-                    for j in range(i):
-                        a_ = 0.5 * (Pk[i, j] + Pk[j, i])
-                        Pk[i, j] = a_
-                        Pk[j, i] = a_
-        if not ok:
+        if not _lq_factor(Qt, Rt, S, A, B, ufix, Pm, Kg, Lf, PB, PA, Re, Se):
             status = RIC_NONCONVEX
             break
         # -------------------------------------------------------- predictor, corrector
@@ -459,49 +566,8 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
                         bu[k, i] -= (lu[k, i, 1] * rpu[k, i, 1] - rcu[k, i, 1]) / tu[k, i, 1]
                     if ufix[k, i]:
                         bu[k, i] = 0.0
-            # backward: p_k (cost-to-go gradient), feedforward k_k
-            pv[N] = -bx[N]
-            for k in range(N - 1, -1, -1):
-                for i in range(nx):
-                    g[i] = pv[k + 1, i]
-                    nneg[i] = -req[k, i]
-                _mv(Pm[k + 1], nneg, g, 1.0, False)
-                for i in range(nu):
-                    re[i, 0] = -bu[k, i]
-                _mv(B[k], g, re[:, 0], 1.0, True)
-                for i in range(nu):
-                    if ufix[k, i]:
-                        re[i, 0] = 0.0
-                # kf = −Re⁻¹ re (Lf holds Re's Cholesky factor); Kg = Re⁻¹ Se
-                for i in range(nu):
-                    ro[i] = re[i, 0]
-                _chol_apply(Lf[k], re)
-                kf[k] = -re[:, 0]
-                if k >= 1:
-                    # p_k = −b_x + Aᵀg − Seᵀ Re⁻¹ re
-                    for i in range(nx):
-                        pv[k, i] = -bx[k, i]
-                    _mv(A[k], g, pv[k], 1.0, True)
-                    for i in range(nu):
-                        ro[i] = -ro[i]
-                    _mv(Kg[k], ro, pv[k], 1.0, True)
-            # forward
-            dx[0] = 0.0
-            for k in range(N):
-                for i in range(nu):
-                    du[k, i] = kf[k, i]
-                _mv(Kg[k], dx[k], du[k], -1.0, False)
-                for i in range(nx):
-                    dx[k + 1, i] = -req[k, i]
-                _mv(A[k], dx[k], dx[k + 1], 1.0, False)
-                _mv(B[k], du[k], dx[k + 1], 1.0, False)
-                for i in range(nx):
-                    dnu[k, i] = -pv[k + 1, i]
-                for i in range(nx):
-                    acc = 0.0
-                    for j in range(nx):
-                        acc += Pm[k + 1, i, j] * dx[k + 1, j]
-                    dnu[k, i] -= acc
+            _lq_solve(Pm, Kg, Lf, A, B, bx, bu, req, ufix, pv, kf, g, nneg, re, ro, dx, du,
+                      dnu)
             # slacks, rows
             for k in range(N + 1):
                 for i in range(nx):
@@ -543,7 +609,7 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
             for k in range(N + 1):
                 for i in range(nx):
                     for r in range(3):
-                        on = (mL[k, i], mU[k, i], mS[k, i])[r]
+                        on = mrx[k, i, r]
                         if on:
                             if dtx[k, i, r] < 0.0:
                                 alpha = min(alpha, -tx[k, i, r] / dtx[k, i, r])
@@ -563,7 +629,7 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
                 for k in range(N + 1):
                     for i in range(nx):
                         for r in range(3):
-                            on = (mL[k, i], mU[k, i], mS[k, i])[r]
+                            on = mrx[k, i, r]
                             if on:
                                 mu_aff += (tx[k, i, r] + alpha * dtx[k, i, r]) \
                                     * (lx[k, i, r] + alpha * dlx[k, i, r])
@@ -584,9 +650,11 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
         alpha = min(1.0, _TAU * alpha)
         # -------------------------------------------------------- update
         for k in range(N):
-            u[k] += alpha * du[k]
-            x[k + 1] += alpha * dx[k + 1]
-            nu_[k] += alpha * dnu[k]
+            for i in range(nu):
+                u[k, i] += alpha * du[k, i]
+            for i in range(nx):
+                x[k + 1, i] += alpha * dx[k + 1, i]
+                nu_[k, i] += alpha * dnu[k, i]
         for k in range(N + 1):
             for i in range(nx):
                 if sig[k, i]:
@@ -617,40 +685,9 @@ def _reduced_pd(Q, S, R, A, B, ufix):
     N = R.shape[0]
     nx = Q.shape[1]
     nu = R.shape[1]
-    Pm = Q[N].copy()
-    Pn = np.zeros((nx, nx))
-    PB = np.zeros((nx, nu))
-    PA = np.zeros((nx, nx))
-    Re = np.zeros((nu, nu))
-    Se = np.zeros((nu, nx))
-    Lf = np.zeros((nu, nu))
-    for k in range(N - 1, -1, -1):
-        _mm(Pm, B[k], PB, 1.0, 0.0, False)
-        Re[:, :] = R[k]
-        _mm(B[k], PB, Re, 1.0, 1.0, True)
-        if k >= 1:
-            Se[:, :] = S[k]
-        else:
-            Se[:, :] = 0.0
-        _mm(PB, A[k], Se, 1.0, 1.0, True)
-        for i in range(nu):
-            if ufix[k, i]:
-                Re[i, :] = 0.0
-                Re[:, i] = 0.0
-                Re[i, i] = 1.0
-                Se[i, :] = 0.0
-        Kg = Se.copy()
-        if not _chol_solve_mat(Re, Kg, Lf):
-            return False
-        if k >= 1:
-            _mm(Pm, A[k], PA, 1.0, 0.0, False)
-            Pn[:, :] = Q[k]
-            _mm(A[k], PA, Pn, 1.0, 1.0, True)
-            _mm(Se, Kg, Pn, -1.0, 1.0, True)
-            for i in range(nx):
-                for j in range(nx):
-                    Pm[i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
-    return True
+    return _lq_factor(Q, R, S, A, B, ufix, np.zeros((N + 1, nx, nx)), np.zeros((N, nu, nx)),
+                      np.zeros((N, nu, nu)), np.zeros((nx, nu)), np.zeros((nx, nx)),
+                      np.zeros((nu, nu)), np.zeros((nu, nx)))
 
 
 def reduced_pd_numpy(Q, S, R, A, B, ufix):
@@ -712,16 +749,26 @@ def riccati_ipm_numpy(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, sl
                         lo, axu, asu, hi, max_iter, tol, x, u, s, nu_, lamx, lamu)
 
 
+def _helpers():
+    """Compile the helpers with numba, bound into each other (shared with riccati_as)."""
+    def inline(fn):  # small helpers inlined: their array views' reference counts elided
+        return numba.njit(cache=True, nogil=True, inline="always")(fn)
+
+    helpers = {"_chol_apply": inline(_chol_apply), "_mv": inline(_mv), "_mm": inline(_mm)}
+    for fn in (_chol_solve_mat, _stage_pivot, _lq_factor, _lq_solve, _row_masks):
+        helpers[fn.__name__] = njit(types.FunctionType(fn.__code__, {**globals(), **helpers},
+                                                       fn.__name__))
+    return helpers
+
+
+#: the compiled helpers (None without numba)
+HELPERS = _helpers() if HAVE_NUMBA else None
+
+
 def _compiled():
     """Compile the kernels with numba: the same code objects, the compiled helpers bound."""
-    helpers = {"_chol_apply": njit(_chol_apply), "_mv": njit(_mv), "_mm": njit(_mm)}
-    helpers["_chol_solve_mat"] = njit(types.FunctionType(
-        _chol_solve_mat.__code__, {**globals(), **helpers}, "_chol_solve_mat"))
-    out = []
-    for fn in (_riccati_ipm, _reduced_pd):
-        out.append(njit(types.FunctionType(fn.__code__, {**globals(), **helpers},
-                                           fn.__name__)))
-    return out
+    return [njit(types.FunctionType(fn.__code__, {**globals(), **HELPERS}, fn.__name__))
+            for fn in (_riccati_ipm, _reduced_pd)]
 
 
 #: :func:`riccati_ipm_numpy` and :func:`reduced_pd_numpy` compiled (None without numba)
