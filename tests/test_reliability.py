@@ -140,7 +140,7 @@ def test_long_unstable_horizon_is_solved_exactly(options):
 
 
 def test_ill_conditioned_condensed_hessian_switches_form_and_warns():
-    mpc, th = paper_linear_mpc(horizon=60)
+    mpc, th = paper_linear_mpc(horizon=60, form="condensed")
     with pytest.warns(RuntimeWarning, match="prestabilize=True"):
         sol = mpc.value(S, th.replace(A=UNSTABLE))
     assert sol.success and "prestabilized" in sol.message

@@ -110,7 +110,7 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
         Discount slack penalties by ``γ^k`` (as in ``eq:param_nmpc:cost``). Default True.
     form : {"auto", "condensed", "sparse"}
         QP form. ``"auto"`` picks condensed when ``N·nx ≤ 320``, ``N·nu ≤ 160`` and
-        ``γ^N ≥ 10⁻³`` (small dense problems, fastest with an active-set solver; the
+        ``γ^N ≥ 0.03`` (small dense problems, fastest with an active-set solver; the
         crossover measured by ``benchmarks/bench_scaling.py`` and
         ``benchmarks/bench_long_horizon.py``, :func:`lqmpc.mpc.spec.auto_form`) and sparse
         otherwise.

@@ -173,11 +173,11 @@ def positive_int(value: Any, name: str) -> int:
 
 #: ``form="auto"`` leaves the condensed form when the last stage weighs less than this
 #: fraction of the first (``γ^N``; see :func:`auto_form`).
-AUTO_MIN_TAIL = 1e-3
+AUTO_MIN_TAIL = 0.03
 
 
 def auto_form(horizon: int, nx: int, nu: int, gamma: float = 1.0) -> str:
-    """Return the form ``"auto"`` picks: condensed while N·nx ≤ 320, N·nu ≤ 160, γ^N ≥ 10⁻³.
+    """Return the form ``"auto"`` picks: condensed while N·nx ≤ 320, N·nu ≤ 160, γ^N ≥ 0.03.
 
     The size crossover is the one measured by ``benchmarks/bench_scaling.py``: the dense
     condensed QP with DAQP is faster up to ``N·nx ≈ 320`` (nx = 2: N ≤ 160; N = 20:
@@ -186,6 +186,10 @@ def auto_form(horizon: int, nx: int, nu: int, gamma: float = 1.0) -> str:
     and degenerate, and the dense active-set solve needs hundreds of iterations or fails
     (the paper's example, γ = 0.9: 0.2 s at N = 80, 22 of 40 states failed at N = 160),
     while the sparse form with the Riccati interior point (``solver="auto"``) solves it.
+    The bound was 10⁻³ until the Riccati backend gained its exact active-set phase; then the
+    paper's example crossed over between N = 33 (γ^N = 0.031; condensed + DAQP 0.8–0.9 ms,
+    sparse + Riccati 1.7–4.8 ms) and N = 36 (0.023; 5.5–13 ms against 1.4–2.8 ms), with a
+    condensed Hessian of condition ≈ 600 only: DAQP's iterations, not ill-conditioning.
     """
     small = horizon * nx <= 320 and horizon * nu <= 160 and gamma**horizon >= AUTO_MIN_TAIL
     return "condensed" if small else "sparse"
