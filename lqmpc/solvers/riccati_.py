@@ -270,6 +270,18 @@ class RiccatiBackend:
         r = np.abs(stat)
         return bool(np.all(r <= 1e-7 * den))
 
+    def _exact_active_set(self, data, vec, st, status, it, t0, msg) -> RawResult | None:
+        """Return the active-set phase's point as an exact result, or None if not stationary.
+
+        An accepted point's working set (in ``self._ws_try``) becomes the next warm start.
+        """
+        res = self._result(data, vec, st, self._out_as, status, it, t0, msg, True)
+        if not self._relative_ok(data, vec, st, res.z, res.y):
+            return None
+        wu, wx = self._ws_try
+        self._ws = (wu.copy(), wx.copy())
+        return res
+
     def _result(self, data, vec, st, out, status, it, t0, msg, exact) -> RawResult:
         """Map the stage-wise point ``out`` to ``(z, y)`` of :mod:`lqmpc.mpc.qp`."""
         b = self.builder
@@ -323,11 +335,10 @@ class RiccatiBackend:
             status, rep = active_set(*args, wu, wx, False, int(cfg["warm_repairs"]),
                                      *self._out_as)
             if status == RIC_OPTIMAL:
-                res = self._result(data, vec, st, self._out_as, status, rep, t0,
-                                   f"Riccati active set: optimal from the last working set "
-                                   f"after {rep} changes", True)
-                if self._relative_ok(data, vec, st, res.z, res.y):
-                    self._ws = (wu.copy(), wx.copy())
+                res = self._exact_active_set(
+                    data, vec, st, status, rep, t0,
+                    f"Riccati active set: optimal from the last working set after {rep} changes")
+                if res is not None:
                     return res
         out = self._out
         status, it = riccati_ipm(*args, int(cfg["max_iter"]), float(cfg["tol"]), *out)
@@ -341,11 +352,11 @@ class RiccatiBackend:
             st_as, rep = active_set(*args, wu, wx, True, int(cfg["max_repairs"]),
                                     *self._out_as)
             if st_as == RIC_OPTIMAL:
-                res = self._result(data, vec, st, self._out_as, st_as, it, t0,
-                                   f"Riccati interior point ({name} after {it} iterations), "
-                                   f"then the active set after {rep} changes", True)
-                if self._relative_ok(data, vec, st, res.z, res.y):
-                    self._ws = (wu.copy(), wx.copy())
+                res = self._exact_active_set(
+                    data, vec, st, st_as, it, t0,
+                    f"Riccati interior point ({name} after {it} iterations), then the active "
+                    f"set after {rep} changes")
+                if res is not None:
                     return res
             # not exact (RIC_INACCURATE: feasible to refine's tolerances only, e.g. rows of a
             # nearly flat discounted tail whose multipliers of ≈ 1e-10 have the wrong sign):
