@@ -214,10 +214,8 @@ def _env():
     return _RefEnv(A2, B2, u_lb=-1, u_ub=1, x0=np.array([0.5, 0.0]), max_episode_steps=50)
 
 
-@pytest.mark.parametrize("agent_cls", ["q", "dpg"])
-def test_agents_pass_p_from_the_env(agent_cls):
-    mpc = LinearMPC(2, 1, 5, gamma=0.9, u_lb=-1, u_ub=1, R_du=0.1)
-    th = _theta(mpc, learnable=("h_l",))
+def _record_p(mpc):
+    """Wrap ``mpc.value`` on this instance; return the list of the ``p`` it is called with."""
     seen = []
     orig = LinearMPC.value
 
@@ -226,6 +224,14 @@ def test_agents_pass_p_from_the_env(agent_cls):
         return orig(self, s, theta, warm=warm, p=p)
 
     mpc.value = value.__get__(mpc)  # type: ignore[method-assign]
+    return seen
+
+
+@pytest.mark.parametrize("agent_cls", ["q", "dpg"])
+def test_agents_pass_p_from_the_env(agent_cls):
+    mpc = LinearMPC(2, 1, 5, gamma=0.9, u_lb=-1, u_ub=1, R_du=0.1)
+    th = _theta(mpc, learnable=("h_l",))
+    seen = _record_p(mpc)
     if agent_cls == "q":
         agent = QLearning(_env(), mpc, th, rules.sgd(1e-4))
     else:
@@ -345,14 +351,7 @@ def test_rollouts_and_evaluation_pass_p_from_the_env():
 
     mpc = LinearMPC(2, 1, 5, gamma=0.9, u_lb=-1, u_ub=1, R_du=0.1)
     th = _theta(mpc)
-    seen = []
-    orig = LinearMPC.value
-
-    def value(self, s, theta, *, warm=True, p=None):
-        seen.append(p)
-        return orig(self, s, theta, warm=warm, p=p)
-
-    mpc.value = value.__get__(mpc)  # type: ignore[method-assign]
+    seen = _record_p(mpc)
     roll = greedy_rollout(mpc, th, _env(), 6, 0)
     assert roll.failed_solves == 0
     res = evaluate_policy(mpc, th, _env(), episodes=1, seed=0, steps=4)

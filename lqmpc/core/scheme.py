@@ -29,7 +29,13 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..exceptions import DifferentiationError, InfeasibleError, SolverError
+from ..exceptions import (
+    DifferentiationError,
+    DimensionError,
+    InfeasibleError,
+    ParameterError,
+    SolverError,
+)
 from .params import ParamSet
 
 __all__ = [
@@ -40,6 +46,7 @@ __all__ = [
     "SchemeMixin",
     "check_differentiable",
     "check_point",
+    "check_theta_kind",
     "is_usable",
 ]
 
@@ -243,6 +250,23 @@ class SolutionBase:
 def is_usable(solution: Any) -> bool:
     """Whether ``solution`` succeeded with a finite value (what a learning step may use)."""
     return bool(solution.success) and bool(np.isfinite(solution.value))
+
+
+def check_theta_kind(theta: Any, cls: type, what: str, nx: int, nu: int) -> None:
+    """Refuse a θ that is not a ``cls`` (named ``what`` in the message) of this nx and nu.
+
+    Raises
+    ------
+    ParameterError
+        ``theta`` is not an instance of ``cls``.
+    DimensionError
+        Its ``nx`` or ``nu`` is not the scheme's.
+    """
+    if not isinstance(theta, cls):
+        raise ParameterError(f"theta must be {what}; got {type(theta).__name__}")
+    if theta.nx != nx or theta.nu != nu:
+        raise DimensionError(
+            f"theta has nx={theta.nx}, nu={theta.nu}; this scheme has nx={nx}, nu={nu}")
 
 
 def check_differentiable(solution: Any, allow_subgradient: bool, *,

@@ -11,8 +11,8 @@ from typing import Any
 
 from numpy.typing import ArrayLike
 
-from ..core.scheme import SchemeKey
-from ..exceptions import DimensionError, OptionError, ParameterError
+from ..core.scheme import SchemeKey, check_theta_kind
+from ..exceptions import OptionError
 from .condensed import CondensedBuilder
 from .general import GeneralSparseBuilder
 from .general_condensed import GeneralCondensedBuilder
@@ -51,13 +51,7 @@ class LinearParts:
         return Theta.create(self.nx, self.nu, learnable=learnable, **fields)
 
     def _check_theta(self, theta: Theta) -> Theta:
-        if not isinstance(theta, Theta):
-            raise ParameterError(f"theta must be a lqmpc.Theta; got {type(theta).__name__}")
-        if theta.nx != self.nx or theta.nu != self.nu:
-            raise DimensionError(
-                f"theta has nx={theta.nx}, nu={theta.nu}; this scheme has nx={self.nx}, "
-                f"nu={self.nu}"
-            )
+        check_theta_kind(theta, Theta, "a lqmpc.Theta", self.nx, self.nu)
         if self.general is not None:
             check_shapes(theta, self.spec)
         return theta

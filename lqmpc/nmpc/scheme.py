@@ -38,9 +38,9 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..core.scheme import SchemeMixin
+from ..core.scheme import SchemeMixin, check_theta_kind
 from ..core.validation import as_matrix, as_scalar, as_vector, check_choice, check_gamma
-from ..exceptions import DimensionError, MissingDependencyError, ParameterError
+from ..exceptions import MissingDependencyError, ParameterError
 from .layout import SparseNLPQP
 from .model import DiscreteModel
 from .qp import HESSIANS, OSQP_DEFAULTS, QP_METHODS, QPSubproblemMixin
@@ -226,13 +226,7 @@ class NonlinearMPC(SchemeMixin, SensitivityMixin, SQPMixin, QPSubproblemMixin):
         return NMPCTheta.create(self.nx, self.nu, **fields)
 
     def _check_theta(self, theta: NMPCTheta) -> NMPCTheta:
-        if not isinstance(theta, NMPCTheta):
-            raise ParameterError(f"theta must be an NMPCTheta; got {type(theta).__name__}")
-        if theta.nx != self.nx or theta.nu != self.nu:
-            raise DimensionError(
-                f"theta has nx={theta.nx}, nu={theta.nu}; this scheme has nx={self.nx}, "
-                f"nu={self.nu}"
-            )
+        check_theta_kind(theta, NMPCTheta, "an NMPCTheta", self.nx, self.nu)
         return theta
 
     # ------------------------------------------------------------------ evaluation
