@@ -24,7 +24,7 @@ import numpy as np
 
 from ._numba import HAVE_NUMBA, njit
 
-__all__ = ["general_check_numpy", "general_check_nb", "general_check"]
+__all__ = ["general_check_numpy", "general_check_nb", "general_check", "general_check_flat_nb"]
 
 
 def general_check_numpy(s, z, n_u, ix0, simulate, model, refs, cost, stages, a):
@@ -221,6 +221,10 @@ def _general_check(s, z, n_u, ix0, simulate, A, B, b, D, XR, UR, UP, H, h, f, HV
 
 
 _general_check_nb = njit(_general_check)
+#: The compiled check on its arguments one by one (``model``, ``refs``, ``cost`` and
+#: ``stages`` unpacked), for the kernels that call it from compiled code
+#: (:mod:`lqmpc.kernels.hot_general`).
+general_check_flat_nb = _general_check_nb
 
 
 def general_check_nb(s, z, n_u, ix0, simulate, model, refs, cost, stages, a):

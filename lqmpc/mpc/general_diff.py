@@ -27,7 +27,8 @@ from .qp import QPData, QPVectors
 from .sensitivity import kkt_sensitivity
 from .verify import _NO_A, ACCEPT_FACTOR, Verdict, _relative_kkt
 
-__all__ = ["grad_lagrangian", "theta_jacobian", "general_accept", "sensitivity_data",
+__all__ = ["grad_lagrangian", "theta_jacobian", "general_accept", "general_judge",
+           "check_data", "sensitivity_data",
            "check_shapes", "as_xi", "p_of", "jacobian_of", "grad_all_general",
            "grad_theta_general", "sensitivity_general", "general_fallbacks"]
 
@@ -126,15 +127,28 @@ def general_accept(builder: Any, data: QPData, vec: QPVectors, z: Array, y: Arra
     from ``s`` with θ's model and the preview for the condensed form, read and checked
     against the model for the sparse one) within the input bounds and ``u_0 = a``; the
     reported value equal to the trajectory's cost recomputed from θ and ``p``
-    (:mod:`lqmpc.kernels.general`).
+    (:mod:`lqmpc.kernels.general`). The verdict: :func:`general_judge`.
     """
     condensed = builder.form == "condensed"
     sb = builder.sb if condensed else builder
-    thr = ACCEPT_FACTOR * tol
     stat, gap = _relative_kkt(data, vec, z, y)
     if not (math.isfinite(value) and math.isfinite(stat)):
-        return Verdict(False, float("nan"), float("nan"), np.inf, np.inf, np.inf, np.inf,
-                       np.inf, "the point or its value is not finite")
+        return general_judge(value, stat, gap, None, tol)
+    model0, cost = check_data(data, theta)
+    D, XR, UR, UP = sb.p_blocks(p)
+    point = general_check(
+        s, z, sb.n_u, sb.ix0, condensed, (*model0, D),
+        (XR, UR, UP), cost, sb.check_stages, _NO_A[sb.nu] if a is None else
+        np.ascontiguousarray(a, dtype=float))
+    return general_judge(value, stat, gap, point, tol)
+
+
+def check_data(data: QPData, theta: Any) -> tuple:
+    """Return ``((A, B, b), cost)``, the per-θ data of :func:`~lqmpc.kernels.general.general_check`.
+
+    ``cost = (H_l, h_l, f, H_Vf, h_Vf, H_lam, h_lam, consts)`` (contiguous copies; cached
+    in ``data.extra["gcheck"]``).
+    """
     per = data.extra.get("gcheck")
     if per is None:
         v = theta.values
@@ -145,26 +159,39 @@ def general_accept(builder: Any, data: QPData, vec: QPVectors, z: Array, y: Arra
             (c(v["A"], dtype=float), c(v["B"], dtype=float), c(v["b"], dtype=float)),
             tuple(c(v[k], dtype=float) for k in ("H_l", "h_l", "f", "H_Vf", "h_Vf", "H_lam",
                                                  "h_lam")) + (consts,))
-    model0, cost = per
-    D, XR, UR, UP = sb.p_blocks(p)
-    J, scale, dyn, inp = general_check(
-        s, z, sb.n_u, sb.ix0, condensed, (*model0, D),
-        (XR, UR, UP), cost, sb.check_stages, _NO_A[sb.nu] if a is None else
-        np.ascontiguousarray(a, dtype=float))
+    return per
+
+
+def general_judge(value: float, stat: float, gap: float, point: tuple | None,
+                  tol: float) -> Verdict:
+    """Return the verdict of :func:`general_accept` from its numbers.
+
+    ``stat, gap``: :func:`lqmpc.kernels.kkt.kkt_relative`; ``point``: ``(J, scale, dyn,
+    inp)`` of :func:`lqmpc.kernels.general.general_check` (not read when ``value`` or
+    ``stat`` is not finite). The tests in order: stationarity, the model, the input bounds,
+    the duality gap, the value against the trajectory's cost (each below ``100·tol``,
+    relative); the first that fails is the reason.
+    """
+    if not (math.isfinite(value) and math.isfinite(stat)):
+        return Verdict(False, float("nan"), float("nan"), np.inf, np.inf, np.inf, np.inf,
+                       np.inf, "the point or its value is not finite")
+    J, scale, dyn, inp = point
     if not math.isfinite(J):
         return Verdict(False, float("nan"), float("nan"), stat, gap, np.inf, np.inf, np.inf,
                        "the trajectory is not finite")
-    tests = (
-        (stat <= thr, f"relative stationarity residual {stat:.2g} > {thr:.2g}"),
-        (dyn <= thr, f"the returned states violate the model (relative residual {dyn:.2g})"),
-        (inp <= thr, f"the returned inputs violate their bounds (relative {inp:.2g})"),
-        (gap <= thr * (scale + 1e-300),
-         f"duality gap {gap:.2g}, relative {gap / max(scale, 1e-300):.2g} of the cost"),
-        (abs(value - J) <= thr * (scale + 1e-300),
-         f"the value {value:.10g} differs from the cost {J:.10g} of the returned trajectory "
-         f"(relative {abs(value - J) / max(scale, 1e-300):.2g})"),
-    )
-    reason = next((msg for ok, msg in tests if not ok), "")
+    thr = ACCEPT_FACTOR * tol
+    reason = ""
+    if not stat <= thr:
+        reason = f"relative stationarity residual {stat:.2g} > {thr:.2g}"
+    elif not dyn <= thr:
+        reason = f"the returned states violate the model (relative residual {dyn:.2g})"
+    elif not inp <= thr:
+        reason = f"the returned inputs violate their bounds (relative {inp:.2g})"
+    elif not gap <= thr * (scale + 1e-300):
+        reason = f"duality gap {gap:.2g}, relative {gap / max(scale, 1e-300):.2g} of the cost"
+    elif not abs(value - J) <= thr * (scale + 1e-300):
+        reason = (f"the value {value:.10g} differs from the cost {J:.10g} of the returned "
+                  f"trajectory (relative {abs(value - J) / max(scale, 1e-300):.2g})")
     return Verdict(not reason, J, scale, stat, gap, dyn, inp, 0.0, reason)
 
 

@@ -140,11 +140,13 @@ class HotPath:
         return hit
 
     def first(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
-              warm: bool):
+              warm: bool, p: Array | None = None):
         """Make the first attempt of a solve; None where the step-by-step path makes it.
 
         None is returned before anything changes (no backend call), so that the caller
-        makes the same attempt the step-by-step way.
+        makes the same attempt the step-by-step way. ``p``: always None here (the default
+        structure has no per-solve parameters; the general one has its own hot path,
+        :mod:`lqmpc.mpc.hot_general`).
         """
         backend = mpc._backend(kind)
         if type(backend).solve is not self.solve or not backend.ready(data, warm):

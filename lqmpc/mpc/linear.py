@@ -49,6 +49,7 @@ from .general_diff import (
     sensitivity_general,
 )
 from .hot import grad_args, hot_path
+from .hot_general import general_hot_path
 from .kkt import active_sets
 from .linear_parts import LinearParts
 from .pipeline import Attempt, SolvePipeline
@@ -325,8 +326,8 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
             self._warned_cond = True
 
     def _hot_path(self):
-        """Return the hot path of the default structure (:func:`lqmpc.mpc.hot.hot_path`)."""
-        return hot_path(self, LinearMPC)
+        """Return the hot path (:func:`lqmpc.mpc.hot.hot_path`, :mod:`lqmpc.mpc.hot_general`)."""
+        return (hot_path if self.general is None else general_hot_path)(self, LinearMPC)
 
     def _backend(self, kind: str):
         b = self._backends.get(kind)

@@ -130,12 +130,12 @@ class SolvePipeline:
                                 "a lies outside the hard input bounds [u_lb, u_ub]")
         ill = self._ill_conditioned(data)
         first = None
-        if not ill and p is None:
+        if not ill:
             hot = self.__dict__.get("_hot", False)
             if hot is False:
                 hot = self.__dict__["_hot"] = self._hot_path()
             if hot is not None:
-                first = hot.first(self, kind, s_arr, a, theta, data, warm)
+                first = hot.first(self, kind, s_arr, a, theta, data, warm, p)
         return self._solve_from(kind, s_arr, a, theta, data, ill, warm, p, first)
 
     def _hot_path(self) -> Any:

@@ -1,0 +1,172 @@
+r"""The thin hot path of ``value``/``action_value`` on the general condensed structure.
+
+The general scheme (:mod:`lqmpc.mpc.general`: stage rows, terminal sets, rates, references,
+previews — per-solve parameters ``p``) in its condensed form
+(:class:`~lqmpc.mpc.general_condensed.GeneralCondensedBuilder`), solved by DAQP with numba:
+a warm ``value``/``action_value`` call whose QP is set up in the backend's workspace takes
+:meth:`GeneralHotPath.first`, the counterpart of the default structure's
+:meth:`lqmpc.mpc.hot.HotPath.first`: one compiled call for the QP vectors of a new ``p``
+(and ``s``, ``a``; :func:`lqmpc.kernels.hot_general.gen_pre_nb`), the backend's
+``update_solve``, one compiled call for every number of the verification
+(:func:`lqmpc.kernels.hot_general.gen_post_nb`: the KKT check of
+:func:`lqmpc.mpc.kkt.kkt_check` and the numbers of
+:func:`lqmpc.mpc.general_diff.general_accept`), judged with the same thresholds
+(:func:`lqmpc.mpc.general_diff.general_judge`). It is the first attempt of
+:meth:`lqmpc.mpc.pipeline.SolvePipeline._attempt`, computed by the same operations and
+kernels in the same order with the same calls to the backend, so that **every number is the
+same bit for bit** (the value, the primal and dual vectors, the status, the gradients;
+tested against the step-by-step path on random general problems).
+
+The backend is driven through its generic methods ``ready``, ``update_solve`` and ``result``
+(:class:`~lqmpc.solvers.daqp_.DaqpBackend`'s), so that another backend with the same
+protocol can be admitted by adding its name to :data:`SOLVERS`.
+
+Whatever is not the common case goes the step-by-step way from where it stands, as on the
+default structure: a cold or first solve, a QP the backend must set up again (a new θ), an
+ill-conditioned QP, a state that is not a finite float vector (validated there) and, after
+the solve, a failed or non-finite solve or a point that is not exact to
+:data:`~lqmpc.mpc.hot.EXACT` continue in :meth:`~lqmpc.mpc.pipeline.SolvePipeline._finish`
+with the same objects; a point that is not accepted continues in the fallbacks of
+:meth:`~lqmpc.mpc.pipeline.SolvePipeline._solve_from` (a failed or inaccurate solve stays a
+status, never a number). ``mpc.__dict__["_hot"] = None`` switches it off for one scheme.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..kernels.hot import pack
+from ..kernels.hot_general import HAVE_NUMBA, gen_post, gen_pre
+from .general_condensed import GeneralCondensedBuilder
+from .general_diff import check_data, general_judge
+from .hot import EXACT, HOOKS
+from .kkt import licq as licq_holds
+from .pipeline import Attempt, finite_data, raised
+from .qp import QPVectors
+from .verify import ACCEPT_FACTOR, no_action
+
+__all__ = ["GeneralHotPath", "general_hot_path", "SOLVERS"]
+
+Array = NDArray[np.float64]
+
+#: The solvers whose backends the general hot path drives (``ready``/``update_solve``/
+#: ``result``, the protocol of :class:`~lqmpc.solvers.daqp_.DaqpBackend`).
+SOLVERS = ("daqp",)
+
+
+def general_hot_path(mpc: Any, base: type) -> GeneralHotPath | None:
+    """Return the general scheme's :class:`GeneralHotPath`, or None where it does not apply.
+
+    ``base``: the class whose :data:`~lqmpc.mpc.hot.HOOKS` the hot path inlines
+    (``LinearMPC``); a subclass that overrides one takes the step-by-step path.
+    """
+    if not all(getattr(type(mpc), h) is getattr(base, h) for h in HOOKS):
+        return None
+    if not (HAVE_NUMBA and type(mpc.builder) is GeneralCondensedBuilder
+            and mpc.solver in SOLVERS):
+        return None
+    backend = mpc._backend("V")
+    if not all(callable(getattr(backend, k, None)) for k in ("ready", "update_solve", "result")):
+        return None  # pragma: no cover - the solvers of SOLVERS have them
+    return GeneralHotPath(mpc)
+
+
+class GeneralHotPath:
+    """The per-scheme constants of the general hot path (see the module docstring)."""
+
+    def __init__(self, mpc: Any) -> None:
+        b = mpc.builder
+        sb = b.sb
+        self.builder = b
+        self.n, self.nu, self.nb = b.n, b.nu, b.n_bounded
+        self.mt = b.n_bounded + b.m
+        self.no_a = no_action(b.nu)
+        self.zero_p = b._zero_p()
+        #: the backend's own solve, the one the hot path stands for
+        self.solve = type(mpc._backend("V")).solve
+        self.stage0 = b.stage0(None, None)  # no closed-form stage 0: zeros, read-only
+        po = [sb.xi_off[k] - b.nx for k in ("d", "x_ref", "u_ref", "u_prev")]
+        self.scheme = (*pack(list(sb.check_stages)),
+                       np.array([b.n, b.nx, b.nu, b.m, b.N, b.n_xi, *po], dtype=np.int64))
+
+    def per_theta(self, data: Any, theta: Any) -> tuple:
+        """Return the kernels' packed per-θ buffers ``(ft, ot, ti)`` (cached in ``data.extra``)."""
+        ex = data.extra
+        LSc, cols = ex["LS_cols"]
+        model, cost = check_data(data, theta)
+        ft, ot = pack([data.q0, data.Qs, LSc, ex["lo0"], ex["hi0"], [data.c0], data.cs,
+                       data.Css, data.P, data.C, *model, *cost])
+        hit = ex["hot_general"] = (ft, ot, np.ascontiguousarray(cols, dtype=np.int64))
+        return hit
+
+    def first(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
+              warm: bool, p: Array | None = None):
+        """Make the first attempt of a solve; None where the step-by-step path makes it.
+
+        None is returned before anything changes (no backend call), so that the caller
+        makes the same attempt the step-by-step way.
+        """
+        backend = mpc._backend(kind)
+        if type(backend).solve is not self.solve or not backend.ready(data, warm):
+            return None  # a replaced solve (a subclass, a test's fault injection) is obeyed
+        hit = data.extra.get("hot_general")
+        if hit is None:
+            if "LS_cols" not in data.extra or not finite_data(data):
+                return None
+            hit = self.per_theta(data, theta)
+        ft, ot, ti = hit
+        fs, os_, d = self.scheme
+        is_q = a is not None
+        pv = self.zero_p if p is None else p
+        aa = self.no_a if a is None else np.ascontiguousarray(a, dtype=float)
+        q = np.empty(self.n)
+        lo = np.empty(self.mt)
+        hi = np.empty(self.mt)
+        const = float(gen_pre(s, pv, aa, is_q, ft, ot, ti, fs, os_, d, q, lo, hi))
+        vec = QPVectors(q, lo, hi, data.extra["eqQ" if is_q else "eqV"], const, self.nb)
+        try:
+            x, lam, flag, iters, elapsed = backend.update_solve(q, lo, hi)
+        except Exception as exc:  # noqa: BLE001 - a solver that raises has failed
+            return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, vec, p,
+                                  raised(exc))
+        if flag < 0:
+            raw = backend.result(x, lam, flag, iters, elapsed, False)
+            return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, vec, p, raw)
+        z = np.array(x, dtype=float)  # copies, as DaqpBackend.solve makes them
+        y = np.array(lam, dtype=float)
+        tol = mpc.tol
+        zfin, res, n_weak, quad, stat, gap, J, scale, dyn, inp = gen_post(
+            ft, ot, ti, fs, os_, d, q, lo, hi, vec.eq_all, z, y, tol, s, pv, aa)
+        raw = backend.result(z, y, flag, iters, elapsed, zfin, copy=False)
+        if not zfin or not res <= EXACT:  # the step-by-step path from here
+            return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, vec, p, raw)
+        builder = self.builder
+        z, y = raw.z, raw.y
+        licq = True
+        if n_weak:
+            own = getattr(backend, "licq", None)  # as SolvePipeline._finish
+            licq = None if own is None else own(data, vec, builder, z, tol)
+            if licq is None:
+                licq = licq_holds(data, vec, builder, z, tol,
+                                  dense_max=getattr(backend, "licq_dense_max", None))
+        value = quad + const + self.stage0[3]  # LinearMPC._qp_value
+        thr = tol * ACCEPT_FACTOR
+        success = res <= thr
+        reason = "" if success else f"KKT residual {res:.2g} above {thr:.2g}"
+        if success:
+            verdict = general_judge(value, stat, gap, (J, scale, dyn, inp), tol)
+            success = verdict.ok
+            reason = verdict.reason
+        return Attempt(s, theta, data, vec, raw, z, y, res, n_weak + self.stage0[4], quad,
+                       licq, success, self.stage0, builder, value, "",
+                       "optimal" if success else "inaccurate", reason, p)
+
+    def _stepwise(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
+                  warm: bool, backend: Any, vec: QPVectors, p: Array | None,
+                  raw: Any) -> Attempt:
+        """Continue the attempt the step-by-step way after the solve ``raw`` (same objects)."""
+        return mpc._finish(kind, "", self.builder, data, backend, s, a, theta, warm, vec,
+                           self.stage0, raw, None, p)
