@@ -34,6 +34,8 @@ sparse QP, :func:`lqmpc.mpc.sensitivity.kkt_sensitivity`) are computed. Dual con
 
 from __future__ import annotations
 
+import functools
+import math
 from typing import Any
 
 import numpy as np
@@ -75,41 +77,50 @@ def p_vector(p: Any, nx: int, nu: int, N: int) -> Array:
     DimensionError
         An entry of the wrong shape (the message names the key).
     """
-    sizes = p_sizes(nx, nu, N)
-    out = np.zeros(sum(r * c for r, c in sizes.values()))
+    layout, size = _p_layout(nx, nu, N)
+    out = np.zeros(size)
     if p is None:
         return out
     if not hasattr(p, "items"):
         raise ParameterError(f"p must be a mapping with keys {list(P_KEYS)}; got "
                              f"{type(p).__name__}")
-    if not set(p) <= _P_SET:
+    if not _P_SET.issuperset(p):
         unknown = sorted(set(p) - _P_SET)
         raise ParameterError(f"p has unknown key(s) {unknown}; known: {list(P_KEYS)}")
-    i = 0
-    for key, (rows, width) in sizes.items():
-        n = rows * width
+    for key, rows, width, i, j in layout:
         val = p.get(key)
-        if val is not None:
-            if not (type(val) is np.ndarray and val.dtype == np.float64):
-                reject_complex(val, f"p[{key!r}]")
-                try:
-                    val = np.asarray(val, dtype=float)
-                except (TypeError, ValueError) as exc:
-                    raise ParameterError(f"p[{key!r}] must be numeric; got {val!r}") from exc
-            if val.shape == (rows, width) or (rows == 1 and val.shape == (width,)):
-                out[i:i + n] = val.ravel()
-            elif val.shape == (width,):
-                out[i:i + n].reshape(rows, width)[:] = val
-            else:
-                raise DimensionError(
-                    f"p[{key!r}] must have shape ({width},) or ({rows}, {width}); got "
-                    f"{val.shape}")
-        i += n
-    if not np.isfinite(out).all():
+        if val is None:
+            continue
+        if not (type(val) is np.ndarray and val.dtype == np.float64):
+            reject_complex(val, f"p[{key!r}]")
+            try:
+                val = np.asarray(val, dtype=float)
+            except (TypeError, ValueError) as exc:
+                raise ParameterError(f"p[{key!r}] must be numeric; got {val!r}") from exc
+        shape = val.shape
+        if shape == (rows, width) or (rows == 1 and shape == (width,)):
+            out[i:j] = val.ravel()
+        elif shape == (width,):
+            out[i:j].reshape(rows, width)[:] = val
+        else:
+            raise DimensionError(
+                f"p[{key!r}] must have shape ({width},) or ({rows}, {width}); got {shape}")
+    # a finite ‖p‖² means every entry is finite (NaN and ±inf propagate); else look closer
+    if not math.isfinite(out @ out) and not np.isfinite(out).all():
         bad = next(k for k, v in p.items() if v is not None
                    and not np.isfinite(np.asarray(v, dtype=float)).all())
         raise ParameterError(f"p[{bad!r}] must be finite")
     return out
+
+
+@functools.lru_cache(maxsize=64)
+def _p_layout(nx: int, nu: int, N: int) -> tuple[tuple[tuple[str, int, int, int, int], ...], int]:
+    """``((key, rows, width, start, stop), …), size``: where each block of ``p`` lies."""
+    out, i = [], 0
+    for key, (rows, width) in p_sizes(nx, nu, N).items():
+        out.append((key, rows, width, i, i + rows * width))
+        i += rows * width
+    return tuple(out), i
 
 
 _P_SET = frozenset(P_KEYS)
