@@ -283,3 +283,32 @@ def test_general_kernels_agree_with_their_numpy_twins():
             assert r_nb[0] == r_np[0] and r_nb[2] == r_np[2]
             np.testing.assert_allclose(np.array(r_nb[1:], float), np.array(r_np[1:], float),
                                        rtol=1e-10, atol=1e-13)
+
+
+def test_structure_ranges_cover_the_nonzeros_and_change_no_sum():
+    from lqmpc.kernels.kkt import full_ranges, kkt_ranges
+
+    rng = np.random.default_rng(4)
+    for n_u, ns, m in ((5, 7, 9), (4, 0, 3), (3, 2, 0), (6, 6, 12)):
+        n = n_u + ns
+        P = rng.standard_normal((n, n)) * (rng.random((n, n)) < 0.4)
+        C = rng.standard_normal((m, n)) * (rng.random((m, n)) < 0.3)
+        C[:1] = 0.0  # a row without entries
+        r = KG.structure_ranges(P, C, n_u)
+        p_lo, p_hi, c1, d1, c2, d2 = np.split(r, np.cumsum([n, n, m, m, m]))
+        for i in range(n):
+            assert not np.any(np.delete(P[i], np.arange(p_lo[i], p_hi[i])))
+        for k in range(m):
+            keep = np.r_[np.arange(c1[k], d1[k]), np.arange(c2[k], d2[k])]
+            assert d1[k] <= n_u <= c2[k] or c2[k] == d2[k]
+            assert not np.any(np.delete(C[k], keep))
+        q = rng.standard_normal(n)
+        z = rng.standard_normal(n)
+        y = rng.standard_normal(n + m) * (rng.random(n + m) < 0.5)
+        lo, hi = -np.abs(rng.standard_normal(n + m)), np.abs(rng.standard_normal(n + m))
+        eq = np.zeros(n + m, bool)
+        work = np.empty(2 * n + m)
+        full = kkt_ranges(P, C, q, lo, hi, eq, z, y, n, 1e-8, *full_ranges(n, m))
+        ranged = kkt_ranges(P, C, q, lo, hi, eq, z, y, n, 1e-8, p_lo, p_hi, c1, d1, c2, d2,
+                            work)
+        assert full == ranged

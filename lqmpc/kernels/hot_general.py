@@ -32,7 +32,8 @@ from .kkt import kkt_dense_numpy, kkt_ranges, kkt_relative_nb, kkt_relative_nump
 
 __all__ = ["HAVE_NUMBA", "gen_pre_numpy", "gen_pre_nb", "gen_post_numpy", "gen_post_nb",
            "unpack_general", "gen_pre_packed_numpy", "gen_pre_packed_nb",
-           "gen_post_packed_numpy", "gen_post_packed_nb", "gen_pre", "gen_post"]
+           "gen_post_packed_numpy", "gen_post_packed_nb", "gen_pre", "gen_post",
+           "structure_ranges"]
 
 
 def gen_pre_numpy(s, pv, a, is_q, q0, Qs, LSc, cols, lo0, hi0, c0, cs, Css, q, lo, hi):
@@ -111,15 +112,17 @@ _p_views_nb = njit(_p_views)
 
 
 def gen_post_numpy(P, C, q, lo, hi, eq, z, y, nb, tol, s, pv, a, offs, A, B, b, H, h, f, HV,
-                   hV, Hlam, hlam, consts, g, df, R, wl, wq, u_lb, u_ub):
+                   hV, Hlam, hlam, consts, g, df, R, wl, wq, u_lb, u_ub, ranges=None):
     """Every number of the verification of a point ``(z, y)`` of the general condensed QP.
 
     Returns ``(z_finite, residual, n_weak, quad, stationarity, gap, J, scale, dyn, inp)``:
     whether ``z`` is finite, :func:`lqmpc.kernels.kkt.kkt_dense_numpy`,
     :func:`lqmpc.kernels.kkt.kkt_relative_numpy` and
     :func:`lqmpc.kernels.general.general_check_numpy` (the states simulated from ``s``;
-    ``offs``: the offsets of ``δ, r^x, r^u, u_{−1}`` in ``pv``).
+    ``offs``: the offsets of ``δ, r^x, r^u, u_{−1}`` in ``pv``; ``ranges``: unused here, the
+    compiled twin's column ranges of the nonzero entries).
     """
+    del ranges
     zfin = bool(np.isfinite(z).all())
     res, nweak, quad = kkt_dense_numpy(P, C, q, lo, hi, eq, z, y, nb, tol)
     stat, gap = kkt_relative_numpy(P, C, q, lo, hi, z, y, nb)
@@ -133,9 +136,15 @@ def gen_post_numpy(P, C, q, lo, hi, eq, z, y, nb, tol, s, pv, a, offs, A, B, b, 
 
 @njit
 def gen_post_nb(P, C, q, lo, hi, eq, z, y, nb, tol, s, pv, a, offs, A, B, b, H, h, f, HV, hV,
-                Hlam, hlam, consts, g, df, R, wl, wq, u_lb,
-                u_ub):  # pragma: no cover - compiled
-    """Compiled :func:`gen_post_numpy` (the same kernels as the step-by-step path)."""
+                Hlam, hlam, consts, g, df, R, wl, wq, u_lb, u_ub,
+                ranges):  # pragma: no cover - compiled
+    """Compiled :func:`gen_post_numpy` (the same kernels as the step-by-step path).
+
+    ``ranges``: :func:`structure_ranges` of ``P`` and ``C`` — the KKT check reads only the
+    entries that are not zero, which changes no sum (adding ``±0`` to a sum that starts at
+    ``+0`` changes nothing) at a finite point; at a point that is not finite both give the
+    residual ``inf``, which the step-by-step path then recomputes.
+    """
     n = z.size
     m = C.shape[0]
     work = np.empty(2 * n + m)
@@ -143,12 +152,9 @@ def gen_post_nb(P, C, q, lo, hi, eq, z, y, nb, tol, s, pv, a, offs, A, B, b, H, 
     for i in range(n):
         if not np.isfinite(z[i]):
             zfin = False
-    p_lo = np.zeros(n, np.int64)
-    p_hi = np.full(n, n, np.int64)
-    c_lo = np.zeros(m, np.int64)
-    c_hi = np.full(m, n, np.int64)
-    res, nweak, quad = kkt_ranges(P, C, q, lo, hi, eq, z, y, nb, tol, p_lo, p_hi, c_lo, c_hi,
-                                  c_lo, c_lo, work)
+    p_lo, p_hi, c_lo1, c_hi1, c_lo2, c_hi2 = ranges
+    res, nweak, quad = kkt_ranges(P, C, q, lo, hi, eq, z, y, nb, tol, p_lo, p_hi, c_lo1,
+                                  c_hi1, c_lo2, c_hi2, work)
     stat, gap = kkt_relative_nb(P, C, q, lo, hi, z, y, nb)
     N, nu = u_lb.shape
     D, XR, UR, UP = _p_views_nb(pv, N, s.size, nu, offs)
@@ -158,25 +164,55 @@ def gen_post_nb(P, C, q, lo, hi, eq, z, y, nb, tol, s, pv, a, offs, A, B, b, H, 
     return zfin, res, nweak, quad, stat, gap, J, scale, dyn, inp
 
 
+def structure_ranges(P, C, n_u: int) -> np.ndarray:
+    """Return the column ranges of the nonzero entries of ``P`` and ``C`` (for ``kkt_ranges``).
+
+    Row ``i`` of ``P`` on ``p_lo[i]:p_hi[i]``, row ``r`` of ``C`` on ``c_lo1[r]:c_hi1[r]``
+    (the inputs, columns ``< n_u``) then ``c_lo2[r]:c_hi2[r]`` (the slacks); an empty range
+    where a row has no nonzero entry there. Returns ``[p_lo, p_hi, c_lo1, c_hi1, c_lo2,
+    c_hi2]`` concatenated (``int64``). A NaN counts as nonzero.
+    """
+    def span(M, start):
+        if M.shape[1] == 0:
+            return np.zeros(M.shape[0], np.int64), np.zeros(M.shape[0], np.int64)
+        nz = M != 0
+        has = nz.any(axis=1)
+        first = np.where(has, nz.argmax(axis=1), 0) + start
+        last = np.where(has, M.shape[1] - nz[:, ::-1].argmax(axis=1), 0) + start
+        return np.where(has, first, 0), np.where(has, last, 0)
+
+    P = np.asarray(P)
+    C = np.asarray(C)
+    p_lo, p_hi = span(P, 0)
+    c_lo1, c_hi1 = span(C[:, :n_u], 0)
+    c_lo2, c_hi2 = span(C[:, n_u:], n_u)
+    return np.concatenate([p_lo, p_hi, c_lo1, c_hi1, c_lo2, c_hi2]).astype(np.int64)
+
+
 # ---------------------------------------------------------------------- packed arguments
 # ``ft``/``ot``: the per-θ floats ``q0, Qs, LSc, lo0, hi0, [c0], cs, Css, P, C, A, B, b, H_l,
-# h_l, f, H_Vf, h_Vf, H_lam, h_lam, consts``; ``ti``: the per-θ columns ``cols``; ``fs``/``os_``:
-# the per-scheme floats ``γ^k, d_k, R_Δ, w_lin, w_quad, u_lb, u_ub``; ``d``: the dimensions
+# h_l, f, H_Vf, h_Vf, H_lam, h_lam, consts``; ``fs``/``os_``:
+# the per-scheme floats ``γ^k, d_k, R_Δ, w_lin, w_quad, u_lb, u_ub``; ``ti``: the per-θ
+# integers ``[cols, structure_ranges(P, C)]``; ``d``: the dimensions
 # ``[n, nx, nu, m, N, n_xi]`` and the offsets of ``δ, r^x, r^u, u_{−1}`` in ``p``.
 
 def unpack_general(ft, ot, ti, fs, os_, d):
-    """Return views of the packed buffers: ``(pre, PC, model, cost, stages, offs)``.
+    """Return views of the packed buffers: ``(pre, PC, model, cost, stages, offs, ranges)``.
 
     ``pre``: the θ part of :func:`gen_pre_numpy`'s arguments (``q0 … Css``); ``PC = (P,
     C)``; ``model = (A, B, b)``; ``cost``: ``(H_l, h_l, f, H_Vf, h_Vf, H_lam, h_lam,
     consts)``; ``stages``: ``(γ^k, d_k, R_Δ, w_lin, w_quad, u_lb, u_ub)``; ``offs``: the
-    offsets in ``p``.
+    offsets in ``p``; ``ranges``: :func:`structure_ranges` (``ti = [cols, ranges…]``).
     """
     n, nx, nu, m, N, nxi = d[0], d[1], d[2], d[3], d[4], d[5]
     nz = nx + nu
     mt = n + m
+    nc = ti.size - 2 * n - 4 * m
+    r = nc + 2 * n
+    ranges = (ti[nc:nc + n], ti[nc + n:r], ti[r:r + m], ti[r + m:r + 2 * m],
+              ti[r + 2 * m:r + 3 * m], ti[r + 3 * m:r + 4 * m])
     pre = (ft[ot[0]:ot[1]], ft[ot[1]:ot[2]].reshape((n, nxi)),
-           ft[ot[2]:ot[3]].reshape((mt, ti.size)), ti, ft[ot[3]:ot[4]], ft[ot[4]:ot[5]],
+           ft[ot[2]:ot[3]].reshape((mt, nc)), ti[:nc], ft[ot[3]:ot[4]], ft[ot[4]:ot[5]],
            ft[ot[5]], ft[ot[6]:ot[7]], ft[ot[7]:ot[8]].reshape((nxi, nxi)))
     PC = (ft[ot[8]:ot[9]].reshape((n, n)), ft[ot[9]:ot[10]].reshape((m, n)))
     model = (ft[ot[10]:ot[11]].reshape((nx, nx)), ft[ot[11]:ot[12]].reshape((nx, nu)),
@@ -187,7 +223,7 @@ def unpack_general(ft, ot, ti, fs, os_, d):
     stages = (fs[os_[0]:os_[1]], fs[os_[1]:os_[2]], fs[os_[2]:os_[3]].reshape((nu, nu)),
               fs[os_[3]:os_[4]], fs[os_[4]:os_[5]], fs[os_[5]:os_[6]].reshape((N, nu)),
               fs[os_[6]:os_[7]].reshape((N, nu)))
-    return pre, PC, model, cost, stages, d[6:10]
+    return pre, PC, model, cost, stages, d[6:10], ranges
 
 
 unpack_general_nb = njit(unpack_general)
@@ -209,18 +245,18 @@ def gen_pre_packed_nb(s, pv, a, is_q, ft, ot, ti, fs, os_, d, q, lo,
 
 def gen_post_packed_numpy(ft, ot, ti, fs, os_, d, q, lo, hi, eq, z, y, tol, s, pv, a):
     """:func:`gen_post_numpy` on the packed buffers (``nb = n``: every variable bounded)."""
-    _, PC, model, cost, stages, offs = unpack_general(ft, ot, ti, fs, os_, d)
+    _, PC, model, cost, stages, offs, ranges = unpack_general(ft, ot, ti, fs, os_, d)
     return gen_post_numpy(*PC, q, lo, hi, eq, z, y, d[0], tol, s, pv, a, offs, *model, *cost,
-                          *stages)
+                          *stages, ranges)
 
 
 @njit
 def gen_post_packed_nb(ft, ot, ti, fs, os_, d, q, lo, hi, eq, z, y, tol, s, pv,
                        a):  # pragma: no cover - compiled
     """Compiled :func:`gen_post_packed_numpy`."""
-    _, PC, model, cost, stages, offs = unpack_general_nb(ft, ot, ti, fs, os_, d)
+    _, PC, model, cost, stages, offs, ranges = unpack_general_nb(ft, ot, ti, fs, os_, d)
     return gen_post_nb(*PC, q, lo, hi, eq, z, y, d[0], tol, s, pv, a, offs, *model, *cost,
-                       *stages)
+                       *stages, ranges)
 
 
 #: The implementations the package uses (compiled when numba is installed).

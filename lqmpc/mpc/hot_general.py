@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..kernels.hot import pack
-from ..kernels.hot_general import HAVE_NUMBA, gen_post, gen_pre
+from ..kernels.hot_general import HAVE_NUMBA, gen_post, gen_pre, structure_ranges
 from .general_condensed import GeneralCondensedBuilder
 from .general_diff import check_data, general_judge
 from .hot import EXACT, HOOKS
@@ -99,7 +99,9 @@ class GeneralHotPath:
         model, cost = check_data(data, theta)
         ft, ot = pack([data.q0, data.Qs, LSc, ex["lo0"], ex["hi0"], [data.c0], data.cs,
                        data.Css, data.P, data.C, *model, *cost])
-        hit = ex["hot_general"] = (ft, ot, np.ascontiguousarray(cols, dtype=np.int64))
+        ti = np.concatenate([np.asarray(cols, dtype=np.int64),
+                             structure_ranges(data.P, data.C, self.builder.n_u)])
+        hit = ex["hot_general"] = (ft, ot, ti)
         return hit
 
     def first(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
