@@ -286,7 +286,13 @@ def test_general_kernels_agree_with_their_numpy_twins():
 
 
 def test_structure_ranges_cover_the_nonzeros_and_change_no_sum():
-    from lqmpc.kernels.kkt import full_ranges, kkt_ranges
+    from lqmpc.kernels.kkt import (
+        full_ranges,
+        kkt_ranges,
+        kkt_relative_nb,
+        kkt_relative_numpy,
+        kkt_relative_ranges,
+    )
 
     rng = np.random.default_rng(4)
     for n_u, ns, m in ((5, 7, 9), (4, 0, 3), (3, 2, 0), (6, 6, 12)):
@@ -312,3 +318,7 @@ def test_structure_ranges_cover_the_nonzeros_and_change_no_sum():
         ranged = kkt_ranges(P, C, q, lo, hi, eq, z, y, n, 1e-8, p_lo, p_hi, c1, d1, c2, d2,
                             work)
         assert full == ranged
+        rel = kkt_relative_nb(P, C, q, lo, hi, z, y, n)
+        assert kkt_relative_ranges(P, C, q, lo, hi, z, y, n, p_lo, p_hi, c1, d1, c2, d2) == rel
+        np.testing.assert_allclose(rel, kkt_relative_numpy(P, C, q, lo, hi, z, y, n),
+                                   rtol=1e-12, atol=1e-15)

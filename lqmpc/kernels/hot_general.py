@@ -7,12 +7,14 @@ A Vθ/Qθ solve of the general condensed QP (:mod:`lqmpc.mpc.hot_general`) takes
   Q_ξ ξ``, the row bounds ``lo0 + L_ξ ξ`` and ``hi0 + L_ξ ξ`` (``L_ξ`` on the columns of ξ
   that move a bound, ``extra["LS_cols"]``), ``u_0 = a`` for Qθ, the value constant ``c0 +
   ξᵀ(c_ξ + ½ C_ξξ ξ)``;
-* :func:`gen_post_nb` after it: the KKT check of :func:`lqmpc.kernels.kkt.kkt_ranges` over
-  whole rows (:func:`lqmpc.mpc.kkt.kkt_check`), the relative stationarity and duality gap of
-  :func:`lqmpc.kernels.kkt.kkt_relative_nb` and the trajectory's cost recomputed from θ and
-  ``p`` by :func:`lqmpc.kernels.general.general_check_flat_nb` — every number of
-  :func:`lqmpc.mpc.general_diff.general_accept`, which the caller judges with the same
-  thresholds (:func:`lqmpc.mpc.general_diff.general_judge`).
+* :func:`gen_post_nb` after it: the KKT check of :func:`lqmpc.mpc.kkt.kkt_check`
+  (:func:`lqmpc.kernels.kkt.kkt_ranges`), the relative stationarity and duality gap of
+  :func:`lqmpc.kernels.kkt.kkt_relative_nb` (:func:`lqmpc.kernels.kkt.kkt_relative_ranges`),
+  both on the column ranges of the nonzero entries of ``P`` and ``C``
+  (:func:`structure_ranges`: the same sums as over whole rows), and the trajectory's cost
+  recomputed from θ and ``p`` by :func:`lqmpc.kernels.general.general_check_flat_nb` —
+  every number of :func:`lqmpc.mpc.general_diff.general_accept`, which the caller judges
+  with the same thresholds (:func:`lqmpc.mpc.general_diff.general_judge`).
 
 Both compute the same operations in the same order as the step-by-step path (the products by
 ``np.dot``, numpy's BLAS routines; the same compiled kernels), so their numbers are the same
@@ -28,7 +30,7 @@ import numpy as np
 
 from ._numba import HAVE_NUMBA, njit
 from .general import general_check_flat_nb, general_check_numpy
-from .kkt import kkt_dense_numpy, kkt_ranges, kkt_relative_nb, kkt_relative_numpy
+from .kkt import kkt_dense_numpy, kkt_ranges, kkt_relative_numpy, kkt_relative_ranges
 
 __all__ = ["HAVE_NUMBA", "gen_pre_numpy", "gen_pre_nb", "gen_post_numpy", "gen_post_nb",
            "unpack_general", "gen_pre_packed_numpy", "gen_pre_packed_nb",
@@ -140,7 +142,7 @@ def gen_post_nb(P, C, q, lo, hi, eq, z, y, nb, tol, s, pv, a, offs, A, B, b, H, 
                 ranges):  # pragma: no cover - compiled
     """Compiled :func:`gen_post_numpy` (the same kernels as the step-by-step path).
 
-    ``ranges``: :func:`structure_ranges` of ``P`` and ``C`` — the KKT check reads only the
+    ``ranges``: :func:`structure_ranges` of ``P`` and ``C`` — the KKT checks read only the
     entries that are not zero, which changes no sum (adding ``±0`` to a sum that starts at
     ``+0`` changes nothing) at a finite point; at a point that is not finite both give the
     residual ``inf``, which the step-by-step path then recomputes.
@@ -155,7 +157,8 @@ def gen_post_nb(P, C, q, lo, hi, eq, z, y, nb, tol, s, pv, a, offs, A, B, b, H, 
     p_lo, p_hi, c_lo1, c_hi1, c_lo2, c_hi2 = ranges
     res, nweak, quad = kkt_ranges(P, C, q, lo, hi, eq, z, y, nb, tol, p_lo, p_hi, c_lo1,
                                   c_hi1, c_lo2, c_hi2, work)
-    stat, gap = kkt_relative_nb(P, C, q, lo, hi, z, y, nb)
+    stat, gap = kkt_relative_ranges(P, C, q, lo, hi, z, y, nb, p_lo, p_hi, c_lo1, c_hi1, c_lo2,
+                                    c_hi2)
     N, nu = u_lb.shape
     D, XR, UR, UP = _p_views_nb(pv, N, s.size, nu, offs)
     J, scale, dyn, inp = general_check_flat_nb(s, z, N * nu, 0, True, A, B, b, D, XR, UR, UP,

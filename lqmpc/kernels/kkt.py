@@ -18,7 +18,7 @@ import numpy as np
 from ._numba import HAVE_NUMBA, njit
 
 __all__ = ["kkt_dense_numpy", "kkt_score_nb", "kkt_ranges", "kkt_dense", "full_ranges",
-           "kkt_relative_numpy", "kkt_relative_nb", "kkt_relative"]
+           "kkt_relative_numpy", "kkt_relative_nb", "kkt_relative", "kkt_relative_ranges"]
 
 
 def kkt_dense_numpy(P, C, q, lo, hi, eq, z, y, nb, tol):
@@ -224,7 +224,24 @@ def kkt_relative_numpy(P, C, q, lo, hi, z, y, nb):
 
 @njit
 def kkt_relative_nb(P, C, q, lo, hi, z, y, nb):  # pragma: no cover - compiled
-    """Compiled :func:`kkt_relative_numpy`."""
+    """Compiled :func:`kkt_relative_numpy` (:func:`kkt_relative_ranges` over whole rows)."""
+    n = z.size
+    m = C.shape[0]
+    zn = np.zeros(n, np.int64)
+    zm = np.zeros(m, np.int64)
+    return kkt_relative_ranges(P, C, q, lo, hi, z, y, nb, zn, np.full(n, n, np.int64), zm,
+                               np.full(m, n, np.int64), zm, zm)
+
+
+@njit
+def kkt_relative_ranges(P, C, q, lo, hi, z, y, nb, p_lo, p_hi, c_lo1, c_hi1, c_lo2,
+                        c_hi2):  # pragma: no cover - compiled
+    """:func:`kkt_relative_numpy` with the rows of ``P`` and ``C`` read on column ranges.
+
+    The ranges of :func:`kkt_ranges` (entries outside them must be zero: at a finite point
+    the sums and the result are then those of whole rows, up to the sign of a zero that the
+    result does not see).
+    """
     n = z.size
     m = C.shape[0]
     for i in range(n):
@@ -242,7 +259,7 @@ def kkt_relative_nb(P, C, q, lo, hi, z, y, nb):  # pragma: no cover - compiled
     for i in range(n):
         acc = q[i]
         acca = abs(q[i])
-        for j in range(n):
+        for j in range(p_lo[i], p_hi[i]):
             acc += P[i, j] * z[j]
             acca += abs(P[i, j]) * abs(z[j])
         if i < nb:
@@ -260,7 +277,11 @@ def kkt_relative_nb(P, C, q, lo, hi, z, y, nb):  # pragma: no cover - compiled
         yr = yp[nb + r]
         if yr != 0.0:
             v = 0.0
-            for j in range(n):
+            for j in range(c_lo1[r], c_hi1[r]):
+                stat[j] += C[r, j] * yr
+                den[j] += abs(C[r, j]) * abs(yr)
+                v += C[r, j] * z[j]
+            for j in range(c_lo2[r], c_hi2[r]):
                 stat[j] += C[r, j] * yr
                 den[j] += abs(C[r, j]) * abs(yr)
                 v += C[r, j] * z[j]
