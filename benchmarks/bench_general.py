@@ -7,6 +7,12 @@ chain in physical coordinates ``x = (p₁, v₁, p₂, v₂)``, ``dt = 0.1``) wi
 box-only evaluation of the same problem (the default scheme: soft state boxes, hard input
 boxes; condensed + DAQP) and at most 40 µs.
 
+Both schemes take their hot path (a warm call whose QP DAQP holds): the box-only one
+:mod:`lqmpc.mpc.hot`, the general one :mod:`lqmpc.mpc.hot_general` — the vectors of the new
+``p`` and ``s`` in one compiled call, DAQP's update and solve, every number of the
+verification in one compiled call (the same numbers, bit for bit, as the step-by-step path,
+which ``mpc.__dict__["_hot"] = None`` restores).
+
 Both schemes are evaluated side by side, interleaved on the same closed-loop state sequence
 in one process (the machine is shared and noisy); medians per repeat, the best repeat is
 reported, with the load average. Also timed: the general scheme with an unchanged ``p``

@@ -147,14 +147,9 @@ def gen_post_nb(P, C, q, lo, hi, eq, z, y, nb, tol, s, pv, a, offs, A, B, b, H, 
     ``+0`` changes nothing) at a finite point; at a point that is not finite both give the
     residual ``inf``, which the step-by-step path then recomputes.
     """
-    n = z.size
-    m = C.shape[0]
-    work = np.empty(2 * n + m)
-    zfin = True
-    for i in range(n):
-        if not np.isfinite(z[i]):
-            zfin = False
     p_lo, p_hi, c_lo1, c_hi1, c_lo2, c_hi2 = ranges
+    zfin = np.isfinite(z).all()
+    work = np.empty(2 * z.size + C.shape[0])
     res, nweak, quad = kkt_ranges(P, C, q, lo, hi, eq, z, y, nb, tol, p_lo, p_hi, c_lo1,
                                   c_hi1, c_lo2, c_hi2, work)
     stat, gap = kkt_relative_ranges(P, C, q, lo, hi, z, y, nb, p_lo, p_hi, c_lo1, c_hi1, c_lo2,

@@ -25,7 +25,7 @@ from ..kernels.general import general_check
 from .general import GeneralSparseBuilder, p_vector
 from .qp import QPData, QPVectors
 from .sensitivity import kkt_sensitivity
-from .verify import _NO_A, ACCEPT_FACTOR, Verdict, _relative_kkt
+from .verify import _NO_A, Verdict, _relative_kkt, judge
 
 __all__ = ["grad_lagrangian", "theta_jacobian", "general_accept", "general_judge",
            "check_data", "sensitivity_data",
@@ -168,31 +168,18 @@ def general_judge(value: float, stat: float, gap: float, point: tuple | None,
 
     ``stat, gap``: :func:`lqmpc.kernels.kkt.kkt_relative`; ``point``: ``(J, scale, dyn,
     inp)`` of :func:`lqmpc.kernels.general.general_check` (not read when ``value`` or
-    ``stat`` is not finite). The tests in order: stationarity, the model, the input bounds,
-    the duality gap, the value against the trajectory's cost (each below ``100·tol``,
-    relative); the first that fails is the reason.
+    ``stat`` is not finite). The tests of :func:`lqmpc.mpc.verify.judge` in its order
+    (stationarity, the model, the input bounds, the duality gap, the value against the
+    trajectory's cost; the general scheme's relaxed rows are in the QP's checks, so no
+    separate test of the state bounds), after a test that the trajectory is finite.
     """
     if not (math.isfinite(value) and math.isfinite(stat)):
-        return Verdict(False, float("nan"), float("nan"), np.inf, np.inf, np.inf, np.inf,
-                       np.inf, "the point or its value is not finite")
+        return judge(value, stat, gap, (0.0, 0.0, 0.0, 0.0, 0.0), tol)
     J, scale, dyn, inp = point
     if not math.isfinite(J):
         return Verdict(False, float("nan"), float("nan"), stat, gap, np.inf, np.inf, np.inf,
                        "the trajectory is not finite")
-    thr = ACCEPT_FACTOR * tol
-    reason = ""
-    if not stat <= thr:
-        reason = f"relative stationarity residual {stat:.2g} > {thr:.2g}"
-    elif not dyn <= thr:
-        reason = f"the returned states violate the model (relative residual {dyn:.2g})"
-    elif not inp <= thr:
-        reason = f"the returned inputs violate their bounds (relative {inp:.2g})"
-    elif not gap <= thr * (scale + 1e-300):
-        reason = f"duality gap {gap:.2g}, relative {gap / max(scale, 1e-300):.2g} of the cost"
-    elif not abs(value - J) <= thr * (scale + 1e-300):
-        reason = (f"the value {value:.10g} differs from the cost {J:.10g} of the returned "
-                  f"trajectory (relative {abs(value - J) / max(scale, 1e-300):.2g})")
-    return Verdict(not reason, J, scale, stat, gap, dyn, inp, 0.0, reason)
+    return judge(value, stat, gap, (J, scale, dyn, inp, 0.0), tol)
 
 
 def check_shapes(theta: Any, spec: Any) -> None:

@@ -25,7 +25,8 @@ accepted continues in the fallbacks of
 (issue 14): a failed or inaccurate solve stays a status, never a number.
 
 ``mpc.__dict__["_hot"] = None`` switches the hot path off for one scheme (the step-by-step
-path alone: the reference of the tests and of ``benchmarks/bench_hotpath.py``).
+path alone: the reference of the tests and of ``benchmarks/bench_hotpath.py``). The general
+condensed structure (per-solve parameters ``p``) has its own, :mod:`lqmpc.mpc.hot_general`.
 """
 
 from __future__ import annotations
