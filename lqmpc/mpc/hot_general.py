@@ -24,9 +24,9 @@ protocol can be admitted by adding its name to :data:`SOLVERS`.
 Whatever is not the common case goes the step-by-step way from where it stands, as on the
 default structure: a cold or first solve, a QP the backend must set up again (a new θ), an
 ill-conditioned QP, a state that is not a finite float vector (validated there) and, after
-the solve, a failed or non-finite solve or a point that is not exact to
-:data:`~lqmpc.mpc.hot.EXACT` continue in :meth:`~lqmpc.mpc.pipeline.SolvePipeline._finish`
-with the same objects; a point that is not accepted continues in the fallbacks of
+the solve, a failed or non-finite solve or a point that is not exact to ``1e-11`` (the
+default hot path's bound) continue in :meth:`~lqmpc.mpc.pipeline.SolvePipeline._finish` with
+the same objects; a point that is not accepted continues in the fallbacks of
 :meth:`~lqmpc.mpc.pipeline.SolvePipeline._solve_from` (a failed or inaccurate solve stays a
 status, never a number). ``mpc.__dict__["_hot"] = None`` switches it off for one scheme.
 """
