@@ -28,6 +28,7 @@ action is planned with the θ in force after the step's update.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -69,11 +70,21 @@ Array = NDArray[np.float64]
 Features = Callable[[Array], Array]
 
 
+@functools.cache
+def _upper(n: int) -> tuple[Array, Array]:
+    """Return the row and column indices of ``i ≤ j`` for ``n`` (``np.triu_indices``, cached)."""
+    return np.triu_indices(n)
+
+
 def quadratic_features(s: Array) -> Array:
     """``φ(s) = [1, s, s_i s_j (i ≤ j)]``: features of the critic's baseline ``V_v(s) = vᵀφ(s)``."""
     s = np.asarray(s, dtype=float)
-    iu = np.triu_indices(s.size)
-    return np.concatenate([[1.0], s, np.outer(s, s)[iu]])
+    i, j = _upper(s.size)
+    out = np.empty(1 + s.size + i.size)
+    out[0] = 1.0
+    out[1:1 + s.size] = s
+    np.multiply(s[i], s[j], out=out[1 + s.size:])
+    return out
 
 
 def affine_features(s: Array) -> Array:
@@ -324,7 +335,7 @@ class LSTDCritic:
         phi_next = (np.zeros_like(phi) if terminal
                     else np.asarray(self.features(s_next), dtype=float))
         phi1 = np.asarray(self.advantage_features(s), dtype=float)
-        psi = np.kron(a - pi, phi1)
+        psi = np.outer(a - pi, phi1).ravel()  # ψ = (a − π) ⊗ φ₁
         tau = float("nan")
         if self.v is not None:
             tau = float(L + gamma * self.v @ phi_next - self.v @ phi - self.w @ psi)
