@@ -85,7 +85,8 @@ def bench_lqmpc(batch, repeats):
     S = _states(batch)
     mpc.value_batch(S, th, sensitivity=True)  # compile, caches
     for s in S:
-        mpc.policy_sensitivity(s, th)
+        # a weakly active sample is flagged by the batch, not refused: the same work here
+        mpc.policy_sensitivity(s, th, allow_subgradient=True)
     single = mpc.clone()
     conf = {
         "batch_1_thread": lambda: mpc.policy_batch(S, th, threads=1),
@@ -93,7 +94,8 @@ def bench_lqmpc(batch, repeats):
         "single_calls": lambda: [single.policy(s, th) for s in S],
         "batch_sens_1_thread": lambda: mpc.value_batch(S, th, sensitivity=True, threads=1),
         "batch_sens_2_threads": lambda: mpc.value_batch(S, th, sensitivity=True, threads=2),
-        "single_value_and_sens": lambda: [single.policy_sensitivity(s, th) for s in S],
+        "single_value_and_sens": lambda: [
+            single.policy_sensitivity(s, th, allow_subgradient=True) for s in S],
         "pipeline_1_thread": _pipeline_threads(mpc, th, S, 1),
         "pipeline_2_threads": _pipeline_threads(mpc, th, S, 2),
     }
