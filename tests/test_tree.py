@@ -195,6 +195,19 @@ def test_policy_sensitivity_matches_finite_differences(form):
         np.testing.assert_allclose(S, fd, atol=1e-6 * (1 + np.abs(fd).max()))
 
 
+def test_policy_sensitivity_jacobian_cache_follows_theta_and_learnable():
+    """The per-θ data Jacobian is reused across states, not across learnable sets or θ."""
+    mpc, th = _tree(robust_horizon=2)
+    sub = th.replace(learnable=["f", "b"])
+    moved = th.replace(f=th.values["f"] + 0.01)
+    for s in STATES[:2]:
+        for theta in (th, sub, moved, th):
+            fresh, _ = _tree(robust_horizon=2)
+            np.testing.assert_allclose(mpc.policy_sensitivity(s, theta),
+                                       fresh.policy_sensitivity(s, theta), atol=1e-9)
+    assert mpc.policy_sensitivity(STATES[0], sub).shape == (sub.n_learnable, 1)
+
+
 def test_refuses_to_differentiate_failed_or_q_solutions():
     mpc, th = _tree()
     bad = mpc.action_value(STATES[0], [2.0], th)  # outside the hard input bounds

@@ -397,13 +397,28 @@ class TreeMPC(LinearMPC):
         """
         sb = self._sparse_tree_builder()
         th: TreeTheta = sol.theta
-        data = self._data(th) if self.form == "sparse" else sb.assemble(th)
+        data, Dl, offs = self._data_jacobian(sb, th)
         vec = sb.vectors(data, sol.s, sol.a)
         is_q = sol.kind == "Q"
         if self.form == "sparse" and sol.form == "sparse":
             z, y = np.asarray(sol._z), np.asarray(sol._y)
         else:
             z, y = self._to_sparse_tree_pd(sb, sol.primal_dual, is_q)
+        return kkt_sensitivity(sb, data, vec, z, y, sol.s, Dl, offs, self.tol)
+
+    def _data_jacobian(self, sb: TreeSparseBuilder, th: TreeTheta) -> tuple[Any, Array, Array]:
+        """Return the sparse tree data of θ, its Jacobian along the learnable θ and the offsets.
+
+        Cached with θ's QP data (it depends on θ and on which entries are learnable, not on
+        the state), so that the states of one θ assemble it once.
+        """
+        key = (tuple(th.learnable),
+               tuple(sorted((k, np.asarray(m).tobytes()) for k, m in th.masks.items())))
+        ex = self._data(th).extra
+        hit = ex.get("tree_jacobian")
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        data = self._data(th) if self.form == "sparse" else sb.assemble(th)
         # data Jacobian along the learnable coordinates (exact: affine along each)
         base = flat_qp_data(data)
         cols = []
@@ -434,7 +449,9 @@ class TreeMPC(LinearMPC):
         Dl = np.hstack(cols) if cols else np.zeros((base.size, 0))
         nP, nC, n, m, nx = data.P.nnz, data.C.nnz, sb.n, sb.m, self.nx
         offs = np.cumsum([0, nP, nC, n, n * nx, m, m, m * nx])
-        return kkt_sensitivity(sb, data, vec, z, y, sol.s, Dl, offs, self.tol)
+        out = (data, Dl, offs)
+        ex["tree_jacobian"] = (key, out)
+        return out
 
     @staticmethod
     def _to_sparse_tree_pd(sb: TreeSparseBuilder, pd: TreeStructured, is_q: bool
