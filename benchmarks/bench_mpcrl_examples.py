@@ -22,7 +22,10 @@ plant cost ``cost="mpcrl"``) on the same plant noise (the seed the script's envi
 * ``lqmpc-dpg``: :class:`lqmpc.learning.DPGActorCritic` with an :class:`~lqmpc.learning.LSTDCritic`
   on batches of 100 steps, sgd α = 10⁻⁶, OU exploration (σ = 0.05, θ = 0.15), as in mpcrl's
   ``dpg.py``. The compiled loop does not cover DPG: ``backend="auto"`` takes the Python path
-  (its reason is recorded), so this row is the Python path's speed.
+  (its reason is recorded), so this row is the Python path's speed;
+* ``lqmpc-dpg-default``: :class:`~lqmpc.learning.DPGActorCritic` with lqmpc's defaults (a
+  batch LSTD critic and one natural-gradient actor step per batch, issue 17; chosen on the
+  learning suite, not on this problem) and the script's OU exploration (σ = 0.05, θ = 0.15).
 
 Steps per second of lqmpc are the median of ``--repeats`` runs after a warm-up (the JIT
 compile/load excluded); mpcrl's are its training steps over ``train`` seconds (one run per
@@ -182,13 +185,17 @@ def _lqmpc_agent(kind: str):
                               update_strategy=UpdateStrategy(100),
                               exploration=exploration.ornstein_uhlenbeck(0.05, theta=0.15),
                               backend="auto")
+    if kind == "lqmpc-dpg-default":  # lqmpc's defaults: batch LSTD critic, natural step
+        return DPGActorCritic(env, mpc, theta,
+                              exploration=exploration.ornstein_uhlenbeck(0.05, theta=0.15),
+                              backend="auto")
     ex = {"lqmpc-q": None, "lqmpc-q-eps": exploration.epsilon_greedy(0.05, 0.05),
           "lqmpc-q-gauss": exploration.gaussian(0.02)}[kind]
     return lstd_q_learning(env, mpc, theta, learning_rate=5e-2, exploration=ex,
                            backend="auto")
 
 
-LQMPC_RUNS = ("lqmpc-q", "lqmpc-q-eps", "lqmpc-q-gauss", "lqmpc-dpg")
+LQMPC_RUNS = ("lqmpc-q", "lqmpc-q-eps", "lqmpc-q-gauss", "lqmpc-dpg", "lqmpc-dpg-default")
 
 
 def run_lqmpc(kind: str, env_seed: int, steps: int, repeats: int) -> dict:
@@ -236,6 +243,53 @@ def _summary(runs: list[dict]) -> dict:
             "seeds": [r["seed"] for r in runs]}
 
 
+def plot_curves(curves: dict[str, list[float]], path: Path, window: int = 100) -> None:
+    """Draw the learning curves side by side: Q-learning left, DPG right.
+
+    ``curves`` maps ``"<run>@<seed>"`` to the stage cost of every step; each run is drawn
+    as the mean over its seeds of the ``window``-step moving average, with the seeds' range
+    shaded (log scale).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs: dict[str, list[np.ndarray]] = {}
+    for name, c in curves.items():
+        c = np.asarray(c, dtype=float)
+        if c.size >= window:
+            ma = np.convolve(c, np.ones(window) / window, mode="valid")
+            runs.setdefault(name.split("@")[0], []).append(ma)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True, constrained_layout=True)
+    for ax, fam in zip(axes, ("q", "dpg"), strict=True):
+        for run, mas in sorted(runs.items()):
+            if ("dpg" in run) != (fam == "dpg"):
+                continue
+            n = min(m.size for m in mas)
+            M = np.array([m[:n] for m in mas])
+            x = np.arange(window, window + n)
+            line, = ax.plot(x, M.mean(0), label=f"{run} ({len(mas)} seeds)",
+                            ls="--" if run.startswith("mpcrl") else "-")
+            ax.fill_between(x, M.min(0), M.max(0), color=line.get_color(), alpha=0.15)
+        ax.set_yscale("log")
+        ax.set_xlabel("step")
+        ax.set_title({"q": "Q-learning (q_learning.py)", "dpg": "DPG (dpg.py)"}[fam])
+        ax.legend(fontsize=8)
+    axes[0].set_ylabel(f"stage cost, {window}-step moving average")
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def read_curves(path: Path) -> dict[str, list[float]]:
+    """Read the curves CSV written by :func:`main` back (``"<run>@<seed>"`` → costs)."""
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    names = rows[0][1:]
+    return {n: [float(r[i + 1]) for r in rows[1:] if r[i + 1] != ""]
+            for i, n in enumerate(names)}
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--mpcrl-repo", type=Path, default=None,
@@ -256,7 +310,13 @@ def main(argv=None) -> None:
     p.add_argument("--dpg-repeats", type=int, default=1, help="lqmpc runs per DPG timing")
     p.add_argument("--only", choices=["q", "dpg"], default=None)
     p.add_argument("--out", type=Path, default=HERE / "results")
+    p.add_argument("--replot", action="store_true",
+                   help="only redraw the curves figure from --out's curves CSV")
     args = p.parse_args(argv)
+    if args.replot:
+        plot_curves(read_curves(args.out / "bench_mpcrl_examples_curves.csv"),
+                    args.out / "bench_mpcrl_examples_curves.png")
+        return
     seeds = [int(s) for s in args.seeds.split(",")]
     which = [args.only] if args.only else ["q", "dpg"]
     steps = {"q": args.q_steps, "dpg": args.dpg_steps}
@@ -287,7 +347,7 @@ def main(argv=None) -> None:
                 res["runs"][f"mpcrl-{w}"] = runs
     res["jit_warmup_s"] = _warmup()
     for kind in LQMPC_RUNS:
-        w = "dpg" if kind == "lqmpc-dpg" else "q"
+        w = "dpg" if "dpg" in kind else "q"
         if w not in which:
             continue
         runs = []
@@ -302,7 +362,7 @@ def main(argv=None) -> None:
         res["runs"][kind] = runs
     res["summary"] = {k: _summary(v) for k, v in res["runs"].items()}
     for k, sm in res["summary"].items():
-        w = "dpg" if k.endswith("dpg") else "q"
+        w = "dpg" if "dpg" in k else "q"
         m = res["summary"].get(f"mpcrl-{w}")
         sm["family"] = w
         if m is not None and not k.startswith("mpcrl"):
@@ -322,6 +382,7 @@ def main(argv=None) -> None:
         for i in range(max(len(c) for c in curves.values())):
             wr.writerow([i] + [f"{curves[n][i]:.6g}" if i < len(curves[n]) else ""
                                for n in names])
+    plot_curves(curves, args.out / "bench_mpcrl_examples_curves.png")
     for v in res["runs"].values():
         for r in v:
             r.pop("costs")

@@ -384,7 +384,10 @@ def section_mpcrl_examples(d) -> str:
            "Gaussian (σ = 0.02) exploration (with more exploration, ε-greedy 0.1/0.1 or "
            "Gaussian 0.05, the Newton step falls into a bad attractor on some seeds), and DPG "
            "with an LSTD critic on batches of 100 "
-           "(OU σ = 0.05). Steps/s: lqmpc the median of repeated runs (JIT excluded), mpcrl "
+           "(OU σ = 0.05) as in the script (`lqmpc-dpg`: sgd α = 10⁻⁶) and with lqmpc's DPG "
+           "defaults (`lqmpc-dpg-default`: batch LSTD critic, one natural-gradient actor "
+           "step per batch; chosen on the learning suite, not on this problem). "
+           "Steps/s: lqmpc the median of repeated runs (JIT excluded), mpcrl "
            "the training steps over the training time. Last-1000 cost: mean stage cost over "
            "the last 1000 steps of each seed's run (of all its steps when shorter).", ""]
     if d is None:
@@ -414,7 +417,9 @@ def section_mpcrl_examples(d) -> str:
     ver = ", ".join(f"{k} {x}" for k, x in v.items())
     out += [f"{ver + '; ' if ver else ''}load average {d.get('load_average_at_start')} → "
             f"{d.get('load_average_at_end')} on {d.get('cpus')} cores; learning curves per "
-            "step in `bench_mpcrl_examples_curves.csv`.", ""]
+            "step in `bench_mpcrl_examples_curves.csv`, drawn side by side (100-step moving "
+            "average, mean over the seeds, their range shaded) in "
+            "`results/bench_mpcrl_examples_curves.png`.", ""]
     return "\n".join(out)
 
 
