@@ -306,60 +306,8 @@ def _primal_worst(C, cend, lo, hi, Nu, ns, fx, pos, bp, nbp, U):  # pragma: no c
     return worst, kind, which
 
 @njit
-def as_workspace(Nu, ns):  # pragma: no cover - compiled
-    """Work arrays of :func:`as_solve_ws` (allocated once, reused by every solve)."""
-    lfree = np.empty(Nu + 1, np.int64)
-    lfree[0] = -1
-    return (np.zeros((ns, 2)), np.zeros((ns, 3)), np.zeros(ns, np.int64), np.zeros(Nu),
-            np.zeros(Nu), np.zeros(Nu), np.zeros(Nu), np.zeros(ns),
-            np.zeros(Nu, np.int64), np.zeros(ns, np.int64), np.zeros((Nu, Nu)),
-            np.zeros((Nu, ns)), np.zeros((ns, ns)), np.zeros((ns, ns)), np.arange(ns),
-            np.zeros(ns), np.zeros(Nu), np.zeros(Nu), lfree)
-
-@njit
-def row_ends(C, Nu, ns, cend):  # pragma: no cover - compiled
-    """``cend[r]``: one past the last nonzero input coefficient of row ``r`` of ``C``."""
-    for r in range(ns):
-        e = 0
-        for i in range(Nu):
-            if C[r, i] != 0.0:
-                e = i + 1
-        cend[r] = e
-
-@njit
-def _as_solve(P, C, q, lo, hi, Nu, ns, fx, pos, max_iter, z, y, n_repair=4):  # pragma: no cover
-    """:func:`as_solve_ws` with its own work arrays (tests, diagnostics)."""
-    cend = np.empty(ns, np.int64)
-    row_ends(C, Nu, ns, cend)
-    return as_solve_ws(P, C, cend, q, lo, hi, Nu, ns, fx, pos, max_iter, z, y, n_repair,
-                        as_workspace(Nu, ns))
-
-@njit
-def as_solve_ws(P, C, cend, q, lo, hi, Nu, ns, fx, pos, max_iter, z, y, n_repair,
-                 ws):  # pragma: no cover - compiled
-    """Warm-started active-set solve of the condensed QP (see the module docstring).
-
-    ``fx[i]`` (−1 lower, 0 free, +1 upper) and ``pos[r]`` (even ``2j``: on piece ``j``;
-    odd ``2j+1``: held at breakpoint ``j``) are the working-set guess on entry and the
-    optimal working set on exit. The guess is tried first (one small KKT solve); if its
-    point is not optimal, a primal active-set method (feasible iterates, blocking
-    constraints added, wrong-signed multipliers dropped) starts from its projection.
-    Fills ``z`` and ``y``; returns ``(status, iterations)``.
-
-    ``cend``: see :func:`row_ends`; ``ws``: :func:`as_workspace` (its cached Cholesky
-    factor must be invalidated, ``ws[-1][0] = -1``, whenever ``P`` changes).
-    """
-    (bp, sl, nbp, g, U, Ucur, nu_x, lam, free, kin, L, Y, S, Ls, sidx, rhs, tmp, v,
-     lfree) = ws
-    n = Nu + ns
-    wmax = 0.0
-    for r in range(ns):
-        w = q[Nu + r]
-        wmax = max(wmax, w)
-        k = _row_breaks(lo[n + r], hi[n + ns + r], w, bp[r], sl[r])
-        nbp[r] = k
-        if pos[r] > 2 * k or pos[r] < 0:
-            pos[r] = 2 * k if k < 2 else 2
+def fix_inputs(q, lo, hi, Nu, fx):  # pragma: no cover - compiled
+    """Fix the inputs with ``lo == hi``, free a guess at an infinite bound; ``max |q_u|``."""
     qmax = 0.0
     for i in range(Nu):
         qmax = max(qmax, abs(q[i]))
@@ -369,7 +317,20 @@ def as_solve_ws(P, C, cend, q, lo, hi, Nu, ns, fx, pos, max_iter, z, y, n_repair
             fx[i] = 0
         elif fx[i] > 0 and not hi[i] < np.inf:
             fx[i] = 0
-    dtol = 1e-9 * (1.0 + max(qmax, wmax))
+    return qmax
+
+@njit
+def as_core(P, C, cend, q, lo, hi, Nu, ns, fx, pos, max_iter, n_repair, dtol,
+            ws):  # pragma: no cover - compiled
+    """Run the two phases of :func:`as_solve_ws` on the rows' pieces already in ``ws``.
+
+    ``ws[0:3]`` (breakpoints, slopes, their numbers) describe every row's ``φ_r``; the
+    inputs' bounds are ``lo[:Nu]``/``hi[:Nu]``; ``dtol``: the dual tolerance. On
+    :data:`AS_OPTIMAL` the optimal ``U``, ``nu_x`` and ``lam`` are ``ws[4]``, ``ws[6]``,
+    ``ws[7]``. Returns ``(status, iterations)``.
+    """
+    (bp, sl, nbp, g, U, Ucur, nu_x, lam, free, kin, L, Y, S, Ls, sidx, rhs, tmp, v,
+     lfree) = ws
     # ---- phase 1: the guessed working set, repaired a few times (worst violation first)
     it = 0
     feasible = False
@@ -499,6 +460,68 @@ def as_solve_ws(P, C, cend, q, lo, hi, Nu, ns, fx, pos, max_iter, z, y, n_repair
             pos[bwhich] += 1
     if not converged:
         return AS_MAX_ITER, it
+    return AS_OPTIMAL, it
+
+@njit
+def as_workspace(Nu, ns):  # pragma: no cover - compiled
+    """Work arrays of :func:`as_solve_ws` (allocated once, reused by every solve)."""
+    lfree = np.empty(Nu + 1, np.int64)
+    lfree[0] = -1
+    return (np.zeros((ns, 2)), np.zeros((ns, 3)), np.zeros(ns, np.int64), np.zeros(Nu),
+            np.zeros(Nu), np.zeros(Nu), np.zeros(Nu), np.zeros(ns),
+            np.zeros(Nu, np.int64), np.zeros(ns, np.int64), np.zeros((Nu, Nu)),
+            np.zeros((Nu, ns)), np.zeros((ns, ns)), np.zeros((ns, ns)), np.arange(ns),
+            np.zeros(ns), np.zeros(Nu), np.zeros(Nu), lfree)
+
+@njit
+def row_ends(C, Nu, ns, cend):  # pragma: no cover - compiled
+    """``cend[r]``: one past the last nonzero input coefficient of row ``r`` of ``C``."""
+    for r in range(ns):
+        e = 0
+        for i in range(Nu):
+            if C[r, i] != 0.0:
+                e = i + 1
+        cend[r] = e
+
+@njit
+def _as_solve(P, C, q, lo, hi, Nu, ns, fx, pos, max_iter, z, y, n_repair=4):  # pragma: no cover
+    """:func:`as_solve_ws` with its own work arrays (tests, diagnostics)."""
+    cend = np.empty(ns, np.int64)
+    row_ends(C, Nu, ns, cend)
+    return as_solve_ws(P, C, cend, q, lo, hi, Nu, ns, fx, pos, max_iter, z, y, n_repair,
+                        as_workspace(Nu, ns))
+
+@njit
+def as_solve_ws(P, C, cend, q, lo, hi, Nu, ns, fx, pos, max_iter, z, y, n_repair,
+                 ws):  # pragma: no cover - compiled
+    """Warm-started active-set solve of the condensed QP (see the module docstring).
+
+    ``fx[i]`` (−1 lower, 0 free, +1 upper) and ``pos[r]`` (even ``2j``: on piece ``j``;
+    odd ``2j+1``: held at breakpoint ``j``) are the working-set guess on entry and the
+    optimal working set on exit. The guess is tried first (one small KKT solve); if its
+    point is not optimal, a primal active-set method (feasible iterates, blocking
+    constraints added, wrong-signed multipliers dropped) starts from its projection.
+    Fills ``z`` and ``y``; returns ``(status, iterations)``.
+
+    ``cend``: see :func:`row_ends`; ``ws``: :func:`as_workspace` (its cached Cholesky
+    factor must be invalidated, ``ws[-1][0] = -1``, whenever ``P`` changes).
+    """
+    bp, sl, nbp = ws[0], ws[1], ws[2]
+    U, nu_x, lam = ws[4], ws[6], ws[7]
+    n = Nu + ns
+    wmax = 0.0
+    for r in range(ns):
+        w = q[Nu + r]
+        wmax = max(wmax, w)
+        k = _row_breaks(lo[n + r], hi[n + ns + r], w, bp[r], sl[r])
+        nbp[r] = k
+        if pos[r] > 2 * k or pos[r] < 0:
+            pos[r] = 2 * k if k < 2 else 2
+    qmax = fix_inputs(q, lo, hi, Nu, fx)
+    dtol = 1e-9 * (1.0 + max(qmax, wmax))
+    st, it = as_core(P, C, cend, q, lo, hi, Nu, ns, fx, pos, max_iter, n_repair, dtol, ws)
+    if st != AS_OPTIMAL:
+        return st, it
     # ---- optimal: z = [U, σ], y in the QP's convention
     for i in range(Nu):
         z[i] = U[i]
