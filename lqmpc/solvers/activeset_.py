@@ -23,6 +23,13 @@ import numpy as np
 
 from ..exceptions import OptionError
 from ..kernels.activeset import AS_MAX_ITER, AS_OPTIMAL, as_solve_ws, default_pos, row_ends
+from ..kernels.activeset_general import (
+    AS_HARD,
+    HARD_WEIGHT,
+    gas_default_pos,
+    gas_groups_numpy,
+    gas_solve,
+)
 from ..kernels.hot import packed_workspace
 from .base import RawResult, check_known
 
@@ -30,17 +37,34 @@ __all__ = ["ActiveSetBackend", "check_options", "known_options"]
 
 
 def known_options() -> tuple[str, ...]:
-    """Return the settings of the backend: ``max_iter`` and ``n_repair``."""
-    return ("max_iter", "n_repair")
+    """Return the settings of the backend: ``max_iter``, ``n_repair`` and ``hard_weight``."""
+    return ("max_iter", "n_repair", "hard_weight")
 
 
 def check_options(options: object) -> dict:
     """Return ``options`` as a dict of the backend's settings (:func:`known_options`)."""
     out = check_known("activeset", options, known_options())
     for k, v in out.items():
+        if k == "hard_weight":
+            if not (isinstance(v, float | int | np.floating | np.integer)
+                    and not isinstance(v, bool) and np.isfinite(v) and v >= 1):
+                raise OptionError(f"solver_options['hard_weight'] must be a finite number "
+                                  f"≥ 1; got {v!r}")
+            continue
         if not (isinstance(v, int | np.integer) and not isinstance(v, bool) and v >= 1):
             raise OptionError(f"solver_options[{k!r}] must be an integer ≥ 1; got {v!r}")
     return out
+
+
+def _check_general(builder) -> None:
+    """Refuse a general scheme the solver does not take (the sparse form, ℓ2 slack weights)."""
+    if builder.form != "condensed":
+        raise OptionError("solver='activeset' solves the condensed QP; use form='condensed' "
+                          "or solver='daqp'")
+    if np.any(np.asarray(builder.w_quad) > 0) or np.any(np.asarray(builder.w_lin) <= 0):
+        raise OptionError(
+            "solver='activeset' takes ℓ1-soft rows only (a positive linear slack weight "
+            "and no quadratic one: w2, w2_f, w2_c, w2_cf must be zero); use solver='daqp'")
 
 
 class ActiveSetBackend:
@@ -62,7 +86,10 @@ class ActiveSetBackend:
     exact_active_set = True
 
     def __init__(self, builder, options: dict, is_q: bool) -> None:
-        if (builder.form != "condensed" or getattr(builder, "prestab", None) is not None
+        self.general = bool(getattr(builder, "general", False))
+        if self.general:
+            _check_general(builder)
+        elif (builder.form != "condensed" or getattr(builder, "prestab", None) is not None
                 or getattr(builder, "has_w_quad", True) or builder.m != 2 * builder.n_sigma):
             raise OptionError(
                 "solver='activeset' solves the condensed QP without prestabilisation, "
@@ -74,9 +101,21 @@ class ActiveSetBackend:
         n = self.Nu + self.ns
         self.max_iter = int(self.options.get("max_iter", 3 * n + 10))
         self.n_repair = int(self.options.get("n_repair", 4))
+        self.hard_weight = float(self.options.get("hard_weight", HARD_WEIGHT))
+        # the rows the solver works on: the box scheme's slacks, or the general scheme's
+        # logical rows (groups of its general rows, :func:`gas_groups_numpy`)
+        self.groups = None
+        n_rows = self.ns
+        if self.general:
+            sb = builder.sb
+            self.groups = gas_groups_numpy(sb.q_rows, sb.q_side, sb.sig_of)
+            ia, ib, _ = self.groups
+            self.g_row = np.where(ia >= 0, ia, ib)
+            n_rows = int(ia.size)
+        self.n_rows = n_rows
         # the workspace in two buffers (views in ``ws``), so that the hot path passes it whole
-        self.wf, self.wo, self.wi, self.wio, self.ws = packed_workspace(self.Nu, self.ns)
-        self.cend = np.zeros(self.ns, np.int64)
+        self.wf, self.wo, self.wi, self.wio, self.ws = packed_workspace(self.Nu, n_rows)
+        self.cend = np.zeros(n_rows, np.int64)
         self.fx: np.ndarray | None = None
         self.pos: np.ndarray | None = None
         self._data_id: int | None = None
@@ -85,8 +124,9 @@ class ActiveSetBackend:
     def _set_data(self, data) -> None:
         if self._data_id != id(data):
             self.P = np.ascontiguousarray(data.P, dtype=float)
-            self.C = np.ascontiguousarray(data.C, dtype=float)
-            row_ends(self.C, self.Nu, self.ns, self.cend)
+            C = data.C if self.groups is None else data.C[self.g_row, : self.Nu]
+            self.C = np.ascontiguousarray(C, dtype=float)
+            row_ends(self.C, self.Nu, self.n_rows, self.cend)
             self.ws[-1][0] = -1  # the cached Cholesky factor belongs to the old P
             self._data_id = id(data)
 
@@ -95,7 +135,10 @@ class ActiveSetBackend:
         if not self.ready(data, warm):
             self._set_data(data)
             self.fx = np.zeros(self.Nu, np.int64)
-            self.pos = default_pos(vec.lo_all, vec.hi_all, self.Nu, self.ns)
+            self.pos = (default_pos(vec.lo_all, vec.hi_all, self.Nu, self.ns)
+                        if self.groups is None else
+                        gas_default_pos(vec.lo_all, vec.hi_all, self.Nu + self.ns,
+                                        *self.groups[:2]))
             self.ws[-1][0] = -1
         x, lam, flag, it, elapsed = self.update_solve(vec.q, vec.lo_all, vec.hi_all)
         return self.result(x, lam, flag, it, elapsed, flag >= 0 and bool(np.isfinite(x).all()),
@@ -111,10 +154,17 @@ class ActiveSetBackend:
     def update_solve(self, q, lo, hi):
         """Solve once (after :meth:`ready`): ``(z, y, flag, iterations, seconds)``.
 
-        ``flag``: 1 optimal, −4 iteration limit, −2 a dependent working set.
+        ``flag``: 1 optimal, −4 iteration limit, −3 a hard row violated (general scheme),
+        −2 a dependent working set. ``z`` and ``y`` are in the layout of the builder's QP.
         """
         t0 = time.perf_counter()
         z = np.zeros(self.Nu + self.ns)
+        if self.groups is not None:
+            y = np.zeros(len(lo))
+            st, it = gas_solve(self.P, self.C, self.cend, q, lo, hi, self.Nu, self.ns,
+                               *self.groups, self.fx, self.pos, self.max_iter, z, y,
+                               self.n_repair, self.ws, self.hard_weight)
+            return z, y, self.flag(st), int(it), time.perf_counter() - t0
         y = np.zeros(self.Nu + 3 * self.ns)
         st, it = as_solve_ws(self.P, self.C, self.cend, q, lo, hi, self.Nu, self.ns, self.fx,
                              self.pos, self.max_iter, z, y, self.n_repair, self.ws)
@@ -122,8 +172,14 @@ class ActiveSetBackend:
 
     @staticmethod
     def flag(status: int) -> int:
-        """Return the exit flag of a solver status: 1 optimal, −4 iteration limit, else −2."""
-        return 1 if status == AS_OPTIMAL else (-4 if status == AS_MAX_ITER else -2)
+        """Return the exit flag of a solver status: 1 optimal, −4 iteration limit, else < 0.
+
+        −3: a hard row violated (:data:`~lqmpc.kernels.activeset_general.AS_HARD`); −2: a
+        dependent working set.
+        """
+        if status == AS_OPTIMAL:
+            return 1
+        return -4 if status == AS_MAX_ITER else (-3 if status == AS_HARD else -2)
 
     def result(self, x, lam, flag: int, iterations: int, elapsed: float, ok: bool,
                copy: bool = True) -> RawResult:
@@ -131,8 +187,10 @@ class ActiveSetBackend:
         if not ok:
             self.fx = None
             status = "max_iter" if flag == -4 else "failed"
-            msg = ("the active-set solver reached its iteration limit" if flag == -4 else
-                   "the active-set solver met a dependent working set")
+            msg = {-4: "the active-set solver reached its iteration limit",
+                   -3: "a hard row stays violated (infeasible hard rows, or a multiplier "
+                       "beyond the solver's hard_weight)"}.get(
+                flag, "the active-set solver met a dependent working set")
             return RawResult(np.asarray(x, float), np.asarray(lam, float), status,
                              int(iterations), elapsed, msg)
         if copy:
