@@ -67,6 +67,26 @@ def _check_general(builder) -> None:
             "and no quadratic one: w2, w2_f, w2_c, w2_cf must be zero); use solver='daqp'")
 
 
+def _slack_structure(data, Nu: int, groups) -> bool:
+    """Whether the general QP's slacks enter as the solver eliminates them.
+
+    Each slack ``σ_j`` only in its own rows, with coefficient ``+1`` on the lower side and
+    ``−1`` on the upper one, and not in ``P`` (a Ruiz-scaled QP is not of this form).
+    """
+    ia, ib, sig = groups
+    P, C = np.asarray(data.P), np.asarray(data.C)
+    if np.any(P[Nu:, :] != 0.0) or np.any(P[:, Nu:] != 0.0):
+        return False
+    want = np.zeros((C.shape[0], C.shape[1] - Nu))
+    for a, b, j in zip(ia, ib, sig, strict=True):
+        if j >= 0:
+            if a >= 0:
+                want[a, j] = 1.0
+            if b >= 0:
+                want[b, j] = -1.0
+    return bool(np.array_equal(C[:, Nu:], want))
+
+
 class ActiveSetBackend:
     """Persistent working set of the compiled active-set solver for one problem kind.
 
@@ -120,6 +140,7 @@ class ActiveSetBackend:
         self.pos: np.ndarray | None = None
         self._data_id: int | None = None
         self.P = self.C = None
+        self._takes = True
 
     def _set_data(self, data) -> None:
         if self._data_id != id(data):
@@ -127,6 +148,7 @@ class ActiveSetBackend:
             C = data.C if self.groups is None else data.C[self.g_row, : self.Nu]
             self.C = np.ascontiguousarray(C, dtype=float)
             row_ends(self.C, self.Nu, self.n_rows, self.cend)
+            self._takes = self.groups is None or _slack_structure(data, self.Nu, self.groups)
             self.ws[-1][0] = -1  # the cached Cholesky factor belongs to the old P
             self._data_id = id(data)
 
@@ -161,6 +183,8 @@ class ActiveSetBackend:
         z = np.zeros(self.Nu + self.ns)
         if self.groups is not None:
             y = np.zeros(len(lo))
+            if not self._takes:  # e.g. the Ruiz-scaled QP of a fallback: not this structure
+                return z, y, -2, 0, time.perf_counter() - t0
             st, it = gas_solve(self.P, self.C, self.cend, q, lo, hi, self.Nu, self.ns,
                                *self.groups, self.fx, self.pos, self.max_iter, z, y,
                                self.n_repair, self.ws, self.hard_weight)
