@@ -7,6 +7,12 @@ chain in physical coordinates ``x = (p₁, v₁, p₂, v₂)``, ``dt = 0.1``) wi
 box-only evaluation of the same problem (the default scheme: soft state boxes, hard input
 boxes; condensed + DAQP) and at most 40 µs.
 
+The general scheme is also timed with the opt-in ``solver="activeset"`` (the compiled
+active-set solver of :mod:`lqmpc.kernels.activeset_general`), with its iterations per solve
+and the share of its solves that a fallback (DAQP, or its Ruiz-scaled QP) had to take over,
+and the raw solver calls of the two backends on the same QP vectors (DAQP's update + solve,
+the active-set solve: ``update_solve`` of the backends, warm).
+
 Both schemes are evaluated side by side, interleaved on the same closed-loop state sequence
 in one process (the machine is shared and noisy); medians per repeat, the best repeat is
 reported, with the load average. Also timed: the general scheme with an unchanged ``p``
@@ -55,11 +61,13 @@ def schemes():
     D = np.array([[0, 0], [0, 0], [1, 1], [-1, -1]], float)
     e = np.array([0.3, 0.3, 1.5, 1.5])
     gen = LinearMPC(4, 2, N, C=C, D=D, e=e, R_du=0.1 * np.eye(2), **common)
+    gen_as = LinearMPC(4, 2, N, C=C, D=D, e=e, R_du=0.1 * np.eye(2), solver="activeset",
+                       **common)
     H = 2 * np.diag([1.0, 0.1, 1.0, 0.1, 0.1, 0.1])
     Hf = 10 * np.eye(4)
     th_box = box.default_theta(A=A, B=B, H_l=H, H_Vf=Hf)
     th_gen = gen.default_theta(A=A, B=B, H_l=H, H_Vf=Hf)
-    return box, th_box, gen, th_gen, A, B
+    return box, th_box, gen, th_gen, A, B, gen_as
 
 
 def reference(k: int) -> np.ndarray:
@@ -72,7 +80,7 @@ def reference(k: int) -> np.ndarray:
 
 
 def closed_loop(n: int, seed: int):
-    box, th_box, gen, th_gen, A, B = schemes()
+    box, th_box, gen, th_gen, A, B, _ = schemes()
     rng = np.random.default_rng(seed)
     s = np.array([0.3, 0.0, 0.2, 0.0])
     u = np.zeros(2)
@@ -100,25 +108,48 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = ap.parse_args(argv)
     states, ps = closed_loop(args.states, 0)
-    box, th_box, gen, th_gen, _, _ = schemes()
+    box, th_box, gen, th_gen, _, _, gen_as = schemes()
     pvecs = [gen._p(p) for p in ps]
     data = gen._data(th_gen)
+    data_as = gen_as._data(th_gen)
+    raw_d, raw_a = gen._backend("V"), gen_as._backend("V")
     best = None
     for _ in range(args.repeat):
-        t_box, t_gen, t_same, t_vec = [], [], [], []
-        fails = 0
+        t_box, t_gen, t_same, t_vec, t_as, r_d, r_a = [], [], [], [], [], [], []
+        fails = fails_as = fallback_as = iters_as = iters_raw = 0
         for s, p, pv in zip(states, ps, pvecs, strict=True):
             t_box.append(timed(lambda s=s: box.value(s, th_box)))
             t_gen.append(timed(lambda s=s, p=p: gen.value(s, th_gen, p=p)))
+            t_as.append(timed(lambda s=s, p=p: gen_as.value(s, th_gen, p=p)))
             t_same.append(timed(lambda s=s, p=p: gen.value(s, th_gen, p=p)))
             t_vec.append(timed(lambda s=s, pv=pv: gen.builder.vectors(data, s, None, pv)))
             fails += not gen.value(s, th_gen, p=p).success
+            sol = gen_as.value(s, th_gen, p=p)
+            fails_as += not sol.success
+            own = sol.success and sol.backend == "activeset" and "solved in" not in sol.message
+            fallback_as += not own
+            iters_as += sol.iterations if own else 0
+            # the raw solver calls on the same vectors (each backend warm from its last solve)
+            vec = gen.builder.vectors(data, s, None, pv)
+            if raw_d.ready(data, True):
+                r_d.append(timed(lambda v=vec: raw_d.update_solve(v.q, v.lo_all, v.hi_all)))
+            if raw_a.ready(data_as, True):
+                t0 = time.perf_counter()
+                out = raw_a.update_solve(vec.q, vec.lo_all, vec.hi_all)
+                r_a.append(time.perf_counter() - t0)
+                iters_raw += out[3]
         med = {k: 1e6 * float(np.median(v)) for k, v in
                (("box_us", t_box), ("general_new_p_us", t_gen), ("general_same_p_us", t_same),
-                ("vectors_us", t_vec))}
+                ("vectors_us", t_vec), ("general_activeset_us", t_as),
+                ("raw_daqp_us", r_d or [np.nan]), ("raw_activeset_us", r_a or [np.nan]))}
         med["ratio"] = med["general_new_p_us"] / med["box_us"]
+        med["ratio_activeset"] = med["general_activeset_us"] / med["box_us"]
         med["p90_general_us"] = 1e6 * float(np.percentile(t_gen, 90))
         med["failed"] = fails
+        med["failed_activeset"] = fails_as
+        med["fallback_share_activeset"] = fallback_as / len(states)
+        med["iterations_activeset"] = iters_as / max(1, len(states) - fallback_as)
+        med["iterations_raw_activeset"] = iters_raw / max(1, len(r_a))
         if best is None or med["general_new_p_us"] < best["general_new_p_us"]:
             best = med
     out = {"states": args.states, "repeat": args.repeat, "N": N, "nx": 4, "nu": 2,
@@ -134,6 +165,14 @@ def main(argv=None) -> dict:
     print(f"{'general V, new reference each call':44s} {r['general_new_p_us']:10.1f}")
     print(f"{'general V, same p':44s} {r['general_same_p_us']:10.1f}")
     print(f"{'vector update of a new p alone':44s} {r['vectors_us']:10.1f}")
+    print(f"{'general V, new reference, solver=activeset':44s} "
+          f"{r['general_activeset_us']:10.1f}")
+    print(f"{'raw DAQP update + solve (general QP)':44s} {r['raw_daqp_us']:10.1f}")
+    print(f"{'raw active-set solve (general QP)':44s} {r['raw_activeset_us']:10.1f}")
+    print(f"activeset: {r['iterations_activeset']:.2f} iterations per solve "
+          f"({r['iterations_raw_activeset']:.2f} in the raw calls), fallback share "
+          f"{r['fallback_share_activeset']:.3f}, failed {r['failed_activeset']}; "
+          f"ratio activeset/box = {r['ratio_activeset']:.2f}")
     print(f"ratio general/box = {r['ratio']:.2f} (target ≤ 1.5), failed solves {r['failed']}, "
           f"load {out['loadavg'][0]:.2f}")
     return out

@@ -45,9 +45,11 @@ import numpy as np
 
 from ._numba import HAVE_NUMBA, njit
 from .activeset import AS_OPTIMAL, _row_breaks, as_core, fix_inputs
+from .hot import ws_views, ws_views_nb
 
 __all__ = ["AS_HARD", "HARD_WEIGHT", "gas_groups_numpy", "gas_default_pos", "gas_setup_numpy",
-           "gas_finish_numpy", "gas_solve_numpy", "gas_solve_nb", "gas_solve"]
+           "gas_finish_numpy", "gas_solve_numpy", "gas_solve_nb", "gas_solve_packed_nb",
+           "gas_solve_packed_numpy", "gas_solve"]
 
 #: Status: a hard row is violated at the penalised optimum (infeasible, or ``M`` too small).
 AS_HARD = 3
@@ -309,5 +311,26 @@ def gas_solve_nb(P, C, cend, q, lo, hi, Nu, ns, ia, ib, sig, fx, pos, max_iter, 
     return AS_OPTIMAL, it
 
 
-#: the kernel the backend uses
-gas_solve = gas_solve_nb if HAVE_NUMBA else None
+@njit
+def gas_solve_packed_nb(P, C, cend, q, lo, hi, Nu, ns, ia, ib, sig, fx, pos, max_iter, z, y,
+                        n_repair, wf, wo, wi, wio,
+                        hard_weight=HARD_WEIGHT):  # pragma: no cover - compiled
+    """:func:`gas_solve_nb` on a workspace packed in two buffers.
+
+    :func:`lqmpc.kernels.hot.packed_workspace`: four arrays to pass, not nineteen.
+    """
+    ws = ws_views_nb(wf, wo, wi, wio, Nu, ia.size)
+    return gas_solve_nb(P, C, cend, q, lo, hi, Nu, ns, ia, ib, sig, fx, pos, max_iter, z, y,
+                        n_repair, ws, hard_weight)
+
+
+def gas_solve_packed_numpy(P, C, cend, q, lo, hi, Nu, ns, ia, ib, sig, fx, pos, max_iter, z,
+                           y, n_repair, wf, wo, wi, wio, hard_weight=HARD_WEIGHT):
+    """:func:`gas_solve_numpy` on a packed workspace (the twin of :func:`gas_solve_packed_nb`)."""
+    ws = ws_views(wf, wo, wi, wio, Nu, ia.size)
+    return gas_solve_numpy(P, C, cend, q, lo, hi, Nu, ns, ia, ib, sig, fx, pos, max_iter, z,
+                           y, n_repair, ws, hard_weight)
+
+
+#: the kernel the backend uses (packed workspace)
+gas_solve = gas_solve_packed_nb if HAVE_NUMBA else None

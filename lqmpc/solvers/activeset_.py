@@ -187,7 +187,8 @@ class ActiveSetBackend:
                 return z, y, -2, 0, time.perf_counter() - t0
             st, it = gas_solve(self.P, self.C, self.cend, q, lo, hi, self.Nu, self.ns,
                                *self.groups, self.fx, self.pos, self.max_iter, z, y,
-                               self.n_repair, self.ws, self.hard_weight)
+                               self.n_repair, self.wf, self.wo, self.wi, self.wio,
+                               self.hard_weight)
             return z, y, self.flag(st), int(it), time.perf_counter() - t0
         y = np.zeros(self.Nu + 3 * self.ns)
         st, it = as_solve_ws(self.P, self.C, self.cend, q, lo, hi, self.Nu, self.ns, self.fx,
