@@ -27,6 +27,11 @@ take one iteration. The multipliers are mapped back to the QP's ``y`` (the dual 
 of :mod:`lqmpc.mpc.qp`), and the point is verified with the same KKT check as
 :class:`lqmpc.LinearMPC` (:func:`lqmpc.kernels.kkt.kkt_ranges`); a dependent working set or
 too many repairs is a failure status, never a wrong answer.
+
+:func:`as_core` (the two phases on given breakpoints and slopes) is shared with the solver
+of the general condensed QP (:mod:`lqmpc.kernels.activeset_general`: hard and soft
+polytopic rows, terminal equalities, rate bounds), whose rows are mapped onto the same
+piecewise problem.
 """
 
 from __future__ import annotations

@@ -118,8 +118,8 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
         ``"auto"`` (DAQP for condensed; for sparse, the Riccati interior point when the form
         is ``"auto"`` too, else OSQP), ``"daqp"``, ``"osqp"``, ``"riccati"`` (sparse form
         only: :mod:`lqmpc.solvers.riccati_`), ``"qpsolvers"`` (Clarabel) or
-        ``"qpsolvers:<name>"`` or ``"activeset"`` (opt-in, the compiled learning loop's
-        active-set solver, :mod:`lqmpc.solvers.activeset_`; DAQP when it is not accepted).
+        ``"qpsolvers:<name>"`` or ``"activeset"`` (opt-in, the compiled active-set solver,
+        :mod:`lqmpc.solvers.activeset_`, box or general condensed QP with ℓ1 slacks; DAQP next).
     solver_options : dict, optional
         Settings of the backend: DAQP's or OSQP's (checked: an unknown name raises
         :class:`~lqmpc.exceptions.OptionError` listing the known ones), or passed through

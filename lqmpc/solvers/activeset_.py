@@ -5,7 +5,11 @@ learning loop (:mod:`lqmpc.kernels.fused`) and of the batched evaluation: it sol
 condensed QP of :class:`lqmpc.mpc.condensed.CondensedBuilder` without prestabilisation and
 without a quadratic slack weight as the piecewise-quadratic problem in the inputs, from the
 working set of the previous solve, and returns an exact point of its final working set
-(primal ``z`` and duals ``y`` in the convention of :mod:`lqmpc.mpc.qp`). This adapter keeps
+(primal ``z`` and duals ``y`` in the convention of :mod:`lqmpc.mpc.qp`). On a general scheme
+(:class:`lqmpc.mpc.general_condensed.GeneralCondensedBuilder`: hard and ℓ1-soft polytopic
+rows, hard state bounds, terminal rows and equalities, rate bounds) it runs
+:mod:`lqmpc.kernels.activeset_general` on the scheme's logical rows; quadratic slack weights
+are refused there too (:class:`~lqmpc.exceptions.OptionError`). This adapter keeps
 its working set and its workspace (whose Cholesky factor of the free block of ``P_uu`` is
 reused while the free set and θ stay the same) between the solves of one problem kind.
 
@@ -90,15 +94,18 @@ def _slack_structure(data, Nu: int, groups) -> bool:
 class ActiveSetBackend:
     """Persistent working set of the compiled active-set solver for one problem kind.
 
-    ``options``: ``max_iter`` (default ``3n + 10``, ``n`` the number of QP variables) and
+    ``options``: ``max_iter`` (default ``3n + 10``, ``n`` the number of QP variables),
     ``n_repair`` (repairs of the guessed working set before the primal active-set method,
-    default 4), as in the compiled learning loop.
+    default 4), as in the compiled learning loop, and ``hard_weight`` (general scheme: the
+    hard rows' exact-penalty slopes relative to the cost's scale, default ``1e6``; a solve
+    that leaves a hard row violated is a failure, and the fallbacks take over).
 
     Raises
     ------
     OptionError
         The QP is not the condensed form without prestabilisation and without a quadratic
-        slack weight (the structure the solver exploits), or an unknown setting.
+        slack weight (the structure the solver exploits; a general scheme: not condensed,
+        or a soft row with a quadratic weight), or an unknown setting.
     """
 
     name = "activeset"
