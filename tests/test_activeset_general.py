@@ -207,3 +207,35 @@ def test_kernel_matches_numpy_twin():
                 n_cmp += 1
         assert sol.success
     assert n_cmp >= 60
+
+
+def _jumps(n_problems, n_states, seed):
+    """Large state and reference jumps (cold-ish warm starts), Qθ at random inputs."""
+    rng = np.random.default_rng(seed)
+    stats = dict.fromkeys(("own", "solves", "iters", "degenerate", "grad"), 0)
+    for i in range(n_problems):
+        kw, P, th, s, p = _l1_case(rng, i)
+        act, ref = _pair(P, kw)
+        theta = _theta(act, th, rng)
+        for k in range(n_states):
+            sk = s + rng.uniform(0, 1.5) * rng.standard_normal(P["nx"])
+            pk = dict(p, x_ref=p["x_ref"] + 0.3 * rng.standard_normal(p["x_ref"].shape),
+                      u_prev=p["u_prev"] + 0.3 * rng.standard_normal(P["nu"]))
+            if k % 4 == 3:  # some of these are infeasible: both say so
+                a0 = rng.uniform(-1.2, 1.2, P["nu"])
+                _agree(act.action_value(sk, a0, theta, p=pk),
+                       ref.action_value(sk, a0, theta, p=pk), act, ref, stats)
+            else:
+                _agree(act.value(sk, theta, p=pk), ref.value(sk, theta, p=pk), act, ref, stats)
+    print(stats)
+    assert stats["own"] >= 0.95 * stats["solves"]
+    return stats
+
+
+def test_general_activeset_jumps():
+    _jumps(12, 8, 1)
+
+
+@pytest.mark.slow
+def test_general_activeset_jumps_many():
+    _jumps(200, 15, 7)
