@@ -46,6 +46,8 @@ __all__ = [
     "AS_SINGULAR",
     "as_workspace",
     "as_solve_ws",
+    "as_core",
+    "fix_inputs",
     "row_ends",
     "solve_condensed_qp",
     "default_pos",
