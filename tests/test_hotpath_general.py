@@ -1,6 +1,7 @@
 """The general hot path (lqmpc.mpc.hot_general) is the step-by-step general path, bit for bit.
 
-Two copies of each random general scheme (condensed + DAQP: polytopic stage rows hard and
+Two copies of each random general scheme (condensed + DAQP, and the opt-in
+``solver="activeset"`` on ℓ1-soft problems: polytopic stage rows hard and
 soft, terminal rows and equalities, rate penalties and bounds, per-stage and hard state
 bounds — the problems of :mod:`test_general_oracle`) see the same calls; one has the hot
 path switched off (``mpc.__dict__["_hot"] = None``: the step-by-step path, the reference).
@@ -62,6 +63,8 @@ def taken(monkeypatch):
 
 def _pair(i, rng, **options):
     kw, P, th, s, p = random_case(rng, i)
+    if options.get("solver") == "activeset":  # ℓ1-soft rows only
+        kw.update({k: 0.0 * np.asarray(kw[k]) for k in ("w2", "w2_c", "w2_cf") if k in kw})
     kw.update(options)
     hot = LinearMPC(P["nx"], P["nu"], P["N"], form="condensed", **kw)
     ref = LinearMPC(P["nx"], P["nu"], P["N"], form="condensed", **kw)
@@ -88,11 +91,12 @@ def _stats(sol, builder):
     return bool(np.any(sig > 1e-9)), bool(np.any(act & hard)), bool(np.any(act & R.soft))
 
 
-def test_general_value_and_action_value_bitwise(taken):
+@pytest.mark.parametrize("solver", ["daqp", "activeset"])
+def test_general_value_and_action_value_bitwise(taken, solver):
     rng = np.random.default_rng(21)
     n_slack = n_hard = n_soft = n_q = n_grad = n_sens = n_rate = 0
     for i in range(16):
-        hot, ref, th, P, s0, p0 = _pair(i, rng)
+        hot, ref, th, P, s0, p0 = _pair(i, rng, solver=solver)
         n_rate += bool(np.any(P["R_du"]))
         for k, (s, p) in enumerate(_moves(rng, P, s0, p0, 12)):
             if k % 3 == 2:
@@ -131,8 +135,8 @@ def test_general_bench_problem_bitwise(taken):
     import bench_general as bg
 
     states, ps = bg.closed_loop(40, 0)
-    _, _, hot, th, _, _ = bg.schemes()
-    _, _, ref, _, _, _ = bg.schemes()
+    _, _, hot, th, *_ = bg.schemes()
+    _, _, ref, *_ = bg.schemes()
     ref.__dict__["_hot"] = None
     for i, (s, p) in enumerate(zip(states, ps, strict=True)):
         if i % 4 == 3:
@@ -242,6 +246,8 @@ def test_a_replaced_solve_is_obeyed(taken):
 def test_where_the_general_hot_path_applies():
     kw = dict(u_lb=-1, u_ub=1, C=[[1.0, 0.0]], D=[[0.5]], e=[1.0])
     assert isinstance(LinearMPC(2, 1, 5, **kw)._hot_path(), MG.GeneralHotPath)
+    assert isinstance(LinearMPC(2, 1, 5, solver="activeset", **kw)._hot_path(),
+                      MG.GeneralHotPath)
     assert LinearMPC(2, 1, 5, form="sparse", **kw)._hot_path() is None
     assert LinearMPC(2, 1, 5, solver="osqp", **kw)._hot_path() is None
 

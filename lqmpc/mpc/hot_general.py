@@ -2,7 +2,8 @@ r"""The thin hot path of ``value``/``action_value`` on the general condensed str
 
 The general scheme (:mod:`lqmpc.mpc.general`: stage rows, terminal sets, rates, references,
 previews — per-solve parameters ``p``) in its condensed form
-(:class:`~lqmpc.mpc.general_condensed.GeneralCondensedBuilder`), solved by DAQP with numba:
+(:class:`~lqmpc.mpc.general_condensed.GeneralCondensedBuilder`), solved by DAQP (or by the
+opt-in ``solver="activeset"``, through the same methods) with numba:
 a warm ``value``/``action_value`` call whose QP is set up in the backend's workspace takes
 :meth:`GeneralHotPath.first`, the counterpart of the default structure's
 :meth:`lqmpc.mpc.hot.HotPath.first`: one compiled call for the QP vectors of a new ``p``
@@ -18,7 +19,8 @@ same bit for bit** (the value, the primal and dual vectors, the status, the grad
 tested against the step-by-step path on random general problems).
 
 The backend is driven through its generic methods ``ready``, ``update_solve`` and ``result``
-(:class:`~lqmpc.solvers.daqp_.DaqpBackend`'s), so that another backend with the same
+(those of :class:`~lqmpc.solvers.daqp_.DaqpBackend` and
+:class:`~lqmpc.solvers.activeset_.ActiveSetBackend`), so that another backend with the same
 protocol can be admitted by adding its name to :data:`SOLVERS`.
 
 Whatever is not the common case goes the step-by-step way from where it stands, as on the
@@ -53,8 +55,9 @@ __all__ = ["GeneralHotPath", "general_hot_path", "SOLVERS"]
 Array = NDArray[np.float64]
 
 #: The solvers whose backends the general hot path drives (``ready``/``update_solve``/
-#: ``result``, the protocol of :class:`~lqmpc.solvers.daqp_.DaqpBackend`).
-SOLVERS = ("daqp",)
+#: ``result``, the protocol of :class:`~lqmpc.solvers.daqp_.DaqpBackend` and of
+#: :class:`~lqmpc.solvers.activeset_.ActiveSetBackend`).
+SOLVERS = ("daqp", "activeset")
 
 
 def general_hot_path(mpc: Any, base: type) -> GeneralHotPath | None:
@@ -137,7 +140,7 @@ class GeneralHotPath:
         if flag < 0:
             raw = backend.result(x, lam, flag, iters, elapsed, False)
             return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, vec, p, raw)
-        z = np.array(x, dtype=float)  # copies, as DaqpBackend.solve makes them
+        z = np.array(x, dtype=float)  # copies, as DaqpBackend.solve makes them (same numbers)
         y = np.array(lam, dtype=float)
         tol = mpc.tol
         zfin, res, n_weak, quad, stat, gap, J, scale, dyn, inp = gen_post(
