@@ -367,3 +367,19 @@ def test_general_theta_in_data_only_checkpoints():
     tree, arrays = to_data({"theta": th})
     back = from_data(tree, arrays)["theta"]
     assert type(back) is GeneralTheta and back.labels() == th.labels() and back.allclose(th)
+
+
+@pytest.mark.parametrize("solver", ["daqp", "activeset", "osqp"])
+def test_zero_cost_optimum_is_optimal_not_inaccurate(solver):
+    """A value ≈ 0 from cancelling QP terms (‖u − u₋₁‖² expanded) is accepted (rounding floor)."""
+    mpc = LinearMPC(2, 1, 6, R_du=np.eye(1), du_lb=[-0.1], du_ub=[0.1], solver=solver)
+    th = mpc.default_theta()
+    for s in (np.zeros(2), np.array([0.1, 0.2])):
+        for _ in range(2):  # the first (step-by-step) solve and a warm one
+            sol = mpc.value(s, th, p={"u_prev": [0.3]})
+            assert sol.success, sol.message
+            assert abs(sol.value) < 1e-9
+            np.testing.assert_allclose(sol.u0, [0.3], atol=1e-6)
+        q = mpc.action_value(s, [0.25], th, p={"u_prev": [0.3]})
+        assert q.success, q.message
+        assert q.value == pytest.approx(0.05**2, abs=1e-9)  # one rate step of 0.05

@@ -140,7 +140,7 @@ def general_accept(builder: Any, data: QPData, vec: QPVectors, z: Array, y: Arra
         s, z, sb.n_u, sb.ix0, condensed, (*model0, D),
         (XR, UR, UP), cost, sb.check_stages, _NO_A[sb.nu] if a is None else
         np.ascontiguousarray(a, dtype=float))
-    return general_judge(value, stat, gap, point, tol)
+    return general_judge(value, stat, gap, point, tol, vec.const)
 
 
 def check_data(data: QPData, theta: Any) -> tuple:
@@ -162,16 +162,25 @@ def check_data(data: QPData, theta: Any) -> tuple:
     return per
 
 
+#: The QP's value ``½zᵀPz + qᵀz + c`` is exact only to the rounding of its terms, which can
+#: cancel (``‖u − r‖²`` expands to ``uᵀu − 2rᵀu + rᵀr``) where the trajectory's cost, computed
+#: from the differences, is ≈ 0: the cost scale of the value test is at least this fraction
+#: of ``|c| + |value − c|`` (far below the tolerance wherever the cost itself is not ≈ 0).
+ROUNDING_FLOOR = 1e-6
+
+
 def general_judge(value: float, stat: float, gap: float, point: tuple | None,
-                  tol: float) -> Verdict:
+                  tol: float, const: float = 0.0) -> Verdict:
     """Return the verdict of :func:`general_accept` from its numbers.
 
     ``stat, gap``: :func:`lqmpc.kernels.kkt.kkt_relative`; ``point``: ``(J, scale, dyn,
     inp)`` of :func:`lqmpc.kernels.general.general_check` (not read when ``value`` or
-    ``stat`` is not finite). The tests of :func:`lqmpc.mpc.verify.judge` in its order
-    (stationarity, the model, the input bounds, the duality gap, the value against the
-    trajectory's cost; the general scheme's relaxed rows are in the QP's checks, so no
-    separate test of the state bounds), after a test that the trajectory is finite.
+    ``stat`` is not finite); ``const``: the QP's constant ``c`` (the cost scale is at least
+    :data:`ROUNDING_FLOOR` ``· (|c| + |value − c|)``). The tests of
+    :func:`lqmpc.mpc.verify.judge` in its order (stationarity, the model, the input bounds,
+    the duality gap, the value against the trajectory's cost; the general scheme's relaxed
+    rows are in the QP's checks, so no separate test of the state bounds), after a test
+    that the trajectory is finite.
     """
     if not (math.isfinite(value) and math.isfinite(stat)):
         return judge(value, stat, gap, (0.0, 0.0, 0.0, 0.0, 0.0), tol)
@@ -179,6 +188,7 @@ def general_judge(value: float, stat: float, gap: float, point: tuple | None,
     if not math.isfinite(J):
         return Verdict(False, float("nan"), float("nan"), stat, gap, np.inf, np.inf, np.inf,
                        "the trajectory is not finite")
+    scale = max(scale, ROUNDING_FLOOR * (abs(const) + abs(value - const)))
     return judge(value, stat, gap, (J, scale, dyn, inp, 0.0), tol)
 
 

@@ -162,7 +162,7 @@ class GeneralHotPath:
         success = res <= thr
         reason = "" if success else f"KKT residual {res:.2g} above {thr:.2g}"
         if success:
-            verdict = general_judge(value, stat, gap, (J, scale, dyn, inp), tol)
+            verdict = general_judge(value, stat, gap, (J, scale, dyn, inp), tol, const)
             success = verdict.ok
             reason = verdict.reason
         return Attempt(s, theta, data, vec, raw, z, y, res, n_weak + self.stage0[4], quad,
