@@ -700,11 +700,23 @@ def section_general(d) -> str:
             ("general V, same p", _us(r["general_same_p_us"]),
              f"{r['general_same_p_us'] / r['box_us']:.2f}×"),
             ("vector update of a new p alone", _us(r["vectors_us"]), "")]
+    if "general_activeset_us" in r:
+        rows += [("general V, new reference, `solver=\"activeset\"`",
+                  _us(r["general_activeset_us"]), f"{r['ratio_activeset']:.2f}×"),
+                 ("raw DAQP update + solve (general QP)", _us(r["raw_daqp_us"]), ""),
+                 ("raw active-set solve (general QP)", _us(r["raw_activeset_us"]), "")]
     out.append(_table(["evaluation", "median µs", "vs box-only"], rows))
     load = d.get("loadavg", [float("nan")])[0]
     out += ["", f"{d.get('states', '?')} states, {d.get('repeat', '?')} repeats, load average "
             f"{load:.1f} during the run; targets: ≤ {d['targets']['ratio']}× and ≤ "
-            f"{d['targets']['general_us']:.0f} µs.", ""]
+            f"{d['targets']['general_us']:.0f} µs."]
+    if "general_activeset_us" in r:
+        out += [f"The active-set solver (opt-in) took {r['iterations_activeset']:.2f} "
+                f"iterations per solve, {r['fallback_share_activeset']:.1%} of its solves "
+                f"needed the DAQP fallback, {r['failed_activeset']} failed. Both general rows "
+                "take the general hot path (`lqmpc.mpc.hot_general`); DAQP's own update + "
+                "solve is most of the 40 µs budget."]
+    out.append("")
     return "\n".join(out)
 
 
