@@ -176,7 +176,7 @@ def general_judge(value: float, stat: float, gap: float, point: tuple | None,
     ``stat, gap``: :func:`lqmpc.kernels.kkt.kkt_relative`; ``point``: ``(J, scale, dyn,
     inp)`` of :func:`lqmpc.kernels.general.general_check` (not read when ``value`` or
     ``stat`` is not finite); ``const``: the QP's constant ``c`` (the cost scale is at least
-    :data:`ROUNDING_FLOOR` ``· (|c| + |value − c|)``). The tests of
+    ``ROUNDING_FLOOR · (|c| + |value − c|)``). The tests of
     :func:`lqmpc.mpc.verify.judge` in its order (stationarity, the model, the input bounds,
     the duality gap, the value against the trajectory's cost; the general scheme's relaxed
     rows are in the QP's checks, so no separate test of the state bounds), after a test
