@@ -140,27 +140,95 @@ def _mm(M, X, out, alpha, beta, trans):
             out[i, j] = beta * out[i, j] + alpha * acc
 
 
-def _stage_pivot(Pn, Rk, Sk, Ak, Bk, fixk, first, PB, Re, Se):
-    """One stage's pivot ``Re = R_k + Bᵀ P B`` and ``Se = S_k + Bᵀ P A`` (``P = Pn``).
+def _mvs(M, k, v, kv, out, ko, alpha, trans):
+    """``out[ko] ← out[ko] + α M[k] v[kv]`` (``M[k]ᵀ`` with ``trans``), indexing in place.
 
-    ``S_k`` is ignored at the ``first`` stage (``x_0 = 0``); inputs marked in ``fixk`` are
-    held fixed (their rows and columns of ``Re`` are the identity's, their rows of ``Se``
-    zero). ``PB`` is a work array.
+    The stage-indexed form of ``_mv`` (the same arithmetic): no array views inside the
+    stage loops, whose construction costs more than the 2×2 products of a small model.
     """
-    _mm(Pn, Bk, PB, 1.0, 0.0, False)
-    Re[:, :] = Rk
-    _mm(Bk, PB, Re, 1.0, 1.0, True)
-    if first:
-        Se[:, :] = 0.0
+    if trans:
+        for j in range(M.shape[2]):
+            acc = 0.0
+            for i in range(M.shape[1]):
+                acc += M[k, i, j] * v[kv, i]
+            out[ko, j] += alpha * acc
     else:
-        Se[:, :] = Sk
-    _mm(PB, Ak, Se, 1.0, 1.0, True)
-    for i in range(Rk.shape[0]):
-        if fixk[i]:
-            Re[i, :] = 0.0
-            Re[:, i] = 0.0
-            Re[i, i] = 1.0
-            Se[i, :] = 0.0
+        for i in range(M.shape[1]):
+            acc = 0.0
+            for j in range(M.shape[2]):
+                acc += M[k, i, j] * v[kv, j]
+            out[ko, i] += alpha * acc
+
+
+def _chol_stage(M, L, k):
+    """Cholesky ``M = L[k] L[k]ᵀ`` (lower triangle of ``L[k]``). False if not ≻ 0."""
+    n = M.shape[0]
+    for j in range(n):
+        acc = M[j, j]
+        for q in range(j):
+            acc -= L[k, j, q] * L[k, j, q]
+        if not acc > 0.0 or not np.isfinite(acc):
+            return False
+        d = np.sqrt(acc)
+        L[k, j, j] = d
+        for i in range(j + 1, n):
+            acc = M[i, j]
+            for q in range(j):
+                acc -= L[k, i, q] * L[k, j, q]
+            L[k, i, j] = acc / d
+    return True
+
+
+def _chol_cols(L, k, X, kx):
+    """Overwrite the columns of ``X[kx]`` with ``(L[k] L[k]ᵀ)⁻¹ X[kx]`` (``_chol_apply``)."""
+    n = L.shape[1]
+    for c in range(X.shape[2]):
+        for i in range(n):
+            acc = X[kx, i, c]
+            for q in range(i):
+                acc -= L[k, i, q] * X[kx, q, c]
+            X[kx, i, c] = acc / L[k, i, i]
+        for i in range(n - 1, -1, -1):
+            acc = X[kx, i, c]
+            for q in range(i + 1, n):
+                acc -= L[k, q, i] * X[kx, q, c]
+            X[kx, i, c] = acc / L[k, i, i]
+
+
+def _stage_pivot(Pm, R, S, A, B, fix, k, PB, Re, Se):
+    """Stage ``k``'s pivot ``Re = R_k + Bᵀ P B`` and ``Se = S_k + Bᵀ P A`` (``P = Pm[k+1]``).
+
+    ``S_k`` is ignored at the first stage (``x_0 = 0``); inputs marked in ``fix[k]`` are
+    held fixed (their rows and columns of ``Re`` are the identity's, their rows of ``Se``
+    zero). ``PB`` is a work array. The stage blocks are indexed in place (no views).
+    """
+    nx = B.shape[1]
+    nu = B.shape[2]
+    for i in range(nx):
+        for j in range(nu):
+            acc = 0.0
+            for q in range(nx):
+                acc += Pm[k + 1, i, q] * B[k, q, j]
+            PB[i, j] = acc
+    for a in range(nu):
+        for b in range(nu):
+            acc = 0.0
+            for q in range(nx):
+                acc += B[k, q, a] * PB[q, b]
+            Re[a, b] = R[k, a, b] + acc
+        for j in range(nx):
+            acc = 0.0
+            for q in range(nx):
+                acc += PB[q, a] * A[k, q, j]
+            Se[a, j] = acc if k == 0 else S[k, a, j] + acc
+    for a in range(nu):
+        if fix[k, a]:
+            for b in range(nu):
+                Re[a, b] = 0.0
+                Re[b, a] = 0.0
+            Re[a, a] = 1.0
+            for j in range(nx):
+                Se[a, j] = 0.0
 
 
 def _row_masks(sig, lo, hi, slo, ulo, uhi, ufix):
@@ -196,23 +264,41 @@ def _lq_factor(Qt, Rt, S, A, B, fix, Pm, Kg, Lf, PB, PA, Re, Se):
     """
     N = Rt.shape[0]
     nx = Qt.shape[1]
-    Pm[N] = Qt[N]
+    nu = Rt.shape[1]
+    for i in range(nx):
+        for j in range(nx):
+            Pm[N, i, j] = Qt[N, i, j]
     for k in range(N - 1, -1, -1):
-        _stage_pivot(Pm[k + 1], Rt[k], S[k], A[k], B[k], fix[k], k == 0, PB, Re, Se)
-        Kg[k] = Se
-        if not _chol_solve_mat(Re, Kg[k], Lf[k]):
+        _stage_pivot(Pm, Rt, S, A, B, fix, k, PB, Re, Se)
+        for a in range(nu):
+            for j in range(nx):
+                Kg[k, a, j] = Se[a, j]
+        if not _chol_stage(Re, Lf, k):
             return False
+        _chol_cols(Lf, k, Kg, k)
         if k >= 1:
-            _mm(Pm[k + 1], A[k], PA, 1.0, 0.0, False)
-            Pk = Pm[k]
-            Pk[:, :] = Qt[k]
-            _mm(A[k], PA, Pk, 1.0, 1.0, True)
-            _mm(Se, Kg[k], Pk, -1.0, 1.0, True)
+            # P_k = Qt_k + Aᵀ (P A) − Seᵀ Kg (the arithmetic of ``_mm``)
+            for i in range(nx):
+                for j in range(nx):
+                    acc = 0.0
+                    for q in range(nx):
+                        acc += Pm[k + 1, i, q] * A[k, q, j]
+                    PA[i, j] = acc
+            for i in range(nx):
+                for j in range(nx):
+                    acc = 0.0
+                    for q in range(nx):
+                        acc += A[k, q, i] * PA[q, j]
+                    a_ = Qt[k, i, j] + acc
+                    acc = 0.0
+                    for q in range(nu):
+                        acc += Se[q, i] * Kg[k, q, j]
+                    Pm[k, i, j] = a_ - acc
             for i in range(nx):
                 for j in range(i):
-                    a_ = 0.5 * (Pk[i, j] + Pk[j, i])
-                    Pk[i, j] = a_
-                    Pk[j, i] = a_
+                    a_ = 0.5 * (Pm[k, i, j] + Pm[k, j, i])
+                    Pm[k, i, j] = a_
+                    Pm[k, j, i] = a_
     return True
 
 
@@ -227,44 +313,50 @@ def _lq_solve(Pm, Kg, Lf, A, B, bx, bu, req, fix, pv, kf, g, nneg, re, ro, dx, d
     N = B.shape[0]
     nx = B.shape[1]
     nu = B.shape[2]
+    g2 = g.reshape(1, nx)  # one view each per call, none per stage
+    n2 = nneg.reshape(1, nx)
+    ro2 = ro.reshape(1, nu)
+    re3 = re.reshape(1, nu, 1)
+    r2 = re.reshape(1, nu)
     # backward: p_k (cost-to-go gradient), feedforward k_k
-    pv[N] = -bx[N]
+    for i in range(nx):
+        pv[N, i] = -bx[N, i]
     for k in range(N - 1, -1, -1):
         for i in range(nx):
             g[i] = pv[k + 1, i]
             nneg[i] = -req[k, i]
-        _mv(Pm[k + 1], nneg, g, 1.0, False)
+        _mvs(Pm, k + 1, n2, 0, g2, 0, 1.0, False)
         for i in range(nu):
             re[i, 0] = -bu[k, i]
-        _mv(B[k], g, re[:, 0], 1.0, True)
+        _mvs(B, k, g2, 0, r2, 0, 1.0, True)
         for i in range(nu):
             if fix[k, i]:
                 re[i, 0] = 0.0
         # kf = −Re⁻¹ re (Lf holds Re's Cholesky factor); Kg = Re⁻¹ Se
         for i in range(nu):
             ro[i] = re[i, 0]
-        _chol_apply(Lf[k], re)
+        _chol_cols(Lf, k, re3, 0)
         for i in range(nu):
             kf[k, i] = -re[i, 0]
         if k >= 1:
             # p_k = −b_x + Aᵀg − Seᵀ Re⁻¹ re
             for i in range(nx):
                 pv[k, i] = -bx[k, i]
-            _mv(A[k], g, pv[k], 1.0, True)
+            _mvs(A, k, g2, 0, pv, k, 1.0, True)
             for i in range(nu):
                 ro[i] = -ro[i]
-            _mv(Kg[k], ro, pv[k], 1.0, True)
+            _mvs(Kg, k, ro2, 0, pv, k, 1.0, True)
     # forward
     for i in range(nx):
         dx[0, i] = 0.0
     for k in range(N):
         for i in range(nu):
             du[k, i] = kf[k, i]
-        _mv(Kg[k], dx[k], du[k], -1.0, False)
+        _mvs(Kg, k, dx, k, du, k, -1.0, False)
         for i in range(nx):
             dx[k + 1, i] = -req[k, i]
-        _mv(A[k], dx[k], dx[k + 1], 1.0, False)
-        _mv(B[k], du[k], dx[k + 1], 1.0, False)
+        _mvs(A, k, dx, k, dx, k + 1, 1.0, False)
+        _mvs(B, k, du, k, dx, k + 1, 1.0, False)
         for i in range(nx):
             dnu[k, i] = -pv[k + 1, i]
         for i in range(nx):
@@ -320,9 +412,10 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
             elif mh[k, i]:
                 u[k, i] = uhi[k, i] - 1.0
     for k in range(N):
-        x[k + 1] = c[k]
-        _mv(A[k], x[k], x[k + 1], 1.0, False)
-        _mv(B[k], u[k], x[k + 1], 1.0, False)
+        for i in range(nx):
+            x[k + 1, i] = c[k, i]
+        _mvs(A, k, x, k, x, k + 1, 1.0, False)
+        _mvs(B, k, u, k, x, k + 1, 1.0, False)
     for k in range(N + 1):
         for i in range(nx):
             if sig[k, i]:
@@ -395,6 +488,7 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
     ro = np.zeros(nu)
     g = np.zeros(nx)
     nneg = np.zeros(nx)
+    n2 = nneg.reshape(1, nx)
     PA = np.zeros((nx, nx))
     PB = np.zeros((nx, nu))
     status = RIC_MAX_ITER
@@ -407,14 +501,15 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
             if k >= 1:
                 for i in range(nx):
                     rdx[k, i] = qx[k, i] + nu_[k - 1, i]
-                _mv(Q[k], x[k], rdx[k], 1.0, False)
+                _mvs(Q, k, x, k, rdx, k, 1.0, False)
                 if k < N:
-                    _mv(S[k], u[k], rdx[k], 1.0, True)
+                    _mvs(S, k, u, k, rdx, k, 1.0, True)
                     for i in range(nx):
                         nneg[i] = -nu_[k, i]
-                    _mv(A[k], nneg, rdx[k], 1.0, True)
+                    _mvs(A, k, n2, 0, rdx, k, 1.0, True)
             else:
-                rdx[k] = 0.0
+                for i in range(nx):
+                    rdx[k, i] = 0.0
             for i in range(nx):
                 rds[k, i] = 0.0
                 if sig[k, i]:
@@ -430,10 +525,10 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
                 nneg[i] = -nu_[k, i]
             for i in range(nu):
                 rdu[k, i] = qu[k, i]
-            _mv(R[k], u[k], rdu[k], 1.0, False)
-            _mv(B[k], nneg, rdu[k], 1.0, True)
+            _mvs(R, k, u, k, rdu, k, 1.0, False)
+            _mvs(B, k, n2, 0, rdu, k, 1.0, True)
             if k >= 1:
-                _mv(S[k], x[k], rdu[k], 1.0, False)
+                _mvs(S, k, x, k, rdu, k, 1.0, False)
             for i in range(nu):
                 if ufix[k, i]:
                     rdu[k, i] = 0.0
@@ -444,8 +539,8 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
                         rdu[k, i] += lu[k, i, 1]
             for i in range(nx):
                 req[k, i] = c[k, i]
-            _mv(A[k], x[k], req[k], 1.0, False)
-            _mv(B[k], u[k], req[k], 1.0, False)
+            _mvs(A, k, x, k, req, k, 1.0, False)
+            _mvs(B, k, u, k, req, k, 1.0, False)
             for i in range(nx):
                 req[k, i] = x[k + 1, i] - req[k, i]
         # primal rows: g z + t − h, complementarity t λ
@@ -497,7 +592,9 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
             break
         # -------------------------------------------------------- factorisation
         for k in range(N + 1):
-            Qt[k] = Q[k]
+            for i in range(nx):
+                for j in range(nx):
+                    Qt[k, i, j] = Q[k, i, j]
             for i in range(nx):
                 css[k, i] = 1.0
                 cxs[k, i] = 0.0
@@ -510,7 +607,9 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
                     css[k, i] = sw2[k, i] + DL * asl[k, i] ** 2 + DU * asu[k, i] ** 2 + DS
                     Qt[k, i, i] += cxx - cxs[k, i] ** 2 / css[k, i]
         for k in range(N):
-            Rt[k] = R[k]
+            for i in range(nu):
+                for j in range(nu):
+                    Rt[k, i, j] = R[k, i, j]
             for i in range(nu):
                 if ml[k, i]:
                     Rt[k, i, i] += lu[k, i, 0] / tu[k, i, 0]
@@ -754,8 +853,11 @@ def _helpers():
     def inline(fn):  # small helpers inlined: their array views' reference counts elided
         return numba.njit(cache=True, nogil=True, inline="always")(fn)
 
-    helpers = {"_chol_apply": inline(_chol_apply), "_mv": inline(_mv), "_mm": inline(_mm)}
-    for fn in (_chol_solve_mat, _stage_pivot, _lq_factor, _lq_solve, _row_masks):
+    helpers = {fn.__name__: inline(fn) for fn in (_chol_apply, _mv, _mm, _mvs, _chol_stage,
+                                                   _chol_cols)}
+    helpers["_stage_pivot"] = inline(types.FunctionType(
+        _stage_pivot.__code__, {**globals(), **helpers}, "_stage_pivot"))
+    for fn in (_chol_solve_mat, _lq_factor, _lq_solve, _row_masks):
         helpers[fn.__name__] = njit(types.FunctionType(fn.__code__, {**globals(), **helpers},
                                                        fn.__name__))
     return helpers

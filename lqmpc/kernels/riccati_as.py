@@ -81,7 +81,7 @@ def _lq_eq(Qt, R, S, A, B, fix, bx, bu, eqm, eqv, Pm, pv, dx, du, dnu, eta):
     for i in range(nx):
         pv[N, i] = -bx[N, i]
     for k in range(N - 1, -1, -1):
-        _stage_pivot(Pm[k + 1], R[k], S[k], A[k], B[k], fix[k], k == 0, PB, Re, Se)
+        _stage_pivot(Pm, R, S, A, B, fix, k, PB, Re, Se)
         m = 0
         for i in range(nx):
             if eqm[k + 1, i]:
