@@ -128,6 +128,45 @@ def test_active_set_phase_can_be_switched_off():
     assert sol.success and sol.value == pytest.approx(ref.value(STATES[0], th).value, abs=1e-9)
 
 
+def test_interior_point_at_rounding_is_final_without_refinement(monkeypatch):
+    """N = 80: the active-set phase is not exact; the interior point (residual ≤ 1e-11) is kept.
+
+    Reference: the same scheme with the pipeline's active-set refinement (``final_below``
+    switched off), as before; the condensed form (DAQP) is unreliable at this length.
+    """
+    import lqmpc.mpc.pipeline as pl
+
+    calls = []
+    real = pl.refine
+
+    def counted(*args, **kw):
+        calls.append(1)
+        return real(*args, **kw)
+
+    monkeypatch.setattr(pl, "refine", counted)
+    mpc, th = paper_linear_mpc(horizon=80, form="sparse", solver="riccati")
+    old, _ = paper_linear_mpc(horizon=80, form="sparse", solver="riccati")
+    old._backend("V").final_below = -1.0  # the refinement path
+    rng = np.random.default_rng(1)
+    for s in np.column_stack([rng.uniform(-0.2, 1.2, 4), rng.uniform(-1, 1, 4)]):
+        n0 = len(calls)
+        sol = mpc.value(s, th)
+        assert sol.success and len(calls) == n0  # taken as it is
+        data = mpc._data(th)
+        vec = mpc.builder.vectors(data, s, None)
+        assert kkt_check(data, vec, mpc.builder, sol._z, sol._y, mpc.tol)[0] <= 1e-11
+        assert sol.kkt_residual <= 1e-11
+        ref = old.value(s, th)
+        assert ref.success and len(calls) > n0  # the old path refines
+        assert sol.value == pytest.approx(ref.value, rel=1e-9, abs=1e-10)
+        np.testing.assert_allclose(sol.u0, ref.u0, atol=1e-8)
+        # the refinement reads weakly active rows off the degenerate tail (a worse point):
+        # the interior point has no more of them
+        assert sol.n_weakly_active <= ref.n_weakly_active
+        assert sol.kkt_residual <= ref.kkt_residual
+        assert np.isfinite(mpc.grad_theta(sol, allow_subgradient=True).flatten()).all()
+
+
 def _licq_reference(b, data, st, atu, atx):
     """The rank test of the rows ``atu``/``atx`` on the QP's own matrices (dense)."""
     nb, n = b.n_bounded, b.n

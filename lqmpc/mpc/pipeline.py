@@ -371,8 +371,9 @@ class SolvePipeline:
         z, y = raw.z, raw.y
         chk = kkt_check(data, vec, builder, z, y, self.tol)
         # an active-set backend's point is exact unless its check says otherwise; other
-        # backends' iterates are only close to the active-set point, so always refine
-        exact = raw.exact
+        # backends' iterates are only close to the active-set point, so always refine —
+        # except an interior point whose residual is at rounding (``final_below``: Riccati)
+        exact = raw.exact or chk[0] <= getattr(backend, "final_below", -1.0)
         if exact and chk[0] > 1e-11 and warm:
             # an active-set solve that is not exact was misled by its warm start (DAQP's
             # proximal iterations after a θ update): a cold solve is cheaper than a repair

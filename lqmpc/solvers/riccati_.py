@@ -17,8 +17,10 @@ set (a warm start that skips the interior point when the active set has not chan
 along a closed loop). Where the active-set phase does not reach an exact point —
 typically the nearly flat discounted tail of a long horizon, where rows ride their bounds
 with multipliers of ≈ 1e-10 whose signs decide the active set — the interior point is
-returned with ``exact=False``: :class:`lqmpc.LinearMPC` then re-solves the KKT system on
-the active set it identifies (:func:`lqmpc.mpc.kkt.refine`) and verifies the point. Where
+returned with ``exact=False``. Where its KKT residual is at rounding (at most
+``final_below`` = 1e-11, the bound the pipeline holds exact points to) the pipeline takes
+it as it is and verifies it; else :class:`lqmpc.LinearMPC` re-solves the KKT system on the
+active set it identifies (:func:`lqmpc.mpc.kkt.refine`) and verifies the point. Where
 that refinement fails the tolerance and is worse than the interior point, the interior
 point is kept (``keep_if_better``) and verified by the same acceptance test; its
 multipliers are then accurate to ``tol``, not to rounding.
@@ -180,6 +182,11 @@ class RiccatiBackend:
     #: the pipeline keeps this point when its active-set refinement fails the tolerance and
     #: is worse (a wrong active set read from degenerate, weakly active rows)
     keep_if_better = True
+    #: the pipeline takes its interior point as final, without the active-set refinement,
+    #: when the point's KKT residual (:func:`lqmpc.mpc.kkt.kkt_check`) is at most this: as
+    #: small as an exact point's (the refinement of such a point, in the degenerate tail of
+    #: a long horizon, reads a wrong active set or a worse point, at a sparse LU per repair)
+    final_below = 1e-11
     #: where its stage-wise LICQ test (:meth:`licq`) does not decide, the pipeline's test of
     #: its (long, banded) QPs uses the sparse LU at every size
     licq_dense_max = 0
