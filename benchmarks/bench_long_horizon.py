@@ -186,6 +186,34 @@ def random_rows(n_states: int) -> dict:
     return out
 
 
+def closed_loop_rows(steps: int, seed: int = 3) -> dict[int, dict]:
+    """Warm ``value`` along a closed loop of the plant with the defaults, per N.
+
+    The seeded-state timings above follow a cvxpy + Clarabel solve each (cold caches, no
+    warm start between states); here each N runs ``steps`` steps of
+    :class:`lqmpc.envs.PaperLinearSystem` (``a = sat(u0 + 0.1 e)``), the first 20 not timed,
+    so that N = 10 takes its warm hot path. Medians in ms and the number of failed solves.
+    """
+    from lqmpc.envs import PaperLinearSystem
+
+    out = {}
+    for N in HORIZONS:
+        mpc, th = paper_linear_mpc(horizon=N)
+        env = PaperLinearSystem()
+        s, _ = env.reset(seed=seed)
+        rng = np.random.default_rng(seed)
+        ts, fails = [], 0
+        for _ in range(steps):
+            t0 = time.perf_counter()
+            sol = mpc.value(s, th)
+            ts.append(time.perf_counter() - t0)
+            fails += not sol.success
+            u = sol.u0 if sol.success else np.zeros(1)
+            s, *_ = env.step(np.clip(u + 0.1 * rng.standard_normal(1), -1.0, 1.0))
+        out[N] = {"ms": 1e3 * float(np.median(ts[20:])), "failed": fails, "steps": steps}
+    return out
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="10 states, N ≤ 80")
@@ -214,10 +242,17 @@ def main(argv=None) -> None:
     print(f"defaults: {total} failed of {sum(r['states'] for r in rows)}; matches to "
           f"{MATCH:g}: {match}; t(N={hi})/t(N=10) = {ratio:.0f} (target ≤ {TARGET_RATIO:g}); "
           f"Riccati backend alone: {ratio_r:.1f}")
+    loop = closed_loop_rows(100 if args.quick else 300)
+    ratio_loop = loop[hi]["ms"] / loop[10]["ms"]
+    print("closed loop (warm), medians: " + ", ".join(
+        f"N={N} {r['ms']:.3f} ms ({r['failed']} failed)" for N, r in loop.items())
+        + f"; t(N={hi})/t(N=10) = {ratio_loop:.0f}")
     rand = random_rows(10 if args.quick else 20)
     out = {"load": load, "machine": platform.platform(), "quick": args.quick,
            "paper": rows, "failed_default": total, "match": match, "ratio_default": ratio,
            "ratio_riccati": ratio_r, "ratio_N": hi, "target_ratio": TARGET_RATIO,
+           "closed_loop": {str(N): r for N, r in loop.items()},
+           "ratio_closed_loop": ratio_loop,
            "random": rand, "target_speedup": TARGET_SPEEDUP}
     path = Path(args.out)
     path.mkdir(parents=True, exist_ok=True)

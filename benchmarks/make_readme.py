@@ -748,6 +748,15 @@ def section_long_horizon(d) -> str:
         f"{d['ratio_default']:.0f} with the defaults (target ≤ {d['target_ratio']:g}; N = 10 "
         f"stays condensed + DAQP, unchanged), {d['ratio_riccati']:.1f} for "
         "the Riccati backend alone.", ""]
+    loop = d.get("closed_loop")
+    if loop:
+        out += [
+            "Each of these solves follows a cvxpy + Clarabel solve (cold caches, no warm start "
+            "between the seeded states). Warm, along a closed loop of the plant (a = sat(u0 + "
+            "0.1 e), the first 20 of " + str(next(iter(loop.values()))["steps"]) + " steps not "
+            "timed), N = 10 takes its hot path and the ratio is larger: " + ", ".join(
+                f"N = {N} {r['ms']:.3g} ms ({r['failed']} failed)" for N, r in loop.items())
+            + f"; t(N = {d['ratio_N']})/t(N = 10) = {d['ratio_closed_loop']:.0f}.", ""]
     r = d["random"]
     out += [
         f"Random problem nx = {r['nx']}, nu = {r['nu']}, N = {r['N']} ({r['states']} states), "

@@ -219,3 +219,21 @@ def test_riccati_matches_daqp_over_the_scheme_options(seed):
             assert "solved in" not in r.message  # no fallback form was needed
             assert r.value == pytest.approx(c.value, rel=1e-8, abs=1e-8)
             np.testing.assert_allclose(r.u0, c.u0, atol=1e-6)
+
+
+@pytest.mark.parametrize("s", [[0.01283804, 0.02034173], [0.01223826, 0.02052693]])
+def test_long_horizon_small_cost_state_is_optimal(s):
+    """N = 160 near the origin: the interior point stops on a gap small against the cost.
+
+    These states of a closed loop of the plant were 'inaccurate' when the interior point
+    stopped on the mean complementarity alone (gap 2.3e-9, 1.2e-6 of the cost: above the
+    acceptance test's 1e-6); every fallback form failed too.
+    """
+    mpc, th = paper_linear_mpc(horizon=160)
+    assert (mpc.form, mpc.solver) == ("sparse", "riccati")
+    sol = mpc.value(np.array(s), th)
+    assert sol.success, sol.message
+    status, value, u0, _ = reference(problem_of(mpc, th), np.array(s))  # cvxpy + Clarabel
+    assert status == "optimal"
+    assert sol.value == pytest.approx(value, rel=1e-6, abs=1e-8)
+    np.testing.assert_allclose(sol.u0, u0, atol=1e-5)

@@ -61,8 +61,8 @@ from ._numba import HAVE_NUMBA, njit, numba
 from ._riccati_la import _chol_apply, _chol_cols, _chol_solve_mat, _chol_stage, _mm, _mv, _mvs
 
 __all__ = ["RIC_OPTIMAL", "RIC_MAX_ITER", "RIC_NONCONVEX", "RIC_FAILED", "RIC_INACCURATE",
-           "HELPERS", "riccati_ipm_numpy", "riccati_ipm_nb", "riccati_ipm", "reduced_pd_numpy",
-           "reduced_pd_nb", "reduced_pd"]
+           "GAP_REL", "HELPERS", "riccati_ipm_numpy", "riccati_ipm_nb", "riccati_ipm",
+           "reduced_pd_numpy", "reduced_pd_nb", "reduced_pd"]
 
 #: Statuses of :func:`riccati_ipm`.
 RIC_OPTIMAL, RIC_MAX_ITER, RIC_NONCONVEX, RIC_FAILED = 0, 1, 2, 3
@@ -73,6 +73,12 @@ RIC_INACCURATE = 4
 
 #: Fraction of the step to the boundary of the positive orthant.
 _TAU = 0.995
+#: The interior point also stops only when its duality gap is below ``GAP_REL · tol`` of the
+#: cost's absolute terms (``1e-7`` at the default ``tol``): the mean complementarity test,
+#: relative to the largest linear cost term, leaves a gap the acceptance test
+#: (:mod:`lqmpc.mpc.verify`, relative to the cost) refuses when the cost is small (the
+#: paper's example near the origin at N = 160).
+GAP_REL = 1e4
 
 
 def _stage_pivot(Pm, R, S, A, B, fix, k, PB, Re, Se):
@@ -109,6 +115,30 @@ def _stage_pivot(Pm, R, S, A, B, fix, k, PB, Re, Se):
             Re[a, a] = 1.0
             for j in range(nx):
                 Se[a, j] = 0.0
+
+
+def _cost_abs(Q, S, R, qx, qu, sig, sw, sw2, x, u, s):  # pragma: no cover - compiled
+    """Return the sum of the absolute values of the cost's terms at ``(x, u, σ)``."""
+    N, nu = u.shape
+    nx = x.shape[1]
+    tot = 0.0
+    for k in range(N + 1):
+        for i in range(nx):
+            if k > 0:
+                tot += abs(qx[k, i] * x[k, i])
+                for j in range(nx):
+                    tot += 0.5 * abs(x[k, i] * Q[k, i, j] * x[k, j])
+            if sig[k, i]:
+                tot += abs(sw[k, i] * s[k, i]) + 0.5 * sw2[k, i] * s[k, i] * s[k, i]
+    for k in range(N):
+        for i in range(nu):
+            tot += abs(qu[k, i] * u[k, i])
+            for j in range(nu):
+                tot += 0.5 * abs(u[k, i] * R[k, i, j] * u[k, j])
+            if k > 0:
+                for j in range(nx):
+                    tot += abs(u[k, i] * S[k, i, j] * x[k, j])
+    return tot
 
 
 def _row_masks(sig, lo, hi, slo, ulo, uhi, ufix):
@@ -465,7 +495,9 @@ def _riccati_ipm(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, slo, ax
         if not (np.isfinite(rd_max) and np.isfinite(rp_max) and np.isfinite(mu)):
             status = RIC_FAILED
             break
-        if rd_max <= tol * scale and rp_max <= tol and mu <= 1e-2 * tol * scale:
+        if rd_max <= tol * scale and rp_max <= tol and mu <= 1e-2 * tol * scale and (
+                gap <= GAP_REL * tol * _cost_abs(Q, S, R, qx, qu, sig, sw, sw2, x, u, s)
+                or mu <= 1e-2 * tol * tol * scale):
             status = RIC_OPTIMAL
             break
         if it == max_iter:
@@ -710,7 +742,9 @@ def riccati_ipm_numpy(Q, S, R, qx, qu, A, B, c, ulo, uhi, ufix, sig, sw, sw2, sl
     tol : float
         Stop when the stationarity residual is below ``tol`` times the largest linear cost
         term, the relative primal residual below ``tol`` and the mean complementarity below
-        ``tol/100`` times that scale.
+        ``tol/100`` times that scale, and the duality gap below :data:`GAP_REL` ``· tol``
+        times the cost's absolute terms (or the complementarity below ``tol²/100`` of the
+        scale, for a cost ≈ 0).
     x, u, s, nu_, lamx, lamu : ndarray
         Outputs: states (N+1, nx) with ``x[0] = 0``, inputs (N, nu), slacks (N+1, nx),
         dynamics multipliers (N, nx) and the row multipliers (all ``≥ 0``, zero where a row
@@ -737,7 +771,7 @@ def _helpers():
                                                    _chol_cols)}
     helpers["_stage_pivot"] = inline(types.FunctionType(
         _stage_pivot.__code__, {**globals(), **helpers}, "_stage_pivot"))
-    for fn in (_chol_solve_mat, _lq_factor, _lq_solve, _row_masks):
+    for fn in (_chol_solve_mat, _lq_factor, _lq_solve, _row_masks, _cost_abs):
         helpers[fn.__name__] = njit(types.FunctionType(fn.__code__, {**globals(), **helpers},
                                                        fn.__name__))
     return helpers
