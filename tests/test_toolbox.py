@@ -212,6 +212,34 @@ def test_evaluate_rolls_back_to_the_best_theta_and_leaves_the_run_alone():
     assert ev.plant_steps == 4 * p.episode_steps
 
 
+def test_evaluate_checkpoint_continues_the_run():
+    """Evaluate.state_dict/load_state_dict: a split run equals the uninterrupted one."""
+    p = double_integrator()
+
+    def make():
+        agent = QLearning(p.make_env(), p.scheme(), p.theta, rules.sgd(3e-2))
+        agent.reset(seed=7)
+        return Evaluate(agent, every=10, episodes=1, seed=123, rollback=False)
+
+    whole = make()
+    hw = whole.run(40)
+    first = make()
+    first.run(20)
+    state = pickle.loads(pickle.dumps(first.state_dict()))
+    second = make()
+    second.load_state_dict(state)
+    h2 = second.run(20)
+    np.testing.assert_array_equal(second.agent.theta_vector, whole.agent.theta_vector)
+    np.testing.assert_array_equal(h2.theta[h2.n], hw.theta[hw.n])
+    assert [r.step for r in second.results] == [r.step for r in whole.results] == [
+        0, 10, 20, 30, 40]
+    np.testing.assert_allclose([r.cost for r in second.results],
+                               [r.cost for r in whole.results], rtol=1e-12)
+    assert second.best.step == whole.best.step and second.plant_steps == whole.plant_steps
+    with pytest.raises(ParameterError, match="checkpoint is for"):
+        second.load_state_dict(first.agent.state_dict())
+
+
 def test_evaluate_stops_early():
     p = double_integrator()
     agent = QLearning(p.make_env(), p.scheme(), p.theta, rules.sgd(1e-12))

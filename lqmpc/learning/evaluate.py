@@ -352,6 +352,40 @@ class Evaluate:
         return history
 
 
+    # -------------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        """Return the agent's :meth:`~lqmpc.learning.base.Agent.state_dict` and the evaluations.
+
+        ``Evaluate.run(n)``, saved, restored with :meth:`load_state_dict` and followed by
+        ``run(m)`` continues as ``run(n + m)`` would when ``every`` divides ``n`` and
+        ``rollback=False`` (a rollback happens at the end of every ``run`` call: split a run
+        with ``rollback=False`` and roll back at the end with ``agent.set_theta(ev.best.theta)``).
+        Plain data: the records as dicts, the best one by its index.
+        """
+        best = None if self.best is None else next(
+            i for i, r in enumerate(self.results) if r is self.best)
+        return {"class": type(self).__name__, "agent": self.agent.state_dict(),
+                "results": [{**r._asdict(), "theta": np.array(r.theta)} for r in self.results],
+                "best": best, "plant_steps": self.plant_steps, "diverged": self.diverged,
+                "stopped_early": self.stopped_early, "since_best": self._since_best}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` (the agent's state included)."""
+        if state.get("class") != type(self).__name__:
+            raise ParameterError(
+                f"checkpoint is for {state.get('class')!r}, not {type(self).__name__!r}")
+        self.agent.load_state_dict(state["agent"])
+        self.results = [EvalRecord(int(r["step"]), float(r["cost"]), float(r["std"]),
+                                   np.array(r["theta"], dtype=float))
+                        for r in state["results"]]
+        b = state["best"]
+        self.best = None if b is None else self.results[int(b)]
+        self.plant_steps = int(state["plant_steps"])
+        self.diverged = state["diverged"]
+        self.stopped_early = bool(state["stopped_early"])
+        self._since_best = int(state["since_best"])
+
+
 class LineSearch(NamedTuple):
     r"""Backtracking line search on a batch agent's policy update (opt-in).
 
