@@ -220,3 +220,25 @@ def test_the_tree_batch_is_its_cold_pipeline():
         assert r.value[i] == sol.value
         if r.differentiable[i]:
             np.testing.assert_array_equal(r.grad[i], ref.grad_vector(sol))
+
+
+def test_cold_start_that_needs_more_repairs_stays_compiled():
+    """A state outside the box whose cold guess needs more than the usual 4 repairs.
+
+    The first attempt meets a dependent working set; the second, with as many repairs as
+    iterations, solves it in the compiled chunk (it used to go to the serial pipeline).
+    """
+    from lqmpc.kernels.activeset import AS_OPTIMAL, AS_SINGULAR, solve_condensed_qp
+
+    mpc, th = paper_linear_mpc()
+    s = np.array([0.9316546325919581, 1.156387974892305])
+    b, data = mpc.builder, mpc._data(th)
+    vec = b.vectors(data, s, None)
+    args = (data.P, data.C, vec.q, vec.lo_all, vec.hi_all, b.n_u, b.n_sigma)
+    assert solve_condensed_qp(*args)[0] == AS_SINGULAR  # the premise: 4 repairs fail
+    assert solve_condensed_qp(*args, n_repair=3 * b.n + 10)[0] == AS_OPTIMAL
+    r = mpc.value_batch(np.array([s, [0.1, 0.2]]), th)
+    assert r.path == ("compiled", "compiled") and r.success.all()
+    ref = mpc.value(s, th, warm=False)
+    assert r.value[0] == pytest.approx(ref.value, rel=1e-9, abs=1e-12)
+    np.testing.assert_allclose(r.u0[0], ref.u0, atol=1e-8)

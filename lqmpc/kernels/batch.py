@@ -38,6 +38,29 @@ B_ACCEPTED, B_SOLVER, B_REJECTED = 0, 1, 2
 
 
 @njit
+def _cold_guess(S, i, LS_all, lo0, hi0, Nu, ns, n, fx, pos):  # pragma: no cover - compiled
+    """Write the cold working-set guess of sample ``i`` (``default_pos``) into ``fx``, ``pos``.
+
+    Every input free, every row where its penalty is flat.
+    """
+    nx = S.shape[1]
+    for j in range(Nu):
+        fx[j] = 0
+    for r in range(ns):
+        sh = 0.0
+        for j in range(nx):
+            sh += LS_all[n + r, j] * S[i, j]
+        rl = lo0[n + r] + sh
+        sh = 0.0
+        for j in range(nx):
+            sh += LS_all[n + ns + r, j] * S[i, j]
+        rh = hi0[n + ns + r] + sh
+        lf = rl > -np.inf
+        hf = rh < np.inf
+        pos[r] = 2 if (lf and ((hf and rl < rh) or not hf)) else 0
+
+
+@njit
 def solve_chunk(i0, i1, S, Aq, is_q, P, C, cend, q0, Qs, LS_all, lo0, hi0, eq, c0, cs,
                 Css_half, Nu, ns, nu, tol, x0c, lo_x0, hi_x0, w_x0, w2_x0, layout, K0, model,
                 cost, stages, accept_f, soft_f, out_z, out_y, out_val, out_code, out_weak,
@@ -79,27 +102,20 @@ def solve_chunk(i0, i1, S, Aq, is_q, P, C, cend, q0, Qs, LS_all, lo0, hi0, eq, c
         else:
             for j in range(nu):
                 a[j] = np.nan
-        # the cold working-set guess (default_pos): every row where its penalty is flat
-        for j in range(Nu):
-            fx[j] = 0
-        for r in range(ns):
-            sh = 0.0
-            for j in range(nx):
-                sh += LS_all[n + r, j] * s[j]
-            rl = lo0[n + r] + sh
-            sh = 0.0
-            for j in range(nx):
-                sh += LS_all[n + ns + r, j] * s[j]
-            rh = hi0[n + ns + r] + sh
-            lf = rl > -np.inf
-            hf = rh < np.inf
-            pos[r] = 2 if (lf and ((hf and rl < rh) or not hf)) else 0
-        lfree[0] = -1  # refactorise: the numbers of this sample only
         z = out_z[i]
         y = out_y[i]
-        ok, val, weak, it = _solve_mpc(P, C, cend, q0, Qs, LS_all, lo0, hi0, eq, c0, cs,
-                                       Css_half, s, a, is_q, Nu, ns, nu, fx, pos, tol, z, y,
-                                       q, lo, hi, stat, ws, rg)
+        it = 0
+        # a cold start with the solver's usual repairs; a dependent working set is tried
+        # again, cold, with as many repairs as iterations before the scheme's pipeline
+        for n_repair in (4, 3 * n + 10):
+            _cold_guess(S, i, LS_all, lo0, hi0, Nu, ns, n, fx, pos)
+            lfree[0] = -1  # refactorise: the numbers of this sample only
+            ok, val, weak, its = _solve_mpc(P, C, cend, q0, Qs, LS_all, lo0, hi0, eq, c0, cs,
+                                            Css_half, s, a, is_q, Nu, ns, nu, fx, pos, tol,
+                                            z, y, q, lo, hi, stat, ws, rg, n_repair)
+            it += its
+            if ok:
+                break
         out_it[i] = it
         if not ok:
             out_code[i] = B_SOLVER

@@ -85,12 +85,14 @@ def _fields_into(full, offs, nx, nu, H_lam, h_lam, H_l, h_l, f, H_Vf, h_Vf, A, B
 
 @njit
 def _solve_mpc(P, C, cend, q0, Qs, LS_all, lo0, hi0, eq, c0, cs, Css_half, s, a, is_q, Nu, ns,
-               nu, fx, pos, tol, z, y, q, lo, hi, stat, ws, rg):  # pragma: no cover - compiled
+               nu, fx, pos, tol, z, y, q, lo, hi, stat, ws, rg, n_repair=4
+               ):  # pragma: no cover - compiled
     """Vθ(s) or Qθ(s, a) of the assembled QP: ``(ok, quad + const, n_weak, iterations)``.
 
     ``q``, ``lo``, ``hi``, ``stat``: work vectors (``stat`` of length ``2n + 2 ns``, see
     :func:`~lqmpc.kernels.kkt.kkt_ranges`); ``ws``: :func:`~lqmpc.kernels.activeset.as_workspace`;
-    ``rg``: the column ranges of the condensed structure (see :func:`structure_ranges`).
+    ``rg``: the column ranges of the condensed structure (see :func:`structure_ranges`);
+    ``n_repair``: the active-set solver's repairs of the guessed working set.
     """
     n = Nu + ns
     ntot = n + 2 * ns
@@ -116,7 +118,7 @@ def _solve_mpc(P, C, cend, q0, Qs, LS_all, lo0, hi0, eq, c0, cs, Css_half, s, a,
         for j in range(nx):
             acc += Css_half[i, j] * s[j]
         const += s[i] * acc
-    st, it = as_solve_ws(P, C, cend, q, lo, hi, Nu, ns, fx, pos, 3 * n + 10, z, y, 4, ws)
+    st, it = as_solve_ws(P, C, cend, q, lo, hi, Nu, ns, fx, pos, 3 * n + 10, z, y, n_repair, ws)
     if st != AS_OPTIMAL:
         return False, np.nan, 0, it
     res, nweak, quad = kkt_ranges(P, C, q, lo, hi, eq, z, y, n, tol, rg[0], rg[1], rg[2], rg[3],

@@ -346,8 +346,9 @@ def _assemble(mpc, kind, S, Aq, thetas, nl, Z, Y, val, code, weak, its, G, SE, s
     nu = mpc.nu
     b = mpc.builder
     success = compiled & (code == KB.B_ACCEPTED)
-    status = np.where(success, "optimal", "").astype(object)
-    path = np.where(success, "compiled", "pipeline").astype(object)
+    ok = success.tolist()
+    status = ["optimal" if o else "" for o in ok]
+    path = ["compiled" if o else "pipeline" for o in ok]
     licq = np.ones(B, bool)
     u0 = np.full((B, nu), np.nan)
     u0[success] = Z[success, :nu]
@@ -361,7 +362,7 @@ def _assemble(mpc, kind, S, Aq, thetas, nl, Z, Y, val, code, weak, its, G, SE, s
     if sensitivity:
         diff &= sstat == DP_OK
     index: dict[int, Array] = {}
-    for i in np.flatnonzero(diff):  # the learnable entries of each sample's θ
+    for i in np.flatnonzero(diff) if grad or sensitivity else ():  # each θ's learnable entries
         th = thetas[i]
         fi = index.get(id(th))
         if fi is None:
