@@ -48,19 +48,24 @@ def _assert_same(a, b, grads=True):
         assert _same(a._aux[1], b._aux[1]) and _same(a._aux[2], b._aux[2])
 
 
-@pytest.fixture
-def taken(monkeypatch):
-    """Count the first attempts the hot path made."""
+def count_first_attempts(monkeypatch, cls) -> dict[str, int]:
+    """Count the first attempts ``cls.first`` (a hot path) made and declined."""
     count = {"hot": 0, "declined": 0}
-    first = MH.HotPath.first
+    first = cls.first
 
     def counting(self, *args, **kw):
         att = first(self, *args, **kw)
         count["hot" if att is not None else "declined"] += 1
         return att
 
-    monkeypatch.setattr(MH.HotPath, "first", counting)
+    monkeypatch.setattr(cls, "first", counting)
     return count
+
+
+@pytest.fixture
+def taken(monkeypatch):
+    """Count the first attempts the hot path made."""
+    return count_first_attempts(monkeypatch, MH.HotPath)
 
 
 def _states(rng, n):
@@ -124,13 +129,14 @@ def test_failures_take_the_same_way(options):
     assert other >= 2  # failed, or solved in a fallback form
 
 
-def test_a_replaced_solve_is_obeyed(taken):
-    """A backend whose solve is replaced (a subclass, a fault injection) is driven by it."""
+def check_replaced_solve_obeyed(taken, solve_once) -> None:
+    """``solve_once()`` (a warm solve) with DAQP's solve replaced: declined, driven by it.
+
+    The next call, with the solve restored, takes the hot path again.
+    """
     from lqmpc.solvers.daqp_ import DaqpBackend
 
-    mpc, th = paper_linear_mpc()
-    s = np.array([0.5, 0.1])
-    mpc.value(s, th)  # the first solve sets DAQP up (the step-by-step way)
+    solve_once()  # the first solve sets DAQP up (the step-by-step way)
     before = dict(taken)
     calls = []
     solve = DaqpBackend.solve
@@ -141,10 +147,17 @@ def test_a_replaced_solve_is_obeyed(taken):
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(DaqpBackend, "solve", spy)
-        mpc.value(s, th)
+        solve_once()
     assert calls == [True] and taken["declined"] == before["declined"] + 1
-    mpc.value(s, th)
+    solve_once()
     assert taken["hot"] == before["hot"] + 1
+
+
+def test_a_replaced_solve_is_obeyed(taken):
+    """A backend whose solve is replaced (a subclass, a fault injection) is driven by it."""
+    mpc, th = paper_linear_mpc()
+    s = np.array([0.5, 0.1])
+    check_replaced_solve_obeyed(taken, lambda: mpc.value(s, th))
 
 
 @pytest.mark.filterwarnings("ignore:overflow:RuntimeWarning")

@@ -18,6 +18,7 @@ against the compiled ones.
 import numpy as np
 import pytest
 from test_general_oracle import random_case
+from test_hotpath import check_replaced_solve_obeyed, count_first_attempts
 
 from lqmpc import LinearMPC
 from lqmpc.kernels import hot_general as KG
@@ -49,16 +50,7 @@ def _assert_same(a, b):
 @pytest.fixture
 def taken(monkeypatch):
     """Count the first attempts the general hot path made."""
-    count = {"hot": 0, "declined": 0}
-    first = MG.GeneralHotPath.first
-
-    def counting(self, *args, **kw):
-        att = first(self, *args, **kw)
-        count["hot" if att is not None else "declined"] += 1
-        return att
-
-    monkeypatch.setattr(MG.GeneralHotPath, "first", counting)
-    return count
+    return count_first_attempts(monkeypatch, MG.GeneralHotPath)
 
 
 def _pair(i, rng, **options):
@@ -222,25 +214,9 @@ def test_a_faulty_backend_point_stays_a_status(taken, fault):
 
 def test_a_replaced_solve_is_obeyed(taken):
     """A backend whose solve is replaced (a subclass, a fault injection) is driven by it."""
-    from lqmpc.solvers.daqp_ import DaqpBackend
-
     rng = np.random.default_rng(2)
     hot, _, th, _, s, p = _pair(1, rng)
-    hot.value(s, th, p=p)
-    before = dict(taken)
-    calls = []
-    solve = DaqpBackend.solve
-
-    def spy(self, data, vec, warm=True):
-        calls.append(warm)
-        return solve(self, data, vec, warm)
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(DaqpBackend, "solve", spy)
-        hot.value(s, th, p=p)
-    assert calls == [True] and taken["declined"] == before["declined"] + 1
-    hot.value(s, th, p=p)
-    assert taken["hot"] == before["hot"] + 1
+    check_replaced_solve_obeyed(taken, lambda: hot.value(s, th, p=p))
 
 
 def test_where_the_general_hot_path_applies():
