@@ -105,8 +105,9 @@ def solve_chunk(i0, i1, S, Aq, is_q, P, C, cend, q0, Qs, LS_all, lo0, hi0, eq, c
         z = out_z[i]
         y = out_y[i]
         it = 0
-        # a cold start with the solver's usual repairs; a dependent working set is tried
-        # again, cold, with as many repairs as iterations before the scheme's pipeline
+        # a cold start with the solver's usual repairs; a failed one (a dependent working
+        # set, the iteration limit, a point the KKT check refuses) is tried again, cold, with
+        # as many repairs as iterations, before the sample goes to the scheme's pipeline
         for n_repair in (4, 3 * n + 10):
             _cold_guess(S, i, LS_all, lo0, hi0, Nu, ns, n, fx, pos)
             lfree[0] = -1  # refactorise: the numbers of this sample only

@@ -346,9 +346,9 @@ def _assemble(mpc, kind, S, Aq, thetas, nl, Z, Y, val, code, weak, its, G, SE, s
     nu = mpc.nu
     b = mpc.builder
     success = compiled & (code == KB.B_ACCEPTED)
-    ok = success.tolist()
-    status = ["optimal" if o else "" for o in ok]
-    path = ["compiled" if o else "pipeline" for o in ok]
+    accepted = success.tolist()
+    status = ["optimal" if o else "" for o in accepted]
+    path = ["compiled" if o else "pipeline" for o in accepted]
     licq = np.ones(B, bool)
     u0 = np.full((B, nu), np.nan)
     u0[success] = Z[success, :nu]
