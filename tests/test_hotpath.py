@@ -48,6 +48,14 @@ def _assert_same(a, b, grads=True):
         assert _same(a._aux[1], b._aux[1]) and _same(a._aux[2], b._aux[2])
 
 
+def check_post_twins(compiled, twin, args) -> None:
+    """A verification kernel and its numpy twin: the same flags, the numbers to 1e-10."""
+    r_nb, r_np = compiled(*args), twin(*args)
+    assert r_nb[0] == r_np[0] and r_nb[2] == r_np[2]
+    np.testing.assert_allclose(np.array(r_nb[1:], float), np.array(r_np[1:], float),
+                               rtol=1e-10, atol=1e-13)
+
+
 def count_first_attempts(monkeypatch, cls) -> dict[str, int]:
     """Count the first attempts ``cls.first`` (a hot path) made and declined."""
     count = {"hot": 0, "declined": 0}
@@ -198,11 +206,7 @@ def test_kernels_agree_with_their_numpy_twins(solver):
         if sol._z is None:
             continue
         args = (ft, ot, fs, os_, si, d, q, lo, hi, eq, sol._z, sol._y, mpc.tol, s, st[0], a)
-        r_nb = KH.hot_post_packed_nb(*args)
-        r_np = KH.hot_post_packed_numpy(*args)
-        assert r_nb[0] == r_np[0] and r_nb[2] == r_np[2]
-        np.testing.assert_allclose(np.array(r_nb[1:], float), np.array(r_np[1:], float),
-                                   rtol=1e-10, atol=1e-13)
+        check_post_twins(KH.hot_post_packed_nb, KH.hot_post_packed_numpy, args)
 
 
 def test_packed_workspace_is_the_workspace():

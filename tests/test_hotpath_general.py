@@ -18,7 +18,11 @@ against the compiled ones.
 import numpy as np
 import pytest
 from test_general_oracle import random_case
-from test_hotpath import check_replaced_solve_obeyed, count_first_attempts
+from test_hotpath import (
+    check_post_twins,
+    check_replaced_solve_obeyed,
+    count_first_attempts,
+)
 
 from lqmpc import LinearMPC
 from lqmpc.kernels import hot_general as KG
@@ -260,11 +264,7 @@ def test_general_kernels_agree_with_their_numpy_twins():
                 continue
             eq = data.extra["eqQ" if is_q else "eqV"]
             args = (ft, ot, ti, fs, os_, d, q, lo, hi, eq, sol._z, sol._y, hot.tol, s, pv, a)
-            r_nb = KG.gen_post_packed_nb(*args)
-            r_np = KG.gen_post_packed_numpy(*args)
-            assert r_nb[0] == r_np[0] and r_nb[2] == r_np[2]
-            np.testing.assert_allclose(np.array(r_nb[1:], float), np.array(r_np[1:], float),
-                                       rtol=1e-10, atol=1e-13)
+            check_post_twins(KG.gen_post_packed_nb, KG.gen_post_packed_numpy, args)
 
 
 def test_structure_ranges_cover_the_nonzeros_and_change_no_sum():

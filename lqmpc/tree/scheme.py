@@ -414,11 +414,11 @@ class TreeMPC(LinearMPC):
         """
         key = (tuple(th.learnable),
                tuple(sorted((k, np.asarray(m).tobytes()) for k, m in th.masks.items())))
-        ex = self._data(th).extra
-        hit = ex.get("tree_jacobian")
+        own = self._data(th)
+        hit = own.extra.get("tree_jacobian")
         if hit is not None and hit[0] == key:
             return hit[1]
-        data = self._data(th) if self.form == "sparse" else sb.assemble(th)
+        data = own if self.form == "sparse" else sb.assemble(th)
         # data Jacobian along the learnable coordinates (exact: affine along each)
         base = flat_qp_data(data)
         cols = []
@@ -450,7 +450,7 @@ class TreeMPC(LinearMPC):
         nP, nC, n, m, nx = data.P.nnz, data.C.nnz, sb.n, sb.m, self.nx
         offs = np.cumsum([0, nP, nC, n, n * nx, m, m, m * nx])
         out = (data, Dl, offs)
-        ex["tree_jacobian"] = (key, out)
+        own.extra["tree_jacobian"] = (key, out)
         return out
 
     @staticmethod
