@@ -201,3 +201,61 @@ def test_stagewise_licq_agrees_with_the_rank_test(seed):
             decided[got] += 1
             assert bool(got) == _licq_reference(b, data, st, atu, atx)
     assert decided[0] and decided[1]  # both verdicts were exercised
+
+
+def _fd_value(mpc, s, th, i, h):
+    """``(V(θ + h eᵢ) − V(θ))/h`` and ``(V(θ) − V(θ − h eᵢ))/h``: the one-sided slopes."""
+    v = th.flatten()
+    e = np.zeros_like(v)
+    e[i] = h
+    vp, v0, vm = (mpc.value(s, th.unflatten(w)).value for w in (v + e, v, v - e))
+    return (vp - v0) / h, (v0 - vm) / h
+
+
+def test_interior_point_at_a_kink_is_flagged_and_refused():
+    """N = 80, s = (0.3, −0.2): the tail runs along the bound x ≥ 0 with zero multipliers.
+
+    The interior point kept at rounding has slacks ≈ 1e-4 and multipliers ≈ 4e-7 there
+    (both of order √μ): degenerate rows the bound test alone missed (it counted 0, so a
+    strict ``grad_theta`` returned a subgradient). The kink is real — Vθ's one-sided slopes
+    in ``f[0]`` differ — so the strict derivative must refuse.
+    """
+    from lqmpc.exceptions import DifferentiationError
+
+    mpc, th = paper_linear_mpc(horizon=80, form="sparse", solver="riccati")
+    s = np.array([0.3, -0.2])
+    sol = mpc.value(s, th)
+    assert sol.success and sol.n_weakly_active > 0
+    with pytest.raises(DifferentiationError, match="weakly active"):
+        mpc.grad_theta(sol)
+    i = th.labels().index("f[0]")
+    right, left = _fd_value(mpc, s, th, i, 1e-5)
+    assert abs(right - left) > 1e-2  # not differentiable: the refusal is right
+
+
+def test_interior_points_away_from_kinks_give_the_finite_difference_gradient():
+    """N = 80 with the lower state bound moved off the origin (x ≥ −0.1): no kink in the tail.
+
+    The interior points are not flagged (no over-flagging by :func:`interior_weak`) and the
+    strict ``grad_theta`` equals central finite differences of Vθ to 1e-5 relative.
+    """
+    mpc, th = paper_linear_mpc(horizon=80, form="sparse", solver="riccati")
+    th = th.replace(x_lb=np.array([-0.1, -0.1]))
+    rng = np.random.default_rng(80)
+    checked = 0
+    for s in rng.uniform(-0.3, 0.5, (6, 2)):
+        sol = mpc.value(s, th)
+        assert sol.success
+        if sol.n_weakly_active:
+            continue
+        g = mpc.grad_vector(sol)
+        v = th.flatten()
+        fd = np.empty_like(v)
+        for i in range(v.size):
+            e = np.zeros_like(v)
+            e[i] = 1e-6
+            fd[i] = (mpc.value(s, th.unflatten(v + e)).value
+                     - mpc.value(s, th.unflatten(v - e)).value) / 2e-6
+        assert np.abs(g - fd).max() <= 1e-5 * max(1.0, np.abs(fd).max())
+        checked += 1
+    assert checked >= 4

@@ -20,7 +20,7 @@ import scipy.sparse.linalg as spla
 
 from ..kernels.kkt import kkt_dense, kkt_dense_numpy
 
-__all__ = ["active_sets", "refine", "kkt_check", "licq"]
+__all__ = ["active_sets", "refine", "kkt_check", "licq", "interior_weak"]
 
 
 def active_sets(vec, data, builder, z, y, tol):
@@ -158,6 +158,36 @@ def kkt_check(data, vec, builder, z, y, tol):
         ex["CT_csr"] = sp.csr_matrix(data.C.T)
     return kkt_dense_numpy(ex["P_csr"], _CT(ex), vec.q, vec.lo_all, vec.hi_all, vec.eq_all,
                            z, y, builder.n_bounded, tol)
+
+
+#: the band of ``slack / multiplier`` (both scaled) in which a row of an interior point is
+#: read as degenerate, and the size below which both must lie (:func:`interior_weak`)
+INTERIOR_BAND = 1e4
+INTERIOR_SMALL = 1e-3
+
+
+def interior_weak(data, vec, builder, z, y) -> int:
+    """Count the rows of an interior point ``(z, y)`` that are at a kink of the value.
+
+    :func:`kkt_check` reads a row as weakly active when it is at its bound with a small
+    multiplier: right for an active-set point, where the slack ``s_i`` of a row at its bound
+    is zero to rounding. An interior point with complementarity products ``s_i |y_i| ≲ μ``
+    (the Riccati interior point's final iterate, kept when its residual is at rounding) is
+    on the central path instead: a strictly complementary row has one of ``s_i``, ``|y_i|``
+    of order one and the other of order μ, but a **degenerate** row (``s_i = y_i = 0`` at the
+    optimum, where ``Vθ`` has a kink) has both of order ``√μ`` — e.g. ``s ≈ 1e-4``,
+    ``|y| ≈ 4e-7`` in the tail of the paper's example at N = 80, which the bound test misses.
+    Such a row is counted here: scaled slack ``s_i / (1 + |r_i|)`` and multiplier
+    ``|y_i| / (1 + ‖y‖∞)`` within a factor :data:`INTERIOR_BAND` of each other and both below
+    :data:`INTERIOR_SMALL`. Equality rows never count.
+    """
+    nb = builder.n_bounded
+    r = np.concatenate((z[:nb], data.C @ z))
+    slack = np.minimum(np.abs(r - vec.lo_all), np.abs(vec.hi_all - r)) / (1.0 + np.abs(r))
+    mult = np.abs(y) / (1.0 + np.max(np.abs(y), initial=0.0))
+    small = (np.maximum(slack, mult) <= INTERIOR_SMALL) & ~vec.eq_all
+    balanced = (slack <= INTERIOR_BAND * mult) & (mult <= INTERIOR_BAND * slack)
+    return int(np.count_nonzero(small & balanced))
 
 
 class _CT:

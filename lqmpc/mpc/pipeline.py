@@ -40,7 +40,7 @@ from ..core.validation import all_finite, as_vector
 from ..exceptions import ParameterError
 from ..solvers import RawResult, make_backend, resolve_solver
 from .general_diff import general_accept
-from .kkt import kkt_check, refine
+from .kkt import interior_weak, kkt_check, refine
 from .kkt import licq as licq_holds
 from .scaling import ruiz, scale_data, scale_vectors, unscale
 from .verify import ACCEPT_FACTOR, accept, stage_data, theta_data
@@ -410,6 +410,10 @@ class SolvePipeline:
                         if refined is not None:
                             z, y = refined
                         chk = kkt_check(data, vec, builder, z, y, self.tol)
+        if not raw.exact and z is raw.z:
+            # an interior point kept as it is: its degenerate rows (a kink of Vθ) are read
+            # from complementarity, not from the bound test of an active-set point
+            chk = (chk[0], max(chk[1], interior_weak(data, vec, builder, z, y)), chk[2])
         return raw, z, y, chk
 
 
