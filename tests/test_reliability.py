@@ -506,3 +506,53 @@ BAD_INPUTS = [
 def test_bad_inputs_raise_lqmpc_errors_naming_the_argument(name, call):
     with pytest.raises(LqmpcError, match=name):
         call()
+
+
+def test_relative_stationarity_judges_negligible_rows_against_the_problem_scale():
+    """A row whose terms are all below ``DEN_FLOOR`` of the largest row's is not its own scale.
+
+    Two rows: one of order one solved exactly, one with terms of 1e-15 and a residual of
+    1e-17 (rounding of the problem). Without the floor the second row's relative residual
+    is 1e-2 ("inaccurate"); with it, 5e-11. Both implementations agree.
+    """
+    P = np.diag([1.0, 1e-15])
+    C = np.zeros((0, 2))
+    q = np.array([-1.0, -1e-15 + 1e-17])
+    z = np.array([1.0, 1.0])
+    lo, hi, y = np.full(2, -np.inf), np.full(2, np.inf), np.zeros(2)
+    args = (P, C, q, lo, hi, z, y, 2)
+    rel, _ = kkt_kernels.kkt_relative_numpy(*args)
+    assert rel == pytest.approx(1e-17 / (kkt_kernels.DEN_FLOOR * 2.0), rel=1e-6)
+    assert kkt_kernels.kkt_relative(*args) == pytest.approx((rel, 0.0), rel=1e-12)
+    q[1] = -1e-15 + 1e-9  # a residual of 1e-9 against a scale of 2: still refused
+    assert kkt_kernels.kkt_relative(*args)[0] > 1e-6
+
+
+def test_long_horizon_interior_point_is_accepted_at_its_first_attempt(monkeypatch):
+    """``bench_scaling``'s random nx = 2 problem at N = 160 (γ = 0.95, A unstable): the tail's
+    rows are 1e-12 of the problem's scale; the Riccati point (KKT residual 6e-15) was judged
+    inaccurate there and every solve fell back to OSQP (33 ms instead of 2 ms). Now accepted
+    first, and equal to Clarabel's solve of the same QP to 1e-7.
+    """
+    import scipy.linalg as sla
+
+    from lqmpc import LinearMPC, Theta
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a fallback was taken")
+
+    rng = np.random.default_rng(0)
+    A = rng.standard_normal((2, 2))
+    A *= 1.02 / max(abs(np.linalg.eigvals(A)))
+    B = rng.standard_normal((2, 1))
+    S_ = sla.solve_discrete_are(np.sqrt(0.95) * A, np.sqrt(0.95) * B, np.eye(2), 0.5 * np.eye(1))
+    th = Theta.create(2, 1, A=A, B=B, H_l=sla.block_diag(np.eye(2), 0.5 * np.eye(1)), H_Vf=S_)
+    kw = dict(gamma=0.95, u_lb=-np.ones(1), u_ub=np.ones(1), x_lb=-np.ones(2), x_ub=np.ones(2),
+              w=10.0, form="sparse")
+    mpc = LinearMPC(2, 1, 160, solver="riccati", **kw)
+    ref = LinearMPC(2, 1, 160, solver="qpsolvers", **kw)
+    monkeypatch.setattr(pipeline.SolvePipeline, "_fallback", refuse)
+    for s in ([0.9, -0.4], [-1.2, 0.8], [0.3, 1.1]):
+        sol = mpc.value(np.array(s), th)
+        assert sol.success and "interior point" in sol.message
+        assert sol.value == pytest.approx(ref.value(np.array(s), th).value, rel=1e-7, abs=1e-9)

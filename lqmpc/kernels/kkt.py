@@ -186,6 +186,11 @@ kkt_dense = _kkt_dense_compiled if HAVE_NUMBA else _kkt_dense_numpy_ranges
 
 
 
+#: The least denominator of a row of the relative stationarity test, as a fraction of the
+#: largest row's (:func:`kkt_relative_numpy`).
+DEN_FLOOR = 1e-7
+
+
 def kkt_relative_numpy(P, C, q, lo, hi, z, y, nb):
     """Scale-invariant optimality of a dense QP point: ``(stationarity, gap)``.
 
@@ -193,8 +198,14 @@ def kkt_relative_numpy(P, C, q, lo, hi, z, y, nb):
     (``y_i > 0`` with ``hi_i = inf``, ``y_i < 0`` with ``lo_i = −inf``) is dropped. Then
 
     * ``stationarity`` is the largest row of ``|Pz + q + [I 0]ᵀy_b + Cᵀy_g|`` divided by the
-      sum of the absolute values of that row's terms (``0/0 = 0``; a nonzero residual of
-      all-zero terms is ``inf``);
+      sum of the absolute values of that row's terms, but never by less than
+      :data:`DEN_FLOOR` times the largest row's sum (``0/0 = 0``; a nonzero residual of
+      all-zero terms is ``inf``). A row whose every term is below 10⁻⁷ of the largest row's
+      (the discounted, decayed tail of a long horizon: 2·10⁻¹⁵ of it at N = 160 in
+      ``bench_scaling``'s random nx = 2 problem) would need the point resolved to 10⁻¹³ of
+      the problem's scale to meet 10⁻⁶ on its own — beyond what an iterative solve reaches
+      in double precision — and the Riccati interior point (KKT residual 6·10⁻¹⁵) was judged
+      "inaccurate" there at a residual of 7·10⁻¹⁷;
     * ``gap`` is the duality gap ``Σ max(0, y_i⁺ (hi_i − v_i)) + max(0, y_i⁻ (v_i − lo_i))``
       of the rows ``v = [z_b; Cz]``: the most the point's value can exceed the optimum, in
       the units of the cost (a multiplier on a bound that is not active).
@@ -211,6 +222,7 @@ def kkt_relative_numpy(P, C, q, lo, hi, z, y, nb):
     stat += C.T @ yp[nb:]
     den += np.abs(C).T @ np.abs(yp[nb:])
     r = np.abs(stat)
+    den = np.maximum(den, DEN_FLOOR * np.max(den, initial=0.0))
     rel = np.where(den > 1e-300, r / np.maximum(den, 1e-300), np.where(r > 0, np.inf, 0.0))
     if np.isnan(rel).any():
         return float("inf"), float("inf")
@@ -290,10 +302,18 @@ def kkt_relative_ranges(P, C, q, lo, hi, z, y, nb, p_lo, p_hi, c_lo1, c_hi1, c_l
             else:
                 gap += max(0.0, -yr * (v - lo[nb + r]))
     out = 0.0
+    floor = 0.0
+    for i in range(n):
+        if den[i] > floor:
+            floor = den[i]
+    floor *= DEN_FLOOR
     for i in range(n):
         a = abs(stat[i])
-        if den[i] > 1e-300:
-            rel = a / den[i]
+        d = den[i]
+        if d < floor:  # (a NaN stays NaN, as in the numpy twin)
+            d = floor
+        if d > 1e-300:
+            rel = a / d
         elif a > 0.0:
             rel = np.inf
         else:
