@@ -2,7 +2,10 @@
 
 Random stabilizable systems (seeded) with input bounds and relaxed state bounds that are
 active part of the time; the states come from a noisy closed loop of the scheme itself.
-Both forms are timed side by side on the same states; medians are reported.
+Both forms are timed side by side on the same states; medians are reported. ``sparse`` is
+the sparse form with the Riccati interior point (what ``form="auto"`` picks for the sparse
+form), ``sparse-osqp`` the sparse form with OSQP (``form="sparse"`` with ``solver="auto"``),
+``condensed`` the condensed form with DAQP.
 
 Usage::
 
@@ -32,7 +35,13 @@ STATES = [2, 4, 8, 16, 32]
 TARGET_RATIO = 40.0
 
 
-def random_problem(nx: int, nu: int, horizon: int, form: str, seed: int):
+#: (row label, LinearMPC form, solver) of the timed configurations
+CONFIGS = (("sparse", "sparse", "riccati"), ("sparse-osqp", "sparse", "osqp"),
+           ("condensed", "condensed", "daqp"))
+
+
+def random_problem(nx: int, nu: int, horizon: int, form: str, seed: int,
+                   solver: str = "auto"):
     rng = np.random.default_rng(seed)
     A = rng.standard_normal((nx, nx))
     A *= 1.02 / max(abs(np.linalg.eigvals(A)))  # slightly unstable open loop
@@ -41,7 +50,7 @@ def random_problem(nx: int, nu: int, horizon: int, form: str, seed: int):
     S = sla.solve_discrete_are(np.sqrt(0.95) * A, np.sqrt(0.95) * B, Q, R)
     mpc = LinearMPC(
         nx, nu, horizon, gamma=0.95, u_lb=-np.ones(nu), u_ub=np.ones(nu),
-        x_lb=-np.ones(nx), x_ub=np.ones(nx), w=10.0, form=form,
+        x_lb=-np.ones(nx), x_ub=np.ones(nx), w=10.0, form=form, solver=solver,
     )
     H = sla.block_diag(Q, R)
     theta = Theta.create(nx, nu, A=A, B=B, H_l=H, H_Vf=S,
@@ -86,18 +95,18 @@ def run(sweep, n_states, seed):
     rows = []
     for nx, horizon in sweep:
         nu = max(1, nx // 2)
-        for form in ("sparse", "condensed"):
+        for label, form, solver in CONFIGS:
             if form == "condensed" and horizon * (nu + nx) > 1500:
                 continue  # dense QP too large to be sensible
-            mpc, th, A, B, rng = random_problem(nx, nu, horizon, form, seed)
-            ref, *_ = random_problem(nx, nu, horizon, "sparse", seed)
+            mpc, th, A, B, rng = random_problem(nx, nu, horizon, form, seed, solver)
+            ref, *_ = random_problem(nx, nu, horizon, "sparse", seed, "riccati")
             states = closed_loop_states(ref, th, A, B, rng, n_states)
             mpc.value(states[0], th)  # warm-up (builds, JIT)
             r = time_eval(mpc, th, states, rng)
-            r.update(nx=nx, nu=nu, N=horizon, form=form,
+            r.update(nx=nx, nu=nu, N=horizon, form=label,
                      default_form=LinearMPC(nx, nu, horizon).form)
             rows.append(r)
-            print(f"nx={nx:3d} nu={nu:3d} N={horizon:4d} {form:9s} V={r['V_us']:9.1f}µs "
+            print(f"nx={nx:3d} nu={nu:3d} N={horizon:4d} {label:11s} V={r['V_us']:9.1f}µs "
                   f"Q={r['Q_us']:9.1f}µs grad={r['grad_us']:8.1f}µs ok={r['success_rate']:.2f}",
                   flush=True)
     return rows
@@ -110,7 +119,7 @@ def plot(rows, path):
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for form, style in (("sparse", "o-"), ("condensed", "s--")):
+    for form, style in (("sparse", "o-"), ("sparse-osqp", "^-."), ("condensed", "s--")):
         r = [x for x in rows if x["form"] == form and x["nx"] == 2]
         axes[0].loglog([x["N"] for x in r], [x["V_us"] for x in r], style, label=form)
         r = [x for x in rows if x["form"] == form and x["N"] == 20]

@@ -103,16 +103,21 @@ def section_scaling(d) -> str:
            "Random stabilizable systems (seeded) with input bounds and relaxed state bounds "
            "that are active part of the time; states from a noisy closed loop of the scheme; "
            "both forms timed on the same states. nu = max(1, nx/2). Medians in µs; the dense "
-           "QP is skipped when N·(nx + nu) > 1500. Plot: `results/bench_scaling.png`.", ""]
+           "QP is skipped when N·(nx + nu) > 1500. `sparse`: the sparse form with the Riccati "
+           "interior point (what `form=\"auto\"` picks for it); `sparse OSQP`: "
+           "`form=\"sparse\"` with `solver=\"auto\"`; condensed: DAQP. Plot: "
+           "`results/bench_scaling.png`.", ""]
     if d is None:
         return "\n".join(out) + "\n" + _missing("bench_scaling.py")
     rows = d["rows"]
     load = d.get("load_average_at_end")
     lines = _crossover(rows)
-    tab = [(nx, nu, n, _us(s), _us(c), f"{c / s:.2f}" if c == c else "—", best, dflt)
+    osqp = {(r["nx"], r["N"]): r["V_us"] for r in rows if r["form"] == "sparse-osqp"}
+    tab = [(nx, nu, n, _us(s), _us(osqp.get((nx, n))), _us(c),
+            f"{c / s:.2f}" if c == c else "—", best, dflt)
            for nx, nu, n, s, c, best, dflt in lines]
-    out.append(_table(["nx", "nu", "N", "sparse V", "condensed V", "condensed/sparse",
-                       "faster", "default form"], tab))
+    out.append(_table(["nx", "nu", "N", "sparse V", "sparse OSQP V", "condensed V",
+                       "condensed/sparse", "faster", "default form"], tab))
     out += ["", "Q and ∇θ (µs):", ""]
     by = {}
     for r in rows:

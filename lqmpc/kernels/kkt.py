@@ -199,7 +199,7 @@ def kkt_relative_numpy(P, C, q, lo, hi, z, y, nb):
 
     * ``stationarity`` is the largest row of ``|Pz + q + [I 0]ᵀy_b + Cᵀy_g|`` divided by the
       sum of the absolute values of that row's terms, but never by less than
-      :data:`DEN_FLOOR` times the largest row's sum (``0/0 = 0``; a nonzero residual of
+      ``DEN_FLOOR`` times the largest row's sum (``0/0 = 0``; a nonzero residual of
       all-zero terms is ``inf``). A row whose every term is below 10⁻⁷ of the largest row's
       (the discounted, decayed tail of a long horizon: 2·10⁻¹⁵ of it at N = 160 in
       ``bench_scaling``'s random nx = 2 problem) would need the point resolved to 10⁻¹³ of

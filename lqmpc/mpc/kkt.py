@@ -178,8 +178,8 @@ def interior_weak(data, vec, builder, z, y) -> int:
     optimum, where ``Vθ`` has a kink) has both of order ``√μ`` — e.g. ``s ≈ 1e-4``,
     ``|y| ≈ 4e-7`` in the tail of the paper's example at N = 80, which the bound test misses.
     Such a row is counted here: scaled slack ``s_i / (1 + |r_i|)`` and multiplier
-    ``|y_i| / (1 + ‖y‖∞)`` within a factor :data:`INTERIOR_BAND` of each other and both below
-    :data:`INTERIOR_SMALL`. Equality rows never count.
+    ``|y_i| / (1 + ‖y‖∞)`` within a factor ``INTERIOR_BAND`` of each other and both below
+    ``INTERIOR_SMALL``. Equality rows never count.
     """
     nb = builder.n_bounded
     r = np.concatenate((z[:nb], data.C @ z))

@@ -110,7 +110,8 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
     discount_slack : bool
         Discount slack penalties by ``γ^k`` (as in ``eq:param_nmpc:cost``). Default True.
     form : {"auto", "condensed", "sparse"}
-        QP form. ``"auto"`` picks condensed when ``N·nx ≤ 320``, ``N·nu ≤ 160`` and
+        QP form. ``"auto"`` picks condensed when ``N·nx ≤ 200``, ``N·nu ≤ 100`` (320 and
+        160 where the sparse form is not solved by Riccati) and
         ``γ^N ≥ 0.03`` (small dense problems, fastest with an active-set solver; the
         crossover measured by ``benchmarks/bench_scaling.py`` and
         ``benchmarks/bench_long_horizon.py``, :func:`lqmpc.mpc.spec.auto_form`) and sparse
@@ -202,7 +203,7 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
             w_f=w_f, w2=w2, w2_f=w2_f, constrain_x0=constrain_x0,
             constrain_stages=constrain_stages, constrain_terminal=constrain_terminal,
             discount_f=discount_f, discount_slack=discount_slack, form=form,
-            prestabilize=prestabilize, **general,
+            prestabilize=prestabilize, riccati=solver == "auto", **general,
         )
         self._set_spec(spec)
         self.tol = as_scalar(tol, "tol")

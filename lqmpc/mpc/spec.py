@@ -176,12 +176,23 @@ def positive_int(value: Any, name: str) -> int:
 AUTO_MIN_TAIL = 0.03
 
 
-def auto_form(horizon: int, nx: int, nu: int, gamma: float = 1.0) -> str:
-    """Return the form ``"auto"`` picks: condensed while N·nx ≤ 320, N·nu ≤ 160, γ^N ≥ 0.03.
+def auto_form(horizon: int, nx: int, nu: int, gamma: float = 1.0,
+              riccati: bool = True) -> str:
+    """Return the form ``"auto"`` picks: condensed while N·nx ≤ 200, N·nu ≤ 100, γ^N ≥ 0.03.
+
+    ``riccati``: whether the sparse form would be solved by the Riccati interior point
+    (``solver="auto"`` on the default QP); otherwise (OSQP: general terms or an explicit
+    sparse solver) the bounds are N·nx ≤ 320, N·nu ≤ 160.
 
     The size crossover is the one measured by ``benchmarks/bench_scaling.py``: the dense
-    condensed QP with DAQP is faster up to ``N·nx ≈ 320`` (nx = 2: N ≤ 160; N = 20:
-    nx ≤ 16). The discount bound is measured by ``benchmarks/bench_long_horizon.py``: with
+    condensed QP with DAQP is faster than the sparse QP with OSQP up to ``N·nx ≈ 320``
+    (nx = 2: N ≤ 160; N = 20: nx ≤ 16), and faster than the sparse QP with the Riccati
+    interior point up to ``N·nx ≈ 200``: on random systems (nu = nx/2, 2026-12-22) the
+    condensed Vθ was faster at N·nx ≤ 180 ((2, 1, 80): 0.84 against 1.2 ms; (6, 3, 30):
+    1.2 against 1.7 ms; (8, 4, 20) equal) and slower at N·nx ≥ 240 ((2, 1, 120): 1.8 against
+    1.6 ms; (8, 4, 30): 2.1 against 0.84 ms; (12, 6, 20): 4.6 against 0.86 ms; (16, 8, 20):
+    6.4 against 0.95 ms; (2, 1, 160): 4.7 against 2.1 ms).
+    The discount bound is measured by ``benchmarks/bench_long_horizon.py``: with
     ``γ^N`` below :data:`AUTO_MIN_TAIL` the discounted tail of the horizon is nearly flat
     and degenerate, and the dense active-set solve needs hundreds of iterations or fails
     (the paper's example, γ = 0.9: 0.2 s at N = 80, 22 of 40 states failed at N = 160),
@@ -191,7 +202,8 @@ def auto_form(horizon: int, nx: int, nu: int, gamma: float = 1.0) -> str:
     sparse + Riccati 1.7–4.8 ms) and N = 36 (0.023; 5.5–13 ms against 1.4–2.8 ms), with a
     condensed Hessian of condition ≈ 600 only: DAQP's iterations, not ill-conditioning.
     """
-    small = horizon * nx <= 320 and horizon * nu <= 160 and gamma**horizon >= AUTO_MIN_TAIL
+    cap = 200 if riccati else 320
+    small = horizon * nx <= cap and 2 * horizon * nu <= cap and gamma**horizon >= AUTO_MIN_TAIL
     return "condensed" if small else "sparse"
 
 
@@ -232,6 +244,7 @@ def make_spec(
     discount_slack: bool = True,
     form: str = "auto",
     prestabilize: bool | ArrayLike | None = False,
+    riccati: bool = True,
     **general: Any,
 ) -> MPCSpec:
     """Validate the structural options of :class:`lqmpc.LinearMPC` and build the spec.
@@ -301,8 +314,10 @@ def make_spec(
     if not isinstance(form, str):
         raise OptionError(f"form must be a string, one of {FORMS}; got {form!r}")
     check_choice(form, "form", FORMS)
-    if form == "auto":
-        form = auto_form(horizon, nx, nu, gamma)
+    if form == "auto":  # the sparse form of general terms is not solved by Riccati
+        plain = not staged and not any(v is not None and v is not False
+                                       for v in general.values())
+        form = auto_form(horizon, nx, nu, gamma, riccati and plain)
     if prestabilize is False or prestabilize is None:
         pre: Any = None
     elif prestabilize is True:
