@@ -34,7 +34,8 @@ import scipy.linalg as sla
 
 from ._numba import HAVE_NUMBA, njit
 
-__all__ = ["dpolicy_numpy", "dpolicy_nb", "dpolicy", "dpolicy_point_nb", "active_nb", "DP_OK",
+__all__ = ["dpolicy_numpy", "dpolicy_nb", "dpolicy", "dpolicy_point_nb", "active_nb",
+           "active_point_nb", "directions_numpy", "point_numpy", "contract_numpy", "DP_OK",
            "DP_SINGULAR"]
 
 #: Statuses of the kernels: the reduced KKT matrix was solved / is (numerically) singular.
@@ -54,17 +55,24 @@ def dpolicy_numpy(s, z, yg, act_b, act_g, P, C, Phi, Gam, cvec, M, rstage, rstat
     ``rstate``: stage and state of every lower state row (``ns`` of them, the upper rows
     follow). Returns :data:`DP_OK` or :data:`DP_SINGULAR` (``out`` then undefined).
     """
-    N = df.size
-    nx = s.size
-    Nu = Gam.shape[1]
-    nu = Nu // N
-    x = np.vstack([s, (Phi @ s + Gam @ z[:Nu] + cvec).reshape(N, nx)])
-    u = z[:Nu].reshape(N, nu)
-    mu_lb = np.zeros((N + 1, nx))
-    mu_ub = np.zeros((N + 1, nx))
-    mu_lb[rstage, rstate] = -yg[:ns]
-    mu_ub[rstage, rstate] = yg[ns:2 * ns]
-    chi = _adjoint_numpy(x, u, mu_lb, mu_ub, M, H_l, h_l, f, H_Vf, h_Vf, g, df, True)
+    nu = Gam.shape[1] // df.size
+    maps = (Phi, Gam, cvec, M, rstage, rstate, ns, H_l, h_l, f, H_Vf, h_Vf, g, df)
+    point = point_numpy(s, z, yg, *maps, True)
+    out[:] = 0.0
+    status, dirs = directions_numpy(act_b, act_g, P, C, nu, z.size, yg.size)
+    for i, dz, dy in dirs:
+        out[i] = contract_numpy(point, point_numpy(s, dz, dy, *maps, False), g, df)
+    return status
+
+
+def directions_numpy(act_b, act_g, P, C, nu, n, m):
+    """``(status, [(i, δz, δy)])``: ``K v = e_i`` on the active set for every free ``u_{0,i}``.
+
+    ``K = [[P_FF, C_GFᵀ], [C_GF, 0]]`` (free variables ``F``, active rows ``G``), solved by
+    LU with partial pivoting and the compiled kernel's singularity test; ``δz``, ``δy`` are
+    ``v`` scattered back to the ``n`` variables and ``m`` rows. An input at its bound is
+    locally constant (no direction).
+    """
     F = np.flatnonzero(~act_b)
     G = np.flatnonzero(act_g)
     nf = F.size
@@ -79,45 +87,70 @@ def dpolicy_numpy(s, z, yg, act_b, act_g, P, C, Phi, Gam, cvec, M, rstage, rstat
         if not act_b[i]:
             rhs[int(np.searchsorted(F, i)), i] = 1.0
             cols.append(i)
-    out[:] = 0.0
     if not cols:
-        return DP_OK
+        return DP_OK, []
     V = np.zeros((0, len(cols)))
     if K.size:  # partial pivoting, the compiled kernel's singularity test
         with warnings.catch_warnings():  # a singular K is a status here, not a warning
             warnings.simplefilter("ignore", sla.LinAlgWarning)
             lu, piv = sla.lu_factor(K, check_finite=False)
         if not np.all(np.abs(np.diag(lu)) > _PIVOT_TOL * np.abs(K).max()):
-            return DP_SINGULAR
+            return DP_SINGULAR, []
         V = sla.lu_solve((lu, piv), rhs[:, cols], check_finite=False)
+    dirs = []
     for c, i in enumerate(cols):
-        dz = np.zeros(z.size)
+        dz = np.zeros(n)
         dz[F] = V[:nf, c]
-        dy = np.zeros(yg.size)
+        dy = np.zeros(m)
         dy[G] = V[nf:, c]
-        dx = np.vstack([np.zeros(nx), (Gam @ dz[:Nu]).reshape(N, nx)])
-        du = dz[:Nu].reshape(N, nu)
-        dmu_lb = np.zeros((N + 1, nx))
-        dmu_ub = np.zeros((N + 1, nx))
-        dmu_lb[rstage, rstate] = -dy[:ns]
-        dmu_ub[rstage, rstate] = dy[ns:2 * ns]
-        dchi = _adjoint_numpy(dx, du, dmu_lb, dmu_ub, M, H_l, h_l, f, H_Vf, h_Vf, g, df,
-                              False)
-        zs = np.hstack([x[:N], u])
-        dzs = np.hstack([dx[:N], du])
-        gz = g[:N, None] * zs
-        gdz = g[:N, None] * dzs
-        parts = [
-            np.zeros(1), np.zeros(nx * nx), np.zeros(nx), np.zeros(1),
-            (0.5 * (gdz.T @ zs + gz.T @ dzs)).ravel(), gdz.sum(axis=0), np.zeros(1),
-            df @ dzs,
-            (0.5 * g[N] * (np.outer(dx[N], x[N]) + np.outer(x[N], dx[N]))).ravel(),
-            g[N] * dx[N], np.zeros(1),
-            (dchi.T @ x[:N] + chi.T @ dx[:N]).ravel(), (dchi.T @ u + chi.T @ du).ravel(),
-            dchi.sum(axis=0), dmu_lb.sum(axis=0), -dmu_ub.sum(axis=0),
-        ]
-        out[i] = -np.concatenate(parts)
-    return DP_OK
+        dirs.append((i, dz, dy))
+    return DP_OK, dirs
+
+
+def point_numpy(s, z, yg, Phi, Gam, cvec, M, rstage, rstate, ns, H_l, h_l, f, H_Vf, h_Vf,
+                g, df, affine):
+    """``(x, u, μ_lb, μ_ub, χ)`` of a condensed primal-dual point (``affine``) or direction.
+
+    A direction (``affine=False``) drops the constant terms: ``δx_0 = 0``, ``δx = Γ δU``
+    and the adjoint recursion without the cost's linear terms.
+    """
+    N = df.size
+    nx = s.size
+    Nu = Gam.shape[1]
+    nu = Nu // N
+    if affine:
+        x = np.vstack([s, (Phi @ s + Gam @ z[:Nu] + cvec).reshape(N, nx)])
+    else:
+        x = np.vstack([np.zeros(nx), (Gam @ z[:Nu]).reshape(N, nx)])
+    u = z[:Nu].reshape(N, nu)
+    mu_lb = np.zeros((N + 1, nx))
+    mu_ub = np.zeros((N + 1, nx))
+    mu_lb[rstage, rstate] = -yg[:ns]
+    mu_ub[rstage, rstate] = yg[ns:2 * ns]
+    chi = _adjoint_numpy(x, u, mu_lb, mu_ub, M, H_l, h_l, f, H_Vf, h_Vf, g, df, affine)
+    return x, u, mu_lb, mu_ub, chi
+
+
+def contract_numpy(point, direction, g, df):
+    """``−D(∇θℒ)[direction]`` at ``point`` (:func:`point_numpy`), every θ field, canonical order."""
+    x, u, _, _, chi = point
+    dx, du, dmu_lb, dmu_ub, dchi = direction
+    N = df.size
+    nx = x.shape[1]
+    zs = np.hstack([x[:N], u])
+    dzs = np.hstack([dx[:N], du])
+    gz = g[:N, None] * zs
+    gdz = g[:N, None] * dzs
+    parts = [
+        np.zeros(1), np.zeros(nx * nx), np.zeros(nx), np.zeros(1),
+        (0.5 * (gdz.T @ zs + gz.T @ dzs)).ravel(), gdz.sum(axis=0), np.zeros(1),
+        df @ dzs,
+        (0.5 * g[N] * (np.outer(dx[N], x[N]) + np.outer(x[N], dx[N]))).ravel(),
+        g[N] * dx[N], np.zeros(1),
+        (dchi.T @ x[:N] + chi.T @ dx[:N]).ravel(), (dchi.T @ u + chi.T @ du).ravel(),
+        dchi.sum(axis=0), dmu_lb.sum(axis=0), -dmu_ub.sum(axis=0),
+    ]
+    return -np.concatenate(parts)
 
 
 def _adjoint_numpy(x, u, mu_lb, mu_ub, M, H_l, h_l, f, H_Vf, h_Vf, g, df, affine):
@@ -223,37 +256,39 @@ def _chi_nb(x, u, mu_lb, mu_ub, M, H_l, h_l, f, H_Vf, h_Vf, g, df, affine,
 
 
 @njit
-def dpolicy_nb(s, z, yg, act_b, act_g, P, C, Phi, Gam, cvec, M, rstage, rstate, ns, H_l,
-               h_l, f, H_Vf, h_Vf, g, df, out):  # pragma: no cover - compiled
-    """Compiled :func:`dpolicy_numpy` (same arguments, same meaning)."""
+def _point_nb(s, z, yg, Phi, Gam, cvec, M, rstage, rstate, ns, H_l, h_l, f, H_Vf, h_Vf, g,
+              df, affine, x, u, mu_lb, mu_ub, chi):  # pragma: no cover - compiled
+    """Compiled :func:`point_numpy` into ``x, u, mu_lb, mu_ub, chi`` (rows ``rstage`` set)."""
     N = df.size
     nx = s.size
-    Nu = Gam.shape[1]
-    nu = Nu // N
-    nz = nx + nu
-    n = z.size
-    x = np.zeros((N + 1, nx))
-    u = np.zeros((N, nu))
+    nu = u.shape[1]
     for i in range(nx):
-        x[0, i] = s[i]
+        x[0, i] = s[i] if affine else 0.0
     for t in range(N * nx):
-        acc = cvec[t]
-        for j in range(nx):
-            acc += Phi[t, j] * s[j]
+        acc = 0.0
+        if affine:
+            acc = cvec[t]
+            for j in range(nx):
+                acc += Phi[t, j] * s[j]
         for j in range((t // nx + 1) * nu):  # Γ is block lower triangular
             acc += Gam[t, j] * z[j]
         x[t // nx + 1, t % nx] = acc
     for k in range(N):
         for j in range(nu):
             u[k, j] = z[k * nu + j]
-    mu_lb = np.zeros((N + 1, nx))
-    mu_ub = np.zeros((N + 1, nx))
     for r in range(ns):
         mu_lb[rstage[r], rstate[r]] = -yg[r]
         mu_ub[rstage[r], rstate[r]] = yg[ns + r]
-    chi = np.zeros((N, nx))
-    _chi_nb(x, u, mu_lb, mu_ub, M, H_l, h_l, f, H_Vf, h_Vf, g, df, True, chi)
-    # the reduced KKT matrix of the active set
+    _chi_nb(x, u, mu_lb, mu_ub, M, H_l, h_l, f, H_Vf, h_Vf, g, df, affine, chi)
+
+
+@njit
+def _factor_nb(act_b, act_g, P, C):  # pragma: no cover - compiled
+    """LU of the reduced KKT matrix ``[[P_FF, C_GFᵀ], [C_GF, 0]]`` of the active set.
+
+    Returns ``(ok, K, piv, F, nf, G, ng)``: ``ok`` False when ``K`` is singular.
+    """
+    n = act_b.size
     F = np.empty(n, np.int64)
     nf = 0
     for i in range(n):
@@ -277,26 +312,39 @@ def dpolicy_nb(s, z, yg, act_b, act_g, P, C, Phi, Gam, cvec, M, rstage, rstate, 
             v = C[G[c], F[a]]
             K[nf + c, a] = v
             K[a, nf + c] = v
-    for i in range(out.shape[0]):
-        for j in range(out.shape[1]):
-            out[i, j] = 0.0
-    any_free = False
-    for i in range(nu):
-        if not act_b[i]:
-            any_free = True
-    if not any_free:
-        return DP_OK
     piv = np.empty(nk, np.int64)
-    if not _lu(K, nk, piv):
-        return DP_SINGULAR
-    rhs = np.empty(nk)
-    dz = np.zeros(n)
-    dy = np.zeros(mrow)
-    dx = np.zeros((N + 1, nx))
-    du = np.zeros((N, nu))
-    dmu_lb = np.zeros((N + 1, nx))
-    dmu_ub = np.zeros((N + 1, nx))
-    dchi = np.zeros((N, nx))
+    ok = _lu(K, nk, piv)
+    return ok, K, piv, F, nf, G, ng
+
+
+@njit
+def _direction_nb(K, piv, F, nf, G, ng, i, rhs, dz, dy):  # pragma: no cover - compiled
+    """``K v = e_i`` from the factors of :func:`_factor_nb`, scattered into ``dz``, ``dy``."""
+    nk = nf + ng
+    for a in range(nk):
+        rhs[a] = 0.0
+    for a in range(nf):
+        if F[a] == i:
+            rhs[a] = 1.0
+    _lu_solve(K, nk, piv, rhs)
+    for a in range(dz.size):
+        dz[a] = 0.0
+    for a in range(nf):
+        dz[F[a]] = rhs[a]
+    for r in range(dy.size):
+        dy[r] = 0.0
+    for c in range(ng):
+        dy[G[c]] = rhs[nf + c]
+
+
+@njit
+def _contract_nb(x, u, chi, dx, du, dmu_lb, dmu_ub, dchi, g, df,
+                 row):  # pragma: no cover - compiled
+    """Compiled :func:`contract_numpy` into ``row`` (zero on entry)."""
+    N = df.size
+    nx = x.shape[1]
+    nu = u.shape[1]
+    nz = nx + nu
     zk = np.empty(nz)
     dzk = np.empty(nz)
     # offsets of the fields in canonical order
@@ -310,73 +358,86 @@ def dpolicy_nb(s, z, yg, act_b, act_g, P, C, Phi, Gam, cvec, M, rstage, rstate, 
     ob = oB + nx * nu
     olb = ob + nx
     oub = olb + nx
+    for k in range(N):
+        for a in range(nx):
+            zk[a] = x[k, a]
+            dzk[a] = dx[k, a]
+        for a in range(nu):
+            zk[nx + a] = u[k, a]
+            dzk[nx + a] = du[k, a]
+        for a in range(nz):
+            for b2 in range(nz):
+                row[oHl + a * nz + b2] -= 0.5 * g[k] * (dzk[a] * zk[b2] + zk[a] * dzk[b2])
+            row[ohl + a] -= g[k] * dzk[a]
+            row[of + a] -= df[k] * dzk[a]
+    for a in range(nx):
+        for b2 in range(nx):
+            row[oHV + a * nx + b2] = -0.5 * g[N] * (dx[N, a] * x[N, b2]
+                                                    + x[N, a] * dx[N, b2])
+            acc = 0.0
+            for k in range(N):
+                acc += dchi[k, a] * x[k, b2] + chi[k, a] * dx[k, b2]
+            row[oA + a * nx + b2] = -acc
+        row[ohV + a] = -g[N] * dx[N, a]
+        for b2 in range(nu):
+            acc = 0.0
+            for k in range(N):
+                acc += dchi[k, a] * u[k, b2] + chi[k, a] * du[k, b2]
+            row[oB + a * nu + b2] = -acc
+        acc = 0.0
+        for k in range(N):
+            acc += dchi[k, a]
+        row[ob + a] = -acc
+        acc = 0.0
+        acc2 = 0.0
+        for k in range(N + 1):
+            acc += dmu_lb[k, a]
+            acc2 += dmu_ub[k, a]
+        row[olb + a] = -acc
+        row[oub + a] = acc2
+
+
+@njit
+def dpolicy_nb(s, z, yg, act_b, act_g, P, C, Phi, Gam, cvec, M, rstage, rstate, ns, H_l,
+               h_l, f, H_Vf, h_Vf, g, df, out):  # pragma: no cover - compiled
+    """Compiled :func:`dpolicy_numpy` (same arguments, same meaning)."""
+    N = df.size
+    nx = s.size
+    nu = Gam.shape[1] // N
+    x = np.zeros((N + 1, nx))
+    u = np.zeros((N, nu))
+    mu_lb = np.zeros((N + 1, nx))
+    mu_ub = np.zeros((N + 1, nx))
+    chi = np.zeros((N, nx))
+    _point_nb(s, z, yg, Phi, Gam, cvec, M, rstage, rstate, ns, H_l, h_l, f, H_Vf, h_Vf, g,
+              df, True, x, u, mu_lb, mu_ub, chi)
+    for i in range(out.shape[0]):
+        for j in range(out.shape[1]):
+            out[i, j] = 0.0
+    any_free = False
+    for i in range(nu):
+        if not act_b[i]:
+            any_free = True
+    if not any_free:
+        return DP_OK
+    ok, K, piv, F, nf, G, ng = _factor_nb(act_b, act_g, P, C)
+    if not ok:
+        return DP_SINGULAR
+    rhs = np.empty(nf + ng)
+    dz = np.zeros(z.size)
+    dy = np.zeros(act_g.size)
+    dx = np.zeros((N + 1, nx))
+    du = np.zeros((N, nu))
+    dmu_lb = np.zeros((N + 1, nx))
+    dmu_ub = np.zeros((N + 1, nx))
+    dchi = np.zeros((N, nx))
     for i in range(nu):
         if act_b[i]:
             continue  # u0_i at its bound: locally constant
-        for a in range(nk):
-            rhs[a] = 0.0
-        for a in range(nf):
-            if F[a] == i:
-                rhs[a] = 1.0
-        _lu_solve(K, nk, piv, rhs)
-        for a in range(n):
-            dz[a] = 0.0
-        for a in range(nf):
-            dz[F[a]] = rhs[a]
-        for r in range(mrow):
-            dy[r] = 0.0
-        for c in range(ng):
-            dy[G[c]] = rhs[nf + c]
-        for t in range(N * nx):
-            acc = 0.0
-            for j in range((t // nx + 1) * nu):
-                acc += Gam[t, j] * dz[j]
-            dx[t // nx + 1, t % nx] = acc
-        for k in range(N):
-            for j in range(nu):
-                du[k, j] = dz[k * nu + j]
-        for r in range(ns):
-            dmu_lb[rstage[r], rstate[r]] = -dy[r]
-            dmu_ub[rstage[r], rstate[r]] = dy[ns + r]
-        _chi_nb(dx, du, dmu_lb, dmu_ub, M, H_l, h_l, f, H_Vf, h_Vf, g, df, False, dchi)
-        row = out[i]
-        for k in range(N):
-            for a in range(nx):
-                zk[a] = x[k, a]
-                dzk[a] = dx[k, a]
-            for a in range(nu):
-                zk[nx + a] = u[k, a]
-                dzk[nx + a] = du[k, a]
-            for a in range(nz):
-                for b2 in range(nz):
-                    row[oHl + a * nz + b2] -= 0.5 * g[k] * (dzk[a] * zk[b2] + zk[a] * dzk[b2])
-                row[ohl + a] -= g[k] * dzk[a]
-                row[of + a] -= df[k] * dzk[a]
-        for a in range(nx):
-            for b2 in range(nx):
-                row[oHV + a * nx + b2] = -0.5 * g[N] * (dx[N, a] * x[N, b2]
-                                                        + x[N, a] * dx[N, b2])
-                acc = 0.0
-                for k in range(N):
-                    acc += dchi[k, a] * x[k, b2] + chi[k, a] * dx[k, b2]
-                row[oA + a * nx + b2] = -acc
-            row[ohV + a] = -g[N] * dx[N, a]
-            for b2 in range(nu):
-                acc = 0.0
-                for k in range(N):
-                    acc += dchi[k, a] * u[k, b2] + chi[k, a] * du[k, b2]
-                row[oB + a * nu + b2] = -acc
-            acc = 0.0
-            for k in range(N):
-                acc += dchi[k, a]
-            row[ob + a] = -acc
-            acc = 0.0
-            acc2 = 0.0
-            for k in range(N + 1):
-                acc += dmu_lb[k, a]
-                acc2 += dmu_ub[k, a]
-            row[olb + a] = -acc
-            row[oub + a] = acc2
+        _direction_nb(K, piv, F, nf, G, ng, i, rhs, dz, dy)
+        _point_nb(s, dz, dy, Phi, Gam, cvec, M, rstage, rstate, ns, H_l, h_l, f, H_Vf, h_Vf,
+                  g, df, False, dx, du, dmu_lb, dmu_ub, dchi)
+        _contract_nb(x, u, chi, dx, du, dmu_lb, dmu_ub, dchi, g, df, out[i])
     return DP_OK
 
 
@@ -415,15 +476,9 @@ def active_nb(z, y, C, lo, hi, eq, nb, tol, act_b, act_g):  # pragma: no cover -
 
 
 @njit
-def dpolicy_point_nb(s, z, y, P, C, LS_all, lo0, hi0, eq, tol, Phi, Gam, cvec, M, rstage,
-                     rstate, ns, H_l, h_l, f, H_Vf, h_Vf, g, df,
-                     out):  # pragma: no cover - compiled
-    """:func:`dpolicy_nb` of a Vθ(s) point: its bounds and active sets computed here.
-
-    ``LS_all, lo0, hi0, eq``: the affine maps of the bounds in ``s`` (simple bounds first)
-    and the equality flags, as :meth:`lqmpc.mpc.qp.QPLayout.vectors` uses them.
-    """
-    n = z.size
+def active_point_nb(s, z, y, C, LS_all, lo0, hi0, eq, tol, act_b,
+                    act_g):  # pragma: no cover - compiled
+    """:func:`active_nb` at state ``s``: the bounds ``lo0 + LS_all s``, ``hi0 + LS_all s``."""
     ntot = lo0.size
     lo = np.empty(ntot)
     hi = np.empty(ntot)
@@ -433,9 +488,22 @@ def dpolicy_point_nb(s, z, y, P, C, LS_all, lo0, hi0, eq, tol, Phi, Gam, cvec, M
             sh += LS_all[i, j] * s[j]
         lo[i] = lo0[i] + sh
         hi[i] = hi0[i] + sh
+    return active_nb(z, y, C, lo, hi, eq, z.size, tol, act_b, act_g)
+
+
+@njit
+def dpolicy_point_nb(s, z, y, P, C, LS_all, lo0, hi0, eq, tol, Phi, Gam, cvec, M, rstage,
+                     rstate, ns, H_l, h_l, f, H_Vf, h_Vf, g, df,
+                     out):  # pragma: no cover - compiled
+    """:func:`dpolicy_nb` of a Vθ(s) point: its bounds and active sets computed here.
+
+    ``LS_all, lo0, hi0, eq``: the affine maps of the bounds in ``s`` (simple bounds first)
+    and the equality flags, as :meth:`lqmpc.mpc.qp.QPLayout.vectors` uses them.
+    """
+    n = z.size
     act_b = np.zeros(n, np.bool_)
-    act_g = np.zeros(ntot - n, np.bool_)
-    active_nb(z, y, C, lo, hi, eq, n, tol, act_b, act_g)
+    act_g = np.zeros(lo0.size - n, np.bool_)
+    active_point_nb(s, z, y, C, LS_all, lo0, hi0, eq, tol, act_b, act_g)
     return dpolicy_nb(s, z, y[n:], act_b, act_g, P, C, Phi, Gam, cvec, M, rstage, rstate,
                       ns, H_l, h_l, f, H_Vf, h_Vf, g, df, out)
 

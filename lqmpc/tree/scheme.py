@@ -11,6 +11,11 @@ from numpy.typing import ArrayLike, NDArray
 from ..core.scheme import check_differentiable
 from ..core.validation import check_choice
 from ..exceptions import DifferentiationError, DimensionError, OptionError, ParameterError
+from ..kernels.dpolicy import DP_OK
+from ..kernels.dpolicy_tree import dpolicy_tree as _dpolicy_tree
+from ..kernels.dpolicy_tree import dpolicy_tree_point_nb as _dpolicy_tree_point
+from ..kernels.dpolicy_tree import tree_theta_size
+from ..mpc.kkt import active_sets
 from ..mpc.linear import LinearMPC
 from ..mpc.pipeline import Attempt
 from ..mpc.qp import Structured
@@ -379,6 +384,76 @@ class TreeMPC(LinearMPC):
         J = self.scenario_costs(solution)
         grads["logits"] = W * (J - W @ J)
         return TreeTheta._trusted(th.nx, th.nu, grads, th.learnable, th.masks, check=False)
+
+    def _condensed_sensitivity(self, sol: MPCSolution) -> bool:
+        """Whether ``sol`` is differentiated in the tree's condensed form (a condensed solve)."""
+        return (self.form == "condensed" and sol.form == "condensed" and sol._z is not None
+                and np.size(sol._z) == self.builder.n)
+
+    def _sensitivity_condensed(self, sol: MPCSolution) -> Array:
+        """∂u0/∂θ_learnable of a condensed tree solution (:mod:`lqmpc.kernels.dpolicy_tree`).
+
+        One small LU of the tree's reduced KKT matrix on the active set, contracted with
+        the chain rule through every scenario's condensing (every θ field at once); the
+        per-scenario maps are stacked once per θ, with θ's QP data.
+        """
+        th: TreeTheta = sol.theta
+        data = self._data(th)
+        b = self.builder
+        ex = data.extra
+        if "LS_all" not in ex:
+            b.vectors(data, sol.s, None)  # fills the affine maps of the bounds
+        stacked = ex.get("dpolicy_tree")
+        if stacked is None:
+            stacked = ex["dpolicy_tree"] = self._dpolicy_tree_maps(data)
+        nom = b.nominal
+        v = th.values
+        c = np.ascontiguousarray
+        out = np.empty((self.nu, tree_theta_size(self.nx, self.nu, self.n_scenarios)[1]))
+        args = (*stacked, nom.row_stage, nom.row_state, nom.n_sigma, c(v["H_l"]), c(v["h_l"]),
+                c(v["f"]), c(v["H_Vf"]), c(v["h_Vf"]), nom.gpow, nom.disc_f, out)
+        z, y = np.asarray(sol._z), np.asarray(sol._y)
+        if _dpolicy_tree_point is not None:  # one compiled call
+            status = _dpolicy_tree_point(sol.s, z, y, data.P, data.C, ex["LS_all"], ex["lo0"],
+                                         ex["hi0"], ex["eqV"], self.tol, *args)
+        else:  # the numpy twins
+            vec = b.vectors(data, sol.s, None)
+            act_b, act_g, _ = active_sets(vec, data, b, z, y, self.tol)
+            status = _dpolicy_tree(sol.s, z, y[b.n_bounded:], act_b, act_g, data.P, data.C,
+                                   *args)
+        if status != DP_OK:
+            raise DifferentiationError(
+                "the KKT matrix on the active set is singular (LICQ or second-order "
+                "sufficient conditions fail); ∇θπθ is not defined here"
+            )
+        return out[:, th.flat_index()].T
+
+    def _dpolicy_tree_maps(self, data) -> tuple[Array, ...]:
+        """Every scenario's kernel maps, stacked: ``vmap, rmap, W, Φ, Γ, c, M, P, q0, Qs``."""
+        b = self.builder
+        scen = data.extra["scenarios"]
+        c = np.ascontiguousarray
+
+        def stack(get):
+            return c(np.stack([get(d) for d in scen]))
+
+        return (c(np.stack(b.vmap).astype(np.int64)), c(np.stack(b.rmap).astype(np.int64)),
+                c(data.extra["W"], dtype=float), stack(lambda d: d.extra["Phi"]),
+                stack(lambda d: d.extra["Gam"]), stack(lambda d: d.extra["cvec"]),
+                stack(lambda d: d.extra["M"]), stack(lambda d: d.P), stack(lambda d: d.q0),
+                stack(lambda d: d.Qs))
+
+    def _policy_sensitivity_reference(
+        self, s: ArrayLike, theta: Theta, *, solution: MPCSolution | None = None,
+        allow_subgradient: bool = False,
+    ) -> Array:
+        """:meth:`policy_sensitivity` by the sparse tree QP's KKT system (the reference).
+
+        The implementation before the condensed one (:meth:`_sensitivity`); kept for the
+        tests and as the path of sparse-form solutions.
+        """
+        return super()._policy_sensitivity_reference(s, theta, solution=solution,
+                                                     allow_subgradient=allow_subgradient)
 
     def _sparse_tree_builder(self) -> TreeSparseBuilder:
         if self.form == "sparse":
