@@ -398,6 +398,25 @@ def _contract_nb(x, u, chi, dx, du, dmu_lb, dmu_ub, dchi, g, df,
 
 
 @njit
+def _workspace_nb(N, nx, nu, nk, n, m):  # pragma: no cover - compiled
+    """Work arrays of one direction: ``rhs, δz, δy, δx, δu, δμ_lb, δμ_ub, δχ``."""
+    return (np.empty(nk), np.zeros(n), np.zeros(m), np.zeros((N + 1, nx)), np.zeros((N, nu)),
+            np.zeros((N + 1, nx)), np.zeros((N + 1, nx)), np.zeros((N, nx)))
+
+
+@njit
+def _clear_nb(out, act_b, nu):  # pragma: no cover - compiled
+    """Zero ``out``; whether some ``u_{0,i}`` is free (not at a bound)."""
+    for i in range(out.shape[0]):
+        for j in range(out.shape[1]):
+            out[i, j] = 0.0
+    for i in range(nu):
+        if not act_b[i]:
+            return True
+    return False
+
+
+@njit
 def dpolicy_nb(s, z, yg, act_b, act_g, P, C, Phi, Gam, cvec, M, rstage, rstate, ns, H_l,
                h_l, f, H_Vf, h_Vf, g, df, out):  # pragma: no cover - compiled
     """Compiled :func:`dpolicy_numpy` (same arguments, same meaning)."""
@@ -411,26 +430,13 @@ def dpolicy_nb(s, z, yg, act_b, act_g, P, C, Phi, Gam, cvec, M, rstage, rstate, 
     chi = np.zeros((N, nx))
     _point_nb(s, z, yg, Phi, Gam, cvec, M, rstage, rstate, ns, H_l, h_l, f, H_Vf, h_Vf, g,
               df, True, x, u, mu_lb, mu_ub, chi)
-    for i in range(out.shape[0]):
-        for j in range(out.shape[1]):
-            out[i, j] = 0.0
-    any_free = False
-    for i in range(nu):
-        if not act_b[i]:
-            any_free = True
-    if not any_free:
+    if not _clear_nb(out, act_b, nu):
         return DP_OK
     ok, K, piv, F, nf, G, ng = _factor_nb(act_b, act_g, P, C)
     if not ok:
         return DP_SINGULAR
-    rhs = np.empty(nf + ng)
-    dz = np.zeros(z.size)
-    dy = np.zeros(act_g.size)
-    dx = np.zeros((N + 1, nx))
-    du = np.zeros((N, nu))
-    dmu_lb = np.zeros((N + 1, nx))
-    dmu_ub = np.zeros((N + 1, nx))
-    dchi = np.zeros((N, nx))
+    rhs, dz, dy, dx, du, dmu_lb, dmu_ub, dchi = _workspace_nb(N, nx, nu, nf + ng, z.size,
+                                                              act_g.size)
     for i in range(nu):
         if act_b[i]:
             continue  # u0_i at its bound: locally constant

@@ -34,10 +34,12 @@ from ._numba import HAVE_NUMBA, njit
 from .dpolicy import (
     DP_OK,
     DP_SINGULAR,
+    _clear_nb,
     _contract_nb,
     _direction_nb,
     _factor_nb,
     _point_nb,
+    _workspace_nb,
     active_point_nb,
     contract_numpy,
     directions_numpy,
@@ -124,14 +126,7 @@ def dpolicy_tree_nb(s, z, yg, act_b, act_g, P, C, vmap, rmap, W, Phi, Gam, cvec,
     oA = 1 + nx * nx + nx + 1 + nz * nz + nz + 1 + nz + nx * nx + nx + 1
     nA = nx * nx
     nB = nx * nu
-    for i in range(out.shape[0]):
-        for j in range(out.shape[1]):
-            out[i, j] = 0.0
-    any_free = False
-    for i in range(nu):
-        if not act_b[i]:
-            any_free = True
-    if not any_free:
+    if not _clear_nb(out, act_b, nu):
         return DP_OK
     # every scenario's primal-dual point and cost gradient
     x = np.zeros((ns, N + 1, nx))
@@ -159,14 +154,8 @@ def dpolicy_tree_nb(s, z, yg, act_b, act_g, P, C, vmap, rmap, W, Phi, Gam, cvec,
     ok, K, piv, F, nf, G, ng = _factor_nb(act_b, act_g, P, C)
     if not ok:
         return DP_SINGULAR
-    rhs = np.empty(nf + ng)
-    dz = np.zeros(z.size)
-    dy = np.zeros(act_g.size)
-    dx = np.zeros((N + 1, nx))
-    du = np.zeros((N, nu))
-    dmu_lb = np.zeros((N + 1, nx))
-    dmu_ub = np.zeros((N + 1, nx))
-    dchi = np.zeros((N, nx))
+    rhs, dz, dy, dx, du, dmu_lb, dmu_ub, dchi = _workspace_nb(N, nx, nu, nf + ng, z.size,
+                                                              act_g.size)
     r = np.empty(T)
     dJ = np.empty(ns)
     for i in range(nu):
