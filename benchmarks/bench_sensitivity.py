@@ -6,17 +6,19 @@
 
 Problems: the paper's example (``paper_linear_mpc()``, its 16 learnable entries) and a
 4-state, 2-input, ``N = 10`` problem (the suite's spring chain at ``N = 10``) with **every**
-θ field learnable (128 entries), and the same problem with one learnable entry. For every
+θ field learnable (128 entries), the same problem with one learnable entry, and the paper's
+scenario tree (``paper_tree_mpc()``: three noise scenarios, condensed, its 19 learnable
+entries with the logits). For every
 state (a fixed random sample) the calls are timed in turn (round robin, ``--repeat`` times,
 the median kept; the garbage collector off, as ``timeit`` does), then the median over the
 states is reported:
 
 * ``value``: one public ``mpc.value(s, θ)`` call (warm-started, as in a learning step);
 * ``sens``: ``policy_sensitivity(s, θ, solution=sol)`` — the condensed KKT system on the
-  active set (:mod:`lqmpc.kernels.dpolicy`);
+  active set (:mod:`lqmpc.kernels.dpolicy`; for the tree :mod:`lqmpc.kernels.dpolicy_tree`);
 * ``sens+value``: ``policy_sensitivity(s, θ)`` (solves Vθ(s) first): what a DPG step pays;
 * ``reference``: the previous implementation (sparse form, data Jacobian, sparse LU),
-  ``_policy_sensitivity_reference(s, θ, solution=sol)``.
+  ``_policy_sensitivity_reference(s, θ, solution=sol)`` (for the tree: the sparse tree QP).
 
 Writes ``benchmarks/results/bench_sensitivity.json``. Timings are not asserted anywhere.
 """
@@ -34,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from lqmpc import LinearMPC, Theta
-from lqmpc.examples import paper_linear_mpc
+from lqmpc.examples import paper_linear_mpc, paper_tree_mpc
 from lqmpc.examples.suite import spring_chain
 from lqmpc.mpc.theta import THETA_FIELDS
 
@@ -56,6 +58,12 @@ def four_state(learnable=tuple(THETA_FIELDS)):
 
 def paper():
     mpc, th = paper_linear_mpc()
+    rng = np.random.default_rng(0)
+    return mpc, th, rng.uniform([-0.2, -0.8], [1.2, 0.8], size=(200, 2))
+
+
+def paper_tree():
+    mpc, th = paper_tree_mpc()
     rng = np.random.default_rng(0)
     return mpc, th, rng.uniform([-0.2, -0.8], [1.2, 0.8], size=(200, 2))
 
@@ -110,13 +118,18 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--states", type=int, default=40)
     p.add_argument("--repeat", type=int, default=15)
+    p.add_argument("--only", default=None,
+                   help="run only the problems whose name contains this text")
     p.add_argument("--out", type=Path, default=HERE / "results" / "bench_sensitivity.json")
     a = p.parse_args(argv)
     problems = {
         "paper example (16 learnable)": paper(),
         "4 states, 2 inputs, N=10, every field learnable": four_state(),
         "4 states, 2 inputs, N=10, one learnable entry": four_state(("V0",)),
+        "paper tree (3 scenarios, 19 learnable)": paper_tree(),
     }
+    if a.only:
+        problems = {k: v for k, v in problems.items() if a.only in k}
     load0 = os.getloadavg()[0]
     res = {}
     for name, (mpc, th, S) in problems.items():

@@ -426,7 +426,10 @@ class TreeMPC(LinearMPC):
                 "the KKT matrix on the active set is singular (LICQ or second-order "
                 "sufficient conditions fail); ∇θπθ is not defined here"
             )
-        return out[:, th.flat_index()].T
+        idx = ex.get("dpolicy_tree_index")
+        if idx is None or idx[0] is not th:  # the learnable entries of this θ object
+            idx = ex["dpolicy_tree_index"] = (th, th.flat_index())
+        return out[:, idx[1]].T
 
     def _dpolicy_tree_maps(self, data) -> tuple[Array, ...]:
         """Every scenario's kernel maps, stacked: ``vmap, rmap, W, Φ, Γ, c, M, P, q0, Qs``."""
