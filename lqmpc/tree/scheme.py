@@ -446,18 +446,6 @@ class TreeMPC(LinearMPC):
                 stack(lambda d: d.extra["M"]), stack(lambda d: d.P), stack(lambda d: d.q0),
                 stack(lambda d: d.Qs))
 
-    def _policy_sensitivity_reference(
-        self, s: ArrayLike, theta: Theta, *, solution: MPCSolution | None = None,
-        allow_subgradient: bool = False,
-    ) -> Array:
-        """:meth:`policy_sensitivity` by the sparse tree QP's KKT system (the reference).
-
-        The implementation before the condensed one (:meth:`_sensitivity`); kept for the
-        tests and as the path of sparse-form solutions.
-        """
-        return super()._policy_sensitivity_reference(s, theta, solution=solution,
-                                                     allow_subgradient=allow_subgradient)
-
     def _sparse_tree_builder(self) -> TreeSparseBuilder:
         if self.form == "sparse":
             return self.builder  # type: ignore[return-value]
@@ -468,7 +456,9 @@ class TreeMPC(LinearMPC):
     def _sensitivity(self, sol: MPCSolution) -> Array:
         """d(z_sparse)/dθ_learnable, shape (n_learnable, n_sparse), on the sparse tree QP.
 
-        Used by :meth:`lqmpc.LinearMPC.policy_sensitivity` (``eq:dpolicy_dtheta``). The tree's
+        The reference of :meth:`lqmpc.LinearMPC.policy_sensitivity` (``eq:dpolicy_dtheta``;
+        ``_policy_sensitivity_reference``) and its path for solutions that are not of the
+        tree's condensed QP (:meth:`_sensitivity_condensed` otherwise). The tree's
         data are affine along every θ coordinate and along ``W`` (not jointly: costs are
         ``W_i`` times cost fields), so the data Jacobian at θ is exact from unit steps; the
         logits enter through ``∂W_i/∂logit_j = W_i (δ_ij − W_j)``.
