@@ -57,7 +57,8 @@ from .rules import NewtonState, ScaleState, SkipState
 QLearning = Any
 
 __all__ = ["BACKENDS", "PYTHON_ASKED", "check_backend", "check_compiled", "fallback_reason",
-           "use_compiled", "run_compiled", "explore_spec", "draw_exploration", "FusedWarmStart"]
+           "use_compiled", "run_compiled", "explore_spec", "draw_exploration", "FusedWarmStart",
+           "check_numba", "check_scheme", "check_plant", "theta_layout"]
 
 Array = NDArray[np.float64]
 
@@ -111,11 +112,12 @@ def check_backend(backend: Any) -> str:
     return backend
 
 
-def use_compiled(agent: Any) -> bool:
+def use_compiled(agent: Any, check: Any = None) -> bool:
     """Whether ``agent.run`` takes the compiled loop now; records why not.
 
     ``backend="compiled"``: always (:func:`run_compiled` raises if it cannot).
-    ``backend="auto"``: when :func:`fallback_reason` finds nothing against it. Sets
+    ``backend="auto"``: when :func:`fallback_reason` finds nothing against it (``check``:
+    the agent's :func:`check_compiled`, default this module's, of Q-learning). Sets
     ``agent.backend_reason`` (None: compiled) and logs a change of reason at INFO level on
     the ``lqmpc.learning.compiled`` logger.
     """
@@ -124,7 +126,7 @@ def use_compiled(agent: Any) -> bool:
     elif agent.backend == "python":
         reason = PYTHON_ASKED
     else:
-        reason = fallback_reason(agent)
+        reason = fallback_reason(agent, check)
     if reason != agent.backend_reason and reason is not None and agent.backend == "auto":
         _log.info("%s(backend='auto') takes the Python path: %s", type(agent).__name__,
                   reason)
@@ -132,14 +134,14 @@ def use_compiled(agent: Any) -> bool:
     return reason is None
 
 
-def fallback_reason(agent: QLearning) -> str | None:
+def fallback_reason(agent: QLearning, check: Any = None) -> str | None:
     """Why ``agent`` cannot take the compiled loop (None: it can).
 
-    The reason :func:`check_compiled` would raise, as one sentence (``backend="auto"``
-    records it in ``agent.backend_reason`` and takes the Python path).
+    The reason ``check`` (default :func:`check_compiled`) would raise, as one sentence
+    (``backend="auto"`` records it in ``agent.backend_reason`` and takes the Python path).
     """
     try:
-        check_compiled(agent)
+        (check_compiled if check is None else check)(agent)
     except (ParameterError, MissingDependencyError) as exc:
         return getattr(exc, "reason", None) or str(exc)
     return None
@@ -217,14 +219,38 @@ def check_compiled(agent: QLearning) -> None:
     ParameterError
         The argument named in the message is not supported (use ``backend="python"``).
     """
+    check_numba()
+    if not hasattr(agent, "on_policy"):  # not a QLearning agent
+        raise _unsupported(type(agent).__name__, "only QLearning and lstd_q_learning agents")
+    check_scheme(agent.mpc)
+    if getattr(agent, "replay", None) is not None:
+        raise _unsupported("replay", "no experience replay")
+    if not agent.on_policy:
+        _check_batch(agent)
+    if explore_spec(agent.exploration) is None:
+        raise _unsupported(f"exploration={agent.exploration.name!r}",
+                           "only no_exploration(), epsilon_greedy(...) and gaussian(...) of "
+                           "lqmpc.learning.exploration")
+    if callable(agent.second_order):
+        raise _unsupported("second_order=<callable>", "only second_order=True/False")
+    kind = rule_spec(agent.rule)[0]
+    if kind == 1 and not agent.second_order:
+        raise _unsupported("rules.newton without second_order=True",
+                           "the Newton rule needs the TD Hessian")
+    check_plant(agent.env)
+
+
+def check_numba() -> None:
+    """Raise MissingDependencyError (with a ``reason``) when numba is not installed."""
     if not _fk.HAVE_NUMBA:
         exc = MissingDependencyError(
             "backend='compiled' needs numba (pip install numba); use backend='python'")
         exc.reason = "numba is not installed (pip install numba)"  # type: ignore[attr-defined]
         raise exc
-    if not hasattr(agent, "on_policy"):  # not a QLearning agent
-        raise _unsupported(type(agent).__name__, "only QLearning and lstd_q_learning agents")
-    mpc = agent.mpc
+
+
+def check_scheme(mpc: Any) -> None:
+    """Raise ParameterError unless ``mpc`` is a scheme whose QP the compiled loops assemble."""
     if type(mpc) is not LinearMPC:
         raise _unsupported(f"mpc={type(mpc).__name__}", "only a LinearMPC (no tree schemes)")
     if getattr(mpc, "general", None) is not None:
@@ -241,21 +267,10 @@ def check_compiled(agent: QLearning) -> None:
         raise _unsupported("w2/w2_f > 0", "only ℓ1 slack penalties")
     if b.n_sigma == 0:
         raise _unsupported("a scheme without state bounds", "the solver assumes slack rows")
-    if getattr(agent, "replay", None) is not None:
-        raise _unsupported("replay", "no experience replay")
-    if not agent.on_policy:
-        _check_batch(agent)
-    if explore_spec(agent.exploration) is None:
-        raise _unsupported(f"exploration={agent.exploration.name!r}",
-                           "only no_exploration(), epsilon_greedy(...) and gaussian(...) of "
-                           "lqmpc.learning.exploration")
-    if callable(agent.second_order):
-        raise _unsupported("second_order=<callable>", "only second_order=True/False")
-    kind = rule_spec(agent.rule)[0]
-    if kind == 1 and not agent.second_order:
-        raise _unsupported("rules.newton without second_order=True",
-                           "the Newton rule needs the TD Hessian")
-    env = agent.env
+
+
+def check_plant(env: Any) -> None:
+    """Raise ParameterError unless ``env`` is a plant the compiled loops step themselves."""
     cls = type(env)
     if not isinstance(env, LinearSystemEnv) or env.compiled_plant() is None:
         why = ("only an unwrapped LinearSystemEnv (e.g. PaperLinearSystem) with its own step "
@@ -342,13 +357,17 @@ class _Static(dict):
     """The arrays of the compiled loop that do not change during a run."""
 
 
-def _static(agent: QLearning) -> _Static:
+def theta_layout(agent: Any) -> tuple[Array, NDArray[np.int64], NDArray[np.int64],
+                                      NDArray[np.int64], NDArray[np.int64]]:
+    """θ's arrays for the kernels: ``(full, src1, src2, offs, gidx)``.
+
+    ``full``: every field of θ, flat (canonical order); its learnable entries are
+    ``½(vec[src1] + vec[src2])`` (symmetrised, as ``unflatten`` does); ``offs``: the
+    fields' offsets in ``full``; ``gidx``: the positions of ``vec``'s entries in ``full``.
+    """
     mpc = agent.mpc
-    b = mpc.builder
-    env = agent.env
     th = agent.theta
-    nx, nu, N = mpc.nx, mpc.nu, mpc.horizon
-    shapes = theta_shapes(nx, nu)
+    shapes = theta_shapes(mpc.nx, mpc.nu)
     sizes = [int(np.prod(sh)) if sh else 1 for sh in shapes.values()]
     offs = np.cumsum([0, *sizes]).astype(np.int64)
     full = np.concatenate([np.asarray(th.values[k], float).ravel() for k in THETA_FIELDS])
@@ -366,6 +385,15 @@ def _static(agent: QLearning) -> _Static:
         src2[offs[i]:offs[i + 1]] = start + (loc.T.ravel() if sym else loc.ravel())
         gidx.extend(range(offs[i], offs[i + 1]))
         start += size
+    return full, src1, src2, offs, np.array(gidx, np.int64)
+
+
+def _static(agent: QLearning) -> _Static:
+    mpc = agent.mpc
+    b = mpc.builder
+    env = agent.env
+    th = agent.theta
+    nx, nu, N = mpc.nx, mpc.nu, mpc.horizon
     kind, lr, beta, averaging, growth = rule_spec(agent.rule)
     iconf = np.array([nx, nu, N, b.n_u, b.n_sigma, th.n_learnable, int(mpc.constrain_x0),
                       kind, int(agent.allow_subgradient)], np.int64)
@@ -379,7 +407,7 @@ def _static(agent: QLearning) -> _Static:
              mpc.u_ub, mpc.w, mpc.w2),
         batch=(0, 0) if agent.on_policy else (int(agent.update_strategy.frequency),
                                               int(agent.update_strategy.skip_first)),
-        theta=(full, src1, src2, offs, np.array(gidx, np.int64)),
+        theta=theta_layout(agent),
         key=(id(agent.rule), id(agent.env), id(mpc), th.learnable, id(agent.exploration)),
         chained=base_rule(agent.rule)[1],
         explore=explore_spec(agent.exploration),

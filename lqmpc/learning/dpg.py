@@ -40,6 +40,7 @@ from ..core.params import ParamSet
 from ..core.scheme import Scheme, is_usable
 from ..exceptions import DifferentiationError, DivergenceError, ParameterError
 from . import compiled as _compiled
+from . import compiled_dpg as _compiled_dpg
 from . import rules as _rules
 from .base import Agent
 from .defaults import (
@@ -473,11 +474,17 @@ class DPGActorCritic(Agent):
     line_search : LineSearch, optional
         Backtracking line search on each batch actor step (an :class:`LSTDCritic`; off by
         default, see :class:`~lqmpc.learning.evaluate.LineSearch`).
-    backend : {"python", "auto"}
-        How :meth:`run` takes its steps. The compiled loop does not cover DPG yet, so both
-        take :meth:`step` by step; ``"auto"`` records why in ``backend_reason`` (as
-        :class:`~lqmpc.learning.QLearning` does) and ``"compiled"`` raises
-        :class:`~lqmpc.exceptions.ParameterError`.
+    backend : {"python", "compiled", "auto"}
+        How :meth:`run` takes its steps. ``"python"``: :meth:`step` by step (the
+        reference). ``"compiled"``: the steps between actor steps in one numba loop
+        (:mod:`lqmpc.learning.compiled_dpg`: an :class:`LSTDCritic` with the default
+        features, Gaussian, Ornstein–Uhlenbeck or no exploration, an unwrapped
+        :class:`~lqmpc.envs.LinearSystemEnv`, a condensed :class:`~lqmpc.LinearMPC`; the
+        actor's step, rule and safeguards stay the Python path's), the same results up to
+        the solvers' rounding; a configuration it does not cover raises
+        :class:`~lqmpc.exceptions.ParameterError` naming the argument. ``"auto"``: the
+        compiled loop whenever it applies, else the Python path, with the reason in
+        ``backend_reason`` (as :class:`~lqmpc.learning.QLearning` does).
 
     Examples
     --------
@@ -574,9 +581,18 @@ class DPGActorCritic(Agent):
         #: the backend asked for; why :meth:`run` takes the Python path (None: compiled)
         self.backend = _compiled.check_backend(backend)
         self.backend_reason: str | None = _compiled.PYTHON_ASKED
+        self._fused_warm: _compiled.FusedWarmStart | None = None
+        self._fused_stats = _compiled.fused_stats()
+        self._fused_python_steps = 0
         if backend == "compiled":
-            _compiled.check_compiled(self)
-        _compiled.use_compiled(self)
+            _compiled_dpg.check_compiled(self)
+        _compiled.use_compiled(self, _compiled_dpg.check_compiled)
+
+    def _run_block(self, steps: int, history: Any, callback: Any) -> bool:
+        if not _compiled.use_compiled(self, _compiled_dpg.check_compiled):
+            return False
+        _compiled_dpg.run_compiled(self, steps, history, callback)
+        return True
 
     def _actor_gradient(self) -> Array | None:
         """Return what the rule is fed at a due actor step (None: nothing to step on)."""
@@ -622,6 +638,9 @@ class DPGActorCritic(Agent):
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> Array:
         """Reset plant, critic, rule and exploration; plan ``a_0``."""
         s = self._reset_run(seed, options)
+        self._fused_warm = None
+        self._fused_stats = _compiled.fused_stats()
+        self._fused_python_steps = 0
         self.critic.reset(self._theta.n_learnable, self.mpc.nx, self.mpc.nu)
         self._start(s)
         return s
@@ -639,8 +658,18 @@ class DPGActorCritic(Agent):
                                       self.gamma)
         except DivergenceError as exc:
             raise DivergenceError(f"step {self.counters.steps}: {exc}") from exc
-        counts = self._counts
         ended = terminated or truncated
+        flags = self._actor_update(flags, ended)
+        flags = self._plan_next(s_next, flags, ended)
+        return StepRecord(s, a, L, tau, flags)
+
+    def _actor_update(self, flags: int, ended: bool) -> int:
+        """Take the actor's step when due after the critic observed a step; count the step.
+
+        Returns ``flags`` with the update's flags added (the second part of :meth:`step`,
+        shared with the compiled loop, :mod:`lqmpc.learning.compiled_dpg`).
+        """
+        counts = self._counts
         episodes = self._episodes + int(ended)
         due = self.update_strategy.due(steps=counts["steps"] + 1, episode_ended=ended,
                                        episodes=episodes)
@@ -665,6 +694,15 @@ class DPGActorCritic(Agent):
             counts["skipped_updates"] += 1
         counts["steps"] += 1
         self._episodes = episodes
+        return flags
+
+    def _plan_next(self, s_next: Array, flags: int, ended: bool) -> int:
+        """πθ(s_{k+1}), its sensitivity and the next action (the last part of :meth:`step`).
+
+        Returns ``flags`` with :data:`~lqmpc.learning.history.FLAG_FAILED_SOLVE` added when
+        the solve failed; restarts the plant when the step ended an episode.
+        """
+        counts = self._counts
         failed = counts["failed_solves"]
         sol, self._J = self._policy(s_next)
         if counts["failed_solves"] > failed:
@@ -674,7 +712,7 @@ class DPGActorCritic(Agent):
         if ended:
             self._s = self._env_reset()
             self._start(self._s)
-        return StepRecord(s, a, L, tau, flags)
+        return flags
 
     def _searched(self, accepted: tuple[Array, ParamSet, int]) -> tuple | None:
         """Pass a batch actor step through the line search (None: refused)."""
@@ -695,6 +733,7 @@ class DPGActorCritic(Agent):
             "rule_state": self._rule_state, "critic": self.critic.state(),
             "pi": None if self._pi is None else self._pi.copy(),
             "J": None if self._J is None else self._J.copy(), "episodes": self._episodes,
+            "fused_warm": None if self._fused_warm is None else self._fused_warm.copy(),
         }
 
     def _load_extra_state(self, extra: dict[str, Any]) -> None:
@@ -706,3 +745,5 @@ class DPGActorCritic(Agent):
         self._pi = None if extra["pi"] is None else np.array(extra["pi"])
         self._J = None if extra["J"] is None else np.array(extra["J"])
         self._episodes = int(extra.get("episodes", 0))
+        warm = extra.get("fused_warm")
+        self._fused_warm = None if warm is None else warm.copy()

@@ -170,6 +170,7 @@ def ornstein_uhlenbeck(scale: ArrayLike = 0.1, *, theta: float = 0.15) -> Explor
         e = (1.0 - theta) * e + sc * state.rng.standard_normal(u0.shape)
         return np.clip(u0 + e, lb, ub), NoiseState(state.rng, state.moves + 1, e, 0)
 
+    sample.spec = {"name": "ornstein-uhlenbeck", "scale": sc, "theta": float(theta)}  # type: ignore[attr-defined]
     return Exploration(_init_noise, sample, "ornstein-uhlenbeck")
 
 
