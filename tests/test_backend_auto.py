@@ -63,7 +63,7 @@ def test_auto_falls_back_with_the_reason_and_is_the_python_path(caplog):
 
 
 @pytest.mark.parametrize("config, word", [
-    (LinearConfig(algorithm="dpg"), "DPGActorCritic"),
+    (LinearConfig(algorithm="dpg"), "critic=CompatibleCritic"),
     (LinearConfig(scheme="tree"), "mpc=TreeMPC"),
     (LinearConfig(clip_step=1.0), "rule"),
 ])
@@ -90,13 +90,16 @@ def test_auto_rechecks_at_every_run():
 
 
 def test_dpg_backend_argument():
+    """The default DPG agent runs compiled under "auto"; the compatible critic does not."""
     mpc, theta = paper_linear_mpc()
-    with pytest.raises(ParameterError, match="DPGActorCritic"):
-        DPGActorCritic(PaperLinearSystem(), mpc, theta, backend="compiled")
+    with pytest.raises(ParameterError, match="critic=CompatibleCritic"):
+        DPGActorCritic(PaperLinearSystem(), mpc, theta, rules.sgd(1e-3), backend="compiled")
     with pytest.raises(ParameterError, match="backend"):
         DPGActorCritic(PaperLinearSystem(), mpc, theta, backend="numba")
+    agent = DPGActorCritic(PaperLinearSystem(), mpc, theta, rules.sgd(1e-3), backend="auto")
+    assert agent.backend_in_use == "python" and "CompatibleCritic" in agent.backend_reason
     agent = DPGActorCritic(PaperLinearSystem(), mpc, theta, backend="auto")
-    assert agent.backend_in_use == "python" and "DPGActorCritic" in agent.backend_reason
+    assert agent.backend_in_use == "compiled" and agent.backend_reason is None
 
 
 def test_main_job_backend_auto_runs_compiled_and_records_the_backend(tmp_path):

@@ -23,6 +23,7 @@ Gymnasium environment:
 * :mod:`.dpg` — :class:`DPGActorCritic` (``eq:PiGrad``) with a :class:`CompatibleCritic` or an
   :class:`LSTDCritic`;
 * :mod:`.compiled` — the compiled (numba) loop of ``QLearning(backend="compiled")``.
+* :mod:`.compiled_dpg` — the compiled loop of ``DPGActorCritic(backend="compiled")``.
 """
 
 from __future__ import annotations

@@ -147,7 +147,8 @@ def _rows(critic: Any, out: dict[str, Any], n: int, s_end: Array, gamma: float) 
     """Append the block's first ``n`` samples to the critic's batch; return their TD errors.
 
     The operations of :meth:`LSTDCritic.observe` (``φ``, ``φ₁``, ``ψ = (a − π) ⊗ φ₁``),
-    row by row the same numbers; the TD error of the last fit as a matrix product.
+    row by row the same numbers; the TD error of the last fit row by row (its dot products
+    summed in numpy's order, not BLAS's: equal to rounding, whatever the block's length).
     """
     S = out["s"][:n]
     Sn = np.vstack([out["s"][1:n], s_end[None]])
@@ -170,7 +171,8 @@ def _rows(critic: Any, out: dict[str, Any], n: int, s_end: Array, gamma: float) 
     if critic.v is None:
         tau = np.full(n, np.nan)
     else:
-        tau = L + PhN @ (gamma * critic.v) - Ph @ critic.v - Psi @ critic.w
+        v, w = critic.v, critic.w
+        tau = L + (PhN * (gamma * v)).sum(axis=1) - (Ph * v).sum(axis=1) - (Psi * w).sum(axis=1)
     J = out["J"]
     critic._rows.extend(zip(Ph, PhN, Psi, L.tolist(), J[:n], Ph1, E, strict=True))
     return tau
