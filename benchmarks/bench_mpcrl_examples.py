@@ -21,11 +21,14 @@ plant cost ``cost="mpcrl"``) on the same plant noise (the seed the script's envi
   attractor on some seeds: last-1000 cost ≈ 20 against ≈ 0.06);
 * ``lqmpc-dpg``: :class:`lqmpc.learning.DPGActorCritic` with an :class:`~lqmpc.learning.LSTDCritic`
   on batches of 100 steps, sgd α = 10⁻⁶, OU exploration (σ = 0.05, θ = 0.15), as in mpcrl's
-  ``dpg.py``. The compiled loop does not cover DPG: ``backend="auto"`` takes the Python path
-  (its reason is recorded), so this row is the Python path's speed;
+  ``dpg.py``, ``backend="auto"`` (the compiled DPG loop, :mod:`lqmpc.learning.compiled_dpg`);
 * ``lqmpc-dpg-default``: :class:`~lqmpc.learning.DPGActorCritic` with lqmpc's defaults (a
   batch LSTD critic and one natural-gradient actor step per batch, issue 17; chosen on the
-  learning suite, not on this problem) and the script's OU exploration (σ = 0.05, θ = 0.15).
+  learning suite, not on this problem) and the script's OU exploration (σ = 0.05, θ = 0.15);
+* ``lqmpc-dpg-python``, ``lqmpc-dpg-default-python``: the same two agents with
+  ``backend="python"`` (the reference path), on the same seeds: the compiled rows must give
+  their learning quality (the runs are chaotic: the two paths agree to rounding over the
+  first hundred steps or so, then differ in detail, not in quality).
 
 Steps per second of lqmpc are the median of ``--repeats`` runs after a warm-up (the JIT
 compile/load excluded); mpcrl's are its training steps over ``train`` seconds (one run per
@@ -180,22 +183,25 @@ def mpcrl_versions() -> dict[str, str]:
 def _lqmpc_agent(kind: str):
     mpc, theta = mpcrl_linear_mpc()
     env = PaperLinearSystem(cost="mpcrl")
+    backend = "python" if kind.endswith("-python") else "auto"
+    kind = kind.removesuffix("-python")
     if kind == "lqmpc-dpg":
         return DPGActorCritic(env, mpc, theta, rules.sgd(1e-6), critic=LSTDCritic(),
                               update_strategy=UpdateStrategy(100),
                               exploration=exploration.ornstein_uhlenbeck(0.05, theta=0.15),
-                              backend="auto")
+                              backend=backend)
     if kind == "lqmpc-dpg-default":  # lqmpc's defaults: batch LSTD critic, natural step
         return DPGActorCritic(env, mpc, theta,
                               exploration=exploration.ornstein_uhlenbeck(0.05, theta=0.15),
-                              backend="auto")
+                              backend=backend)
     ex = {"lqmpc-q": None, "lqmpc-q-eps": exploration.epsilon_greedy(0.05, 0.05),
           "lqmpc-q-gauss": exploration.gaussian(0.02)}[kind]
     return lstd_q_learning(env, mpc, theta, learning_rate=5e-2, exploration=ex,
                            backend="auto")
 
 
-LQMPC_RUNS = ("lqmpc-q", "lqmpc-q-eps", "lqmpc-q-gauss", "lqmpc-dpg", "lqmpc-dpg-default")
+LQMPC_RUNS = ("lqmpc-q", "lqmpc-q-eps", "lqmpc-q-gauss", "lqmpc-dpg", "lqmpc-dpg-default",
+              "lqmpc-dpg-python", "lqmpc-dpg-default-python")
 
 
 def run_lqmpc(kind: str, env_seed: int, steps: int, repeats: int) -> dict:
@@ -220,7 +226,7 @@ def run_lqmpc(kind: str, env_seed: int, steps: int, repeats: int) -> dict:
 
 def _warmup() -> float:
     t0 = time.perf_counter()
-    for kind in LQMPC_RUNS[:3]:
+    for kind in LQMPC_RUNS[:5]:  # the compiled loops
         a = _lqmpc_agent(kind)
         a.reset(seed=0)
         a.run(20)
