@@ -34,8 +34,8 @@ __all__ = ["HAVE_NUMBA", "DPG_DONE", "DPG_DUE", "DPG_PLAN_PYTHON", "DPG_STEP_PYT
 
 #: Exit codes: every step taken and the next action planned / the actor is due after the
 #: last step taken (its plan follows the actor step) / the plan after the last step taken
-#: (or, with no step taken, the pending plan) must be made by the Python path.
-#: The Python path takes the whole next step (θ's QP cannot be condensed here).
+#: (or, with no step taken, the pending plan) must be made by the Python path / the Python
+#: path takes the whole next step (θ's QP cannot be condensed here).
 DPG_DONE, DPG_DUE, DPG_PLAN_PYTHON, DPG_STEP_PYTHON = 0, 1, 2, 3
 
 
