@@ -262,3 +262,31 @@ def test_plant_kernel_is_the_envs_step_bitwise():
         np.testing.assert_allclose(L, info["cost"], rtol=1e-15)
         np.testing.assert_allclose(sn, s2, rtol=1e-15, atol=1e-17)
         s = s2
+
+
+def test_callback_and_a_recorder_without_extend():
+    """Every step reaches the callback and a record()-only recorder, with its θ after it."""
+    a = _agent("mpcrl", "compiled", every=30)
+    a.reset(seed=SEED)
+    seen = []
+    h = a.run(70, callback=lambda agent, rec: seen.append(rec.cost))
+    assert np.array_equal(np.array(seen), h.costs)
+
+    class Recorder:
+        n = 0
+
+        def __init__(self):
+            self.rows = []
+
+        def reserve(self, k):
+            del k
+
+        def record(self, rec, theta):
+            self.rows.append((rec.cost, np.array(theta)))
+
+    b = _agent("mpcrl", "compiled", every=30)
+    b.reset(seed=SEED)
+    r = Recorder()
+    b.run(70, history=r)
+    assert np.array_equal(np.array([c for c, _ in r.rows]), h.costs)
+    assert np.array_equal(np.array([t for _, t in r.rows]), h.theta[1:])

@@ -208,7 +208,8 @@ def _block(agent: DPGAgent, st: dict[str, Any], k: int, plan_first: bool) -> dic
         counts, *st["env"], noise, xi, scale, *st["mpc"], *st["theta"], out["s"], out["a"],
         out["L"], out["pi"], out["J"], out["flags"])
     out.update(n=int(n), code=int(code), t=time.perf_counter() - t0, s_end=s, act=act, e=e,
-               pi_end=pi, J_end=J, plan=plan, warm=w, counts=counts, applied=int(iconf[8]))
+               pi_end=pi, J_end=J, plan=plan, warm=w, counts=counts, applied=int(iconf[8]),
+               explore_kind=kind)
     return out
 
 
@@ -293,7 +294,6 @@ def run_compiled(agent: DPGAgent, steps: int, history: Any, callback: Any) -> No
         states = (env.np_random.bit_generator.state,
                   agent._explore_state.rng.bit_generator.state)
         out = _block(agent, st, k, pending is not None)
-        out["explore_kind"] = st["explore"][0]
         n, code = out["n"], out["code"]
         _restore_draws(agent, st, states, n, int(out["counts"][2]), k)
         if code == _fd.DPG_STEP_PYTHON:  # θ's QP: the Python path takes the step
