@@ -178,6 +178,14 @@ def _rows(critic: Any, out: dict[str, Any], n: int, s_end: Array, gamma: float) 
     return tau
 
 
+def _until_due(agent: DPGAgent) -> int:
+    """Return the steps from the agent's count to the next one at which the actor is due (≥ 1)."""
+    strategy = agent.update_strategy
+    c, f, sk = agent._counts["steps"], strategy.frequency, strategy.skip_first
+    m = max(1, -(-(c + 1 - sk) // f))  # the due steps are sk + f·m, m ≥ 1
+    return sk + f * m - c
+
+
 def _block(agent: DPGAgent, st: dict[str, Any], k: int, plan_first: bool) -> dict[str, Any]:
     """Run the loop for at most ``k`` steps from the agent's state (the agent not changed)."""
     mpc = agent.mpc
@@ -282,7 +290,8 @@ def run_compiled(agent: DPGAgent, steps: int, history: Any, callback: Any) -> No
                 callback(agent, rec)
 
     while done < steps or pending is not None:
-        k = min(steps - done, _BLOCK)
+        # the block ends at the next actor step: no draws, no outputs past it
+        k = min(steps - done, _BLOCK, _until_due(agent))
         if env.max_episode_steps is not None:  # the truncating step is the Python path's
             k = min(k, env.max_episode_steps - env.elapsed_steps - 1)
         k = max(k, 0)
