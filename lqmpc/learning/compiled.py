@@ -31,6 +31,10 @@ the first step a safeguard would have changed or refused is taken again by the P
 (the block is re-run up to it: the loop is deterministic given its inputs), so a run with
 safeguards that never act is the run without them, bit for bit. ``Safeguards.none()`` skips
 the checks.
+
+The compiled loop of :class:`~lqmpc.learning.DPGActorCritic` is
+:mod:`lqmpc.learning.compiled_dpg`; it shares this module's checks of the scheme and the
+plant (:func:`check_scheme`, :func:`check_plant`) and θ's layout (:func:`theta_layout`).
 """
 
 from __future__ import annotations
