@@ -14,13 +14,13 @@ same noise; the draws of steps the loop does not take go back to the generators.
 The :class:`~lqmpc.learning.LSTDCritic`'s samples ``(φ(s), φ(s'), ψ, L, J, φ₁(s), a − πθ(s))``
 are built from the block's outputs with the operations of its ``observe`` and appended to its
 batch; at a step where the actor is due the loop stops after the plant step and the agent's
-own code takes the rest of that step (:meth:`DPGActorCritic._actor_update`: the critic's fit,
+own code takes the rest of that step (``DPGActorCritic._actor_update``: the critic's fit,
 the natural or gradient step, the rule, the safeguards); the next block starts by planning
 the action with the new θ. Any rule, safeguard and actor step is therefore the Python path's.
 
 A plan the loop cannot make exactly as the Python path would — a solve the active-set solver
 cannot verify, a singular KKT matrix, a θ whose QP cannot be condensed — is made by the
-Python path (:meth:`DPGActorCritic._plan_next`, with its solver, fallbacks, counters and
+Python path (``DPGActorCritic._plan_next``, with its solver, fallbacks, counters and
 reverts), and a step that starts without a plan of the agent's own, or that ends an
 episode, is taken by :meth:`DPGActorCritic.step`. The loop then continues compiled.
 """
