@@ -20,8 +20,15 @@ plant cost ``cost="mpcrl"``) on the same plant noise (the seed the script's envi
   (the Newton step with more exploration, ε-greedy 0.1/0.1 or Gaussian 0.05, falls into a bad
   attractor on some seeds: last-1000 cost ≈ 20 against ≈ 0.06);
 * ``lqmpc-dpg``: :class:`lqmpc.learning.DPGActorCritic` with an :class:`~lqmpc.learning.LSTDCritic`
-  on batches of 100 steps, sgd α = 10⁻⁶, OU exploration (σ = 0.05, θ = 0.15), as in mpcrl's
-  ``dpg.py``, ``backend="auto"`` (the compiled DPG loop, :mod:`lqmpc.learning.compiled_dpg`);
+  on batches of 100 steps, OU exploration (σ = 0.05, θ = 0.15) and the script's gradient
+  descent step, as in mpcrl's ``dpg.py``, ``backend="auto"`` (the compiled DPG loop,
+  :mod:`lqmpc.learning.compiled_dpg`). mpcrl's ``LstdDpgAgent`` steps along the *sum* over
+  the rollout of ``∇θπ ∇θπᵀ w`` (``_estimate_gradient_update`` in ``lstd_dpg.py``), lqmpc's
+  critic returns the batch *mean* of ``J W φ₁``: the script's α = 10⁻⁶ is α = 10⁻⁶ · 100 =
+  10⁻⁴ here (:data:`DPG_RATE`). With α = 10⁻⁶ taken literally the step is 100× smaller and
+  nothing is learnt in 5000 steps (last-1000 cost 0.87 against the start's ≈ 0.9);
+  10⁻⁵ gives 0.46. (The critics also differ: mpcrl's advantage has the compatible features
+  ``∇θπ (a − π)``, lqmpc's ``W φ₁(s)``.)
 * ``lqmpc-dpg-default``: :class:`~lqmpc.learning.DPGActorCritic` with lqmpc's defaults (a
   batch LSTD critic and one natural-gradient actor step per batch, issue 17; chosen on the
   learning suite, not on this problem) and the script's OU exploration (σ = 0.05, θ = 0.15);
@@ -180,14 +187,19 @@ def mpcrl_versions() -> dict[str, str]:
 # ---------------------------------------------------------------------- lqmpc
 
 
+#: mpcrl's rollout length in ``dpg.py`` and lqmpc's equivalent of its α = 10⁻⁶ (see above)
+ROLLOUT = 100
+DPG_RATE = 1e-6 * ROLLOUT
+
+
 def _lqmpc_agent(kind: str):
     mpc, theta = mpcrl_linear_mpc()
     env = PaperLinearSystem(cost="mpcrl")
     backend = "python" if kind.endswith("-python") else "auto"
     kind = kind.removesuffix("-python")
     if kind == "lqmpc-dpg":
-        return DPGActorCritic(env, mpc, theta, rules.sgd(1e-6), critic=LSTDCritic(),
-                              update_strategy=UpdateStrategy(100),
+        return DPGActorCritic(env, mpc, theta, rules.sgd(DPG_RATE), critic=LSTDCritic(),
+                              update_strategy=UpdateStrategy(ROLLOUT),
                               exploration=exploration.ornstein_uhlenbeck(0.05, theta=0.15),
                               backend=backend)
     if kind == "lqmpc-dpg-default":  # lqmpc's defaults: batch LSTD critic, natural step

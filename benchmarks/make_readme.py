@@ -389,7 +389,9 @@ def section_mpcrl_examples(d) -> str:
            "Gaussian (σ = 0.02) exploration (with more exploration, ε-greedy 0.1/0.1 or "
            "Gaussian 0.05, the Newton step falls into a bad attractor on some seeds), and DPG "
            "with an LSTD critic on batches of 100 "
-           "(OU σ = 0.05) as in the script (`lqmpc-dpg`: sgd α = 10⁻⁶) and with lqmpc's DPG "
+           "(OU σ = 0.05) as in the script (`lqmpc-dpg`: the script's gradient step, α = "
+           "10⁻⁶ on mpcrl's rollout *sum*, i.e. α = 10⁻⁴ on lqmpc's batch *mean*; α = 10⁻⁶ "
+           "taken literally learns nothing in 5000 steps) and with lqmpc's DPG "
            "defaults (`lqmpc-dpg-default`: batch LSTD critic, one natural-gradient actor "
            "step per batch; chosen on the learning suite, not on this problem). "
            "Steps/s: lqmpc the median of repeated runs (JIT excluded), mpcrl "
@@ -420,8 +422,11 @@ def section_mpcrl_examples(d) -> str:
                 "machine; the ratios are therefore not from one side-by-side run.", ""]
     v = d.get("versions", {})
     ver = ", ".join(f"{k} {x}" for k, x in v.items())
+    dl = d.get("load_average_dpg")
+    dpg_load = f" (the DPG runs: {dl[0]} → {dl[1]}, a later invocation)" if dl else ""
     out += [f"{ver + '; ' if ver else ''}load average {d.get('load_average_at_start')} → "
-            f"{d.get('load_average_at_end')} on {d.get('cpus')} cores; learning curves per "
+            f"{d.get('load_average_at_end')}{dpg_load} on {d.get('cpus')} cores; learning "
+            "curves per "
             "step in `bench_mpcrl_examples_curves.csv`, drawn side by side (100-step moving "
             "average, mean over the seeds, their range shaded) in "
             "`results/bench_mpcrl_examples_curves.png`.", ""]
