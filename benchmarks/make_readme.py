@@ -788,8 +788,9 @@ def section_long_horizon(d) -> str:
 def section_sensitivity(d) -> str:
     out = ["## ∇θπθ against one value call: `bench_sensitivity.py`", "",
            "`policy_sensitivity` (the condensed KKT system on the active set, "
-           "`lqmpc.kernels.dpolicy`) next to one public `value` call and to the previous "
-           "sparse-form implementation, side by side per state (round robin), medians in µs; "
+           "`lqmpc.kernels.dpolicy`; for the scenario tree `lqmpc.kernels.dpolicy_tree`, the "
+           "chain rule through every scenario's condensing) next to one public `value` call "
+           "and to the previous sparse-form implementation, side by side per state (round robin), medians in µs; "
            "ratios to `value`. `sens`: with the solution given; `sens+value`: "
            "`policy_sensitivity(s, θ)`, which solves Vθ(s) first.", ""]
     if d is None:
