@@ -57,16 +57,23 @@ def check_post_twins(compiled, twin, args) -> None:
 
 
 def count_first_attempts(monkeypatch, cls) -> dict[str, int]:
-    """Count the first attempts ``cls.first`` (a hot path) made and declined."""
+    """Count the first attempts a hot path ``cls`` made (``cls._run``, from ``cls.call`` or
+    ``cls.first``) and those ``cls.first`` declined (left to the step-by-step path)."""
     count = {"hot": 0, "declined": 0}
-    first = cls.first
+    first, run = cls.first, cls._run
 
     def counting(self, *args, **kw):
         att = first(self, *args, **kw)
-        count["hot" if att is not None else "declined"] += 1
+        if att is None:
+            count["declined"] += 1
         return att
 
+    def running(self, *args, **kw):
+        count["hot"] += 1
+        return run(self, *args, **kw)
+
     monkeypatch.setattr(cls, "first", counting)
+    monkeypatch.setattr(cls, "_run", running)
     return count
 
 

@@ -31,6 +31,7 @@ condensed structure (per-solve parameters ``p``) has its own, :mod:`lqmpc.mpc.ho
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
@@ -41,11 +42,15 @@ from ..kernels.hot import HAVE_NUMBA, hot_as_packed_nb, hot_post, hot_pre, pack
 from .kkt import licq as licq_holds
 from .pipeline import Attempt, finite_data, raised
 from .qp import QPVectors
-from .verify import ACCEPT_FACTOR, judge, no_action
+from .solution import _DEFAULTS, MPCSolution
+from .verify import ACCEPT_FACTOR, SOFT_FACTOR, judge, no_action
 
-__all__ = ["HotPath", "hot_path", "grad_args", "HOOKS"]
+__all__ = ["HotPath", "hot_path", "grad_args", "HOOKS", "passes"]
 
 Array = NDArray[np.float64]
+
+_F64 = np.dtype(np.float64)
+_new = object.__new__
 
 #: The KKT residual below which an active-set point is exact (no cold re-solve, no
 #: refinement): :meth:`lqmpc.mpc.pipeline.SolvePipeline._verified_point`'s bound.
@@ -96,6 +101,21 @@ def grad_args(mpc: Any, data: Any, theta: Any) -> tuple:
     return args
 
 
+def passes(value: float, res: float, stat: float, gap: float, J: float, scale: float,
+           dyn: float, inp: float, soft: float, tol: float) -> bool:
+    """Whether a point passes the KKT bound and every test of :func:`lqmpc.mpc.verify.judge`.
+
+    The same comparisons as ``res <= tol · ACCEPT_FACTOR and judge(...).ok`` (NaN fails
+    each), without the verdict's object and its reason (which the caller asks ``judge``
+    for when this is False).
+    """
+    thr = tol * ACCEPT_FACTOR
+    big = scale + 1e-300
+    return (res <= thr and math.isfinite(value) and math.isfinite(stat) and stat <= thr
+            and dyn <= thr and inp <= thr and gap <= thr * big
+            and soft <= SOFT_FACTOR * tol * big and abs(value - J) <= thr * big)
+
+
 class HotPath:
     """The per-scheme constants of the hot path (see the module docstring)."""
 
@@ -116,6 +136,10 @@ class HotPath:
         self.solve = type(mpc._backend("V")).solve
         #: the packed per-scheme buffers ``(fs, os, si, d)`` (built with the first θ's)
         self.scheme: tuple | None = None
+        #: the θ of the last :meth:`first` (checked by the pipeline): :meth:`call` takes it
+        self.theta_ok: Any = None
+        self.shape = (b.nx,)
+        self._template: dict | None = None
 
     def per_theta(self, mpc: Any, data: Any, theta: Any) -> tuple:
         """Return the kernels' packed per-θ buffers ``(ft, ot)`` (cached in ``data.extra``).
@@ -140,6 +164,83 @@ class HotPath:
             hit = ex["hot"] = (ft, ot)
         return hit
 
+    def call(self, mpc: Any, kind: str, s: Any, a: Array | None, theta: Any, warm: bool,
+              p: Any = None) -> Any:
+        """The whole public call on the common case: the :class:`~lqmpc.mpc.solution.MPCSolution`.
+
+        The common case is a finite float state of the right shape, the θ of the last call
+        (already checked and assembled, its per-θ buffers packed, not ill-conditioned) and a
+        backend that holds its QP (:meth:`first`'s conditions): the checks, the attempt and
+        the solution of :meth:`lqmpc.mpc.pipeline.SolvePipeline._solve` without the layers
+        between them. None where it is not the common case, before anything changes (the
+        caller then takes the step-by-step way, which validates and raises as it always
+        did); an attempt that is not accepted continues in the pipeline's fallbacks.
+        """
+        if (p is not None or theta is not self.theta_ok or type(s) is not np.ndarray
+                or s.dtype is not _F64 or s.shape != self.shape):
+            return None
+        cache = mpc._cache
+        data = cache.data
+        if cache.theta is not theta or self.scheme is None:
+            return None
+        hit = data.extra.get("hot")
+        if hit is None or not math.isfinite(s.dot(s)):  # (an overflow: the step-by-step way)
+            return None
+        if a is not None and ((a < mpc.u_lb).any() or (a > mpc.u_ub).any()):
+            return None
+        backend = mpc._backends.get(kind)
+        if backend is None or type(backend).solve is not self.solve \
+                or not backend.ready(data, warm):
+            return None
+        s_arr = s.copy()
+        out = self._run(mpc, kind, s_arr, a, theta, data, warm, backend, hit)
+        if type(out) is not tuple:  # not accepted, or not exact: the pipeline from here
+            return mpc._make_solution(kind, a, mpc._solve_from(
+                kind, s_arr, a, theta, data, False, warm, None, out))
+        z, y, res, n_weak, licq, value, st, iters, elapsed = out[:9]
+        u0 = z[:self.nu].copy()
+        K = data.extra.get("K")
+        if K is not None:  # pragma: no cover - the hot path's QP is not prestabilised
+            u0 -= K @ s_arr
+        builder = self.builder
+        is_q = kind == "Q"
+
+        def recover(z=z, y=y):  # LinearMPC._make_solution's
+            pd = builder.recover(data, theta, s_arr, z, y, is_q)
+            pd.sigma[0] = st[0]
+            pd.mu_lb[0] = st[1]
+            pd.mu_ub[0] = st[2]
+            return pd
+
+        sol = _new(MPCSolution)
+        d = sol.__dict__
+        d.update(self.template(mpc))
+        d["kind"] = kind
+        d["s"] = s_arr
+        d["a"] = a
+        d["theta"] = theta
+        d["value"] = value
+        d["u0"] = u0
+        d["iterations"] = iters
+        d["solve_time"] = elapsed
+        d["kkt_residual"] = float(res)
+        d["n_weakly_active"] = n_weak
+        d["licq"] = bool(licq)
+        d["_pd"] = recover
+        d["_z"] = z
+        d["_y"] = y
+        d["_aux"] = (data, st[1], st[2])
+        return sol
+
+    def template(self, mpc: Any) -> dict:
+        """The fields every accepted hot solution of the scheme shares (built once)."""
+        t = self._template
+        if t is None:
+            t = self._template = dict(_DEFAULTS)
+            t.update(status="optimal", success=True, message="", origin=mpc._origin(),
+                     backend=mpc._backend_name(), form=self.builder.form, p=None)
+        return t
+
     def first(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
               warm: bool, p: Array | None = None):
         """Make the first attempt of a solve; None where the step-by-step path makes it.
@@ -147,7 +248,8 @@ class HotPath:
         None is returned before anything changes (no backend call), so that the caller
         makes the same attempt the step-by-step way. ``p``: always None here (the default
         structure has no per-solve parameters; the general one has its own hot path,
-        :mod:`lqmpc.mpc.hot_general`).
+        :mod:`lqmpc.mpc.hot_general`). ``theta`` has been checked: :meth:`call` takes it
+        from now on.
         """
         backend = mpc._backend(kind)
         if type(backend).solve is not self.solve or not backend.ready(data, warm):
@@ -157,6 +259,24 @@ class HotPath:
             if "LS_all" not in data.extra or not finite_data(data):
                 return None
             hit = self.per_theta(mpc, data, theta)
+        self.theta_ok = theta
+        out = self._run(mpc, kind, s, a, theta, data, warm, backend, hit)
+        if type(out) is not tuple:
+            return out
+        z, y, res, n_weak, licq, value, st, iters, elapsed, vec, quad, cost0, weak0 = out
+        raw = backend.result(z, y, 1, iters, elapsed, True, copy=False)
+        vec = QPVectors(*vec, self.nb)
+        return Attempt(s, theta, data, vec, raw, z, y, res, n_weak, quad, licq, True,
+                       (st[0], st[1], st[2], cost0, weak0), self.builder, value, "", "optimal",
+                       "", None)
+
+    def _run(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
+             warm: bool, backend: Any, hit: tuple):
+        """The attempt: an :class:`Attempt` that is not accepted (or not exact), or the numbers.
+
+        The numbers of an accepted, exact point: ``(z, y, residual, n_weak, licq, value, st,
+        iterations, seconds)``.
+        """
         ft, ot = hit
         fs, os_, si, d = self.scheme
         is_q = a is not None
@@ -180,10 +300,11 @@ class HotPath:
             except Exception as exc:  # noqa: BLE001 - pragma: no cover - a kernel that raises
                 return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, q, lo, hi,
                                       eq, st, 0.0, 0.0, 0, raised(exc))
+            elapsed = time.perf_counter() - t0
             flag = backend.flag(code)
-            raw = backend.result(z, y, flag, iters, time.perf_counter() - t0,
-                                 flag >= 0 and zfin, copy=False)
             if flag < 0 or not zfin or not res <= EXACT:
+                raw = backend.result(z, y, flag, iters, elapsed, flag >= 0 and zfin,
+                                     copy=False)
                 return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, q, lo, hi,
                                       eq, st, const, cost0, weak0, raw)
         else:
@@ -201,30 +322,30 @@ class HotPath:
             y = np.array(lam, dtype=float)
             (zfin, res, n_weak, quad, stat, gap, J, scale, dyn, inp, soft) = hot_post(
                 ft, ot, fs, os_, si, d, q, lo, hi, eq, z, y, tol, s, st[0], aa)
-            raw = backend.result(z, y, flag, iters, elapsed, zfin, copy=False)
             if not zfin or not res <= EXACT:  # the step-by-step path from here
+                raw = backend.result(z, y, flag, iters, elapsed, zfin, copy=False)
                 return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, q, lo, hi,
                                       eq, st, const, cost0, weak0, raw)
-        builder = self.builder
         const = float(const)
-        st0 = (st[0], st[1], st[2], float(cost0), int(weak0))
-        vec = QPVectors(q, lo, hi, eq, const, self.nb)
-        z, y = raw.z, raw.y
         licq = True
         if n_weak:
-            licq = licq_holds(data, vec, builder, z, tol,
+            vec = QPVectors(q, lo, hi, eq, const, self.nb)
+            licq = licq_holds(data, vec, self.builder, z, tol,
                               dense_max=getattr(backend, "licq_dense_max", None))
         value = quad + const + cost0  # LinearMPC._qp_value
+        iters = int(iters)
+        if passes(value, res, stat, gap, J, scale, dyn, inp, soft, tol):
+            return (z, y, res, n_weak + weak0, licq, value, st, iters, elapsed,
+                    (q, lo, hi, eq, const), quad, float(cost0), int(weak0))
         thr = tol * ACCEPT_FACTOR
-        success = res <= thr
-        reason = "" if success else f"KKT residual {res:.2g} above {thr:.2g}"
-        if success:
-            verdict = judge(value, stat, gap, (J, scale, dyn, inp, soft), tol)
-            success = verdict.ok
-            reason = verdict.reason
+        reason = f"KKT residual {res:.2g} above {thr:.2g}"
+        if res <= thr:
+            reason = judge(value, stat, gap, (J, scale, dyn, inp, soft), tol).reason
+        raw = backend.result(z, y, flag, iters, elapsed, True, copy=False)
+        vec = QPVectors(q, lo, hi, eq, const, self.nb)
+        st0 = (st[0], st[1], st[2], float(cost0), int(weak0))
         return Attempt(s, theta, data, vec, raw, z, y, res, n_weak + weak0, quad, licq,
-                       success, st0, builder, value, "", "optimal" if success else "inaccurate",
-                       reason, None)
+                       False, st0, self.builder, value, "", "inaccurate", reason, None)
 
     def _stepwise(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
                   warm: bool, backend: Any, q: Array, lo: Array, hi: Array, eq: Array,

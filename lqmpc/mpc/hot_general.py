@@ -107,6 +107,11 @@ class GeneralHotPath:
         hit = ex["hot_general"] = (ft, ot, ti)
         return hit
 
+    def call(self, mpc: Any, kind: str, s: Any, a: Array | None, theta: Any, warm: bool,
+              p: Any = None) -> Any:
+        """None: the general scheme's calls take :meth:`first` through the pipeline."""
+        return None
+
     def first(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
               warm: bool, p: Array | None = None):
         """Make the first attempt of a solve; None where the step-by-step path makes it.

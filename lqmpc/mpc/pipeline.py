@@ -106,6 +106,11 @@ class SolvePipeline:
     # ------------------------------------------------------------------ the loop
     def _solve(self, kind: str, s: Array, a: Array | None, theta: Any, warm: bool,
                p: Array | None = None):
+        hot = self.__dict__.get("_hot")
+        if hot:  # the common case in one method (:meth:`lqmpc.mpc.hot.HotPath.call`)
+            sol = hot.call(self, kind, s, a, theta, warm, p)
+            if sol is not None:
+                return sol
         core = self._solve_core(kind, s, a, theta, warm, p)
         if not isinstance(core, Attempt):
             return core  # refused before any solve (a outside the input bounds)
