@@ -116,7 +116,97 @@ def passes(value: float, res: float, stat: float, gap: float, J: float, scale: f
             and soft <= SOFT_FACTOR * tol * big and abs(value - J) <= thr * big)
 
 
-class HotPath:
+class HotBase:
+    """What the hot paths share: the public call on the common case and its solution.
+
+    A subclass sets ``builder``, ``nu``, ``solve`` (its backend's own solve), ``shape``,
+    ``theta_ok``, ``key`` (its per-θ buffers' key in ``data.extra``) and ``_template``, and
+    defines ``_ready`` (whether the per-scheme buffers exist), ``_run`` and ``solution``.
+    """
+
+    builder: Any
+    nu: int
+    solve: Any
+    shape: tuple
+    theta_ok: Any
+    key: str
+    _template: dict | None
+
+    def call(self, mpc: Any, kind: str, s: Any, a: Array | None, theta: Any, warm: bool,
+              p: Any = None) -> Any:
+        """The whole public call on the common case: the :class:`~lqmpc.mpc.solution.MPCSolution`.
+
+        The common case is a finite float state of the right shape, the θ of the last call
+        (already checked and assembled, its per-θ buffers packed, not ill-conditioned) and a
+        backend that holds its QP (:meth:`first`'s conditions): the checks, the attempt and
+        the solution of :meth:`lqmpc.mpc.pipeline.SolvePipeline._solve` without the layers
+        between them. None where it is not the common case, before anything changes (the
+        caller then takes the step-by-step way, which validates and raises as it always
+        did); an attempt that is not accepted continues in the pipeline's fallbacks.
+        """
+        if (theta is not self.theta_ok or type(s) is not np.ndarray or s.dtype is not _F64
+                or s.shape != self.shape):
+            return None
+        cache = mpc._cache
+        data = cache.data
+        if cache.theta is not theta or not self._ready(p):
+            return None
+        hit = data.extra.get(self.key)
+        if hit is None or not math.isfinite(s.dot(s)):  # (an overflow: the step-by-step way)
+            return None
+        if a is not None and ((a < mpc.u_lb).any() or (a > mpc.u_ub).any()):
+            return None
+        backend = mpc._backends.get(kind)
+        if backend is None or type(backend).solve is not self.solve \
+                or not backend.ready(data, warm):
+            return None
+        s_arr = s.copy()
+        out = self._run(mpc, kind, s_arr, a, theta, data, warm, backend, hit, p)
+        if type(out) is not tuple:  # not accepted, or not exact: the pipeline from here
+            return mpc._make_solution(kind, a, mpc._solve_from(
+                kind, s_arr, a, theta, data, False, warm, p, out))
+        return self.solution(mpc, kind, s_arr, a, theta, data, out, p)
+
+    def make(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
+             z: Array, y: Array, res: float, n_weak: int, licq: Any, value: float, iters: int,
+             elapsed: float, recover: Any, mu_lb0: Array, mu_ub0: Array, p: Any) -> Any:
+        """The accepted solution (the fields of :meth:`lqmpc.LinearMPC._make_solution`)."""
+        u0 = z[:self.nu].copy()
+        K = data.extra.get("K")
+        if K is not None:  # pragma: no cover - the hot paths' QPs are not prestabilised
+            u0 -= K @ s
+        sol = _new(MPCSolution)
+        d = sol.__dict__
+        d.update(self.template(mpc))
+        d["kind"] = kind
+        d["s"] = s
+        d["a"] = a
+        d["theta"] = theta
+        d["value"] = value
+        d["u0"] = u0
+        d["iterations"] = iters
+        d["solve_time"] = elapsed
+        d["kkt_residual"] = float(res)
+        d["n_weakly_active"] = n_weak
+        d["licq"] = bool(licq)
+        d["_pd"] = recover
+        d["_z"] = z
+        d["_y"] = y
+        d["_aux"] = (data, mu_lb0, mu_ub0)
+        d["p"] = p
+        return sol
+
+    def template(self, mpc: Any) -> dict:
+        """The fields every accepted hot solution of the scheme shares (built once)."""
+        t = self._template
+        if t is None:
+            t = self._template = dict(_DEFAULTS)
+            t.update(status="optimal", success=True, message="", origin=mpc._origin(),
+                     backend=mpc._backend_name(), form=self.builder.form)
+        return t
+
+
+class HotPath(HotBase):
     """The per-scheme constants of the hot path (see the module docstring)."""
 
     def __init__(self, mpc: Any) -> None:
@@ -139,7 +229,12 @@ class HotPath:
         #: the θ of the last :meth:`first` (checked by the pipeline): :meth:`call` takes it
         self.theta_ok: Any = None
         self.shape = (b.nx,)
+        self.key = "hot"
         self._template: dict | None = None
+
+    def _ready(self, p: Any) -> bool:
+        """No per-solve parameters (the step-by-step way refuses them) and the buffers exist."""
+        return p is None and self.scheme is not None
 
     def per_theta(self, mpc: Any, data: Any, theta: Any) -> tuple:
         """Return the kernels' packed per-θ buffers ``(ft, ot)`` (cached in ``data.extra``).
@@ -164,82 +259,22 @@ class HotPath:
             hit = ex["hot"] = (ft, ot)
         return hit
 
-    def call(self, mpc: Any, kind: str, s: Any, a: Array | None, theta: Any, warm: bool,
-              p: Any = None) -> Any:
-        """The whole public call on the common case: the :class:`~lqmpc.mpc.solution.MPCSolution`.
-
-        The common case is a finite float state of the right shape, the θ of the last call
-        (already checked and assembled, its per-θ buffers packed, not ill-conditioned) and a
-        backend that holds its QP (:meth:`first`'s conditions): the checks, the attempt and
-        the solution of :meth:`lqmpc.mpc.pipeline.SolvePipeline._solve` without the layers
-        between them. None where it is not the common case, before anything changes (the
-        caller then takes the step-by-step way, which validates and raises as it always
-        did); an attempt that is not accepted continues in the pipeline's fallbacks.
-        """
-        if (p is not None or theta is not self.theta_ok or type(s) is not np.ndarray
-                or s.dtype is not _F64 or s.shape != self.shape):
-            return None
-        cache = mpc._cache
-        data = cache.data
-        if cache.theta is not theta or self.scheme is None:
-            return None
-        hit = data.extra.get("hot")
-        if hit is None or not math.isfinite(s.dot(s)):  # (an overflow: the step-by-step way)
-            return None
-        if a is not None and ((a < mpc.u_lb).any() or (a > mpc.u_ub).any()):
-            return None
-        backend = mpc._backends.get(kind)
-        if backend is None or type(backend).solve is not self.solve \
-                or not backend.ready(data, warm):
-            return None
-        s_arr = s.copy()
-        out = self._run(mpc, kind, s_arr, a, theta, data, warm, backend, hit)
-        if type(out) is not tuple:  # not accepted, or not exact: the pipeline from here
-            return mpc._make_solution(kind, a, mpc._solve_from(
-                kind, s_arr, a, theta, data, False, warm, None, out))
+    def solution(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
+                 out: tuple, p: Any) -> Any:
+        """The :class:`~lqmpc.mpc.solution.MPCSolution` of :meth:`_run`'s accepted numbers."""
         z, y, res, n_weak, licq, value, st, iters, elapsed = out[:9]
-        u0 = z[:self.nu].copy()
-        K = data.extra.get("K")
-        if K is not None:  # pragma: no cover - the hot path's QP is not prestabilised
-            u0 -= K @ s_arr
         builder = self.builder
         is_q = kind == "Q"
 
         def recover(z=z, y=y):  # LinearMPC._make_solution's
-            pd = builder.recover(data, theta, s_arr, z, y, is_q)
+            pd = builder.recover(data, theta, s, z, y, is_q)
             pd.sigma[0] = st[0]
             pd.mu_lb[0] = st[1]
             pd.mu_ub[0] = st[2]
             return pd
 
-        sol = _new(MPCSolution)
-        d = sol.__dict__
-        d.update(self.template(mpc))
-        d["kind"] = kind
-        d["s"] = s_arr
-        d["a"] = a
-        d["theta"] = theta
-        d["value"] = value
-        d["u0"] = u0
-        d["iterations"] = iters
-        d["solve_time"] = elapsed
-        d["kkt_residual"] = float(res)
-        d["n_weakly_active"] = n_weak
-        d["licq"] = bool(licq)
-        d["_pd"] = recover
-        d["_z"] = z
-        d["_y"] = y
-        d["_aux"] = (data, st[1], st[2])
-        return sol
-
-    def template(self, mpc: Any) -> dict:
-        """The fields every accepted hot solution of the scheme shares (built once)."""
-        t = self._template
-        if t is None:
-            t = self._template = dict(_DEFAULTS)
-            t.update(status="optimal", success=True, message="", origin=mpc._origin(),
-                     backend=mpc._backend_name(), form=self.builder.form, p=None)
-        return t
+        return self.make(mpc, kind, s, a, theta, data, z, y, res, n_weak, licq, value, iters,
+                         elapsed, recover, st[1], st[2], p)
 
     def first(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
               warm: bool, p: Array | None = None):
@@ -271,7 +306,7 @@ class HotPath:
                        "", None)
 
     def _run(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
-             warm: bool, backend: Any, hit: tuple):
+             warm: bool, backend: Any, hit: tuple, p: Any = None):
         """The attempt: an :class:`Attempt` that is not accepted (or not exact), or the numbers.
 
         The numbers of an accepted, exact point: ``(z, y, residual, n_weak, licq, value, st,

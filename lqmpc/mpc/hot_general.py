@@ -35,6 +35,7 @@ status, never a number). ``mpc.__dict__["_hot"] = None`` switches it off for one
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -43,8 +44,8 @@ from numpy.typing import NDArray
 from ..kernels.hot import pack
 from ..kernels.hot_general import HAVE_NUMBA, gen_post, gen_pre, structure_ranges
 from .general_condensed import GeneralCondensedBuilder
-from .general_diff import check_data, general_judge
-from .hot import EXACT, HOOKS
+from .general_diff import ROUNDING_FLOOR, check_data, general_judge
+from .hot import EXACT, HOOKS, HotBase, passes
 from .kkt import licq as licq_holds
 from .pipeline import Attempt, finite_data, raised
 from .qp import QPVectors
@@ -77,7 +78,7 @@ def general_hot_path(mpc: Any, base: type) -> GeneralHotPath | None:
     return GeneralHotPath(mpc)
 
 
-class GeneralHotPath:
+class GeneralHotPath(HotBase):
     """The per-scheme constants of the general hot path (see the module docstring)."""
 
     def __init__(self, mpc: Any) -> None:
@@ -94,6 +95,11 @@ class GeneralHotPath:
         po = [sb.xi_off[k] - b.nx for k in ("d", "x_ref", "u_ref", "u_prev")]
         self.scheme = (*pack(list(sb.check_stages)),
                        np.array([b.n, b.nx, b.nu, b.m, b.N, b.n_xi, *po], dtype=np.int64))
+        #: the θ of the last :meth:`first` (checked by the pipeline): ``call`` takes it
+        self.theta_ok: Any = None
+        self.shape = (b.nx,)
+        self.key = "hot_general"
+        self._template: dict | None = None
 
     def per_theta(self, data: Any, theta: Any) -> tuple:
         """Return the kernels' packed per-θ buffers ``(ft, ot, ti)`` (cached in ``data.extra``)."""
@@ -107,17 +113,17 @@ class GeneralHotPath:
         hit = ex["hot_general"] = (ft, ot, ti)
         return hit
 
-    def call(self, mpc: Any, kind: str, s: Any, a: Array | None, theta: Any, warm: bool,
-              p: Any = None) -> Any:
-        """None: the general scheme's calls take :meth:`first` through the pipeline."""
-        return None
+    def _ready(self, p: Any) -> bool:
+        """Always (the per-scheme buffers are built with the path; ``p`` is validated)."""
+        return True
 
     def first(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
               warm: bool, p: Array | None = None):
         """Make the first attempt of a solve; None where the step-by-step path makes it.
 
         None is returned before anything changes (no backend call), so that the caller
-        makes the same attempt the step-by-step way.
+        makes the same attempt the step-by-step way. ``theta`` has been checked:
+        :meth:`~lqmpc.mpc.hot.HotBase.call` takes it from now on.
         """
         backend = mpc._backend(kind)
         if type(backend).solve is not self.solve or not backend.ready(data, warm):
@@ -127,6 +133,36 @@ class GeneralHotPath:
             if "LS_cols" not in data.extra or not finite_data(data):
                 return None
             hit = self.per_theta(data, theta)
+        self.theta_ok = theta
+        out = self._run(mpc, kind, s, a, theta, data, warm, backend, hit, p)
+        if type(out) is not tuple:
+            return out
+        z, y, res, n_weak, licq, value, _st, iters, elapsed, vec, quad = out
+        raw = backend.result(z, y, 1, iters, elapsed, True, copy=False)
+        return Attempt(s, theta, data, vec, raw, z, y, res, n_weak, quad, licq, True,
+                       self.stage0, self.builder, value, "", "optimal", "", p)
+
+    def solution(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
+                 out: tuple, p: Any) -> Any:
+        """The :class:`~lqmpc.mpc.solution.MPCSolution` of :meth:`_run`'s accepted numbers."""
+        z, y, res, n_weak, licq, value, _st, iters, elapsed = out[:9]
+        builder = self.builder
+        is_q = kind == "Q"
+
+        def recover(z=z, y=y):  # LinearMPC._make_solution's
+            return builder.recover(data, theta, s, z, y, is_q, p)
+
+        st = self.stage0
+        return self.make(mpc, kind, s, a, theta, data, z, y, res, n_weak, licq, value, iters,
+                         elapsed, recover, st[1], st[2], p)
+
+    def _run(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
+             warm: bool, backend: Any, hit: tuple, p: Any = None):
+        """The attempt: an :class:`Attempt` that is not accepted (or not exact), or the numbers.
+
+        The numbers of an accepted, exact point: ``(z, y, residual, n_weak, licq, value,
+        stage 0's σ/μ rows, iterations, seconds, vectors, quad)``.
+        """
         ft, ot, ti = hit
         fs, os_, d = self.scheme
         is_q = a is not None
@@ -150,11 +186,10 @@ class GeneralHotPath:
         tol = mpc.tol
         zfin, res, n_weak, quad, stat, gap, J, scale, dyn, inp = gen_post(
             ft, ot, ti, fs, os_, d, q, lo, hi, vec.eq_all, z, y, tol, s, pv, aa)
-        raw = backend.result(z, y, flag, iters, elapsed, zfin, copy=False)
         if not zfin or not res <= EXACT:  # the step-by-step path from here
+            raw = backend.result(z, y, flag, iters, elapsed, zfin, copy=False)
             return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, vec, p, raw)
         builder = self.builder
-        z, y = raw.z, raw.y
         licq = True
         if n_weak:
             own = getattr(backend, "licq", None)  # as SolvePipeline._finish
@@ -163,16 +198,20 @@ class GeneralHotPath:
                 licq = licq_holds(data, vec, builder, z, tol,
                                   dense_max=getattr(backend, "licq_dense_max", None))
         value = quad + const + self.stage0[3]  # LinearMPC._qp_value
+        iters = int(iters)
+        n_all = n_weak + self.stage0[4]
+        if math.isfinite(J) and passes(
+                value, res, stat, gap, J,
+                max(scale, ROUNDING_FLOOR * (abs(const) + abs(value - const))), dyn, inp, 0.0,
+                tol):  # general_judge's tests
+            return z, y, res, n_all, licq, value, None, iters, elapsed, vec, quad
         thr = tol * ACCEPT_FACTOR
-        success = res <= thr
-        reason = "" if success else f"KKT residual {res:.2g} above {thr:.2g}"
-        if success:
-            verdict = general_judge(value, stat, gap, (J, scale, dyn, inp), tol, const)
-            success = verdict.ok
-            reason = verdict.reason
-        return Attempt(s, theta, data, vec, raw, z, y, res, n_weak + self.stage0[4], quad,
-                       licq, success, self.stage0, builder, value, "",
-                       "optimal" if success else "inaccurate", reason, p)
+        reason = f"KKT residual {res:.2g} above {thr:.2g}"
+        if res <= thr:
+            reason = general_judge(value, stat, gap, (J, scale, dyn, inp), tol, const).reason
+        raw = backend.result(z, y, flag, iters, elapsed, True, copy=False)
+        return Attempt(s, theta, data, vec, raw, z, y, res, n_all, quad, licq, False,
+                       self.stage0, builder, value, "", "inaccurate", reason, p)
 
     def _stepwise(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
                   warm: bool, backend: Any, vec: QPVectors, p: Array | None,
