@@ -100,6 +100,46 @@ def test_general_activeset_matches_daqp_and_clarabel():
     assert stats["hard"] >= 0.1 * stats["solves"]  # active hard rows are exercised
 
 
+def test_the_default_of_a_general_condensed_scheme():
+    """``solver="auto"``: the compiled solver where it takes the rows, DAQP elsewhere.
+
+    The default picks ``"activeset"`` for a general condensed scheme with ℓ1-soft (hard,
+    equality) rows only and no ``solver_options``, and agrees with ``solver="daqp"`` to
+    ``1e-9`` (V, u0, ∇θV at non-degenerate points) on the oracle's problems; ℓ2 slack
+    weights, given options, the sparse form and every box-only scheme keep DAQP.
+    """
+    rng = np.random.default_rng(4)
+    n = n_grad = 0
+    for i in range(24):
+        kw, P, th, s, p = _l1_case(rng, i)
+        auto = LinearMPC(P["nx"], P["nu"], P["N"], form="condensed", **kw)
+        ref = LinearMPC(P["nx"], P["nu"], P["N"], form="condensed", solver="daqp", **kw)
+        assert auto.solver == "activeset" and auto.solver_options == {}
+        theta = _theta(auto, th, rng)
+        for k in range(3):
+            sk = s + 0.05 * k * rng.standard_normal(P["nx"])
+            a, b = auto.value(sk, theta, p=p), ref.value(sk, theta, p=p)
+            assert a.success == b.success
+            if not a.success:
+                continue
+            n += 1
+            assert abs(a.value - b.value) <= 1e-9 * (1 + abs(b.value))
+            assert np.abs(a.u0 - b.u0).max() <= 1e-9 * (1 + np.abs(b.u0).max())
+            if a.n_weakly_active or b.n_weakly_active or not (a.licq and b.licq):
+                continue
+            ga, gb = auto.grad_vector(a), ref.grad_vector(b)
+            assert np.abs(ga - gb).max() <= 1e-9 * max(1.0, float(np.abs(gb).max()))
+            n_grad += 1
+    assert n >= 60 and n_grad >= 30
+    kw = dict(u_lb=[-1.0], u_ub=[1.0], C=[[1.0, 0.0]], D=[[0.5]], e=[1.0])
+    assert LinearMPC(2, 1, 5, **kw).solver == "activeset"
+    assert LinearMPC(2, 1, 5, solver="daqp", **kw).solver == "daqp"
+    assert LinearMPC(2, 1, 5, w2_c=[1.0], **kw).solver == "daqp"  # an ℓ2 row weight
+    assert LinearMPC(2, 1, 5, solver_options={"iter_limit": 50}, **kw).solver == "daqp"
+    assert LinearMPC(2, 1, 5, form="sparse", **kw).solver != "activeset"
+    assert LinearMPC(2, 1, 5, u_lb=[-1.0], u_ub=[1.0]).solver == "daqp"  # box-only
+
+
 def _chain():
     A = np.array([[1.0, 0.1], [0.0, 1.0]])
     B = np.array([[0.005], [0.1]])
@@ -111,7 +151,7 @@ def test_terminal_equality_and_infeasible_hard_rows():
     kw = dict(u_lb=[-1.0], u_ub=[1.0], C_eq=np.eye(2), e_eq=np.zeros(2), R_du=0.1 * np.eye(1),
               du_lb=[-0.5], du_ub=[0.5])
     act = LinearMPC(2, 1, 8, solver="activeset", **kw)
-    ref = LinearMPC(2, 1, 8, **kw)
+    ref = LinearMPC(2, 1, 8, solver="daqp", **kw)
     th = act.default_theta(A=A, B=B)
     stats = dict.fromkeys(("own", "solves", "iters", "degenerate", "grad"), 0)
     for s in ([0.1, 0.0], [0.05, -0.1], [-0.08, 0.05]):

@@ -58,6 +58,9 @@ def taken(monkeypatch):
 
 
 def _pair(i, rng, **options):
+    # DAQP unless told: the default of a general scheme whose rows the compiled active-set
+    # solver takes is that solver ("auto"), the tests of DAQP's hot path name it
+    options.setdefault("solver", "daqp")
     kw, P, th, s, p = random_case(rng, i)
     if options.get("solver") == "activeset":  # ℓ1-soft rows only
         kw.update({k: 0.0 * np.asarray(kw[k]) for k in ("w2", "w2_c", "w2_cf") if k in kw})
@@ -87,7 +90,7 @@ def _stats(sol, builder):
     return bool(np.any(sig > 1e-9)), bool(np.any(act & hard)), bool(np.any(act & R.soft))
 
 
-@pytest.mark.parametrize("solver", ["daqp", "activeset"])
+@pytest.mark.parametrize("solver", ["daqp", "activeset", "auto"])
 def test_general_value_and_action_value_bitwise(taken, solver):
     rng = np.random.default_rng(21)
     n_slack = n_hard = n_soft = n_q = n_grad = n_sens = n_rate = 0

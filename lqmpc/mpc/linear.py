@@ -116,11 +116,13 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
         ``benchmarks/bench_long_horizon.py``, :func:`lqmpc.mpc.spec.auto_form`) and sparse
         otherwise.
     solver : str
-        ``"auto"`` (DAQP for condensed; for sparse, the Riccati interior point when the form
-        is ``"auto"`` too, else OSQP), ``"daqp"``, ``"osqp"``, ``"riccati"`` (sparse form
-        only: :mod:`lqmpc.solvers.riccati_`), ``"qpsolvers"`` (Clarabel) or
-        ``"qpsolvers:<name>"`` or ``"activeset"`` (opt-in, the compiled active-set solver,
-        :mod:`lqmpc.solvers.activeset_`, box or general condensed QP with ℓ1 slacks; DAQP next).
+        ``"auto"``: DAQP for condensed (the paper's example, every box-only scheme), but the
+        compiled active-set solver (:mod:`lqmpc.solvers.activeset_`) for a general condensed
+        scheme whose rows it takes (ℓ1-soft, hard, equality; no ℓ2 slack weight, no
+        ``solver_options``), with DAQP as its fallback; for sparse, the Riccati interior point
+        when the form is ``"auto"`` too, else OSQP. Or ``"daqp"``, ``"osqp"``, ``"riccati"``
+        (sparse form only: :mod:`lqmpc.solvers.riccati_`), ``"qpsolvers"`` (Clarabel) or
+        ``"qpsolvers:<name>"`` or ``"activeset"`` (box or general condensed QP, ℓ1 slacks).
     solver_options : dict, optional
         Settings of the backend: DAQP's or OSQP's (checked: an unknown name raises
         :class:`~lqmpc.exceptions.OptionError` listing the known ones), or passed through
@@ -215,10 +217,10 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
         if spec.general is not None and str(solver).startswith("riccati"):
             raise OptionError("solver='riccati' solves the default QP only, not the general "
                               "terms; use 'osqp' or 'qpsolvers'")
-        solver = resolve_solver(solver, spec.form)
-        self.solver = solver
-        self.solver_options = check_options(solver, solver_options)
+        auto, solver = solver == "auto", resolve_solver(solver, spec.form)
+        self.solver, self.solver_options = solver, check_options(solver, solver_options)
         self._make_builder(spec)
+        self._general_default(auto, solver_options)
         self._jac: dict = {}
         self._sparse_ref: SparseBuilder | None = None
         self._backends: dict[Any, Any] = {}
@@ -229,7 +231,7 @@ class LinearMPC(LinearParts, SolvePipeline, SchemeMixin):
         self._warned_cond = False
         self._key: SchemeKey | None = None
         self._no_gain = np.zeros((0, self.nx))
-        if solver == "activeset":
+        if self.solver == "activeset":
             self._backend("V")  # refuses a structure the solver does not take, now
 
     def _set_spec(self, spec: MPCSpec) -> None:

@@ -50,6 +50,22 @@ class LinearParts:
                                        ncf=self.general.ncf, learnable=learnable, **fields)
         return Theta.create(self.nx, self.nu, learnable=learnable, **fields)
 
+    def _general_default(self, auto: bool, options: Any) -> None:
+        """Make the compiled active-set solver the ``"auto"`` backend of a general scheme.
+
+        Where the scheme is general and condensed, given no ``solver_options``, and the
+        solver takes its rows (ℓ1-soft, hard and equality rows, no ℓ2 slack weight:
+        :func:`lqmpc.solvers.activeset_.takes_general`) with numba; DAQP stays its fallback
+        (the ``"condensed"`` form of :meth:`_fallback_labels`) and ``solver="daqp"``.
+        """
+        from ..solvers import check_options
+        from ..solvers.activeset_ import takes_general
+
+        if (auto and not options and self.general is not None
+                and self.builder.form == "condensed" and takes_general(self.builder)):
+            self.solver = "activeset"
+            self.solver_options = check_options("activeset", None)
+
     def _check_theta(self, theta: Theta) -> Theta:
         check_theta_kind(theta, Theta, "a lqmpc.Theta", self.nx, self.nu)
         if self.general is not None:

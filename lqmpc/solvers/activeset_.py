@@ -34,6 +34,7 @@ from ..kernels.activeset_general import (
     gas_groups_numpy,
     gas_solve,
 )
+from ..kernels._numba import HAVE_NUMBA
 from ..kernels.hot import packed_workspace
 from .base import RawResult, check_known
 
@@ -69,6 +70,16 @@ def _check_general(builder) -> None:
         raise OptionError(
             "solver='activeset' takes ℓ1-soft rows only (a positive linear slack weight "
             "and no quadratic one: w2, w2_f, w2_c, w2_cf must be zero); use solver='daqp'")
+
+
+def takes_general(builder) -> bool:
+    """Whether the solver takes the general scheme of ``builder`` (what :func:`_check_general`
+    refuses: the sparse form, ℓ2 slack weights), compiled (numba installed)."""
+    try:
+        _check_general(builder)
+    except OptionError:
+        return False
+    return HAVE_NUMBA
 
 
 def _slack_structure(data, Nu: int, groups) -> bool:
