@@ -255,3 +255,56 @@ def test_gradient_theta_fields_are_made_on_first_read():
         assert all(np.array_equal(other.values[k], g.values[k]) for k in shapes)
     with pytest.raises(AttributeError):
         _ = g.not_a_field
+
+
+@pytest.mark.filterwarnings("ignore:overflow:RuntimeWarning")
+@pytest.mark.parametrize("solver", ["daqp", "activeset"])
+def test_the_public_call_on_the_common_case(monkeypatch, solver):
+    """``HotBase.call`` makes the warm calls, its solutions hold every field of the step-by-step
+    ones (same values and types); what it does not take (a bad state, ``p``, an ``a`` outside
+    the bounds, a new θ) goes the step-by-step way, with the same errors and results."""
+    from lqmpc.exceptions import OptionError
+
+    hot, ref, th = _pair(solver=solver)
+    made = []
+    call = MH.HotBase.call
+
+    def counting(self, *args, **kw):
+        sol = call(self, *args, **kw)
+        made.append(sol is not None)
+        return sol
+
+    monkeypatch.setattr(MH.HotBase, "call", counting)
+    rng = np.random.default_rng(9)
+    scalars = ("kind", "value", "status", "success", "iterations", "kkt_residual",
+               "n_weakly_active", "licq", "message", "backend", "form", "p")
+    for k, s in enumerate(_states(rng, 40)):
+        if k == 20:
+            th = th.replace(b=th.values["b"] + 0.01)  # a new θ: set up the step-by-step way
+        if k % 3 == 1:
+            a = rng.uniform(-1, 1, 1)
+            x, y = hot.action_value(s, a, th), ref.action_value(s, a, th)
+        else:
+            x, y = hot.value(s, th), ref.value(s, th)
+        _assert_same(x, y)
+        assert x.theta is th and x.origin == y.origin and _same(x.s, y.s) and _same(x.a, y.a)
+        assert x.s is not s and set(x.__dict__) == set(y.__dict__)
+        for f in scalars:
+            assert type(getattr(x, f)) is type(getattr(y, f)), f
+            assert getattr(x, f) == getattr(y, f) or x.value != x.value, f
+    assert sum(made) > 30
+    n = sum(made)
+    s = np.array([0.5, 0.1])
+    for bad in (np.array([np.nan, 0.0]), np.array([0.0, np.inf])):
+        with pytest.raises(LqmpcError) as e1:
+            hot.value(bad, th)
+        with pytest.raises(LqmpcError) as e2:
+            ref.value(bad, th)
+        assert str(e1.value) == str(e2.value)
+    with pytest.raises(OptionError):
+        hot.value(s, th, p={"x_ref": [1.0, 0.0]})
+    out = np.array([1.5])
+    _assert_same(hot.action_value(s, out, th), ref.action_value(s, out, th))
+    assert sum(made) == n  # none of these was the common case
+    _assert_same(hot.value(s, th), ref.value(s, th))
+    assert sum(made) == n + 1

@@ -134,7 +134,7 @@ class HotBase:
 
     def call(self, mpc: Any, kind: str, s: Any, a: Array | None, theta: Any, warm: bool,
               p: Any = None) -> Any:
-        """The whole public call on the common case: the :class:`~lqmpc.mpc.solution.MPCSolution`.
+        """Make the whole public call on the common case: its :class:`~.solution.MPCSolution`.
 
         The common case is a finite float state of the right shape, the θ of the last call
         (already checked and assembled, its per-θ buffers packed, not ill-conditioned) and a
@@ -170,7 +170,7 @@ class HotBase:
     def make(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
              z: Array, y: Array, res: float, n_weak: int, licq: Any, value: float, iters: int,
              elapsed: float, recover: Any, mu_lb0: Array, mu_ub0: Array, p: Any) -> Any:
-        """The accepted solution (the fields of :meth:`lqmpc.LinearMPC._make_solution`)."""
+        """Return the accepted solution (the fields of ``LinearMPC._make_solution``)."""
         u0 = z[:self.nu].copy()
         K = data.extra.get("K")
         if K is not None:  # pragma: no cover - the hot paths' QPs are not prestabilised
@@ -197,7 +197,7 @@ class HotBase:
         return sol
 
     def template(self, mpc: Any) -> dict:
-        """The fields every accepted hot solution of the scheme shares (built once)."""
+        """Return the fields every accepted hot solution of the scheme shares (built once)."""
         t = self._template
         if t is None:
             t = self._template = dict(_DEFAULTS)
@@ -261,7 +261,7 @@ class HotPath(HotBase):
 
     def solution(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
                  out: tuple, p: Any) -> Any:
-        """The :class:`~lqmpc.mpc.solution.MPCSolution` of :meth:`_run`'s accepted numbers."""
+        """Return the :class:`~lqmpc.mpc.solution.MPCSolution` of :meth:`_run`'s numbers."""
         z, y, res, n_weak, licq, value, st, iters, elapsed = out[:9]
         builder = self.builder
         is_q = kind == "Q"
@@ -307,7 +307,7 @@ class HotPath(HotBase):
 
     def _run(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
              warm: bool, backend: Any, hit: tuple, p: Any = None):
-        """The attempt: an :class:`Attempt` that is not accepted (or not exact), or the numbers.
+        """Make the attempt: an :class:`Attempt` not accepted (or not exact), or the numbers.
 
         The numbers of an accepted, exact point: ``(z, y, residual, n_weak, licq, value, st,
         iterations, seconds)``.

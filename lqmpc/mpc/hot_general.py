@@ -114,7 +114,7 @@ class GeneralHotPath(HotBase):
         return hit
 
     def _ready(self, p: Any) -> bool:
-        """Always (the per-scheme buffers are built with the path; ``p`` is validated)."""
+        """Return True (the per-scheme buffers are built with the path; ``p`` is validated)."""
         return True
 
     def first(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
@@ -144,7 +144,7 @@ class GeneralHotPath(HotBase):
 
     def solution(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
                  out: tuple, p: Any) -> Any:
-        """The :class:`~lqmpc.mpc.solution.MPCSolution` of :meth:`_run`'s accepted numbers."""
+        """Return the :class:`~lqmpc.mpc.solution.MPCSolution` of :meth:`_run`'s numbers."""
         z, y, res, n_weak, licq, value, _st, iters, elapsed = out[:9]
         builder = self.builder
         is_q = kind == "Q"
@@ -158,7 +158,7 @@ class GeneralHotPath(HotBase):
 
     def _run(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
              warm: bool, backend: Any, hit: tuple, p: Any = None):
-        """The attempt: an :class:`Attempt` that is not accepted (or not exact), or the numbers.
+        """Make the attempt: an :class:`Attempt` not accepted (or not exact), or the numbers.
 
         The numbers of an accepted, exact point: ``(z, y, residual, n_weak, licq, value,
         stage 0's σ/μ rows, iterations, seconds, vectors, quad)``.

@@ -34,8 +34,7 @@ from ..kernels.activeset_general import (
     gas_groups_numpy,
     gas_solve,
 )
-from ..kernels._numba import HAVE_NUMBA
-from ..kernels.hot import packed_workspace
+from ..kernels.hot import HAVE_NUMBA, packed_workspace
 from .base import RawResult, check_known
 
 __all__ = ["ActiveSetBackend", "check_options", "known_options"]
@@ -73,8 +72,11 @@ def _check_general(builder) -> None:
 
 
 def takes_general(builder) -> bool:
-    """Whether the solver takes the general scheme of ``builder`` (what :func:`_check_general`
-    refuses: the sparse form, ℓ2 slack weights), compiled (numba installed)."""
+    """Return whether the solver takes the general scheme of ``builder``, compiled.
+
+    What :func:`_check_general` refuses (the sparse form, ℓ2 slack weights) it does not take,
+    nor anything without numba.
+    """
     try:
         _check_general(builder)
     except OptionError:
