@@ -7,17 +7,20 @@ chain in physical coordinates ``x = (p₁, v₁, p₂, v₂)``, ``dt = 0.1``) wi
 box-only evaluation of the same problem (the default scheme: soft state boxes, hard input
 boxes; condensed + DAQP) and at most 40 µs.
 
-Both schemes take their hot path (a warm call whose QP DAQP holds): the box-only one
+Both schemes take their hot path (a warm call whose QP the backend holds): the box-only one
 :mod:`lqmpc.mpc.hot`, the general one :mod:`lqmpc.mpc.hot_general` — the vectors of the new
-``p`` and ``s`` in one compiled call, DAQP's update and solve, every number of the
+``p`` and ``s`` in one compiled call, the backend's update and solve, every number of the
 verification in one compiled call (the same numbers, bit for bit, as the step-by-step path,
-which ``mpc.__dict__["_hot"] = None`` restores).
+which ``mpc.__dict__["_hot"] = None`` restores). The general scheme's default backend
+(``solver="auto"``) is the compiled active-set solver of
+:mod:`lqmpc.kernels.activeset_general` (its rows are ℓ1-soft and hard); the box-only one's
+is DAQP.
 
-The general scheme is also timed with the opt-in ``solver="activeset"`` (the compiled
-active-set solver of :mod:`lqmpc.kernels.activeset_general`), with its iterations per solve
-and the share of its solves that a fallback (DAQP, or its Ruiz-scaled QP) had to take over,
-and the raw solver calls of the two backends on the same QP vectors (DAQP's update + solve,
-the active-set solve: ``update_solve`` of the backends, warm).
+The general scheme is also timed with ``solver="activeset"`` named (the default's backend),
+with its iterations per solve and the share of its solves that a fallback (DAQP, or its
+Ruiz-scaled QP) had to take over, with ``solver="daqp"``, and the raw solver calls of the
+two backends on the same QP vectors (DAQP's update + solve, the active-set solve:
+``update_solve`` of the backends, warm).
 
 Both schemes are evaluated side by side, interleaved on the same closed-loop state sequence
 in one process (the machine is shared and noisy); medians per repeat, the best repeat is
@@ -69,11 +72,13 @@ def schemes():
     gen = LinearMPC(4, 2, N, C=C, D=D, e=e, R_du=0.1 * np.eye(2), **common)
     gen_as = LinearMPC(4, 2, N, C=C, D=D, e=e, R_du=0.1 * np.eye(2), solver="activeset",
                        **common)
+    gen_daqp = LinearMPC(4, 2, N, C=C, D=D, e=e, R_du=0.1 * np.eye(2), solver="daqp",
+                         **common)
     H = 2 * np.diag([1.0, 0.1, 1.0, 0.1, 0.1, 0.1])
     Hf = 10 * np.eye(4)
     th_box = box.default_theta(A=A, B=B, H_l=H, H_Vf=Hf)
     th_gen = gen.default_theta(A=A, B=B, H_l=H, H_Vf=Hf)
-    return box, th_box, gen, th_gen, A, B, gen_as
+    return box, th_box, gen, th_gen, A, B, gen_as, gen_daqp
 
 
 def reference(k: int) -> np.ndarray:
@@ -86,7 +91,7 @@ def reference(k: int) -> np.ndarray:
 
 
 def closed_loop(n: int, seed: int):
-    box, th_box, gen, th_gen, A, B, _ = schemes()
+    box, th_box, gen, th_gen, A, B, *_ = schemes()
     rng = np.random.default_rng(seed)
     s = np.array([0.3, 0.0, 0.2, 0.0])
     u = np.zeros(2)
@@ -114,19 +119,20 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = ap.parse_args(argv)
     states, ps = closed_loop(args.states, 0)
-    box, th_box, gen, th_gen, _, _, gen_as = schemes()
+    box, th_box, gen, th_gen, _, _, gen_as, gen_daqp = schemes()
     pvecs = [gen._p(p) for p in ps]
-    data = gen._data(th_gen)
+    data = gen_daqp._data(th_gen)
     data_as = gen_as._data(th_gen)
-    raw_d, raw_a = gen._backend("V"), gen_as._backend("V")
+    raw_d, raw_a = gen_daqp._backend("V"), gen_as._backend("V")
     best = None
     for _ in range(args.repeat):
-        t_box, t_gen, t_same, t_vec, t_as, r_d, r_a = [], [], [], [], [], [], []
+        t_box, t_gen, t_same, t_vec, t_as, t_d, r_d, r_a = [], [], [], [], [], [], [], []
         fails = fails_as = fallback_as = iters_as = iters_raw = 0
         for s, p, pv in zip(states, ps, pvecs, strict=True):
             t_box.append(timed(lambda s=s: box.value(s, th_box)))
             t_gen.append(timed(lambda s=s, p=p: gen.value(s, th_gen, p=p)))
             t_as.append(timed(lambda s=s, p=p: gen_as.value(s, th_gen, p=p)))
+            t_d.append(timed(lambda s=s, p=p: gen_daqp.value(s, th_gen, p=p)))
             t_same.append(timed(lambda s=s, p=p: gen.value(s, th_gen, p=p)))
             t_vec.append(timed(lambda s=s, pv=pv: gen.builder.vectors(data, s, None, pv)))
             fails += not gen.value(s, th_gen, p=p).success
@@ -147,6 +153,7 @@ def main(argv=None) -> dict:
         med = {k: 1e6 * float(np.median(v)) for k, v in
                (("box_us", t_box), ("general_new_p_us", t_gen), ("general_same_p_us", t_same),
                 ("vectors_us", t_vec), ("general_activeset_us", t_as),
+                ("general_daqp_us", t_d),
                 ("raw_daqp_us", r_d or [np.nan]), ("raw_activeset_us", r_a or [np.nan]))}
         med["ratio"] = med["general_new_p_us"] / med["box_us"]
         med["ratio_activeset"] = med["general_activeset_us"] / med["box_us"]
@@ -160,6 +167,7 @@ def main(argv=None) -> dict:
             best = med
     out = {"states": args.states, "repeat": args.repeat, "N": N, "nx": 4, "nu": 2,
            "rows": 4, "results": best, "loadavg": os.getloadavg(),
+           "default_solver": gen.solver,
            "machine": platform.processor() or platform.machine(),
            "python": platform.python_version(),
            "targets": {"ratio": 1.5, "general_us": 40.0}}
@@ -168,11 +176,13 @@ def main(argv=None) -> dict:
     r = best
     print(f"{'evaluation':44s} {'median µs':>10s}")
     print(f"{'box-only V (default scheme)':44s} {r['box_us']:10.1f}")
-    print(f"{'general V, new reference each call':44s} {r['general_new_p_us']:10.1f}")
+    print(f"{'general V, new ref. (default: ' + gen.solver + ')':44s} "
+          f"{r['general_new_p_us']:10.1f}")
     print(f"{'general V, same p':44s} {r['general_same_p_us']:10.1f}")
     print(f"{'vector update of a new p alone':44s} {r['vectors_us']:10.1f}")
     print(f"{'general V, new reference, solver=activeset':44s} "
           f"{r['general_activeset_us']:10.1f}")
+    print(f"{'general V, new reference, solver=daqp':44s} {r['general_daqp_us']:10.1f}")
     print(f"{'raw DAQP update + solve (general QP)':44s} {r['raw_daqp_us']:10.1f}")
     print(f"{'raw active-set solve (general QP)':44s} {r['raw_activeset_us']:10.1f}")
     print(f"activeset: {r['iterations_activeset']:.2f} iterations per solve "

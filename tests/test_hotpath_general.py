@@ -270,6 +270,48 @@ def test_general_kernels_agree_with_their_numpy_twins():
             check_post_twins(KG.gen_post_packed_nb, KG.gen_post_packed_numpy, args)
 
 
+def test_fused_general_kernel_agrees_with_its_numpy_twin():
+    """``gen_as_packed_nb`` (vectors, active-set solve, checks) and its numpy twin, from the
+    same working set: the same status and iterations, the points and numbers to 1e-9."""
+    import copy
+
+    rng = np.random.default_rng(23)
+    n = 0
+    for i in range(6):
+        hot, _, th, P, s0, p0 = _pair(i, rng, solver="activeset")
+        hot.value(s0, th, p=p0)
+        hp, be = hot._hot, hot._backend("V")
+        data = hot._data(th)
+        ft, ot, ti = hp.per_theta(data, th)
+        fs, os_, d = hp.scheme
+        for k, (s, p) in enumerate(_moves(rng, P, s0, p0, 4)):
+            pv = hot._p(p)
+            is_q = k % 2 == 1
+            a = rng.uniform(-0.5, 0.5, P["nu"]) if is_q else hp.no_a
+            eq = data.extra["eqQ" if is_q else "eqV"]
+            if not be.ready(data, True):
+                hot.value(s, th, p=p)
+                continue
+            outs = []
+            for fn in (KG.gen_as_packed_nb, KG.gen_as_packed_numpy):
+                fx, pos, wf, wi = (copy.copy(x) for x in (be.fx, be.pos, be.wf, be.wi))
+                q, lo, hi = np.empty(hp.n), np.empty(hp.mt), np.empty(hp.mt)
+                z, y = np.zeros(hp.n), np.zeros(hp.mt)
+                r = fn(s, pv, a, is_q, ft, ot, ti, fs, os_, d, q, lo, hi, eq, z, y, hot.tol,
+                       be.P, be.C, be.cend, be.Nu, be.ns, *be.groups, fx, pos, be.max_iter,
+                       be.n_repair, wf, be.wo, wi, be.wio, be.hard_weight)
+                outs.append((r, z, y, q, lo, hi))
+            (r1, *v1), (r2, *v2) = outs
+            assert r1[1:3] == r2[1:3] and r1[3] == r2[3] and r1[5] == r2[5]
+            np.testing.assert_allclose(np.array(r1, float), np.array(r2, float), rtol=1e-9,
+                                       atol=1e-12)
+            for x, y in zip(v1, v2, strict=True):
+                np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12)
+            n += r1[1] == 0
+            hot.value(s, th, p=p)  # the scheme's own solve moves the working set on
+    assert n >= 12
+
+
 def test_structure_ranges_cover_the_nonzeros_and_change_no_sum():
     from lqmpc.kernels.kkt import (
         full_ranges,

@@ -29,13 +29,15 @@ from __future__ import annotations
 import numpy as np
 
 from ._numba import HAVE_NUMBA, njit
+from .activeset import AS_OPTIMAL
+from .activeset_general import gas_solve_packed_nb, gas_solve_packed_numpy
 from .general import general_check_flat_nb, general_check_numpy
 from .kkt import kkt_dense_numpy, kkt_ranges, kkt_relative_numpy, kkt_relative_ranges
 
 __all__ = ["HAVE_NUMBA", "gen_pre_numpy", "gen_pre_nb", "gen_post_numpy", "gen_post_nb",
            "unpack_general", "gen_pre_packed_numpy", "gen_pre_packed_nb",
            "gen_post_packed_numpy", "gen_post_packed_nb", "gen_pre", "gen_post",
-           "structure_ranges"]
+           "structure_ranges", "gen_as_packed_numpy", "gen_as_packed_nb"]
 
 
 def gen_pre_numpy(s, pv, a, is_q, q0, Qs, LSc, cols, lo0, hi0, c0, cs, Css, q, lo, hi):
@@ -255,6 +257,44 @@ def gen_post_packed_nb(ft, ot, ti, fs, os_, d, q, lo, hi, eq, z, y, tol, s, pv,
     _, PC, model, cost, stages, offs, ranges = unpack_general_nb(ft, ot, ti, fs, os_, d)
     return gen_post_nb(*PC, q, lo, hi, eq, z, y, d[0], tol, s, pv, a, offs, *model, *cost,
                        *stages, ranges)
+
+
+def gen_as_packed_numpy(s, pv, a, is_q, ft, ot, ti, fs, os_, d, q, lo, hi, eq, z, y, tol, P,
+                        C, cend, Nu, ns, ia, ib, sig, fx, pos, max_iter, n_repair, wf, wo, wi,
+                        wio, hard_weight):
+    """:func:`gen_pre_packed_numpy`, the active-set solve and :func:`gen_post_packed_numpy`.
+
+    The solve is :func:`lqmpc.kernels.activeset_general.gas_solve_packed_numpy` of the general
+    condensed QP (the backend's ``P``, ``C``, ``cend``, groups ``ia, ib, sig``, working set
+    ``fx, pos`` and packed workspace, updated in place), filling ``z`` and ``y``. Returns
+    ``(const, status, iterations)`` followed by :func:`gen_post_packed_numpy`'s numbers
+    (``z_finite`` False, residual ``inf`` when the solve did not reach
+    :data:`~lqmpc.kernels.activeset.AS_OPTIMAL`).
+    """
+    const = gen_pre_packed_numpy(s, pv, a, is_q, ft, ot, ti, fs, os_, d, q, lo, hi)
+    code, it = gas_solve_packed_numpy(P, C, cend, q, lo, hi, Nu, ns, ia, ib, sig, fx, pos,
+                                      max_iter, z, y, n_repair, wf, wo, wi, wio, hard_weight)
+    if code != AS_OPTIMAL:
+        return (const, code, it, False, np.inf, 0, np.nan, np.inf, np.inf, np.nan, np.nan,
+                np.inf, np.inf)
+    return (const, code, it, *gen_post_packed_numpy(ft, ot, ti, fs, os_, d, q, lo, hi, eq, z,
+                                                    y, tol, s, pv, a))
+
+
+@njit
+def gen_as_packed_nb(s, pv, a, is_q, ft, ot, ti, fs, os_, d, q, lo, hi, eq, z, y, tol, P, C,
+                     cend, Nu, ns, ia, ib, sig, fx, pos, max_iter, n_repair, wf, wo, wi, wio,
+                     hard_weight):  # pragma: no cover - compiled
+    """Compiled :func:`gen_as_packed_numpy`: the vectors, the solve and the checks in one call."""
+    const = gen_pre_packed_nb(s, pv, a, is_q, ft, ot, ti, fs, os_, d, q, lo, hi)
+    code, it = gas_solve_packed_nb(P, C, cend, q, lo, hi, Nu, ns, ia, ib, sig, fx, pos,
+                                   max_iter, z, y, n_repair, wf, wo, wi, wio, hard_weight)
+    if code != AS_OPTIMAL:
+        return (const, code, it, False, np.inf, 0, np.nan, np.inf, np.inf, np.nan, np.nan,
+                np.inf, np.inf)
+    zfin, res, nweak, quad, stat, gap, J, scale, dyn, inp = gen_post_packed_nb(
+        ft, ot, ti, fs, os_, d, q, lo, hi, eq, z, y, tol, s, pv, a)
+    return const, code, it, zfin, res, nweak, quad, stat, gap, J, scale, dyn, inp
 
 
 #: The implementations the package uses (compiled when numba is installed).

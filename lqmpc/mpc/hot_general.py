@@ -18,8 +18,11 @@ kernels in the same order with the same calls to the backend, so that **every nu
 same bit for bit** (the value, the primal and dual vectors, the status, the gradients;
 tested against the step-by-step path on random general problems).
 
-The backend is driven through its generic methods ``ready``, ``update_solve`` and ``result``
-(those of :class:`~lqmpc.solvers.daqp_.DaqpBackend` and
+With ``solver="activeset"`` (the default where that solver takes the scheme's rows) the
+vectors, the solve and the checks are one compiled call
+(:func:`lqmpc.kernels.hot_general.gen_as_packed_nb`: the same kernels in the same order).
+Otherwise the backend is driven through its generic methods ``ready``, ``update_solve`` and
+``result`` (those of :class:`~lqmpc.solvers.daqp_.DaqpBackend` and
 :class:`~lqmpc.solvers.activeset_.ActiveSetBackend`), so that another backend with the same
 protocol can be admitted by adding its name to :data:`SOLVERS`.
 
@@ -36,13 +39,20 @@ status, never a number). ``mpc.__dict__["_hot"] = None`` switches it off for one
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ..kernels.hot import pack
-from ..kernels.hot_general import HAVE_NUMBA, gen_post, gen_pre, structure_ranges
+from ..kernels.hot_general import (
+    HAVE_NUMBA,
+    gen_as_packed_nb,
+    gen_post,
+    gen_pre,
+    structure_ranges,
+)
 from .general_condensed import GeneralCondensedBuilder
 from .general_diff import ROUNDING_FLOOR, check_data, general_judge
 from .hot import EXACT, HOOKS, HotBase, passes
@@ -91,6 +101,9 @@ class GeneralHotPath(HotBase):
         self.zero_p = b._zero_p()
         #: the backend's own solve, the one the hot path stands for
         self.solve = type(mpc._backend("V")).solve
+        #: the backend is the compiled active-set solver: one call for the whole attempt
+        #: (:func:`lqmpc.kernels.hot_general.gen_as_packed_nb`) where it takes the QP
+        self.fused = mpc.solver == "activeset"
         self.stage0 = b.stage0(None, None)  # no closed-form stage 0: zeros, read-only
         po = [sb.xi_off[k] - b.nx for k in ("d", "x_ref", "u_ref", "u_prev")]
         self.scheme = (*pack(list(sb.check_stages)),
@@ -171,21 +184,48 @@ class GeneralHotPath(HotBase):
         q = np.empty(self.n)
         lo = np.empty(self.mt)
         hi = np.empty(self.mt)
-        const = float(gen_pre(s, pv, aa, is_q, ft, ot, ti, fs, os_, d, q, lo, hi))
-        vec = QPVectors(q, lo, hi, data.extra["eqQ" if is_q else "eqV"], const, self.nb)
-        try:
-            x, lam, flag, iters, elapsed = backend.update_solve(q, lo, hi)
-        except Exception as exc:  # noqa: BLE001 - a solver that raises has failed
-            return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, vec, p,
-                                  raised(exc))
-        if flag < 0:
-            raw = backend.result(x, lam, flag, iters, elapsed, False)
-            return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, vec, p, raw)
-        z = np.array(x, dtype=float)  # copies, as DaqpBackend.solve makes them (same numbers)
-        y = np.array(lam, dtype=float)
+        eq = data.extra["eqQ" if is_q else "eqV"]
         tol = mpc.tol
-        zfin, res, n_weak, quad, stat, gap, J, scale, dyn, inp = gen_post(
-            ft, ot, ti, fs, os_, d, q, lo, hi, vec.eq_all, z, y, tol, s, pv, aa)
+        if self.fused and backend._takes:  # the vectors, the solve, the checks: one call
+            z = np.zeros(self.n)
+            y = np.zeros(self.mt)
+            t0 = time.perf_counter()
+            ia, ib, sig = backend.groups
+            try:
+                (const, code, iters, zfin, res, n_weak, quad, stat, gap, J, scale, dyn,
+                 inp) = gen_as_packed_nb(
+                    s, pv, aa, is_q, ft, ot, ti, fs, os_, d, q, lo, hi, eq, z, y, tol,
+                    backend.P, backend.C, backend.cend, backend.Nu, backend.ns, ia, ib, sig,
+                    backend.fx, backend.pos, backend.max_iter, backend.n_repair, backend.wf,
+                    backend.wo, backend.wi, backend.wio, backend.hard_weight)
+            except Exception as exc:  # noqa: BLE001 - pragma: no cover - a kernel that raises
+                vec = QPVectors(q, lo, hi, eq, 0.0, self.nb)
+                return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, vec, p,
+                                      raised(exc))
+            elapsed = time.perf_counter() - t0
+            const = float(const)
+            vec = QPVectors(q, lo, hi, eq, const, self.nb)
+            flag = backend.flag(code)
+            iters = int(iters)
+            if flag < 0:
+                raw = backend.result(z, y, flag, iters, elapsed, False)
+                return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, vec, p, raw)
+        else:
+            const = float(gen_pre(s, pv, aa, is_q, ft, ot, ti, fs, os_, d, q, lo, hi))
+            vec = QPVectors(q, lo, hi, eq, const, self.nb)
+            try:
+                x, lam, flag, iters, elapsed = backend.update_solve(q, lo, hi)
+            except Exception as exc:  # noqa: BLE001 - a solver that raises has failed
+                return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, vec, p,
+                                      raised(exc))
+            if flag < 0:
+                raw = backend.result(x, lam, flag, iters, elapsed, False)
+                return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, vec, p,
+                                      raw)
+            z = np.array(x, dtype=float)  # copies, as DaqpBackend.solve makes them
+            y = np.array(lam, dtype=float)
+            zfin, res, n_weak, quad, stat, gap, J, scale, dyn, inp = gen_post(
+                ft, ot, ti, fs, os_, d, q, lo, hi, eq, z, y, tol, s, pv, aa)
         if not zfin or not res <= EXACT:  # the step-by-step path from here
             raw = backend.result(z, y, flag, iters, elapsed, zfin, copy=False)
             return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, vec, p, raw)
