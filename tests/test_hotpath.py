@@ -195,7 +195,7 @@ def test_kernels_agree_with_their_numpy_twins(solver):
     mpc.value(np.array([0.5, 0.0]), th)
     hp = mpc._hot
     data = mpc._data(th)
-    ft, ot = hp.per_theta(mpc, data, th)
+    ft, ot, ti = hp.per_theta(mpc, data, th)
     fs, os_, si, d = hp.scheme
     for k, s in enumerate(_states(rng, 30)):
         is_q = k % 2 == 1
@@ -212,7 +212,8 @@ def test_kernels_agree_with_their_numpy_twins(solver):
         sol = mpc.action_value(s, a, th) if is_q else mpc.value(s, th)
         if sol._z is None:
             continue
-        args = (ft, ot, fs, os_, si, d, q, lo, hi, eq, sol._z, sol._y, mpc.tol, s, st[0], a)
+        args = (ft, ot, ti, fs, os_, si, d, q, lo, hi, eq, sol._z, sol._y, mpc.tol, s, st[0],
+                a)
         check_post_twins(KH.hot_post_packed_nb, KH.hot_post_packed_numpy, args)
 
 

@@ -24,11 +24,12 @@ import numpy as np
 from ._numba import HAVE_NUMBA, njit
 from .activeset import AS_OPTIMAL, as_solve_ws
 from .condense import stage0_nb, stage0_numpy
-from .kkt import kkt_dense_numpy, kkt_ranges, kkt_relative_nb, kkt_relative_numpy
+from .kkt import kkt_dense_numpy, kkt_ranges, kkt_relative_numpy, kkt_relative_ranges
 from .verify import check_point_nb, check_point_numpy
 
 __all__ = ["HAVE_NUMBA", "hot_as_nb", "hot_pre_nb", "hot_pre_numpy", "hot_post_nb",
            "hot_post_numpy", "hot_pre", "hot_post", "pack", "unpack_theta", "unpack_scheme",
+           "unpack_ranges",
            "ws_views", "hot_pre_packed_nb", "hot_pre_packed_numpy", "hot_post_packed_nb",
            "hot_post_packed_numpy", "hot_as_packed_nb", "packed_workspace"]
 
@@ -107,7 +108,7 @@ def hot_pre_nb(s, a, is_q, q0, Qs, LS, lo0, hi0, c0, cs, Css_half, blo, bhi, w, 
 
 def hot_post_numpy(P, C, q, lo, hi, eq, z, y, nb, tol, s, vmap, n_u, sig_k, sig_j,
                    x_off, K, sigma0, A, B, b, W, mlo, mhi, H_l, h_l, f, H_Vf, h_Vf, H_lam,
-                   h_lam, consts, g, df, wl, wq, u_lb, u_ub, shared, a):
+                   h_lam, consts, g, df, wl, wq, u_lb, u_ub, shared, a, ranges=None):
     """Every number of the verification of a point ``(z, y)`` of the dense QP.
 
     Returns ``(z_finite, residual, n_weak, quad, stationarity, gap, J, scale, dyn, inp,
@@ -115,7 +116,9 @@ def hot_post_numpy(P, C, q, lo, hi, eq, z, y, nb, tol, s, vmap, n_u, sig_k, sig_
     :func:`lqmpc.kernels.kkt.kkt_relative_numpy` and
     :func:`lqmpc.kernels.verify.check_point_numpy` (whose arguments are the unpacked tuples
     ``layout``, ``model``, ``cost`` and ``stages`` of :func:`lqmpc.mpc.verify.accept`).
+    ``ranges``: unused here (the compiled twin's column ranges of the nonzero entries).
     """
+    del ranges
     zfin = bool(np.isfinite(z).all())
     res, nweak, quad = kkt_dense_numpy(P, C, q, lo, hi, eq, z, y, nb, tol)
     stat, gap = kkt_relative_numpy(P, C, q, lo, hi, z, y, nb)
@@ -128,8 +131,14 @@ def hot_post_numpy(P, C, q, lo, hi, eq, z, y, nb, tol, s, vmap, n_u, sig_k, sig_
 @njit
 def hot_post_nb(P, C, q, lo, hi, eq, z, y, nb, tol, s, vmap, n_u, sig_k, sig_j, x_off,
                 K, sigma0, A, B, b, W, mlo, mhi, H_l, h_l, f, H_Vf, h_Vf, H_lam, h_lam, consts,
-                g, df, wl, wq, u_lb, u_ub, shared, a):  # pragma: no cover - compiled
-    """Compiled :func:`hot_post_numpy` (the same kernels as the step-by-step path)."""
+                g, df, wl, wq, u_lb, u_ub, shared, a, ranges):  # pragma: no cover - compiled
+    """Compiled :func:`hot_post_numpy` (the same kernels as the step-by-step path).
+
+    ``ranges``: :func:`lqmpc.kernels.hot_general.structure_ranges` of ``P`` and ``C`` — the
+    KKT checks read only the entries that are not zero, which changes no number (a sum that
+    starts at ``+0`` is unchanged by a ``±0`` term) at a finite point; at a point that is not
+    finite the caller recomputes the checks the step-by-step way.
+    """
     n = z.size
     m = C.shape[0]
     work = np.empty(2 * n + m)
@@ -137,13 +146,11 @@ def hot_post_nb(P, C, q, lo, hi, eq, z, y, nb, tol, s, vmap, n_u, sig_k, sig_j, 
     for i in range(n):
         if not np.isfinite(z[i]):
             zfin = False
-    p_lo = np.zeros(n, np.int64)
-    p_hi = np.full(n, n, np.int64)
-    c_lo = np.zeros(m, np.int64)
-    c_hi = np.full(m, n, np.int64)
-    res, nweak, quad = kkt_ranges(P, C, q, lo, hi, eq, z, y, nb, tol, p_lo, p_hi, c_lo, c_hi,
-                                  c_lo, c_lo, work)
-    stat, gap = kkt_relative_nb(P, C, q, lo, hi, z, y, nb)
+    p_lo, p_hi, c_lo1, c_hi1, c_lo2, c_hi2 = ranges
+    res, nweak, quad = kkt_ranges(P, C, q, lo, hi, eq, z, y, nb, tol, p_lo, p_hi, c_lo1,
+                                  c_hi1, c_lo2, c_hi2, work)
+    stat, gap = kkt_relative_ranges(P, C, q, lo, hi, z, y, nb, p_lo, p_hi, c_lo1, c_hi1,
+                                    c_lo2, c_hi2)
     J, scale, dyn, inp, soft = check_point_nb(
         s, z, (vmap, n_u, sig_k, sig_j, x_off), K, sigma0, (A, B, b, W, mlo, mhi),
         (H_l, h_l, f, H_Vf, h_Vf, H_lam, h_lam, consts), (g, df, wl, wq, u_lb, u_ub), shared, a)
@@ -154,15 +161,17 @@ def hot_post_nb(P, C, q, lo, hi, eq, z, y, nb, tol, s, vmap, n_u, sig_k, sig_j, 
 def hot_as_nb(s, a, is_q, q0, Qs, LS, lo0, hi0, c0, cs, Css_half, blo, bhi, w, w2, cx0, q, lo,
               hi, st, P, C, cend, fx, pos, max_iter, n_repair, ws, z, y, eq, tol, vmap, n_u,
               sig_k, sig_j, x_off, K, A, B, b, W, mlo, mhi, H_l, h_l, f, H_Vf, h_Vf, H_lam,
-              h_lam, consts, g, df, wl, wq, u_lb, u_ub, shared):  # pragma: no cover - compiled
+              h_lam, consts, g, df, wl, wq, u_lb, u_ub, shared,
+              ranges):  # pragma: no cover - compiled
     """:func:`hot_pre_nb`, the active-set solve and :func:`hot_post_nb` in one call.
 
     The solve is :func:`lqmpc.kernels.activeset.as_solve_ws` of the condensed QP (``P``,
     ``C``, ``cend``; working set ``fx``, ``pos`` and workspace ``ws``, updated in place),
     filling ``z`` and ``y``. Returns ``(const, cost0, weak0, status, iterations)`` followed by
     :func:`hot_post_nb`'s numbers (``z_finite`` False, residual ``inf`` when the solve did
-    not reach :data:`~lqmpc.kernels.activeset.AS_OPTIMAL`). The numpy path is the
-    step-by-step one (:func:`hot_pre_numpy`, the solver, :func:`hot_post_numpy`).
+    not reach :data:`~lqmpc.kernels.activeset.AS_OPTIMAL`). ``ranges``: as in
+    :func:`hot_post_nb`. The numpy path is the step-by-step one (:func:`hot_pre_numpy`, the
+    solver, :func:`hot_post_numpy`).
     """
     const, cost0, weak0 = hot_pre_nb(s, a, is_q, q0, Qs, LS, lo0, hi0, c0, cs, Css_half, blo,
                                      bhi, w, w2, cx0, q, lo, hi, st)
@@ -176,7 +185,7 @@ def hot_as_nb(s, a, is_q, q0, Qs, LS, lo0, hi0, c0, cs, Css_half, blo, bhi, w, w
     zfin, res, nweak, quad, stat, gap, J, scale, dyn, inp, soft = hot_post_nb(
         P, C, q, lo, hi, eq, z, y, z.size, tol, s, vmap, n_u, sig_k, sig_j, x_off, K, st[0],
         A, B, b, W, mlo, mhi, H_l, h_l, f, H_Vf, h_Vf, H_lam, h_lam, consts, g, df, wl, wq,
-        u_lb, u_ub, shared, a)
+        u_lb, u_ub, shared, a, ranges)
     return (const, cost0, weak0, code, it, zfin, res, nweak, quad, stat, gap, J, scale, dyn,
             inp, soft)
 
@@ -232,8 +241,20 @@ def unpack_scheme(fs, os_, si, d):
     return ww, layout, stages
 
 
+def unpack_ranges(ti, d):
+    """Return the views ``(p_lo, p_hi, c_lo1, c_hi1, c_lo2, c_hi2)`` of the per-θ integers.
+
+    ``ti``: :func:`lqmpc.kernels.hot_general.structure_ranges` of the QP's ``P`` and ``C``.
+    """
+    n, m = d[0], d[4]
+    r = 2 * n
+    return (ti[0:n], ti[n:r], ti[r:r + m], ti[r + m:r + 2 * m], ti[r + 2 * m:r + 3 * m],
+            ti[r + 3 * m:r + 4 * m])
+
+
 unpack_theta_nb = njit(unpack_theta)
 unpack_scheme_nb = njit(unpack_scheme)
+unpack_ranges_nb = njit(unpack_ranges)
 
 
 def hot_pre_packed_numpy(s, a, is_q, ft, ot, fs, os_, si, d, q, lo, hi, st):
@@ -252,8 +273,13 @@ def hot_pre_packed_nb(s, a, is_q, ft, ot, fs, os_, si, d, q, lo, hi,
     return hot_pre_nb(s, a, is_q, *pre, *ww, d[8] != 0, q, lo, hi, st)
 
 
-def hot_post_packed_numpy(ft, ot, fs, os_, si, d, q, lo, hi, eq, z, y, tol, s, sigma0, a):
-    """:func:`hot_post_numpy` on the packed buffers (``nb = n``, one scenario, no sharing)."""
+def hot_post_packed_numpy(ft, ot, ti, fs, os_, si, d, q, lo, hi, eq, z, y, tol, s, sigma0,
+                          a):
+    """:func:`hot_post_numpy` on the packed buffers (``nb = n``, one scenario, no sharing).
+
+    ``ti``: the per-θ column ranges (:func:`unpack_ranges`; the compiled twin reads them).
+    """
+    del ti
     _, PC, model, cost = unpack_theta(ft, ot, d)
     _, layout, stages = unpack_scheme(fs, os_, si, d)
     return hot_post_numpy(*PC, q, lo, hi, eq, z, y, d[0], tol, s, *layout, sigma0, *model,
@@ -261,13 +287,13 @@ def hot_post_packed_numpy(ft, ot, fs, os_, si, d, q, lo, hi, eq, z, y, tol, s, s
 
 
 @njit
-def hot_post_packed_nb(ft, ot, fs, os_, si, d, q, lo, hi, eq, z, y, tol, s, sigma0,
+def hot_post_packed_nb(ft, ot, ti, fs, os_, si, d, q, lo, hi, eq, z, y, tol, s, sigma0,
                        a):  # pragma: no cover - compiled
     """Compiled :func:`hot_post_packed_numpy`."""
     _, PC, model, cost = unpack_theta_nb(ft, ot, d)
     _, layout, stages = unpack_scheme_nb(fs, os_, si, d)
     return hot_post_nb(*PC, q, lo, hi, eq, z, y, d[0], tol, s, *layout, sigma0, *model,
-                       *cost, *stages, False, a)
+                       *cost, *stages, False, a, unpack_ranges_nb(ti, d))
 
 
 def ws_views(wf, wo, wi, wio, Nu, ns):
@@ -306,8 +332,8 @@ def packed_workspace(Nu: int, ns: int) -> tuple:
 
 
 @njit
-def hot_as_packed_nb(s, a, is_q, ft, ot, fs, os_, si, d, eq, q, lo, hi, st, z, y, tol, cend,
-                     fx, pos, max_iter, n_repair, wf, wo, wi,
+def hot_as_packed_nb(s, a, is_q, ft, ot, ti, fs, os_, si, d, eq, q, lo, hi, st, z, y, tol,
+                     cend, fx, pos, max_iter, n_repair, wf, wo, wi,
                      wio):  # pragma: no cover - compiled
     """:func:`hot_as_nb` on the packed buffers (the workspace by :func:`ws_views`)."""
     pre, PC, model, cost = unpack_theta_nb(ft, ot, d)
@@ -315,7 +341,7 @@ def hot_as_packed_nb(s, a, is_q, ft, ot, fs, os_, si, d, eq, q, lo, hi, st, z, y
     ws = ws_views_nb(wf, wo, wi, wio, d[6], d[9])
     return hot_as_nb(s, a, is_q, *pre, *ww, d[8] != 0, q, lo, hi, st, *PC, cend, fx, pos,
                      max_iter, n_repair, ws, z, y, eq, tol, *layout, *model, *cost, *stages,
-                     False)
+                     False, unpack_ranges_nb(ti, d))
 
 
 #: The implementations the package uses (compiled when numba is installed).

@@ -39,6 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..kernels.hot import HAVE_NUMBA, hot_as_packed_nb, hot_post, hot_pre, pack
+from ..kernels.hot_general import structure_ranges
 from .kkt import licq as licq_holds
 from .pipeline import Attempt, finite_data, raised
 from .qp import QPVectors
@@ -237,7 +238,10 @@ class HotPath(HotBase):
         return p is None and self.scheme is not None
 
     def per_theta(self, mpc: Any, data: Any, theta: Any) -> tuple:
-        """Return the kernels' packed per-θ buffers ``(ft, ot)`` (cached in ``data.extra``).
+        """Return the kernels' packed per-θ buffers ``(ft, ot, ti)`` (cached in ``data.extra``).
+
+        ``ti``: the column ranges of the nonzero entries of ``P`` and ``C``
+        (:func:`lqmpc.kernels.hot_general.structure_ranges`), which the KKT checks read.
 
         Also packs the per-scheme buffers the first time (:mod:`lqmpc.kernels.hot`).
         """
@@ -256,7 +260,8 @@ class HotPath(HotBase):
                 self.scheme = (fs, os_, si, d)
             ft, ot = pack([data.q0, data.Qs, ex["LS_all"], ex["lo0"], ex["hi0"], [data.c0],
                            data.cs, ex["Css_half"], lo, hi, data.P, data.C, *model, *cost])
-            hit = ex["hot"] = (ft, ot)
+            ti = structure_ranges(data.P, data.C, self.builder.n_u)
+            hit = ex["hot"] = (ft, ot, ti)
         return hit
 
     def solution(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
@@ -312,7 +317,7 @@ class HotPath(HotBase):
         The numbers of an accepted, exact point: ``(z, y, residual, n_weak, licq, value, st,
         iterations, seconds)``.
         """
-        ft, ot = hit
+        ft, ot, ti = hit
         fs, os_, si, d = self.scheme
         is_q = a is not None
         q = np.empty(self.n)
@@ -329,7 +334,7 @@ class HotPath(HotBase):
             try:
                 (const, cost0, weak0, code, iters, zfin, res, n_weak, quad, stat, gap, J,
                  scale, dyn, inp, soft) = hot_as_packed_nb(
-                    s, aa, is_q, ft, ot, fs, os_, si, d, eq, q, lo, hi, st, z, y, tol,
+                    s, aa, is_q, ft, ot, ti, fs, os_, si, d, eq, q, lo, hi, st, z, y, tol,
                     backend.cend, backend.fx, backend.pos, backend.max_iter, backend.n_repair,
                     backend.wf, backend.wo, backend.wi, backend.wio)
             except Exception as exc:  # noqa: BLE001 - pragma: no cover - a kernel that raises
@@ -356,7 +361,7 @@ class HotPath(HotBase):
             z = np.array(x, dtype=float)  # copies, as DaqpBackend.solve makes them
             y = np.array(lam, dtype=float)
             (zfin, res, n_weak, quad, stat, gap, J, scale, dyn, inp, soft) = hot_post(
-                ft, ot, fs, os_, si, d, q, lo, hi, eq, z, y, tol, s, st[0], aa)
+                ft, ot, ti, fs, os_, si, d, q, lo, hi, eq, z, y, tol, s, st[0], aa)
             if not zfin or not res <= EXACT:  # the step-by-step path from here
                 raw = backend.result(z, y, flag, iters, elapsed, zfin, copy=False)
                 return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, q, lo, hi,
