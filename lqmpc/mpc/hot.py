@@ -7,12 +7,24 @@ terms, solved by DAQP (or by the opt-in ``solver="activeset"``,
 :meth:`HotPath.first`: one compiled call for the QP vectors and the stage-0 step
 (:func:`lqmpc.kernels.hot.hot_pre_nb`), DAQP's update and solve, one compiled call for every
 number of the verification (:func:`lqmpc.kernels.hot.hot_post_nb`: the KKT check of
-:func:`lqmpc.mpc.kkt.kkt_check` and the acceptance test of :func:`lqmpc.mpc.verify.accept`),
-judged with the same thresholds (:func:`lqmpc.mpc.verify.judge`). It is the first attempt of
+:func:`lqmpc.mpc.kkt.kkt_check`, on the nonzero entries of ``P`` and ``C``, and the
+acceptance test of :func:`lqmpc.mpc.verify.accept`), judged with the same thresholds (:func:`lqmpc.mpc.verify.judge`). It is the first attempt of
 :meth:`lqmpc.mpc.pipeline.SolvePipeline._attempt`, computed by the same kernels in the same
 order with the same calls to DAQP, so that **every number is the same bit for bit** (the
 value, the primal and dual vectors, the status, the gradients; tested against the
 step-by-step path on random states with active constraints and slacks).
+
+A warm call with the θ of the last call is made whole by :meth:`HotBase.call` (from
+:meth:`lqmpc.mpc.pipeline.SolvePipeline._solve`, shared with the general hot path): the
+state's checks, the attempt (:meth:`HotPath._run`, the same as :meth:`HotPath.first`'s) and
+the :class:`~lqmpc.mpc.solution.MPCSolution` of an accepted point built directly (the same
+fields, values and types as :meth:`lqmpc.LinearMPC._make_solution`'s), without the
+pipeline's layers; the acceptance test is :func:`passes` (the comparisons of
+:func:`~lqmpc.mpc.verify.judge`; its reason only for a rejected point). A call it does not
+take (a state that is not a finite float vector of the right shape, ``p`` on this
+structure, a new θ, a backend without the QP) is declined before anything changes and goes
+through the pipeline (which validates and raises as before); a rejected attempt continues in
+the pipeline's fallbacks.
 
 Whatever is not the common case goes the step-by-step way from where it stands: a cold or
 first solve, a QP that DAQP must set up again (a new θ), an ill-conditioned QP, a state that
@@ -315,7 +327,8 @@ class HotPath(HotBase):
         """Make the attempt: an :class:`Attempt` not accepted (or not exact), or the numbers.
 
         The numbers of an accepted, exact point: ``(z, y, residual, n_weak, licq, value, st,
-        iterations, seconds)``.
+        iterations, seconds, (q, lo, hi, eq, const), quad, cost0, weak0)`` (``n_weak`` with
+        stage 0's weakly active rows; ``st = [σ0; μlb0; μub0]``).
         """
         ft, ot, ti = hit
         fs, os_, si, d = self.scheme

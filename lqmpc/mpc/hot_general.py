@@ -174,7 +174,8 @@ class GeneralHotPath(HotBase):
         """Make the attempt: an :class:`Attempt` not accepted (or not exact), or the numbers.
 
         The numbers of an accepted, exact point: ``(z, y, residual, n_weak, licq, value,
-        stage 0's σ/μ rows, iterations, seconds, vectors, quad)``.
+        None, iterations, seconds, vectors, quad)`` (the box path's ``st`` slot is None: no
+        closed-form stage 0 here).
         """
         ft, ot, ti = hit
         fs, os_, d = self.scheme
