@@ -8,7 +8,8 @@ terms, solved by DAQP (or by the opt-in ``solver="activeset"``,
 (:func:`lqmpc.kernels.hot.hot_pre_nb`), DAQP's update and solve, one compiled call for every
 number of the verification (:func:`lqmpc.kernels.hot.hot_post_nb`: the KKT check of
 :func:`lqmpc.mpc.kkt.kkt_check`, on the nonzero entries of ``P`` and ``C``, and the
-acceptance test of :func:`lqmpc.mpc.verify.accept`), judged with the same thresholds (:func:`lqmpc.mpc.verify.judge`). It is the first attempt of
+acceptance test of :func:`lqmpc.mpc.verify.accept`), judged with the same thresholds
+(:func:`lqmpc.mpc.verify.judge`). It is the first attempt of
 :meth:`lqmpc.mpc.pipeline.SolvePipeline._attempt`, computed by the same kernels in the same
 order with the same calls to DAQP, so that **every number is the same bit for bit** (the
 value, the primal and dual vectors, the status, the gradients; tested against the
