@@ -17,7 +17,7 @@ step-by-step path on random states with active constraints and slacks).
 
 A warm call with the θ of the last call is made whole by :meth:`HotBase.call` (from
 :meth:`lqmpc.mpc.pipeline.SolvePipeline._solve`, shared with the general hot path): the
-state's checks, the attempt (:meth:`HotPath._run`, the same as :meth:`HotPath.first`'s) and
+state's checks, the attempt (``HotPath._run``, the same as :meth:`HotPath.first`'s) and
 the :class:`~lqmpc.mpc.solution.MPCSolution` of an accepted point built directly (the same
 fields, values and types as :meth:`lqmpc.LinearMPC._make_solution`'s), without the
 pipeline's layers; the acceptance test is :func:`passes` (the comparisons of
@@ -59,7 +59,7 @@ from .qp import QPVectors
 from .solution import _DEFAULTS, MPCSolution
 from .verify import ACCEPT_FACTOR, SOFT_FACTOR, judge, no_action
 
-__all__ = ["HotPath", "hot_path", "grad_args", "HOOKS", "passes"]
+__all__ = ["HotBase", "HotPath", "hot_path", "grad_args", "HOOKS", "passes"]
 
 Array = NDArray[np.float64]
 
@@ -152,11 +152,12 @@ class HotBase:
 
         The common case is a finite float state of the right shape, the θ of the last call
         (already checked and assembled, its per-θ buffers packed, not ill-conditioned) and a
-        backend that holds its QP (:meth:`first`'s conditions): the checks, the attempt and
-        the solution of :meth:`lqmpc.mpc.pipeline.SolvePipeline._solve` without the layers
-        between them. None where it is not the common case, before anything changes (the
-        caller then takes the step-by-step way, which validates and raises as it always
-        did); an attempt that is not accepted continues in the pipeline's fallbacks.
+        backend that holds its QP (the conditions of the subclass's ``first``): the checks,
+        the attempt and the solution of :meth:`lqmpc.mpc.pipeline.SolvePipeline._solve`
+        without the layers between them. None where it is not the common case, before
+        anything changes (the caller then takes the step-by-step way, which validates and
+        raises as it always did); an attempt that is not accepted continues in the
+        pipeline's fallbacks.
         """
         if (theta is not self.theta_ok or type(s) is not np.ndarray or s.dtype is not _F64
                 or s.shape != self.shape):
@@ -240,7 +241,7 @@ class HotPath(HotBase):
         self.solve = type(mpc._backend("V")).solve
         #: the packed per-scheme buffers ``(fs, os, si, d)`` (built with the first θ's)
         self.scheme: tuple | None = None
-        #: the θ of the last :meth:`first` (checked by the pipeline): :meth:`call` takes it
+        #: the θ of the last :meth:`first` (checked by the pipeline): :meth:`HotBase.call` takes it
         self.theta_ok: Any = None
         self.shape = (b.nx,)
         self.key = "hot"
@@ -279,7 +280,7 @@ class HotPath(HotBase):
 
     def solution(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
                  out: tuple, p: Any) -> Any:
-        """Return the :class:`~lqmpc.mpc.solution.MPCSolution` of :meth:`_run`'s numbers."""
+        """Return the :class:`~lqmpc.mpc.solution.MPCSolution` of ``_run``'s numbers."""
         z, y, res, n_weak, licq, value, st, iters, elapsed = out[:9]
         builder = self.builder
         is_q = kind == "Q"
@@ -301,8 +302,8 @@ class HotPath(HotBase):
         None is returned before anything changes (no backend call), so that the caller
         makes the same attempt the step-by-step way. ``p``: always None here (the default
         structure has no per-solve parameters; the general one has its own hot path,
-        :mod:`lqmpc.mpc.hot_general`). ``theta`` has been checked: :meth:`call` takes it
-        from now on.
+        :mod:`lqmpc.mpc.hot_general`). ``theta`` has been checked: :meth:`HotBase.call`
+        takes it from now on.
         """
         backend = mpc._backend(kind)
         if type(backend).solve is not self.solve or not backend.ready(data, warm):

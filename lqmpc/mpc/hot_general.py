@@ -157,7 +157,7 @@ class GeneralHotPath(HotBase):
 
     def solution(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
                  out: tuple, p: Any) -> Any:
-        """Return the :class:`~lqmpc.mpc.solution.MPCSolution` of :meth:`_run`'s numbers."""
+        """Return the :class:`~lqmpc.mpc.solution.MPCSolution` of ``_run``'s numbers."""
         z, y, res, n_weak, licq, value, _st, iters, elapsed = out[:9]
         builder = self.builder
         is_q = kind == "Q"
