@@ -18,8 +18,11 @@ kernels in the same order with the same calls to the backend, so that **every nu
 same bit for bit** (the value, the primal and dual vectors, the status, the gradients;
 tested against the step-by-step path on random general problems).
 
-The backend is driven through its generic methods ``ready``, ``update_solve`` and ``result``
-(those of :class:`~lqmpc.solvers.daqp_.DaqpBackend` and
+With ``solver="activeset"`` (the default where that solver takes the scheme's rows) the
+vectors, the solve and the checks are one compiled call
+(:func:`lqmpc.kernels.hot_general.gen_as_packed_nb`: the same kernels in the same order).
+Otherwise the backend is driven through its generic methods ``ready``, ``update_solve`` and
+``result`` (those of :class:`~lqmpc.solvers.daqp_.DaqpBackend` and
 :class:`~lqmpc.solvers.activeset_.ActiveSetBackend`), so that another backend with the same
 protocol can be admitted by adding its name to :data:`SOLVERS`.
 
@@ -35,16 +38,24 @@ status, never a number). ``mpc.__dict__["_hot"] = None`` switches it off for one
 
 from __future__ import annotations
 
+import math
+import time
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ..kernels.hot import pack
-from ..kernels.hot_general import HAVE_NUMBA, gen_post, gen_pre, structure_ranges
+from ..kernels.hot_general import (
+    HAVE_NUMBA,
+    gen_as_packed_nb,
+    gen_post,
+    gen_pre,
+    structure_ranges,
+)
 from .general_condensed import GeneralCondensedBuilder
-from .general_diff import check_data, general_judge
-from .hot import EXACT, HOOKS
+from .general_diff import ROUNDING_FLOOR, check_data, general_judge
+from .hot import EXACT, HOOKS, HotBase, passes
 from .kkt import licq as licq_holds
 from .pipeline import Attempt, finite_data, raised
 from .qp import QPVectors
@@ -77,7 +88,7 @@ def general_hot_path(mpc: Any, base: type) -> GeneralHotPath | None:
     return GeneralHotPath(mpc)
 
 
-class GeneralHotPath:
+class GeneralHotPath(HotBase):
     """The per-scheme constants of the general hot path (see the module docstring)."""
 
     def __init__(self, mpc: Any) -> None:
@@ -90,10 +101,18 @@ class GeneralHotPath:
         self.zero_p = b._zero_p()
         #: the backend's own solve, the one the hot path stands for
         self.solve = type(mpc._backend("V")).solve
+        #: the backend is the compiled active-set solver: one call for the whole attempt
+        #: (:func:`lqmpc.kernels.hot_general.gen_as_packed_nb`) where it takes the QP
+        self.fused = mpc.solver == "activeset"
         self.stage0 = b.stage0(None, None)  # no closed-form stage 0: zeros, read-only
         po = [sb.xi_off[k] - b.nx for k in ("d", "x_ref", "u_ref", "u_prev")]
         self.scheme = (*pack(list(sb.check_stages)),
                        np.array([b.n, b.nx, b.nu, b.m, b.N, b.n_xi, *po], dtype=np.int64))
+        #: the θ of the last :meth:`first` (checked by the pipeline): ``call`` takes it
+        self.theta_ok: Any = None
+        self.shape = (b.nx,)
+        self.key = "hot_general"
+        self._template: dict | None = None
 
     def per_theta(self, data: Any, theta: Any) -> tuple:
         """Return the kernels' packed per-θ buffers ``(ft, ot, ti)`` (cached in ``data.extra``)."""
@@ -107,12 +126,17 @@ class GeneralHotPath:
         hit = ex["hot_general"] = (ft, ot, ti)
         return hit
 
+    def _ready(self, p: Any) -> bool:
+        """Return True (the per-scheme buffers are built with the path; ``p`` is validated)."""
+        return True
+
     def first(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
               warm: bool, p: Array | None = None):
         """Make the first attempt of a solve; None where the step-by-step path makes it.
 
         None is returned before anything changes (no backend call), so that the caller
-        makes the same attempt the step-by-step way.
+        makes the same attempt the step-by-step way. ``theta`` has been checked:
+        :meth:`~lqmpc.mpc.hot.HotBase.call` takes it from now on.
         """
         backend = mpc._backend(kind)
         if type(backend).solve is not self.solve or not backend.ready(data, warm):
@@ -122,6 +146,37 @@ class GeneralHotPath:
             if "LS_cols" not in data.extra or not finite_data(data):
                 return None
             hit = self.per_theta(data, theta)
+        self.theta_ok = theta
+        out = self._run(mpc, kind, s, a, theta, data, warm, backend, hit, p)
+        if type(out) is not tuple:
+            return out
+        z, y, res, n_weak, licq, value, _st, iters, elapsed, vec, quad = out
+        raw = backend.result(z, y, 1, iters, elapsed, True, copy=False)
+        return Attempt(s, theta, data, vec, raw, z, y, res, n_weak, quad, licq, True,
+                       self.stage0, self.builder, value, "", "optimal", "", p)
+
+    def solution(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
+                 out: tuple, p: Any) -> Any:
+        """Return the :class:`~lqmpc.mpc.solution.MPCSolution` of ``_run``'s numbers."""
+        z, y, res, n_weak, licq, value, _st, iters, elapsed = out[:9]
+        builder = self.builder
+        is_q = kind == "Q"
+
+        def recover(z=z, y=y):  # LinearMPC._make_solution's
+            return builder.recover(data, theta, s, z, y, is_q, p)
+
+        st = self.stage0
+        return self.make(mpc, kind, s, a, theta, data, z, y, res, n_weak, licq, value, iters,
+                         elapsed, recover, st[1], st[2], p)
+
+    def _run(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
+             warm: bool, backend: Any, hit: tuple, p: Any = None):
+        """Make the attempt: an :class:`Attempt` not accepted (or not exact), or the numbers.
+
+        The numbers of an accepted, exact point: ``(z, y, residual, n_weak, licq, value,
+        None, iterations, seconds, vectors, quad)`` (the box path's ``st`` slot is None: no
+        closed-form stage 0 here).
+        """
         ft, ot, ti = hit
         fs, os_, d = self.scheme
         is_q = a is not None
@@ -130,26 +185,52 @@ class GeneralHotPath:
         q = np.empty(self.n)
         lo = np.empty(self.mt)
         hi = np.empty(self.mt)
-        const = float(gen_pre(s, pv, aa, is_q, ft, ot, ti, fs, os_, d, q, lo, hi))
-        vec = QPVectors(q, lo, hi, data.extra["eqQ" if is_q else "eqV"], const, self.nb)
-        try:
-            x, lam, flag, iters, elapsed = backend.update_solve(q, lo, hi)
-        except Exception as exc:  # noqa: BLE001 - a solver that raises has failed
-            return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, vec, p,
-                                  raised(exc))
-        if flag < 0:
-            raw = backend.result(x, lam, flag, iters, elapsed, False)
-            return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, vec, p, raw)
-        z = np.array(x, dtype=float)  # copies, as DaqpBackend.solve makes them (same numbers)
-        y = np.array(lam, dtype=float)
+        eq = data.extra["eqQ" if is_q else "eqV"]
         tol = mpc.tol
-        zfin, res, n_weak, quad, stat, gap, J, scale, dyn, inp = gen_post(
-            ft, ot, ti, fs, os_, d, q, lo, hi, vec.eq_all, z, y, tol, s, pv, aa)
-        raw = backend.result(z, y, flag, iters, elapsed, zfin, copy=False)
+        if self.fused and backend._takes:  # the vectors, the solve, the checks: one call
+            z = np.zeros(self.n)
+            y = np.zeros(self.mt)
+            t0 = time.perf_counter()
+            ia, ib, sig = backend.groups
+            try:
+                (const, code, iters, zfin, res, n_weak, quad, stat, gap, J, scale, dyn,
+                 inp) = gen_as_packed_nb(
+                    s, pv, aa, is_q, ft, ot, ti, fs, os_, d, q, lo, hi, eq, z, y, tol,
+                    backend.P, backend.C, backend.cend, backend.Nu, backend.ns, ia, ib, sig,
+                    backend.fx, backend.pos, backend.max_iter, backend.n_repair, backend.wf,
+                    backend.wo, backend.wi, backend.wio, backend.hard_weight)
+            except Exception as exc:  # noqa: BLE001 - pragma: no cover - a kernel that raises
+                vec = QPVectors(q, lo, hi, eq, 0.0, self.nb)
+                return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, vec, p,
+                                      raised(exc))
+            elapsed = time.perf_counter() - t0
+            const = float(const)
+            vec = QPVectors(q, lo, hi, eq, const, self.nb)
+            flag = backend.flag(code)
+            iters = int(iters)
+            if flag < 0:
+                raw = backend.result(z, y, flag, iters, elapsed, False)
+                return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, vec, p, raw)
+        else:
+            const = float(gen_pre(s, pv, aa, is_q, ft, ot, ti, fs, os_, d, q, lo, hi))
+            vec = QPVectors(q, lo, hi, eq, const, self.nb)
+            try:
+                x, lam, flag, iters, elapsed = backend.update_solve(q, lo, hi)
+            except Exception as exc:  # noqa: BLE001 - a solver that raises has failed
+                return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, vec, p,
+                                      raised(exc))
+            if flag < 0:
+                raw = backend.result(x, lam, flag, iters, elapsed, False)
+                return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, vec, p,
+                                      raw)
+            z = np.array(x, dtype=float)  # copies, as DaqpBackend.solve makes them
+            y = np.array(lam, dtype=float)
+            zfin, res, n_weak, quad, stat, gap, J, scale, dyn, inp = gen_post(
+                ft, ot, ti, fs, os_, d, q, lo, hi, eq, z, y, tol, s, pv, aa)
         if not zfin or not res <= EXACT:  # the step-by-step path from here
+            raw = backend.result(z, y, flag, iters, elapsed, zfin, copy=False)
             return self._stepwise(mpc, kind, s, a, theta, data, warm, backend, vec, p, raw)
         builder = self.builder
-        z, y = raw.z, raw.y
         licq = True
         if n_weak:
             own = getattr(backend, "licq", None)  # as SolvePipeline._finish
@@ -158,16 +239,20 @@ class GeneralHotPath:
                 licq = licq_holds(data, vec, builder, z, tol,
                                   dense_max=getattr(backend, "licq_dense_max", None))
         value = quad + const + self.stage0[3]  # LinearMPC._qp_value
+        iters = int(iters)
+        n_all = n_weak + self.stage0[4]
+        if math.isfinite(J) and passes(
+                value, res, stat, gap, J,
+                max(scale, ROUNDING_FLOOR * (abs(const) + abs(value - const))), dyn, inp, 0.0,
+                tol):  # general_judge's tests
+            return z, y, res, n_all, licq, value, None, iters, elapsed, vec, quad
         thr = tol * ACCEPT_FACTOR
-        success = res <= thr
-        reason = "" if success else f"KKT residual {res:.2g} above {thr:.2g}"
-        if success:
-            verdict = general_judge(value, stat, gap, (J, scale, dyn, inp), tol, const)
-            success = verdict.ok
-            reason = verdict.reason
-        return Attempt(s, theta, data, vec, raw, z, y, res, n_weak + self.stage0[4], quad,
-                       licq, success, self.stage0, builder, value, "",
-                       "optimal" if success else "inaccurate", reason, p)
+        reason = f"KKT residual {res:.2g} above {thr:.2g}"
+        if res <= thr:
+            reason = general_judge(value, stat, gap, (J, scale, dyn, inp), tol, const).reason
+        raw = backend.result(z, y, flag, iters, elapsed, True, copy=False)
+        return Attempt(s, theta, data, vec, raw, z, y, res, n_all, quad, licq, False,
+                       self.stage0, builder, value, "", "inaccurate", reason, p)
 
     def _stepwise(self, mpc: Any, kind: str, s: Array, a: Array | None, theta: Any, data: Any,
                   warm: bool, backend: Any, vec: QPVectors, p: Array | None,
