@@ -790,9 +790,9 @@ def section_sensitivity(d) -> str:
            "`policy_sensitivity` (the condensed KKT system on the active set, "
            "`lqmpc.kernels.dpolicy`; for the scenario tree `lqmpc.kernels.dpolicy_tree`, the "
            "chain rule through every scenario's condensing) next to one public `value` call "
-           "and to the previous sparse-form implementation, side by side per state (round robin), medians in µs; "
-           "ratios to `value`. `sens`: with the solution given; `sens+value`: "
-           "`policy_sensitivity(s, θ)`, which solves Vθ(s) first.", ""]
+           "and to the previous sparse-form implementation, side by side per state (round "
+           "robin), medians in µs; ratios to `value`. `sens`: with the solution given; "
+           "`sens+value`: `policy_sensitivity(s, θ)`, which solves Vθ(s) first.", ""]
     if d is None:
         return "\n".join(out) + "\n" + _missing("bench_sensitivity.py")
     rows = [(name, r["n_learnable"], _us(r["value_us"]), _us(r["sens_us"]),
