@@ -19,9 +19,16 @@ On the paper's example (``paper_linear_mpc()``, shared θ), in one process, side
 3. The pipeline in two threads (two clones of the scheme, each solving half of the states
    with ``value``) against one thread: whether DAQP's call releases the GIL.
 4. cvxpylayers' batched forward and backward on the same QP (cvxpy, DPP; JAX interface,
-   as PyTorch is not installed here), if ``cvxpylayers.jax`` imports: time of a forward and
-   of a forward + backward of the batch, and the agreement of ``u0`` and ``∂u0/∂θ`` with
-   lqmpc on ``--points`` states (the accuracy the comparison is made at).
+   as PyTorch is not installed here), if ``cvxpylayers.jax`` imports (``pip install
+   lqmpc[bench]``), timed round robin with ``policy_batch`` and ``value_batch(...,
+   sensitivity=True)`` (2 threads) on the same states: (a) lqmpc's condensed QP with the
+   state as parameter (:func:`cvxpy_paper.cvxpy_condensed`), forward and forward + backward
+   of ``∂u0/∂s``; (b) the paper's sparse QP with θ's fields (f, A, B, b, x_lb, x_ub) and
+   ``s`` as parameters, forward and forward + backward of ``∂u0/∂θ``. diffcp with Clarabel
+   at tight tolerances (:data:`CLARABEL_TIGHT`) and its dense backward, the accuracy the
+   comparison is made at: ``u0`` against lqmpc over the batch (a), ``∂u0/∂s`` against
+   central differences of lqmpc's u0 (a), ``u0`` and ``∂u0/∂θ`` against lqmpc and central
+   differences on ``--points`` states (b).
 
 Writes ``benchmarks/results/bench_batch.json``. Timings are not asserted anywhere.
 """
@@ -38,7 +45,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from cvxpy_paper import cvxpy_problem
+from cvxpy_paper import cvxpy_condensed, cvxpy_problem
 
 from lqmpc.examples import paper_linear_mpc
 from lqmpc.kernels import batch as KB
@@ -136,8 +143,29 @@ def bench_lqmpc(batch, repeats):
     }
 
 
+#: Clarabel's tolerances inside diffcp for the comparison at matched accuracy (its defaults
+#: leave |Δu0| ≈ 3e-5 against lqmpc; tighter than these changes nothing, the cone form of
+#: the quadratic cost stops at ≈ 4e-6), and diffcp's dense backward (its default ``lsqr``
+#: leaves ≈ 3e-3 in ∂u0/∂s and ∂u0/∂θ whatever the tolerances)
+CLARABEL_TIGHT = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12,
+                  "tol_ktratio": 1e-14, "max_iter": 400}
+
+
+def _fd_u0_ds(mpc, th, S, h=1e-6):
+    """Central differences of lqmpc's batched u0[0] in ``s``, shape (B, nx) (the referee)."""
+    cols = [(mpc.policy_batch(S + h * e, th).u0[:, 0] - mpc.policy_batch(S - h * e, th).u0[:, 0])
+            / (2 * h) for e in np.eye(S.shape[1])]
+    return np.stack(cols, axis=1)
+
+
 def bench_cvxpylayers(batch, repeats, points):
-    """cvxpylayers (JAX) batched forward/backward on the same QP, and its agreement."""
+    """cvxpylayers (JAX) batched forward/backward on the same QP, and its agreement.
+
+    Two layers: lqmpc's condensed QP with the state as parameter (forward; backward
+    ∂u0/∂s), and the paper's sparse QP with θ's fields (f, A, B, b, x_lb, x_ub) and ``s`` as
+    parameters (forward; backward ∂u0/∂θ). Timed round robin with lqmpc's
+    ``policy_batch`` and ``value_batch(sensitivity=True)`` (2 threads) on the same states.
+    """
     try:
         import jax
         import jax.numpy as jnp
@@ -149,6 +177,8 @@ def bench_cvxpylayers(batch, repeats, points):
     mpc, theta = paper_linear_mpc()
     prob, p, u = cvxpy_problem(mpc, theta)
     layer = CvxpyLayer(prob, parameters=[p[k] for k in ORDER], variables=[u])
+    cprob, cs, cz = cvxpy_condensed(mpc, theta)
+    clayer = CvxpyLayer(cprob, parameters=[cs], variables=[cz])
     vals = theta.values
     S = _states(batch)
 
@@ -158,11 +188,12 @@ def bench_cvxpylayers(batch, repeats, points):
                for k in ORDER[1:]]
         return [jnp.asarray(Sb)] + [jnp.asarray(np.array(r)) for r in rep]
 
-    # Clarabel (interior point) for an accuracy comparable to lqmpc's exact active-set
-    # points; diffcp's thread pools with 2 threads, as lqmpc's batch
-    solver_args = {"solve_method": "Clarabel", "n_jobs_forward": 2}
-    both_args = {**solver_args, "n_jobs_backward": 2}
+    # Clarabel (interior point) at tight tolerances for an accuracy comparable to lqmpc's
+    # exact active-set points; diffcp's thread pools with 2 threads, as lqmpc's batch
+    solver_args = {"solve_method": "Clarabel", "n_jobs_forward": 2, **CLARABEL_TIGHT}
+    both_args = {**solver_args, "n_jobs_backward": 2, "mode": "dense"}
     a = args(S)
+    Sj = jnp.asarray(S)
 
     def fwd():
         (uc,) = layer(*a, solver_args=solver_args)
@@ -177,16 +208,52 @@ def bench_cvxpylayers(batch, repeats, points):
     def both():
         jax.block_until_ready(grad(*a))
 
-    fwd()
-    both()
-    tf, tb = [], []
-    for _ in range(max(1, repeats // 3)):
-        t0 = time.perf_counter()
-        fwd()
-        tf.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        both()
-        tb.append(time.perf_counter() - t0)
+    def cfwd():
+        clayer(Sj, solver_args=solver_args)[0].block_until_ready()
+
+    cgrad = jax.grad(lambda x: clayer(x, solver_args=both_args)[0][:, 0].sum())
+
+    def cboth():
+        cgrad(Sj).block_until_ready()
+
+    conf = {
+        "cvxpylayers_condensed_forward": cfwd,
+        "cvxpylayers_condensed_forward_backward_du0_ds": cboth,
+        "cvxpylayers_sparse_forward": fwd,
+        "cvxpylayers_sparse_forward_backward_du0_dtheta": both,
+        "lqmpc_policy_batch_2_threads": lambda: mpc.policy_batch(S, theta, threads=2),
+        "lqmpc_value_batch_sensitivity_2_threads": lambda: mpc.value_batch(
+            S, theta, sensitivity=True, threads=2),
+    }
+    wall = {k: [] for k in conf}
+    for fn in conf.values():
+        fn()  # compile, caches
+    rounds = max(1, repeats // 3)
+    for _ in range(rounds):
+        for k, fn in conf.items():
+            t0 = time.perf_counter()
+            fn()
+            wall[k].append(time.perf_counter() - t0)
+    med = {k: float(np.median(v)) for k, v in wall.items()}
+    us = {k: 1e6 * v / batch for k, v in med.items()}
+    lq_f, lq_s = med["lqmpc_policy_batch_2_threads"], med["lqmpc_value_batch_sensitivity_2_threads"]
+    # the condensed layer's agreement over every state: u0, and ∂u0/∂s against central
+    # differences of lqmpc's exact u0
+    r_all = mpc.policy_batch(S, theta, threads=2)
+    zc = np.asarray(clayer(Sj, solver_args=solver_args)[0])
+    dev = np.abs(zc[:, :mpc.nu] - r_all.u0).max(axis=1)
+    g_c = np.asarray(cgrad(Sj))
+    fd_s = _fd_u0_ds(mpc, theta, S)
+    e_s = np.abs(g_c - fd_s).max(axis=1)
+    condensed = {
+        "parameters": "s (the state)", "backward": "d u0[0] / d s",
+        "forward_s": med["cvxpylayers_condensed_forward"],
+        "forward_backward_s": med["cvxpylayers_condensed_forward_backward_du0_ds"],
+        "max_abs_u0_difference": float(dev.max()),
+        "states_u0_difference_above_1e-6": int((dev > 1e-6).sum()),
+        "max_abs_du0_ds_error_vs_lqmpc_fd": float(e_s.max()),
+        "median_abs_du0_ds_error_vs_lqmpc_fd": float(np.median(e_s)),
+    }
     # agreement on a few states: u0 and ∂u0/∂θ (the learnable fields f, A, B, b, x_lb, x_ub)
     Sp = S[:points]
     r = mpc.value_batch(Sp, theta, sensitivity=True, threads=1)
@@ -215,10 +282,22 @@ def bench_cvxpylayers(batch, repeats, points):
             dsens = max(dsens, abs(c - r.sensitivity[i, j, 0]))
             err_c = max(err_c, abs(c - fd[j]))
             err_l = max(err_l, abs(r.sensitivity[i, j, 0] - fd[j]))
-    return {"batch": batch, "forward_s": float(np.median(tf)),
-            "forward_backward_s": float(np.median(tb)), "points": points,
+    return {"batch": batch, "rounds": rounds,
+            "forward_s": med["cvxpylayers_sparse_forward"],
+            "forward_backward_s": med["cvxpylayers_sparse_forward_backward_du0_dtheta"],
+            "points": points,
             "max_abs_u0_difference": du, "max_abs_du0_dtheta_difference": dsens,
             "max_abs_du0_dtheta_error_vs_fd": {"lqmpc": err_l, "cvxpylayers": err_c},
+            "condensed": condensed,
+            "per_state_us": us,
+            "speedup_lqmpc_policy_batch_vs_condensed_forward": (
+                med["cvxpylayers_condensed_forward"] / lq_f),
+            "speedup_lqmpc_policy_batch_vs_sparse_forward": (
+                med["cvxpylayers_sparse_forward"] / lq_f),
+            "speedup_lqmpc_sensitivity_batch_vs_condensed_forward_backward": (
+                med["cvxpylayers_condensed_forward_backward_du0_ds"] / lq_s),
+            "speedup_lqmpc_sensitivity_batch_vs_sparse_forward_backward": (
+                med["cvxpylayers_sparse_forward_backward_du0_dtheta"] / lq_s),
             "solver": f"cvxpylayers with diffcp, {both_args}",
             "interface": "jax"}
 
@@ -255,6 +334,22 @@ def main(argv=None) -> None:
               f"{cvx['max_abs_du0_dtheta_difference']:.1e}; vs central differences: lqmpc "
               f"{cvx['max_abs_du0_dtheta_error_vs_fd']['lqmpc']:.1e}, cvxpylayers "
               f"{cvx['max_abs_du0_dtheta_error_vs_fd']['cvxpylayers']:.1e}")
+        cd = cvx["condensed"]
+        print(f"cvxpylayers, lqmpc's condensed QP with s as parameter: max |Δu0| over "
+              f"{a.batch} states {cd['max_abs_u0_difference']:.1e} "
+              f"({cd['states_u0_difference_above_1e-6']} above 1e-6); max |∂u0/∂s − lqmpc's "
+              f"central differences| {cd['max_abs_du0_ds_error_vs_lqmpc_fd']:.1e} (median "
+              f"{cd['median_abs_du0_ds_error_vs_lqmpc_fd']:.1e})")
+        print(f"side by side, per state, medians of {cvx['rounds']} rounds:")
+        for k, v in cvx["per_state_us"].items():
+            print(f"  {k:48s} {v:10.1f} µs")
+        print("lqmpc policy_batch (2 threads) faster than cvxpylayers' forward: condensed "
+              f"{cvx['speedup_lqmpc_policy_batch_vs_condensed_forward']:.0f}×, sparse "
+              f"{cvx['speedup_lqmpc_policy_batch_vs_sparse_forward']:.0f}×; value_batch with "
+              "∂u0/∂θ faster than forward+backward: condensed (∂u0/∂s) "
+              f"{cvx['speedup_lqmpc_sensitivity_batch_vs_condensed_forward_backward']:.0f}×, "
+              "sparse (∂u0/∂θ) "
+              f"{cvx['speedup_lqmpc_sensitivity_batch_vs_sparse_forward_backward']:.0f}×")
     out = {"lqmpc": res, "cvxpylayers": cvx, "load_before": load0, "load_after": load1,
            "cpus": os.cpu_count(), "machine": platform.processor() or platform.machine()}
     a.out.parent.mkdir(parents=True, exist_ok=True)

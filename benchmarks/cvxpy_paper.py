@@ -35,3 +35,28 @@ def cvxpy_problem(mpc, theta):
     prob = cp.Problem(cp.Minimize(cost), cons)
     assert prob.is_dpp()
     return prob, p, u
+
+
+def cvxpy_condensed(mpc, theta):
+    """lqmpc's condensed QP of ``(mpc, θ)`` in cvxpy (DPP), the state ``s`` the parameter.
+
+    ``min_z ½ zᵀP z + (q0 + Qs s)ᵀz`` s.t. ``lo0 + LS s ≤ [z_b; C z] ≤ hi0 + LS s`` (the
+    finite rows only): the numbers :meth:`CondensedBuilder.vectors` hands the solver for
+    ``s`` (Vθ; the constant ``c0 + csᵀs + ½sᵀCss s`` left out). Returns ``(problem, s, z)``;
+    ``z[:nu]`` is πθ(s) (``eq:ENMPC:Policy``).
+    """
+    import cvxpy as cp
+
+    data = mpc._data(theta)
+    ex = data.extra
+    P, C = np.asarray(data.P, float), np.asarray(data.C, float)
+    n, nb = P.shape[0], mpc.builder.n_bounded
+    R = np.vstack([np.eye(n)[:nb], C])
+    LS, lo0, hi0 = ex["LS_all"], ex["lo0"], ex["hi0"]
+    lf, hf = np.isfinite(lo0), np.isfinite(hi0)
+    s, z = cp.Parameter(mpc.nx), cp.Variable(n)
+    cost = 0.5 * cp.quad_form(z, cp.psd_wrap(0.5 * (P + P.T))) + (data.q0 + data.Qs @ s) @ z
+    cons = [R[lf] @ z >= lo0[lf] + LS[lf] @ s, R[hf] @ z <= hi0[hf] + LS[hf] @ s]
+    prob = cp.Problem(cp.Minimize(cost), cons)
+    assert prob.is_dpp()
+    return prob, s, z
