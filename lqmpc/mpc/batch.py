@@ -141,18 +141,21 @@ def _as_batch(X: ArrayLike, name: str, width: int) -> Array:
     return np.array(arr, order="C")  # a copy: the result keeps it
 
 
-def _thetas(mpc: Any, theta: Any, B: int) -> list:
-    """One checked θ per sample (a single θ repeated, or a sequence of ``B``)."""
+def _thetas(mpc: Any, theta: Any, B: int) -> tuple[list, bool]:
+    """One checked θ per sample (a single θ repeated, or a sequence of ``B``).
+
+    Also whether every sample has the same θ object (one group, no grouping pass).
+    """
     if isinstance(theta, mpc.theta_type):
-        th = mpc._check_theta(theta)
-        return [th] * B
+        return [mpc._check_theta(theta)] * B, True
     if isinstance(theta, Sequence) and not isinstance(theta, (str, bytes)):
         if len(theta) != B:
             raise DimensionError(
                 f"theta must be one {mpc.theta_type.__name__} or a sequence of B = {B}; got "
                 f"{len(theta)}")
-        return [mpc._check_theta(t) for t in theta]
-    return [mpc._check_theta(theta)] * B
+        ths = [mpc._check_theta(t) for t in theta]
+        return ths, all(th is ths[0] for th in ths)
+    return [mpc._check_theta(theta)] * B, True
 
 
 def _threads(threads: int | None) -> int:
@@ -187,7 +190,7 @@ def solve_batch(mpc: Any, kind: str, S: ArrayLike, A: ArrayLike | None, theta: A
     if sensitivity and kind != "V":
         raise OptionError("sensitivity=True needs Vθ(s) (value_batch/policy_batch)")
     nthreads = _threads(threads)
-    thetas = _thetas(mpc, theta, B)
+    thetas, shared = _thetas(mpc, theta, B)
     b = mpc.builder
     n, ntot = b.n, b.n_bounded + b.m
     nfull = int(mpc._field_offsets[1][-1])
@@ -202,9 +205,9 @@ def solve_batch(mpc: Any, kind: str, S: ArrayLike, A: ArrayLike | None, theta: A
     SE = np.full((B, nu, nfull), np.nan) if sensitivity else np.zeros((0, nu, nfull))
     sstat = np.full(B, DP_OK, np.int64)
     compiled = np.zeros(B, bool)
-    groups: dict[int, list[int]] = {}
-    if all(th is thetas[0] for th in thetas):
-        groups = {id(thetas[0]): list(range(B))} if B else {}
+    groups: dict[int, Any] = {}
+    if shared:
+        groups = {id(thetas[0]): range(B)} if B else {}
     else:
         for i, th in enumerate(thetas):
             groups.setdefault(id(th), []).append(i)
@@ -219,7 +222,8 @@ def solve_batch(mpc: Any, kind: str, S: ArrayLike, A: ArrayLike | None, theta: A
             stages = mpc.__dict__.get("_stage_data")
             if stages is None:
                 stages = mpc.__dict__["_stage_data"] = stage_data(mpc._layout())
-        idx = np.asarray(members, np.int64)
+        idx = (np.arange(B, dtype=np.int64) if isinstance(members, range)
+               else np.asarray(members, np.int64))
         if kind == "Q":  # an action outside the hard bounds: infeasible, as value says
             inside = ((Aq[idx] >= mpc.u_lb) & (Aq[idx] <= mpc.u_ub)).all(axis=1)
             idx = idx[inside]
@@ -227,8 +231,9 @@ def solve_batch(mpc: Any, kind: str, S: ArrayLike, A: ArrayLike | None, theta: A
                              weak, its, mu0, grad, sensitivity, G, SE, sstat)
         _run(pool, tasks, idx, nthreads)
         compiled[idx] = True
-    nl = thetas[0].n_learnable if B else getattr(theta, "n_learnable", 0)
-    return _assemble(mpc, kind, S, Aq, thetas, nl, Z, Y, val, code, weak, its, G, SE, sstat,
+    nl = 0 if not (grad or sensitivity) else (
+        thetas[0].n_learnable if B else getattr(theta, "n_learnable", 0))
+    return _assemble(mpc, kind, S, Aq, thetas, shared, nl, Z, Y, val, code, weak, its, G, SE, sstat,
                      compiled, grad, sensitivity, allow_subgradient, nthreads)
 
 
@@ -252,16 +257,19 @@ def _group_tasks(mpc, kind, th, data, S, Aq, idx, stages, Z, Y, val, code, weak,
     if "cend" not in ex:  # the rows' nonzero input ranges, once per θ
         ex["cend"] = np.empty(b.n_sigma, np.int64)
         row_ends(data.C, b.n_u, b.n_sigma, ex["cend"])
-    # the samples of this θ, gathered (the kernels index them 0..len-1)
-    Sg = c(S[idx])
-    Ag = c(Aq[idx]) if is_q else np.zeros((idx.size, mpc.nu))
     k = idx.size
-    oz, oy, ov = np.zeros((k, b.n)), np.zeros((k, Y.shape[1])), np.full(k, np.nan)
-    oc, ow, oi = np.full(k, KB.B_SOLVER, np.int64), np.zeros(k, np.int64), np.zeros(k, np.int64)
-    om = np.zeros((k, 2, mpc.nx))
-    og = np.full((k, G.shape[1]), np.nan) if grad else G
-    ose = np.full((k, mpc.nu, SE.shape[2]), np.nan) if sensitivity else SE
-    oss = np.full(k, DP_OK, np.int64)
+    if k == S.shape[0]:  # every sample (idx = 0..B-1): the kernels write the results in place
+        Sg, Ag = S, Aq if is_q else np.zeros((k, mpc.nu))
+        oz, oy, ov, oc, ow, oi, om, og, ose, oss = Z, Y, val, code, weak, its, mu0, G, SE, sstat
+    else:  # the samples of this θ, gathered (the kernels index them 0..k-1), as initialised
+        Sg = c(S[idx])
+        Ag = c(Aq[idx]) if is_q else np.zeros((k, mpc.nu))
+        oz, oy, ov = np.zeros((k, b.n)), np.zeros((k, Y.shape[1])), np.full(k, np.nan)
+        oc, ow = np.full(k, KB.B_SOLVER, np.int64), np.zeros(k, np.int64)
+        oi, om = np.zeros(k, np.int64), np.zeros((k, 2, mpc.nx))
+        og = np.full((k, G.shape[1]), np.nan) if grad else G
+        ose = np.full((k, mpc.nu, SE.shape[2]), np.nan) if sensitivity else SE
+        oss = np.full(k, DP_OK, np.int64)
     dargs = (ex["Phi"], ex["Gam"], ex["cvec"], ex["M"], b.row_stage, b.row_state, b.n_sigma,
              c(v["H_l"]), c(v["h_l"]), c(v["f"]), c(v["H_Vf"]), c(v["h_Vf"]), b.gpow,
              b.disc_f, mpc._no_gain)
@@ -279,6 +287,8 @@ def _group_tasks(mpc, kind, th, data, S, Aq, idx, stages, Z, Y, val, code, weak,
                             grad, sensitivity, og, ose, oss)
 
     def scatter() -> None:
+        if oz is Z:  # written in place
+            return
         Z[idx], Y[idx], val[idx], code[idx], weak[idx], its[idx], mu0[idx] = (
             oz, oy, ov, oc, ow, oi, om)
         sstat[idx] = oss
@@ -307,9 +317,10 @@ def _pool(workers: int) -> ThreadPoolExecutor:
 def _run(pool, tasks, idx, nthreads) -> None:
     """Run ``task`` over contiguous sub-ranges of ``0..len(idx)`` on threads, then scatter.
 
-    The ranges (a few per thread) are taken in turn by the calling thread and the pool's
-    threads, whichever is free (a thread the machine does not schedule holds up at most one
-    range); every sample's numbers are the same whichever thread solves it.
+    The ranges (:func:`_ranges`: large first, small last) are taken in turn by the calling
+    thread and the pool's threads, whichever is free (a thread the machine does not
+    schedule holds up at most one range, and the threads finish within a small range of
+    each other); every sample's numbers are the same whichever thread solves it.
     """
     task, scatter = tasks
     k = idx.size
@@ -318,8 +329,7 @@ def _run(pool, tasks, idx, nthreads) -> None:
             task(0, k)
         scatter()
         return
-    size = max(_MIN_CHUNK, -(-k // (_CHUNKS_PER_THREAD * nthreads)))
-    ranges = [(lo, min(lo + size, k)) for lo in range(0, k, size)]
+    ranges = _ranges(k, nthreads)
     counter = itertools.count()
 
     def worker() -> None:
@@ -335,23 +345,42 @@ def _run(pool, tasks, idx, nthreads) -> None:
     scatter()
 
 
-#: Ranges per thread of :func:`_run`, and the fewest samples in a range.
-_CHUNKS_PER_THREAD, _MIN_CHUNK = 4, 8
+def _ranges(k: int, nthreads: int) -> list[tuple[int, int]]:
+    """Contiguous ranges covering ``0..k-1``, guided: each ``1/(2·threads)`` of what is left.
+
+    At least :data:`_MIN_CHUNK` samples each (one compiled call costs a few µs, held under
+    the GIL while its arguments are read), so that few calls are made and the last ones,
+    which decide when the threads finish, are short.
+    """
+    out, lo = [], 0
+    while lo < k:
+        size = max(_MIN_CHUNK, -(-(k - lo) // (2 * nthreads)))
+        out.append((lo, min(lo + size, k)))
+        lo += size
+    return out
 
 
-def _assemble(mpc, kind, S, Aq, thetas, nl, Z, Y, val, code, weak, its, G, SE, sstat, compiled,
-              grad, sensitivity, allow_subgradient, nthreads) -> BatchSolution:
+#: The fewest samples in a range of :func:`_ranges`.
+_MIN_CHUNK = 8
+
+
+def _assemble(mpc, kind, S, Aq, thetas, shared, nl, Z, Y, val, code, weak, its, G, SE, sstat,
+              compiled, grad, sensitivity, allow_subgradient, nthreads) -> BatchSolution:
     """Per-sample results: the compiled ones, then the pipeline for every other sample."""
     B = S.shape[0]
     nu = mpc.nu
     b = mpc.builder
     success = compiled & (code == KB.B_ACCEPTED)
-    accepted = success.tolist()
-    status = ["optimal" if o else "" for o in accepted]
-    path = ["compiled" if o else "pipeline" for o in accepted]
+    rest = np.flatnonzero(~success)
+    status, path = ["optimal"] * B, ["compiled"] * B
+    for i in rest:
+        path[i] = "pipeline"
     licq = np.ones(B, bool)
-    u0 = np.full((B, nu), np.nan)
-    u0[success] = Z[success, :nu]
+    if rest.size:
+        u0 = np.full((B, nu), np.nan)
+        u0[success] = Z[success, :nu]
+    else:
+        u0 = Z[:, :nu].copy()
     grads = np.full((B, nl), np.nan) if grad else None
     sens = np.full((B, nl, nu), np.nan) if sensitivity else None
     for i in np.flatnonzero(success & (weak > 0)):  # LICQ where a constraint is weakly active
@@ -361,17 +390,22 @@ def _assemble(mpc, kind, S, Aq, thetas, nl, Z, Y, val, code, weak, its, G, SE, s
     diff = success & (allow_subgradient | ((weak == 0) & licq))
     if sensitivity:
         diff &= sstat == DP_OK
-    index: dict[int, Array] = {}
-    for i in np.flatnonzero(diff) if grad or sensitivity else ():  # each θ's learnable entries
-        th = thetas[i]
-        fi = index.get(id(th))
-        if fi is None:
-            fi = index[id(th)] = th.flat_index()
-        if grad:
-            grads[i] = G[i, fi]
-        if sensitivity:
-            sens[i] = SE[i][:, fi].T
-    for i in np.flatnonzero(~success):  # the scheme's own pipeline, cold, in sample order
+    if grad or sensitivity:  # each θ's learnable entries, one gather per θ
+        groups: dict[int, list[int]] = {}
+        rows = np.flatnonzero(diff)
+        if shared:
+            groups = {id(thetas[0]): rows} if rows.size else {}
+        else:
+            for i in rows.tolist():
+                groups.setdefault(id(thetas[i]), []).append(i)
+        for members in groups.values():
+            rows_th = np.asarray(members, np.int64)
+            fi = thetas[int(rows_th[0])].flat_index()
+            if grad:
+                grads[rows_th] = G[rows_th][:, fi]
+            if sensitivity:
+                sens[rows_th] = SE[rows_th][:, :, fi].transpose(0, 2, 1)
+    for i in rest:  # the scheme's own pipeline, cold, in sample order
         th = thetas[i]
         sol = (mpc.value(S[i], th, warm=False) if kind == "V"
                else mpc.action_value(S[i], Aq[i], th, warm=False))
@@ -391,6 +425,7 @@ def _assemble(mpc, kind, S, Aq, thetas, nl, Z, Y, val, code, weak, its, G, SE, s
             except DifferentiationError:  # a singular KKT matrix: not differentiable
                 ok = False
         diff[i] = ok
-    val[~success] = np.nan
+    if rest.size:
+        val[~success] = np.nan
     return BatchSolution(kind, S, Aq, val, u0, success, tuple(status), weak, licq, its,
                          tuple(path), grads, sens, diff, nthreads)
