@@ -274,17 +274,20 @@ def _group_tasks(mpc, kind, th, data, S, Aq, idx, stages, Z, Y, val, code, weak,
              c(v["H_l"]), c(v["h_l"]), c(v["f"]), c(v["H_Vf"]), c(v["h_Vf"]), b.gpow,
              b.disc_f, mpc._no_gain)
 
+    # the kernels' arguments, read once per batch (a call per range then costs only numba's
+    # dispatch, held under the GIL)
+    sargs = (Sg, Ag, is_q, data.P, data.C, ex["cend"], data.q0, data.Qs, ex["LS_all"],
+             ex["lo0"], ex["hi0"], ex["eqQ"] if is_q else ex["eqV"], data.c0, data.cs,
+             ex["Css_half"], b.n_u, b.n_sigma, mpc.nu, mpc.tol, spec.constrain_x0, c(lo_x0),
+             c(hi_x0), c(spec.w), c(spec.w2), layout, b.zero_gain, per_theta[0], per_theta[1],
+             stages, ACCEPT_FACTOR, SOFT_FACTOR, oz, oy, ov, oc, ow, oi, om)
+    dhead = (oz, oy, om, data.P, data.C, ex["LS_all"], ex["lo0"], ex["hi0"], ex["eqV"],
+             mpc.tol, *dargs, grad, sensitivity, og, ose, oss)
+
     def task(lo: int, hi: int) -> None:
-        KB.solve_chunk(lo, hi, Sg, Ag, is_q, data.P, data.C, ex["cend"], data.q0, data.Qs,
-                       ex["LS_all"], ex["lo0"], ex["hi0"], ex["eqQ"] if is_q else ex["eqV"],
-                       data.c0, data.cs, ex["Css_half"], b.n_u, b.n_sigma, mpc.nu, mpc.tol,
-                       spec.constrain_x0, c(lo_x0), c(hi_x0), c(spec.w), c(spec.w2), layout,
-                       b.zero_gain, per_theta[0], per_theta[1], stages, ACCEPT_FACTOR,
-                       SOFT_FACTOR, oz, oy, ov, oc, ow, oi, om)
+        KB.solve_chunk(lo, hi, *sargs)
         if grad or sensitivity:
-            KB.derivs_chunk(lo, hi, Sg, oc == KB.B_ACCEPTED, oz, oy, om, data.P, data.C,
-                            ex["LS_all"], ex["lo0"], ex["hi0"], ex["eqV"], mpc.tol, *dargs,
-                            grad, sensitivity, og, ose, oss)
+            KB.derivs_chunk(lo, hi, Sg, oc == KB.B_ACCEPTED, *dhead)
 
     def scatter() -> None:
         if oz is Z:  # written in place
