@@ -153,11 +153,16 @@ def test_many_theta_equals_one_batch_per_theta():
     th2 = th.replace(b=[0.01, -0.02], x_lb=[0.05, 0.0])
     S = _states(20, seed=6)
     thetas = [th if i % 3 else th2 for i in range(20)]
-    r = mpc.value_batch(S, thetas, grad=True, threads=2)
+    r = mpc.value_batch(S, thetas, grad=True, sensitivity=True, threads=2)
     for t in (th, th2):
         idx = np.array([i for i in range(20) if thetas[i] is t])
-        sub = mpc.value_batch(S[idx], t, grad=True, threads=1)
+        sub = mpc.value_batch(S[idx], t, grad=True, sensitivity=True, threads=1)
         assert _same(r.value[idx], sub.value) and _same(r.grad[idx], sub.grad)
+        assert _same(r.sensitivity[idx], sub.sensitivity)
+        assert sub.differentiable.any() and _same(r.differentiable[idx], sub.differentiable)
+    # a sequence of one θ object is the batch of that θ (solved in place, not gathered)
+    _assert_bitwise(mpc.value_batch(S, [th] * 20, grad=True, sensitivity=True, threads=2),
+                    mpc.value_batch(S, th, grad=True, sensitivity=True, threads=1))
     with pytest.raises(DimensionError, match="sequence of B = 20"):
         mpc.value_batch(S, thetas[:5])
 
@@ -242,3 +247,15 @@ def test_cold_start_that_needs_more_repairs_stays_compiled():
     ref = mpc.value(s, th, warm=False)
     assert r.value[0] == pytest.approx(ref.value, rel=1e-9, abs=1e-12)
     np.testing.assert_allclose(r.u0[0], ref.u0, atol=1e-8)
+
+
+@pytest.mark.parametrize("k", [16, 17, 100, 256, 1001])
+@pytest.mark.parametrize("threads", [2, 3, 7])
+def test_ranges_cover_the_batch_in_order_large_first(k, threads):
+    ranges = MB._ranges(k, threads)
+    assert ranges[0][0] == 0 and ranges[-1][1] == k
+    assert all(a[1] == b[0] for a, b in zip(ranges, ranges[1:], strict=False))
+    sizes = [hi - lo for lo, hi in ranges]
+    assert all(x >= MB._MIN_CHUNK for x in sizes[:-1]) and sizes[-1] >= 1
+    assert sizes == sorted(sizes, reverse=True)
+    assert sizes[0] <= -(-k // (2 * threads)) or sizes[0] == MB._MIN_CHUNK
