@@ -13,8 +13,10 @@ How a batch is solved
 ---------------------
 With the scheme's default structure (condensed form, no prestabilisation, no quadratic
 slack weight, a well-conditioned QP) and numba, the samples are split into contiguous
-chunks, one per thread (``threads``; default ``min(2, os.cpu_count())``), each solved by
-one compiled call that releases the GIL (:mod:`lqmpc.kernels.batch`): per sample the QP
+ranges, large first and small last, which ``threads`` threads (default
+``min(2, os.cpu_count())``) take in turn, each range solved by one compiled call that
+releases the GIL (:mod:`lqmpc.kernels.batch`; one θ for the whole batch is solved in place,
+the samples of one θ among many are gathered first): per sample the QP
 vectors, a cold solve of the compiled active-set solver (the one of the compiled learning
 loop), the KKT verification and the acceptance test of :mod:`lqmpc.mpc.verify` — the same
 tests and thresholds as ``value``. Every sample starts from the same working-set guess and
