@@ -258,4 +258,5 @@ def test_ranges_cover_the_batch_in_order_large_first(k, threads):
     sizes = [hi - lo for lo, hi in ranges]
     assert all(x >= MB._MIN_CHUNK for x in sizes[:-1]) and sizes[-1] >= 1
     assert sizes == sorted(sizes, reverse=True)
-    assert sizes[0] <= -(-k // (2 * threads)) or sizes[0] == MB._MIN_CHUNK
+    assert sizes[0] <= -(-k // threads) or sizes[0] == MB._MIN_CHUNK
+    assert len(ranges) <= 2 + threads * np.log2(k)

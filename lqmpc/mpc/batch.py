@@ -351,15 +351,15 @@ def _run(pool, tasks, idx, nthreads) -> None:
 
 
 def _ranges(k: int, nthreads: int) -> list[tuple[int, int]]:
-    """Contiguous ranges covering ``0..k-1``, guided: each ``1/(2·threads)`` of what is left.
+    """Contiguous ranges covering ``0..k-1``, guided: each ``1/threads`` of what is left.
 
-    At least :data:`_MIN_CHUNK` samples each (one compiled call costs a few µs, held under
-    the GIL while its arguments are read), so that few calls are made and the last ones,
-    which decide when the threads finish, are short.
+    At least :data:`_MIN_CHUNK` samples each (one compiled call costs ≈ 6–9 µs, held under
+    the GIL while numba reads its arguments), so that few calls are made (6 for 256 samples
+    on 2 threads) and the last ones, which decide when the threads finish, are short.
     """
     out, lo = [], 0
     while lo < k:
-        size = max(_MIN_CHUNK, -(-(k - lo) // (2 * nthreads)))
+        size = max(_MIN_CHUNK, -(-(k - lo) // nthreads))
         out.append((lo, min(lo + size, k)))
         lo += size
     return out
