@@ -127,6 +127,9 @@ def bench_lqmpc(batch, repeats):
                                                    / best["batch_2_threads"]),
         "cpu_per_state_us": {k: 1e6 * v for k, v in medc.items()},
         "speedup_2_threads_vs_1": med["batch_1_thread"] / med["batch_2_threads"],
+        # the spread: the ratio of each round (1 and 2 threads back to back), quartiles
+        "speedup_2_threads_vs_1_round_quartiles": [float(x) for x in np.percentile(
+            np.divide(wall["batch_1_thread"], wall["batch_2_threads"]), [25, 50, 75])],
         "speedup_2_threads_vs_single_calls": med["single_calls"] / med["batch_2_threads"],
         "speedup_1_thread_vs_single_calls": med["single_calls"] / med["batch_1_thread"],
         "sens_speedup_2_threads_vs_single": (med["single_value_and_sens"]
@@ -318,6 +321,8 @@ def main(argv=None) -> None:
     print(f"paper example, {a.batch} states, shared θ; per state, medians of {a.repeats}")
     for k in pu:
         print(f"  {k:24s} {pu[k]:8.1f} µs wall  {cu[k]:8.1f} µs CPU")
+    q = res["speedup_2_threads_vs_1_round_quartiles"]
+    print(f"2 threads vs 1 per round: quartiles {q[0]:.2f} / {q[1]:.2f} / {q[2]:.2f}")
     print(f"best of {a.repeats}: 2 threads vs 1 {res['best_speedup_2_threads_vs_1']:.2f}×, vs "
           f"single calls {res['best_speedup_2_threads_vs_single_calls']:.1f}×")
     print(f"policy_batch 2 threads vs 1: {res['speedup_2_threads_vs_1']:.2f}×; vs single "
