@@ -148,8 +148,9 @@ def bench_lqmpc(batch, repeats):
 
 #: Clarabel's tolerances inside diffcp for the comparison at matched accuracy (its defaults
 #: leave |Δu0| ≈ 3e-5 against lqmpc; tighter than these changes nothing, the cone form of
-#: the quadratic cost stops at ≈ 4e-6), and diffcp's dense backward (its default ``lsqr``
-#: leaves ≈ 3e-3 in ∂u0/∂s and ∂u0/∂θ whatever the tolerances)
+#: the quadratic cost stops at ≈ 4e-6, where cvxpy + Clarabel on the QP itself agrees to
+#: 1e-11), and diffcp's dense backward (its default ``lsqr`` leaves ≈ 3e-3 in ∂u0/∂s
+#: whatever the tolerances, ≈ 2e-3 in ∂u0/∂θ at the default ones)
 CLARABEL_TIGHT = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12,
                   "tol_ktratio": 1e-14, "max_iter": 400}
 
