@@ -260,3 +260,39 @@ def test_ranges_cover_the_batch_in_order_large_first(k, threads):
     assert sizes == sorted(sizes, reverse=True)
     assert sizes[0] <= -(-k // threads) or sizes[0] == MB._MIN_CHUNK
     assert len(ranges) <= 2 + threads * np.log2(k)
+
+
+def _cvxpy_paper():
+    """``benchmarks/cvxpy_paper.py`` (the cvxpy problems the benchmarks compare against)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "cvxpy_paper.py"
+    spec = importlib.util.spec_from_file_location("cvxpy_paper", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_cvxpylayers_comparison_solves_the_batch_qp():
+    """bench_batch's condensed QP in cvxpy (s the parameter) is the QP the batch solves."""
+    import cvxpy as cp
+
+    mpc, th = _paper()
+    S = _states(4, seed=9)
+    r = mpc.policy_batch(S, th)
+    prob, s, z = _cvxpy_paper().cvxpy_condensed(mpc, th)
+    for i in range(4):
+        s.value = S[i]
+        prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11)
+        np.testing.assert_allclose(z.value[:mpc.nu], r.u0[i], atol=1e-7)
+    # and through cvxpylayers' JAX layer (bench_batch's forward), where installed
+    pytest.importorskip("jax")
+    layers = pytest.importorskip("cvxpylayers.jax")
+    import jax
+    import jax.numpy as jnp
+
+    jax.config.update("jax_enable_x64", True)
+    layer = layers.CvxpyLayer(prob, parameters=[s], variables=[z])
+    (zz,) = layer(jnp.asarray(S), solver_args={"solve_method": "Clarabel"})
+    np.testing.assert_allclose(np.asarray(zz)[:, :mpc.nu], r.u0, atol=1e-4)
