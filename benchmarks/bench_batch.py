@@ -13,7 +13,9 @@ On the paper's example (``paper_linear_mpc()``, shared θ), in one process, side
    medians and of the best rounds (what the two threads give when the machine lends the
    process two cores). The CPU
    time of each batch (``getrusage``) is recorded too: on a loaded machine the wall-clock
-   ratio of 2 threads is bounded by the cores the process actually gets.
+   ratio of 2 threads is bounded by the cores the process actually gets, and a control
+   measured in the same rounds says how many: two SHA-256 (GIL released) on 1 and on 2
+   threads (``control_speedup_2_threads_vs_1``).
 2. Forward + backward: ``value_batch(S, θ, sensitivity=True)`` (∂u0/∂θ of every sample)
    against the loop of ``value`` + ``policy_sensitivity``.
 3. The pipeline in two threads (two clones of the scheme, each solving half of the states
@@ -36,6 +38,7 @@ Writes ``benchmarks/results/bench_batch.json``. Timings are not asserted anywher
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import platform
@@ -67,6 +70,30 @@ def _timed(fn):
     c0, t0 = _cpu(), time.perf_counter()
     fn()
     return time.perf_counter() - t0, _cpu() - c0
+
+
+_BLOB = os.urandom(1 << 21)
+
+
+def _control(threads: int) -> float:
+    """Wall time of two SHA-256 of 2 MB on ``threads`` threads (≈ a batch's duration).
+
+    hashlib releases the GIL: the ratio of 1 to 2 threads is the parallelism the machine
+    lends the process at that moment, the ceiling of any 2-thread speed-up measured beside.
+    """
+    def job():
+        hashlib.sha256(_BLOB).digest()
+
+    t0 = time.perf_counter()
+    if threads == 1:
+        job()
+        job()
+    else:
+        other = threading.Thread(target=job)
+        other.start()
+        job()
+        other.join()
+    return time.perf_counter() - t0
 
 
 def _pipeline_threads(mpc, th, S, threads):
@@ -108,11 +135,14 @@ def bench_lqmpc(batch, repeats):
     }
     wall = {k: [] for k in conf}
     cpu = {k: [] for k in conf}
+    control = {1: [], 2: []}  # what the machine lends two threads, in the same rounds
     for _ in range(repeats):
         for k, fn in conf.items():
             w, c = _timed(fn)
             wall[k].append(w)
             cpu[k].append(c)
+        for t in (1, 2):
+            control[t].append(_control(t))
     med = {k: float(np.median(v)) / batch for k, v in wall.items()}
     best = {k: float(np.min(v)) / batch for k, v in wall.items()}
     medc = {k: float(np.median(v)) / batch for k, v in cpu.items()}
@@ -131,6 +161,8 @@ def bench_lqmpc(batch, repeats):
         "speedup_2_threads_vs_1_round_quartiles": [float(x) for x in np.percentile(
             np.divide(wall["batch_1_thread"], wall["batch_2_threads"]), [25, 50, 75])],
         "speedup_2_threads_vs_single_calls": med["single_calls"] / med["batch_2_threads"],
+        "control_speedup_2_threads_vs_1": float(np.median(control[1]) / np.median(control[2])),
+        "control": "two SHA-256 of 2 MB (GIL released) in 1 thread, then in 2 threads",
         "speedup_1_thread_vs_single_calls": med["single_calls"] / med["batch_1_thread"],
         "sens_speedup_2_threads_vs_single": (med["single_value_and_sens"]
                                              / med["batch_sens_2_threads"]),
@@ -323,7 +355,9 @@ def main(argv=None) -> None:
     for k in pu:
         print(f"  {k:24s} {pu[k]:8.1f} µs wall  {cu[k]:8.1f} µs CPU")
     q = res["speedup_2_threads_vs_1_round_quartiles"]
-    print(f"2 threads vs 1 per round: quartiles {q[0]:.2f} / {q[1]:.2f} / {q[2]:.2f}")
+    print(f"2 threads vs 1 per round: quartiles {q[0]:.2f} / {q[1]:.2f} / {q[2]:.2f}; the "
+          f"machine lent 2 threads {res['control_speedup_2_threads_vs_1']:.2f}× (control: "
+          f"{res['control']})")
     print(f"best of {a.repeats}: 2 threads vs 1 {res['best_speedup_2_threads_vs_1']:.2f}×, vs "
           f"single calls {res['best_speedup_2_threads_vs_single_calls']:.1f}×")
     print(f"policy_batch 2 threads vs 1: {res['speedup_2_threads_vs_1']:.2f}×; vs single "
