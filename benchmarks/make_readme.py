@@ -704,15 +704,19 @@ def section_general(d) -> str:
     if d is None:
         return "\n".join(out) + "\n" + _missing("bench_general.py")
     r = d["results"]
+    dflt = d.get("default_solver", "daqp")
     rows = [("box-only V (default scheme)", _us(r["box_us"]), "1.0×"),
-            ("general V, new reference each call", _us(r["general_new_p_us"]),
-             f"{r['ratio']:.2f}×"),
+            (f"general V, new reference each call (default: `{dflt}`)",
+             _us(r["general_new_p_us"]), f"{r['ratio']:.2f}×"),
             ("general V, same p", _us(r["general_same_p_us"]),
              f"{r['general_same_p_us'] / r['box_us']:.2f}×"),
             ("vector update of a new p alone", _us(r["vectors_us"]), "")]
     if "general_activeset_us" in r:
         rows += [("general V, new reference, `solver=\"activeset\"`",
                   _us(r["general_activeset_us"]), f"{r['ratio_activeset']:.2f}×"),
+                 *([("general V, new reference, `solver=\"daqp\"`",
+                     _us(r["general_daqp_us"]), f"{r['general_daqp_us'] / r['box_us']:.2f}×")]
+                   if "general_daqp_us" in r else []),
                  ("raw DAQP update + solve (general QP)", _us(r["raw_daqp_us"]), ""),
                  ("raw active-set solve (general QP)", _us(r["raw_activeset_us"]), "")]
     out.append(_table(["evaluation", "median µs", "vs box-only"], rows))
@@ -721,11 +725,14 @@ def section_general(d) -> str:
             f"{load:.1f} during the run; targets: ≤ {d['targets']['ratio']}× and ≤ "
             f"{d['targets']['general_us']:.0f} µs."]
     if "general_activeset_us" in r:
-        out += [f"The active-set solver (opt-in) took {r['iterations_activeset']:.2f} "
+        kind = "the default here" if dflt == "activeset" else "opt-in"
+        out += [f"The active-set solver ({kind}) took {r['iterations_activeset']:.2f} "
                 f"iterations per solve, {r['fallback_share_activeset']:.1%} of its solves "
-                f"needed the DAQP fallback, {r['failed_activeset']} failed. Both general rows "
-                "take the general hot path (`lqmpc.mpc.hot_general`); DAQP's own update + "
-                "solve is most of the 40 µs budget."]
+                f"needed the DAQP fallback, {r['failed_activeset']} failed. Every general row "
+                "takes the general hot path (`lqmpc.mpc.hot_general`; with the active-set "
+                "solver the vectors, the solve and the checks are one compiled call). The "
+                "`vector update` row is the step-by-step `builder.vectors`, not the hot "
+                "path's compiled one."]
     out.append("")
     return "\n".join(out)
 
@@ -862,7 +869,14 @@ def section_batch(d) -> str:
             f"∂u0/∂θ vs single calls "
             f"{r['sens_speedup_2_threads_vs_single']:.1f}×; the pipeline on 2 threads vs 1 "
             f"{r['pipeline_speedup_2_threads_vs_1']:.2f}×. Max |Δu0| against the single "
-            f"calls {r['max_abs_u0_difference_vs_single_calls']:.0e}. Load average "
+            f"calls {r['max_abs_u0_difference_vs_single_calls']:.0e}."
+            + (f" 2 threads vs 1 per round, quartiles "
+               f"{' / '.join(f'{x:.2f}' for x in r['speedup_2_threads_vs_1_round_quartiles'])}"
+               f"; in the same rounds the machine lent two threads of a GIL-free control "
+               f"({r.get('control', 'SHA-256')}) {r['control_speedup_2_threads_vs_1']:.2f}×, "
+               "the most any 2-thread ratio beside it can show."
+               if "control_speedup_2_threads_vs_1" in r else "")
+            + " Load average "
             f"{d.get('load_before', float('nan')):.1f} → {d.get('load_after', float('nan')):.1f}"
             f" on {d.get('cpus', '?')} CPUs.", ""]
     c = d.get("cvxpylayers", {})
@@ -876,6 +890,29 @@ def section_batch(d) -> str:
                 f"{c['max_abs_u0_difference']:.0e}; max |∂u0/∂θ − central differences| "
                 f"over {c['points']} states: lqmpc {e['lqmpc']:.0e}, cvxpylayers "
                 f"{e['cvxpylayers']:.0e}.", ""]
+        cd = c.get("condensed")
+        if cd:
+            out += [f"cvxpylayers on lqmpc's condensed QP with {cd['parameters']} as "
+                    f"parameter: max |Δu0| over {c['batch']} states "
+                    f"{cd['max_abs_u0_difference']:.0e} "
+                    f"({cd['states_u0_difference_above_1e-6']} above 1e-6; tighter Clarabel "
+                    "tolerances change nothing: diffcp's cone form), ∂u0/∂s against lqmpc's "
+                    f"central differences max {cd['max_abs_du0_ds_error_vs_lqmpc_fd']:.0e}, "
+                    f"median {cd['median_abs_du0_ds_error_vs_lqmpc_fd']:.0e}.", ""]
+        pc = c.get("per_state_us")
+        if pc:
+            out += ["Side by side (per state, medians of "
+                    f"{c.get('rounds', '?')} rounds):", "",
+                    _table(["run", "µs/state"],
+                           [(f"`{k}`", _us(v)) for k, v in pc.items()]), "",
+                    "lqmpc faster: `policy_batch` than cvxpylayers' forward "
+                    f"{c['speedup_lqmpc_policy_batch_vs_condensed_forward']:.0f}× (condensed) "
+                    f"/ {c['speedup_lqmpc_policy_batch_vs_sparse_forward']:.0f}× (sparse); "
+                    "`value_batch(sensitivity=True)` than forward + backward "
+                    f"{c['speedup_lqmpc_sensitivity_batch_vs_condensed_forward_backward']:.0f}×"
+                    " (condensed, ∂u0/∂s) / "
+                    f"{c['speedup_lqmpc_sensitivity_batch_vs_sparse_forward_backward']:.0f}× "
+                    "(sparse, ∂u0/∂θ: the same derivative on both sides).", ""]
     return "\n".join(out)
 
 
