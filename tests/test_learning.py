@@ -357,6 +357,27 @@ def test_checkpoint_resume_reproduces_the_theta_trajectory(algorithm):
     assert resumed.counters == full.counters
 
 
+def test_an_in_memory_checkpoint_restores_after_the_agent_ran_on():
+    """``state_dict()`` copies the exploration's generator: running on does not consume it."""
+    def make():
+        mpc, th = paper_linear_mpc()
+        return QLearning(PaperLinearSystem(), mpc, th, rules.sgd(1e-6),
+                         exploration=epsilon_greedy(0.3, 0.2), backend="python")
+
+    full = make()
+    full.reset(seed=4)
+    h_full = full.run(40)
+    agent = make()
+    agent.reset(seed=4)
+    h = agent.run(15)
+    state = agent.state_dict()  # kept in memory, not pickled
+    agent.run(10)  # the agent goes on (and draws from its generator)
+    agent.load_state_dict(state)
+    h = agent.run(25, history=h)
+    np.testing.assert_array_equal(h.theta, h_full.theta)
+    np.testing.assert_array_equal(h.actions, h_full.actions)
+
+
 def test_failed_solves_are_skipped_and_counted(monkeypatch):
     mpc, th = paper_linear_mpc()
     agent = QLearning(PaperLinearSystem(), mpc, th, rules.sgd(1e-6))

@@ -259,3 +259,16 @@ def test_interior_points_away_from_kinks_give_the_finite_difference_gradient():
         assert np.abs(g - fd).max() <= 1e-5 * max(1.0, np.abs(fd).max())
         checked += 1
     assert checked >= 4
+
+
+def test_interior_point_at_a_kink_is_flagged_through_the_scaled_fallback():
+    """The "ruiz" attempt unscales its point and checks it again: the kink still counts."""
+    from lqmpc.mpc.kkt import interior_weak
+
+    mpc, th = paper_linear_mpc(horizon=80, form="sparse", solver="riccati")
+    s = np.array([0.3, -0.2])
+    builder, adata, scaling, backend = mpc._fallback("ruiz", th)("V")
+    att = mpc._attempt("V", "ruiz", builder, adata, backend, s, None, th, False, scaling)
+    assert att.success
+    vec = builder.vectors(adata, s, None)
+    assert att.n_weak >= interior_weak(adata, vec, builder, att.z, att.y) > 0

@@ -584,7 +584,9 @@ class Agent:
             "class": type(self).__name__,
             "vec": self._vec.copy(),
             "counters": self.counters,
-            "explore_state": self._explore_state,
+            # a copy: the state holds the exploration's live generator, which the running
+            # agent would otherwise consume (an in-memory checkpoint would not restore)
+            "explore_state": copy.deepcopy(self._explore_state),
             "action": None if self._action is None else self._action.copy(),
             "plan": None if plan is None else np.array(
                 plan if isinstance(plan, np.ndarray) else plan.u),
@@ -616,7 +618,7 @@ class Agent:
         self._vec = vec.copy()
         self._theta = self._theta.unflatten(vec)
         self.counters = Counters(*state["counters"])
-        self._explore_state = state["explore_state"]
+        self._explore_state = copy.deepcopy(state["explore_state"])  # (restorable again)
         self._action = None if state["action"] is None else np.array(state["action"])
         self._plan = None if state["plan"] is None else np.array(state["plan"])
         self._plan_index = int(state["plan_index"])

@@ -248,8 +248,11 @@ class SolvePipeline:
                            False, False, st0, builder, float("nan"), label, "failed",
                            raw.message, p)
         if scaling is not None:
+            interior = not raw.exact and z is raw.z  # (see the end of _verified_point)
             z, y = unscale(z, y, S, svec.nb)
             chk = kkt_check(data, vec, builder, z, y, self.tol)
+            if interior:
+                chk = (chk[0], max(chk[1], interior_weak(data, vec, builder, z, y)), chk[2])
         res, n_weak, quad = chk
         licq = True
         if n_weak:
