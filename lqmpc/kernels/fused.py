@@ -201,6 +201,49 @@ def _snapshot(cws, qb):  # pragma: no cover - compiled
     Css_half[:] = cws[28]
 
 @njit
+def plant_cost_nb(s, a, Q, R, w, lb, ub):  # pragma: no cover - compiled
+    """Return the plant's stage cost ``sᵀQs + aᵀRa + wᵀ[max(0, lb − s); max(0, s − ub)]``.
+
+    In the summation order of :meth:`lqmpc.envs.LinearSystemEnv.step`; shared by the
+    compiled learning loops.
+    """
+    nx = s.size
+    nu = a.size
+    L = 0.0
+    for j in range(nx):
+        acc = 0.0
+        for i in range(nx):
+            acc += s[i] * Q[i, j]
+        L += acc * s[j]
+    for j in range(nu):
+        acc = 0.0
+        for i in range(nu):
+            acc += a[i] * R[i, j]
+        L += acc * a[j]
+    pen = 0.0
+    for i in range(nx):
+        pen += w[i] * max(0.0, lb[i] - s[i])
+    for i in range(nx):
+        pen += w[nx + i] * max(0.0, s[i] - ub[i])
+    return L + pen
+
+
+@njit
+def plant_next_nb(A, B, s, a, noise, s_next):  # pragma: no cover - compiled
+    """``s_next = (A s + B a) + noise`` in the summation order of ``LinearSystemEnv.step``."""
+    nx = s.size
+    nu = a.size
+    for i in range(nx):
+        acc = 0.0
+        for j in range(nx):
+            acc += A[i, j] * s[j]
+        acc2 = 0.0
+        for j in range(nu):
+            acc2 += B[i, j] * a[j]
+        s_next[i] = (acc + acc2) + noise[i]
+
+
+@njit
 def _fused(K, iconf, fconf, s, act, vec, plan, rule_count, rule_shift, Hbar, fxV, posV,
            fxQ, posQ, counts, envA, envB, envQ, envR, envlb, envub, envw, envulb, envuub,
            noise, xflag, xdelta, aflag, bconf, bvec, bprev, gpow, disc_f, x_lb_nom, x_ub_nom,
@@ -305,31 +348,8 @@ def _fused(K, iconf, fconf, s, act, vec, plan, rule_count, rule_shift, Hbar, fxV
             a[i] = min(max(act[i], envulb[i]), envuub[i])
             if a[i] < u_lb[i] or a[i] > u_ub[i]:
                 return k, RUN_PYTHON_STEP  # Qθ infeasible: the Python path reports it
-        L = 0.0
-        for j in range(nx):
-            acc = 0.0
-            for i in range(nx):
-                acc += s[i] * envQ[i, j]
-            L += acc * s[j]
-        for j in range(nu):
-            acc = 0.0
-            for i in range(nu):
-                acc += a[i] * envR[i, j]
-            L += acc * a[j]
-        pen = 0.0
-        for i in range(nx):
-            pen += envw[i] * max(0.0, envlb[i] - s[i])
-        for i in range(nx):
-            pen += envw[nx + i] * max(0.0, s[i] - envub[i])
-        L += pen
-        for i in range(nx):
-            acc = 0.0
-            for j in range(nx):
-                acc += envA[i, j] * s[j]
-            acc2 = 0.0
-            for j in range(nu):
-                acc2 += envB[i, j] * a[j]
-            s_next[i] = (acc + acc2) + noise[k, i]
+        L = plant_cost_nb(s, a, envQ, envR, envw, envlb, envub)
+        plant_next_nb(envA, envB, s, a, noise[k], s_next)
         # ---- Qθ(s_k, a_k) warm-started from the last Vθ's working set, then Vθ(s_{k+1})
         for i in range(Nu):
             fq[i] = fv[i]

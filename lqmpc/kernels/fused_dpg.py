@@ -27,7 +27,7 @@ from ._numba import HAVE_NUMBA, njit
 from .activeset import as_workspace
 from .condense import cond_workspace
 from .dpolicy import DP_OK, dpolicy_point_nb
-from .fused import _solve_mpc, _theta_qp, structure_ranges
+from .fused import _solve_mpc, _theta_qp, plant_cost_nb, plant_next_nb, structure_ranges
 
 __all__ = ["HAVE_NUMBA", "DPG_DONE", "DPG_DUE", "DPG_PLAN_PYTHON", "DPG_STEP_PYTHON", "fused_dpg",
            "explore_numpy", "explore_nb", "plant_numpy", "plant_nb"]
@@ -80,35 +80,12 @@ def plant_numpy(A, B, Q, R, lb, ub, w, ulb, uub, act, noise, s, a, s_next):
 def plant_nb(A, B, Q, R, lb, ub, w, ulb, uub, act, noise, s, a,
              s_next):  # pragma: no cover - compiled
     """Compiled :func:`plant_numpy` (the summation order of ``LinearSystemEnv.step``)."""
-    nx = s.size
     nu = a.size
     for i in range(nu):
         a[i] = min(max(act[i], ulb[i]), uub[i])
-    L = 0.0
-    for j in range(nx):
-        acc = 0.0
-        for i in range(nx):
-            acc += s[i] * Q[i, j]
-        L += acc * s[j]
-    for j in range(nu):
-        acc = 0.0
-        for i in range(nu):
-            acc += a[i] * R[i, j]
-        L += acc * a[j]
-    pen = 0.0
-    for i in range(nx):
-        pen += w[i] * max(0.0, lb[i] - s[i])
-    for i in range(nx):
-        pen += w[nx + i] * max(0.0, s[i] - ub[i])
-    for i in range(nx):
-        acc = 0.0
-        for j in range(nx):
-            acc += A[i, j] * s[j]
-        acc2 = 0.0
-        for j in range(nu):
-            acc2 += B[i, j] * a[j]
-        s_next[i] = (acc + acc2) + noise[i]
-    return L + pen
+    L = plant_cost_nb(s, a, Q, R, w, lb, ub)
+    plant_next_nb(A, B, s, a, noise, s_next)
+    return L
 
 
 @njit
