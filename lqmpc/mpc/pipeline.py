@@ -247,12 +247,14 @@ class SolvePipeline:
             return Attempt(s, theta, data, vec, raw, None, None, float("inf"), 0, float("nan"),
                            False, False, st0, builder, float("nan"), label, "failed",
                            raw.message, p)
+        interior = not raw.exact and z is raw.z  # an interior point kept as it is
         if scaling is not None:
-            interior = not raw.exact and z is raw.z  # (see the end of _verified_point)
             z, y = unscale(z, y, S, svec.nb)
             chk = kkt_check(data, vec, builder, z, y, self.tol)
-            if interior:
-                chk = (chk[0], max(chk[1], interior_weak(data, vec, builder, z, y)), chk[2])
+        if interior:
+            # its degenerate rows (a kink of Vθ) are read from complementarity, not from the
+            # bound test of an active-set point
+            chk = (chk[0], max(chk[1], interior_weak(data, vec, builder, z, y)), chk[2])
         res, n_weak, quad = chk
         licq = True
         if n_weak:
@@ -418,10 +420,6 @@ class SolvePipeline:
                         if refined is not None:
                             z, y = refined
                         chk = kkt_check(data, vec, builder, z, y, self.tol)
-        if not raw.exact and z is raw.z:
-            # an interior point kept as it is: its degenerate rows (a kink of Vθ) are read
-            # from complementarity, not from the bound test of an active-set point
-            chk = (chk[0], max(chk[1], interior_weak(data, vec, builder, z, y)), chk[2])
         return raw, z, y, chk
 
 
