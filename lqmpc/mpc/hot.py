@@ -53,7 +53,7 @@ from numpy.typing import NDArray
 
 from ..kernels.hot import HAVE_NUMBA, hot_as_packed_nb, hot_post, hot_pre, pack
 from ..kernels.hot_general import structure_ranges
-from .kkt import licq as licq_holds
+from .kkt import backend_licq
 from .pipeline import Attempt, finite_data, raised
 from .qp import QPVectors
 from .solution import _DEFAULTS, MPCSolution
@@ -385,8 +385,7 @@ class HotPath(HotBase):
         licq = True
         if n_weak:
             vec = QPVectors(q, lo, hi, eq, const, self.nb)
-            licq = licq_holds(data, vec, self.builder, z, tol,
-                              dense_max=getattr(backend, "licq_dense_max", None))
+            licq = backend_licq(backend, data, vec, self.builder, z, tol)
         value = quad + const + cost0  # LinearMPC._qp_value
         iters = int(iters)
         if passes(value, res, stat, gap, J, scale, dyn, inp, soft, tol):

@@ -56,7 +56,7 @@ from ..kernels.hot_general import (
 from .general_condensed import GeneralCondensedBuilder
 from .general_diff import ROUNDING_FLOOR, check_data, general_judge
 from .hot import EXACT, HOOKS, HotBase, passes
-from .kkt import licq as licq_holds
+from .kkt import backend_licq
 from .pipeline import Attempt, finite_data, raised
 from .qp import QPVectors
 from .verify import ACCEPT_FACTOR, no_action
@@ -233,11 +233,7 @@ class GeneralHotPath(HotBase):
         builder = self.builder
         licq = True
         if n_weak:
-            own = getattr(backend, "licq", None)  # as SolvePipeline._finish
-            licq = None if own is None else own(data, vec, builder, z, tol)
-            if licq is None:
-                licq = licq_holds(data, vec, builder, z, tol,
-                                  dense_max=getattr(backend, "licq_dense_max", None))
+            licq = backend_licq(backend, data, vec, builder, z, tol)
         value = quad + const + self.stage0[3]  # LinearMPC._qp_value
         iters = int(iters)
         n_all = n_weak + self.stage0[4]

@@ -20,7 +20,7 @@ import scipy.sparse.linalg as spla
 
 from ..kernels.kkt import kkt_dense, kkt_dense_numpy
 
-__all__ = ["active_sets", "refine", "kkt_check", "licq", "interior_weak"]
+__all__ = ["active_sets", "refine", "kkt_check", "licq", "backend_licq", "interior_weak"]
 
 
 def active_sets(vec, data, builder, z, y, tol):
@@ -236,3 +236,17 @@ def licq(data, vec, builder, z, tol, dense_max: int | None = None) -> bool:
         return False
     d = np.abs(lu.U.diagonal())
     return bool(d.min() > 1e-12 * max(1.0, d.max()))
+
+
+def backend_licq(backend, data, vec, builder, z, tol) -> bool:
+    """LICQ at ``z`` as the backend decides it: its own test where it has one, else :func:`licq`.
+
+    A backend's ``licq`` (the Riccati backend's stage-wise test) may return None: it cannot
+    decide, and the rank test decides (with the backend's ``licq_dense_max``, if any).
+    """
+    own = getattr(backend, "licq", None)
+    out = None if own is None else own(data, vec, builder, z, tol)
+    if out is None:
+        out = licq(data, vec, builder, z, tol,
+                   dense_max=getattr(backend, "licq_dense_max", None))
+    return out

@@ -40,8 +40,7 @@ from ..core.validation import all_finite, as_vector
 from ..exceptions import ParameterError
 from ..solvers import RawResult, make_backend, resolve_solver
 from .general_diff import general_accept
-from .kkt import interior_weak, kkt_check, refine
-from .kkt import licq as licq_holds
+from .kkt import backend_licq, interior_weak, kkt_check, refine
 from .scaling import ruiz, scale_data, scale_vectors, unscale
 from .verify import ACCEPT_FACTOR, accept, stage_data, theta_data
 
@@ -258,11 +257,7 @@ class SolvePipeline:
         res, n_weak, quad = chk
         licq = True
         if n_weak:
-            own = getattr(backend, "licq", None)  # a structure-exploiting test (Riccati)
-            licq = None if own is None else own(data, vec, builder, z, self.tol)
-            if licq is None:
-                licq = licq_holds(data, vec, builder, z, self.tol,
-                                  dense_max=getattr(backend, "licq_dense_max", None))
+            licq = backend_licq(backend, data, vec, builder, z, self.tol)
         value = self._qp_value(data, vec, quad, st0[3])
         success = res <= self.tol * ACCEPT_FACTOR
         reason = "" if success else f"KKT residual {res:.2g} above {self.tol * ACCEPT_FACTOR:.2g}"
